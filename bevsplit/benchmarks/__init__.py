@@ -1,0 +1,1 @@
+"""Benchmark implementations behind ``bevsplit bench``; each has a ``run(json_out=...)``."""

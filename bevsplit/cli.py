@@ -1,0 +1,36 @@
+"""The ``bevsplit`` console script.
+
+It only mounts typer apps; every command keeps its heavy imports (torch, matplotlib) inside its
+body so that ``bevsplit --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import typer
+
+from bevsplit import bench, offline
+from cloud.cli import app as cloud_app
+from link.cli import app as link_app
+from vehicle.cli import app as vehicle_app
+
+app = typer.Typer(
+    name="bevsplit",
+    help="Bandwidth-adaptive split computing of 360-degree 3D perception (vehicle <-> cloud).",
+    no_args_is_help=True,
+    add_completion=False,
+)
+
+app.add_typer(vehicle_app, name="vehicle")
+app.add_typer(cloud_app, name="cloud")
+app.add_typer(link_app, name="link")
+app.add_typer(offline.trace_app, name="trace")
+app.add_typer(bench.app, name="bench")
+app.command("evaluate")(offline.evaluate)
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

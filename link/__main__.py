@@ -1,0 +1,3 @@
+from link.cli import app
+
+app(prog_name="python -m link")

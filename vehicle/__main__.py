@@ -1,0 +1,3 @@
+from vehicle.cli import app
+
+app(prog_name="python -m vehicle")
