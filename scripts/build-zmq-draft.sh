@@ -1,0 +1,130 @@
+#!/usr/bin/env bash
+# Build libzmq with the draft API (RADIO/DISH sockets, ZeroMQ's own udp:// transport) from the
+# Debian/Ubuntu source package, then build pyzmq against it with draft support in a venv.
+#
+#   bash scripts/build-zmq-draft.sh [VENV]        # VENV defaults to .venv
+#
+# Environment:
+#   ZMQ_DRAFT_PREFIX  where libzmq is installed (default /opt/zmq-draft). A finished build leaves a
+#                     stamp file there and is reused: the libzmq step is skipped when it is present.
+#   ZMQ_SRC_PACKAGE   source package name (default zeromq3, as in Debian 12 and Ubuntu).
+#   PYZMQ_VERSION     pyzmq version to build (default: the version already in VENV, else latest).
+#   JOBS              parallel make jobs (default: nproc).
+#
+# Needs: apt-get with network access to the distribution's archive (deb-src lines are added if
+# missing), a C/C++ compiler and cmake, and the package registry for pyzmq's build dependencies.
+# Each step prints how long it took. Afterwards `VENV/bin/python -c "import zmq; print(zmq.has('draft'))"`
+# prints True.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+VENV=${1:-.venv}
+PREFIX=${ZMQ_DRAFT_PREFIX:-/opt/zmq-draft}
+SRC_PKG=${ZMQ_SRC_PACKAGE:-zeromq3}
+JOBS=${JOBS:-$(nproc)}
+STAMP="$PREFIX/.bevsplit-draft-built"
+
+SUDO=""
+if [ "$(id -u)" -ne 0 ]; then
+  if command -v sudo >/dev/null 2>&1; then SUDO="sudo"; else
+    echo "build-zmq-draft: not root and no sudo; apt-get and writing $PREFIX need root" >&2
+    exit 1
+  fi
+fi
+
+step_start() { STEP_NAME=$1; STEP_T0=$(date +%s); echo "== $STEP_NAME"; }
+step_end() { echo "== $STEP_NAME: $(($(date +%s) - STEP_T0)) s"; }
+
+if [ ! -x "$VENV/bin/python" ]; then
+  echo "build-zmq-draft: $VENV/bin/python not found; create the venv first (scripts/setup.sh)" >&2
+  exit 1
+fi
+
+add_deb_src() {
+  # apt-get source needs deb-src entries; add them for the suites already configured.
+  if grep -rqsE '^(Types:.*deb-src|deb-src )' /etc/apt/sources.list /etc/apt/sources.list.d/; then
+    return 0
+  fi
+  local out=/etc/apt/sources.list.d/bevsplit-deb-src.sources
+  if [ -f /etc/apt/sources.list.d/debian.sources ]; then
+    sed -E 's/^Types:.*/Types: deb-src/' /etc/apt/sources.list.d/debian.sources | $SUDO tee "$out" >/dev/null
+  elif [ -f /etc/apt/sources.list.d/ubuntu.sources ]; then
+    sed -E 's/^Types:.*/Types: deb-src/' /etc/apt/sources.list.d/ubuntu.sources | $SUDO tee "$out" >/dev/null
+  elif [ -f /etc/apt/sources.list ]; then
+    grep -E '^deb ' /etc/apt/sources.list | sed -E 's/^deb /deb-src /' \
+      | $SUDO tee /etc/apt/sources.list.d/bevsplit-deb-src.list >/dev/null
+  else
+    echo "build-zmq-draft: no apt sources found to derive deb-src lines from" >&2
+    exit 1
+  fi
+  echo "added deb-src entries ($out)"
+}
+
+if [ -f "$STAMP" ] && [ -e "$PREFIX/lib/libzmq.so" ]; then
+  echo "== libzmq with drafts already built in $PREFIX ($(cat "$STAMP")); skipping"
+else
+  step_start "apt-get update (with deb-src)"
+  add_deb_src
+  $SUDO apt-get update -qq
+  step_end
+
+  step_start "build tools"
+  $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+    dpkg-dev build-essential cmake pkg-config >/dev/null
+  step_end
+
+  WORK=$(mktemp -d /tmp/zmq-draft-src.XXXXXX)
+  trap 'rm -rf "$WORK"' EXIT
+  step_start "apt-get source $SRC_PKG"
+  (cd "$WORK" && apt-get source -qq "$SRC_PKG" >/dev/null)
+  SRC_DIR=$(find "$WORK" -mindepth 1 -maxdepth 1 -type d | head -n 1)
+  if [ -z "$SRC_DIR" ] || [ ! -f "$SRC_DIR/CMakeLists.txt" ]; then
+    echo "build-zmq-draft: no unpacked libzmq source with CMakeLists.txt in $WORK" >&2
+    exit 1
+  fi
+  echo "source: $SRC_DIR"
+  step_end
+
+  step_start "configure + build libzmq (drafts on, $JOBS jobs)"
+  cmake -S "$SRC_DIR" -B "$WORK/build" -DCMAKE_BUILD_TYPE=Release \
+    -DCMAKE_INSTALL_PREFIX="$PREFIX" -DCMAKE_INSTALL_LIBDIR=lib \
+    -DENABLE_DRAFTS=ON -DBUILD_TESTS=OFF -DBUILD_STATIC=OFF -DBUILD_SHARED=ON \
+    -DWITH_DOCS=OFF -DWITH_LIBSODIUM=OFF -DENABLE_CURVE=ON -DENABLE_CPACK=OFF >/dev/null
+  cmake --build "$WORK/build" -j "$JOBS" >/dev/null
+  step_end
+
+  step_start "install libzmq into $PREFIX"
+  $SUDO cmake --install "$WORK/build" >/dev/null
+  echo "$SRC_PKG $(basename "$SRC_DIR") drafts=on $(date -u +%Y-%m-%dT%H:%M:%SZ)" | $SUDO tee "$STAMP" >/dev/null
+  step_end
+fi
+
+if [ -z "${PYZMQ_VERSION:-}" ]; then
+  PYZMQ_VERSION=$("$VENV/bin/python" -c 'import zmq; print(zmq.__version__)' 2>/dev/null || true)
+fi
+SPEC="pyzmq"
+[ -n "${PYZMQ_VERSION:-}" ] && SPEC="pyzmq==$PYZMQ_VERSION"
+
+if "$VENV/bin/python" - "$PREFIX" <<'EOF' 2>/dev/null
+import sys
+import zmq
+ok = zmq.has("draft") and zmq.zmq_version_info() >= (4, 3)
+sys.exit(0 if ok else 1)
+EOF
+then
+  echo "== $VENV already has pyzmq with draft support; skipping"
+else
+  step_start "build $SPEC against $PREFIX (ZMQ_DRAFT_API=1)"
+  # The rpath lets the extension find $PREFIX/lib/libzmq.so without LD_LIBRARY_PATH.
+  ZMQ_PREFIX="$PREFIX" ZMQ_DRAFT_API=1 \
+    LDFLAGS="-Wl,-rpath,$PREFIX/lib ${LDFLAGS:-}" \
+    "$VENV/bin/python" -m pip install -q --force-reinstall --no-deps --no-binary pyzmq \
+    --no-cache-dir "$SPEC"
+  step_end
+fi
+
+"$VENV/bin/python" -c "import zmq; print('pyzmq', zmq.__version__, 'libzmq', zmq.zmq_version(), 'draft', zmq.has('draft'))"
+"$VENV/bin/python" -c "import sys, zmq; sys.exit(0 if zmq.has('draft') else 1)" || {
+  echo "build-zmq-draft: pyzmq in $VENV still lacks draft support" >&2
+  exit 1
+}
