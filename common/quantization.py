@@ -1,0 +1,117 @@
+"""Quantization of float32 feature tensors to a frame's precision, and back.
+
+=========  =================  ========  ==========================================================
+precision  wire dtype         bytes/el  what happens to values the format cannot hold
+=========  =================  ========  ==========================================================
+``fp32``   ``float32``        4         nothing: sent as is (scale 1).
+``fp16``   ``float16``        2         saturates: values beyond +-65504 become +-65504 (never
+                                        inf); magnitudes below 2**-24 round to zero (scale 1).
+``fp8``    ``float8_e4m3fn``  1         real value = stored value * scale, with scale =
+                                        max(|low|, |high|) / 448 for the clipped range [low, high]
+                                        (or the tensor's min/max without clipping), so the range
+                                        maps onto the format's full +-448; anything beyond
+                                        saturates to +-448 * scale; an all-zero range gets
+                                        scale 1. e4m3fn has no infinity.
+=========  =================  ========  ==========================================================
+
+Rounding is round-to-nearest-even in every case. NaN and infinite inputs are not quantized: the
+codec rejects non-finite features before they get here (:class:`QuantizationError` if they do).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+PRECISIONS: tuple[str, ...] = ("fp32", "fp16", "fp8")
+WIRE_DTYPES: dict[str, str] = {"fp32": "float32", "fp16": "float16", "fp8": "float8_e4m3fn"}
+ITEMSIZE: dict[str, int] = {"float32": 4, "float16": 2, "float8_e4m3fn": 1}
+FP16_MAX = 65504.0
+FP8_E4M3_MAX = 448.0
+
+
+class QuantizationError(ValueError):
+    """Unknown precision, bad scale, or data that cannot be quantized."""
+
+
+@dataclass(frozen=True)
+class Quantized:
+    """A tensor in its wire dtype: ``data`` is C-contiguous (fp8 is carried as its uint8 bits)."""
+
+    data: np.ndarray
+    dtype: str
+    scale: float
+
+    def tobytes_view(self) -> memoryview:
+        """The raw bytes, without a copy."""
+        return memoryview(self.data.reshape(-1).view(np.uint8))
+
+
+def check_precision(precision: str) -> str:
+    if precision not in WIRE_DTYPES:
+        raise QuantizationError(
+            f"unknown precision {precision!r}; expected one of {', '.join(PRECISIONS)}"
+        )
+    return precision
+
+
+def choose_scale(precision: str, low: float, high: float) -> float:
+    """Scale that maps the range [low, high] onto the precision's full range (1 except for fp8)."""
+    check_precision(precision)
+    if precision != "fp8":
+        return 1.0
+    amax = max(abs(float(low)), abs(float(high)))
+    if not np.isfinite(amax):
+        raise QuantizationError(f"cannot choose an fp8 scale for the range [{low}, {high}]")
+    if amax == 0.0:
+        return 1.0
+    scale = amax / FP8_E4M3_MAX
+    # A range so small that the scale underflows float32 is sent unscaled (it is ~0 anyway).
+    return scale if np.float32(scale) > 0 else 1.0
+
+
+def quantize(x: np.ndarray, precision: str, scale: float = 1.0) -> Quantized:
+    """``x`` (float32) in the wire dtype of ``precision``; ``scale`` is used by fp8 only."""
+    check_precision(precision)
+    arr = np.ascontiguousarray(x, dtype=np.float32)
+    if precision == "fp32":
+        return Quantized(arr, "float32", 1.0)
+    if precision == "fp16":
+        sat = np.clip(arr, -FP16_MAX, FP16_MAX)
+        return Quantized(sat.astype(np.float16), "float16", 1.0)
+    if not (np.isfinite(scale) and scale > 0):
+        raise QuantizationError(f"fp8 scale must be finite and > 0, got {scale}")
+    import torch
+
+    t = torch.from_numpy(arr)
+    q = torch.clamp(t / float(scale), -FP8_E4M3_MAX, FP8_E4M3_MAX).to(torch.float8_e4m3fn)
+    return Quantized(q.view(torch.uint8).numpy(), "float8_e4m3fn", float(scale))
+
+
+def dequantize(raw: bytearray | memoryview, dtype: str, shape: tuple[int, ...], scale: float):
+    """float32 torch tensor of ``shape`` from the wire bytes ``raw`` (shares memory when it can).
+
+    ``raw`` should be writable (a ``bytearray``) so that no copy is needed for float32.
+    """
+    import torch
+
+    if dtype not in ITEMSIZE:
+        raise QuantizationError(f"unknown wire dtype {dtype!r}")
+    n = 1
+    for d in shape:
+        n *= d
+    if len(raw) != n * ITEMSIZE[dtype]:
+        raise QuantizationError(
+            f"{len(raw)} bytes cannot hold a {dtype} tensor of shape {tuple(shape)}"
+        )
+    if n == 0:
+        return torch.zeros(shape, dtype=torch.float32)
+    if dtype == "float32":
+        return torch.frombuffer(raw, dtype=torch.float32).reshape(shape)
+    if dtype == "float16":
+        return torch.frombuffer(raw, dtype=torch.float16).reshape(shape).float()
+    t = torch.frombuffer(raw, dtype=torch.uint8).view(torch.float8_e4m3fn).reshape(shape).float()
+    if scale != 1.0:
+        t.mul_(float(scale))
+    return t
