@@ -109,8 +109,9 @@ class RateSchedule:
         if not (budget >= 0 and math.isfinite(budget)):
             raise ValueError(f"budget fraction must be finite and >= 0, got {budget}")
         rates = np.asarray(trace.mbps, dtype=np.float64) * 1e6 * budget
+        times = np.asarray(trace.times_s, dtype=np.float64)
         return cls(
-            np.asarray(trace.times_s, dtype=np.float64),
+            times - times[0],  # the schedule's time 0 is the trace's first sample
             rates,
             period_s=float(trace.duration_s) if loop else None,
         )
@@ -175,6 +176,8 @@ class RateSchedule:
         s = np.asarray(start, dtype=np.float64)
         if np.any(b < 0):
             raise ValueError("bits to send must be >= 0")
+        if not np.all(np.isfinite(s)):
+            raise ValueError("transfer start times must be finite")
         b, s = np.broadcast_arrays(b, s)
         target = self.cumulative_bits(s) + b
         out = np.empty(target.shape)
@@ -329,7 +332,10 @@ class LinkModel:
             self._drop(DropReason.QUEUE, size_bytes)
             return Offer(now, size_bytes, None, None, None, DropReason.QUEUE)
         start = max(now, self._busy_until)
-        departure = float(cfg.schedule.time_to_send(size_bytes * BITS_PER_BYTE, start))
+        if math.isinf(start):  # a dead link that never drains
+            departure = math.inf
+        else:
+            departure = float(cfg.schedule.time_to_send(size_bytes * BITS_PER_BYTE, start))
         self._busy_until = departure
         self._backlog.append((departure, size_bytes))
         self._backlog_bytes += size_bytes
