@@ -1,0 +1,361 @@
+"""Detections in the ego frame + the originating station's state -> CPM bytes (UPER).
+
+Frames. Detections are in the ego frame (x forward, y left, z up; yaw counter-clockwise from x).
+The CPM's perceived objects are relative to the reference position in x East, y North, z up
+(TS 103 324). With the station heading ``psi`` (degrees from North, clockwise; 0 = North, 90 = East)
+the ego x axis points to (East, North) = (sin psi, cos psi) and the ego y axis (left) to
+(-cos psi, sin psi), so
+
+    east  = x sin(psi) - y cos(psi)        north = x cos(psi) + y sin(psi)
+
+and the same for velocities. An object's ``zAngle`` is counter-clockwise from East (right-hand rule
+about z), i.e. ``90 - psi + yaw``. The encoder first rounds the heading to the 0.1 degree it sends in
+the originating vehicle container and rotates with that value, so a receiver that rotates back with
+the received heading recovers the ego frame within the coordinate resolution.
+
+Everything the model can output encodes: values beyond a range take the out-of-range code, NaN the
+unavailable code (see :mod:`common.cpm.values`); a box whose x or y is NaN cannot be placed and is
+left out (``numberOfPerceivedObjects`` still counts it). The model gives no uncertainties, so every
+position, velocity, angle and dimension confidence is sent as unavailable; the score becomes the
+classification confidence (percent) and the object perception quality (0..15).
+
+Segmentation (TS 103 324, message segmentation): more than ``max_objects`` boxes (at most 255), or a
+message above ``max_bytes``, is split into up to 8 segments, each a complete CPM with the same
+reference time and a ``MessageSegmentationInfo`` (totalMsgNo, thisMsgNo). Every segment carries the
+management and originating vehicle containers (a receiver needs the heading); the first one also
+carries the sensor information container. If the boxes do not fit in 8 segments, the lowest-scoring
+ones are left out.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from common.cpm import values as v
+from common.cpm.classes import OBJECT_CLASS_BY_LABEL
+from common.cpm.errors import CpmEncodeError
+from common.cpm.sensors import NUSCENES_CAMERAS, CameraSensor
+from common.cpm.spec import cpm_spec
+from common.cpm.station import StationState
+from common.cpm.timestamp import timestamp_its
+from common.detections import Detections
+
+PROTOCOL_VERSION = 2
+MESSAGE_ID_CPM = 14
+CONTAINER_ORIGINATING_VEHICLE = 1
+CONTAINER_SENSOR_INFORMATION = 3
+CONTAINER_PERCEIVED_OBJECTS = 5
+MAX_OBJECTS_PER_MESSAGE = 255
+MAX_SEGMENTS = 8
+MAX_OBJECT_ID = 65535
+_COORD_LIMIT_M = 1e7  # infinities are clipped here before rotating (then out of range)
+
+
+def heading_code(station: StationState) -> int:
+    """The Wgs84AngleValue (0.1 degree, 0..3599) the CPM carries for the station's heading."""
+    return int(v.angle_codes(np.array([station.heading_deg]))[0])
+
+
+def ego_to_enu(x: np.ndarray, y: np.ndarray, heading_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """Rotate ego-frame (x forward, y left) vectors to (east, north) for a heading from North, CW."""
+    psi = math.radians(heading_deg)
+    s, c = math.sin(psi), math.cos(psi)
+    return x * s - y * c, x * c + y * s
+
+
+def enu_to_ego(
+    east: np.ndarray, north: np.ndarray, heading_deg: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of :func:`ego_to_enu`."""
+    psi = math.radians(heading_deg)
+    s, c = math.sin(psi), math.cos(psi)
+    return east * s + north * c, -east * c + north * s
+
+
+@dataclass(frozen=True)
+class _Objects:
+    """The PerceivedObject values of the boxes that can be placed, in input order."""
+
+    values: list[dict[str, Any]]
+    scores: np.ndarray
+    total: int  # boxes in the input
+
+
+def perceived_objects(
+    detections: Detections,
+    heading_deg: float,
+    *,
+    object_ids: Sequence[int] | np.ndarray | None = None,
+    measurement_delta_ms: float = 0.0,
+) -> _Objects:
+    """PerceivedObject values (plain dicts for asn1tools) for ``detections``."""
+    n = len(detections)
+    if object_ids is None:
+        ids = np.arange(n, dtype=np.int64) % (MAX_OBJECT_ID + 1)
+    else:
+        ids = np.asarray(object_ids)
+        if ids.shape != (n,):
+            raise CpmEncodeError(f"object_ids has shape {ids.shape}, expected ({n},)")
+        if n and (
+            not np.issubdtype(ids.dtype, np.integer) or ids.min() < 0 or ids.max() > MAX_OBJECT_ID
+        ):
+            raise CpmEncodeError(f"object_ids must be integers in 0..{MAX_OBJECT_ID}")
+    centers = np.asarray(detections.centers, dtype=np.float64)
+    placeable = ~np.isnan(centers[:, 0]) & ~np.isnan(centers[:, 1])
+    keep = np.flatnonzero(placeable)
+    c = np.clip(centers[keep], -_COORD_LIMIT_M, _COORD_LIMIT_M)
+    east, north = ego_to_enu(c[:, 0], c[:, 1], heading_deg)
+    xs = v.coordinate_codes(east).tolist()
+    ys = v.coordinate_codes(north).tolist()
+    z_nan = np.isnan(c[:, 2]).tolist()
+    zs = v.coordinate_codes(c[:, 2]).tolist()
+    vel = np.clip(np.asarray(detections.velocity, dtype=np.float64)[keep], -1e6, 1e6)
+    ve, vn = ego_to_enu(vel[:, 0], vel[:, 1], heading_deg)
+    vxs = v.velocity_codes(ve).tolist()
+    vys = v.velocity_codes(vn).tolist()
+    yaw_deg = np.degrees(np.asarray(detections.yaw, dtype=np.float64)[keep])
+    angles = v.angle_codes(90.0 - heading_deg + yaw_deg).tolist()
+    sizes = np.asarray(detections.sizes, dtype=np.float64)[keep]
+    dim_x = v.dimension_codes(sizes[:, 1]).tolist()  # length along the box heading
+    dim_y = v.dimension_codes(sizes[:, 0]).tolist()  # width
+    dim_z = v.dimension_codes(sizes[:, 2]).tolist()  # height
+    scores = np.asarray(detections.scores, dtype=np.float64)[keep]
+    confidences = v.confidence_level_codes(scores).tolist()
+    qualities = v.quality_codes(scores).tolist()
+    labels = np.asarray(detections.labels)[keep].tolist()
+    id_list = ids[keep].tolist()
+    dt = v.delta_time_code(measurement_delta_ms)
+    cc = v.COORD_CONFIDENCE_UNAVAILABLE
+    sc = v.SPEED_CONFIDENCE_UNAVAILABLE
+    ac = v.ANGLE_CONFIDENCE_UNAVAILABLE
+    dc = v.DIM_CONFIDENCE_UNAVAILABLE
+    out = []
+    for i in range(len(keep)):
+        position = {
+            "xCoordinate": {"value": xs[i], "confidence": cc},
+            "yCoordinate": {"value": ys[i], "confidence": cc},
+        }
+        if not z_nan[i]:
+            position["zCoordinate"] = {"value": zs[i], "confidence": cc}
+        out.append(
+            {
+                "objectId": id_list[i],
+                "measurementDeltaTime": dt,
+                "position": position,
+                "velocity": (
+                    "cartesianVelocity",
+                    {
+                        "xVelocity": {"value": vxs[i], "confidence": sc},
+                        "yVelocity": {"value": vys[i], "confidence": sc},
+                    },
+                ),
+                "angles": {"zAngle": {"value": angles[i], "confidence": ac}},
+                "objectDimensionZ": {"value": dim_z[i], "confidence": dc},
+                "objectDimensionY": {"value": dim_y[i], "confidence": dc},
+                "objectDimensionX": {"value": dim_x[i], "confidence": dc},
+                "objectPerceptionQuality": qualities[i],
+                "classification": [
+                    {"objectClass": OBJECT_CLASS_BY_LABEL[labels[i]], "confidence": confidences[i]}
+                ],
+            }
+        )
+    return _Objects(values=out, scores=scores, total=n)
+
+
+def _management(station: StationState, segment: tuple[int, int] | None) -> dict[str, Any]:
+    orientation = station.position_semi_major_orientation_deg
+    container: dict[str, Any] = {
+        "referenceTime": timestamp_its(station.reference_time),
+        "referencePosition": {
+            "latitude": v.latitude_code(station.latitude_deg),
+            "longitude": v.longitude_code(station.longitude_deg),
+            "positionConfidenceEllipse": {
+                "semiMajorConfidence": v.semi_axis_code(station.position_semi_major_m),
+                "semiMinorConfidence": v.semi_axis_code(station.position_semi_minor_m),
+                "semiMajorOrientation": v.ANGLE_UNAVAILABLE
+                if orientation is None
+                else int(v.angle_codes(np.array([orientation]))[0]),
+            },
+            "altitude": {
+                "altitudeValue": v.altitude_code(station.altitude_m),
+                "altitudeConfidence": v.altitude_confidence_code(station.altitude_confidence_m),
+            },
+        },
+    }
+    if segment is not None:
+        container["segmentationInfo"] = {"totalMsgNo": segment[0], "thisMsgNo": segment[1]}
+    return container
+
+
+def _sensor_information(
+    sensors: Sequence[CameraSensor], heading_deg: float
+) -> list[dict[str, Any]]:
+    out = []
+    for s in sensors:
+        start = 90.0 - heading_deg + s.yaw_deg - s.hfov_deg / 2.0
+        a0, a1 = v.angle_codes(np.array([start, start + s.hfov_deg])).tolist()
+        out.append(
+            {
+                "sensorId": s.sensor_id,
+                "sensorType": s.sensor_type,
+                "perceptionRegionShape": (
+                    "radial",
+                    {
+                        "range": int(np.clip(round(s.range_m * 10), 0, 4095)),
+                        "horizontalOpeningAngleStart": a0,
+                        "horizontalOpeningAngleEnd": a1,
+                    },
+                ),
+                "shadowingApplies": True,
+            }
+        )
+    return out
+
+
+class _Builder:
+    """Encodes containers and whole messages for one station state."""
+
+    def __init__(self, station: StationState, sensors: Sequence[CameraSensor], total: int):
+        self.spec = cpm_spec()
+        self.station = station
+        self.heading = heading_code(station) / 10.0
+        vehicle = {
+            "orientationAngle": {
+                "value": heading_code(station),
+                "confidence": v.wgs84_confidence_code(station.heading_confidence_deg),
+            }
+        }
+        self.vehicle_bytes = self._enc("OriginatingVehicleContainer", vehicle)
+        self.sensor_bytes = (
+            self._enc("SensorInformationContainer", _sensor_information(sensors, self.heading))
+            if sensors
+            else None
+        )
+        self.number_of_objects = min(total, MAX_OBJECTS_PER_MESSAGE)
+
+    def _enc(self, type_name: str, value: Any) -> bytes:
+        return self.spec.encode(type_name, value, check_constraints=False)
+
+    def message(
+        self, objects: list[dict[str, Any]], segment: tuple[int, int] | None, with_sensors: bool
+    ) -> bytes:
+        poc = {"numberOfPerceivedObjects": self.number_of_objects, "perceivedObjects": objects}
+        containers = [
+            {"containerId": CONTAINER_ORIGINATING_VEHICLE, "containerData": self.vehicle_bytes}
+        ]
+        if with_sensors and self.sensor_bytes is not None:
+            containers.append(
+                {"containerId": CONTAINER_SENSOR_INFORMATION, "containerData": self.sensor_bytes}
+            )
+        containers.append(
+            {
+                "containerId": CONTAINER_PERCEIVED_OBJECTS,
+                "containerData": self._enc("PerceivedObjectContainer", poc),
+            }
+        )
+        cpm = {
+            "header": {
+                "protocolVersion": PROTOCOL_VERSION,
+                "messageId": MESSAGE_ID_CPM,
+                "stationId": self.station.station_id,
+            },
+            "payload": {
+                "managementContainer": _management(self.station, segment),
+                "cpmContainers": containers,
+            },
+        }
+        return self._enc("CollectivePerceptionMessage", cpm)
+
+
+def _pack(sizes: list[int], budget_first: int, budget_rest: int, max_objects: int) -> list[int]:
+    """Greedy next-fit: the number of objects in each segment (at least one object each)."""
+    counts: list[int] = []
+    used, count = 0, 0
+    budget = budget_first
+    for size in sizes:
+        if count and (count >= max_objects or used + size > budget):
+            counts.append(count)
+            used, count, budget = 0, 0, budget_rest
+        used += size
+        count += 1
+    if count or not counts:
+        counts.append(count)
+    return counts
+
+
+def encode_cpm(
+    detections: Detections,
+    station: StationState,
+    *,
+    object_ids: Sequence[int] | np.ndarray | None = None,
+    measurement_delta_ms: float = 0.0,
+    sensors: Sequence[CameraSensor] = NUSCENES_CAMERAS,
+    max_bytes: int | None = None,
+    max_objects: int = MAX_OBJECTS_PER_MESSAGE,
+) -> list[bytes]:
+    """Encode ``detections`` seen by ``station`` as one CPM or several segments (UPER bytes each).
+
+    ``object_ids`` (one per box, 0..65535) keep a track's id stable across messages; by default a box's
+    id is its index. ``measurement_delta_ms`` is the detections' time minus the reference time.
+    ``max_bytes`` caps each segment's size; ``max_objects`` (1..255) caps the boxes per segment.
+    """
+    if not 1 <= max_objects <= MAX_OBJECTS_PER_MESSAGE:
+        raise CpmEncodeError(f"max_objects={max_objects} outside 1..{MAX_OBJECTS_PER_MESSAGE}")
+    if not isinstance(detections, Detections):
+        raise CpmEncodeError(f"detections must be a Detections, got {type(detections).__name__}")
+    builder = _Builder(station, sensors, len(detections))
+    objs = perceived_objects(
+        detections,
+        builder.heading,
+        object_ids=object_ids,
+        measurement_delta_ms=measurement_delta_ms,
+    )
+    values = objs.values
+    if len(values) <= max_objects:
+        single = builder.message(values, None, True)
+        if max_bytes is None or len(single) <= max_bytes:
+            return [single]
+    if max_bytes is None:
+        sizes = [0] * len(values)
+        budget_first = budget_rest = 0
+    else:
+        spec = builder.spec
+        sizes = [len(spec.encode("PerceivedObject", o, check_constraints=False)) for o in values]
+        seg = (MAX_SEGMENTS, MAX_SEGMENTS)
+        # An object adds at most its own padded size; the open type's length may grow by a byte.
+        budget_first = max_bytes - len(builder.message([], seg, True)) - 1
+        budget_rest = max_bytes - len(builder.message([], seg, False)) - 1
+        if values and budget_first < max(sizes):
+            need = max_bytes - budget_first + max(sizes)
+            raise CpmEncodeError(
+                f"max_bytes={max_bytes} is too small: the containers and one object need {need}"
+            )
+    order = np.argsort(-np.nan_to_num(objs.scores, nan=-1.0), kind="stable")
+    kept = np.arange(len(values))
+    counts = _pack(sizes, budget_first, budget_rest, max_objects)
+    if len(counts) > MAX_SEGMENTS:
+        k = min(len(values), MAX_SEGMENTS * max_objects)
+        while True:
+            kept = np.sort(order[:k])
+            counts = _pack([sizes[i] for i in kept], budget_first, budget_rest, max_objects)
+            if len(counts) <= MAX_SEGMENTS:
+                break
+            k -= max(1, k // 64)
+    total = len(counts)
+    segments = []
+    start = 0
+    for number, count in enumerate(counts, start=1):
+        chunk = [values[i] for i in kept[start : start + count]]
+        start += count
+        segment = (total, number) if total > 1 else None
+        segments.append(builder.message(chunk, segment, number == 1))
+    if max_bytes is not None:
+        too_big = [len(s) for s in segments if len(s) > max_bytes]
+        if too_big:  # cannot happen with the bounds above; never hand out an oversize segment
+            raise AssertionError(f"segment sizes {too_big} exceed max_bytes={max_bytes}")
+    return segments
