@@ -1,0 +1,191 @@
+"""``bevsplit cpm encode|decode``: detections JSON <-> ETSI CPM (UPER) files.
+
+asn1tools and numpy are imported inside the commands so that ``bevsplit --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import typer
+
+app = typer.Typer(
+    name="cpm",
+    help="Encode detections as ETSI Collective Perception Messages (UPER) and decode them.",
+    no_args_is_help=True,
+    add_completion=False,
+)
+
+
+def _fail(message: str) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(code=2)
+
+
+def _parse_time(text: str | None) -> datetime:
+    if text is None:
+        return datetime.now(UTC)
+    try:
+        when = datetime.fromisoformat(text)
+    except ValueError:
+        _fail(f"--time {text!r} is not an ISO 8601 date-time")
+    if when.tzinfo is None:
+        when = when.replace(tzinfo=UTC)
+    return when
+
+
+@app.command("encode")
+def encode(
+    detections: Path = typer.Option(
+        ...,
+        "--detections",
+        help="JSON list of boxes (x, y, z, w, l, h, yaw, vx, vy, score, label).",
+    ),
+    station_id: int = typer.Option(
+        ..., "--station-id", help="Originating station id (0..4294967295)."
+    ),
+    lat: float = typer.Option(..., "--lat", help="Reference latitude, degrees."),
+    lon: float = typer.Option(..., "--lon", help="Reference longitude, degrees."),
+    heading: float = typer.Option(..., "--heading", help="Heading, degrees from North, clockwise."),
+    out: Path = typer.Option(
+        ..., "--out", help="Output file (UPER); segments go to FILE, FILE.2, ..."
+    ),
+    alt: float | None = typer.Option(None, "--alt", help="Reference altitude, metres."),
+    time: str | None = typer.Option(
+        None, "--time", help="Reference time, ISO 8601 (default now; UTC if no zone)."
+    ),
+    max_bytes: int | None = typer.Option(
+        None, "--max-bytes", help="Split into segments above this size."
+    ),
+) -> None:
+    """Encode a JSON list of ego-frame boxes as one CPM (or its segments)."""
+    from pydantic import ValidationError
+
+    from common.cpm import CpmEncodeError, StationState, encode_cpm
+    from common.detections import DetectionError, Detections
+
+    try:
+        records = json.loads(detections.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        _fail(f"cannot read detections from {detections}: {exc}")
+    if not isinstance(records, list):
+        _fail(f"{detections}: expected a JSON list of objects, got {type(records).__name__}")
+    try:
+        dets = Detections.from_records(records)
+        station = StationState(
+            station_id=station_id,
+            latitude_deg=lat,
+            longitude_deg=lon,
+            altitude_m=alt,
+            heading_deg=heading,
+            reference_time=_parse_time(time),
+        )
+        segments = encode_cpm(dets, station, max_bytes=max_bytes)
+    except (DetectionError, CpmEncodeError) as exc:
+        _fail(str(exc))
+    except ValidationError as exc:
+        _fail(f"invalid station state: {exc}")
+    paths = [out] + [out.with_name(f"{out.name}.{i}") for i in range(2, len(segments) + 1)]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    for path, data in zip(paths, segments, strict=True):
+        path.write_bytes(data)
+    sizes = ", ".join(f"{p} ({len(d)} B)" for p, d in zip(paths, segments, strict=True))
+    typer.echo(f"{len(dets)} objects -> {len(segments)} CPM segment(s): {sizes}")
+
+
+def _jsonable(value: Any) -> Any:
+    """asn1tools values -> JSON: CHOICE (name, value) -> {name: value}, bytes -> hex."""
+    if isinstance(value, dict):
+        return {k: _jsonable(x) for k, x in value.items()}
+    if isinstance(value, list):
+        return [_jsonable(x) for x in value]
+    if isinstance(value, tuple):
+        if len(value) == 2 and isinstance(value[0], str):
+            return {value[0]: _jsonable(value[1])}
+        if len(value) == 2 and isinstance(value[0], bytes):  # BIT STRING
+            return {"bits": value[0].hex(), "length": value[1]}
+        return [_jsonable(x) for x in value]
+    if isinstance(value, (bytes, bytearray)):
+        return bytes(value).hex()
+    if isinstance(value, float) and value != value:
+        return None
+    return value
+
+
+def decoded_to_json(decoded: Any) -> dict[str, Any]:
+    """A :class:`common.cpm.DecodedCpm` as a JSON-ready dict."""
+    station = decoded.station.model_dump(mode="json")
+    raw = _jsonable(decoded.raw)
+    for wrapped in raw["payload"]["cpmContainers"]:
+        wrapped["decoded"] = _jsonable(decoded.containers.get(wrapped["containerId"]))
+    ego = decoded.detections.to_records()
+    objects = []
+    for i, (obj, box) in enumerate(zip(decoded.objects, ego, strict=True)):
+        objects.append(
+            {
+                "objectId": int(decoded.object_ids[i]),
+                "raw": _jsonable(obj),
+                "ego": {k: _jsonable(x) for k, x in box.items()},
+            }
+        )
+    return {
+        "station": station,
+        "heading_available": decoded.heading_available,
+        "reference_time_its": decoded.reference_time_its,
+        "segment": list(decoded.segment) if decoded.segment else None,
+        "number_of_perceived_objects": decoded.number_of_perceived_objects,
+        "message": raw,
+        "perceived_objects": objects,
+    }
+
+
+@app.command("decode")
+def decode(
+    file: Path = typer.Argument(..., help="A CPM (UPER) file."),
+    as_json: bool = typer.Option(False, "--json", help="Print the whole message as JSON."),
+) -> None:
+    """Print a decoded CPM: a summary, or with --json the raw ASN.1 values and ego-frame boxes."""
+    from common.cpm import MAX_CPM_BYTES, CpmDecodeError, decode_cpm
+
+    try:
+        size = file.stat().st_size
+        if size > MAX_CPM_BYTES:
+            _fail(f"{file}: {size} bytes exceed the CPM limit of {MAX_CPM_BYTES}")
+        data = file.read_bytes()
+    except OSError as exc:
+        _fail(f"cannot read {file}: {exc}")
+    try:
+        decoded = decode_cpm(data)
+    except CpmDecodeError as exc:
+        _fail(f"{file}: {exc}")
+    if as_json:
+        json.dump(decoded_to_json(decoded), sys.stdout, indent=2)
+        sys.stdout.write("\n")
+        return
+    s = decoded.station
+    seg = f", segment {decoded.segment[1]}/{decoded.segment[0]}" if decoded.segment else ""
+    typer.echo(
+        f"CPM from station {s.station_id} at {s.reference_time.isoformat()} "
+        f"(TimestampIts {decoded.reference_time_its}){seg}"
+    )
+    typer.echo(
+        f"reference position {s.latitude_deg:.7f}, {s.longitude_deg:.7f}"
+        + (f", altitude {s.altitude_m:.2f} m" if s.altitude_m is not None else "")
+        + (f", heading {s.heading_deg:.1f} deg" if decoded.heading_available else ", no heading")
+    )
+    ids = sorted(decoded.containers)
+    typer.echo(
+        f"containers {ids}; {len(decoded.objects)} perceived objects "
+        f"(numberOfPerceivedObjects {decoded.number_of_perceived_objects})"
+    )
+    for oid, box in zip(decoded.object_ids.tolist(), decoded.detections.to_records(), strict=True):
+        typer.echo(
+            f"  id {oid:5d} {box['label']:>20s} score {box['score']:.2f} "
+            f"x {box['x']:8.2f} y {box['y']:8.2f} z {box['z']:6.2f} "
+            f"w {box['w']:5.1f} l {box['l']:5.1f} h {box['h']:5.1f} "
+            f"yaw {box['yaw']:6.3f} vx {box['vx']:7.2f} vy {box['vy']:7.2f}"
+        )
