@@ -28,6 +28,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
+
 from common.detections import CLASS_NAMES
 
 CONE_MAX_FOOTPRINT_M = 1.0
@@ -48,6 +50,19 @@ _ENCODE: dict[str, tuple[str, Any]] = {
     "traffic_cone": ("otherSubClass", 1),
 }
 OBJECT_CLASS_BY_LABEL: tuple[tuple[str, Any], ...] = tuple(_ENCODE[name] for name in CLASS_NAMES)
+
+# The same as code arrays indexed by label: ObjectClass root index (0 vehicle, 1 VRU, 3 other),
+# VruProfileAndSubprofile root index (VRU only) and the subclass value.
+_CHOICE_INDEX = {"vehicleSubClass": 0, "vruSubClass": 1, "otherSubClass": 3}
+_VRU_INDEX = {"pedestrian": 0, "bicyclistAndLightVruVehicle": 1, "motorcyclist": 2, "animal": 3}
+CLASS_KIND_BY_LABEL = np.array([_CHOICE_INDEX[k] for k, _ in OBJECT_CLASS_BY_LABEL], dtype=np.int64)
+CLASS_VRU_KIND_BY_LABEL = np.array(
+    [_VRU_INDEX[x[0]] if k == "vruSubClass" else 0 for k, x in OBJECT_CLASS_BY_LABEL],
+    dtype=np.int64,
+)
+CLASS_VALUE_BY_LABEL = np.array(
+    [x[1] if k == "vruSubClass" else x for k, x in OBJECT_CLASS_BY_LABEL], dtype=np.int64
+)
 
 _VEHICLE_DECODE = {0: "car", 5: "car", 6: "bus", 7: "truck", 8: "truck", 9: "trailer"}
 _VEHICLE_DECODE |= {10: "construction_vehicle", 11: "bus", 14: "construction_vehicle"}

@@ -38,6 +38,7 @@ from common.cpm.errors import CpmDecodeError
 from common.cpm.spec import cpm_spec
 from common.cpm.station import StationState
 from common.cpm.timestamp import timestamp_its_to_datetime
+from common.cpm.uper_objects import Unsupported, decode_container
 from common.detections import CLASS_NAMES, Detections
 
 MAX_CPM_BYTES = 65535
@@ -77,6 +78,15 @@ def _decode(spec: Any, type_name: str, data: bytes, what: str) -> Any:
         return spec.decode(type_name, data, check_constraints=True)
     except Exception as exc:  # asn1tools raises several types (DecodeError, IndexError, ...)
         raise CpmDecodeError(f"{what}: not a valid {type_name}: {exc}") from None
+
+
+def _decode_container(spec: Any, cid: int, type_name: str, data: bytes) -> Any:
+    if cid == CONTAINER_PERCEIVED_OBJECTS:
+        try:
+            return decode_container(data)
+        except Unsupported:
+            pass  # components the fast decoder does not cover: asn1tools decodes it
+    return _decode(spec, type_name, data, f"container {cid}")
 
 
 def _coordinate(c: dict[str, Any] | None) -> float:
@@ -232,7 +242,7 @@ def decode_cpm(data: bytes) -> DecodedCpm:
             raise CpmDecodeError(f"unknown containerId {cid}")
         if cid in containers:
             raise CpmDecodeError(f"containerId {cid} appears twice")
-        containers[cid] = _decode(spec, type_name, wrapped["containerData"], f"container {cid}")
+        containers[cid] = _decode_container(spec, cid, type_name, wrapped["containerData"])
     if CONTAINER_ORIGINATING_VEHICLE in containers and 2 in containers:
         raise CpmDecodeError("both an originating vehicle and an originating RSU container")
     heading_code, heading_conf = v.ANGLE_UNAVAILABLE, v.WGS84_CONFIDENCE_UNAVAILABLE

@@ -37,12 +37,17 @@ from typing import Any
 import numpy as np
 
 from common.cpm import values as v
-from common.cpm.classes import OBJECT_CLASS_BY_LABEL
+from common.cpm.classes import (
+    CLASS_KIND_BY_LABEL,
+    CLASS_VALUE_BY_LABEL,
+    CLASS_VRU_KIND_BY_LABEL,
+)
 from common.cpm.errors import CpmEncodeError
 from common.cpm.sensors import NUSCENES_CAMERAS, CameraSensor
 from common.cpm.spec import cpm_spec
 from common.cpm.station import StationState
 from common.cpm.timestamp import timestamp_its
+from common.cpm.uper_objects import ObjectCodes, encode_container, object_bit_lengths
 from common.detections import Detections
 
 PROTOCOL_VERSION = 2
@@ -79,11 +84,11 @@ def enu_to_ego(
 
 @dataclass(frozen=True)
 class _Objects:
-    """The PerceivedObject values of the boxes that can be placed, in input order."""
+    """The codes of the boxes that can be placed (input order), their scores, the input count."""
 
-    values: list[dict[str, Any]]
+    codes: ObjectCodes
     scores: np.ndarray
-    total: int  # boxes in the input
+    total: int
 
 
 def perceived_objects(
@@ -93,7 +98,7 @@ def perceived_objects(
     object_ids: Sequence[int] | np.ndarray | None = None,
     measurement_delta_ms: float = 0.0,
 ) -> _Objects:
-    """PerceivedObject values (plain dicts for asn1tools) for ``detections``."""
+    """The PerceivedObject codes of ``detections`` for a station heading (already 0.1-degree)."""
     n = len(detections)
     if object_ids is None:
         ids = np.arange(n, dtype=np.int64) % (MAX_OBJECT_ID + 1)
@@ -105,66 +110,41 @@ def perceived_objects(
             not np.issubdtype(ids.dtype, np.integer) or ids.min() < 0 or ids.max() > MAX_OBJECT_ID
         ):
             raise CpmEncodeError(f"object_ids must be integers in 0..{MAX_OBJECT_ID}")
+        ids = ids.astype(np.int64)
     centers = np.asarray(detections.centers, dtype=np.float64)
-    placeable = ~np.isnan(centers[:, 0]) & ~np.isnan(centers[:, 1])
-    keep = np.flatnonzero(placeable)
+    keep = np.flatnonzero(~np.isnan(centers[:, 0]) & ~np.isnan(centers[:, 1]))
     c = np.clip(centers[keep], -_COORD_LIMIT_M, _COORD_LIMIT_M)
     east, north = ego_to_enu(c[:, 0], c[:, 1], heading_deg)
-    xs = v.coordinate_codes(east).tolist()
-    ys = v.coordinate_codes(north).tolist()
-    z_nan = np.isnan(c[:, 2]).tolist()
-    zs = v.coordinate_codes(c[:, 2]).tolist()
     vel = np.clip(np.asarray(detections.velocity, dtype=np.float64)[keep], -1e6, 1e6)
     ve, vn = ego_to_enu(vel[:, 0], vel[:, 1], heading_deg)
-    vxs = v.velocity_codes(ve).tolist()
-    vys = v.velocity_codes(vn).tolist()
     yaw_deg = np.degrees(np.asarray(detections.yaw, dtype=np.float64)[keep])
-    angles = v.angle_codes(90.0 - heading_deg + yaw_deg).tolist()
     sizes = np.asarray(detections.sizes, dtype=np.float64)[keep]
-    dim_x = v.dimension_codes(sizes[:, 1]).tolist()  # length along the box heading
-    dim_y = v.dimension_codes(sizes[:, 0]).tolist()  # width
-    dim_z = v.dimension_codes(sizes[:, 2]).tolist()  # height
     scores = np.asarray(detections.scores, dtype=np.float64)[keep]
-    confidences = v.confidence_level_codes(scores).tolist()
-    qualities = v.quality_codes(scores).tolist()
-    labels = np.asarray(detections.labels)[keep].tolist()
-    id_list = ids[keep].tolist()
-    dt = v.delta_time_code(measurement_delta_ms)
-    cc = v.COORD_CONFIDENCE_UNAVAILABLE
-    sc = v.SPEED_CONFIDENCE_UNAVAILABLE
-    ac = v.ANGLE_CONFIDENCE_UNAVAILABLE
-    dc = v.DIM_CONFIDENCE_UNAVAILABLE
-    out = []
-    for i in range(len(keep)):
-        position = {
-            "xCoordinate": {"value": xs[i], "confidence": cc},
-            "yCoordinate": {"value": ys[i], "confidence": cc},
-        }
-        if not z_nan[i]:
-            position["zCoordinate"] = {"value": zs[i], "confidence": cc}
-        out.append(
-            {
-                "objectId": id_list[i],
-                "measurementDeltaTime": dt,
-                "position": position,
-                "velocity": (
-                    "cartesianVelocity",
-                    {
-                        "xVelocity": {"value": vxs[i], "confidence": sc},
-                        "yVelocity": {"value": vys[i], "confidence": sc},
-                    },
-                ),
-                "angles": {"zAngle": {"value": angles[i], "confidence": ac}},
-                "objectDimensionZ": {"value": dim_z[i], "confidence": dc},
-                "objectDimensionY": {"value": dim_y[i], "confidence": dc},
-                "objectDimensionX": {"value": dim_x[i], "confidence": dc},
-                "objectPerceptionQuality": qualities[i],
-                "classification": [
-                    {"objectClass": OBJECT_CLASS_BY_LABEL[labels[i]], "confidence": confidences[i]}
-                ],
-            }
-        )
-    return _Objects(values=out, scores=scores, total=n)
+    labels = np.asarray(detections.labels, dtype=np.int64)[keep]
+    codes = ObjectCodes(
+        object_id=ids[keep],
+        delta_time=v.delta_time_code(measurement_delta_ms),
+        x=v.coordinate_codes(east),
+        y=v.coordinate_codes(north),
+        z=v.coordinate_codes(c[:, 2]),
+        z_present=~np.isnan(c[:, 2]),
+        vx=v.velocity_codes(ve),
+        vy=v.velocity_codes(vn),
+        z_angle=v.angle_codes(90.0 - heading_deg + yaw_deg),
+        dim_z=v.dimension_codes(sizes[:, 2]),  # height
+        dim_y=v.dimension_codes(sizes[:, 0]),  # width
+        dim_x=v.dimension_codes(sizes[:, 1]),  # length, along the box heading
+        quality=v.quality_codes(scores),
+        class_kind=CLASS_KIND_BY_LABEL[labels],
+        class_vru_kind=CLASS_VRU_KIND_BY_LABEL[labels],
+        class_value=CLASS_VALUE_BY_LABEL[labels],
+        class_confidence=v.confidence_level_codes(scores),
+        coordinate_confidence=v.COORD_CONFIDENCE_UNAVAILABLE,
+        speed_confidence=v.SPEED_CONFIDENCE_UNAVAILABLE,
+        angle_confidence=v.ANGLE_CONFIDENCE_UNAVAILABLE,
+        dimension_confidence=v.DIM_CONFIDENCE_UNAVAILABLE,
+    )
+    return _Objects(codes=codes, scores=scores, total=n)
 
 
 def _management(station: StationState, segment: tuple[int, int] | None) -> dict[str, Any]:
@@ -242,9 +222,8 @@ class _Builder:
         return self.spec.encode(type_name, value, check_constraints=False)
 
     def message(
-        self, objects: list[dict[str, Any]], segment: tuple[int, int] | None, with_sensors: bool
+        self, objects: ObjectCodes, segment: tuple[int, int] | None, with_sensors: bool
     ) -> bytes:
-        poc = {"numberOfPerceivedObjects": self.number_of_objects, "perceivedObjects": objects}
         containers = [
             {"containerId": CONTAINER_ORIGINATING_VEHICLE, "containerData": self.vehicle_bytes}
         ]
@@ -255,7 +234,7 @@ class _Builder:
         containers.append(
             {
                 "containerId": CONTAINER_PERCEIVED_OBJECTS,
-                "containerData": self._enc("PerceivedObjectContainer", poc),
+                "containerData": encode_container(objects, self.number_of_objects),
             }
         )
         cpm = {
@@ -272,15 +251,19 @@ class _Builder:
         return self._enc("CollectivePerceptionMessage", cpm)
 
 
-def _pack(sizes: list[int], budget_first: int, budget_rest: int, max_objects: int) -> list[int]:
-    """Greedy next-fit: the number of objects in each segment (at least one object each)."""
+def _pack(bits: np.ndarray, budget_first: int, budget_rest: int, max_objects: int) -> list[int]:
+    """Greedy next-fit: the number of objects in each segment (at least one object each).
+
+    A segment's objects fit when the container (18 bits of counts plus the objects' bits, padded to
+    octets) grows by at most the budget over the empty container (3 octets).
+    """
     counts: list[int] = []
     used, count = 0, 0
-    budget = budget_first
-    for size in sizes:
-        if count and (count >= max_objects or used + size > budget):
+    limit = 8 * (budget_first + 3) - 18
+    for size in bits.tolist():
+        if count and (count >= max_objects or used + size > limit):
             counts.append(count)
-            used, count, budget = 0, 0, budget_rest
+            used, count, limit = 0, 0, 8 * (budget_rest + 3) - 18
         used += size
         count += 1
     if count or not counts:
@@ -315,34 +298,36 @@ def encode_cpm(
         object_ids=object_ids,
         measurement_delta_ms=measurement_delta_ms,
     )
-    values = objs.values
-    if len(values) <= max_objects:
-        single = builder.message(values, None, True)
+    codes = objs.codes
+    n = len(codes)
+    if n <= max_objects:
+        single = builder.message(codes, None, True)
         if max_bytes is None or len(single) <= max_bytes:
             return [single]
+    bits = object_bit_lengths(codes)
     if max_bytes is None:
-        sizes = [0] * len(values)
-        budget_first = budget_rest = 0
+        bits = np.zeros(n, dtype=np.int64)
+        budget_first = budget_rest = 1 << 30
     else:
-        spec = builder.spec
-        sizes = [len(spec.encode("PerceivedObject", o, check_constraints=False)) for o in values]
+        empty = codes.take(np.zeros(0, dtype=np.int64))
         seg = (MAX_SEGMENTS, MAX_SEGMENTS)
-        # An object adds at most its own padded size; the open type's length may grow by a byte.
-        budget_first = max_bytes - len(builder.message([], seg, True)) - 1
-        budget_rest = max_bytes - len(builder.message([], seg, False)) - 1
-        if values and budget_first < max(sizes):
-            need = max_bytes - budget_first + max(sizes)
+        # the open type's length determinant may grow by one octet as the container grows
+        budget_first = max_bytes - len(builder.message(empty, seg, True)) - 1
+        budget_rest = max_bytes - len(builder.message(empty, seg, False)) - 1
+        largest = (int(bits.max()) + 7) // 8 + 1
+        if n and budget_first < largest:
             raise CpmEncodeError(
-                f"max_bytes={max_bytes} is too small: the containers and one object need {need}"
+                f"max_bytes={max_bytes} is too small: the containers and one object need "
+                f"{max_bytes - budget_first + largest}"
             )
-    order = np.argsort(-np.nan_to_num(objs.scores, nan=-1.0), kind="stable")
-    kept = np.arange(len(values))
-    counts = _pack(sizes, budget_first, budget_rest, max_objects)
-    if len(counts) > MAX_SEGMENTS:
-        k = min(len(values), MAX_SEGMENTS * max_objects)
+    kept = np.arange(n)
+    counts = _pack(bits, budget_first, budget_rest, max_objects)
+    if len(counts) > MAX_SEGMENTS:  # leave out the lowest-scoring boxes
+        order = np.argsort(-np.nan_to_num(objs.scores, nan=-1.0), kind="stable")
+        k = min(n, MAX_SEGMENTS * max_objects)
         while True:
             kept = np.sort(order[:k])
-            counts = _pack([sizes[i] for i in kept], budget_first, budget_rest, max_objects)
+            counts = _pack(bits[kept], budget_first, budget_rest, max_objects)
             if len(counts) <= MAX_SEGMENTS:
                 break
             k -= max(1, k // 64)
@@ -350,12 +335,13 @@ def encode_cpm(
     segments = []
     start = 0
     for number, count in enumerate(counts, start=1):
-        chunk = [values[i] for i in kept[start : start + count]]
+        chunk = codes.take(kept[start : start + count])
         start += count
         segment = (total, number) if total > 1 else None
         segments.append(builder.message(chunk, segment, number == 1))
-    if max_bytes is not None:
-        too_big = [len(s) for s in segments if len(s) > max_bytes]
-        if too_big:  # cannot happen with the bounds above; never hand out an oversize segment
-            raise AssertionError(f"segment sizes {too_big} exceed max_bytes={max_bytes}")
+    if max_bytes is not None and any(len(s) > max_bytes for s in segments):
+        # cannot happen with the bounds above; never hand out an oversize segment
+        raise AssertionError(
+            f"a segment exceeds max_bytes={max_bytes}: {[len(s) for s in segments]}"
+        )
     return segments

@@ -1,0 +1,350 @@
+"""A fast UPER codec for ``PerceivedObjectContainer``, byte-identical to asn1tools.
+
+asn1tools encodes and decodes a 100-object container in about 10 ms each (pure Python walking the
+type tree per field). Every PerceivedObject bevsplit sends has the same shape, so the encoder here
+writes the container with numpy: each field is a column of codes with a fixed bit width and a
+per-object presence mask; the bit matrix of all columns, masked and read row by row, is the
+concatenation of the objects' encodings (X.691 unaligned PER: no padding inside the container).
+
+The decoder reads bits sequentially and covers the PerceivedObject components any sender commonly
+uses: objectId, measurementDeltaTime, position (z optional), cartesian velocity (z optional),
+angles (z, y, x), the three dimensions, objectAge, objectPerceptionQuality, sensorIdList and
+classification with vehicle, VRU and other subclasses, no extensions. Anything else raises
+:class:`Unsupported` and the caller falls back to asn1tools. It checks every constraint asn1tools
+checks on that subset, so both decoders accept and reject the same bytes.
+
+The bit layouts follow from the CDD types (widths are ceil(log2(range)) per X.691):
+PerceivedObject = ext bit, 14 presence bits, then the present components in order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.cpm.errors import CpmDecodeError
+
+
+class Unsupported(Exception):
+    """The container uses components the fast decoder does not cover (use asn1tools)."""
+
+
+# ObjectClass and VruProfileAndSubprofile alternatives by root index
+_CLASS_NAMES = ("vehicleSubClass", "vruSubClass", "groupSubClass", "otherSubClass")
+_VRU_NAMES = ("pedestrian", "bicyclistAndLightVruVehicle", "motorcyclist", "animal")
+
+
+@dataclass(frozen=True)
+class ObjectCodes:
+    """Integer codes of N perceived objects in bevsplit's shape (all arrays (N,), int64)."""
+
+    object_id: np.ndarray
+    delta_time: int
+    x: np.ndarray
+    y: np.ndarray
+    z: np.ndarray
+    z_present: np.ndarray  # bool
+    vx: np.ndarray
+    vy: np.ndarray
+    z_angle: np.ndarray
+    dim_z: np.ndarray
+    dim_y: np.ndarray
+    dim_x: np.ndarray
+    quality: np.ndarray
+    class_kind: np.ndarray  # ObjectClass index: 0 vehicle, 1 VRU, 3 other
+    class_vru_kind: np.ndarray  # VruProfileAndSubprofile index (VRU only)
+    class_value: np.ndarray  # the subclass value
+    class_confidence: np.ndarray
+    coordinate_confidence: int
+    speed_confidence: int
+    angle_confidence: int
+    dimension_confidence: int
+
+    def __len__(self) -> int:
+        return len(self.object_id)
+
+    def take(self, index: np.ndarray) -> ObjectCodes:
+        fields = {}
+        for name in self.__dataclass_fields__:
+            value = getattr(self, name)
+            fields[name] = value[index] if isinstance(value, np.ndarray) else value
+        return ObjectCodes(**fields)
+
+    def to_values(self) -> list[dict]:
+        """The objects as asn1tools values (the reference the fast encoder is tested against)."""
+        out = []
+        for i in range(len(self)):
+            cc, sc = self.coordinate_confidence, self.speed_confidence
+            dc = self.dimension_confidence
+            position = {
+                "xCoordinate": {"value": int(self.x[i]), "confidence": cc},
+                "yCoordinate": {"value": int(self.y[i]), "confidence": cc},
+            }
+            if self.z_present[i]:
+                position["zCoordinate"] = {"value": int(self.z[i]), "confidence": cc}
+            kind = int(self.class_kind[i])
+            value = int(self.class_value[i])
+            if kind == 1:
+                object_class = (_CLASS_NAMES[1], (_VRU_NAMES[int(self.class_vru_kind[i])], value))
+            else:
+                object_class = (_CLASS_NAMES[kind], value)
+            out.append(
+                {
+                    "objectId": int(self.object_id[i]),
+                    "measurementDeltaTime": self.delta_time,
+                    "position": position,
+                    "velocity": (
+                        "cartesianVelocity",
+                        {
+                            "xVelocity": {"value": int(self.vx[i]), "confidence": sc},
+                            "yVelocity": {"value": int(self.vy[i]), "confidence": sc},
+                        },
+                    ),
+                    "angles": {
+                        "zAngle": {
+                            "value": int(self.z_angle[i]),
+                            "confidence": self.angle_confidence,
+                        }
+                    },
+                    "objectDimensionZ": {"value": int(self.dim_z[i]), "confidence": dc},
+                    "objectDimensionY": {"value": int(self.dim_y[i]), "confidence": dc},
+                    "objectDimensionX": {"value": int(self.dim_x[i]), "confidence": dc},
+                    "objectPerceptionQuality": int(self.quality[i]),
+                    "classification": [
+                        {"objectClass": object_class, "confidence": int(self.class_confidence[i])}
+                    ],
+                }
+            )
+        return out
+
+
+# Presence bitmap of bevsplit's objects: objectId, velocity, angles, dimZ, dimY, dimX, quality,
+# classification present; acceleration, zAngularVelocity, matrices, objectAge, sensorIdList,
+# mapPosition absent.
+_PREAMBLE = 0b11010011101010
+_COORD_OFFSET = 131072
+_VEL_OFFSET = 16383
+_DT_OFFSET = 2048
+
+
+def _columns(c: ObjectCodes) -> list[tuple[np.ndarray, int, np.ndarray | None]]:
+    n = len(c)
+    one = np.ones(n, dtype=np.int64)
+
+    def const(value: int) -> np.ndarray:
+        return one * value
+
+    vru = c.class_kind == 1
+    vehicle = c.class_kind == 0
+    other = c.class_kind == 3
+    cc = const(c.coordinate_confidence - 1)
+    return [
+        (const(_PREAMBLE), 15, None),  # ext bit 0 + 14 presence bits
+        (c.object_id, 16, None),
+        (const(c.delta_time + _DT_OFFSET), 12, None),
+        (c.z_present.astype(np.int64), 1, None),  # position preamble
+        (c.x + _COORD_OFFSET, 18, None),
+        (cc, 12, None),
+        (c.y + _COORD_OFFSET, 18, None),
+        (cc, 12, None),
+        (c.z + _COORD_OFFSET, 18, c.z_present),
+        (cc, 12, c.z_present),
+        (const(0b10), 2, None),  # velocity CHOICE index 1 (cartesian), VelocityCartesian no z
+        (c.vx + _VEL_OFFSET, 15, None),
+        (const(c.speed_confidence - 1), 7, None),
+        (c.vy + _VEL_OFFSET, 15, None),
+        (const(c.speed_confidence - 1), 7, None),
+        (const(0), 2, None),  # angles preamble: no y, no x
+        (c.z_angle, 12, None),
+        (const(c.angle_confidence - 1), 7, None),
+        (c.dim_z - 1, 8, None),
+        (const(c.dimension_confidence - 1), 5, None),
+        (c.dim_y - 1, 8, None),
+        (const(c.dimension_confidence - 1), 5, None),
+        (c.dim_x - 1, 8, None),
+        (const(c.dimension_confidence - 1), 5, None),
+        (c.quality, 4, None),
+        (const(0), 3, None),  # classification: one entry
+        (c.class_kind, 3, None),  # ObjectClass: ext bit 0 + 2-bit index
+        (c.class_value, 4, vehicle),
+        (c.class_vru_kind, 3, vru),  # VruProfileAndSubprofile: ext bit 0 + 2-bit index
+        (c.class_value, 4, vru),
+        (c.class_value, 8, other),
+        (c.class_confidence - 1, 7, None),
+    ]
+
+
+def _bit_matrix(codes: ObjectCodes) -> tuple[np.ndarray, np.ndarray]:
+    """(bits (N, W) uint8, mask (N, W) bool) of all columns side by side."""
+    cols = _columns(codes)
+    n = len(codes)
+    width = sum(w for _, w, _ in cols)
+    bits = np.empty((n, width), dtype=np.uint8)
+    mask = np.ones((n, width), dtype=bool)
+    at = 0
+    for values, w, present in cols:
+        shifts = np.arange(w - 1, -1, -1, dtype=np.int64)
+        bits[:, at : at + w] = (values[:, None] >> shifts) & 1
+        if present is not None:
+            mask[:, at : at + w] = present[:, None]
+        at += w
+    return bits, mask
+
+
+def object_bit_lengths(codes: ObjectCodes) -> np.ndarray:
+    """Exact UPER size in bits of each object."""
+    _, mask = _bit_matrix(codes)
+    return mask.sum(axis=1)
+
+
+def encode_container(codes: ObjectCodes, number_of_perceived_objects: int) -> bytes:
+    """UPER ``PerceivedObjectContainer`` with all ``codes`` (at most 255) as perceivedObjects."""
+    n = len(codes)
+    if not 0 <= n <= 255:
+        raise ValueError(f"{n} objects: a container holds at most 255")
+    # container ext bit, numberOfPerceivedObjects (8), PerceivedObjects ext bit, count (8)
+    head = (number_of_perceived_objects << 9) | n
+    head_bits = (head >> np.arange(17, -1, -1)) & 1
+    if n:
+        bits, mask = _bit_matrix(codes)
+        body = bits[mask]
+    else:
+        body = np.zeros(0, dtype=np.uint8)
+    return np.packbits(np.concatenate([head_bits.astype(np.uint8), body])).tobytes()
+
+
+class _Reader:
+    __slots__ = ("bits", "pos")
+
+    def __init__(self, data: bytes):
+        self.bits = format(int.from_bytes(data, "big"), f"0{8 * len(data)}b") if data else ""
+        self.pos = 0
+
+    def read(self, n: int) -> int:
+        end = self.pos + n
+        if end > len(self.bits):
+            raise CpmDecodeError("perceived object container: out of data (truncated)")
+        value = int(self.bits[self.pos : end], 2)
+        self.pos = end
+        return value
+
+
+def _check(value: int, hi: int, what: str) -> int:
+    if value > hi:
+        raise CpmDecodeError(f"perceived object container: {what} {value} above its maximum {hi}")
+    return value
+
+
+def _coordinate(r: _Reader) -> dict:
+    return {"value": r.read(18) - _COORD_OFFSET, "confidence": r.read(12) + 1}
+
+
+def _velocity(r: _Reader) -> dict:
+    value = _check(r.read(15), 32766, "velocity code") - _VEL_OFFSET
+    return {"value": value, "confidence": _check(r.read(7) + 1, 127, "speed confidence")}
+
+
+def _angle(r: _Reader) -> dict:
+    value = _check(r.read(12), 3601, "angle")
+    return {"value": value, "confidence": _check(r.read(7) + 1, 127, "angle confidence")}
+
+
+def _dimension(r: _Reader) -> dict:
+    return {"value": r.read(8) + 1, "confidence": r.read(5) + 1}
+
+
+def _object(r: _Reader) -> dict:
+    if r.read(1):
+        raise Unsupported("PerceivedObject extension")
+    (
+        has_id,
+        has_velocity,
+        has_acceleration,
+        has_angles,
+        has_angular_velocity,
+        has_matrices,
+        has_dim_z,
+        has_dim_y,
+        has_dim_x,
+        has_age,
+        has_quality,
+        has_sensors,
+        has_classification,
+        has_map_position,
+    ) = (int(b) for b in format(r.read(14), "014b"))
+    if has_acceleration or has_angular_velocity or has_matrices or has_map_position:
+        raise Unsupported("acceleration, zAngularVelocity, correlation matrices or mapPosition")
+    obj: dict = {}
+    if has_id:
+        obj["objectId"] = r.read(16)
+    obj["measurementDeltaTime"] = r.read(12) - _DT_OFFSET
+    z_present = r.read(1)
+    position = {"xCoordinate": _coordinate(r), "yCoordinate": _coordinate(r)}
+    if z_present:
+        position["zCoordinate"] = _coordinate(r)
+    obj["position"] = position
+    if has_velocity:
+        if r.read(1) != 1:
+            raise Unsupported("polar velocity")
+        vz = r.read(1)
+        velocity = {"xVelocity": _velocity(r), "yVelocity": _velocity(r)}
+        if vz:
+            velocity["zVelocity"] = _velocity(r)
+        obj["velocity"] = ("cartesianVelocity", velocity)
+    if has_angles:
+        has_y, has_x = r.read(1), r.read(1)
+        angles = {"zAngle": _angle(r)}
+        if has_y:
+            angles["yAngle"] = _angle(r)
+        if has_x:
+            angles["xAngle"] = _angle(r)
+        obj["angles"] = angles
+    if has_dim_z:
+        obj["objectDimensionZ"] = _dimension(r)
+    if has_dim_y:
+        obj["objectDimensionY"] = _dimension(r)
+    if has_dim_x:
+        obj["objectDimensionX"] = _dimension(r)
+    if has_age:
+        obj["objectAge"] = r.read(11)
+    if has_quality:
+        obj["objectPerceptionQuality"] = r.read(4)
+    if has_sensors:
+        if r.read(1):
+            raise Unsupported("sensorIdList extension")
+        obj["sensorIdList"] = [r.read(8) for _ in range(r.read(7) + 1)]
+    if has_classification:
+        entries = []
+        for _ in range(r.read(3) + 1):
+            if r.read(1):
+                raise Unsupported("ObjectClass extension")
+            kind = r.read(2)
+            if kind == 0:
+                object_class = ("vehicleSubClass", _check(r.read(4), 14, "vehicleSubClass"))
+            elif kind == 1:
+                if r.read(1):
+                    raise Unsupported("VruProfileAndSubprofile extension")
+                object_class = ("vruSubClass", (_VRU_NAMES[r.read(2)], r.read(4)))
+            elif kind == 3:
+                object_class = ("otherSubClass", r.read(8))
+            else:
+                raise Unsupported("groupSubClass")
+            confidence = _check(r.read(7) + 1, 101, "classification confidence")
+            entries.append({"objectClass": object_class, "confidence": confidence})
+        obj["classification"] = entries
+    return obj
+
+
+def decode_container(data: bytes) -> dict:
+    """Decode a ``PerceivedObjectContainer`` like asn1tools does; :class:`Unsupported` if outside
+    the covered subset, :class:`CpmDecodeError` if malformed."""
+    r = _Reader(data)
+    if r.read(1):
+        raise Unsupported("PerceivedObjectContainer extension")
+    number = r.read(8)
+    if r.read(1):
+        raise Unsupported("PerceivedObjects size extension")
+    count = r.read(8)
+    objects = [_object(r) for _ in range(count)]
+    return {"numberOfPerceivedObjects": number, "perceivedObjects": objects}
