@@ -80,17 +80,19 @@ class BEVFormer(nn.Module):
     def example_inputs(self, seed: int = 0, batch: int | None = None) -> ModelInputs:
         """Synthetic normalised images plus a plausible six-camera rig and ego pose."""
         cfg = self.config
-        rng = np.random.default_rng(seed)
         n = 1 if batch is None else batch
         if n < 1:
             raise ModelInputError(f"batch must be at least 1, got {batch}")
-        imgs = rng.standard_normal((n, cfg.num_cams, 3, *cfg.image_size), dtype=np.float32)
-        metas = [
-            synthetic_meta(
-                rng, cfg.image_size, cfg.original_size, cfg.num_cams, f"scene-{seed}-{i}"
+        imgs, metas = [], []
+        for i in range(n):  # sample i depends on (seed, i) only: batch=None equals sample 0
+            rng = np.random.default_rng([seed, i])
+            imgs.append(rng.standard_normal((cfg.num_cams, 3, *cfg.image_size), dtype=np.float32))
+            metas.append(
+                synthetic_meta(
+                    rng, cfg.image_size, cfg.original_size, cfg.num_cams, f"scene-{seed}-{i}"
+                )
             )
-            for i in range(n)
-        ]
+        imgs = np.stack(imgs)
         images = torch.from_numpy(imgs)
         if batch is None:
             return ModelInputs(images=images[0], meta=metas[0])

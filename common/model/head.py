@@ -100,7 +100,7 @@ class PerceptionTransformer(nn.Module):
         q = q + self.can_bus_mlp(can_bus.to(q.dtype))[:, None, :]
         flat, shapes = [], []
         for lvl, feat in enumerate(mlvl_feats):
-            _, n, c, h, w = feat.shape
+            h, w = feat.shape[-2:]
             f = feat.flatten(3).transpose(2, 3)  # (B, cams, h*w, C)
             f = (
                 f
