@@ -1,0 +1,220 @@
+"""The link shaper as a real process on 127.0.0.1: datagrams both ways, rate, delay, shutdown."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from common.status import request_status
+from common.transport import BUILD_SCRIPT, has_zmq_draft, open_endpoint
+
+pytestmark = pytest.mark.integration
+
+ROOT = Path(__file__).resolve().parents[1]
+UP_MBPS, DOWN_MBPS = 8.0, 4.0
+UP_DELAY_MS, DOWN_DELAY_MS = 20.0, 10.0
+
+
+def free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def udp_socket(port: int = 0) -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+    s.bind(("127.0.0.1", port))
+    s.settimeout(3.0)
+    return s
+
+
+def recv_n(sock: socket.socket, n: int, size: int) -> tuple[list[bytes], list[float]]:
+    data, times = [], []
+    try:
+        while len(data) < n:
+            d, _ = sock.recvfrom(65536)
+            data.append(d)
+            times.append(time.monotonic())
+    except TimeoutError:
+        pass
+    return data, times
+
+
+@pytest.fixture
+def shaper(tmp_path):
+    vport, cport = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
+    sport = free_port(socket.SOCK_STREAM)
+    cloud = udp_socket(cport)
+    summary = tmp_path / "summary.json"
+    cmd = [
+        sys.executable, "-m", "link", "run",
+        "--vehicle-listen", f"udp://127.0.0.1:{vport}",
+        "--cloud", f"udp://127.0.0.1:{cport}",
+        "--status", f"tcp://127.0.0.1:{sport}",
+        "--up-mbps", str(UP_MBPS), "--up-delay-ms", str(UP_DELAY_MS),
+        "--down-mbps", str(DOWN_MBPS), "--down-delay-ms", str(DOWN_DELAY_MS),
+        "--report-interval", "1", "--summary", str(summary),
+    ]  # fmt: skip
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen(
+        cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        status_url = f"tcp://127.0.0.1:{sport}"
+        deadline = time.monotonic() + 20.0
+        while True:
+            try:
+                request_status(status_url, timeout_s=0.3)
+                break
+            except TimeoutError:
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    _, err = proc.communicate(timeout=5)
+                    pytest.fail(f"link shaper did not come up (rc {proc.returncode}):\n{err}")
+        yield {
+            "proc": proc,
+            "vehicle_addr": ("127.0.0.1", vport),
+            "cloud": cloud,
+            "status": status_url,
+            "summary": summary,
+        }
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=5)
+        for stream in (proc.stdout, proc.stderr):
+            if stream:
+                stream.close()
+        cloud.close()
+
+
+def test_shaper_relays_both_ways_at_rate_and_delay(shaper):
+    vehicle = udp_socket()
+    cloud = shaper["cloud"]
+    try:
+        # A single probe: one-way delay is the base delay plus 1 ms of serialisation.
+        t0 = time.monotonic()
+        vehicle.sendto(b"probe", shaper["vehicle_addr"])
+        probe, src = cloud.recvfrom(65536)
+        one_way = time.monotonic() - t0
+        assert probe == b"probe"
+        assert UP_DELAY_MS / 1e3 <= one_way < UP_DELAY_MS / 1e3 + 0.05
+
+        # A burst of 200 x 1000 B through the 8 Mbit/s uplink takes 200 ms to serialise.
+        n, size = 200, 1000
+        t0 = time.monotonic()
+        for i in range(n):
+            vehicle.sendto(i.to_bytes(4, "big") * (size // 4), shaper["vehicle_addr"])
+        got, times = recv_n(cloud, n, size)
+        assert len(got) == n
+        assert [int.from_bytes(g[:4], "big") for g in got] == list(range(n))  # order kept
+        spread = times[-1] - times[0]
+        expected = (n - 1) * size * 8 / (UP_MBPS * 1e6)
+        assert expected * 0.85 < spread < expected * 1.25
+        assert times[-1] - t0 >= expected + UP_DELAY_MS / 1e3
+
+        # The cloud answers the address the shaper used; replies reach the vehicle at 4 Mbit/s.
+        m = 50
+        t0 = time.monotonic()
+        for _ in range(m):
+            cloud.sendto(b"r" * size, src)
+        back, btimes = recv_n(vehicle, m, size)
+        assert len(back) == m
+        down_expected = (m - 1) * size * 8 / (DOWN_MBPS * 1e6)
+        assert down_expected * 0.85 < btimes[-1] - btimes[0] < down_expected * 1.25
+        assert btimes[0] - t0 >= DOWN_DELAY_MS / 1e3
+
+        st = request_status(shaper["status"], timeout_s=2.0)
+        assert st["up"]["forwarded"] == n + 1
+        assert st["down"]["forwarded"] == m
+        assert st["vehicles"] == 1
+    finally:
+        vehicle.close()
+
+    proc = shaper["proc"]
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=10)
+    assert proc.returncode == 0
+    summary = json.loads(shaper["summary"].read_text())
+    assert summary == json.loads(out)
+    assert summary["up"]["model"]["offered"] == n + 1
+    assert summary["up"]["model"]["dropped"]["queue"] == 0
+    lat = summary["up"]["added_latency"]
+    assert lat["count"] == n + 1 and lat["max_ms"] >= expected * 1e3
+    assert summary["up"]["shaper_lateness"]["p95_ms"] < 20.0
+
+
+def test_shaper_rejects_bad_configuration():
+    env = dict(os.environ, PYTHONPATH=str(ROOT), BEVSPLIT_LINK_UP_LOSS="1.5")
+    r = subprocess.run(
+        [sys.executable, "-m", "link", "run", "--duration", "1"],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert r.returncode != 0
+    assert "up_loss" in r.stderr
+
+
+@pytest.mark.skipif(
+    not has_zmq_draft(),
+    reason=f"pyzmq here has no draft API (zmq.has('draft') is False); build it with {BUILD_SCRIPT}",
+)
+def test_shaper_over_zmq_udp_both_ways(tmp_path):
+    ports = [free_port(socket.SOCK_DGRAM) for _ in range(4)]
+    v_listen, v_peer, c_addr, c_listen = (f"zmq+udp://127.0.0.1:{p}" for p in ports)
+    vehicle = open_endpoint(local=v_peer, peer=v_listen)
+    cloud = open_endpoint(local=c_addr, peer=c_listen)
+    sport = free_port(socket.SOCK_STREAM)
+    cmd = [
+        sys.executable, "-m", "link", "run",
+        "--vehicle-listen", v_listen, "--vehicle-peer", v_peer,
+        "--cloud", c_addr, "--cloud-listen", c_listen,
+        "--status", f"tcp://127.0.0.1:{sport}",
+        "--up-mbps", "8", "--down-mbps", "8", "--up-delay-ms", "5", "--down-delay-ms", "5",
+    ]  # fmt: skip
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 20.0
+        while True:
+            try:
+                request_status(f"tcp://127.0.0.1:{sport}", timeout_s=0.3)
+                break
+            except TimeoutError:
+                assert proc.poll() is None and time.monotonic() < deadline, "shaper did not start"
+        time.sleep(0.2)  # RADIO sockets attach asynchronously
+        sent = [bytes([i]) * 1000 for i in range(20)]
+        for d in sent:
+            assert vehicle.send(d)
+        got = [cloud.recv(timeout=3.0) for _ in sent]
+        assert [g[0] for g in got if g] == sent
+        assert cloud.send(b"cpm-reply")
+        back = vehicle.recv(timeout=3.0)
+        assert back is not None and back[0] == b"cpm-reply"
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            out, _ = proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            out, _ = proc.communicate(timeout=5)
+        vehicle.close()
+        cloud.close()
+    assert proc.returncode == 0
+    summary = json.loads(out)
+    assert summary["up"]["forwarded"] == 20 and summary["down"]["forwarded"] == 1
