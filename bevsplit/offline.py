@@ -1,0 +1,230 @@
+"""Offline tools: ``bevsplit evaluate`` and ``bevsplit trace synth|stats|convert``."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+console = Console()
+trace_app = typer.Typer(
+    name="trace", help="Bandwidth traces: synthesise, inspect, convert.", no_args_is_help=True
+)
+
+FormatOption = typer.Option(None, "--format", help="csv, mahimahi or gnettrack (default: detect).")
+ColumnOption = typer.Option(
+    None, "--column", help="gnettrack rate column (default DL_bitrate, kbit/s)."
+)
+IntervalOption = typer.Option(
+    1.0, "--interval", help="Seconds per sample (mahimahi bins, gnettrack rows)."
+)
+
+
+def _fail(message: str) -> typer.Exit:
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(code=2)
+
+
+def _load(path: Path, fmt: str | None, column: str | None, interval: float):
+    from common.traces import TraceError, load_trace
+
+    try:
+        return load_trace(path, format=fmt, column=column, interval_s=interval)
+    except TraceError as exc:
+        raise _fail(str(exc)) from None
+
+
+@trace_app.command("synth")
+def trace_synth(
+    out: Path = typer.Option(..., "--out", help="CSV file to write (time_s,bandwidth_mbps)."),
+    mean: float = typer.Option(25.8, help="Mean bandwidth, Mbit/s (paper's Porto trace: 25.8)."),
+    std: float = typer.Option(12.1, help="Standard deviation, Mbit/s (Porto: 12.1)."),
+    duration: float = typer.Option(654.0, help="Duration, s (Porto: 654)."),
+    interval: float = typer.Option(1.0, help="Sample interval, s (Porto: 1)."),
+    autocorr: float = typer.Option(0.8, help="Lag-1 autocorrelation of the log-rate."),
+    seed: int = typer.Option(0, help="Random seed."),
+) -> None:
+    """Write a seeded synthetic trace (log-normal AR(1), exact mean and std)."""
+    from common.traces import TraceError, synth_trace, write_csv
+
+    try:
+        trace = synth_trace(mean, std, duration, interval, autocorr, seed)
+    except TraceError as exc:
+        raise _fail(str(exc)) from None
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_csv(trace, out)
+    _print_stats(trace, str(out))
+
+
+@trace_app.command("stats")
+def trace_stats(
+    path: Path = typer.Argument(..., help="Trace file."),
+    fmt: str | None = FormatOption,
+    column: str | None = ColumnOption,
+    interval: float = IntervalOption,
+    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+) -> None:
+    """Duration, mean, std and percentiles of a trace."""
+    trace = _load(path, fmt, column, interval)
+    if as_json:
+        print(json.dumps({"name": trace.name, **trace.stats()}, indent=2))
+    else:
+        _print_stats(trace, str(path))
+
+
+@trace_app.command("convert")
+def trace_convert(
+    src: Path = typer.Argument(..., help="Trace file in any supported format."),
+    dst: Path = typer.Argument(..., help="CSV file to write (time_s,bandwidth_mbps)."),
+    fmt: str | None = FormatOption,
+    column: str | None = ColumnOption,
+    interval: float = IntervalOption,
+) -> None:
+    """Convert a trace to the CSV format."""
+    from common.traces import write_csv
+
+    trace = _load(src, fmt, column, interval)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    write_csv(trace, dst)
+    console.print(f"wrote {dst} ({len(trace)} samples, {trace.duration_s:g} s)")
+
+
+def _print_stats(trace, label: str) -> None:
+    s = trace.stats()
+    table = Table(title=f"trace {label}")
+    table.add_column("statistic")
+    table.add_column("value", justify="right")
+    for key, value in s.items():
+        table.add_row(key, f"{value:.4g}" if isinstance(value, float) else str(value))
+    console.print(table)
+
+
+def evaluate(
+    trace: Path | None = typer.Option(
+        None,
+        "--trace",
+        help="Trace file (default: a synthetic trace with the paper's Porto statistics).",
+    ),
+    fmt: str | None = FormatOption,
+    column: str | None = ColumnOption,
+    interval: float = IntervalOption,
+    profile: str = typer.Option(
+        "paper", "--profile", help="Built-in profile name or a profile JSON file."
+    ),
+    enable_onboard: bool = typer.Option(
+        False, "--enable-onboard", help="Also consider the profile's onboard-only configurations."
+    ),
+    lat_max: list[float] | None = typer.Option(
+        None, "--lat-max", help="Latency bound, ms (repeatable; default 50..250 step 10)."
+    ),
+    budget: list[float] | None = typer.Option(
+        None,
+        "--budget",
+        help="Bandwidth budget fraction (repeatable; default 0.05..1.0 step 0.05).",
+    ),
+    estimator: str = typer.Option(
+        "oracle", "--estimator", help="oracle, last, ewma, harmonic or conservative."
+    ),
+    rate_hz: float | None = typer.Option(
+        None, "--rate-hz", help="Decisions per second (default: one per trace sample)."
+    ),
+    seed: int = typer.Option(0, "--seed", help="Seed of the default synthetic trace."),
+    out: Path = typer.Option(Path("out/evaluation"), "--out", help="Output folder."),
+    plots: bool = typer.Option(True, "--plots/--no-plots", help="Write the PNG figures."),
+) -> None:
+    """The paper's trace-based evaluation: dynamic vs static policies over (lat_max, budget)."""
+    from rich.progress import track
+
+    from common.evaluation import DEFAULT_BUDGETS, DEFAULT_LAT_MAX_MS
+    from common.evaluation import evaluate as run_evaluation
+    from common.profile import ProfileError, load_profile
+    from common.traces import synth_trace
+
+    tr = _load(trace, fmt, column, interval) if trace is not None else synth_trace(seed=seed)
+    try:
+        prof = load_profile(profile)
+    except ProfileError as exc:
+        raise _fail(str(exc)) from None
+    if enable_onboard:
+        prof = prof.with_enabled(["onboard"])
+    grid_l = tuple(lat_max) if lat_max else DEFAULT_LAT_MAX_MS
+    grid_b = tuple(budget) if budget else DEFAULT_BUDGETS
+    try:
+        result = run_evaluation(
+            tr,
+            prof,
+            grid_l,
+            grid_b,
+            estimator=estimator,
+            rate_hz=rate_hz,
+            progress=lambda it: track(
+                it, description="evaluating budgets", console=console, transient=True
+            ),
+        )
+    except ValueError as exc:
+        raise _fail(str(exc)) from None
+    out.mkdir(parents=True, exist_ok=True)
+    summary = result.summary()
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    _write_csv(summary["rows"], out / "summary.csv")
+    written = ["summary.json", "summary.csv"]
+    if plots:
+        from common.evaluation_plots import plot_all
+
+        written += [p.name for p in plot_all(result, out)]
+    _print_summary(result)
+    console.print(f"wrote {', '.join(written)} to {out}/")
+
+
+def _write_csv(rows: list[dict[str, Any]], path: Path) -> None:
+    cols = ["lat_max_ms", "budget", "policy", "config", "mean_nds", "violations", "violation_rate",
+            "mean_latency_ms", "p95_latency_ms", "selection"]  # fmt: skip
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=cols)
+        w.writeheader()
+        for row in rows:
+            r = dict(row)
+            r["selection"] = json.dumps(r["selection"], separators=(",", ":"))
+            w.writerow({c: r.get(c, "") for c in cols})
+
+
+def _print_summary(result) -> None:
+    from common.evaluation import DYNAMIC, MIN_VIOLATIONS, static_name
+    from common.evaluation_plots import nearest, reference_configs
+
+    hi, lo = reference_configs(result)
+    metric = result.profile.accuracy_metric.name
+    table = Table(
+        title=f"{result.trace.name}: {result.steps} decisions, profile {result.profile.name} "
+        f"({metric}), estimator {result.estimator}"
+    )
+    for col in ("lat_max", "budget", "dynamic", "viol", hi, "viol", lo, "viol", "gain%"):
+        table.add_column(col, justify="right")
+    lms = sorted({nearest(result.lat_max_ms, t) for t in (50, 100, 250)})
+    bs = sorted({nearest(result.budgets, t) for t in (0.2, 0.5, 1.0)})
+    baselines: set[str] = set()
+    for lm in lms:
+        for b in bs:
+            d = result.row(lm, b, DYNAMIC)
+            h = result.row(lm, b, static_name(hi))
+            low = result.row(lm, b, static_name(lo))
+            m = result.row(lm, b, MIN_VIOLATIONS)
+            baselines.add(m.config or "")
+            gain = (d.mean_nds / m.mean_nds - 1) * 100 if m.mean_nds else float("nan")
+            cells = (d.mean_nds, d.violations, h.mean_nds, h.violations, low.mean_nds,
+                     low.violations)  # fmt: skip
+            table.add_row(f"{lm:g}", f"{b:g}", *(_cell(v) for v in cells), f"{gain:+.1f}")
+    table.caption = (
+        f"mean accuracy and violations per policy; gain%: dynamic over the fewest-violations "
+        f"static configuration ({', '.join(sorted(baselines))})"
+    )
+    console.print(table)
+
+
+def _cell(v: float | int) -> str:
+    return str(v) if isinstance(v, int) else f"{v:.3f}"
