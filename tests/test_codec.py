@@ -365,11 +365,13 @@ def model_and_inputs():
 
 
 @pytest.mark.parametrize("precision", ["fp32", "fp16", "fp8"])
-def test_round_trip_real_activations(model_and_inputs, precision):
+@pytest.mark.parametrize("split", [1, 8, 14])  # 8 and 14 also carry c3 (and c4)
+def test_round_trip_real_activations(model_and_inputs, precision, split):
     from common.model import FrameMeta
 
     model, inputs = model_and_inputs
-    feats = model.run_local(inputs, split=1, precision=precision)
+    feats = model.run_local(inputs, split=split, precision=precision)
+    assert list(feats.tensors) == list(model.split_layout(split))
     meta = inputs.meta.to_wire()
     for codec in CODECS:
         cfg = CodecConfig(compression=CompressionConfig(codec=codec))
@@ -378,15 +380,19 @@ def test_round_trip_real_activations(model_and_inputs, precision):
                 feats, vehicle_id=1, seq=5, capture_time=1.0, send_time=1.01, meta=meta
             )
         dec = FrameDecoder().decode(frame.data)
-        assert FrameMeta.from_wire(dec.header.meta) == inputs.meta
+        assert FrameMeta.from_wire(dec.header.meta).to_wire() == meta
         back = dec.features()
-        assert back.split == 1 and back.precision == precision
+        assert back.split == split and back.precision == precision
         assert list(back.tensors) == list(feats.tensors)
         for entry in dec.header.tensors:
             src = feats.tensors[entry.name].float() * feats.scales.get(entry.name, 1.0)
             ref = src.clamp(*entry.clip)
             got = back.tensors[entry.name]
             assert _max_error_ok(got, ref, precision, entry.scale), (codec, entry.name)
+        # The cloud half accepts the decoded features.
+        if codec == "zlib":
+            dets = model.run_cloud(back, inputs.meta, split)
+            assert dets is not None
 
 
 # --- fuzzing --------------------------------------------------------------------------------------
