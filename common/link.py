@@ -443,6 +443,7 @@ class RateMeter:
         self._busy: dict[int, float] = {}
         self._closed_upto = 0
         self.closed: deque[SecondStat] = deque(maxlen=keep)
+        self.late_bytes = 0
 
     @staticmethod
     def _spread(acc: dict[int, float], t0: float, t1: float, amount: float) -> None:
@@ -463,7 +464,8 @@ class RateMeter:
         t0 = max(t0, 0.0)
         t1 = max(t1, t0)
         if math.floor(t1) < self._closed_upto:
-            return  # too late for a closed second; counted nowhere rather than twice
+            self.late_bytes += nbytes  # too late for a closed second: counted here, not twice
+            return
         self._spread(self._bits, t0, t1, nbytes * BITS_PER_BYTE)
 
     def busy(self, t0: float, t1: float) -> None:
@@ -487,11 +489,12 @@ class RateMeter:
         """Summary over closed seconds with the queue busy at least ``min_busy`` of the second."""
         errs = [s.error for s in self.closed if s.busy_fraction >= min_busy and s.error is not None]
         if not errs:
-            return {"busy_seconds": 0, "min_busy": min_busy}
+            return {"busy_seconds": 0, "min_busy": min_busy, "late_bytes": self.late_bytes}
         a = np.abs(np.asarray(errs))
         return {
             "busy_seconds": len(errs),
             "min_busy": min_busy,
+            "late_bytes": self.late_bytes,
             "mean_abs_error": float(a.mean()),
             "p95_abs_error": float(np.percentile(a, 95)),
             "max_abs_error": float(a.max()),

@@ -129,3 +129,20 @@ def run(
         settings.summary.parent.mkdir(parents=True, exist_ok=True)
         settings.summary.write_text(text + "\n")
     typer.echo(text)
+
+
+@app.command("status")
+def status_cmd(
+    url: str = typer.Argument(..., help="The node's status endpoint, e.g. tcp://127.0.0.1:7100."),
+    timeout_s: float = typer.Option(1.0, "--timeout", help="Seconds to wait for the reply."),
+) -> None:
+    """Ask a running node (link, cloud or vehicle) for its counters and print them as JSON."""
+    from common.status import request_status
+    from common.transport import TransportError
+
+    try:
+        reply = request_status(url, timeout_s=timeout_s)
+    except (TimeoutError, TransportError) as exc:
+        typer.echo(f"link status: {exc}", err=True)
+        raise typer.Exit(1) from None
+    typer.echo(json.dumps(reply, indent=2))

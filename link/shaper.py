@@ -30,6 +30,7 @@ from link.settings import LinkSettings
 
 RECV_BATCH = 256  # datagrams read from one socket per wake-up before looking at deadlines
 MAX_WAIT_S = 0.05  # the loop wakes at least this often (signals, reports, status)
+SUMMARY_SECONDS = 3600  # per-second rows kept in the exit summary, per direction
 
 
 class LatencyStats:
@@ -153,7 +154,10 @@ class Shaper:
 
     def _cloud_for(self, vehicle: Address | None, now: float) -> CloudSide | None:
         if not self._nat:
-            return self._clouds[None]
+            side = self._clouds[None]
+            if vehicle is not None:  # one shared cloud socket: replies go to the latest vehicle
+                side.vehicle = vehicle
+            return side
         side = self._clouds.get(vehicle)
         if side is None:
             if len(self._clouds) >= self.settings.max_peers:
@@ -313,6 +317,19 @@ class Shaper:
         self._close_seconds(self.now())
         out = self.snapshot()
         out["settings"] = json.loads(self.settings.model_dump_json())
+        for d in (self.up, self.down):
+            out[d.name]["seconds"] = {
+                "columns": ["second", "achieved_mbps", "trace_mbps", "busy_fraction"],
+                "rows": [
+                    [
+                        x.second,
+                        round(x.achieved_mbps, 4),
+                        round(x.trace_mbps, 4),
+                        round(x.busy_fraction, 3),
+                    ]
+                    for x in list(d.meter.closed)[-SUMMARY_SECONDS:]
+                ],
+            }
         out["started_unix"] = self.wall_start
         return out
 
