@@ -9,7 +9,9 @@ from pathlib import Path
 
 import typer
 
-app = typer.Typer(name="bench", help="Benchmarks (tables on the terminal, --json FILE).", no_args_is_help=True)
+app = typer.Typer(
+    name="bench", help="Benchmarks (tables on the terminal, --json FILE).", no_args_is_help=True
+)
 
 JsonOption = typer.Option(None, "--json", help="Also write the results as JSON to this file.")
 
@@ -23,3 +25,43 @@ def bench_core(
     from bevsplit.benchmarks import core
 
     core.run(json_out=json_out, repeats=repeats)
+
+
+@app.command("codec")
+def bench_codec(
+    json_out: Path | None = JsonOption,
+    models: str = typer.Option("nano,base", help="Comma-separated model names."),
+    splits: str = typer.Option("", help="Comma-separated splits (default: 1-5 + one per stage)."),
+    repeats: int = typer.Option(1, help="Encodes/decodes per cell (the median is reported)."),
+    threads: int = typer.Option(1, help="Compression threads for large tensors."),
+) -> None:
+    """Feature size, ratio, encode/decode time per precision x codec x clip, per model and split."""
+    from bevsplit.benchmarks import codec
+
+    codec.run(
+        json_out=json_out,
+        models=tuple(m for m in models.split(",") if m),
+        splits=tuple(int(s) for s in splits.split(",") if s) or None,
+        repeats=repeats,
+        threads=threads,
+    )
+
+
+@app.command("fragments")
+def bench_fragments(
+    json_out: Path | None = JsonOption,
+    frame_mb: float = typer.Option(4.0, help="Frame size in MB."),
+    seconds: float = typer.Option(2.0, help="Seconds per datagram size."),
+    repeats: int = typer.Option(5, help="Repetitions of the nano split-1 compute and encode."),
+    skip_model: bool = typer.Option(False, help="Skip the encode-vs-compute comparison."),
+) -> None:
+    """Fragment + reassemble throughput (1200 B, 8 KiB) and nano split-1 encode vs compute."""
+    from bevsplit.benchmarks import fragments
+
+    fragments.run(
+        json_out=json_out,
+        frame_mb=frame_mb,
+        seconds=seconds,
+        repeats=repeats,
+        skip_model=skip_model,
+    )

@@ -1,0 +1,169 @@
+"""Benchmark of the feature codec on real backbone activations (random weights, synthetic images).
+
+For each model and split: the features of ``run_local`` at fp32 (computed once per split), then
+for each frame precision (fp32, fp16, fp8: the codec quantizes) x codec (zlib at level 6, which is
+zlib's default and what "zlib" means when no level is given, as in the paper, which states none;
+zlib level 1; zstandard level 3; lz4 fast) x clip (10th/90th percentile on, off): raw size at that
+precision, frame size, ratio, reduction, encode and decode time. This is the table the paper's
+"about 97 % / 90 % / 80 % reduction for FP32 / FP16 / FP8" (the paper's numbers, Section 6) is
+compared against here; the values are as measured. Random weights and synthetic images do not
+have the statistics of trained features on camera images, so the sizes are this system's, not a
+prediction of the paper's.
+"""
+
+from __future__ import annotations
+
+import gc
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+from bevsplit.benchmarks.report import emit
+
+CODEC_SETTINGS: tuple[tuple[str, int | None], ...] = (
+    ("zlib", 6),
+    ("zlib", 1),
+    ("zstd", 3),
+    ("lz4", None),
+)
+PRECISIONS = ("fp32", "fp16", "fp8")
+
+
+def default_splits(model) -> list[int]:
+    """Splits 1-5 plus the first block of every stage that starts after block 5."""
+    ends = model.config.stage_ends
+    splits = [k for k in range(1, 6) if k <= model.num_blocks]
+    starts = [1] + [e + 1 for e in ends[:-1]]
+    splits += [s for s in starts if s > 5]
+    return splits
+
+
+def _timed(fn, repeats: int) -> tuple[Any, float]:
+    """The last result and the median time of ``repeats`` calls."""
+    times = []
+    out = None
+    for _ in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return out, statistics.median(times)
+
+
+def bench_features(
+    model_name: str,
+    split: int,
+    feats,
+    meta: dict,
+    local_s: float,
+    *,
+    repeats: int,
+    threads: int,
+    codecs=CODEC_SETTINGS,
+    precisions=PRECISIONS,
+) -> list[dict]:
+    from common.clipping import ClipConfig
+    from common.codec import CodecConfig, FrameDecoder, FrameEncoder
+    from common.compression import CompressionConfig
+
+    rows = []
+    shapes = " ".join(f"{n}{tuple(t.shape[1:])}" for n, t in feats.tensors.items())
+    decoder = FrameDecoder(threads=threads)
+    for precision in precisions:
+        for codec, level in codecs:
+            for clip_on in (True, False):
+                cfg = CodecConfig(
+                    clip=ClipConfig() if clip_on else None,
+                    compression=CompressionConfig(codec=codec, level=level, threads=threads),
+                )
+                with FrameEncoder(cfg) as enc:
+
+                    def encode(enc=enc, precision=precision):
+                        return enc.encode(
+                            feats,
+                            vehicle_id=1,
+                            seq=0,
+                            capture_time=0.0,
+                            send_time=0.0,
+                            meta=meta,
+                            precision=precision,
+                        )
+
+                    frame, enc_s = _timed(encode, repeats)
+                _, dec_s = _timed(lambda frame=frame: decoder.decode(frame.data), repeats)
+                t = frame.timings
+                rows.append(
+                    {
+                        "model": model_name,
+                        "split": split,
+                        "tensors": shapes,
+                        "precision": precision,
+                        "codec": f"{codec}-{level}" if level is not None else codec,
+                        "clip": "10/90" if clip_on else "off",
+                        "fp32_MB": frame.float32_bytes / 1e6,
+                        "raw_MB": frame.raw_bytes / 1e6,
+                        "frame_MB": len(frame.data) / 1e6,
+                        "ratio": frame.raw_bytes / len(frame.data),
+                        "reduction_%": 100 * (1 - len(frame.data) / frame.raw_bytes),
+                        "vs_fp32_%": 100 * (1 - len(frame.data) / frame.float32_bytes),
+                        "encode_ms": enc_s * 1e3,
+                        "clip_ms": t.clip_s * 1e3,
+                        "compress_ms": t.compress_s * 1e3,
+                        "decode_ms": dec_s * 1e3,
+                        "local_fp32_ms": local_s * 1e3,
+                    }
+                )
+                del frame
+                gc.collect()
+    decoder.close()
+    return rows
+
+
+def run(
+    json_out: Path | None = None,
+    models: tuple[str, ...] = ("nano", "base"),
+    splits: tuple[int, ...] | None = None,
+    repeats: int = 1,
+    threads: int = 1,
+) -> list[dict]:
+    import torch
+
+    from common.model import build_model
+
+    rows: list[dict] = []
+    notes: dict[str, Any] = {}
+    for name in models:
+        model = build_model(name)
+        inputs = model.example_inputs(seed=0)
+        meta = inputs.meta.to_wire()
+        chosen = list(splits) if splits else default_splits(model)
+        notes[name] = {"splits": chosen, "blocks": model.num_blocks}
+        for split in chosen:
+            if not 1 <= split <= model.num_blocks:
+                continue
+            t0 = time.perf_counter()
+            feats = model.run_local(inputs, split=split, precision="fp32")
+            local_s = time.perf_counter() - t0
+            rows += bench_features(
+                name, split, feats, meta, local_s, repeats=repeats, threads=threads
+            )
+            del feats
+            gc.collect()
+        del model
+        gc.collect()
+    emit(
+        "bench codec: clip + quantize + compress of split features (random weights)",
+        rows,
+        json_out,
+        extra={
+            "models": notes,
+            "repeats": repeats,
+            "compression_threads": threads,
+            "torch_threads": torch.get_num_threads(),
+            "features": "run_local(split, 'fp32') once per split; the codec quantizes to each "
+            "precision; random weights, synthetic images (example_inputs(seed=0))",
+            "paper": "the paper reports ~97/90/80 % reduction for FP32/FP16/FP8 with clipping "
+            "and zlib (paper's numbers, trained BEVFormer-base on nuScenes)",
+        },
+    )
+    return rows
