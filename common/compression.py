@@ -36,9 +36,9 @@ class CompressionError(ValueError):
 class CompressionConfig:
     codec: str = "zlib"
     level: int | None = None
-    chunk_bytes: int = 4 << 20
+    chunk_bytes: int = 1 << 20
     threads: int = 1
-    parallel_min_bytes: int = 8 << 20
+    parallel_min_bytes: int = 2 << 20
 
     def __post_init__(self) -> None:
         if self.codec not in CODECS:

@@ -11,12 +11,13 @@ precision. Target: encode time below local compute time.
 
 from __future__ import annotations
 
+import json
 import os
 import statistics
 import time
 from pathlib import Path
 
-from bevsplit.benchmarks.report import emit
+from bevsplit.benchmarks.report import emit, machine
 
 DATAGRAM_SIZES = (1200, 8192)
 
@@ -54,16 +55,19 @@ def throughput(frame_bytes: int, datagram_size: int, seconds: float) -> dict:
         "frame_MB": frame_bytes / 1e6,
         "frames": frames,
         "datagrams": datagrams,
-        "datagrams_per_s": datagrams / total,
-        "Gbit_per_s": frames * frame_bytes * 8 / total / 1e9,
-        "fragment_Gbit_per_s": frames * frame_bytes * 8 / t_frag / 1e9,
-        "reassemble_Gbit_per_s": frames * frame_bytes * 8 / t_reasm / 1e9,
-        "target_1_Gbit_met": frames * frame_bytes * 8 / total / 1e9 >= 1.0,
+        "datagrams_s": datagrams / total,
+        "Gbit_s": frames * frame_bytes * 8 / total / 1e9,
+        "frag_Gbit_s": frames * frame_bytes * 8 / t_frag / 1e9,
+        "reasm_Gbit_s": frames * frame_bytes * 8 / t_reasm / 1e9,
+        ">=1_Gbit_s": frames * frame_bytes * 8 / total / 1e9 >= 1.0,
     }
 
 
 def encode_vs_compute(repeats: int) -> list[dict]:
+    import torch
+
     from common.codec import CodecConfig, FrameEncoder
+    from common.compression import CompressionConfig
     from common.model import build_model
 
     model = build_model("nano")
@@ -77,27 +81,30 @@ def encode_vs_compute(repeats: int) -> list[dict]:
             t0 = time.perf_counter()
             feats = model.run_local(inputs, split=1, precision=precision)
             local.append(time.perf_counter() - t0)
-        enc_t = []
-        with FrameEncoder(CodecConfig()) as enc:
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                frame = enc.encode(
-                    feats, vehicle_id=1, seq=0, capture_time=0.0, send_time=0.0, meta=meta
-                )
-                enc_t.append(time.perf_counter() - t0)
         local_ms = statistics.median(local) * 1e3
-        enc_ms = statistics.median(enc_t) * 1e3
-        rows.append(
-            {
-                "model": "nano",
-                "split": 1,
-                "precision": precision,
-                "frame_MB": len(frame.data) / 1e6,
-                "local_ms": local_ms,
-                "encode_ms": enc_ms,
-                "encode_below_local": enc_ms < local_ms,
-            }
-        )
+        for threads in (1, 2):
+            cfg = CodecConfig(compression=CompressionConfig(threads=threads))
+            enc_t = []
+            with FrameEncoder(cfg) as enc:
+                for _ in range(repeats):
+                    t0 = time.perf_counter()
+                    frame = enc.encode(
+                        feats, vehicle_id=1, seq=0, capture_time=0.0, send_time=0.0, meta=meta
+                    )
+                    enc_t.append(time.perf_counter() - t0)
+            enc_ms = statistics.median(enc_t) * 1e3
+            rows.append(
+                {
+                    "precision": precision,
+                    "frame_MB": len(frame.data) / 1e6,
+                    "local_ms": local_ms,
+                    "torch_threads": torch.get_num_threads(),
+                    "codec_threads": threads,
+                    "encode_ms": enc_ms,
+                    "compress_ms": frame.timings.compress_s * 1e3,
+                    "encode_below_local": enc_ms < local_ms,
+                }
+            )
     return rows
 
 
@@ -112,16 +119,15 @@ def run(
     emit("bench fragments: fragment + reassemble in one process", rows, None)
     enc_rows = [] if skip_model else encode_vs_compute(repeats)
     if enc_rows:
-        emit("bench fragments: codec encode vs nano local compute (split 1)", enc_rows, None)
+        emit("bench fragments: nano split 1, codec encode (clip, zlib-6) vs local", enc_rows, None)
     if json_out is not None:
-        emit(
-            "bench fragments",
-            rows + enc_rows,
-            json_out,
-            extra={
-                "throughput": rows,
-                "encode_vs_compute": enc_rows,
-                "codec": "clip 10/90, zlib-6",
-            },
-        )
+        payload = {
+            "benchmark": "bench fragments",
+            "machine": machine(),
+            "rows": rows,
+            "encode_vs_compute": enc_rows,
+            "codec": "clip 10/90, zlib level 6, default chunking",
+        }
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(payload, indent=2))
     return rows + enc_rows
