@@ -185,8 +185,9 @@ class ReassemblerConfig:
     frame_timeout: float = 0.5
     max_frame_age: float = 5.0
     max_frames_in_flight: int = 64
-    max_frame_bytes: int = 256 << 20
-    max_total_bytes: int = 512 << 20
+    # A frame of the codec's largest payload (1 GiB) plus its header; two of them in flight.
+    max_frame_bytes: int = (1 << 30) + (128 << 10)
+    max_total_bytes: int = 2 * ((1 << 30) + (128 << 10))
     remember_closed: int = 4096
 
     def __post_init__(self) -> None:
