@@ -9,6 +9,7 @@
 #                     stamp file there and is reused: the libzmq step is skipped when it is present.
 #   ZMQ_SRC_PACKAGE   source package name (default zeromq3, as in Debian 12 and Ubuntu).
 #   PYZMQ_VERSION     pyzmq version to build (default: the version already in VENV, else latest).
+#                     The built wheel is cached in $ZMQ_DRAFT_PREFIX/wheels and reused.
 #   JOBS              parallel make jobs (default: nproc).
 #
 # Needs: apt-get with network access to the distribution's archive (deb-src lines are added if
@@ -86,11 +87,16 @@ else
   step_end
 
   step_start "configure + build libzmq (drafts on, $JOBS jobs)"
-  cmake -S "$SRC_DIR" -B "$WORK/build" -DCMAKE_BUILD_TYPE=Release \
-    -DCMAKE_INSTALL_PREFIX="$PREFIX" -DCMAKE_INSTALL_LIBDIR=lib \
-    -DENABLE_DRAFTS=ON -DBUILD_TESTS=OFF -DBUILD_STATIC=OFF -DBUILD_SHARED=ON \
-    -DWITH_DOCS=OFF -DWITH_LIBSODIUM=OFF -DENABLE_CURVE=ON -DENABLE_CPACK=OFF >/dev/null
-  cmake --build "$WORK/build" -j "$JOBS" >/dev/null
+  LOG="$WORK/build.log"
+  if ! { cmake -S "$SRC_DIR" -B "$WORK/build" -DCMAKE_BUILD_TYPE=Release \
+      -DCMAKE_INSTALL_PREFIX="$PREFIX" -DCMAKE_INSTALL_LIBDIR=lib \
+      -DENABLE_DRAFTS=ON -DBUILD_TESTS=OFF -DBUILD_STATIC=OFF -DBUILD_SHARED=ON \
+      -DWITH_DOCS=OFF -DWITH_LIBSODIUM=OFF -DENABLE_CURVE=ON -DENABLE_CPACK=OFF \
+      && cmake --build "$WORK/build" -j "$JOBS"; } >"$LOG" 2>&1; then
+    tail -n 40 "$LOG" >&2
+    echo "build-zmq-draft: libzmq build failed (log above)" >&2
+    exit 1
+  fi
   step_end
 
   step_start "install libzmq into $PREFIX"
@@ -102,24 +108,37 @@ fi
 if [ -z "${PYZMQ_VERSION:-}" ]; then
   PYZMQ_VERSION=$("$VENV/bin/python" -c 'import zmq; print(zmq.__version__)' 2>/dev/null || true)
 fi
-SPEC="pyzmq"
-[ -n "${PYZMQ_VERSION:-}" ] && SPEC="pyzmq==$PYZMQ_VERSION"
+if [ -z "${PYZMQ_VERSION:-}" ]; then
+  PYZMQ_VERSION=$("$VENV/bin/python" -m pip index versions pyzmq 2>/dev/null \
+    | sed -nE 's/^pyzmq \(([^)]+)\).*/\1/p')
+fi
+if [ -z "${PYZMQ_VERSION:-}" ]; then
+  echo "build-zmq-draft: cannot tell which pyzmq to build; set PYZMQ_VERSION" >&2
+  exit 1
+fi
 
-if "$VENV/bin/python" - "$PREFIX" <<'EOF' 2>/dev/null
-import sys
-import zmq
-ok = zmq.has("draft") and zmq.zmq_version_info() >= (4, 3)
-sys.exit(0 if ok else 1)
-EOF
-then
+if "$VENV/bin/python" -c "import sys, zmq; sys.exit(0 if zmq.has('draft') else 1)" 2>/dev/null; then
   echo "== $VENV already has pyzmq with draft support; skipping"
 else
-  step_start "build $SPEC against $PREFIX (ZMQ_DRAFT_API=1)"
-  # The rpath lets the extension find $PREFIX/lib/libzmq.so without LD_LIBRARY_PATH.
-  ZMQ_PREFIX="$PREFIX" ZMQ_DRAFT_API=1 \
-    LDFLAGS="-Wl,-rpath,$PREFIX/lib ${LDFLAGS:-}" \
-    "$VENV/bin/python" -m pip install -q --force-reinstall --no-deps --no-binary pyzmq \
-    --no-cache-dir "$SPEC"
+  # The wheel is cached beside the library it links to, so a fresh venv (CI) only installs it.
+  WHEELS="$PREFIX/wheels"
+  PYTAG=$("$VENV/bin/python" -c 'import sys; print(f"cp{sys.version_info[0]}{sys.version_info[1]}")')
+  WHEEL=$(ls "$WHEELS"/pyzmq-"$PYZMQ_VERSION"-"$PYTAG"-*.whl 2>/dev/null | head -n 1 || true)
+  if [ -z "$WHEEL" ]; then
+    step_start "build pyzmq $PYZMQ_VERSION against $PREFIX (ZMQ_DRAFT_API=1)"
+    TMPW=$(mktemp -d /tmp/pyzmq-draft-wheel.XXXXXX)
+    # The rpath lets the extension find $PREFIX/lib/libzmq.so without LD_LIBRARY_PATH.
+    ZMQ_PREFIX="$PREFIX" ZMQ_DRAFT_API=1 LDFLAGS="-Wl,-rpath,$PREFIX/lib ${LDFLAGS:-}" \
+      "$VENV/bin/python" -m pip wheel -q --no-deps --no-binary pyzmq --no-cache-dir \
+      -w "$TMPW" "pyzmq==$PYZMQ_VERSION"
+    $SUDO mkdir -p "$WHEELS"
+    $SUDO cp "$TMPW"/pyzmq-*.whl "$WHEELS"/
+    rm -rf "$TMPW"
+    WHEEL=$(ls "$WHEELS"/pyzmq-"$PYZMQ_VERSION"-"$PYTAG"-*.whl | head -n 1)
+    step_end
+  fi
+  step_start "install $(basename "$WHEEL") into $VENV"
+  "$VENV/bin/python" -m pip install -q --force-reinstall --no-deps "$WHEEL"
   step_end
 fi
 
