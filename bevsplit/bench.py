@@ -65,3 +65,23 @@ def bench_fragments(
         repeats=repeats,
         skip_model=skip_model,
     )
+
+
+@app.command("link")
+def bench_link(
+    json_out: Path | None = JsonOption,
+    seconds: float = typer.Option(10.0, help="Seconds of offered load through the live shaper."),
+    budget: float = typer.Option(0.5, help="Fraction of the synthetic uplink trace."),
+    load_factor: float = typer.Option(1.5, help="Offered load / the trace's peak x budget."),
+    skip_live: bool = typer.Option(False, help="Only the offline model measurements."),
+) -> None:
+    """Link model offers/s and schedule queries/s; live shaper rate accuracy and lateness."""
+    from bevsplit.benchmarks import link
+
+    link.run(
+        json_out=json_out,
+        seconds=seconds,
+        budget=budget,
+        load_factor=load_factor,
+        skip_live=skip_live,
+    )

@@ -24,6 +24,7 @@ link's start) and get back departure and delivery times.
 
 from __future__ import annotations
 
+import bisect
 import heapq
 import math
 from collections import deque
@@ -60,6 +61,7 @@ class RateSchedule:
     # Cumulative bits at each segment start and at the period end; filled in __post_init__.
     _cum: np.ndarray = field(init=False, repr=False)
     _ends: np.ndarray = field(init=False, repr=False)
+    _lists: tuple[list[float], ...] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         starts = np.asarray(self.starts_s, dtype=np.float64).reshape(-1)
@@ -94,6 +96,10 @@ class RateSchedule:
         object.__setattr__(self, "rates_bps", rates)
         object.__setattr__(self, "_cum", cum)
         object.__setattr__(self, "_ends", ends)
+        # Plain lists for the scalar fast path (a numpy call per datagram costs ~20 us).
+        object.__setattr__(
+            self, "_lists", (starts.tolist(), rates.tolist(), cum.tolist(), ends.tolist())
+        )
 
     # -- construction -------------------------------------------------------------------------
 
@@ -207,6 +213,41 @@ class RateSchedule:
         out = np.where(b == 0, s, out)
         out = np.where(never & (b > 0), np.inf, out)
         return float(out) if np.ndim(out) == 0 else out
+
+    def _cumulative_scalar(self, t: float) -> float:
+        starts, rates, cum, _ = self._lists
+        n = 0.0
+        if self.period_s is not None:
+            n = math.floor(t / self.period_s)
+            t = t - n * self.period_s
+            if t >= self.period_s:
+                n, t = n + 1, 0.0
+        k = max(bisect.bisect_right(starts, t) - 1, 0)
+        inner = cum[k] + rates[k] * (t - starts[k])
+        return inner if self.period_s is None else n * cum[-1] + inner
+
+    def time_to_send_scalar(self, bits: float, start: float) -> float:
+        """:meth:`time_to_send` for one transfer, without numpy (the per-datagram path)."""
+        if bits < 0 or not math.isfinite(start):
+            raise ValueError("bits must be >= 0 and the start finite")
+        if bits == 0:
+            return start
+        starts, rates, cum, ends = self._lists
+        per_period = cum[-1]
+        target = self._cumulative_scalar(start) + bits
+        if self.period_s is None:
+            if target > per_period:
+                return math.inf
+            n, r, base = 0.0, target, 0.0
+        elif per_period <= 0:
+            return math.inf
+        else:
+            n = max(math.ceil(target / per_period) - 1, 0)
+            r, base = target - n * per_period, self.period_s
+        k = min(bisect.bisect_left(cum, r, 1) - 1, len(rates) - 1)
+        rate = rates[k]
+        t_in = starts[k] + ((r - cum[k]) / rate if rate > 0 else 0.0)
+        return max(n * base + min(t_in, ends[k]), start)
 
 
 class DropReason(StrEnum):
@@ -335,7 +376,7 @@ class LinkModel:
         if math.isinf(start):  # a dead link that never drains
             departure = math.inf
         else:
-            departure = float(cfg.schedule.time_to_send(size_bytes * BITS_PER_BYTE, start))
+            departure = cfg.schedule.time_to_send_scalar(size_bytes * BITS_PER_BYTE, start)
         self._busy_until = departure
         self._backlog.append((departure, size_bytes))
         self._backlog_bytes += size_bytes

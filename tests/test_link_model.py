@@ -55,6 +55,8 @@ def test_schedule_vectorised_matches_scalar():
     vec = s.time_to_send(bits, starts)
     scalar = np.array([s.time_to_send(b, t) for b, t in zip(bits, starts, strict=True)])
     np.testing.assert_allclose(vec, scalar)
+    fast = [s.time_to_send_scalar(float(b), float(t)) for b, t in zip(bits, starts, strict=True)]
+    np.testing.assert_allclose(fast, vec, rtol=1e-12)
     np.testing.assert_allclose(s.bits_between(starts, vec), bits, rtol=1e-9, atol=1e-3)
 
 
@@ -267,6 +269,7 @@ def test_departures_non_decreasing_and_never_faster_than_schedule(schedule, arri
 @given(schedule=schedules, start=st.floats(0.0, 50.0), bits=st.floats(0.0, 1e8))
 def test_time_to_send_inverts_bits_between(schedule, start, bits):
     t = schedule.time_to_send(bits, start)
+    assert schedule.time_to_send_scalar(bits, start) == pytest.approx(t, rel=1e-12, abs=1e-12)
     if math.isinf(t):
         assert schedule.period_s is None and schedule.rates_bps[-1] == 0
         return
