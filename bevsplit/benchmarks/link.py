@@ -85,6 +85,7 @@ def live(
             cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True
         )
         received = [0, 0]
+        arrivals: list[float] = []
         stop = threading.Event()
 
         def drain() -> None:
@@ -93,6 +94,7 @@ def live(
                     d, _ = sink.recvfrom(65536)
                 except TimeoutError:
                     continue
+                arrivals.append(time.time())
                 received[0] += 1
                 received[1] += len(d)
 
@@ -123,6 +125,7 @@ def live(
     acc = up["rate_accuracy"]
     late = up["shaper_lateness"]
     added = up["added_latency"]
+    sink_err = _sink_errors(summary, arrivals, size, delay_s=0.010)
     rows = [
         {"measure": "offered load", "value": peak * load_factor, "unit": "Mbit/s"},
         {"measure": "trace peak x budget", "value": peak, "unit": "Mbit/s"},
@@ -131,6 +134,11 @@ def live(
         {"measure": "rate error, p95 |.|", "value": acc.get("p95_abs_error"), "unit": "ratio"},
         {"measure": "rate error, max |.|", "value": acc.get("max_abs_error"), "unit": "ratio"},
         {"measure": "busy seconds within 3%", "value": acc.get("within_3pct"), "unit": "share"},
+        {
+            "measure": "rate error at the sink, max |.|",
+            "value": float(np.max(sink_err)) if sink_err.size else None,
+            "unit": "ratio",
+        },
         {"measure": "shaper lateness p50", "value": late.get("p50_ms"), "unit": "ms"},
         {"measure": "shaper lateness p95", "value": late.get("p95_ms"), "unit": "ms"},
         {"measure": "shaper lateness max", "value": late.get("max_ms"), "unit": "ms"},
@@ -140,6 +148,22 @@ def live(
         {"measure": "queue drops", "value": up["model"]["dropped"]["queue"], "unit": "datagrams"},
     ]
     return rows, summary
+
+
+def _sink_errors(
+    summary: dict[str, Any], arrivals: list[float], size: int, delay_s: float
+) -> np.ndarray:
+    """Per busy second, |rate seen by the receiver / trace - 1|, the receiver's clock mapped onto
+    the shaper's time axis (its start, plus the base delay): an outside check of the shaper's own
+    per-second figures."""
+    t = np.asarray(arrivals) - summary["started_unix"] - delay_s
+    errs = []
+    for second, _, trace_mbps, busy in summary["up"]["seconds"]["rows"]:
+        if busy < 0.99 or trace_mbps <= 0:
+            continue
+        n = np.count_nonzero((t >= second) & (t < second + 1))
+        errs.append(abs(n * size * 8 / 1e6 / trace_mbps - 1.0))
+    return np.asarray(errs)
 
 
 def run(
