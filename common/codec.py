@@ -99,6 +99,7 @@ KIND_CRC32 = 0
 KIND_HMAC_SHA256 = 1
 TAG_BYTES = {KIND_CRC32: 4, KIND_HMAC_SHA256: 32}
 _PREFIX = struct.Struct(">4sBBHIIQ")
+_MAX_FP8_SCALE = float(np.finfo(np.float32).max) / 448.0
 PREFIX_BYTES = _PREFIX.size  # 24
 _NAME_RE = re.compile(r"^[A-Za-z0-9_.:/\-]{1,64}$")
 _HEADER_KEYS = frozenset(
@@ -580,7 +581,8 @@ def parse_header(
                 "raw_too_large", f"tensors declare > {limits.max_raw_bytes} decompressed bytes"
             )
         scale = _float(t, "scale", where)
-        if scale <= 0 or (precision != "fp8" and scale != 1.0):
+        # fp8: stored values reach +-448, so scale * 448 must stay a finite float32.
+        if not 0 < scale <= _MAX_FP8_SCALE or (precision != "fp8" and scale != 1.0):
             raise _fail("header_field", f"{where}scale {scale} invalid for {precision}")
         clip_th = _pair(t["clip"], f"{where}clip")
         if t["offset"] != offset:
@@ -621,6 +623,14 @@ def parse_header(
         tensors=tuple(entries),
         meta=meta,
     )
+
+
+def _has_non_finite(buf: bytearray, dtype: str) -> bool:
+    """Whether wire bytes hold a NaN or inf (checked on the stored values, before scaling)."""
+    if dtype == "float8_e4m3fn":  # e4m3fn has no inf; NaN is S.1111.111
+        return bool(np.any((np.frombuffer(buf, np.uint8) & 0x7F) == 0x7F))
+    arr = np.frombuffer(buf, np.float32 if dtype == "float32" else np.float16)
+    return not bool(np.isfinite(arr).all())
 
 
 class FrameDecoder:
@@ -713,11 +723,7 @@ class FrameDecoder:
                 self._compressor.decompress_into(buf, header.codec, chunks, raw_sizes)
             except CompressionError as exc:
                 raise _fail("decompress", f"tensor {entry.name!r}: {exc}") from None
-            t = dequantize(buf, entry.dtype, entry.shape, entry.scale)
-            if self.check_finite:
-                import torch
-
-                if not bool(torch.isfinite(t).all()):
-                    raise _fail("non_finite", f"tensor {entry.name!r} holds NaN or inf")
-            tensors[entry.name] = t
+            if self.check_finite and _has_non_finite(buf, entry.dtype):
+                raise _fail("non_finite", f"tensor {entry.name!r} holds NaN or inf")
+            tensors[entry.name] = dequantize(buf, entry.dtype, entry.shape, entry.scale)
         return DecodedFrame(header, tensors)

@@ -476,3 +476,21 @@ def test_numpy_inputs_are_accepted():
     feats = Feats(1, "fp32", {"x": np.arange(24, dtype=np.float32).reshape(2, 3, 4)})
     got = FrameDecoder().decode(_encode(feats, "fp32", "none", clip=False).data).tensors["x"]
     assert got.tolist() == np.arange(24, dtype=np.float32).reshape(2, 3, 4).tolist()
+
+
+@pytest.mark.parametrize(
+    ("precision", "poison"),
+    [("fp32", struct.pack("<f", float("nan"))), ("fp16", b"\x00\x7c"), ("fp8", b"\x7f")],
+)
+def test_decoder_refuses_non_finite_payloads(precision, poison):
+    """A sender that puts NaN/inf on the wire (valid CRC) is refused with ``non_finite``."""
+    header, payload = _valid_header_and_payload("none", precision)
+    payload = poison + payload[len(poison) :]
+    assert _reasons(_frame(header, payload), FrameDecoder()) == "non_finite"
+    assert FrameDecoder(check_finite=False).decode(_frame(header, payload)).header.seq == 42
+
+
+def test_fp8_scale_is_bounded():
+    header, payload = _valid_header_and_payload("none", "fp8")
+    header["tensors"][0]["scale"] = 1e37  # 448 * 1e37 overflows float32
+    assert _reasons(_frame(header, payload), FrameDecoder()) == "header_field"

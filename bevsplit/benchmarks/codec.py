@@ -14,12 +14,13 @@ prediction of the paper's.
 from __future__ import annotations
 
 import gc
+import json
 import statistics
 import time
 from pathlib import Path
 from typing import Any
 
-from bevsplit.benchmarks.report import emit
+from bevsplit.benchmarks.report import emit, machine
 
 CODEC_SETTINGS: tuple[tuple[str, int | None], ...] = (
     ("zlib", 6),
@@ -151,11 +152,30 @@ def run(
             gc.collect()
         del model
         gc.collect()
+    compact = [
+        {
+            "model": r["model"],
+            "split": r["split"],
+            "prec": r["precision"],
+            "codec": r["codec"],
+            "clip": r["clip"],
+            "raw_MB": r["raw_MB"],
+            "frame_MB": r["frame_MB"],
+            "ratio": r["ratio"],
+            "red_%": r["reduction_%"],
+            "vs_fp32_%": r["vs_fp32_%"],
+            "enc_ms": r["encode_ms"],
+            "dec_ms": r["decode_ms"],
+        }
+        for r in rows
+    ]
     emit(
-        "bench codec: clip + quantize + compress of split features (random weights)",
-        rows,
-        json_out,
-        extra={
+        "bench codec: clip + quantize + compress of split features (random weights)", compact, None
+    )
+    if json_out is not None:
+        payload = {
+            "benchmark": "bench codec",
+            "machine": machine(),
             "models": notes,
             "repeats": repeats,
             "compression_threads": threads,
@@ -164,6 +184,8 @@ def run(
             "precision; random weights, synthetic images (example_inputs(seed=0))",
             "paper": "the paper reports ~97/90/80 % reduction for FP32/FP16/FP8 with clipping "
             "and zlib (paper's numbers, trained BEVFormer-base on nuScenes)",
-        },
-    )
+            "rows": rows,
+        }
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(payload, indent=2))
     return rows
