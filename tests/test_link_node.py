@@ -156,6 +156,28 @@ def test_shaper_relays_both_ways_at_rate_and_delay(shaper):
     assert summary["up"]["shaper_lateness"]["p95_ms"] < 20.0
 
 
+def test_replies_reach_the_vehicle_they_answer(shaper):
+    """Two vehicles behind one shaper: each gets its own cloud-facing port, like a NAT."""
+    cloud = shaper["cloud"]
+    cars = [udp_socket(), udp_socket()]
+    try:
+        seen = {}
+        for i, car in enumerate(cars):
+            car.sendto(f"car{i}".encode(), shaper["vehicle_addr"])
+            data, src = cloud.recvfrom(65536)
+            seen[data] = src
+        assert seen[b"car0"] != seen[b"car1"]
+        for name, src in seen.items():
+            cloud.sendto(b"reply-" + name, src)
+        for i, car in enumerate(cars):
+            data, _ = car.recvfrom(65536)
+            assert data == f"reply-car{i}".encode()
+        assert request_status(shaper["status"], timeout_s=2.0)["vehicles"] == 2
+    finally:
+        for car in cars:
+            car.close()
+
+
 def test_shaper_rejects_bad_configuration():
     env = dict(os.environ, PYTHONPATH=str(ROOT), BEVSPLIT_LINK_UP_LOSS="1.5")
     r = subprocess.run(
