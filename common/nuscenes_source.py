@@ -177,8 +177,12 @@ def can_bus_from_messages(messages: Sequence[Mapping[str, Any]], timestamp_us: i
     if not messages:
         raise NuScenesSourceError("no CAN-bus pose messages")
     chosen = messages[-1]
-    for msg in messages:
-        if int(msg["utime"]) > timestamp_us:
+    for i, msg in enumerate(messages):
+        try:
+            utime = int(msg["utime"])
+        except (KeyError, TypeError, ValueError):
+            raise NuScenesSourceError(f"CAN-bus pose message {i} has no integer 'utime'") from None
+        if utime > timestamp_us:
             chosen = msg
             break
     return EgoMotion(

@@ -61,6 +61,8 @@ def test_can_bus_message_choice_follows_bevformer():
     assert can_bus_from_messages(msgs, 999).accel == (300.0, 0.0, 0.0)  # none later: the last
     with pytest.raises(NuScenesSourceError, match="no CAN-bus"):
         can_bus_from_messages([], 0)
+    with pytest.raises(NuScenesSourceError, match="message 1 has no integer 'utime'"):
+        can_bus_from_messages([msgs[0], {"accel": [0, 0, 0]}], 150)
     with pytest.raises(NuScenesSourceError, match="'vel'"):
         can_bus_from_messages([{"utime": 1, "accel": [0, 0, 0], "rotation_rate": [0, 0, 0]}], 0)
 
