@@ -150,6 +150,16 @@ def _check_payload(data: bytes) -> int:
     return n
 
 
+def _resolve(url: EndpointUrl) -> Address:
+    try:
+        infos = socket.getaddrinfo(url.host, url.port, type=socket.SOCK_DGRAM)
+    except socket.gaierror as exc:
+        raise TransportError(f"cannot resolve {url}: {exc}") from exc
+    infos.sort(key=lambda i: i[0] != socket.AF_INET)  # prefer IPv4 where a name has both
+    host, port = infos[0][4][:2]
+    return (host, port)
+
+
 class UdpEndpoint:
     """A plain UDP socket bound to ``local`` (else an ephemeral port), sending to ``peer`` by default."""
 
@@ -161,8 +171,11 @@ class UdpEndpoint:
         peer: EndpointUrl | None = None,
         rcvbuf_bytes: int = 4 << 20,
     ) -> None:
-        host = (local or peer).host if (local or peer) else "127.0.0.1"
-        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        # Names (docker compose service names) are resolved once here, not on every send.
+        self._peer = _resolve(peer) if peer is not None else None
+        local_addr = _resolve(local) if local is not None else None
+        ref = local_addr or self._peer
+        family = socket.AF_INET6 if ref is not None and ":" in ref[0] else socket.AF_INET
         self._sock = socket.socket(family, socket.SOCK_DGRAM)
         try:
             try:
@@ -170,15 +183,14 @@ class UdpEndpoint:
                 self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, rcvbuf_bytes)
             except OSError:  # pragma: no cover - a kernel limit; the default buffer still works
                 pass
-            if local is not None:
-                self._sock.bind(local.address)
+            if local_addr is not None:
+                self._sock.bind(local_addr)
             else:
                 self._sock.bind(("::" if family == socket.AF_INET6 else "0.0.0.0", 0))
         except OSError as exc:
             self._sock.close()
             raise TransportError(f"cannot bind UDP endpoint {local}: {exc}") from exc
         self._sock.setblocking(False)
-        self._peer = peer.address if peer is not None else None
         self.counters = EndpointCounters()
 
     @property
