@@ -117,7 +117,10 @@ def perceived_objects(
     east, north = ego_to_enu(c[:, 0], c[:, 1], heading_deg)
     vel = np.clip(np.asarray(detections.velocity, dtype=np.float64)[keep], -1e6, 1e6)
     ve, vn = ego_to_enu(vel[:, 0], vel[:, 1], heading_deg)
-    yaw_deg = np.degrees(np.asarray(detections.yaw, dtype=np.float64)[keep])
+    yaw = np.asarray(detections.yaw, dtype=np.float64)[keep]
+    finite_yaw = np.isfinite(yaw)
+    yaw_deg = np.full(yaw.shape, np.nan)
+    yaw_deg[finite_yaw] = np.degrees(np.mod(yaw[finite_yaw], 2 * math.pi))
     sizes = np.asarray(detections.sizes, dtype=np.float64)[keep]
     scores = np.asarray(detections.scores, dtype=np.float64)[keep]
     labels = np.asarray(detections.labels, dtype=np.int64)[keep]

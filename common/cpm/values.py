@@ -53,8 +53,8 @@ _ALTITUDE_CONFIDENCE_M = {name: m for m, name in ALTITUDE_CONFIDENCE_STEPS_M}
 
 def _scaled(values: np.ndarray, scale: float, lo: int, hi: int) -> np.ndarray:
     """round(values * scale) clipped to [lo, hi], NaN -> lo (callers mask NaN themselves)."""
-    v = np.asarray(values, dtype=np.float64) * scale
-    v = np.clip(np.nan_to_num(v, nan=lo, posinf=hi, neginf=lo), lo - 1, hi + 1)
+    v = np.nan_to_num(np.asarray(values, dtype=np.float64), nan=lo / scale)
+    v = np.clip(v, (lo - 1) / scale, (hi + 1) / scale) * scale
     return np.clip(np.rint(v), lo, hi).astype(np.int64)
 
 
