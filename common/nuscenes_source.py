@@ -261,6 +261,21 @@ def prepare_images(
 # --- the devkit driver ------------------------------------------------------------------------
 
 
+def detect_version(dataroot: str | Path) -> str:
+    """The one nuScenes table folder (``v1.0-*`` with a ``sample.json``) under ``dataroot``."""
+    root = Path(dataroot)
+    if not root.is_dir():
+        raise NuScenesSourceError(f"nuScenes dataroot {root} is not a directory")
+    found = sorted(p.name for p in root.glob("v1.0-*") if (p / "sample.json").is_file())
+    if not found:
+        raise NuScenesSourceError(f"no nuScenes tables (v1.0-*/sample.json) under {root}")
+    if len(found) > 1:
+        raise NuScenesSourceError(
+            f"several nuScenes versions under {root} ({', '.join(found)}); name one"
+        )
+    return found[0]
+
+
 @dataclass(frozen=True)
 class NuScenesFrame:
     """One key frame, ready for the model, and where it came from."""
@@ -288,14 +303,15 @@ def _read_rgb(path: Path) -> np.ndarray:
 class NuScenesSource:
     """Key frames of a nuScenes dataroot in scene order (scenes by name, samples by ``next``).
 
-    ``scenes`` (names) or ``split`` (a devkit split such as ``"val"`` or ``"mini_val"``) select the
+    ``version`` is the table folder (``v1.0-trainval``, ``v1.0-mini``, ...), found by
+    :func:`detect_version` when not given. ``scenes`` (names) or ``split`` (a devkit split such as ``"val"`` or ``"mini_val"``) select the
     scenes; ``max_frames`` stops early. ``nusc`` reuses an already loaded ``NuScenes``.
     """
 
     def __init__(
         self,
         dataroot: str | Path,
-        version: str = "v1.0-trainval",
+        version: str | None = None,
         config: ModelConfig | str = "base",
         *,
         scenes: Sequence[str] | None = None,
@@ -321,6 +337,7 @@ class NuScenesSource:
         if nusc is None:
             from common.nds import load_nuscenes
 
+            version = version or detect_version(self.dataroot)
             nusc = load_nuscenes(self.dataroot, version, verbose=verbose)
         self.nusc = nusc
         self._can = self._open_can_bus() if can_bus_mode in ("auto", "can_bus") else None

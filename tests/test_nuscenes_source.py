@@ -266,6 +266,37 @@ def test_selection_and_bad_requests(datasets):
         src.frame("nope")
 
 
+def test_version_is_detected(tmp_path):
+    from common.nuscenes_source import detect_version
+
+    with pytest.raises(NuScenesSourceError, match="no nuScenes tables"):
+        detect_version(tmp_path)
+    make_nuscenes_dataroot(tmp_path, num_samples=1)
+    assert detect_version(tmp_path) == "v1.0-mini"
+    (tmp_path / "v1.0-trainval").mkdir()
+    (tmp_path / "v1.0-trainval" / "sample.json").write_text("[]")
+    with pytest.raises(NuScenesSourceError, match="several nuScenes versions"):
+        detect_version(tmp_path)
+    with pytest.raises(NuScenesSourceError, match="not a directory"):
+        detect_version(tmp_path / "nope")
+
+
+def test_readme_example_on_the_fixture(tmp_path):
+    """The README's usage, with the test model and no checkpoint, end to end."""
+    pytest.importorskip("nuscenes", reason="nuscenes-devkit is not installed (extra 'nuscenes')")
+    from common.model import BEVHistory, build_model
+    from common.nds import evaluate_nds
+    from common.nuscenes_source import NuScenesSource
+
+    make_nuscenes_dataroot(tmp_path, num_samples=2)
+    model = build_model("test")
+    src = NuScenesSource(tmp_path, config="test", split="mini_val", max_frames=2)
+    history = BEVHistory()
+    dets = {f.sample_token: model(f.inputs, history=history) for f in src}
+    result = evaluate_nds(src.nusc, dets)
+    assert result.num_samples == 2 and 0.0 <= result.nds <= 1.0  # random weights: any score
+
+
 def test_missing_image_is_named(datasets, tmp_path):
     from common.nds import load_nuscenes
     from common.nuscenes_source import NuScenesSource
