@@ -85,3 +85,38 @@ def bench_link(
         load_factor=load_factor,
         skip_live=skip_live,
     )
+
+
+@app.command("model")
+def bench_model(
+    json_out: Path | None = JsonOption,
+    plot_out: Path | None = typer.Option(
+        None, "--plot", help="Write the local-time / feature-size vs split plot (PNG)."
+    ),
+    configs: list[str] = typer.Option(
+        ["test", "nano", "tiny", "small", "base"],
+        "--configs",
+        help="Configurations whose unsplit forward is timed (repeat the option).",
+    ),
+    split_configs: list[str] = typer.Option(
+        ["nano", "base"], "--split-configs", help="Configurations profiled per split k."
+    ),
+    threads: list[int] = typer.Option([1, 2], "--threads", help="Torch thread counts."),
+    repeats: int = typer.Option(3, help="Timed runs per small configuration (median)."),
+    slow_s: float = typer.Option(
+        5.0, help="A forward slower than this many seconds is measured by one run."
+    ),
+) -> None:
+    """BEVFormer: unsplit forward per config (1/2 threads, peak RSS), local time and feature size
+    per split k for nano and base, and a Figure-4-style plot. base at 1600x928 takes minutes."""
+    from bevsplit.benchmarks import model
+
+    model.run(
+        json_out=json_out,
+        plot_out=plot_out,
+        configs=configs,
+        split_configs=split_configs,
+        threads=threads,
+        repeats=repeats,
+        slow_s=slow_s,
+    )
