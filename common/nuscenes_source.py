@@ -225,13 +225,14 @@ def motion_from_poses(
 
 
 def resize_bilinear(rgb: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
-    """(H, W, 3) -> (h, w, 3) float32, bilinear with half-pixel centres and no antialiasing."""
+    """(H, W, 3) -> (h, w, 3) float32, bilinear with half-pixel centres and no antialiasing; an
+    image already of that size is returned as it is."""
     import torch
     import torch.nn.functional as F
 
+    if np.shape(rgb)[:2] == tuple(size_hw):
+        return np.asarray(rgb)  # unchanged (uint8 stays uint8: normalisation converts once)
     a = np.asarray(rgb, dtype=np.float32)
-    if a.shape[:2] == tuple(size_hw):
-        return a
     t = torch.from_numpy(np.ascontiguousarray(a.transpose(2, 0, 1)))[None]
     out = F.interpolate(t, size=tuple(size_hw), mode="bilinear", align_corners=False)
     return out[0].permute(1, 2, 0).numpy()

@@ -110,6 +110,10 @@ def test_prepare_images_normalises_pads_and_orders_channels():
     images, _ = prepare_images(rgb, rgb_cfg)
     (m_r, _, _), (s_r, _, _) = TORCHVISION_NORM[0], TORCHVISION_NORM[1]
     assert float(images[3, 0, :54].mean()) == pytest.approx((30 - m_r) / s_r, abs=1e-5)
+    same_size = [np.full((54, 96, 3), (10 * i, 100, 200), np.uint8) for i in range(6)]
+    unscaled, scales = prepare_images(same_size, CONFIG)  # no resize: uint8 straight in
+    assert scales == [(1.0, 1.0)] * 6
+    torch.testing.assert_close(unscaled, prepare_images(rgb, CONFIG)[0], atol=1e-4, rtol=0)
     with pytest.raises(NuScenesSourceError, match="expected 6 camera images"):
         prepare_images(rgb[:5], CONFIG)
 
