@@ -219,6 +219,11 @@ def test_bad_inputs_fail_clearly(test_model):
         test_model.run_cloud(SplitFeatures(9, "fp32", ints), x.meta, 9)
     with pytest.raises(ModelInputError, match="scale"):
         test_model.run_cloud(SplitFeatures(9, "fp8", feats.tensors, {"x": -1.0}), x.meta, 9)
+    nan = dict(feats.tensors)
+    nan["c3"] = nan["c3"].clone()
+    nan["c3"][0, 0, 0, 0] = float("nan")
+    with pytest.raises(ModelInputError, match="non-finite"):
+        test_model.run_cloud(SplitFeatures(9, "fp32", nan), x.meta, 9)
     with pytest.raises(ModelInputError, match="history"):
         test_model.run_cloud(feats, x.meta, 9, history=object())
     meta5 = FrameMeta.from_wire(dict(x.meta.to_wire(), lidar2img=x.meta.lidar2img[:5].tolist()))

@@ -39,6 +39,20 @@ def test_dcn_offset_layout_dy_dx_pairs_then_mask():
     torch.testing.assert_close(dcn(x), shifted_ref, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_dcn_low_precision_samples_at_float32_positions(dtype):
+    torch.manual_seed(2)
+    dcn = ModulatedDeformConv2d(8, 8, 3, stride=1, padding=1)
+    with torch.no_grad():
+        dcn.conv_offset.weight.normal_(0, 0.05)
+        dcn.conv_offset.bias.uniform_(-3, 3)
+    x = torch.randn(1, 8, 20, 400)
+    ref = dcn(x)
+    low = dcn.to(dtype)(x.to(dtype)).float()
+    err = (low - ref).abs().max() / ref.abs().max()
+    assert err < (5e-3 if dtype == torch.float16 else 3e-2), err
+
+
 def _bilinear_ref(img: np.ndarray, x: float, y: float) -> np.ndarray:
     """img (D, H, W); (x, y) in [0, 1] with align_corners=False; zeros outside."""
     d, h, w = img.shape

@@ -159,8 +159,8 @@ class BEVFormer(nn.Module):
                 can_bus.append(cb)
         prev_bev = None
         if any(p is not None for p in prevs):
-            # A sample without history gets its own BEV queries' zero motion... BEVFormer takes
-            # prev_bev for the whole batch; mixing is resolved by running such samples alone.
+            # The encoder takes a previous BEV for the whole batch or for none of it: a batch
+            # mixing samples with and without one runs sample by sample.
             if not all(p is not None for p in prevs):
                 return self._head_mixed(stage_outs, metas, histories)
             prev_bev = torch.stack(prevs).to(mlvl[0].dtype)
@@ -261,7 +261,10 @@ class BEVFormer(nn.Module):
                 scale = float(feats.scales.get(name, 1.0))
                 if not math.isfinite(scale) or scale <= 0:
                     raise ModelInputError(f"feature {name!r} has a bad scale {scale!r}")
-                flat[name] = dequantize(t, scale, torch.float32).reshape(-1, *shape)
+                real = dequantize(t, scale, torch.float32)
+                if not torch.isfinite(real).all():
+                    raise ModelInputError(f"feature {name!r} holds non-finite values")
+                flat[name] = real.reshape(-1, *shape)
             metas = check_meta(meta, batched, b, cfg.num_cams, cfg.image_size)
             hs = self._histories(history, b, batched)
             outs = {int(name[1:]) - 2: t for name, t in flat.items() if name != "x"}

@@ -57,23 +57,29 @@ class ModulatedDeformConv2d(nn.Module):
         o1, o2, mask = om.chunk(3, dim=1)
         offset = torch.cat([o1, o2], dim=1).view(b, k2, 2, ho, wo)
         mask = mask.sigmoid()
-        # Tap positions on the input (pixel centres at integer coordinates), (k2, ho, wo).
-        dt = x.dtype
+        # Tap positions on the input (pixel centres at integer coordinates), (k2, ho, wo). They are
+        # computed and sampled in float32 even for float16/bfloat16 input: in those formats a
+        # normalised grid coordinate has 11 or 8 significant bits, up to a pixel off on base's
+        # 400-pixel-wide maps. The sampled columns go back to the compute dtype.
+        dt = torch.float32
+        xs = x if x.dtype == dt else x.to(dt)
+        off32 = offset.to(dt)
         ky = torch.arange(k, device=x.device, dtype=dt).repeat_interleave(k) * d
         kx = torch.arange(k, device=x.device, dtype=dt).repeat(k) * d
         oy = torch.arange(ho, device=x.device, dtype=dt) * s - p
         ox = torch.arange(wo, device=x.device, dtype=dt) * s - p
-        py = ky[:, None, None] + oy[None, :, None] + offset[:, :, 0]  # (b, k2, ho, wo)
-        px = kx[:, None, None] + ox[None, None, :] + offset[:, :, 1]
+        py = ky[:, None, None] + oy[None, :, None] + off32[:, :, 0]  # (b, k2, ho, wo)
+        px = kx[:, None, None] + ox[None, None, :] + off32[:, :, 1]
         # align_corners=False: pixel i spans [i, i+1) in grid units, its centre is i + 0.5
         grid = torch.stack([(px + 0.5) * (2.0 / w) - 1.0, (py + 0.5) * (2.0 / h) - 1.0], dim=-1)
         cols = F.grid_sample(
-            x,
+            xs,
             grid.view(b, k2 * ho, wo, 2),
             mode="bilinear",
             padding_mode="zeros",
             align_corners=False,
         ).view(b, c, k2, ho, wo)
+        cols = cols.to(x.dtype)
         cols = cols * mask.unsqueeze(1)
         out = torch.einsum("bckhw,ock->bohw", cols, self.weight.view(self.out_channels, c, k2))
         if self.bias is not None:
