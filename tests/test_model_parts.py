@@ -139,6 +139,14 @@ def test_frame_meta_from_wire_names_the_bad_field(meta, field, value, match):
     assert err.value.field == field and isinstance(err.value, ValueError)
 
 
+def test_frame_meta_accepts_numpy_scalars(meta):
+    d = meta._as_dict()
+    d.update(img_shape=tuple(np.int64(v) for v in d["img_shape"]), timestamp=np.float32(1.5))
+    m = FrameMeta(**d)
+    assert m.to_wire()["img_shape"] == list(meta.img_shape) and m.timestamp == 1.5
+    assert all(type(v) is int for v in m.to_wire()["img_shape"])
+
+
 def test_frame_meta_missing_unknown_and_non_mapping(meta):
     wire = meta.to_wire()
     del wire["can_bus"]

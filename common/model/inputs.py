@@ -59,7 +59,7 @@ def _shape2(d: dict[str, Any], name: str) -> tuple[int, int]:
     if (
         not isinstance(v, (list, tuple))
         or len(v) != 2
-        or not all(isinstance(x, int) and not isinstance(x, bool) for x in v)
+        or not all(isinstance(x, (int, np.integer)) and not isinstance(x, bool) for x in v)
     ):
         raise FrameMetaError(name, f"expected two integers (H, W), got {v!r}")
     if not all(1 <= x <= 16384 for x in v):
@@ -168,7 +168,11 @@ def _validate(d: dict[str, Any], num_cams: int | None) -> dict[str, Any]:
         raise FrameMetaError("scene_token", f"expected a string of at most {MAX_TOKEN_LEN} chars")
     out["scene_token"] = token
     ts = d.get("timestamp")
-    if isinstance(ts, bool) or not isinstance(ts, (int, float)) or not math.isfinite(ts):
+    if (
+        isinstance(ts, bool)
+        or not isinstance(ts, (int, float, np.integer, np.floating))
+        or not math.isfinite(ts)
+    ):
         raise FrameMetaError("timestamp", f"expected a finite number of seconds, got {ts!r}")
     out["timestamp"] = float(ts)
     out["lidar2ego"] = _array(d, "lidar2ego", (4, 4)) if "lidar2ego" in d else np.eye(4)
