@@ -211,6 +211,11 @@ def _check_detections(token: str, dets: Detections, max_boxes: int) -> None:
             raise NdsInputError(f"sample {token}: {name} contains a non-finite value")
     if np.any(np.asarray(dets.sizes) <= 0):
         raise NdsInputError(f"sample {token}: box sizes must be positive")
+    labels = np.asarray(dets.labels)
+    if len(labels) and (labels.min() < 0 or labels.max() >= len(CLASS_NAMES)):
+        raise NdsInputError(
+            f"sample {token}: labels must be class indices 0..{len(CLASS_NAMES) - 1}"
+        )
 
 
 # --- the result -------------------------------------------------------------------------------

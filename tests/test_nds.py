@@ -223,6 +223,16 @@ def test_bad_input_is_named(dataset):
     )
     with pytest.raises(NdsInputError, match="centers contains a non-finite"):
         evaluate_nds(nusc, {info.sample_tokens[0]: broken})
+    bad_label = Detections(
+        centers=bad.centers,
+        sizes=bad.sizes,
+        yaw=bad.yaw,
+        velocity=bad.velocity,
+        scores=bad.scores,
+        labels=np.full(len(bad), -1),
+    )
+    with pytest.raises(NdsInputError, match="labels must be class indices"):
+        evaluate_nds(nusc, {info.sample_tokens[0]: bad_label})
 
 
 def test_missing_devkit_error_names_the_extra():
