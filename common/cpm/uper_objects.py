@@ -214,137 +214,151 @@ def encode_container(codes: ObjectCodes, number_of_perceived_objects: int) -> by
     return np.packbits(np.concatenate([head_bits.astype(np.uint8), body])).tobytes()
 
 
-class _Reader:
-    __slots__ = ("bits", "pos")
-
-    def __init__(self, data: bytes):
-        self.bits = format(int.from_bytes(data, "big"), f"0{8 * len(data)}b") if data else ""
-        self.pos = 0
-
-    def read(self, n: int) -> int:
-        end = self.pos + n
-        if end > len(self.bits):
-            raise CpmDecodeError("perceived object container: out of data (truncated)")
-        value = int(self.bits[self.pos : end], 2)
-        self.pos = end
-        return value
-
-
 def _check(value: int, hi: int, what: str) -> int:
     if value > hi:
         raise CpmDecodeError(f"perceived object container: {what} {value} above its maximum {hi}")
     return value
 
 
-def _coordinate(r: _Reader) -> dict:
-    return {"value": r.read(18) - _COORD_OFFSET, "confidence": r.read(12) + 1}
+def _coordinate(b: str, p: int) -> dict:
+    return {
+        "value": int(b[p : p + 18], 2) - _COORD_OFFSET,
+        "confidence": int(b[p + 18 : p + 30], 2) + 1,
+    }
 
 
-def _velocity(r: _Reader) -> dict:
-    value = _check(r.read(15), 32766, "velocity code") - _VEL_OFFSET
-    return {"value": value, "confidence": _check(r.read(7) + 1, 127, "speed confidence")}
+def _velocity(b: str, p: int) -> dict:
+    value = _check(int(b[p : p + 15], 2), 32766, "velocity code") - _VEL_OFFSET
+    confidence = _check(int(b[p + 15 : p + 22], 2) + 1, 127, "speed confidence")
+    return {"value": value, "confidence": confidence}
 
 
-def _angle(r: _Reader) -> dict:
-    value = _check(r.read(12), 3601, "angle")
-    return {"value": value, "confidence": _check(r.read(7) + 1, 127, "angle confidence")}
+def _angle(b: str, p: int) -> dict:
+    value = _check(int(b[p : p + 12], 2), 3601, "angle")
+    return {
+        "value": value,
+        "confidence": _check(int(b[p + 12 : p + 19], 2) + 1, 127, "angle confidence"),
+    }
 
 
-def _dimension(r: _Reader) -> dict:
-    return {"value": r.read(8) + 1, "confidence": r.read(5) + 1}
+def _dimension(b: str, p: int) -> dict:
+    return {"value": int(b[p : p + 8], 2) + 1, "confidence": int(b[p + 8 : p + 13], 2) + 1}
 
 
-def _object(r: _Reader) -> dict:
-    if r.read(1):
+def _object(b: str, p: int) -> tuple[dict, int]:
+    """One PerceivedObject from bit position ``p`` of the bit string ``b``; returns the end."""
+    if b[p] == "1":
         raise Unsupported("PerceivedObject extension")
-    (
-        has_id,
-        has_velocity,
-        has_acceleration,
-        has_angles,
-        has_angular_velocity,
-        has_matrices,
-        has_dim_z,
-        has_dim_y,
-        has_dim_x,
-        has_age,
-        has_quality,
-        has_sensors,
-        has_classification,
-        has_map_position,
-    ) = (int(b) for b in format(r.read(14), "014b"))
-    if has_acceleration or has_angular_velocity or has_matrices or has_map_position:
+    presence = b[p + 1 : p + 15]
+    p += 15
+    if presence[2] == "1" or presence[4] == "1" or presence[5] == "1" or presence[13] == "1":
         raise Unsupported("acceleration, zAngularVelocity, correlation matrices or mapPosition")
     obj: dict = {}
-    if has_id:
-        obj["objectId"] = r.read(16)
-    obj["measurementDeltaTime"] = r.read(12) - _DT_OFFSET
-    z_present = r.read(1)
-    position = {"xCoordinate": _coordinate(r), "yCoordinate": _coordinate(r)}
+    if presence[0] == "1":
+        obj["objectId"] = int(b[p : p + 16], 2)
+        p += 16
+    obj["measurementDeltaTime"] = int(b[p : p + 12], 2) - _DT_OFFSET
+    z_present = b[p + 12] == "1"
+    p += 13
+    position = {"xCoordinate": _coordinate(b, p), "yCoordinate": _coordinate(b, p + 30)}
+    p += 60
     if z_present:
-        position["zCoordinate"] = _coordinate(r)
+        position["zCoordinate"] = _coordinate(b, p)
+        p += 30
     obj["position"] = position
-    if has_velocity:
-        if r.read(1) != 1:
+    if presence[1] == "1":
+        if b[p] != "1":
             raise Unsupported("polar velocity")
-        vz = r.read(1)
-        velocity = {"xVelocity": _velocity(r), "yVelocity": _velocity(r)}
+        vz = b[p + 1] == "1"
+        velocity = {"xVelocity": _velocity(b, p + 2), "yVelocity": _velocity(b, p + 24)}
+        p += 46
         if vz:
-            velocity["zVelocity"] = _velocity(r)
+            velocity["zVelocity"] = _velocity(b, p)
+            p += 22
         obj["velocity"] = ("cartesianVelocity", velocity)
-    if has_angles:
-        has_y, has_x = r.read(1), r.read(1)
-        angles = {"zAngle": _angle(r)}
+    if presence[3] == "1":
+        has_y, has_x = b[p] == "1", b[p + 1] == "1"
+        angles = {"zAngle": _angle(b, p + 2)}
+        p += 21
         if has_y:
-            angles["yAngle"] = _angle(r)
+            angles["yAngle"] = _angle(b, p)
+            p += 19
         if has_x:
-            angles["xAngle"] = _angle(r)
+            angles["xAngle"] = _angle(b, p)
+            p += 19
         obj["angles"] = angles
-    if has_dim_z:
-        obj["objectDimensionZ"] = _dimension(r)
-    if has_dim_y:
-        obj["objectDimensionY"] = _dimension(r)
-    if has_dim_x:
-        obj["objectDimensionX"] = _dimension(r)
-    if has_age:
-        obj["objectAge"] = r.read(11)
-    if has_quality:
-        obj["objectPerceptionQuality"] = r.read(4)
-    if has_sensors:
-        if r.read(1):
+    for i, name in ((6, "objectDimensionZ"), (7, "objectDimensionY"), (8, "objectDimensionX")):
+        if presence[i] == "1":
+            obj[name] = _dimension(b, p)
+            p += 13
+    if presence[9] == "1":
+        obj["objectAge"] = int(b[p : p + 11], 2)
+        p += 11
+    if presence[10] == "1":
+        obj["objectPerceptionQuality"] = int(b[p : p + 4], 2)
+        p += 4
+    if presence[11] == "1":
+        if b[p] == "1":
             raise Unsupported("sensorIdList extension")
-        obj["sensorIdList"] = [r.read(8) for _ in range(r.read(7) + 1)]
-    if has_classification:
+        count = int(b[p + 1 : p + 8], 2) + 1
+        p += 8
+        obj["sensorIdList"] = [int(b[p + 8 * k : p + 8 * k + 8], 2) for k in range(count)]
+        p += 8 * count
+    if presence[12] == "1":
         entries = []
-        for _ in range(r.read(3) + 1):
-            if r.read(1):
+        count = int(b[p : p + 3], 2) + 1
+        p += 3
+        for _ in range(count):
+            if b[p] == "1":
                 raise Unsupported("ObjectClass extension")
-            kind = r.read(2)
+            kind = int(b[p + 1 : p + 3], 2)
+            p += 3
             if kind == 0:
-                object_class = ("vehicleSubClass", _check(r.read(4), 14, "vehicleSubClass"))
+                value = _check(int(b[p : p + 4], 2), 14, "vehicleSubClass")
+                object_class = ("vehicleSubClass", value)
+                p += 4
             elif kind == 1:
-                if r.read(1):
+                if b[p] == "1":
                     raise Unsupported("VruProfileAndSubprofile extension")
-                object_class = ("vruSubClass", (_VRU_NAMES[r.read(2)], r.read(4)))
+                profile = _VRU_NAMES[int(b[p + 1 : p + 3], 2)]
+                object_class = ("vruSubClass", (profile, int(b[p + 3 : p + 7], 2)))
+                p += 7
             elif kind == 3:
-                object_class = ("otherSubClass", r.read(8))
+                object_class = ("otherSubClass", int(b[p : p + 8], 2))
+                p += 8
             else:
                 raise Unsupported("groupSubClass")
-            confidence = _check(r.read(7) + 1, 101, "classification confidence")
+            confidence = _check(int(b[p : p + 7], 2) + 1, 101, "classification confidence")
+            p += 7
             entries.append({"objectClass": object_class, "confidence": confidence})
         obj["classification"] = entries
-    return obj
+    return obj, p
 
 
 def decode_container(data: bytes) -> dict:
     """Decode a ``PerceivedObjectContainer`` like asn1tools does; :class:`Unsupported` if outside
-    the covered subset, :class:`CpmDecodeError` if malformed."""
-    r = _Reader(data)
-    if r.read(1):
+    the covered subset, :class:`CpmDecodeError` if malformed or truncated."""
+    n_bits = 8 * len(data)
+    b = format(int.from_bytes(data, "big"), f"0{n_bits}b") if data else ""
+    truncated = CpmDecodeError("perceived object container: out of data (truncated)")
+    if n_bits < 18:
+        raise truncated
+    if b[0] == "1":
         raise Unsupported("PerceivedObjectContainer extension")
-    number = r.read(8)
-    if r.read(1):
+    number = int(b[1:9], 2)
+    if b[9] == "1":
         raise Unsupported("PerceivedObjects size extension")
-    count = r.read(8)
-    objects = [_object(r) for _ in range(count)]
+    count = int(b[10:18], 2)
+    p = 18
+    objects = []
+    try:
+        for _ in range(count):
+            obj, p = _object(b, p)
+            if p > n_bits:
+                raise truncated
+            objects.append(obj)
+    except (ValueError, IndexError) as exc:  # a slice past the end: int("") or b[p]
+        if isinstance(exc, CpmDecodeError):
+            raise
+        raise truncated from None
     return {"numberOfPerceivedObjects": number, "perceivedObjects": objects}

@@ -1,0 +1,105 @@
+"""Benchmark of the CPM codec: encode and decode time and size for 1..255 perceived objects.
+
+Target (issue 5): a 100-object CPM encodes and decodes in under 5 ms. For comparison the table also
+times asn1tools alone on the same perceived object container (what the fast container codec in
+``common/cpm/uper_objects.py`` replaces), and the one-off compile of the modules.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+
+from bevsplit.benchmarks.report import emit
+from common.detections import CLASS_NAMES, Detections
+
+COUNTS = (1, 10, 50, 100, 255)
+TARGET_MS = 5.0
+
+
+def _detections(n: int, seed: int) -> Detections:
+    rng = np.random.default_rng(seed)
+    return Detections(
+        centers=rng.uniform(-51.2, 51.2, (n, 3)) * [1, 1, 0.05],
+        sizes=rng.uniform(0.3, 12.0, (n, 3)),
+        yaw=rng.uniform(-np.pi, np.pi, n),
+        velocity=rng.normal(0, 5, (n, 2)),
+        scores=rng.uniform(0.05, 1.0, n),
+        labels=rng.integers(0, len(CLASS_NAMES), n),
+    )
+
+
+def _median_ms(fn, rounds: int, number: int) -> float:
+    per = []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for _ in range(number):
+            fn()
+        per.append((time.perf_counter() - t0) / number * 1e3)
+    return statistics.median(per)
+
+
+def run(json_out: Path | None = None, rounds: int = 7) -> list[dict]:
+    from asn1 import module_paths
+    from common.cpm import StationState, cpm_spec, decode_cpm, encode_cpm
+    from common.cpm.encoder import perceived_objects
+    from common.cpm.spec import compile_modules
+
+    t0 = time.perf_counter()
+    compile_modules(module_paths())
+    compile_ms = (time.perf_counter() - t0) * 1e3
+    spec = cpm_spec()
+    station = StationState(
+        station_id=1,
+        latitude_deg=41.1579,
+        longitude_deg=-8.6291,
+        altitude_m=80.0,
+        heading_deg=37.5,
+        reference_time=datetime(2026, 12, 13, 12, 0, tzinfo=UTC),
+    )
+    empty = len(encode_cpm(Detections.empty(), station)[0])  # header and other containers
+    rows: list[dict] = []
+    for n in COUNTS:
+        dets = _detections(n, seed=n)
+        [data] = encode_cpm(dets, station)
+        assert len(decode_cpm(data).detections) == n
+        number = max(1, 200 // n)
+        enc = _median_ms(lambda d=dets: encode_cpm(d, station), rounds, number)
+        dec = _median_ms(lambda b=data: decode_cpm(b), rounds, number)
+        poc = {
+            "numberOfPerceivedObjects": n,
+            "perceivedObjects": perceived_objects(dets, 37.5).codes.to_values(),
+        }
+        poc_bytes = spec.encode("PerceivedObjectContainer", poc)
+        a_enc = _median_ms(lambda p=poc: spec.encode("PerceivedObjectContainer", p), 3, 1)
+        a_dec = _median_ms(lambda b=poc_bytes: spec.decode("PerceivedObjectContainer", b), 3, 1)
+        rows.append(
+            {
+                "objects": n,
+                "bytes": len(data),
+                "bytes/object": round((len(data) - empty) / n, 1),
+                "encode ms": enc,
+                "decode ms": dec,
+                "enc+dec ms": enc + dec,
+                "target ms": TARGET_MS if n == 100 else None,
+                "asn1tools container enc ms": a_enc,
+                "asn1tools container dec ms": a_dec,
+            }
+        )
+    emit(
+        "CPM codec (UPER): encode_cpm / decode_cpm, median of runs",
+        rows,
+        json_out,
+        extra={"compile_ms": compile_ms, "target": "100 objects: encode + decode < 5 ms"},
+    )
+    print(f"compiling the ASN.1 modules (once per process): {compile_ms:.0f} ms")
+    row = next(r for r in rows if r["objects"] == 100)
+    verdict = "meets" if row["enc+dec ms"] < TARGET_MS else "misses"
+    print(
+        f"100 objects: {row['enc+dec ms']:.2f} ms encode + decode, {verdict} the {TARGET_MS} ms target"
+    )
+    return rows
