@@ -217,6 +217,32 @@ def test_lidar2img_projects_a_known_point_with_ego_motion_compensation(datasets)
     assert abs(20.0 * 3 * p_naive[0] / p_naive[2]) > 1.0
 
 
+def test_lidar2img_equals_bevformers_sensor2lidar_construction(datasets):
+    """BEVFormer's route: the converter's sensor2lidar rotation/translation (row-vector form,
+    ``points @ R.T + T``), then the dataset's lidar2cam and ``viewpad @ lidar2cam_rt.T``."""
+    info, src = _source(datasets, config=CONFIG.replace(original_size=(18, 32)))  # scale 1
+    i = 2
+    meta = src.frame(info.sample_tokens[i]).meta
+    l2e = info.lidar_calib.matrix()
+    e2g = info.lidar_poses[i].matrix()
+    inv_l2e_r, inv_e2g_r = np.linalg.inv(l2e[:3, :3]), np.linalg.inv(e2g[:3, :3])
+    for c, cam in enumerate(CAMERAS):
+        s2e = info.camera_calibs[cam].matrix()
+        s_e2g = info.camera_poses[i][cam].matrix()
+        r = (s2e[:3, :3].T @ s_e2g[:3, :3].T) @ (inv_e2g_r.T @ inv_l2e_r.T)
+        t = (s2e[:3, 3] @ s_e2g[:3, :3].T + s_e2g[:3, 3]) @ (inv_e2g_r.T @ inv_l2e_r.T)
+        t -= e2g[:3, 3] @ (inv_e2g_r.T @ inv_l2e_r.T) + l2e[:3, 3] @ inv_l2e_r.T
+        sensor2lidar_r, sensor2lidar_t = r.T, t
+        lidar2cam_r = np.linalg.inv(sensor2lidar_r)
+        lidar2cam_t = sensor2lidar_t @ lidar2cam_r.T
+        rt = np.eye(4)
+        rt[:3, :3] = lidar2cam_r.T
+        rt[3, :3] = -lidar2cam_t
+        viewpad = np.eye(4)
+        viewpad[:3, :3] = info.intrinsic
+        np.testing.assert_allclose(meta.lidar2img[c], viewpad @ rt.T, atol=1e-9, err_msg=cam)
+
+
 def test_can_bus_from_the_expansion(datasets):
     info, src = _source(datasets, "can")
     for f, ts, pose in zip(src, info.sample_timestamps_us, info.lidar_poses, strict=True):
