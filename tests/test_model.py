@@ -184,6 +184,15 @@ def test_history_uses_previous_bev_and_resets(test_model):
     assert hist.resets == 2
     again = test_model.run_cloud(feats, frame(5.5, scene="s2", dx=2.0), 5, history=hist)
     assert_same_detections(again, second)  # same prior, same motion: same output
+    # a batch mixing a sample with a previous BEV and one without
+    xb = test_model.example_inputs(seed=2, batch=2)
+    fb = test_model.run_local(xb, 5)
+    h1 = BEVHistory(max_gap_s=1.0)
+    test_model.run_cloud(feats, frame(0.0), 5, history=h1)
+    metas = [frame(0.5, dx=2.0), xb.meta[1]]
+    mixed = test_model.run_cloud(fb, metas, 5, history=[h1, None])
+    assert_same_detections(mixed[0], second)
+    assert_same_detections(mixed[1], test_model.run_cloud(fb, metas, 5)[1])
 
 
 def test_bad_inputs_fail_clearly(test_model):

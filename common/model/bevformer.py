@@ -146,8 +146,6 @@ class BEVFormer(nn.Module):
     def _head(self, stage_outs, metas, histories):
         cfg = self.config
         b = len(metas)
-        feats = [stage_outs[s] for s in cfg.out_indices]
-        mlvl = [f.view(b, cfg.num_cams, *f.shape[1:]) for f in self.img_neck(feats)]
         prevs, can_bus = [], []
         for m, hist in zip(metas, histories, strict=True):
             if hist is None:
@@ -157,13 +155,14 @@ class BEVFormer(nn.Module):
                 prev, cb = hist.prior(m, (cfg.bev_h * cfg.bev_w, cfg.embed_dims))
                 prevs.append(prev)
                 can_bus.append(cb)
-        prev_bev = None
-        if any(p is not None for p in prevs):
+        with_prev = [p is not None for p in prevs]
+        if any(with_prev) and not all(with_prev):
             # The encoder takes a previous BEV for the whole batch or for none of it: a batch
             # mixing samples with and without one runs sample by sample.
-            if not all(p is not None for p in prevs):
-                return self._head_mixed(stage_outs, metas, histories)
-            prev_bev = torch.stack(prevs).to(mlvl[0].dtype)
+            return self._head_mixed(stage_outs, metas, histories)
+        prev_bev = torch.stack(prevs) if all(with_prev) else None
+        feats = [stage_outs[s] for s in cfg.out_indices]
+        mlvl = [f.view(b, cfg.num_cams, *f.shape[1:]) for f in self.img_neck(feats)]
         lidar2img = torch.from_numpy(np.stack([m.lidar2img for m in metas])).to(torch.float32)
         cb = torch.from_numpy(np.stack(can_bus)).to(torch.float32)
         bev, cls, boxes = self.pts_bbox_head(mlvl, lidar2img, cfg.image_size, cb, prev_bev)
