@@ -120,3 +120,14 @@ def bench_model(
         repeats=repeats,
         slow_s=slow_s,
     )
+
+
+@app.command("cpm")
+def bench_cpm(
+    json_out: Path | None = JsonOption,
+    rounds: int = typer.Option(7, help="Timed rounds per object count (median)."),
+) -> None:
+    """CPM codec: encode and decode time and size for 1, 10, 50, 100, 255 objects."""
+    from bevsplit.benchmarks import cpm
+
+    cpm.run(json_out=json_out, rounds=rounds)

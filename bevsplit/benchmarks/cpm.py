@@ -75,8 +75,10 @@ def run(json_out: Path | None = None, rounds: int = 7) -> list[dict]:
             "perceivedObjects": perceived_objects(dets, 37.5).codes.to_values(),
         }
         poc_bytes = spec.encode("PerceivedObjectContainer", poc)
-        a_enc = _median_ms(lambda p=poc: spec.encode("PerceivedObjectContainer", p), 3, 1)
-        a_dec = _median_ms(lambda b=poc_bytes: spec.decode("PerceivedObjectContainer", b), 3, 1)
+        a_enc = _median_ms(lambda p=poc: spec.encode("PerceivedObjectContainer", p), rounds, 1)
+        a_dec = _median_ms(
+            lambda b=poc_bytes: spec.decode("PerceivedObjectContainer", b), rounds, 1
+        )
         rows.append(
             {
                 "objects": n,
