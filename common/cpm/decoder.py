@@ -3,7 +3,8 @@
 The decoder accepts any CPM a standard station may send (polar velocities, missing optional fields,
 classes bevsplit never sends) and rejects with :class:`CpmDecodeError` anything that is not a valid
 CPM: too long, not UPER of ``CollectivePerceptionMessage``, a wrong header, an unknown or
-undecodable container, a value outside the standard's constraints. Input is bounded by
+undecodable container, a value outside the standard's constraints, an unavailable
+reference position (the objects could not be placed). Input is bounded by
 :data:`MAX_CPM_BYTES`; every list in a CPM is size-constrained, so decoding allocates at most a few
 objects per input byte.
 
@@ -23,6 +24,7 @@ from datetime import datetime
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 
 from common.cpm import values as v
 from common.cpm.classes import VEHICLE_SUBCLASS_VALUES, label_of_object_class
@@ -196,24 +198,27 @@ def _station(raw: dict[str, Any], heading_deg: float, heading_confidence: int) -
         return None if code in (0, v.SEMI_AXIS_UNAVAILABLE) else code / 100.0
 
     orientation = ellipse["semiMajorOrientation"]
-    return StationState(
-        station_id=raw["header"]["stationId"],
-        station_type=0,  # not carried by a CPM: unknown
-        latitude_deg=lat / 1e7,
-        longitude_deg=lon / 1e7,
-        altitude_m=None
-        if alt["altitudeValue"] == v.ALTITUDE_UNAVAILABLE
-        else alt["altitudeValue"] / 100.0,
-        altitude_confidence_m=v.altitude_confidence_m(alt["altitudeConfidence"]),
-        heading_deg=heading_deg,
-        heading_confidence_deg=None
-        if heading_confidence >= v.WGS84_CONFIDENCE_OUT_OF_RANGE
-        else heading_confidence / 10.0,
-        position_semi_major_m=semi(ellipse["semiMajorConfidence"]),
-        position_semi_minor_m=semi(ellipse["semiMinorConfidence"]),
-        position_semi_major_orientation_deg=None if orientation >= 3600 else orientation / 10.0,
-        reference_time=timestamp_its_to_datetime(mc["referenceTime"]),
-    )
+    try:
+        return StationState(
+            station_id=raw["header"]["stationId"],
+            station_type=0,  # not carried by a CPM: unknown
+            latitude_deg=lat / 1e7,
+            longitude_deg=lon / 1e7,
+            altitude_m=None
+            if alt["altitudeValue"] == v.ALTITUDE_UNAVAILABLE
+            else alt["altitudeValue"] / 100.0,
+            altitude_confidence_m=v.altitude_confidence_m(alt["altitudeConfidence"]),
+            heading_deg=heading_deg,
+            heading_confidence_deg=None
+            if heading_confidence >= v.WGS84_CONFIDENCE_OUT_OF_RANGE
+            else heading_confidence / 10.0,
+            position_semi_major_m=semi(ellipse["semiMajorConfidence"]),
+            position_semi_minor_m=semi(ellipse["semiMinorConfidence"]),
+            position_semi_major_orientation_deg=None if orientation >= 3600 else orientation / 10.0,
+            reference_time=timestamp_its_to_datetime(mc["referenceTime"]),
+        )
+    except ValidationError as exc:  # not reachable from valid codes; never escapes
+        raise CpmDecodeError(f"station state: {exc}") from None
 
 
 def decode_cpm(data: bytes) -> DecodedCpm:
