@@ -38,7 +38,8 @@ fragment would exceed a bound, the oldest incomplete frames are given up first (
 after their latest fragment, or ``max_frame_age`` seconds after their first. Late fragments of
 completed or expired frames are dropped (``late``) as long as the frame is among the last
 ``remember_closed`` frames closed (a bounded memory; older stragglers open a new frame, which
-then expires).
+then expires). So a vehicle must not reuse a sequence number: one that restarts should not start
+again from 0 but from, say, its start time in microseconds.
 """
 
 from __future__ import annotations
