@@ -6,6 +6,7 @@ import contextlib
 import math
 from datetime import UTC, datetime, timedelta
 
+import asn1tools
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -359,6 +360,32 @@ def test_fast_container_decoder_agrees_with_asn1tools(objects, number):
             or any(c["objectClass"][0] == "groupSubClass" for c in o.get("classification", []))
             for o in objects
         )
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        (("angles", "zAngle", "value"), 3602),
+        (("angles", "zAngle", "confidence"), 128),
+        (("velocity", 1, "xVelocity", "value"), 16384),
+        (("velocity", 1, "yVelocity", "confidence"), 128),
+        (("classification", 0, "confidence"), 102),
+        (("classification", 0, "objectClass"), ("vehicleSubClass", 15)),
+    ],
+)
+def test_both_container_decoders_reject_values_outside_the_constraints(field, value):
+    codes = perceived_objects(random_dets(3, seed=2), 10.0).codes
+    objects = codes.to_values()
+    target = objects[1]
+    for key in field[:-1]:
+        target = target[key]
+    target[field[-1]] = value
+    poc = {"numberOfPerceivedObjects": 3, "perceivedObjects": objects}
+    data = cpm_spec().encode("PerceivedObjectContainer", poc, check_constraints=False)
+    with pytest.raises(asn1tools.Error):
+        cpm_spec().decode("PerceivedObjectContainer", data, check_constraints=True)
+    with pytest.raises(CpmDecodeError):
+        decode_container(data)
 
 
 # ---------------------------------------------------------------- ids, segmentation

@@ -245,6 +245,80 @@ def _dimension(b: str, p: int) -> dict:
     return {"value": int(b[p : p + 8], 2) + 1, "confidence": int(b[p + 8 : p + 13], 2) + 1}
 
 
+_SHAPE_HEAD = "0" + format(_PREAMBLE, "014b")
+_WINDOW = 320  # bits: more than the largest object of bevsplit's shape (279)
+_CLASS_VALUE_BITS = (4, 7, 0, 8)  # by ObjectClass index; groupSubClass is not bevsplit's shape
+
+
+def _bevsplit_object(b: str, p: int) -> tuple[dict, int] | None:
+    """An object of exactly the shape bevsplit sends, read from one integer window; None if the
+    object has another shape (the general reader then takes it)."""
+    if b[p : p + 15] != _SHAPE_HEAD:
+        return None
+    window = b[p + 15 : p + 15 + _WINDOW]
+    n = len(window)
+    w = int(window, 2) if window else 0
+
+    def f(at: int, width: int) -> int:
+        return (w >> (n - at - width)) & ((1 << width) - 1)
+
+    z_present = f(28, 1)
+    at = 29 + 60 + 30 * z_present
+    # velocity: cartesian, no z; angles: z only; one classification entry, not an extension
+    if n < at + 116 or f(at, 2) != 0b10 or f(at + 46, 2) or f(at + 110, 4):
+        return None
+    coord = _COORD_OFFSET
+    position = {
+        "xCoordinate": {"value": f(29, 18) - coord, "confidence": f(47, 12) + 1},
+        "yCoordinate": {"value": f(59, 18) - coord, "confidence": f(77, 12) + 1},
+    }
+    if z_present:
+        position["zCoordinate"] = {"value": f(89, 18) - coord, "confidence": f(107, 12) + 1}
+    vx, vxc, vy, vyc = f(at + 2, 15), f(at + 17, 7), f(at + 24, 15), f(at + 39, 7)
+    angle, angle_conf = f(at + 48, 12), f(at + 60, 7)
+    if vx > 32766 or vy > 32766 or vxc > 126 or vyc > 126 or angle > 3601 or angle_conf > 126:
+        return None  # the general reader raises the precise error
+    kind = f(at + 114, 2)
+    at += 116
+    width = _CLASS_VALUE_BITS[kind]
+    if width == 0 or n < at + width + 7:
+        return None
+    if kind == 0:
+        value = f(at, 4)
+        if value > 14:
+            return None
+        object_class: tuple = ("vehicleSubClass", value)
+    elif kind == 1:
+        if f(at, 1):
+            return None
+        object_class = ("vruSubClass", (_VRU_NAMES[f(at + 1, 2)], f(at + 3, 4)))
+    else:
+        object_class = ("otherSubClass", f(at, 8))
+    at += width
+    if f(at, 7) > 100:
+        return None
+    obj = {
+        "objectId": f(0, 16),
+        "measurementDeltaTime": f(16, 12) - _DT_OFFSET,
+        "position": position,
+        "velocity": (
+            "cartesianVelocity",
+            {
+                "xVelocity": {"value": vx - _VEL_OFFSET, "confidence": vxc + 1},
+                "yVelocity": {"value": vy - _VEL_OFFSET, "confidence": vyc + 1},
+            },
+        ),
+        "angles": {"zAngle": {"value": angle, "confidence": angle_conf + 1}},
+    }
+    d = 29 + 60 + 30 * z_present + 67
+    obj["objectDimensionZ"] = {"value": f(d, 8) + 1, "confidence": f(d + 8, 5) + 1}
+    obj["objectDimensionY"] = {"value": f(d + 13, 8) + 1, "confidence": f(d + 21, 5) + 1}
+    obj["objectDimensionX"] = {"value": f(d + 26, 8) + 1, "confidence": f(d + 34, 5) + 1}
+    obj["objectPerceptionQuality"] = f(d + 39, 4)
+    obj["classification"] = [{"objectClass": object_class, "confidence": f(at, 7) + 1}]
+    return obj, p + 15 + at + 7
+
+
 def _object(b: str, p: int) -> tuple[dict, int]:
     """One PerceivedObject from bit position ``p`` of the bit string ``b``; returns the end."""
     if b[p] == "1":
@@ -353,7 +427,8 @@ def decode_container(data: bytes) -> dict:
     objects = []
     try:
         for _ in range(count):
-            obj, p = _object(b, p)
+            fast = _bevsplit_object(b, p)
+            obj, p = fast if fast is not None else _object(b, p)
             if p > n_bits:
                 raise truncated
             objects.append(obj)
