@@ -391,6 +391,12 @@ def test_both_container_decoders_reject_values_outside_the_constraints(field, va
 # ---------------------------------------------------------------- ids, segmentation
 
 
+def test_a_label_outside_the_classes_is_a_clear_error():
+    d = dets([[1, 2, 0, 2, 4, 1.5, 0, 0, 0, 0.9]], [10])
+    with pytest.raises(CpmEncodeError, match=r"label index 10 outside 0\.\.9"):
+        encode_cpm(d, station())
+
+
 def test_object_ids_are_kept_and_checked():
     d = random_dets(5)
     out = decode_cpm(encode_cpm(d, station(), object_ids=[9, 8, 7, 65535, 0])[0])

@@ -124,6 +124,9 @@ def perceived_objects(
     sizes = np.asarray(detections.sizes, dtype=np.float64)[keep]
     scores = np.asarray(detections.scores, dtype=np.float64)[keep]
     labels = np.asarray(detections.labels, dtype=np.int64)[keep]
+    if labels.size and (labels.min() < 0 or labels.max() >= len(CLASS_KIND_BY_LABEL)):
+        bad = labels[(labels < 0) | (labels >= len(CLASS_KIND_BY_LABEL))][0]
+        raise CpmEncodeError(f"label index {bad} outside 0..{len(CLASS_KIND_BY_LABEL) - 1}")
     codes = ObjectCodes(
         object_id=ids[keep],
         delta_time=v.delta_time_code(measurement_delta_ms),
