@@ -446,6 +446,8 @@ def test_segments_use_the_space():
 def test_too_small_size_limit_is_a_clear_error():
     with pytest.raises(CpmEncodeError, match="too small"):
         encode_cpm(random_dets(3), station(), max_bytes=100)
+    with pytest.raises(CpmEncodeError, match="too small"):
+        encode_cpm(Detections.empty(), station(), max_bytes=50)
 
 
 def test_empty_detections_give_one_cpm():

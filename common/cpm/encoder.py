@@ -320,8 +320,8 @@ def encode_cpm(
         # the open type's length determinant may grow by one octet as the container grows
         budget_first = max_bytes - len(builder.message(empty, seg, True)) - 1
         budget_rest = max_bytes - len(builder.message(empty, seg, False)) - 1
-        largest = (int(bits.max()) + 7) // 8 + 1
-        if n and budget_first < largest:
+        largest = (int(bits.max()) + 7) // 8 + 1 if n else 0
+        if budget_first < largest:
             raise CpmEncodeError(
                 f"max_bytes={max_bytes} is too small: the containers and one object need "
                 f"{max_bytes - budget_first + largest}"
