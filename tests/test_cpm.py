@@ -33,7 +33,9 @@ from common.cpm.uper_objects import Unsupported, decode_container, encode_contai
 from common.detections import CLASS_NAMES, Detections
 
 T0 = datetime(2026, 6, 1, 12, 0, 0, 250000, tzinfo=UTC)
-SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+SETTINGS = settings(
+    max_examples=60, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow]
+)
 
 
 def station(heading: float = 123.4, **kw) -> StationState:
@@ -435,6 +437,25 @@ def test_size_limit_is_respected(max_bytes):
         dropped = [i for i in range(100) if i not in kept]
         assert len(segments) == 8
         assert d.scores[dropped].max() <= d.scores[sorted(kept)].min()
+
+
+@given(n=st.integers(0, 400), max_bytes=st.integers(300, 4000), max_objects=st.integers(1, 255))
+@settings(max_examples=25, deadline=None, derandomize=True)
+def test_segmentation_properties(n, max_bytes, max_objects):
+    d = random_dets(n, seed=n)
+    segments = encode_cpm(d, station(), max_bytes=max_bytes, max_objects=max_objects)
+    assert 1 <= len(segments) <= 8 and all(len(s) <= max_bytes for s in segments)
+    decoded = [decode_cpm(s) for s in segments]
+    assert all(len(x.objects) <= max_objects for x in decoded)
+    if len(segments) > 1:
+        assert [x.segment for x in decoded] == [
+            (len(segments), i + 1) for i in range(len(segments))
+        ]
+    ids = merge_segments(decoded).object_ids.tolist()
+    assert ids == sorted(ids)  # input order kept
+    dropped = sorted(set(range(n)) - set(ids))
+    if dropped:
+        assert len(segments) == 8 and d.scores[dropped].max() <= d.scores[ids].min()
 
 
 def test_segments_use_the_space():
