@@ -31,7 +31,7 @@ the NDS of those N frames. Passing ``eval_set`` (for example ``"val"`` or ``"min
 runs the devkit's own ``DetectionEval`` on that split unchanged, and then detections must be given
 for every sample of the split (an empty :meth:`Detections.empty` for a sample without boxes).
 
-The devkit is an optional dependency (``pip install -e ".[nuscenes]"``); this module imports
+The devkit is an optional dependency (``bash scripts/install-nuscenes.sh .venv``); this module imports
 without it and raises :class:`NuScenesDevkitMissing` when an evaluation needs it.
 """
 
@@ -80,8 +80,8 @@ class NuScenesDevkitMissing(ImportError):
 
     def __init__(self, what: str) -> None:
         super().__init__(
-            f"{what} needs nuscenes-devkit, which is not installed; install the optional extra "
-            'with `pip install -e ".[nuscenes]"` (or `pip install nuscenes-devkit`)'
+            f"{what} needs nuscenes-devkit, which is not installed; install it with "
+            "`bash scripts/install-nuscenes.sh .venv` (keeps numpy 2; see README)"
         )
 
 
