@@ -235,7 +235,7 @@ def test_bad_input_is_named(dataset):
         evaluate_nds(nusc, {info.sample_tokens[0]: bad_label})
 
 
-def test_missing_devkit_error_names_the_extra():
+def test_missing_devkit_error_names_the_install_script():
     err = NuScenesDevkitMissing("NDS")
     assert isinstance(err, ImportError)
-    assert '".[nuscenes]"' in str(err)
+    assert "scripts/install-nuscenes.sh" in str(err)
