@@ -96,6 +96,16 @@ def test_vehicle_subclass_uses_the_x691_effective_constraint():
     assert cpm_spec().decode("ObjectClass", b"\x1c") == ("vehicleSubClass", 14)
 
 
+def test_polygon_uses_the_components_size_constraint():
+    # PolygonalShape.polygon is SIZE(3..16,...): 3 points encode as length 0 (4 bits, offset 3)
+    point = {"xCoordinate": 0, "yCoordinate": 0}
+    data = cpm_spec().encode("PolygonalShape", {"polygon": [point] * 3})
+    assert data[0] >> 1 == 0  # 2 presence bits, ext bit, 4 length bits: all zero
+    assert cpm_spec().decode("PolygonalShape", data)["polygon"] == [point] * 3
+    with pytest.raises(asn1tools.Error):
+        cpm_spec().encode("PolygonalShape", {"polygon": [point] * 2}, check_constraints=True)
+
+
 def test_timestamp_its_counts_leap_seconds():
     assert timestamp_its(datetime(2004, 1, 1, tzinfo=UTC)) == 0
     day = 86_400_000
