@@ -102,8 +102,9 @@ def test_polygon_uses_the_components_size_constraint():
     data = cpm_spec().encode("PolygonalShape", {"polygon": [point] * 3})
     assert data[0] >> 1 == 0  # 2 presence bits, ext bit, 4 length bits: all zero
     assert cpm_spec().decode("PolygonalShape", data)["polygon"] == [point] * 3
-    with pytest.raises(asn1tools.Error):
-        cpm_spec().encode("PolygonalShape", {"polygon": [point] * 2}, check_constraints=True)
+    # 2 points lie outside the extensible root SIZE(3..16): the extension bit is set
+    data = cpm_spec().encode("PolygonalShape", {"polygon": [point] * 2})
+    assert data[0] & 0b0010_0000
 
 
 def test_timestamp_its_counts_leap_seconds():
