@@ -6,7 +6,8 @@ writes the container with numpy: each field is a column of codes with a fixed bi
 per-object presence mask; the bit matrix of all columns, masked and read row by row, is the
 concatenation of the objects' encodings (X.691 unaligned PER: no padding inside the container).
 
-The decoder reads bits sequentially and covers the PerceivedObject components any sender commonly
+The decoder reads an object of exactly bevsplit's shape from one integer window (shifts and
+masks); any other object bit by bit. Together they cover the PerceivedObject components any sender commonly
 uses: objectId, measurementDeltaTime, position (z optional), cartesian velocity (z optional),
 angles (z, y, x), the three dimensions, objectAge, objectPerceptionQuality, sensorIdList and
 classification with vehicle, VRU and other subclasses, no extensions. Anything else raises
@@ -246,7 +247,7 @@ def _dimension(b: str, p: int) -> dict:
 
 
 _SHAPE_HEAD = "0" + format(_PREAMBLE, "014b")
-_WINDOW = 320  # bits: more than the largest object of bevsplit's shape (279)
+_WINDOW = 320  # bits: more than an object of bevsplit's shape has after its 15-bit head (<= 250)
 _CLASS_VALUE_BITS = (4, 7, 0, 8)  # by ObjectClass index; groupSubClass is not bevsplit's shape
 
 
