@@ -101,7 +101,6 @@ def run(json_out: Path | None = None, rounds: int = 7) -> list[dict]:
     print(f"compiling the ASN.1 modules (once per process): {compile_ms:.0f} ms")
     row = next(r for r in rows if r["objects"] == 100)
     verdict = "meets" if row["enc+dec ms"] < TARGET_MS else "misses"
-    print(
-        f"100 objects: {row['enc+dec ms']:.2f} ms encode + decode, {verdict} the {TARGET_MS} ms target"
-    )
+    total = row["enc+dec ms"]
+    print(f"100 objects: {total:.2f} ms encode + decode, {verdict} the {TARGET_MS} ms target")
     return rows

@@ -34,7 +34,8 @@ from common.detections import CLASS_NAMES
 
 CONE_MAX_FOOTPRINT_M = 1.0
 
-# TrafficParticipantType values allowed in vehicleSubClass: unknown | passengerCar..tram | agricultural
+# TrafficParticipantType values allowed in vehicleSubClass:
+# unknown | passengerCar..tram | agricultural
 VEHICLE_SUBCLASS_VALUES = frozenset({0, 5, 6, 7, 8, 9, 10, 11, 14})
 
 _ENCODE: dict[str, tuple[str, Any]] = {

@@ -10,8 +10,9 @@ objects per input byte.
 
 Converting back to the ego frame uses the heading of the originating vehicle container (see
 :mod:`common.cpm.encoder` for the frames). Without one (a roadside unit, or heading unavailable) the
-heading is taken as 0, i.e. ego x = North, y = West, and ``heading_available`` is False. Codes become
-physical values: out-of-range codes give the range's bound, unavailable codes (or absent fields) NaN.
+heading is taken as 0, i.e. ego x = North, y = West, and ``heading_available`` is False. Codes
+become physical values: out-of-range codes give the range's bound, unavailable codes (or absent
+fields) NaN.
 Boxes without a classification are labelled ``car``, with the perception quality as score.
 """
 

@@ -9,9 +9,9 @@ the ego x axis points to (East, North) = (sin psi, cos psi) and the ego y axis (
     east  = x sin(psi) - y cos(psi)        north = x cos(psi) + y sin(psi)
 
 and the same for velocities. An object's ``zAngle`` is counter-clockwise from East (right-hand rule
-about z), i.e. ``90 - psi + yaw``. The encoder first rounds the heading to the 0.1 degree it sends in
-the originating vehicle container and rotates with that value, so a receiver that rotates back with
-the received heading recovers the ego frame within the coordinate resolution.
+about z), i.e. ``90 - psi + yaw``. The encoder first rounds the heading to the 0.1 degree it sends
+in the originating vehicle container and rotates with that value, so a receiver that rotates back
+with the received heading recovers the ego frame within the coordinate resolution.
 
 Everything the model can output encodes: values beyond a range take the out-of-range code, NaN the
 unavailable code (see :mod:`common.cpm.values`); a box whose x or y is NaN cannot be placed and is
@@ -67,7 +67,7 @@ def heading_code(station: StationState) -> int:
 
 
 def ego_to_enu(x: np.ndarray, y: np.ndarray, heading_deg: float) -> tuple[np.ndarray, np.ndarray]:
-    """Rotate ego-frame (x forward, y left) vectors to (east, north) for a heading from North, CW."""
+    """Rotate ego-frame (x forward, y left) vectors to (east, north); heading from North, CW."""
     psi = math.radians(heading_deg)
     s, c = math.sin(psi), math.cos(psi)
     return x * s - y * c, x * c + y * s
@@ -289,9 +289,10 @@ def encode_cpm(
 ) -> list[bytes]:
     """Encode ``detections`` seen by ``station`` as one CPM or several segments (UPER bytes each).
 
-    ``object_ids`` (one per box, 0..65535) keep a track's id stable across messages; by default a box's
-    id is its index. ``measurement_delta_ms`` is the detections' time minus the reference time.
-    ``max_bytes`` caps each segment's size; ``max_objects`` (1..255) caps the boxes per segment.
+    ``object_ids`` (one per box, 0..65535) keep a track's id stable across messages; by default a
+    box's id is its index. ``measurement_delta_ms`` is the detections' time minus the reference
+    time. ``max_bytes`` caps each segment's size; ``max_objects`` (1..255) caps the boxes per
+    segment.
     """
     if not 1 <= max_objects <= MAX_OBJECTS_PER_MESSAGE:
         raise CpmEncodeError(f"max_objects={max_objects} outside 1..{MAX_OBJECTS_PER_MESSAGE}")

@@ -8,7 +8,8 @@ class CpmError(ValueError):
 
 
 class CpmEncodeError(CpmError):
-    """The caller's arguments cannot be encoded (names the argument); never raised for detections."""
+    """The caller's arguments cannot be encoded (names the argument); never raised for the
+    values of detections."""
 
 
 class CpmDecodeError(CpmError):

@@ -4,8 +4,8 @@ Each camera is described in the sensor information container with a radial perce
 (range and horizontal opening angles). The yaw of a camera's optical axis is counter-clockwise from
 the ego x axis (forward), in degrees; its horizontal field of view is centred on that axis. The
 layout is nuScenes' (front at 0, front-left +55, front-right -55, back-left +110, back-right -110,
-back 180 degrees; about 70 degrees of horizontal field of view, 110 for the back camera) and the range
-is BEVFormer's perception range (51.2 m).
+back 180 degrees; about 70 degrees of horizontal field of view, 110 for the back camera) and the
+range is BEVFormer's perception range (51.2 m).
 """
 
 from __future__ import annotations

@@ -9,10 +9,10 @@ constraint on a referenced type inside a component:
 - ``PolygonalShape.polygon  SequenceOfCartesianPosition3d (SIZE(3..16,...))``: asn1tools uses the
   referenced type's SIZE(1..16,...) instead of the component's SIZE(3..16,...).
 
-:func:`fix_parsed` rewrites those two components in the parsed modules (to the equivalent PER-visible
-constraint) before compiling, so that the bytes are those of the standard. It applies to any set of
-modules that define these types: the project's and, in the tests, the official ones. The value set
-of ``vehicleSubClass`` (not the 0..14 range) is enforced by the encoder and the decoder.
+:func:`fix_parsed` rewrites those two components in the parsed modules (to the equivalent
+PER-visible constraint) before compiling, so that the bytes are those of the standard. It applies to
+any set of modules that define these types: the project's and, in the tests, the official ones. The
+value set of ``vehicleSubClass`` (not the 0..14 range) is enforced by the encoder and the decoder.
 """
 
 from __future__ import annotations

@@ -1,13 +1,14 @@
 """``TimestampIts``: milliseconds since 2004-01-01T00:00:00.000 UTC, leap seconds included.
 
 TimestampIts counts the SI milliseconds elapsed since the epoch, so each UTC leap second inserted
-after 2004-01-01 adds 1000 to the value (ETSI TS 102 894-2, ``TimestampIts``). Five leap seconds were
-inserted between 2004 and 2017 (at the end of 2005-12-31, 2008-12-31, 2012-06-30, 2015-06-30 and
-2016-12-31); none has been inserted since (the IERS announced none as of 2026). Extend
+after 2004-01-01 adds 1000 to the value (ETSI TS 102 894-2, ``TimestampIts``). Five leap seconds
+were inserted between 2004 and 2017 (at the end of 2005-12-31, 2008-12-31, 2012-06-30, 2015-06-30
+and 2016-12-31); none has been inserted since (the IERS announced none as of 2026). Extend
 :data:`LEAP_SECONDS_AFTER_2004` when a new one is announced.
 
-A time inside a leap second (23:59:60.xxx UTC) has no ``datetime``; :func:`timestamp_its_to_datetime`
-maps such a value to the first instant after it (00:00:00.000 of the next day).
+A time inside a leap second (23:59:60.xxx UTC) has no ``datetime``;
+:func:`timestamp_its_to_datetime` maps such a value to the first instant after it (00:00:00.000 of
+the next day).
 """
 
 from __future__ import annotations

@@ -1,16 +1,17 @@
 """A fast UPER codec for ``PerceivedObjectContainer``, byte-identical to asn1tools.
 
-asn1tools takes several milliseconds to encode or decode a 100-object container (3-8 ms each on
-the project machine: pure Python walking the type tree per field). Every PerceivedObject bevsplit sends has the same shape, so the encoder here
-writes the container with numpy: each field is a column of codes with a fixed bit width and a
-per-object presence mask; the bit matrix of all columns, masked and read row by row, is the
-concatenation of the objects' encodings (X.691 unaligned PER: no padding inside the container).
+asn1tools takes several milliseconds to encode or decode a 100-object container (3-8 ms each on the
+project machine: pure Python walking the type tree per field). Every PerceivedObject bevsplit sends
+has the same shape, so the encoder here writes the container with numpy: each field is a column of
+codes with a fixed bit width and a per-object presence mask; the bit matrix of all columns, masked
+and read row by row, is the concatenation of the objects' encodings (X.691 unaligned PER: no padding
+inside the container).
 
-The decoder reads an object of exactly bevsplit's shape from one integer window (shifts and
-masks) and any other object field by field. Together they cover the PerceivedObject components
-senders commonly use: objectId, measurementDeltaTime, position (z optional), cartesian velocity (z optional),
-angles (z, y, x), the three dimensions, objectAge, objectPerceptionQuality, sensorIdList and
-classification with vehicle, VRU and other subclasses, no extensions. Anything else raises
+The decoder reads an object of exactly bevsplit's shape from one integer window (shifts and masks)
+and any other object field by field. Together they cover the PerceivedObject components senders
+commonly use: objectId, measurementDeltaTime, position (z optional), cartesian velocity (z
+optional), angles (z, y, x), the three dimensions, objectAge, objectPerceptionQuality, sensorIdList
+and classification with vehicle, VRU and other subclasses, no extensions. Anything else raises
 :class:`Unsupported` and the caller falls back to asn1tools. It checks every constraint asn1tools
 checks on that subset, so both decoders accept and reject the same bytes.
 

@@ -1,8 +1,9 @@
 """Physical values <-> the CDD's integer codes, vectorised, never out of the ASN.1 ranges.
 
 Every function maps any float (NaN and infinities included) to a valid code: values beyond a range
-become the standard's out-of-range code, NaN the unavailable code where the type has one. Rounding is
-to the nearest step (the code is the mean of the measured distribution, as ObjectDimension states).
+become the standard's out-of-range code, NaN the unavailable code where the type has one. Rounding
+is to the nearest step (the code is the mean of the measured distribution, as ObjectDimension
+states).
 """
 
 from __future__ import annotations
