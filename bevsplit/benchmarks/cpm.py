@@ -33,14 +33,19 @@ def _detections(n: int, seed: int) -> Detections:
     )
 
 
-def _median_ms(fn, rounds: int, number: int) -> float:
+def _round_ms(fn, rounds: int, number: int) -> list[float]:
+    """Mean time per call (ms) of each of ``rounds`` rounds of ``number`` calls."""
     per = []
     for _ in range(rounds):
         t0 = time.perf_counter()
         for _ in range(number):
             fn()
         per.append((time.perf_counter() - t0) / number * 1e3)
-    return statistics.median(per)
+    return per
+
+
+def _median_ms(fn, rounds: int, number: int) -> float:
+    return statistics.median(_round_ms(fn, rounds, number))
 
 
 def run(json_out: Path | None = None, rounds: int = 7) -> list[dict]:
@@ -67,9 +72,10 @@ def run(json_out: Path | None = None, rounds: int = 7) -> list[dict]:
         dets = _detections(n, seed=n)
         [data] = encode_cpm(dets, station)
         assert len(decode_cpm(data).detections) == n
-        number = max(1, 200 // n)
-        enc = _median_ms(lambda d=dets: encode_cpm(d, station), rounds, number)
-        dec = _median_ms(lambda b=data: decode_cpm(b), rounds, number)
+        number = max(5, 1000 // n)
+        enc_runs = _round_ms(lambda d=dets: encode_cpm(d, station), rounds, number)
+        dec_runs = _round_ms(lambda b=data: decode_cpm(b), rounds, number)
+        enc, dec = statistics.median(enc_runs), statistics.median(dec_runs)
         poc = {
             "numberOfPerceivedObjects": n,
             "perceivedObjects": perceived_objects(dets, 37.5).codes.to_values(),
@@ -87,13 +93,14 @@ def run(json_out: Path | None = None, rounds: int = 7) -> list[dict]:
                 "encode ms": enc,
                 "decode ms": dec,
                 "enc+dec ms": enc + dec,
+                "enc+dec best ms": min(enc_runs) + min(dec_runs),
                 "target ms": TARGET_MS if n == 100 else None,
                 "asn1tools container enc ms": a_enc,
                 "asn1tools container dec ms": a_dec,
             }
         )
     emit(
-        "CPM codec (UPER): encode_cpm / decode_cpm, median of runs",
+        "CPM codec (UPER): encode_cpm / decode_cpm, median (and best) of rounds",
         rows,
         json_out,
         extra={"compile_ms": compile_ms, "target": "100 objects: encode + decode < 5 ms"},
