@@ -102,6 +102,9 @@ def bench_model(
         ["nano", "base"], "--split-configs", help="Configurations profiled per split k."
     ),
     threads: list[int] = typer.Option([1, 2], "--threads", help="Torch thread counts."),
+    split_threads: int | None = typer.Option(
+        None, help="Torch threads for the per-split profile (default: the largest --threads)."
+    ),
     repeats: int = typer.Option(3, help="Timed runs per small configuration (median)."),
     slow_s: float = typer.Option(
         5.0, help="A forward slower than this many seconds is measured by one run."
@@ -119,6 +122,7 @@ def bench_model(
         threads=threads,
         repeats=repeats,
         slow_s=slow_s,
+        split_threads=split_threads,
     )
 
 

@@ -172,6 +172,7 @@ def run(
     threads: list[int],
     repeats: int,
     slow_s: float,
+    split_threads: int | None = None,
 ) -> None:
     import torch
 
@@ -180,7 +181,8 @@ def run(
     for name in [*configs, *split_configs]:
         get_config(name)  # unknown names fail before any long measurement
     fwd = [_forward_subprocess(name, t, repeats, slow_s) for name in configs for t in threads]
-    split_threads = max(threads) if threads else torch.get_num_threads()
+    if split_threads is None:
+        split_threads = max(threads) if threads else torch.get_num_threads()
     profiles = {
         name: split_profile(name, split_threads, repeats if name != "base" else 1)
         for name in split_configs
