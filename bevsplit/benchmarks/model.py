@@ -149,9 +149,9 @@ def plot(profiles: dict[str, list[dict[str, Any]]], path: Path) -> None:
         for prec, style in zip(BYTES, ("o-", "s--", "^:"), strict=True):
             axes[0][col].plot(ks, [r[f"ms_{prec}"] for r in rows], style, ms=3, label=prec)
             axes[1][col].plot(ks, [r[f"B_{prec}"] / 1e6 for r in rows], style, ms=3, label=prec)
-        axes[0][col].set_title(f"BEVFormer-{name}: vehicle (local) time")
+        axes[0][col].set_title(f"BEVFormer-{name}: local time")
         axes[0][col].set_ylabel("local time [ms]")
-        axes[1][col].set_title(f"BEVFormer-{name}: split features (uncompressed)")
+        axes[1][col].set_title(f"BEVFormer-{name}: features sent (raw)")
         axes[1][col].set_ylabel("feature size [MB]")
         axes[1][col].set_yscale("log")
         for ax in (axes[0][col], axes[1][col]):
