@@ -6,10 +6,10 @@ Precision on this CPU build (torch 2.13.0+cpu), measured, not assumed:
 - ``fp16``: computes in float16 (CPU float16 convolutions, BatchNorm and ``grid_sample`` run
   natively in torch 2.13), outputs float16. DCNv2 computes its sampling positions and samples in
   float32 and casts the sampled columns back (see :mod:`common.model.dcn`).
-- ``fp8``: there are no float8 convolutions on CPU, so it computes in bfloat16 and outputs
-  ``torch.float8_e4m3fn`` (DCNv2 sampling again in float32) with one per-tensor scale: ``stored = round(x / scale)`` with
-  ``scale = max|x| / 448`` (448 is e4m3fn's largest finite value); the real value is
-  ``stored.float() * scale``.
+- ``fp8``: there are no float8 convolutions on CPU, so it computes in bfloat16 (DCNv2 sampling
+  again in float32) and outputs ``torch.float8_e4m3fn`` with one per-tensor scale:
+  ``stored = round(x / scale)`` with ``scale = max|x| / 448`` (448 is e4m3fn's largest finite
+  value); the real value is ``stored.float() * scale``.
 
 On a device with native support the same policy table is the place to change.
 """
