@@ -16,6 +16,7 @@ from __future__ import annotations
 import gc
 import json
 import statistics
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -120,6 +121,26 @@ def bench_features(
     return rows
 
 
+def _write_json(json_out: Path, rows: list[dict], notes: dict, repeats: int, threads: int) -> None:
+    import torch
+
+    payload = {
+        "benchmark": "bench codec",
+        "machine": machine(),
+        "models": notes,
+        "repeats": repeats,
+        "compression_threads": threads,
+        "torch_threads": torch.get_num_threads(),
+        "features": "run_local(split, 'fp32') once per split; the codec quantizes to each "
+        "precision; random weights, synthetic images (example_inputs(seed=0))",
+        "paper": "the paper reports ~97/90/80 % reduction for FP32/FP16/FP8 with clipping "
+        "and zlib (paper's numbers, trained BEVFormer-base on nuScenes)",
+        "rows": rows,
+    }
+    json_out.parent.mkdir(parents=True, exist_ok=True)
+    json_out.write_text(json.dumps(payload, indent=2))
+
+
 def run(
     json_out: Path | None = None,
     models: tuple[str, ...] = ("nano", "base"),
@@ -127,8 +148,7 @@ def run(
     repeats: int = 1,
     threads: int = 1,
 ) -> list[dict]:
-    import torch
-
+    """Measure every cell; the JSON file is rewritten after each split (a partial run keeps)."""
     from common.model import build_model
 
     rows: list[dict] = []
@@ -148,6 +168,9 @@ def run(
             rows += bench_features(
                 name, split, feats, meta, local_s, repeats=repeats, threads=threads
             )
+            print(f"[bench codec] {name} split {split} done", file=sys.stderr, flush=True)
+            if json_out is not None:
+                _write_json(json_out, rows, notes, repeats, threads)
             del feats
             gc.collect()
         del model
@@ -173,19 +196,5 @@ def run(
         "bench codec: clip + quantize + compress of split features (random weights)", compact, None
     )
     if json_out is not None:
-        payload = {
-            "benchmark": "bench codec",
-            "machine": machine(),
-            "models": notes,
-            "repeats": repeats,
-            "compression_threads": threads,
-            "torch_threads": torch.get_num_threads(),
-            "features": "run_local(split, 'fp32') once per split; the codec quantizes to each "
-            "precision; random weights, synthetic images (example_inputs(seed=0))",
-            "paper": "the paper reports ~97/90/80 % reduction for FP32/FP16/FP8 with clipping "
-            "and zlib (paper's numbers, trained BEVFormer-base on nuScenes)",
-            "rows": rows,
-        }
-        json_out.parent.mkdir(parents=True, exist_ok=True)
-        json_out.write_text(json.dumps(payload, indent=2))
+        _write_json(json_out, rows, notes, repeats, threads)
     return rows
