@@ -24,7 +24,8 @@ one, and the frame's CRC32/HMAC covers the reassembled frame end to end.
 
 Sizes: a datagram is at most ``datagram_size`` bytes, default 1400 (a 1500-byte path MTU minus
 IPv6 (40) and UDP (8) headers leaves 1452; the rest is room for ZeroMQ's group framing or a
-tunnel); never above 8192 (8 KiB, ZeroMQ's UDP message limit), never below 31.
+tunnel); never above :data:`common.transport.MAX_DATAGRAM_BYTES` (8190: ZeroMQ's UDP engine
+carries at most 8192 bytes including the group name and its length byte), never below 31.
 
 The :class:`Reassembler` takes ``receive(datagram, now)`` and ``poll(now)`` and returns events:
 :class:`FrameComplete` (the frame's bytes, byte-exact, with the arrival times of its first and
@@ -49,11 +50,12 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from enum import StrEnum
 
+from common.transport import MAX_DATAGRAM_BYTES
+
 MAGIC = b"BV"
 VERSION = 1
 _HEADER = struct.Struct(">2sBBIQIIIH")
 HEADER_BYTES = _HEADER.size  # 30
-MAX_DATAGRAM_BYTES = 8192
 DEFAULT_DATAGRAM_BYTES = 1400
 MAX_FRAME_BYTES = (1 << 32) - 1
 

@@ -47,15 +47,15 @@ def test_header_layout_and_sizes():
 
 def test_size_limits():
     assert DEFAULT_DATAGRAM_BYTES <= 1500 - 40 - 8  # fits a 1500-byte MTU over IPv6 and UDP
-    assert MAX_DATAGRAM_BYTES == 8192
+    assert MAX_DATAGRAM_BYTES == 8190  # common.transport's limit (ZeroMQ UDP)
     with pytest.raises(ValueError, match="datagram_size"):
         Fragmenter(1, 8193)
     with pytest.raises(ValueError, match="datagram_size"):
         Fragmenter(1, 30)
     with pytest.raises(ValueError, match="frame length"):
         Fragmenter(1).fragment(b"", 0)
-    big = Fragmenter(1, 8192).fragment(_frame(100_000), 0)
-    assert max(len(d) for d in big) <= 8192
+    big = Fragmenter(1, MAX_DATAGRAM_BYTES).fragment(_frame(100_000), 0)
+    assert max(len(d) for d in big) <= MAX_DATAGRAM_BYTES
 
 
 def test_in_order_delivery_and_arrival_times():

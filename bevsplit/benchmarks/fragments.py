@@ -19,7 +19,7 @@ from pathlib import Path
 
 from bevsplit.benchmarks.report import emit, machine
 
-DATAGRAM_SIZES = (1200, 8192)
+DATAGRAM_SIZES = (1200, 8190)  # 8190: common.transport.MAX_DATAGRAM_BYTES
 
 
 def throughput(frame_bytes: int, datagram_size: int, seconds: float) -> dict:
