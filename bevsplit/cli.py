@@ -10,6 +10,7 @@ import typer
 
 from bevsplit import bench, offline
 from bevsplit.cpm_cli import app as cpm_app
+from bevsplit.profile_cli import app as profile_app
 from cloud.cli import app as cloud_app
 from link.cli import app as link_app
 from vehicle.cli import app as vehicle_app
@@ -27,6 +28,7 @@ app.add_typer(link_app, name="link")
 app.add_typer(offline.trace_app, name="trace")
 app.add_typer(bench.app, name="bench")
 app.add_typer(cpm_app, name="cpm")
+app.add_typer(profile_app, name="profile")
 app.command("evaluate")(offline.evaluate)
 
 

@@ -51,6 +51,8 @@ class Component(_Strict):
     stage: Stage
     mean_ms: NonNeg
     std_ms: NonNeg | None = None
+    median_ms: NonNeg | None = None
+    samples: int | None = Field(default=None, ge=1)
     note: str | None = None
 
 
@@ -105,6 +107,7 @@ class ConfigProfile(_Strict):
     components: list[Component] = Field(min_length=1)
     measured_e2e: Timing | None = None
     peak_memory_mb: dict[str, NonNeg] | None = None
+    fidelity: dict[str, float] | None = None
     enabled: bool = True
     notes: list[str] = Field(default_factory=list)
 

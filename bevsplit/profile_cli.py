@@ -1,0 +1,143 @@
+"""``bevsplit profile``: measure the (split, precision) table; ``bevsplit profile show``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+app = typer.Typer(
+    name="profile",
+    help="Measure a profile on this machine, or show one (bevsplit profile show FILE).",
+    invoke_without_command=True,
+    add_completion=False,
+)
+
+
+def _fail(message: str) -> typer.Exit:
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(code=2)
+
+
+@app.callback()
+def profile(
+    ctx: typer.Context,
+    model: str = typer.Option(
+        "nano", "--model", help="Model configuration: test, nano, tiny, small, base."
+    ),
+    checkpoint: Path | None = typer.Option(
+        None, "--checkpoint", help="Official BEVFormer checkpoint (.pth)."
+    ),
+    splits: str = typer.Option("1-5", "--splits", help="Splits to profile, e.g. 1-5,8,12."),
+    precisions: str = typer.Option(
+        "fp32,fp16,fp8", "--precisions", help="Comma-separated precisions."
+    ),
+    codec: str = typer.Option("zlib", "--codec", help="Lossless codec: zlib, zstd, lz4, none."),
+    level: int | None = typer.Option(None, "--level", help="Codec level (default: the codec's)."),
+    clip: str = typer.Option("10,90", "--clip", help="Clip percentiles LOW,HIGH, or 'off'."),
+    frames: int = typer.Option(5, "--frames", help="Measured frames per configuration."),
+    warmup: int = typer.Option(
+        1, "--warmup", help="Warm-up frames per configuration (not recorded)."
+    ),
+    threads: int = typer.Option(1, "--threads", help="torch threads."),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    data: str = typer.Option("synthetic", "--data", help="synthetic or nuscenes."),
+    dataroot: Path | None = typer.Option(
+        None, "--dataroot", help="nuScenes dataroot (with --data nuscenes)."
+    ),
+    seed: int = typer.Option(0, "--seed", help="Seed of the synthetic inputs."),
+    out: Path | None = typer.Option(None, "--out", help="Profile JSON to write."),
+    name: str | None = typer.Option(
+        None, "--name", help="Profile name (default: the file's stem)."
+    ),
+    resume: bool = typer.Option(
+        False, "--resume", help="Continue an interrupted run (OUT.partial.json)."
+    ),
+) -> None:
+    """Run the real pipeline per configuration and write a profile (see README, Profiler)."""
+    if ctx.invoked_subcommand is not None:
+        return
+    if out is None:
+        raise _fail("--out FILE is required")
+    from rich.console import Console
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    from common.model import MODEL_NAMES
+    from common.profile_report import print_table
+    from common.profiler import ProfilerError, ProfileSettings, run_profile
+
+    if model not in MODEL_NAMES:
+        raise _fail(f"--model must be one of {', '.join(MODEL_NAMES)}, got {model!r}")
+    try:
+        clip_pct = (
+            None if clip.strip().lower() == "off" else tuple(float(v) for v in clip.split(","))
+        )
+        if clip_pct is not None and len(clip_pct) != 2:
+            raise ValueError
+    except ValueError:
+        raise _fail(f"--clip: expected LOW,HIGH or off, got {clip!r}") from None
+    console = Console()
+    try:
+        from common.profiler import parse_splits
+
+        split_list = parse_splits(splits, 10_000)  # range checked against the model later
+        settings = ProfileSettings(
+            model=model,
+            checkpoint=str(checkpoint) if checkpoint else None,
+            splits=tuple(split_list),
+            precisions=tuple(p.strip() for p in precisions.split(",") if p.strip()),
+            codec=codec,
+            level=level,
+            clip=clip_pct,  # type: ignore[arg-type]
+            frames=frames,
+            warmup=warmup,
+            threads=threads,
+            device=device,
+            data=data,
+            dataroot=str(dataroot) if dataroot else None,
+            seed=seed,
+        )
+        with Progress(
+            "[progress.description]{task.description}",
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            console=console,
+            transient=True,
+        ) as prog:
+
+            def start(total: int):
+                task = prog.add_task("profiling frames", total=total)
+                return lambda: prog.advance(task)
+
+            result = run_profile(settings, out, resume=resume, name=name, progress=start)
+    except (ProfilerError, ValueError, FileNotFoundError) as exc:
+        raise _fail(str(exc)) from None
+    print_table(result, console)
+    console.print(f"wrote {out}")
+
+
+@app.command("show")
+def show(
+    path: str = typer.Argument(..., help="Profile JSON file or built-in profile name."),
+    plot: Path | None = typer.Option(None, "--plot", help="Also write a Figure-4-like plot (PNG)."),
+) -> None:
+    """A profile as a latency-breakdown table (and optionally a plot)."""
+    from common.profile import ProfileError, load_profile
+    from common.profile_report import plot_profile, print_table
+
+    try:
+        prof = load_profile(path)
+    except ProfileError as exc:
+        raise _fail(str(exc)) from None
+    print_table(prof)
+    if plot is not None:
+        plot_profile(prof, plot)
+        typer.echo(f"wrote {plot}")
