@@ -8,12 +8,11 @@ from pathlib import Path
 from typing import Any
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
-console = Console()
-if not console.is_terminal:  # piped or captured: don't squeeze tables to 80 columns
-    console = Console(width=140)
+from bevsplit.console import make_console
+
+console = make_console()
 trace_app = typer.Typer(
     name="trace", help="Bandwidth traces: synthesise, inspect, convert.", no_args_is_help=True
 )

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import typer
 
+from bevsplit.console import make_console
+
 app = typer.Typer(
     name="profile",
     help="Measure a profile on this machine, or show one (bevsplit profile show FILE).",
@@ -59,7 +61,6 @@ def profile(
         return
     if out is None:
         raise _fail("--out FILE is required")
-    from rich.console import Console
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -82,7 +83,7 @@ def profile(
             raise ValueError
     except ValueError:
         raise _fail(f"--clip: expected LOW,HIGH or off, got {clip!r}") from None
-    console = Console()
+    console = make_console()
     try:
         from common.profiler import parse_splits
 
@@ -137,7 +138,7 @@ def show(
         prof = load_profile(path)
     except ProfileError as exc:
         raise _fail(str(exc)) from None
-    print_table(prof)
+    print_table(prof, make_console())
     if plot is not None:
         plot_profile(prof, plot)
         typer.echo(f"wrote {plot}")

@@ -55,10 +55,7 @@ def print_table(profile: Profile, console=None) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    if console is None:
-        console = Console()
-        if not console.is_terminal:  # piped or captured: don't squeeze the table to 80 columns
-            console = Console(width=140)
+    console = console or Console()
     header, rows = table_rows(profile)
     src = profile.source
     table = Table(title=f"profile {profile.name}: {src.kind}, {src.description}")
