@@ -1,0 +1,75 @@
+"""Which frame the cloud processes next (sans-IO): bounded per-vehicle queues served round-robin.
+
+A vehicle's queue holds at most ``depth`` frames; a new frame pushes out the vehicle's oldest
+(*superseded*: a newer perception frame is worth more), so a vehicle sending faster than the cloud
+computes only ever delays itself. Vehicles with waiting frames take turns, one frame each, so one
+busy or malicious vehicle cannot starve the others. A frame that has waited longer than
+``max_wait_s`` since its last fragment arrived is *stale* and handed back instead of run: its
+vehicle's deadline has passed and computing it would only delay the next.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict, deque
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class Job:
+    """A reassembled frame waiting for the model."""
+
+    vehicle_id: int
+    seq: int
+    data: bytes
+    first_arrival: float
+    last_arrival: float
+    fragments: int
+    addr: Any  # where the reply goes (a UDP address, or None for the configured peer)
+
+
+class FairQueue:
+    def __init__(self, depth: int = 2, max_wait_s: float = 1.0) -> None:
+        if depth < 1 or not max_wait_s > 0:
+            raise ValueError("depth must be >= 1 and max_wait_s > 0")
+        self.depth = depth
+        self.max_wait_s = max_wait_s
+        self._queues: OrderedDict[int, deque[Job]] = OrderedDict()
+
+    def __len__(self) -> int:
+        return sum(len(q) for q in self._queues.values())
+
+    def waiting(self, vehicle_id: int) -> int:
+        q = self._queues.get(vehicle_id)
+        return len(q) if q else 0
+
+    def push(self, job: Job) -> list[Job]:
+        """Queue ``job``; returns the frames it superseded (the vehicle's oldest, if full)."""
+        q = self._queues.setdefault(job.vehicle_id, deque())
+        out = []
+        while len(q) >= self.depth:
+            out.append(q.popleft())
+        q.append(job)
+        return out
+
+    def pop(self, now: float) -> tuple[Job | None, list[Job]]:
+        """The next frame to run (round-robin over vehicles) and the stale frames dropped."""
+        stale: list[Job] = []
+        for vid in list(self._queues):
+            q = self._queues[vid]
+            while q and now - q[0].last_arrival > self.max_wait_s:
+                stale.append(q.popleft())
+            if not q:
+                del self._queues[vid]
+        if not self._queues:
+            return None, stale
+        vid, q = next(iter(self._queues.items()))
+        job = q.popleft()
+        del self._queues[vid]
+        if q:
+            self._queues[vid] = q  # to the back of the round
+        return job, stale
+
+    def remove(self, vehicle_id: int) -> list[Job]:
+        q = self._queues.pop(vehicle_id, None)
+        return list(q) if q else []

@@ -1,0 +1,473 @@
+"""The vehicle's decision logic (sans-IO): no sockets, no clock, every call takes ``now``.
+
+Per cycle the driver asks :meth:`VehicleController.decide` what to run, reports what it did
+(:meth:`~VehicleController.sent`, :meth:`~VehicleController.onboard_done`), hands over every message
+from the cloud (:meth:`~VehicleController.on_reply`) and calls :meth:`~VehicleController.poll` at
+:meth:`~VehicleController.next_deadline`. Each frame ends as exactly one :class:`FrameResult`.
+
+- **Choice.** ``static``: the paper's Algorithm 1, one (split, precision) throughout. ``adaptive``:
+  Algorithm 4: estimate the uplink bandwidth, then Algorithm 5 (:func:`common.optimizer.opt_par`)
+  over the profile ranked by :func:`common.optimizer.rank`.
+- **Deadlines.** A frame whose reply has not come ``lat_max`` after capture is a violation and is
+  abandoned: the loop goes on. Its result waits ``linger`` longer for a late reply (then it is a
+  late violation, not lost) and else is reported lost. A reply saying the cloud could not process
+  the frame ends it as lost at once.
+- **Bandwidth.** Each frame reply carries the arrival times of the frame's first and last fragment
+  on the cloud's clock; the train's goodput (:meth:`common.reply.Arrival.goodput_mbps`) is a sample
+  for the estimator, also when the reply came too late (it still says what the link carried).
+- **Online correction.** The latency model's terms of each configuration are exponentially
+  weighted averages that start at the profile's values and move to what is measured: local time
+  (the vehicle's stages), cloud time (the cloud's residence: queueing plus its stages), payload
+  (bits on the wire) and the bandwidth-independent rest of the round trip (``rtt - residence -
+  (last - first arrival)``: both one-way delays and the first datagram's transmission), which
+  stands in for the profile's downlink term. Configurations never run keep the profile's values.
+- **Fallback.** When ``fallback_after`` cycles in a row pass without any message from the cloud
+  while frames were outstanding, the vehicle runs the whole model onboard (``config ==
+  "onboard"``, ``fallback`` true) and sends a probe every cycle; the first message from the cloud
+  brings it back to hybrid.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal
+
+from common.bandwidth import BandwidthEstimator
+from common.fragments import HEADER_BYTES
+from common.latency import lat_total
+from common.optimizer import opt_par, rank
+from common.profile import ConfigProfile, Profile
+from common.reply import Reply
+
+Mode = Literal["static", "adaptive"]
+ONBOARD = "onboard"
+
+
+def config_key(split: int | None, precision: str | None) -> str:
+    """``split=S,fpQ``, or ``onboard``."""
+    return ONBOARD if split is None else f"split={split},{precision}"
+
+
+@dataclass(frozen=True)
+class ConfigEstimate:
+    """One configuration as the latency model sees it now (the profile's values, corrected)."""
+
+    key: str
+    mode: str
+    split: int | None
+    precision: str
+    accuracy: float
+    local_ms: float
+    cloud_ms: float
+    downlink_ms: float
+    payload_bits: float
+    downlink_payload_bits: float | None = None
+    samples: int = 0  # measurements folded in
+
+    @classmethod
+    def from_profile(cls, c: ConfigProfile) -> ConfigEstimate:
+        return cls(
+            key=c.key,
+            mode=c.mode,
+            split=c.split,
+            precision=c.precision,
+            accuracy=c.accuracy,
+            local_ms=c.local_ms,
+            cloud_ms=c.cloud_ms,
+            downlink_ms=c.downlink_ms,
+            payload_bits=c.payload_bits,
+        )
+
+    def predict_ms(self, bw_mbps: float) -> float:
+        return lat_total(self, bw_mbps, None)
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    period_s: float
+    lat_max_ms: float
+    mode: Mode = "adaptive"
+    split: int | None = None  # static mode
+    precision: str = "fp16"  # static mode
+    fallback_after: int = 5  # silent cycles before running onboard
+    correction_alpha: float = 0.3  # weight of a new measurement (0: never correct)
+    linger_s: float | None = None  # wait for late replies after the deadline; default lat_max
+    header_bytes: int = HEADER_BYTES
+
+    def __post_init__(self) -> None:
+        if not self.period_s > 0 or not self.lat_max_ms > 0:
+            raise ValueError("period_s and lat_max_ms must be > 0")
+        if self.mode not in ("static", "adaptive"):
+            raise ValueError(f"mode must be 'static' or 'adaptive', got {self.mode!r}")
+        if self.mode == "static" and (self.split is None or self.split < 1):
+            raise ValueError("static mode needs a split >= 1")
+        if self.fallback_after < 1:
+            raise ValueError("fallback_after must be >= 1")
+        if not 0 <= self.correction_alpha <= 1:
+            raise ValueError("correction_alpha must be in [0, 1]")
+
+    @property
+    def linger(self) -> float:
+        return self.lat_max_ms / 1e3 if self.linger_s is None else self.linger_s
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What to run this cycle."""
+
+    seq: int
+    capture_time: float
+    deadline: float
+    config: str  # "split=S,fpQ" or "onboard"
+    split: int | None
+    precision: str | None
+    fallback: bool  # onboard because the cloud went silent
+    probe_seq: int | None  # send a probe with this sequence number (in fallback)
+    bw_estimate_mbps: float
+    predicted_ms: float | None  # the latency model's prediction for the chosen configuration
+    profile_key: str | None = None  # the configuration's key in the estimates (None: not in it)
+
+    @property
+    def onboard(self) -> bool:
+        return self.split is None
+
+
+@dataclass
+class FrameResult:
+    """How one frame ended (one telemetry line)."""
+
+    seq: int
+    capture_time: float
+    config: str
+    split: int | None
+    precision: str | None
+    fallback: bool
+    bw_estimate_mbps: float
+    predicted_ms: float | None
+    bytes: int = 0
+    fragments: int = 0
+    local: dict[str, float] = field(default_factory=dict)
+    cloud: dict[str, float] = field(default_factory=dict)
+    upload_ms: float | None = None  # last - first fragment arrival (cloud clock)
+    residence_ms: float | None = None
+    network_ms: float | None = None  # rtt - residence - upload
+    e2e_ms: float | None = None
+    violation: bool = False
+    lost: bool = False
+    late: bool = False
+    status: str = "ok"
+    objects: int | None = None
+    cpm: tuple[bytes, ...] = ()
+    bw_sample_mbps: float | None = None
+    ended_at: float = 0.0
+
+    def telemetry(self) -> dict[str, Any]:
+        """The frame's telemetry line (JSON-ready, without the CPM bytes)."""
+        d = {
+            "seq": self.seq,
+            "capture_time": self.capture_time,
+            "config": self.config,
+            "split": self.split,
+            "precision": self.precision,
+            "fallback": self.fallback,
+            "bytes": self.bytes,
+            "fragments": self.fragments,
+            **{f"{k}_ms": v for k, v in self.local.items()},
+            **{f"{k}_ms": v for k, v in self.cloud.items()},
+            "local_ms": math.fsum(self.local.values()) if self.local else None,
+            "cloud_ms": math.fsum(self.cloud.values()) if self.cloud else None,
+            "upload_ms": self.upload_ms,
+            "residence_ms": self.residence_ms,
+            "network_ms": self.network_ms,
+            "e2e_ms": self.e2e_ms,
+            "predicted_ms": self.predicted_ms,
+            "violation": self.violation,
+            "lost": self.lost,
+            "late": self.late,
+            "status": self.status,
+            "objects": self.objects,
+            "cpm_segments": len(self.cpm),
+            "bw_estimate_mbps": self.bw_estimate_mbps,
+            "bw_sample_mbps": self.bw_sample_mbps,
+        }
+        return d
+
+
+@dataclass
+class _InFlight:
+    result: FrameResult
+    deadline: float
+    profile_key: str | None
+    sent_at: float | None = None
+    abandoned: bool = False
+
+
+@dataclass
+class ControllerStats:
+    cycles: int = 0
+    frames: int = 0
+    probes: int = 0
+    replies: int = 0
+    pongs: int = 0
+    unknown_replies: int = 0  # for no frame or probe we know (stale, duplicate or forged)
+    late_replies: int = 0
+    fallbacks: int = 0  # times the vehicle fell back to onboard
+    recoveries: int = 0  # times it came back to hybrid
+    bw_samples: int = 0
+
+
+class VehicleController:
+    """See the module docstring."""
+
+    def __init__(
+        self,
+        config: ControllerConfig,
+        profile: Profile | Sequence[ConfigEstimate],
+        estimator: BandwidthEstimator,
+        *,
+        first_seq: int = 0,
+    ) -> None:
+        self.config = config
+        configs = (
+            [ConfigEstimate.from_profile(c) for c in profile.active()]
+            if isinstance(profile, Profile)
+            else list(profile)
+        )
+        self.estimates: dict[str, ConfigEstimate] = {c.key: c for c in configs}
+        if config.mode == "static":
+            key = config_key(config.split, config.precision)
+            if key not in self.estimates:  # a static choice outside the profile still runs
+                self.estimates[key] = ConfigEstimate(
+                    key, "hybrid", config.split, config.precision, math.nan, 0, 0, 0, 0
+                )
+        self.estimator = estimator
+        self.stats = ControllerStats()
+        self._seq = first_seq
+        self._inflight: dict[int, _InFlight] = {}
+        self._probes: dict[int, float] = {}
+        self.fallback = False
+        self._silent_cycles = 0
+        self._heard_since_cycle = False
+        self._outstanding_in_cycle = False
+        self.events: list[str] = []  # human-readable state changes, for the driver to log
+
+    # -- configuration choice ------------------------------------------------------------------
+    def _next_seq(self) -> int:
+        s = self._seq
+        self._seq += 1
+        return s
+
+    def choose(self, bw_mbps: float) -> ConfigEstimate:
+        """Algorithm 1 (static) or Algorithm 5 over the ranked, corrected profile (adaptive)."""
+        cfg = self.config
+        if cfg.mode == "static":
+            return self.estimates[config_key(cfg.split, cfg.precision)]
+        p_array = rank([c for c in self.estimates.values() if not math.isnan(c.accuracy)])
+        return opt_par(p_array, bw_mbps, None, cfg.lat_max_ms)
+
+    def decide(self, now: float) -> Decision:
+        """Start a cycle at ``now`` (the capture time)."""
+        cfg = self.config
+        self.stats.cycles += 1
+        if not self.fallback:
+            if self._outstanding_in_cycle and not self._heard_since_cycle:
+                self._silent_cycles += 1
+            elif self._heard_since_cycle:
+                self._silent_cycles = 0
+            if self._silent_cycles >= cfg.fallback_after:
+                self.fallback = True
+                self.stats.fallbacks += 1
+                self.events.append(
+                    f"cloud silent for {self._silent_cycles} cycles: falling back to onboard"
+                )
+        self._heard_since_cycle = False
+        self._outstanding_in_cycle = bool(self._inflight and not self.fallback)
+        bw = float(self.estimator.estimate(now))
+        seq = self._next_seq()
+        deadline = now + cfg.lat_max_ms / 1e3
+        if self.fallback:
+            probe = self._next_seq()
+            self._probes[probe] = now
+            while len(self._probes) > 64:
+                del self._probes[next(iter(self._probes))]
+            self.stats.probes += 1
+            onboard = self._onboard_estimate()
+            return Decision(
+                seq, now, deadline, ONBOARD, None, None, True, probe, bw,
+                onboard.predict_ms(bw) if onboard else None,
+                onboard.key if onboard else None,
+            )  # fmt: skip
+        choice = self.choose(bw)
+        pred = choice.predict_ms(bw)
+        pred_ms = pred if math.isfinite(pred) else None
+        if choice.mode == "onboard":
+            return Decision(
+                seq, now, deadline, ONBOARD, None, None, False, None, bw, pred_ms, choice.key
+            )
+        return Decision(
+            seq, now, deadline, choice.key, choice.split, choice.precision, False, None, bw,
+            pred_ms, choice.key,
+        )  # fmt: skip
+
+    def _onboard_estimate(self) -> ConfigEstimate | None:
+        return next((c for c in self.estimates.values() if c.mode == "onboard"), None)
+
+    # -- what the driver did -------------------------------------------------------------------
+    def sent(
+        self,
+        decision: Decision,
+        now: float,
+        *,
+        frame_bytes: int,
+        fragments: int,
+        local: dict[str, float],
+    ) -> None:
+        """The frame of ``decision`` left at ``now`` (after the local stages)."""
+        r = self._result(decision)
+        r.bytes, r.fragments, r.local = frame_bytes, fragments, dict(local)
+        self._inflight[decision.seq] = _InFlight(
+            r, decision.deadline, decision.profile_key, sent_at=now
+        )
+        self._outstanding_in_cycle = True
+        self.stats.frames += 1
+
+    def onboard_done(
+        self,
+        decision: Decision,
+        now: float,
+        *,
+        local: dict[str, float],
+        objects: int,
+        cpm: Sequence[bytes] = (),
+    ) -> FrameResult:
+        """The whole model ran on the vehicle; the frame ends now."""
+        r = self._result(decision)
+        r.local, r.objects, r.cpm, r.ended_at = dict(local), objects, tuple(cpm), now
+        r.e2e_ms = (now - decision.capture_time) * 1e3
+        r.violation = now > decision.deadline
+        self.stats.frames += 1
+        if decision.profile_key is not None:
+            self._correct(decision.profile_key, local_ms=math.fsum(local.values()))
+        return r
+
+    def send_failed(self, decision: Decision, now: float, why: str) -> FrameResult:
+        """The frame could not be made or sent (the driver's error); it ends lost."""
+        r = self._result(decision)
+        r.lost, r.violation, r.status, r.ended_at = True, True, why, now
+        self.stats.frames += 1
+        return r
+
+    def _result(self, d: Decision) -> FrameResult:
+        return FrameResult(
+            d.seq, d.capture_time, d.config, d.split, d.precision, d.fallback,
+            d.bw_estimate_mbps, d.predicted_ms,
+        )  # fmt: skip
+
+    # -- messages from the cloud ---------------------------------------------------------------
+    def _heard(self) -> None:
+        self._heard_since_cycle = True
+        self._silent_cycles = 0
+        if self.fallback:
+            self.fallback = False
+            self.stats.recoveries += 1
+            self.events.append("the cloud answers again: back to hybrid")
+
+    def on_reply(self, reply: Reply, now: float) -> FrameResult | None:
+        """A reply (or pong) arrived at ``now``; returns the frame it ends, if any."""
+        if reply.kind == "pong":
+            if self._probes.pop(reply.seq, None) is None:
+                self.stats.unknown_replies += 1
+                return None
+            self.stats.pongs += 1
+            self._heard()
+            return None
+        entry = self._inflight.pop(reply.seq, None)
+        if entry is None:
+            self.stats.unknown_replies += 1
+            return None
+        self.stats.replies += 1
+        self._heard()
+        r = entry.result
+        r.ended_at = now
+        rtt_ms = (now - entry.sent_at) * 1e3 if entry.sent_at is not None else None
+        if reply.arrival is not None:
+            a = reply.arrival
+            r.upload_ms = (a.last - a.first) * 1e3
+            sample = a.goodput_mbps(self.config.header_bytes)
+            if sample is not None:
+                r.bw_sample_mbps = sample
+                self.estimator.update(sample, now)
+                self.stats.bw_samples += 1
+        r.residence_ms = reply.residence_ms
+        r.cloud = dict(reply.timings)
+        if not reply.ok:
+            r.lost, r.violation, r.status = True, True, reply.status.name.lower()
+            return r
+        r.e2e_ms = (now - r.capture_time) * 1e3
+        r.objects, r.cpm = reply.objects, reply.cpm
+        r.violation = entry.abandoned or now > entry.deadline
+        r.late = entry.abandoned
+        if entry.abandoned:
+            self.stats.late_replies += 1
+        if rtt_ms is not None and r.residence_ms is not None and r.upload_ms is not None:
+            r.network_ms = max(0.0, rtt_ms - r.residence_ms - r.upload_ms)
+        self._correct(
+            entry.profile_key,
+            local_ms=math.fsum(r.local.values()),
+            cloud_ms=r.residence_ms,
+            payload_bits=(r.bytes + self.config.header_bytes * r.fragments) * 8,
+            downlink_ms=r.network_ms,
+        )
+        return r
+
+    # -- time ----------------------------------------------------------------------------------
+    def next_deadline(self) -> float | None:
+        times = [
+            e.deadline + (self.config.linger if e.abandoned else 0.0)
+            for e in self._inflight.values()
+        ]
+        return min(times) if times else None
+
+    def poll(self, now: float) -> list[FrameResult]:
+        """Abandon frames past their deadline; end those past the linger as lost."""
+        out = []
+        for seq in list(self._inflight):
+            e = self._inflight[seq]
+            if not e.abandoned and now >= e.deadline:
+                e.abandoned = True
+                e.result.violation = True
+            if e.abandoned and now >= e.deadline + self.config.linger:
+                del self._inflight[seq]
+                e.result.lost, e.result.status, e.result.ended_at = True, "no_reply", now
+                out.append(e.result)
+        return out
+
+    @property
+    def waiting(self) -> int:
+        """Frames sent whose reply has not come and whose deadline has not passed."""
+        return sum(1 for e in self._inflight.values() if not e.abandoned)
+
+    def drain(self, now: float) -> list[FrameResult]:
+        """End every frame still in flight (at shutdown)."""
+        out = []
+        for e in self._inflight.values():
+            e.result.violation = True
+            e.result.lost, e.result.status, e.result.ended_at = True, "no_reply", now
+            out.append(e.result)
+        self._inflight.clear()
+        return out
+
+    # -- online correction ---------------------------------------------------------------------
+    def _correct(self, key: str | None, **measured: float | None) -> None:
+        a = self.config.correction_alpha
+        est = self.estimates.get(key) if key is not None else None
+        if est is None or a <= 0:
+            return
+        upd: dict[str, float] = {}
+        for name, value in measured.items():
+            if value is None or not math.isfinite(value) or value < 0:
+                continue
+            upd[name] = (1 - a) * getattr(est, name) + a * value
+        self.estimates[key] = replace(est, samples=est.samples + 1, **upd)
