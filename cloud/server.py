@@ -287,9 +287,15 @@ class CloudServer:
 
     def _lost_reply(self, state: VehicleState, ev: FrameLost, addr: Any, now: float):
         state.stats.count(ReplyStatus.INCOMPLETE)
+        arrival = None
+        if ev.received >= 1:  # the fragments that came still measure the link
+            per = -(-ev.frame_len // ev.fragments)
+            nbytes = min(ev.frame_len, per * ev.received)
+            arrival = Arrival(ev.first_arrival, ev.last_arrival, nbytes, ev.received)
         reply = Reply(
             "frame", state.vehicle_id, ev.seq, ReplyStatus.INCOMPLETE,
-            f"{ev.missing} of {ev.fragments} fragments missing ({ev.reason.value})", sent=now,
+            f"{ev.missing} of {ev.fragments} fragments missing ({ev.reason.value})",
+            arrival=arrival, sent=now,
         )  # fmt: skip
         return (state, reply, addr)
 

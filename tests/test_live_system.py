@@ -225,9 +225,11 @@ def test_adaptive_vehicle_follows_a_step_down_and_back_up(procs, tmp_path):
     profile = tmp_path / "profile.json"
     _write_profile(profile)
     sysm = System(procs, tmp_path)
-    sysm.start_cloud()
+    # Frames the cloud gives up incomplete (the drop-tail queue is smaller than an A frame) are
+    # reported 0.2 s after their last fragment, with the arrival times of the fragments that came.
+    sysm.start_cloud("--frame-timeout", "0.2")
     link = sysm.start_link(
-        "--up-trace", str(trace), "--no-loop", "--up-queue-bytes", "400000",
+        "--up-trace", str(trace), "--no-loop", "--up-queue-bytes", "250000",
     )  # fmt: skip
     t0 = time.time() - link["uptime_s"]
     sysm.start_vehicle(
@@ -245,9 +247,9 @@ def test_adaptive_vehicle_follows_a_step_down_and_back_up(procs, tmp_path):
     assert A in runs and B in runs, runs
     first_b = next(i for i, c in enumerate(runs) if c == B)
     assert A in runs[first_b:], f"never went back up: {runs}"
-    # The choice follows the link: B settles within 2 s of the step down, A within 2 s of the
-    # step up (allowing for the queue of the step down to drain and one bad estimate each).
-    low = [c for t, c in at if low_from + 2.0 <= t < low_to]
+    # The choice follows the link: B settles within 2.5 s of the step down (the first feedback
+    # of the slow link comes when the queue has carried a frame), A within 2 s of the step up.
+    low = [c for t, c in at if low_from + 2.5 <= t < low_to]
     high = [c for t, c in at if t >= low_to + 2.0]
     before = [c for t, c in at if t < low_from]
     assert low and low.count(B) / len(low) >= 0.8, at
@@ -255,7 +257,7 @@ def test_adaptive_vehicle_follows_a_step_down_and_back_up(procs, tmp_path):
     if before:
         assert before.count(A) / len(before) >= 0.8, at
     # The true bandwidth is recorded, and the estimate tracks it in the low segment.
-    lows = [r for r in rows if low_from + 2.0 <= r["capture_time"] - t0 < low_to]
+    lows = [r for r in rows if low_from + 2.5 <= r["capture_time"] - t0 < low_to]
     assert all(r["bw_true_mbps"] == pytest.approx(1.5) for r in lows)
     est = sorted(r["bw_estimate_mbps"] for r in lows)
     assert 0.75 <= est[len(est) // 2] <= 2.25, est

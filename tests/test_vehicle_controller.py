@@ -140,8 +140,19 @@ def test_deadline_abandons_then_late_reply_or_loss():
     assert ctl.next_deadline() == pytest.approx(0.7)  # d2 lingers lat_max more
     (lost,) = ctl.poll(0.7)
     assert lost.seq == d2.seq and lost.lost and lost.violation and lost.status == "no_reply"
-    assert ctl.on_reply(ok_reply(d2, 0.2, 0.3), 0.8) is None  # too late to count
-    assert ctl.stats.unknown_replies == 1 and ctl.next_deadline() is None
+    # Too late for the frame; its arrival feedback still feeds the estimator.
+    assert ctl.on_reply(ok_reply(d2, 0.2, 0.3), 0.8) is None
+    assert ctl.stats.expired_replies == 1 and ctl.next_deadline() is None
+    assert ctl.estimator.estimate(0.8) == pytest.approx(
+        Arrival(0.2, 0.3, 20_000, 15).goodput_mbps()
+    )
+    # A reply for a frame never sent is ignored.
+    forged = Reply("frame", 1, 5, arrival=Arrival(0.0, 1e-4, 20_000, 15), sent=0.0)
+    assert ctl.on_reply(forged, 0.9) is None
+    assert ctl.stats.unknown_replies == 1
+    assert ctl.estimator.estimate(0.9) == pytest.approx(
+        Arrival(0.2, 0.3, 20_000, 15).goodput_mbps()
+    )
 
 
 def test_error_reply_ends_the_frame_lost_but_still_feeds_the_estimator():

@@ -13,8 +13,10 @@ from the cloud (:meth:`~VehicleController.on_reply`) and calls :meth:`~VehicleCo
   late violation, not lost) and else is reported lost. A reply saying the cloud could not process
   the frame ends it as lost at once.
 - **Bandwidth.** Each frame reply carries the arrival times of the frame's first and last fragment
-  on the cloud's clock; the train's goodput (:meth:`common.reply.Arrival.goodput_mbps`) is a sample
-  for the estimator, also when the reply came too late (it still says what the link carried).
+  on the cloud's clock (for a frame the cloud gave up incomplete: of the fragments it got); the
+  train's goodput (:meth:`common.reply.Arrival.goodput_mbps`) is a sample for the estimator, also
+  when the reply came too late for its frame (it still says what the link carried, and that the
+  cloud is alive).
 - **Online correction.** The latency model's terms of each configuration are exponentially
   weighted averages that start at the profile's values and move to what is measured: local time
   (the vehicle's stages), cloud time (the cloud's residence: queueing plus its stages), payload
@@ -43,6 +45,7 @@ from common.reply import Reply
 
 Mode = Literal["static", "adaptive"]
 ONBOARD = "onboard"
+ENDED_MEMORY = 1024  # ended frames whose replies still count (liveness, bandwidth)
 
 
 def config_key(split: int | None, precision: str | None) -> str:
@@ -212,7 +215,8 @@ class ControllerStats:
     replies: int = 0
     pongs: int = 0
     unknown_replies: int = 0  # for no frame or probe we know (stale, duplicate or forged)
-    late_replies: int = 0
+    late_replies: int = 0  # after the deadline, within the linger
+    expired_replies: int = 0  # after the linger: only the bandwidth sample is used
     fallbacks: int = 0  # times the vehicle fell back to onboard
     recoveries: int = 0  # times it came back to hybrid
     bw_samples: int = 0
@@ -247,6 +251,7 @@ class VehicleController:
         self._seq = first_seq
         self._inflight: dict[int, _InFlight] = {}
         self._probes: dict[int, float] = {}
+        self._ended: dict[int, None] = {}  # recently ended frames (replies still useful)
         self.fallback = False
         self._silent_cycles = 0
         self._heard_since_cycle = False
@@ -385,21 +390,24 @@ class VehicleController:
             return None
         entry = self._inflight.pop(reply.seq, None)
         if entry is None:
-            self.stats.unknown_replies += 1
+            if reply.seq not in self._ended:
+                self.stats.unknown_replies += 1
+                return None
+            # A reply for a frame already given up: too late for the frame, but the cloud is
+            # alive and the arrival feedback still says what the link carried.
+            self.stats.expired_replies += 1
+            self._heard()
+            self._sample(reply, now)
             return None
         self.stats.replies += 1
         self._heard()
         r = entry.result
+        self._remember(r.seq)
         r.ended_at = now
         rtt_ms = (now - entry.sent_at) * 1e3 if entry.sent_at is not None else None
         if reply.arrival is not None:
-            a = reply.arrival
-            r.upload_ms = (a.last - a.first) * 1e3
-            sample = a.goodput_mbps(self.config.header_bytes)
-            if sample is not None:
-                r.bw_sample_mbps = sample
-                self.estimator.update(sample, now)
-                self.stats.bw_samples += 1
+            r.upload_ms = (reply.arrival.last - reply.arrival.first) * 1e3
+        r.bw_sample_mbps = self._sample(reply, now)
         r.residence_ms = reply.residence_ms
         r.cloud = dict(reply.timings)
         if not reply.ok:
@@ -422,6 +430,21 @@ class VehicleController:
         )
         return r
 
+    def _sample(self, reply: Reply, now: float) -> float | None:
+        """Feed the estimator with the goodput of the reply's fragment train, if it has one."""
+        if reply.arrival is None:
+            return None
+        sample = reply.arrival.goodput_mbps(self.config.header_bytes)
+        if sample is not None:
+            self.estimator.update(sample, now)
+            self.stats.bw_samples += 1
+        return sample
+
+    def _remember(self, seq: int) -> None:
+        self._ended[seq] = None
+        while len(self._ended) > ENDED_MEMORY:
+            del self._ended[next(iter(self._ended))]
+
     # -- time ----------------------------------------------------------------------------------
     def next_deadline(self) -> float | None:
         times = [
@@ -440,6 +463,7 @@ class VehicleController:
                 e.result.violation = True
             if e.abandoned and now >= e.deadline + self.config.linger:
                 del self._inflight[seq]
+                self._remember(seq)
                 e.result.lost, e.result.status, e.result.ended_at = True, "no_reply", now
                 out.append(e.result)
         return out

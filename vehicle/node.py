@@ -390,6 +390,7 @@ class VehicleNode:
             "pongs": st.pongs,
             "probes": st.probes,
             "late_replies": st.late_replies,
+            "expired_replies": st.expired_replies,
             "unknown_replies": st.unknown_replies,
             "fallbacks": st.fallbacks,
             "recoveries": st.recoveries,
