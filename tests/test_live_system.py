@@ -217,10 +217,14 @@ def _write_profile(path: Path) -> None:
 
 def test_adaptive_vehicle_follows_a_step_down_and_back_up(procs, tmp_path):
     trace = tmp_path / "step.csv"
-    low_from, low_to = 7.0, 12.0
+    # 3 Mbit/s: A does not fit (it needs about 5), B does and its 1.9 Mbit/s at 10 Hz drains the
+    # queue the step down left (Equation 4 is per frame; it does not check the sustained rate).
+    low_from, low_to, low_mbps = 7.0, 13.0, 3.0
     trace.write_text(
         "time_s,bandwidth_mbps\n"
-        + "".join(f"{t * 0.5:g},{1.5 if low_from <= t * 0.5 < low_to else 60}\n" for t in range(60))
+        + "".join(
+            f"{t * 0.5:g},{low_mbps if low_from <= t * 0.5 < low_to else 60}\n" for t in range(60)
+        )
     )
     profile = tmp_path / "profile.json"
     _write_profile(profile)
@@ -258,9 +262,12 @@ def test_adaptive_vehicle_follows_a_step_down_and_back_up(procs, tmp_path):
         assert before.count(A) / len(before) >= 0.8, at
     # The true bandwidth is recorded, and the estimate tracks it in the low segment.
     lows = [r for r in rows if low_from + 2.5 <= r["capture_time"] - t0 < low_to]
-    assert all(r["bw_true_mbps"] == pytest.approx(1.5) for r in lows)
+    assert all(r["bw_true_mbps"] == pytest.approx(low_mbps) for r in lows)
     est = sorted(r["bw_estimate_mbps"] for r in lows)
-    assert 0.75 <= est[len(est) // 2] <= 2.25, est
+    assert 0.5 * low_mbps <= est[len(est) // 2] <= 1.5 * low_mbps, est
+    # Once the queue of the step down has drained, B frames are delivered in time again.
+    settled = [r for r in lows if r["capture_time"] - t0 >= low_from + 4.0 and r["config"] == B]
+    assert settled and sum(not r["violation"] for r in settled) / len(settled) >= 0.5, settled
 
 
 def test_random_loss_drops_counted_frames_while_the_loop_keeps_its_period(procs, tmp_path):
