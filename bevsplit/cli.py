@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import typer
 
-from bevsplit import bench, offline
+from bevsplit import bench, offline, run_cli
 from bevsplit.cpm_cli import app as cpm_app
 from bevsplit.profile_cli import app as profile_app
 from cloud.cli import app as cloud_app
@@ -30,6 +30,8 @@ app.add_typer(bench.app, name="bench")
 app.add_typer(cpm_app, name="cpm")
 app.add_typer(profile_app, name="profile")
 app.command("evaluate")(offline.evaluate)
+app.command("demo")(run_cli.demo)
+app.command("report")(run_cli.report)
 
 
 def main() -> None:

@@ -1,0 +1,193 @@
+"""``bevsplit demo``: cloud, link shaper and vehicle on 127.0.0.1, one command.
+
+It starts the three nodes as separate processes (each with one torch thread, so two model-running
+processes share this machine's two cores), waits for the cloud to answer its status request, runs
+the vehicle for ``duration`` seconds, stops all three, and writes into the run folder:
+``telemetry.jsonl`` and ``summary.json`` (the vehicle's), ``link.json`` and ``cloud.json`` (the
+other two nodes' exit summaries), ``trace.csv`` (the uplink trace replayed), ``report.json`` and
+``timeline.png`` (``bevsplit report``).
+
+Embedded defaults: the nano model with random weights, the shipped nano profile of this CPU,
+synthetic six-camera scenes, and a synthetic uplink trace with the paper's Porto statistics (mean
+25.8, std 12.1 Mbit/s) scaled by ``trace_scale``: the nano model's frames are megabytes (random
+weights compress worse than trained features), so the trace is scaled up until the choice between
+configurations is visible.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from contextlib import ExitStack
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+#: Scale of the Porto trace in the demo: mean 25.8 x 4 = 103 Mbit/s, std 48 Mbit/s.
+DEFAULT_TRACE_SCALE = 4.0
+
+
+@dataclass(frozen=True)
+class DemoSettings:
+    duration_s: float = 60.0
+    out: Path = Path("runs/demo")
+    trace: Path | None = None
+    trace_scale: float = DEFAULT_TRACE_SCALE
+    budget: float = 1.0
+    period_ms: float = 2000.0
+    lat_max_ms: float = 2000.0
+    model: str = "nano"
+    profile: str | None = None
+    estimator: str = "ewma"
+    up_delay_ms: float = 5.0
+    down_mbps: float = 50.0
+    down_delay_ms: float = 5.0
+    loss: float = 0.0
+    seed: int = 0
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Node:
+    """A child process with its output in a log file; stopped with SIGTERM, then SIGKILL."""
+
+    def __init__(self, name: str, args: list[str], log: Path, env: dict[str, str] | None = None):
+        self.name = name
+        self.log_path = log
+        self._log = log.open("w")
+        self.proc = subprocess.Popen(
+            [sys.executable, *args],
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+            env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})},
+        )
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self, timeout: float = 20.0) -> int | None:
+        if self.alive():
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        self._log.close()
+        return self.proc.returncode
+
+    def tail(self, n: int = 20) -> str:
+        try:
+            return "\n".join(self.log_path.read_text().splitlines()[-n:])
+        except OSError:
+            return ""
+
+
+def _wait_status(url: str, node: Node, timeout_s: float) -> dict[str, Any]:
+    from common.status import request_status
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if not node.alive():
+            raise RuntimeError(f"the {node.name} node exited early:\n{node.tail()}")
+        try:
+            return request_status(url, timeout_s=0.5)
+        except TimeoutError:
+            time.sleep(0.2)
+    raise RuntimeError(f"the {node.name} node did not answer its status request in {timeout_s:g} s")
+
+
+def prepare_trace(s: DemoSettings) -> Path:
+    from common.traces import load_trace, synth_trace, write_csv
+
+    s.out.mkdir(parents=True, exist_ok=True)
+    dst = s.out / "trace.csv"
+    if s.trace is not None:
+        trace = load_trace(s.trace)
+    else:
+        base = synth_trace(seed=s.seed)
+        trace = base.scaled(s.trace_scale)
+    write_csv(trace, dst)
+    return dst
+
+
+def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
+    """Run the three nodes; returns the vehicle's summary with the link's and cloud's attached."""
+    trace = prepare_trace(s)
+    p_cloud, p_link = free_port(), free_port()
+    st_cloud, st_link, pub = free_tcp_port(), free_tcp_port(), free_tcp_port()
+    py = ["-m"]
+    with ExitStack() as stack:
+        cloud = Node(
+            "cloud",
+            [*py, "cloud", "serve", "--listen", f"udp://127.0.0.1:{p_cloud}",
+             "--status", f"tcp://127.0.0.1:{st_cloud}", "--pub", f"tcp://127.0.0.1:{pub}",
+             "--model", s.model, "--threads", "1", "--summary", str(s.out / "cloud.json")],
+            s.out / "cloud.log",
+        )  # fmt: skip
+        stack.callback(cloud.stop)
+        link_args = [*py, "link", "run", "--vehicle-listen", f"udp://127.0.0.1:{p_link}",
+                     "--cloud", f"udp://127.0.0.1:{p_cloud}", "--status", f"tcp://127.0.0.1:{st_link}",
+                     "--up-trace", str(trace), "--up-budget", str(s.budget),
+                     "--up-delay-ms", str(s.up_delay_ms), "--up-loss", str(s.loss),
+                     "--up-queue-bytes", str(64 << 20),
+                     "--down-mbps", str(s.down_mbps), "--down-delay-ms", str(s.down_delay_ms),
+                     "--seed", str(s.seed), "--summary", str(s.out / "link.json")]  # fmt: skip
+        say(f"starting the cloud ({s.model}) and the link shaper on 127.0.0.1 ...")
+        _wait_status(f"tcp://127.0.0.1:{st_cloud}", cloud, timeout_s=120)
+        link = Node("link", link_args, s.out / "link.log")
+        stack.callback(link.stop)
+        status = _wait_status(f"tcp://127.0.0.1:{st_link}", link, timeout_s=30)
+        trace_t0 = time.time() - float(status.get("uptime_s", 0.0))
+        vehicle_args = [*py, "vehicle", "run", "--cloud", f"udp://127.0.0.1:{p_link}",
+                        "--duration", str(s.duration_s), "--period-ms", str(s.period_ms),
+                        "--lat-max-ms", str(s.lat_max_ms), "--model", s.model,
+                        "--estimator", s.estimator, "--threads", "1", "--seed", str(s.seed),
+                        "--out", str(s.out), "--trace", str(trace), "--budget", str(s.budget),
+                        "--trace-t0", repr(trace_t0)]  # fmt: skip
+        if s.profile:
+            vehicle_args += ["--profile", s.profile]
+        say(f"running the vehicle for {s.duration_s:g} s (period {s.period_ms:g} ms, "
+            f"lat_max {s.lat_max_ms:g} ms) ...")  # fmt: skip
+        vehicle = Node("vehicle", vehicle_args, s.out / "vehicle.log")
+        stack.callback(vehicle.stop)
+        try:
+            rc = vehicle.proc.wait(timeout=s.duration_s + 180)
+        except subprocess.TimeoutExpired:
+            rc = None
+        if rc != 0:
+            raise RuntimeError(f"the vehicle node failed (exit {rc}):\n{vehicle.tail()}")
+    summary = json.loads((s.out / "summary.json").read_text())
+    for name in ("link", "cloud"):
+        path = s.out / f"{name}.json"
+        if path.is_file():
+            summary[name] = json.loads(path.read_text())
+    return summary
+
+
+def shaper_accuracy(link_summary: dict[str, Any]) -> dict[str, Any]:
+    """Per-second achieved uplink rate against the trace over the seconds the queue was busy."""
+    rows = link_summary.get("up", {}).get("seconds", {}).get("rows", [])
+    busy = [r for r in rows if r[3] >= 0.99 and r[2] > 0]
+    errs = [abs(r[1] - r[2]) / r[2] for r in busy]
+    return {
+        "busy_seconds": len(busy),
+        "max_rel_error": max(errs) if errs else None,
+        "mean_rel_error": sum(errs) / len(errs) if errs else None,
+        "within_3pct": sum(e <= 0.03 for e in errs) / len(errs) if errs else None,
+    }

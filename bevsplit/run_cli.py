@@ -1,0 +1,78 @@
+"""``bevsplit demo`` (the three nodes on 127.0.0.1) and ``bevsplit report DIR``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from bevsplit.console import make_console
+
+
+def _fail(message: str) -> typer.Exit:
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(code=2)
+
+
+def demo(
+    duration: float = typer.Option(60.0, "--duration", help="Seconds the vehicle runs."),
+    trace: Path | None = typer.Option(
+        None,
+        "--trace",
+        help="Uplink trace (default: the paper's Porto statistics x --trace-scale).",
+    ),
+    trace_scale: float = typer.Option(
+        4.0, "--trace-scale", help="Scale of the default synthetic trace."
+    ),
+    budget: float = typer.Option(1.0, "--budget", help="Bandwidth budget fraction of the trace."),
+    period_ms: float = typer.Option(2000.0, "--period-ms", help="Camera cycle of the vehicle."),
+    lat_max_ms: float = typer.Option(2000.0, "--lat-max-ms", help="Latency bound."),
+    model: str = typer.Option("nano", "--model", help="Model configuration."),
+    profile: str | None = typer.Option(
+        None, "--profile", help="Profile (default: the vehicle's, nano-cpu)."
+    ),
+    estimator: str = typer.Option(
+        "ewma", "--estimator", help="Bandwidth estimator of the vehicle."
+    ),
+    loss: float = typer.Option(0.0, "--loss", help="Random uplink loss rate."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the trace, the scenes and the link."),
+    out: Path = typer.Option(Path("runs/demo"), "--out", help="Run folder."),
+) -> None:
+    """Start cloud, link shaper and vehicle on 127.0.0.1, run, stop, report."""
+    from bevsplit.demo import DemoSettings, run_demo, shaper_accuracy
+    from common.run_report import write_report
+
+    console = make_console()
+    settings = DemoSettings(
+        duration_s=duration, out=out, trace=trace, trace_scale=trace_scale, budget=budget,
+        period_ms=period_ms, lat_max_ms=lat_max_ms, model=model, profile=profile,
+        estimator=estimator, loss=loss, seed=seed,
+    )  # fmt: skip
+    try:
+        summary = run_demo(settings, say=console.print)
+    except (RuntimeError, ValueError, OSError) as exc:
+        raise _fail(str(exc)) from None
+    write_report(out, console)
+    link = summary.pop("link", {})
+    summary.pop("cloud", None)
+    accuracy = shaper_accuracy(link)
+    (out / "shaper_accuracy.json").write_text(json.dumps(accuracy, indent=2))
+    console.print_json(json.dumps({k: v for k, v in summary.items() if k != "by_config"}))
+    console.print(f"link shaper, uplink rate vs trace over busy seconds: {accuracy}")
+    console.print(f"wrote {out}/ (telemetry.jsonl, summary.json, report.json, timeline.png, ...)")
+
+
+def report(
+    run_dir: Path = typer.Argument(
+        ..., help="A vehicle run folder (telemetry.jsonl, summary.json)."
+    ),
+) -> None:
+    """A run as a latency-breakdown table (report.json) and plots over time (timeline.png)."""
+    from common.run_report import RunReportError, write_report
+
+    try:
+        write_report(run_dir, make_console())
+    except RunReportError as exc:
+        raise _fail(str(exc)) from None
+    typer.echo(f"wrote {run_dir}/report.json and {run_dir}/timeline.png")

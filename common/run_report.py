@@ -1,0 +1,221 @@
+"""A live run as a latency-breakdown table (like the paper's Table 4) and plots over time.
+
+Input: a vehicle run folder (``telemetry.jsonl``, one line per frame, and ``summary.json``). For
+every configuration used it gives the measured mean and spread of each stage (``backbone``;
+``compress`` = clip + quantize + compress on the vehicle; ``upload`` = the fragment train's duration
+at the cloud; ``network`` = the rest of the round trip: one-way delays, queueing and the reply's
+transfer; ``decompress``, ``head`` and ``cpm`` in the cloud; ``inference`` for onboard frames), the
+end-to-end latency, the latency the profile predicted for those frames, the mean prediction error,
+and the counts (frames, violations, lost).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+STAGES: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("backbone", ("backbone_ms",)),
+    ("compress", ("clip_ms", "quantize_ms", "compression_ms")),
+    ("inference", ("inference_ms",)),
+    ("upload", ("upload_ms",)),
+    ("network", ("network_ms",)),
+    ("decompress", ("decompression_ms",)),
+    ("head", ("head_ms",)),
+    ("cpm", ("cpm_ms",)),
+)
+
+
+class RunReportError(ValueError):
+    """A run folder is missing or malformed (names the file and line)."""
+
+
+def load_telemetry(run_dir: Path) -> list[dict[str, Any]]:
+    path = Path(run_dir) / "telemetry.jsonl"
+    if not path.is_file():
+        raise RunReportError(f"{path}: no telemetry in this run folder")
+    records = []
+    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError as exc:
+            raise RunReportError(f"{path}:{lineno}: not JSON: {exc.msg}") from None
+        if not isinstance(rec, dict) or "config" not in rec:
+            raise RunReportError(f"{path}:{lineno}: a telemetry line needs a 'config'")
+        records.append(rec)
+    if not records:
+        raise RunReportError(f"{path}: the run has no frames")
+    return records
+
+
+def _stage_value(rec: dict[str, Any], keys: Sequence[str]) -> float | None:
+    vals = [rec.get(k) for k in keys]
+    if all(v is None for v in vals):
+        return None
+    return float(sum(v for v in vals if v is not None))
+
+
+def _mean_std(values: list[float]) -> tuple[float | None, float | None]:
+    if not values:
+        return None, None
+    return float(np.mean(values)), float(np.std(values)) if len(values) > 1 else None
+
+
+def breakdown(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per configuration, in order of first use."""
+    order: list[str] = []
+    for r in records:
+        if r["config"] not in order:
+            order.append(r["config"])
+    rows = []
+    for key in order:
+        sel = [r for r in records if r["config"] == key]
+        done = [r for r in sel if not r.get("lost") and r.get("e2e_ms") is not None]
+        row: dict[str, Any] = {
+            "config": key,
+            "frames": len(sel),
+            "delivered": len(done),
+            "lost": sum(1 for r in sel if r.get("lost")),
+            "violations": sum(1 for r in sel if r.get("violation")),
+        }
+        for name, keys in STAGES:
+            mean, std = _mean_std([v for r in done if (v := _stage_value(r, keys)) is not None])
+            row[f"{name}_ms"] = mean
+            row[f"{name}_std_ms"] = std
+        row["e2e_ms"], row["e2e_std_ms"] = _mean_std([float(r["e2e_ms"]) for r in done])
+        pairs = [
+            (float(r["e2e_ms"]), float(r["predicted_ms"]))
+            for r in done
+            if r.get("predicted_ms") is not None
+        ]
+        row["predicted_ms"] = float(np.mean([p for _, p in pairs])) if pairs else None
+        row["mean_abs_prediction_error_ms"] = (
+            float(np.mean([abs(a - p) for a, p in pairs])) if pairs else None
+        )
+        row["mean_prediction_error_ms"] = (
+            float(np.mean([a - p for a, p in pairs])) if pairs else None
+        )
+        row["kbytes"] = float(np.mean([r.get("bytes", 0) for r in done])) / 1e3 if done else None
+        rows.append(row)
+    return rows
+
+
+def print_breakdown(rows: list[dict[str, Any]], title: str, console=None) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = console or Console()
+    table = Table(title=title)
+    cols = (
+        ["config", "frames", "viol.", "lost"]
+        + [n for n, _ in STAGES]
+        + ["e2e", "predicted", "|err|", "kB"]
+    )
+    for c in cols:
+        table.add_column(c, justify="right", no_wrap=c == "config")
+
+    def f(mean: float | None, std: float | None = None) -> str:
+        if mean is None:
+            return "-"
+        return f"{mean:.1f}" + (f" ±{std:.1f}" if std is not None else "")
+
+    for r in rows:
+        table.add_row(
+            r["config"],
+            str(r["frames"]),
+            str(r["violations"]),
+            str(r["lost"]),
+            *(f(r[f"{n}_ms"], r[f"{n}_std_ms"]) for n, _ in STAGES),
+            f(r["e2e_ms"], r["e2e_std_ms"]),
+            f(r["predicted_ms"]),
+            f(r["mean_abs_prediction_error_ms"]),
+            f(r["kbytes"]),
+        )
+    table.caption = "ms, mean ±std over delivered frames; predicted: the profile's Equation-4 latency at the estimated bandwidth"
+    console.print(table)
+
+
+def plot_timeline(records: list[dict[str, Any]], lat_max_ms: float | None, path: Path) -> Path:
+    """Bandwidth (true, estimated, measured), chosen configuration and latency against time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t0 = min(float(r["capture_time"]) for r in records)
+    t = np.array([float(r["capture_time"]) - t0 for r in records])
+
+    def col(key: str) -> np.ndarray:
+        return np.array([np.nan if r.get(key) is None else float(r[key]) for r in records])
+
+    fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    if np.isfinite(col("bw_true_mbps")).any():
+        a1.step(
+            t, col("bw_true_mbps"), where="post", label="true (trace x budget)", color="k", lw=1
+        )
+    a1.plot(t, col("bw_estimate_mbps"), "o-", ms=2.5, lw=1, label="estimate (used by optPar)")
+    a1.plot(t, col("bw_sample_mbps"), "x", ms=3, label="measured goodput sample")
+    a1.set_ylabel("uplink Mbit/s")
+    a1.legend(fontsize=7)
+    a1.grid(alpha=0.3)
+    keys = sorted({r["config"] for r in records}, key=_config_order)
+    idx = {k: i for i, k in enumerate(keys)}
+    a2.plot(t, [idx[r["config"]] for r in records], "s", ms=3)
+    a2.set_yticks(range(len(keys)), keys, fontsize=7)
+    a2.set_ylabel("configuration")
+    a2.grid(alpha=0.3)
+    e2e = col("e2e_ms")
+    lost = np.array([bool(r.get("lost")) for r in records])
+    viol = np.array([bool(r.get("violation")) for r in records])
+    ok = ~lost & ~viol
+    a3.plot(t[ok], e2e[ok], "o", ms=2.5, label="within bound")
+    a3.plot(t[viol & ~lost], e2e[viol & ~lost], "o", ms=3, color="tab:red", label="violation")
+    if lost.any():
+        y = lat_max_ms if lat_max_ms else np.nanmax(e2e) if np.isfinite(e2e).any() else 1.0
+        a3.plot(t[lost], np.full(lost.sum(), y), "x", color="tab:red", label="lost")
+    if lat_max_ms:
+        a3.axhline(lat_max_ms, color="k", ls="--", lw=1, label="lat_max")
+    a3.set_ylabel("end-to-end ms")
+    a3.set_xlabel("time since first capture (s)")
+    a3.legend(fontsize=7)
+    a3.grid(alpha=0.3)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _config_order(key: str) -> tuple[int, int, str]:
+    if key.startswith("split="):
+        split, prec = key[len("split=") :].split(",")
+        return (0, int(split), prec)
+    return (1, 0, key)
+
+
+def write_report(run_dir: Path, console=None) -> dict[str, Any]:
+    """Print the breakdown, write ``report.json`` and ``timeline.png`` into the run folder."""
+    run_dir = Path(run_dir)
+    records = load_telemetry(run_dir)
+    summary_path = run_dir / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+    lat_max = summary.get("lat_max_ms")
+    rows = breakdown(records)
+    print_breakdown(rows, f"run {run_dir}: {len(records)} frames, lat_max {lat_max} ms", console)
+    plot_timeline(records, lat_max, run_dir / "timeline.png")
+    report = {"breakdown": rows, "summary": summary}
+    (run_dir / "report.json").write_text(json.dumps(report, indent=2, default=_json_default))
+    return report
+
+
+def _json_default(v: Any) -> Any:
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    raise TypeError(type(v).__name__)
