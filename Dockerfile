@@ -1,0 +1,36 @@
+# bevsplit: one image for the three nodes (cloud, link, vehicle); docker-compose.yml runs them.
+FROM python:3.11-slim-bookworm
+
+# Build tools for the draft-API libzmq (ZeroMQ's udp:// transport, RADIO/DISH) and pyzmq against it.
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends build-essential cmake pkg-config dpkg-dev \
+    && rm -rf /var/lib/apt/lists/*
+
+WORKDIR /opt/bevsplit
+# torch is pinned to 2.13.0. PyPI's default build of it is the CUDA one (several GB); pass
+# --build-arg TORCH_INDEX_URL=<PyTorch's CPU wheel index> for the CPU-only build.
+ARG TORCH_INDEX_URL=
+RUN python -m venv /opt/venv \
+    && /opt/venv/bin/pip install --no-cache-dir ${TORCH_INDEX_URL:+--index-url "$TORCH_INDEX_URL"} torch==2.13.0
+
+COPY pyproject.toml README.md ./
+COPY bevsplit ./bevsplit
+COPY common ./common
+COPY vehicle ./vehicle
+COPY cloud ./cloud
+COPY link ./link
+COPY asn1 ./asn1
+COPY scripts ./scripts
+RUN /opt/venv/bin/pip install --no-cache-dir . \
+    && bash scripts/build-zmq-draft.sh /opt/venv \
+    && bash scripts/install-nuscenes.sh /opt/venv
+
+ENV PATH=/opt/venv/bin:$PATH \
+    OMP_NUM_THREADS=1 \
+    PYTHONUNBUFFERED=1
+# The uplink trace the compose link replays: the paper's Porto statistics x 4 (mean 103.2, std 48.4
+# Mbit/s, 654 s at 1 Hz), the same as `bevsplit demo`'s default.
+RUN mkdir -p /opt/bevsplit/traces \
+    && bevsplit trace synth --mean 103.2 --std 48.4 --out /opt/bevsplit/traces/porto-x4.csv >/dev/null
+
+CMD ["bevsplit", "--help"]

@@ -1,0 +1,52 @@
+# bevsplit end to end: vehicle -> link shaper -> cloud, each node a container of the same image.
+#   docker compose up --build        (the vehicle's run lands in ./runs/vehicle)
+# Every node is configured by its BEVSPLIT_<NODE>_* environment variables (pydantic settings; the
+# names are the CLI flags'). tests/test_compose.py runs these services' commands as local processes
+# with the service names mapped to 127.0.0.1, so this file cannot drift from the code.
+
+x-node: &node
+  build: .
+  image: bevsplit:latest
+
+services:
+  cloud:
+    <<: *node
+    command: ["bevsplit", "cloud", "serve"]
+    environment:
+      BEVSPLIT_CLOUD_LISTEN: udp://0.0.0.0:47001
+      BEVSPLIT_CLOUD_STATUS: tcp://0.0.0.0:47101
+      BEVSPLIT_CLOUD_PUB: tcp://0.0.0.0:47201
+      BEVSPLIT_CLOUD_MODEL: nano
+      BEVSPLIT_CLOUD_THREADS: "1"
+
+  link:
+    <<: *node
+    command: ["bevsplit", "link", "run"]
+    depends_on: [cloud]
+    environment:
+      BEVSPLIT_LINK_VEHICLE_LISTEN: udp://0.0.0.0:47000
+      BEVSPLIT_LINK_CLOUD: udp://cloud:47001
+      BEVSPLIT_LINK_STATUS: tcp://0.0.0.0:47100
+      BEVSPLIT_LINK_UP_TRACE: /opt/bevsplit/traces/porto-x4.csv
+      BEVSPLIT_LINK_UP_BUDGET: "1.0"
+      BEVSPLIT_LINK_UP_DELAY_MS: "5"
+      BEVSPLIT_LINK_UP_QUEUE_BYTES: "67108864"
+      BEVSPLIT_LINK_DOWN_MBPS: "50"
+      BEVSPLIT_LINK_DOWN_DELAY_MS: "5"
+
+  vehicle:
+    <<: *node
+    command: ["bevsplit", "vehicle", "run"]
+    depends_on: [cloud, link]
+    environment:
+      BEVSPLIT_VEHICLE_CLOUD: udp://link:47000
+      BEVSPLIT_VEHICLE_STATUS: tcp://0.0.0.0:47102
+      BEVSPLIT_VEHICLE_MODEL: nano
+      BEVSPLIT_VEHICLE_THREADS: "1"
+      BEVSPLIT_VEHICLE_PERIOD_MS: "2000"
+      BEVSPLIT_VEHICLE_LAT_MAX_MS: "2000"
+      BEVSPLIT_VEHICLE_DURATION_S: "120"
+      BEVSPLIT_VEHICLE_TRACE: /opt/bevsplit/traces/porto-x4.csv
+      BEVSPLIT_VEHICLE_OUT: /runs/vehicle
+    volumes:
+      - ./runs:/runs

@@ -1,0 +1,127 @@
+"""docker-compose.yml run without an engine: each service's command as a local process.
+
+Service names become 127.0.0.1, 0.0.0.0 binds become 127.0.0.1, the compose ports are remapped to
+free ones, the image's paths to this test's folder, and the model to the small ``test``
+configuration; everything else (commands, variable names, URLs) is the file's own.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+COMPOSE = ROOT / "docker-compose.yml"
+
+
+def _free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _load() -> dict:
+    return yaml.safe_load(COMPOSE.read_text())
+
+
+def test_compose_declares_the_three_nodes_from_one_image():
+    services = _load()["services"]
+    assert set(services) == {"cloud", "link", "vehicle"}
+    for name, svc in services.items():
+        assert svc["command"][:3] == ["bevsplit", name, "serve" if name == "cloud" else "run"]
+        assert svc["build"] == "." and svc["image"] == "bevsplit:latest"
+        assert all(k.startswith(f"BEVSPLIT_{name.upper()}_") for k in svc["environment"])
+    assert "./runs:/runs" in services["vehicle"]["volumes"]
+    assert (ROOT / "Dockerfile").is_file()
+
+
+def _localise(services: dict, tmp: Path, trace: Path) -> dict[str, dict[str, str]]:
+    ports: dict[str, int] = {}
+    envs: dict[str, dict[str, str]] = {}
+    names = "|".join(map(re.escape, services))
+
+    def remap(value: str) -> str:
+        value = re.sub(rf"(udp|tcp)://({names}|0\.0\.0\.0)(?=:)", r"\1://127.0.0.1", value)
+
+        def port(m: re.Match) -> str:
+            key = f"{m.group(1)}:{m.group(2)}"
+            if key not in ports:
+                kind = socket.SOCK_DGRAM if m.group(1).startswith("udp") else socket.SOCK_STREAM
+                ports[key] = _free_port(kind)
+            return f"{m.group(1)}://127.0.0.1:{ports[key]}"
+
+        value = re.sub(r"(udp|tcp)://127\.0\.0\.1:(\d+)", port, value)
+        value = value.replace("/opt/bevsplit/traces/porto-x4.csv", str(trace))
+        return value.replace("/runs/", f"{tmp}/runs/")
+
+    for name, svc in services.items():
+        env = {k: remap(str(v)) for k, v in svc["environment"].items()}
+        for key in env:
+            if key.endswith("_MODEL"):
+                env[key] = "test"
+        envs[name] = env
+    return envs
+
+
+def test_compose_services_run_as_local_processes(tmp_path):
+    from common.traces import synth_trace, write_csv
+
+    services = _load()["services"]
+    trace = tmp_path / "trace.csv"
+    write_csv(synth_trace(mean_mbps=60, std_mbps=20, duration_s=60, seed=1), trace)
+    envs = _localise(services, tmp_path, trace)
+    envs["vehicle"].update(
+        BEVSPLIT_VEHICLE_DURATION_S="6", BEVSPLIT_VEHICLE_PERIOD_MS="400", BEVSPLIT_VEHICLE_LAT_MAX_MS="800"
+    )  # fmt: skip
+    exe = shutil.which("bevsplit", path=str(Path(sys.executable).parent)) or "bevsplit"
+    procs: dict[str, subprocess.Popen] = {}
+    logs = {}
+    try:
+        for name in ("cloud", "link", "vehicle"):  # the depends_on order
+            cmd = [exe, *services[name]["command"][1:]]
+            logs[name] = (tmp_path / f"{name}.log").open("w")
+            env = {k: v for k, v in os.environ.items() if not k.startswith("BEVSPLIT_")}
+            procs[name] = subprocess.Popen(
+                cmd, env={**env, **envs[name]}, stdout=logs[name], stderr=subprocess.STDOUT
+            )
+            if name == "cloud":
+                from common.status import request_status
+
+                url = envs["cloud"]["BEVSPLIT_CLOUD_STATUS"]
+                deadline = time.monotonic() + 60
+                while True:
+                    try:
+                        request_status(url, timeout_s=0.5)
+                        break
+                    except TimeoutError:
+                        assert procs["cloud"].poll() is None, (tmp_path / "cloud.log").read_text()
+                        assert time.monotonic() < deadline, "the cloud never answered"
+        assert procs["vehicle"].wait(timeout=120) == 0, (tmp_path / "vehicle.log").read_text()
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in procs.values():
+            try:
+                p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        for f in logs.values():
+            f.close()
+    out = Path(envs["vehicle"]["BEVSPLIT_VEHICLE_OUT"])
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] >= 8
+    assert summary["delivered"] >= summary["frames"] - 2
+    lines = [json.loads(x) for x in (out / "telemetry.jsonl").read_text().splitlines()]
+    hybrid = [r for r in lines if r["config"] != "onboard" and not r["lost"]]
+    assert hybrid and all(r["objects"] is not None for r in hybrid)
