@@ -18,11 +18,12 @@ from the cloud (:meth:`~VehicleController.on_reply`) and calls :meth:`~VehicleCo
   when the reply came too late for its frame (it still says what the link carried, and that the
   cloud is alive).
 - **Online correction.** The latency model's terms of each configuration are exponentially
-  weighted averages that start at the profile's values and move to what is measured: local time
-  (the vehicle's stages), cloud time (the cloud's residence: queueing plus its stages), payload
-  (bits on the wire) and the bandwidth-independent rest of the round trip (``rtt - residence -
-  (last - first arrival)``: both one-way delays and the first datagram's transmission), which
-  stands in for the profile's downlink term. Configurations never run keep the profile's values.
+  weighted averages that start at the profile's values and move to what is measured: the local
+  time (the vehicle's stages) and the payload (bits on the wire) when a frame is sent; from its
+  reply the cloud time (the cloud's residence: queueing plus its stages) and the
+  bandwidth-independent rest of the round trip (``rtt - residence - (last - first arrival)``: both
+  one-way delays and the first datagram's transmission), which stands in for the profile's
+  downlink term. Configurations never run keep the profile's values.
 - **Fallback.** When ``fallback_after`` cycles in a row pass without any message from the cloud
   while frames were outstanding, the vehicle runs the whole model onboard (``config ==
   "onboard"``, ``fallback`` true) and sends a probe every cycle; the first message from the cloud
@@ -67,7 +68,8 @@ class ConfigEstimate:
     downlink_ms: float
     payload_bits: float
     downlink_payload_bits: float | None = None
-    samples: int = 0  # measurements folded in
+    samples: int = 0  # measurements folded in (of the most measured term)
+    samples_by_term: dict[str, int] = field(default_factory=dict, compare=False)
 
     @classmethod
     def from_profile(cls, c: ConfigProfile) -> ConfigEstimate:
@@ -337,6 +339,12 @@ class VehicleController:
         )
         self._outstanding_in_cycle = True
         self.stats.frames += 1
+        # What the vehicle measured itself corrects the profile at once, reply or not.
+        self._correct(
+            decision.profile_key,
+            local_ms=math.fsum(local.values()),
+            payload_bits=(frame_bytes + self.config.header_bytes * fragments) * 8,
+        )
 
     def onboard_done(
         self,
@@ -421,13 +429,7 @@ class VehicleController:
             self.stats.late_replies += 1
         if rtt_ms is not None and r.residence_ms is not None and r.upload_ms is not None:
             r.network_ms = max(0.0, rtt_ms - r.residence_ms - r.upload_ms)
-        self._correct(
-            entry.profile_key,
-            local_ms=math.fsum(r.local.values()),
-            cloud_ms=r.residence_ms,
-            payload_bits=(r.bytes + self.config.header_bytes * r.fragments) * 8,
-            downlink_ms=r.network_ms,
-        )
+        self._correct(entry.profile_key, cloud_ms=r.residence_ms, downlink_ms=r.network_ms)
         return r
 
     def _sample(self, reply: Reply, now: float) -> float | None:
@@ -494,4 +496,9 @@ class VehicleController:
             if value is None or not math.isfinite(value) or value < 0:
                 continue
             upd[name] = (1 - a) * getattr(est, name) + a * value
-        self.estimates[key] = replace(est, samples=est.samples + 1, **upd)
+        counts = dict(est.samples_by_term)
+        for name in upd:
+            counts[name] = counts.get(name, 0) + 1
+        self.estimates[key] = replace(
+            est, samples=max(counts.values(), default=0), samples_by_term=counts, **upd
+        )
