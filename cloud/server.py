@@ -263,6 +263,10 @@ class CloudServer:
         except DatagramError as exc:
             self._drop(f"datagram:{exc.reason.value}")
             return []
+        keys = self.pipeline.decoder.hmac_keys
+        if keys is not None and d.vehicle_id not in keys:  # no key: its frames cannot verify
+            self._drop("unknown_vehicle")
+            return []
         state = self._vehicle(d.vehicle_id, now)
         if state is None:
             self._drop("too_many_vehicles")
