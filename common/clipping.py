@@ -15,11 +15,14 @@ Two ways to find the thresholds:
   ``p``-th percentile lies between the tensor's exact ``(p - 100 eps)``-th and ``(p + 100 eps)``-th
   percentiles. It is a bound on the *rank* (which fraction of the tensor falls below the threshold),
   not on the value. :func:`rank_error_bound` returns ``100 eps`` in percentile points; the defaults
-  (``m = 2**20``, ``delta = 1e-6``) give 0.26 percentile points.
+  (``m = 2**16``, ``delta = 1e-6``) give 1.05 percentile points: the estimated 10th percentile lies
+  between the exact 8.95th and 11.05th (and 2**20 would give 0.26). Both percentiles come from one
+  partition of the sample (about 2.5 ms for 2**16 elements on one core).
 
 :func:`clip_thresholds` picks the method: the estimate when the tensor has more than
-``ClipConfig.exact_max_elements`` elements (the sample is then much smaller than the tensor), the
-exact percentiles otherwise. Non-finite values (NaN, +-inf) are rejected with :class:`ClipError`: a
+``ClipConfig.exact_max_elements`` elements (default 2**18 = 256 Ki, so the sample is at most a
+quarter of the tensor), the exact percentiles otherwise (about 1.5 ms per 100 Ki elements). A
+``nano`` split-1 feature (2.75 Mi elements) costs about 2.5 ms instead of about 30 ms exact. Non-finite values (NaN, +-inf) are rejected with :class:`ClipError`: a
 percentile of a tensor holding NaN is meaningless, and the codec refuses such features anyway.
 """
 
@@ -46,9 +49,9 @@ class ClipConfig:
 
     low: float = 10.0
     high: float = 90.0
-    sample_size: int = 1 << 20
+    sample_size: int = 1 << 16
     delta: float = 1e-6
-    exact_max_elements: int = 1 << 22
+    exact_max_elements: int = 1 << 18
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -99,7 +102,7 @@ def exact_thresholds(x: np.ndarray, low: float, high: float) -> ClipThresholds:
 
 
 def estimate_thresholds(
-    x: np.ndarray, low: float, high: float, *, sample_size: int = 1 << 20, seed: int = 0
+    x: np.ndarray, low: float, high: float, *, sample_size: int = 1 << 16, seed: int = 0
 ) -> ClipThresholds:
     """Percentiles of a seeded uniform sample (with replacement) of ``sample_size`` elements.
 

@@ -1,16 +1,18 @@
 """The feature frame: what the vehicle sends the cloud for one camera cycle (sans-IO).
 
 Encoding is the paper's Algorithm 2 after the backbone: every tensor is turned into float32
-(fp8 inputs are dequantized with their scale first), percentile-clipped (:mod:`common.clipping`),
-quantized to the frame's precision (:mod:`common.quantization`) and compressed losslessly in chunks
-(:mod:`common.compression`). Decoding checks everything before it allocates and returns float32
+(fp8 inputs are dequantized with their scale first), checked finite (its min and max), percentile-
+clipped (:mod:`common.clipping`), quantized to the frame's precision (:mod:`common.quantization`),
+optionally byte-shuffled, and compressed losslessly in chunks (:mod:`common.compression`). The
+default :class:`CodecConfig` is clip 10/90 (sampled percentiles above 256 Ki elements) + zstandard
+level 1, no filter; the paper's setting is ``CodecConfig(compression=CompressionConfig("zlib"))``. Decoding checks everything before it allocates and returns float32
 tensors (Algorithm 3, lines 1-2).
 
 Frame layout (all integers big-endian)::
 
     offset  size  field
     0       4     magic  b"BSFR"
-    4       1     format version (1)
+    4       1     format version (2; version 1 had no ``filter`` field and is refused)
     5       1     integrity kind: 0 = CRC32 (4-byte tag), 1 = HMAC-SHA256 (32-byte tag)
     6       2     reserved, must be 0
     8       4     vehicle id (uint32; repeated in the header, must match)
@@ -31,6 +33,9 @@ Header fields (msgpack map, string keys; every one required, nothing else allowe
 ``precision``  ``"fp32"`` | ``"fp16"`` | ``"fp8"``
 ``codec``      ``"none"`` | ``"zlib"`` | ``"zstd"`` | ``"lz4"``
 ``level``      int or nil, the codec level used (informational)
+``filter``     ``"none"`` | ``"shuffle"``: the byte filter applied to every chunk before the
+               codec (``shuffle``: bytes grouped by significance over the wire dtype's elements;
+               the identity for fp8; ``chunk`` must then be a multiple of the dtype's size)
 ``chunk``      int, raw bytes per compression chunk (4 KiB .. 64 MiB)
 ``clip_pct``   nil (no clipping) or [low, high] percentiles
 ``tensors``    list of maps, in the model's order: ``name`` (str, ``[A-Za-z0-9_.:/-]``, at most
@@ -76,6 +81,7 @@ import numpy as np
 from common.clipping import ClipConfig, ClipError, clip, clip_thresholds
 from common.compression import (
     CODECS,
+    FILTERS,
     MAX_CHUNK_BYTES,
     MIN_CHUNK_BYTES,
     CompressionConfig,
@@ -90,11 +96,12 @@ from common.quantization import (
     QuantizationError,
     choose_scale,
     dequantize,
+    fp8_to_float32,
     quantize,
 )
 
 MAGIC = b"BSFR"
-VERSION = 1
+VERSION = 2
 KIND_CRC32 = 0
 KIND_HMAC_SHA256 = 1
 TAG_BYTES = {KIND_CRC32: 4, KIND_HMAC_SHA256: 32}
@@ -112,6 +119,7 @@ _HEADER_KEYS = frozenset(
         "precision",
         "codec",
         "level",
+        "filter",
         "chunk",
         "clip_pct",
         "tensors",
@@ -184,6 +192,7 @@ class FrameHeader:
     precision: str
     codec: str
     level: int | None
+    filter: str
     chunk_bytes: int
     clip_percentiles: tuple[float, float] | None
     tensors: tuple[TensorEntry, ...]
@@ -242,7 +251,12 @@ class DecodedFrame:
 
 @dataclass(frozen=True)
 class CodecConfig:
-    """Vehicle-side settings: clipping (``None`` turns it off) and compression."""
+    """Vehicle-side settings: clipping (``None`` turns it off) and compression.
+
+    Defaults: clip 10/90 (:class:`ClipConfig`), zstandard level 1 without a filter
+    (:class:`CompressionConfig`): the setting that keeps encode below ``nano``'s split-1 local
+    compute (``bevsplit bench fragments``). Paper-like: ``compression=CompressionConfig("zlib")``.
+    """
 
     clip: ClipConfig | None = field(default_factory=ClipConfig)
     compression: CompressionConfig = field(default_factory=CompressionConfig)
@@ -255,9 +269,13 @@ def _as_float32(name: str, tensor: Any, scale: float) -> np.ndarray:
     t = torch.as_tensor(tensor).detach().cpu()
     if not t.is_floating_point():
         raise FrameEncodeError(f"tensor {name!r} has dtype {t.dtype}; expected a float dtype")
+    if t.dtype == torch.float8_e4m3fn:
+        return fp8_to_float32(t.contiguous().view(torch.uint8).numpy(), float(scale))
     if t.dtype != torch.float32:
-        t = t.float()
-    if scale != 1.0:
+        t = t.float()  # a new tensor: scaling it in place touches nothing of the caller's
+        if scale != 1.0:
+            t.mul_(float(scale))
+    elif scale != 1.0:
         t = t * float(scale)
     return t.contiguous().numpy()
 
@@ -336,29 +354,29 @@ class FrameEncoder:
                 )
             t1 = time.perf_counter()
             t_prep += t1 - t0
+            # min and max propagate NaN and show +-inf: both finite <=> every element finite.
+            lo, hi = float(x.min()), float(x.max())
+            if not (math.isfinite(lo) and math.isfinite(hi)):
+                raise FrameEncodeError(f"tensor {name!r} holds NaN or infinite values")
             clip_pair: tuple[float, float] | None = None
             if cfg.clip is not None:
                 try:
                     th = clip_thresholds(x, cfg.clip)
                 except ClipError as exc:
                     raise FrameEncodeError(f"tensor {name!r}: {exc}") from None
-                x = clip(x, th)
+                if th.low > lo or th.high < hi:  # otherwise clipping changes nothing
+                    x = clip(x, th)
                 lo, hi = th.low, th.high
                 clip_pair = (lo, hi)
-            else:
-                lo, hi = float(x.min()), float(x.max())
-            # The estimate checked only its sample; the clipped or raw tensor is checked in full.
-            if not (math.isfinite(lo) and math.isfinite(hi)) or not np.isfinite(x).all():
-                raise FrameEncodeError(f"tensor {name!r} holds NaN or infinite values")
             t2 = time.perf_counter()
             t_clip += t2 - t1
             try:
-                q = quantize(x, precision, choose_scale(precision, lo, hi))
+                q = quantize(x, precision, choose_scale(precision, lo, hi), value_range=(lo, hi))
             except QuantizationError as exc:
                 raise FrameEncodeError(f"tensor {name!r}: {exc}") from None
             t3 = time.perf_counter()
             t_quant += t3 - t2
-            chunks = self._compressor.compress(q.tobytes_view())
+            chunks = self._compressor.compress(q.tobytes_view(), q.data.itemsize)
             t_comp += time.perf_counter() - t3
             length = sum(len(c) for c in chunks)
             entries.append(
@@ -393,6 +411,7 @@ class FrameEncoder:
             "precision": precision,
             "codec": comp.codec,
             "level": comp.level,
+            "filter": comp.filter,
             "chunk": comp.chunk_bytes,
             "clip_pct": [cfg.clip.low, cfg.clip.high] if cfg.clip is not None else None,
             "tensors": entries,
@@ -527,6 +546,7 @@ def parse_header(
     level = h["level"]
     if level is not None and (not isinstance(level, int) or isinstance(level, bool)):
         raise _fail("header_field", f"level must be nil or an int, got {level!r}")
+    filt = _str_choice(h, "filter", FILTERS)
     chunk = _int(h, "chunk", MIN_CHUNK_BYTES, MAX_CHUNK_BYTES, "")
     clip_pct = _pair(h["clip_pct"], "clip_pct")
     if clip_pct is not None and not (clip_pct[0] >= 0.0 and clip_pct[1] <= 100.0):
@@ -544,6 +564,8 @@ def parse_header(
     if not isinstance(tensors_raw, list) or not 1 <= len(tensors_raw) <= limits.max_tensors:
         raise _fail("header_field", f"tensors must be a list of 1..{limits.max_tensors} maps")
     wire_dtype = WIRE_DTYPES[precision]
+    if filt == "shuffle" and chunk % ITEMSIZE[wire_dtype]:
+        raise _fail("header_field", f"shuffled chunks of {chunk} bytes split {wire_dtype} elements")
     entries: list[TensorEntry] = []
     names: set[str] = set()
     offset = 0
@@ -618,6 +640,7 @@ def parse_header(
         precision=precision,
         codec=codec,
         level=level,
+        filter=filt,
         chunk_bytes=chunk,
         clip_percentiles=clip_pct,
         tensors=tuple(entries),
@@ -720,7 +743,14 @@ class FrameDecoder:
                 pos += c
             buf = bytearray(entry.raw_length)
             try:
-                self._compressor.decompress_into(buf, header.codec, chunks, raw_sizes)
+                self._compressor.decompress_into(
+                    buf,
+                    header.codec,
+                    chunks,
+                    raw_sizes,
+                    filter=header.filter,
+                    itemsize=ITEMSIZE[entry.dtype],
+                )
             except CompressionError as exc:
                 raise _fail("decompress", f"tensor {entry.name!r}: {exc}") from None
             if self.check_finite and _has_non_finite(buf, entry.dtype):

@@ -138,3 +138,35 @@ def test_property_clip_output_within_thresholds(x, low, span):
     assert np.all(y >= np.float32(th.low)) and np.all(y <= np.float32(th.high))
     # The thresholds lie within the data's range.
     assert x.min() <= th.low and th.high <= x.max()
+
+
+def test_default_threshold_and_its_bound():
+    """Defaults: exact up to 256 Ki elements, then a 64 Ki sample with a 1.05-point rank bound."""
+    cfg = ClipConfig()
+    assert (cfg.exact_max_elements, cfg.sample_size, cfg.delta) == (1 << 18, 1 << 16, 1e-6)
+    eps = rank_error_bound(cfg.sample_size, cfg.delta)
+    assert eps == pytest.approx(100 * math.sqrt(math.log(2e6) / (2 * (1 << 16))))
+    assert 1.05 < eps < 1.06
+    rng = np.random.default_rng(3)
+    at = rng.standard_normal(1 << 18).astype(np.float32)
+    assert clip_thresholds(at, cfg).method == "exact"
+    above = np.maximum(rng.standard_normal((1 << 18) + 1).astype(np.float32), 0)
+    for seed in range(3):
+        th = clip_thresholds(above, ClipConfig(seed=seed))
+        assert th.method == "estimate"
+        for p, v in ((10, th.low), (90, th.high)):
+            lo_bound, hi_bound = np.percentile(above, [max(p - eps, 0), min(p + eps, 100)])
+            assert lo_bound <= v <= hi_bound, (seed, p, v, lo_bound, hi_bound)
+
+
+@pytest.mark.parametrize("name", ["normal", "relu", "heavy_tail", "discrete", "sorted"])
+def test_default_estimate_within_bound_on_a_split1_sized_tensor(name):
+    """A ``nano`` split-1 feature has 2.75 Mi elements; here 3 Mi of each distribution."""
+    x = _distributions(3 << 20)[name]
+    cfg = ClipConfig()
+    eps = rank_error_bound(cfg.sample_size, cfg.delta)
+    th = clip_thresholds(x, cfg)
+    assert th.method == "estimate"
+    for p, v in ((10, th.low), (90, th.high)):
+        lo_bound, hi_bound = np.percentile(x, [max(p - eps, 0), min(p + eps, 100)])
+        assert lo_bound <= v <= hi_bound, (name, p, v, lo_bound, hi_bound)

@@ -19,6 +19,7 @@ from common.clipping import ClipConfig
 from common.codec import (
     MAGIC,
     PREFIX_BYTES,
+    VERSION,
     CodecConfig,
     FrameDecodeError,
     FrameDecoder,
@@ -27,8 +28,17 @@ from common.codec import (
     FrameLimits,
     parse_header,
 )
-from common.compression import CODECS, CompressionConfig, CompressionError, decompress_chunk
-from common.quantization import FP8_E4M3_MAX, FP16_MAX
+from common.compression import (
+    CODECS,
+    FILTERS,
+    CompressionConfig,
+    CompressionError,
+    Compressor,
+    decompress_chunk,
+    shuffle_bytes,
+    unshuffle_into,
+)
+from common.quantization import FP8_E4M3_MAX, FP16_MAX, fp8_to_float32, quantize
 
 KEY = b"k" * 32
 META = {"scene": "synthetic", "timestamp_us": 1_700_000_000_000_000, "ego": [0.0, 1.0, 2.0]}
@@ -82,15 +92,17 @@ def _max_error_ok(got: torch.Tensor, ref: torch.Tensor, precision: str, scale: f
     return bool((err <= ref.abs() * 2.0**-4 + scale * 2.0**-10 + 1e-12).all())
 
 
+@pytest.mark.parametrize("filt", FILTERS)
 @pytest.mark.parametrize("codec", CODECS)
 @pytest.mark.parametrize("precision", ["fp32", "fp16", "fp8"])
 @pytest.mark.parametrize("clip", [True, False])
-def test_round_trip_synthetic(codec, precision, clip):
+def test_round_trip_synthetic(codec, precision, clip, filt):
     feats = _feats()
-    enc = _encode(feats, precision, codec, clip)
+    enc = _encode(feats, precision, codec, clip, filter=filt)
     dec = FrameDecoder().decode(enc.data)
     h = dec.header
     assert (h.vehicle_id, h.seq, h.split, h.precision, h.codec) == (7, 42, 2, precision, codec)
+    assert h.filter == filt
     assert (h.capture_time, h.send_time) == (100.25, 100.5)
     assert h.meta == META
     assert list(dec.tensors) == ["x", "c3"]
@@ -121,7 +133,7 @@ def test_clipping_helps_compression():
 def test_frame_prefix_layout():
     enc = _encode(_feats(), "fp16", "lz4")
     magic, version, kind, reserved, vid, hlen, plen = struct.unpack_from(">4sBBHIIQ", enc.data)
-    assert (magic, version, kind, reserved, vid) == (MAGIC, 1, 0, 0, 7)
+    assert (magic, version, kind, reserved, vid) == (MAGIC, 2, 0, 0, 7) and VERSION == 2
     assert PREFIX_BYTES == 24
     assert len(enc.data) == 24 + hlen + plen + 4
     assert zlib.crc32(enc.data[:-4]) == struct.unpack(">I", enc.data[-4:])[0]
@@ -213,7 +225,7 @@ def test_hmac_policy():
 def _frame(header: dict, payload: bytes, *, vid: int = 7, hlen_delta: int = 0) -> bytes:
     """A frame with an arbitrary header and a valid CRC (so the decoder reaches the header)."""
     hb = msgpack.packb(header, use_bin_type=True)
-    body = struct.pack(">4sBBHIIQ", MAGIC, 1, 0, 0, vid, len(hb) + hlen_delta, len(payload))
+    body = struct.pack(">4sBBHIIQ", MAGIC, VERSION, 0, 0, vid, len(hb) + hlen_delta, len(payload))
     body += hb + payload
     return body + struct.pack(">I", zlib.crc32(body))
 
@@ -254,6 +266,12 @@ def test_crafted_valid_frame_decodes():
         (lambda h: h["tensors"][0].update(scale=2.0), "header_field"),
         (lambda h: h["tensors"][0].update(clip=[2.0, 1.0]), "header_field"),
         (lambda h: h.update(tensors=[]), "header_field"),
+        (lambda h: h.pop("filter"), "header_field"),
+        (lambda h: h.update(filter="bitshuffle"), "header_field"),
+        (lambda h: h.update(filter=None), "header_field"),
+        (lambda h: h.update(filter=1), "header_field"),
+        (lambda h: h.update(filter=b"shuffle"), "header_field"),
+        (lambda h: h.update(filter="shuffle", chunk=(64 << 10) + 2), "header_field"),
     ],
 )
 def test_crafted_headers_are_refused_with_a_reason(mutate, reason):
@@ -268,7 +286,8 @@ def test_prefix_checks():
     dec = FrameDecoder()
     assert _reasons(good[:20], dec) == "truncated"
     assert _reasons(b"XXXX" + good[4:], dec) == "bad_magic"
-    assert _reasons(good[:4] + b"\x02" + good[5:], dec) == "bad_version"
+    assert _reasons(good[:4] + b"\x01" + good[5:], dec) == "bad_version"  # no filter field
+    assert _reasons(good[:4] + b"\x03" + good[5:], dec) == "bad_version"
     assert _reasons(good[:5] + b"\x07" + good[6:], dec) == "bad_integrity_kind"
     assert _reasons(good[:6] + b"\x00\x01" + good[8:], dec) == "reserved_nonzero"
     assert _reasons(good + b"\x00", dec) == "length_mismatch"
@@ -417,13 +436,13 @@ def _decode_only_our_error(data: bytes, decoder: FrameDecoder) -> None:
 @given(st.binary(max_size=2048))
 def test_fuzz_arbitrary_bytes(data):
     _decode_only_our_error(data, FrameDecoder(_SMALL))
-    _decode_only_our_error(MAGIC + b"\x01\x00\x00\x00" + data, FrameDecoder(_SMALL))
+    _decode_only_our_error(MAGIC + bytes([VERSION, 0, 0, 0]) + data, FrameDecoder(_SMALL))
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.binary(max_size=1024), st.binary(max_size=512))
 def test_fuzz_arbitrary_header_bytes_with_valid_crc(header_bytes, payload):
-    body = struct.pack(">4sBBHIIQ", MAGIC, 1, 0, 0, 7, len(header_bytes), len(payload))
+    body = struct.pack(">4sBBHIIQ", MAGIC, VERSION, 0, 0, 7, len(header_bytes), len(payload))
     body += header_bytes + payload
     _decode_only_our_error(body + struct.pack(">I", zlib.crc32(body)), FrameDecoder(_SMALL))
 
@@ -439,8 +458,9 @@ _msgpack_values = st.recursive(
 
 @settings(max_examples=300, deadline=None)
 @given(st.dictionaries(st.sampled_from(sorted(
-    ["vehicle", "seq", "capture_t", "send_t", "split", "precision", "codec", "level", "chunk",
-     "clip_pct", "tensors", "meta"])), _msgpack_values))  # fmt: skip
+    ["vehicle", "seq", "capture_t", "send_t", "split", "precision", "codec", "level", "filter",
+     "chunk", "clip_pct", "tensors", "meta"])),
+    _msgpack_values | st.sampled_from(FILTERS)))  # fmt: skip
 def test_fuzz_header_parser_structured(h):
     with contextlib.suppress(FrameDecodeError):
         parse_header(msgpack.packb(h, use_bin_type=True), _SMALL)
@@ -494,3 +514,129 @@ def test_fp8_scale_is_bounded():
     header, payload = _valid_header_and_payload("none", "fp8")
     header["tensors"][0]["scale"] = 1e37  # 448 * 1e37 overflows float32
     assert _reasons(_frame(header, payload), FrameDecoder()) == "header_field"
+
+
+# --- the byte-shuffle filter and the fast paths ---------------------------------------------------
+
+
+def test_default_config_is_clip_and_zstd_level_1():
+    cfg = CodecConfig()
+    assert cfg.clip == ClipConfig() and (cfg.clip.low, cfg.clip.high) == (10.0, 90.0)
+    comp = cfg.compression
+    assert (comp.codec, comp.level, comp.filter, comp.label) == ("zstd", None, "none", "zstd")
+    enc = _encode(_feats(), "fp16", "zstd")
+    assert (enc.header.codec, enc.header.filter) == ("zstd", "none")
+    # Level None means the codec's default: zstd 1 here, zlib 6 (the paper-like setting).
+    assert Compressor(CompressionConfig("zstd")).compress(memoryview(b"ab" * 5000)) == Compressor(
+        CompressionConfig("zstd", 1)
+    ).compress(memoryview(b"ab" * 5000))
+    raw = np.random.default_rng(0).integers(0, 4, 20000, dtype=np.uint8).tobytes()
+    assert Compressor(CompressionConfig("zlib")).compress(memoryview(raw)) == [
+        zlib.compress(raw, 6)
+    ]
+
+
+@pytest.mark.parametrize("itemsize", [1, 2, 4])
+def test_shuffle_groups_bytes_by_significance_and_inverts(itemsize):
+    raw = np.random.default_rng(itemsize).integers(0, 256, 4096 * itemsize, np.uint8).tobytes()
+    sh = bytes(shuffle_bytes(memoryview(raw), itemsize))
+    n = len(raw) // itemsize
+    for b in range(itemsize):  # plane b holds byte b of every element, in element order
+        assert sh[b * n : (b + 1) * n] == raw[b::itemsize]
+    back = np.zeros(len(raw), np.uint8)
+    unshuffle_into(back, sh, itemsize)
+    assert back.tobytes() == raw
+    with pytest.raises(CompressionError):
+        unshuffle_into(np.zeros(len(raw) - 1, np.uint8), sh, itemsize)
+    if itemsize > 1:
+        with pytest.raises(CompressionError, match="whole"):
+            shuffle_bytes(memoryview(raw[:-1]), itemsize)
+
+
+def test_shuffle_changes_the_payload_only_for_multibyte_dtypes():
+    feats = _feats()
+    for precision in ("fp32", "fp16", "fp8"):
+        plain = _encode(feats, precision, "none", filter="none")
+        sh = _encode(feats, precision, "none", filter="shuffle")
+        p_plain = plain.data[-4 - plain.header.payload_bytes : -4]
+        p_sh = sh.data[-4 - sh.header.payload_bytes : -4]
+        assert (p_plain == p_sh) == (precision == "fp8"), precision
+        got = FrameDecoder().decode(sh.data).tensors
+        ref = FrameDecoder().decode(plain.data).tensors
+        assert all(torch.equal(got[k], ref[k]) for k in ref)
+
+
+def test_shuffled_multithreaded_compression_is_byte_identical():
+    x = torch.randn(1, 600_000).clamp(-1, 1)
+    feats = Feats(1, "fp16", {"x": x})
+    kw = {"chunk_bytes": 64 << 10, "parallel_min_bytes": 1 << 20, "filter": "shuffle"}
+    one = _encode(feats, "fp16", "zstd", clip=False, threads=1, **kw)
+    four = _encode(feats, "fp16", "zstd", clip=False, threads=4, **kw)
+    assert one.data == four.data
+    one_dec = FrameDecoder().decode(one.data).tensors["x"]
+    assert torch.equal(FrameDecoder(threads=3).decode(four.data).tensors["x"], one_dec)
+    assert torch.equal(one_dec, x.half().float())
+
+
+def test_bad_filter_configs():
+    with pytest.raises(CompressionError, match="unknown filter"):
+        CompressionConfig(filter="bitshuffle")
+    with pytest.raises(CompressionError, match="divisible by 4"):
+        CompressionConfig(filter="shuffle", chunk_bytes=(64 << 10) + 2)
+    with pytest.raises(CompressionError, match="unknown filter"):
+        Compressor(CompressionConfig()).decompress_into(bytearray(4), "none", [b"abcd"], [4],
+                                                        filter="xor")  # fmt: skip
+
+
+def test_filter_mismatch_between_header_and_chunks_is_not_a_crash():
+    """A frame that claims ``shuffle`` for unshuffled chunks decodes to other values or is refused."""
+    header, payload = _valid_header_and_payload("zstd", "fp32")
+    header["filter"] = "shuffle"
+    with contextlib.suppress(FrameDecodeError):
+        FrameDecoder().decode(_frame(header, payload))
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    filt=_msgpack_values | st.sampled_from((*FILTERS, "Shuffle", "none\x00", "")),
+    chunk=st.one_of(st.just(None), st.integers(-10, 1 << 27)),
+    precision=st.sampled_from(["fp32", "fp16", "fp8"]),
+)
+def test_fuzz_filter_and_chunk_fields(filt, chunk, precision):
+    """Arbitrary values of the new ``filter`` field (and ``chunk``) in an otherwise valid frame."""
+    header, payload = _HEADERS[precision]
+    header = msgpack.unpackb(msgpack.packb(header))  # a fresh copy
+    header["filter"] = filt
+    if chunk is not None:
+        header["chunk"] = chunk
+    try:
+        dec = FrameDecoder().decode(_frame(header, payload))
+    except FrameDecodeError as exc:
+        if filt not in FILTERS:
+            assert exc.reason == "header_field"
+        return
+    assert dec.header.filter == filt and filt in FILTERS
+
+
+_HEADERS = {p: _valid_header_and_payload("zlib", p) for p in ("fp32", "fp16", "fp8")}
+
+
+def test_fp8_table_conversion_matches_torch():
+    bits = torch.arange(256, dtype=torch.uint8)
+    for scale in (1.0, 0.0123, 3.5):
+        ref = bits.view(torch.float8_e4m3fn).float() * scale
+        got = torch.from_numpy(fp8_to_float32(bits.numpy(), scale))
+        assert torch.equal(torch.isnan(got), torch.isnan(ref))
+        fin = ~torch.isnan(ref)
+        assert torch.equal(got[fin], ref[fin])
+
+
+def test_fp16_value_range_skips_only_a_no_op_saturation():
+    x = np.random.default_rng(0).standard_normal(10000).astype(np.float32) * 100
+    lo, hi = float(x.min()), float(x.max())
+    a = quantize(x, "fp16", value_range=(lo, hi)).data
+    b = quantize(x, "fp16").data
+    assert np.array_equal(a, b) and np.array_equal(b, x.astype(np.float16))
+    big = np.array([1e6, -1e6, 3.0], np.float32)  # a range beyond fp16 still saturates
+    got = quantize(big, "fp16", value_range=(-1e6, 1e6)).data.tolist()
+    assert got == [FP16_MAX, -FP16_MAX, 3.0]
