@@ -135,3 +135,17 @@ def bench_cpm(
     from bevsplit.benchmarks import cpm
 
     cpm.run(json_out=json_out, rounds=rounds)
+
+
+@app.command("system")
+def bench_system(
+    json_out: Path | None = JsonOption,
+    model: str = typer.Option("nano", help="Model configuration of the nodes."),
+    frames: int = typer.Option(30, help="Frames of the overhead run."),
+    seconds: float = typer.Option(20.0, help="Seconds of each throughput run."),
+    pool: int = typer.Option(60, help="Pre-encoded frames per load-generating vehicle."),
+) -> None:
+    """Per-frame system overhead on an unshaped link; cloud frames/s with 1, 2 and 4 vehicles."""
+    from bevsplit.benchmarks import system
+
+    system.run(json_out=json_out, model=model, frames=frames, seconds=seconds, pool=pool)

@@ -8,7 +8,6 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from rich.console import Console
 from rich.table import Table
 
 
@@ -49,7 +48,9 @@ def emit(
         table.add_column(col, justify="right")
     for row in rows:
         table.add_row(*(_fmt(row.get(c)) for c in columns))
-    Console().print(table)
+    from bevsplit.console import make_console
+
+    make_console().print(table)
     if json_out is not None:
         payload = {"benchmark": title, "machine": machine(), "rows": list(rows), **(extra or {})}
         json_out.parent.mkdir(parents=True, exist_ok=True)

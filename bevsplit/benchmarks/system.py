@@ -1,0 +1,186 @@
+"""Benchmarks of the live system (issue 7).
+
+- ``overhead``: the system's own cost per frame on an unshaped link: a vehicle node talks to a cloud
+  node directly over 127.0.0.1 (no shaper; loopback is the link) and, per delivered frame,
+  ``overhead = e2e - vehicle compute - cloud compute - ideal transfer``, where the computes are the
+  stages both nodes time (backbone, clip, quantize, compress; decompress, head, CPM) and the ideal
+  transfer on an unshaped loopback is taken as 0, so the overhead is everything else: fragmenting,
+  socket I/O, reassembly, queueing, scheduling, the reply, and Python. Target: under 5 ms.
+- ``throughput``: cloud frames/s with 1, 2 and 4 vehicles. A vehicle here is a load generator
+  that replays one pre-encoded frame (a real one, from the vehicle pipeline) with its own vehicle
+  id, keeping one frame in flight (it sends the next when the reply comes or after a timeout), so
+  the cloud's processing rate is measured without the vehicles' model compute competing for the
+  cores.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bevsplit.benchmarks.report import emit
+from bevsplit.demo import free_port, free_tcp_port
+
+
+def _cloud(model: str, port: int, status: int, log: Path, queue_depth: int = 2) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "cloud", "serve", "--listen", f"udp://127.0.0.1:{port}",
+         "--status", f"tcp://127.0.0.1:{status}", "--model", model, "--threads", "1",
+         "--queue-depth", str(queue_depth), "--max-wait-ms", "5000"],
+        stdout=log.open("w"), stderr=subprocess.STDOUT, env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )  # fmt: skip
+
+
+def _wait_ready(url: str, proc: subprocess.Popen, timeout: float = 120.0) -> None:
+    from common.status import request_status
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError("the cloud node exited")
+        try:
+            request_status(url, timeout_s=0.5)
+            return
+        except TimeoutError:
+            pass
+    raise RuntimeError("the cloud node did not start")
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def overhead(model: str, frames: int, split: int, precision: str, period_ms: float) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        tmpd = Path(tmp)
+        port, status = free_port(), free_tcp_port()
+        cloud = _cloud(model, port, status, tmpd / "cloud.log")
+        try:
+            _wait_ready(f"tcp://127.0.0.1:{status}", cloud)
+            out = tmpd / "run"
+            subprocess.run(
+                [sys.executable, "-m", "vehicle", "run", "--cloud", f"udp://127.0.0.1:{port}",
+                 "--mode", "static", "--split", str(split), "--precision", precision,
+                 "--frames", str(frames), "--period-ms", str(period_ms), "--lat-max-ms", "5000",
+                 "--model", model, "--threads", "1", "--out", str(out)],
+                check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=600,
+                env={**os.environ, "OMP_NUM_THREADS": "1"},
+            )  # fmt: skip
+            recs = [json.loads(x) for x in (out / "telemetry.jsonl").read_text().splitlines()]
+        finally:
+            _stop(cloud)
+    ok = [r for r in recs if not r["lost"] and r.get("e2e_ms") is not None][1:]  # first: warm-up
+    over = np.array([r["e2e_ms"] - (r["local_ms"] or 0) - (r["cloud_ms"] or 0) for r in ok])
+    e2e = np.array([r["e2e_ms"] for r in ok])
+    return {
+        "benchmark": f"overhead per frame, {model} split={split},{precision}, unshaped loopback",
+        "frames": len(ok),
+        "e2e_p50_ms": float(np.median(e2e)),
+        "overhead_p50_ms": float(np.median(over)),
+        "overhead_mean_ms": float(over.mean()),
+        "overhead_p95_ms": float(np.percentile(over, 95)),
+        "target": "< 5 ms",
+    }
+
+
+def throughput(
+    model: str, vehicles: int, seconds: float, split: int, precision: str, pool: int
+) -> dict:
+    """Replies per second from one cloud serving ``vehicles`` load generators."""
+    import torch
+
+    from common.fragments import Fragmenter, FrameComplete, Reassembler
+    from common.model import build_model
+    from common.pipeline import VehiclePipeline
+    from common.reply import decode_reply
+    from common.transport import open_endpoint
+
+    torch.set_num_threads(1)
+    m = build_model(model)
+    inputs = m.example_inputs(seed=0)
+    ids = list(range(1, vehicles + 1))
+    # Frames carry their sequence number, which must grow: encode a pool per vehicle up front.
+    frames: dict[int, list[bytes]] = {}
+    for vid in ids:
+        v = VehiclePipeline(m, vehicle_id=vid)
+        frames[vid] = [
+            v.process(inputs, split, precision, seq=q, capture_time=time.time()).frame.data
+            for q in range(1, pool + 1)
+        ]
+        v.close()
+    with tempfile.TemporaryDirectory() as tmp:
+        port, status = free_port(), free_tcp_port()
+        cloud = _cloud(model, port, status, Path(tmp) / "cloud.log")
+        eps: dict[int, Any] = {}
+        try:
+            _wait_ready(f"tcp://127.0.0.1:{status}", cloud)
+            eps = {
+                vid: open_endpoint("udp://127.0.0.1:0", f"udp://127.0.0.1:{port}") for vid in ids
+            }
+            frag = {vid: Fragmenter(vid) for vid in ids}
+            reasm = {vid: Reassembler() for vid in ids}
+            seq = dict.fromkeys(ids, 0)
+            sent_at = dict.fromkeys(ids, 0.0)
+            done = dict.fromkeys(ids, 0)
+
+            exhausted = False
+
+            def send(vid: int) -> None:
+                nonlocal exhausted
+                if seq[vid] >= pool:  # the run ends when a vehicle has sent its whole pool
+                    exhausted = True
+                    return
+                seq[vid] += 1
+                for d in frag[vid].fragment(frames[vid][seq[vid] - 1], seq[vid]):
+                    eps[vid].send(d)
+                sent_at[vid] = time.monotonic()
+
+            t_start = time.monotonic()
+            for vid in ids:
+                send(vid)
+            while time.monotonic() - t_start < seconds and not exhausted:
+                for vid, ep in eps.items():
+                    got = ep.recv(timeout=0.002)
+                    while got is not None:
+                        for ev in reasm[vid].receive(got[0], time.monotonic()):
+                            if isinstance(ev, FrameComplete):
+                                r = decode_reply(ev.data)
+                                if r.seq == seq[vid]:
+                                    done[vid] += int(r.ok)
+                                    send(vid)
+                        got = ep.recv(timeout=0)
+                    if time.monotonic() - sent_at[vid] > 10.0:
+                        send(vid)  # no answer: count it lost and go on
+            elapsed = time.monotonic() - t_start
+        finally:
+            for ep in eps.values():
+                ep.close()
+            _stop(cloud)
+    return {
+        "benchmark": f"cloud throughput, {model} split={split},{precision}, {vehicles} vehicle(s)",
+        "frames_per_s": sum(done.values()) / elapsed,
+        "per_vehicle_fps": [round(done[v] / elapsed, 3) for v in ids],
+        "seconds": elapsed,
+    }
+
+
+def run(json_out: Path | None, model: str, frames: int, seconds: float, pool: int) -> list[dict]:
+    over = overhead(model, frames, split=2, precision="fp16", period_ms=500.0)
+    emit("system overhead per frame (issue 7)", [over], None)
+    rows = [throughput(model, n, seconds, split=2, precision="fp16", pool=pool) for n in (1, 2, 4)]
+    emit("cloud throughput (issue 7)", rows, json_out, extra={"overhead": over})
+    return [over, *rows]
