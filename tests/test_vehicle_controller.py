@@ -256,6 +256,31 @@ def test_correction_off_keeps_the_profile():
     assert ctl.estimates[A].cloud_ms == 30.0 and ctl.estimates[A].local_ms == 20.0
 
 
+def test_a_configuration_whose_frames_are_lost_backs_off_and_returns():
+    # At 50 Mbit/s A fits the model, but its frames never arrive whole (say, a queue limit).
+    ctl = controller(prior=50.0)
+    t, chosen = 0.0, []
+    for _ in range(12):
+        d = ctl.decide(t)
+        chosen.append(d.config)
+        send(ctl, d, t + 0.01)
+        if d.config == A:
+            rep = Reply("frame", 1, d.seq, ReplyStatus.INCOMPLETE, "missing", sent=t + 0.05)
+            assert ctl.on_reply(rep, t + 0.06).lost
+        else:
+            ctl.on_reply(ok_reply(d, t + 0.02, t + 0.02 + 20_000 * 8 / 50e6), t + 0.06)
+        t += 0.1
+    # Losses known at 0.06, 0.26 and 0.56 leave A out for 1, 2, then 4 periods: until 0.16,
+    # 0.46 and 0.96, so A runs at cycles 0, 2, 5 and 10.
+    assert [i for i, c in enumerate(chosen) if c == A] == [0, 2, 5, 10], chosen
+    assert ctl.stats.backoffs == 4
+    # A delivered frame readmits it at once.
+    d = ctl.decide(t)
+    assert d.config == B and ctl.backing_off(A, t)
+    ctl._frame_delivered(A)
+    assert ctl.decide(t + 0.1).config == A
+
+
 def test_onboard_configuration_of_the_profile_is_chosen_on_a_dead_link():
     cfg = ControllerConfig(period_s=0.1, lat_max_ms=300.0)
     ctl = VehicleController(cfg, profile(onboard=True), make_estimator("last", prior=0.0))

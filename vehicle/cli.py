@@ -87,6 +87,12 @@ def run(
     fallback_after: int = typer.Option(
         None, help="Silent cycles before running onboard. Default: 5.", rich_help_panel=LOOP
     ),
+    max_backoff: int = typer.Option(
+        None,
+        help="Adaptive: most periods a configuration is left out after lost frames "
+        "(0: never). Default: 64.",
+        rich_help_panel=LOOP,
+    ),
     frames: int = typer.Option(None, help="Stop after this many frames.", rich_help_panel=LOOP),
     duration_s: float = typer.Option(
         None, "--duration", help="Stop after this many seconds.", rich_help_panel=LOOP

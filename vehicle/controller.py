@@ -24,6 +24,11 @@ from the cloud (:meth:`~VehicleController.on_reply`) and calls :meth:`~VehicleCo
   bandwidth-independent rest of the round trip (``rtt - residence - (last - first arrival)``: both
   one-way delays and the first datagram's transmission), which stands in for the profile's
   downlink term. Configurations never run keep the profile's values.
+- **Backoff.** (adaptive) A configuration whose frame is lost on the way (the cloud got it
+  incomplete, or nothing came back) is left out of optPar for one period, doubling with each
+  further loss in a row up to ``max_backoff`` periods, and readmitted by a delivered frame. Equation
+  4 has no term for queue limits or loss: a frame bigger than the link's queue fits the model at a
+  high enough bandwidth yet never arrives whole, and would otherwise be chosen every cycle.
 - **Fallback.** When ``fallback_after`` cycles in a row pass without any message from the cloud
   while frames were outstanding, the vehicle runs the whole model onboard (``config ==
   "onboard"``, ``fallback`` true) and sends a probe every cycle; the first message from the cloud
@@ -42,7 +47,7 @@ from common.fragments import HEADER_BYTES
 from common.latency import lat_total
 from common.optimizer import opt_par, rank
 from common.profile import ConfigProfile, Profile
-from common.reply import Reply
+from common.reply import Reply, ReplyStatus
 
 Mode = Literal["static", "adaptive"]
 ONBOARD = "onboard"
@@ -99,6 +104,7 @@ class ControllerConfig:
     fallback_after: int = 5  # silent cycles before running onboard
     correction_alpha: float = 0.3  # weight of a new measurement (0: never correct)
     linger_s: float | None = None  # wait for late replies after the deadline; default lat_max
+    max_backoff: int = 64  # periods a configuration is left out after lost frames (0: never)
     header_bytes: int = HEADER_BYTES
 
     def __post_init__(self) -> None:
@@ -222,6 +228,7 @@ class ControllerStats:
     fallbacks: int = 0  # times the vehicle fell back to onboard
     recoveries: int = 0  # times it came back to hybrid
     bw_samples: int = 0
+    backoffs: int = 0  # configurations left out for a while after a lost frame
 
 
 class VehicleController:
@@ -254,6 +261,8 @@ class VehicleController:
         self._inflight: dict[int, _InFlight] = {}
         self._probes: dict[int, float] = {}
         self._ended: dict[int, None] = {}  # recently ended frames (replies still useful)
+        self._loss_streak: dict[str, int] = {}
+        self._backoff_until: dict[str, float] = {}
         self.fallback = False
         self._silent_cycles = 0
         self._heard_since_cycle = False
@@ -266,13 +275,36 @@ class VehicleController:
         self._seq += 1
         return s
 
-    def choose(self, bw_mbps: float) -> ConfigEstimate:
-        """Algorithm 1 (static) or Algorithm 5 over the ranked, corrected profile (adaptive)."""
+    def choose(self, bw_mbps: float, now: float | None = None) -> ConfigEstimate:
+        """Algorithm 1 (static) or Algorithm 5 over the ranked, corrected profile (adaptive),
+        leaving out configurations backing off after lost frames (unless that leaves none)."""
         cfg = self.config
         if cfg.mode == "static":
             return self.estimates[config_key(cfg.split, cfg.precision)]
-        p_array = rank([c for c in self.estimates.values() if not math.isnan(c.accuracy)])
-        return opt_par(p_array, bw_mbps, None, cfg.lat_max_ms)
+        known = [c for c in self.estimates.values() if not math.isnan(c.accuracy)]
+        usable = [c for c in known if now is None or not self.backing_off(c.key, now)]
+        return opt_par(rank(usable or known), bw_mbps, None, cfg.lat_max_ms)
+
+    def backing_off(self, key: str, now: float) -> bool:
+        return self._backoff_until.get(key, -math.inf) > now
+
+    def _frame_lost(self, key: str | None, now: float) -> None:
+        """A frame of ``key`` never came back whole: leave the configuration out for a while
+        (one period, doubling with every further loss in a row, at most ``max_backoff`` periods).
+        Equation 4 knows nothing of queue limits or loss; a frame larger than what the link
+        carries in time can fit the model and still never arrive, and this stops retrying it."""
+        cfg = self.config
+        if key is None or cfg.mode == "static" or cfg.max_backoff < 1:
+            return
+        n = self._loss_streak.get(key, 0) + 1
+        self._loss_streak[key] = n
+        self._backoff_until[key] = now + cfg.period_s * min(cfg.max_backoff, 2 ** (n - 1))
+        self.stats.backoffs += 1
+
+    def _frame_delivered(self, key: str | None) -> None:
+        if key is not None:
+            self._loss_streak.pop(key, None)
+            self._backoff_until.pop(key, None)
 
     def decide(self, now: float) -> Decision:
         """Start a cycle at ``now`` (the capture time)."""
@@ -306,7 +338,7 @@ class VehicleController:
                 onboard.predict_ms(bw) if onboard else None,
                 onboard.key if onboard else None,
             )  # fmt: skip
-        choice = self.choose(bw)
+        choice = self.choose(bw, now)
         pred = choice.predict_ms(bw)
         pred_ms = pred if math.isfinite(pred) else None
         if choice.mode == "onboard":
@@ -420,7 +452,10 @@ class VehicleController:
         r.cloud = dict(reply.timings)
         if not reply.ok:
             r.lost, r.violation, r.status = True, True, reply.status.name.lower()
+            if reply.status == ReplyStatus.INCOMPLETE:
+                self._frame_lost(entry.profile_key, now)
             return r
+        self._frame_delivered(entry.profile_key)
         r.e2e_ms = (now - r.capture_time) * 1e3
         r.objects, r.cpm = reply.objects, reply.cpm
         r.violation = entry.abandoned or now > entry.deadline
@@ -466,6 +501,7 @@ class VehicleController:
             if e.abandoned and now >= e.deadline + self.config.linger:
                 del self._inflight[seq]
                 self._remember(seq)
+                self._frame_lost(e.profile_key, now)
                 e.result.lost, e.result.status, e.result.ended_at = True, "no_reply", now
                 out.append(e.result)
         return out

@@ -97,6 +97,7 @@ class VehicleNode:
             split=s.split,
             precision=s.precision,
             fallback_after=s.fallback_after,
+            max_backoff=s.max_backoff,
             correction_alpha=s.correction_alpha if s.correct else 0.0,
         )
         # Sequence numbers never repeat across restarts (see common.fragments).
@@ -395,6 +396,7 @@ class VehicleNode:
             "fallbacks": st.fallbacks,
             "recoveries": st.recoveries,
             "bw_samples": st.bw_samples,
+            "backoffs": st.backoffs,
             "bw_estimate_mbps": self.controller.estimator.estimate(self.clock()),
             "overruns": self.overruns,
             "send_failed": self.send_failed,

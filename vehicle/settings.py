@@ -46,6 +46,9 @@ class VehicleSettings(BaseSettings):
     correct: bool = Field(True, description="correct the profile online from measurements")
     correction_alpha: float = Field(0.3, gt=0, le=1)
     fallback_after: int = Field(5, ge=1, description="silent cycles before running onboard")
+    max_backoff: int = Field(
+        64, ge=0, description="adaptive: most periods a configuration is left out after losses"
+    )
     frames: int | None = Field(None, gt=0, description="stop after this many frames")
     duration_s: float | None = Field(None, gt=0, description="stop after this long")
 
