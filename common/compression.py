@@ -96,7 +96,13 @@ class CompressionConfig:
 
     @property
     def label(self) -> str:
-        name = self.codec if self.level is None else f"{self.codec}-{self.level}"
+        """``codec-level[+filter]``, with the level a ``None`` stands for (zlib 6, zstd 1)."""
+        level = (
+            {"zlib": 6, "zstd": ZSTD_DEFAULT_LEVEL}.get(self.codec)
+            if self.level is None
+            else self.level
+        )
+        name = self.codec if level is None else f"{self.codec}-{level}"
         return name if self.filter == "none" else f"{name}+{self.filter}"
 
 

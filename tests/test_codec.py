@@ -523,7 +523,9 @@ def test_default_config_is_clip_and_zstd_level_1():
     cfg = CodecConfig()
     assert cfg.clip == ClipConfig() and (cfg.clip.low, cfg.clip.high) == (10.0, 90.0)
     comp = cfg.compression
-    assert (comp.codec, comp.level, comp.filter, comp.label) == ("zstd", None, "none", "zstd")
+    assert (comp.codec, comp.level, comp.filter, comp.label) == ("zstd", None, "none", "zstd-1")
+    assert CompressionConfig("zlib", filter="shuffle").label == "zlib-6+shuffle"
+    assert CompressionConfig("lz4").label == "lz4"
     enc = _encode(_feats(), "fp16", "zstd")
     assert (enc.header.codec, enc.header.filter) == ("zstd", "none")
     # Level None means the codec's default: zstd 1 here, zlib 6 (the paper-like setting).

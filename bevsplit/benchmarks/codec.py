@@ -3,8 +3,10 @@
 For each model and split: the features of ``run_local`` at fp32 (computed once per split), then
 for each frame precision (fp32, fp16, fp8: the codec quantizes) x codec (zlib at level 6, which is
 zlib's default and what "zlib" means when no level is given, as in the paper, which states none;
-zlib level 1; zstandard level 3; lz4 fast) x clip (10th/90th percentile on, off): raw size at that
-precision, frame size, ratio, reduction, encode and decode time. This is the table the paper's
+zlib level 1, also with the byte-shuffle filter; zstandard level 1, the default ``CodecConfig()``,
+also with the filter; zstandard level 3; lz4 fast) x clip (10th/90th percentile on, off): raw
+size at that precision, frame size, ratio, reduction, encode and decode time. The column
+``default`` marks the default codec with clipping on. This is the table the paper's
 "about 97 % / 90 % / 80 % reduction for FP32 / FP16 / FP8" (the paper's numbers, Section 6) is
 compared against here; the values are as measured. Random weights and synthetic images do not
 have the statistics of trained features on camera images, so the sizes are this system's, not a
@@ -23,12 +25,17 @@ from typing import Any
 
 from bevsplit.benchmarks.report import emit, machine
 
-CODEC_SETTINGS: tuple[tuple[str, int | None], ...] = (
-    ("zlib", 6),
-    ("zlib", 1),
-    ("zstd", 3),
-    ("lz4", None),
+# (codec, level, filter); ("zstd", 1, "none") is the default CodecConfig()'s compression.
+CODEC_SETTINGS: tuple[tuple[str, int | None, str], ...] = (
+    ("zlib", 6, "none"),
+    ("zlib", 1, "none"),
+    ("zlib", 1, "shuffle"),
+    ("zstd", 1, "none"),
+    ("zstd", 1, "shuffle"),
+    ("zstd", 3, "none"),
+    ("lz4", None, "none"),
 )
+DEFAULT_SETTING = ("zstd", 1, "none")
 PRECISIONS = ("fp32", "fp16", "fp8")
 
 
@@ -72,12 +79,10 @@ def bench_features(
     shapes = " ".join(f"{n}{tuple(t.shape[1:])}" for n, t in feats.tensors.items())
     decoder = FrameDecoder(threads=threads)
     for precision in precisions:
-        for codec, level in codecs:
+        for codec, level, filt in codecs:
             for clip_on in (True, False):
-                cfg = CodecConfig(
-                    clip=ClipConfig() if clip_on else None,
-                    compression=CompressionConfig(codec=codec, level=level, threads=threads),
-                )
+                comp = CompressionConfig(codec=codec, level=level, threads=threads, filter=filt)
+                cfg = CodecConfig(clip=ClipConfig() if clip_on else None, compression=comp)
                 with FrameEncoder(cfg) as enc:
 
                     def encode(enc=enc, precision=precision):
@@ -100,8 +105,10 @@ def bench_features(
                         "split": split,
                         "tensors": shapes,
                         "precision": precision,
-                        "codec": f"{codec}-{level}" if level is not None else codec,
+                        "codec": comp.label,
+                        "filter": filt,
                         "clip": "10/90" if clip_on else "off",
+                        "default": clip_on and (codec, level, filt) == DEFAULT_SETTING,
                         "fp32_MB": frame.float32_bytes / 1e6,
                         "raw_MB": frame.raw_bytes / 1e6,
                         "frame_MB": len(frame.data) / 1e6,
@@ -110,6 +117,7 @@ def bench_features(
                         "vs_fp32_%": 100 * (1 - len(frame.data) / frame.float32_bytes),
                         "encode_ms": enc_s * 1e3,
                         "clip_ms": t.clip_s * 1e3,
+                        "quantize_ms": t.quantize_s * 1e3,
                         "compress_ms": t.compress_s * 1e3,
                         "decode_ms": dec_s * 1e3,
                         "local_fp32_ms": local_s * 1e3,
@@ -135,6 +143,8 @@ def _write_json(json_out: Path, rows: list[dict], notes: dict, repeats: int, thr
         "precision; random weights, synthetic images (example_inputs(seed=0))",
         "paper": "the paper reports ~97/90/80 % reduction for FP32/FP16/FP8 with clipping "
         "and zlib (paper's numbers, trained BEVFormer-base on nuScenes)",
+        "default_codec": "CodecConfig(): clip 10/90 (sampled percentiles above 256 Ki elements) "
+        "+ zstd level 1, no filter (rows with default=true)",
         "rows": rows,
     }
     json_out.parent.mkdir(parents=True, exist_ok=True)
@@ -182,6 +192,7 @@ def run(
             "prec": r["precision"],
             "codec": r["codec"],
             "clip": r["clip"],
+            "dflt": "*" if r["default"] else "",
             "raw_MB": r["raw_MB"],
             "frame_MB": r["frame_MB"],
             "ratio": r["ratio"],

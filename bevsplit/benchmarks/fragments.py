@@ -5,8 +5,11 @@ and of 8 KiB and feeds them, in order, into a :class:`~common.fragments.Reassemb
 the sans-IO cores only); datagrams/s and Gbit/s of frame bytes. Target: at least 1 Gbit/s.
 
 Encode vs compute: the ``nano`` model's local part for split 1 (``run_local``) against the
-codec's encode time for the same frame (clip 10/90, zlib at its default level 6, one thread), per
-precision. Target: encode time below local compute time.
+codec's encode time for the same frame, per precision, for the default codec (``CodecConfig()``:
+clip 10/90 + zstd level 1), the default with the byte-shuffle filter, and the paper-like setting
+(clip 10/90 + zlib level 6), with one and two compression threads: per-step times (prepare, clip,
+quantize, compress, pack), total, frame size and ratio. Target: encode time below local compute
+time (column ``encode_below_local``).
 """
 
 from __future__ import annotations
@@ -63,46 +66,90 @@ def throughput(frame_bytes: int, datagram_size: int, seconds: float) -> dict:
     }
 
 
-def encode_vs_compute(repeats: int) -> list[dict]:
+ENCODE_SETTINGS: tuple[tuple[str, str], ...] = (
+    ("default", "CodecConfig(): clip 10/90 + zstd-1, no filter"),
+    ("default+shuffle", "clip 10/90 + zstd-1 + byte shuffle"),
+    ("paper-like", "clip 10/90 + zlib-6"),
+)
+
+
+def _encode_config(setting: str, threads: int):
+    from common.codec import CodecConfig
+    from common.compression import CompressionConfig
+
+    if setting == "default":
+        return (
+            CodecConfig()
+            if threads == 1
+            else CodecConfig(compression=CompressionConfig(threads=threads))
+        )
+    if setting == "default+shuffle":
+        return CodecConfig(compression=CompressionConfig(filter="shuffle", threads=threads))
+    if setting == "paper-like":
+        return CodecConfig(compression=CompressionConfig("zlib", 6, threads=threads))
+    raise ValueError(f"unknown encode setting {setting!r}")
+
+
+def encode_vs_compute(repeats: int, thread_counts: tuple[int, ...] = (1, 2)) -> list[dict]:
+    """Per precision: ``nano`` split-1 local compute and the encode of its frame, per setting.
+
+    Every repetition runs the local part once and then every encoder once, so that a change of
+    load on a shared machine affects both sides alike; medians are reported (per-step times are
+    those of the median encode).
+    """
     import torch
 
-    from common.codec import CodecConfig, FrameEncoder
-    from common.compression import CompressionConfig
+    from common.codec import FrameEncoder
     from common.model import build_model
 
     model = build_model("nano")
     inputs = model.example_inputs(seed=0)
     meta = inputs.meta.to_wire()
+    cells = [(name, th) for name, _ in ENCODE_SETTINGS for th in thread_counts]
     rows = []
     for precision in ("fp32", "fp16", "fp8"):
-        model.run_local(inputs, split=1, precision=precision)  # warm-up (fp16/fp8 copies)
-        local = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            feats = model.run_local(inputs, split=1, precision=precision)
-            local.append(time.perf_counter() - t0)
-        local_ms = statistics.median(local) * 1e3
-        for threads in (1, 2):
-            cfg = CodecConfig(compression=CompressionConfig(threads=threads))
-            enc_t = []
-            with FrameEncoder(cfg) as enc:
-                for _ in range(repeats):
+        feats = model.run_local(inputs, split=1, precision=precision)  # warm-up (fp16/fp8 copies)
+        encoders_cfg = {c: _encode_config(*c) for c in cells}
+        encoders = {c: FrameEncoder(cfg) for c, cfg in encoders_cfg.items()}
+        local: list[float] = []
+        frames: dict = {c: [] for c in cells}
+        try:
+            for _ in range(max(1, repeats)):
+                t0 = time.perf_counter()
+                feats = model.run_local(inputs, split=1, precision=precision)
+                local.append(time.perf_counter() - t0)
+                for c, enc in encoders.items():
                     t0 = time.perf_counter()
                     frame = enc.encode(
                         feats, vehicle_id=1, seq=0, capture_time=0.0, send_time=0.0, meta=meta
                     )
-                    enc_t.append(time.perf_counter() - t0)
-            enc_ms = statistics.median(enc_t) * 1e3
+                    frames[c].append((time.perf_counter() - t0, frame))
+        finally:
+            for enc in encoders.values():
+                enc.close()
+        local_ms = statistics.median(local) * 1e3
+        for (name, threads), runs in frames.items():
+            runs.sort(key=lambda r: r[0])
+            enc_s, frame = runs[len(runs) // 2]
+            t = frame.timings
             rows.append(
                 {
                     "precision": precision,
-                    "frame_MB": len(frame.data) / 1e6,
-                    "local_ms": local_ms,
-                    "torch_threads": torch.get_num_threads(),
+                    "setting": name,
+                    "codec": encoders_cfg[(name, threads)].compression.label,
                     "codec_threads": threads,
-                    "encode_ms": enc_ms,
-                    "compress_ms": frame.timings.compress_s * 1e3,
-                    "encode_below_local": enc_ms < local_ms,
+                    "torch_threads": torch.get_num_threads(),
+                    "raw_MB": frame.raw_bytes / 1e6,
+                    "frame_MB": len(frame.data) / 1e6,
+                    "ratio": frame.raw_bytes / len(frame.data),
+                    "prepare_ms": t.prepare_s * 1e3,
+                    "clip_ms": t.clip_s * 1e3,
+                    "quantize_ms": t.quantize_s * 1e3,
+                    "compress_ms": t.compress_s * 1e3,
+                    "pack_ms": t.pack_s * 1e3,
+                    "encode_ms": enc_s * 1e3,
+                    "local_ms": local_ms,
+                    "encode_below_local": enc_s * 1e3 < local_ms,
                 }
             )
     return rows
@@ -119,14 +166,38 @@ def run(
     emit("bench fragments: fragment + reassemble in one process", rows, None)
     enc_rows = [] if skip_model else encode_vs_compute(repeats)
     if enc_rows:
-        emit("bench fragments: nano split 1, codec encode (clip, zlib-6) vs local", enc_rows, None)
+        compact = [
+            {
+                "prec": r["precision"],
+                "setting": r["setting"],
+                "codec": r["codec"],
+                "thr": r["codec_threads"],
+                "frame_MB": r["frame_MB"],
+                "ratio": r["ratio"],
+                "clip_ms": r["clip_ms"],
+                "quant_ms": r["quantize_ms"],
+                "comp_ms": r["compress_ms"],
+                "other_ms": r["prepare_ms"] + r["pack_ms"],
+                "enc_ms": r["encode_ms"],
+                "local_ms": r["local_ms"],
+                "target_met": r["encode_below_local"],
+            }
+            for r in enc_rows
+        ]
+        threads = enc_rows[0]["torch_threads"]
+        emit(
+            f"bench fragments: nano split 1, encode vs local compute (torch {threads} threads; "
+            "target: enc_ms < local_ms)",
+            compact,
+            None,
+        )
     if json_out is not None:
         payload = {
             "benchmark": "bench fragments",
             "machine": machine(),
             "rows": rows,
             "encode_vs_compute": enc_rows,
-            "codec": "clip 10/90, zlib level 6, default chunking",
+            "encode_settings": dict(ENCODE_SETTINGS),
         }
         json_out.parent.mkdir(parents=True, exist_ok=True)
         json_out.write_text(json.dumps(payload, indent=2))
