@@ -72,3 +72,22 @@ def test_probe_mismatch_and_unknown_messages_are_counted(make_server):
     (d,) = Fragmenter(4).fragment(b"JUNK" + bytes(10), 4)
     assert server._on_datagram(d, None, 1.0) == []
     assert server.drops == {"probe:mismatch": 1, "message:unknown": 1}
+
+
+def test_settings_come_from_the_environment(monkeypatch, tmp_path):
+    from vehicle.settings import VehicleSettings
+
+    monkeypatch.setenv("BEVSPLIT_CLOUD_MODEL", "test")
+    monkeypatch.setenv("BEVSPLIT_CLOUD_QUEUE_DEPTH", "3")
+    assert (CloudSettings().model, CloudSettings().queue_depth) == ("test", 3)
+    assert CloudSettings(queue_depth=1).queue_depth == 1  # flags (arguments) win
+    monkeypatch.setenv("BEVSPLIT_VEHICLE_CLOUD", "udp://link:5000")
+    monkeypatch.setenv("BEVSPLIT_VEHICLE_MODE", "static")
+    monkeypatch.setenv("BEVSPLIT_VEHICLE_SPLIT", "3")
+    monkeypatch.setenv("BEVSPLIT_VEHICLE_OUT", str(tmp_path))
+    v = VehicleSettings()
+    assert (v.cloud, v.mode, v.split, v.out) == ("udp://link:5000", "static", 3, tmp_path)
+    with pytest.raises(ValueError, match="static mode needs --split"):
+        VehicleSettings(split=None)
+    with pytest.raises(ValueError, match="oracle"):
+        VehicleSettings(estimator="oracle")
