@@ -184,6 +184,10 @@ def test_thirty_frames_delivered_with_cpms_that_decode(procs, tmp_path):
     assert decode_cpm(published[-1][1]).station.station_id == 7
     st = request_status(sysm.cloud_status)
     assert st["vehicles"]["7"]["processed"] >= 30 and st["drops"] == {}
+    # SIGTERM stops the cloud cleanly, with its summary on stdout.
+    assert procs.stop("cloud") == 0
+    out = (tmp_path / "cloud.out").read_text()
+    assert json.loads(out[out.index("{") :])["vehicles"]["7"]["processed"] >= 30
 
 
 def _write_profile(path: Path) -> None:

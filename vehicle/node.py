@@ -270,7 +270,10 @@ class VehicleNode:
         ctl.events.clear()
         if d.probe_seq is not None:
             self._send(encode_probe(Probe(s.vehicle_id, d.probe_seq, now)), d.probe_seq)
-        inputs = replace(inputs, meta=replace(inputs.meta, timestamp=d.capture_time))
+        if (
+            s.dataroot is None
+        ):  # synthetic scenes take the capture time; dataset samples keep theirs
+            inputs = replace(inputs, meta=replace(inputs.meta, timestamp=d.capture_time))
         if d.onboard:
             try:
                 out = run_onboard(
