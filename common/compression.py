@@ -1,9 +1,10 @@
 """Lossless compression of feature bytes: zlib (the paper's codec), zstandard, lz4, or none.
 
 The default (:class:`CompressionConfig` ``()``) is zstandard at level 1: on the ``nano`` model's
-split-1 features it gives frames within a few per cent of zlib-6's size at 5-10x zlib-6's speed,
-which is what keeps the codec's encode time below the model's local compute time (see
-``bevsplit bench fragments``). The paper's codec is ``CompressionConfig(codec="zlib")`` (level 6).
+split-1 features (clipped 10/90; random weights) its frames are within 4 % of zlib-6's size (2 %
+larger at fp32, 1 % at fp16, 4 % smaller at fp8) and it compresses 11-19x faster, which is what
+keeps the codec's encode time below the model's local compute time (``bevsplit bench
+fragments``). The paper's codec is ``CompressionConfig(codec="zlib")`` (level 6).
 
 Bytes are compressed in independent chunks of ``chunk_bytes`` raw bytes (the last one shorter).
 Chunking does two things: every chunk's decompressed size is known in advance, so decompression
@@ -28,7 +29,9 @@ Filter (``CompressionConfig.filter``), applied to every chunk before the codec a
   ``k = len // itemsize`` elements are rewritten as all their first bytes, then all their second
   bytes, and so on (the transpose of the ``k x itemsize`` byte matrix). The exponent bytes of
   floats then sit together, which can help the codec; for 1-byte dtypes it is the identity.
-  Chunks must hold whole elements, so a shuffled config needs ``chunk_bytes % 4 == 0``.
+  Chunks must hold whole elements, so a shuffled config needs ``chunk_bytes % 4 == 0``. Measured
+  on ``nano`` split 1 with zstd-1: fp16 frames 5 % smaller (ratio 2.16 -> 2.28) for +3 ms, fp32
+  frames 2 % larger and 6 ms slower, so it is off by default.
 """
 
 from __future__ import annotations
