@@ -56,7 +56,7 @@ Decoding order: prefix (magic, version, kind, reserved, lengths against the limi
 buffer), then the tag (so no unauthenticated byte reaches msgpack when a key is set), then the
 header (bounded msgpack, schema, layout: byte ranges, chunk counts, sizes implied by shape and
 dtype, the total decompressed size), then each chunk is decompressed into a buffer of its declared
-size (never more) and, with ``filter = "shuffle"``, unshuffled in place, then dequantized; non-finite results are refused. Any failure raises
+size (never more) and, with ``filter = "shuffle"``, unshuffled into it, then dequantized; non-finite results are refused. Any failure raises
 :class:`FrameDecodeError` with a short ``reason`` code (for drop counters) and a message.
 
 Non-finite features (NaN, +-inf) are refused by the encoder (:class:`FrameEncodeError`).
