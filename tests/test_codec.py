@@ -392,13 +392,14 @@ def test_round_trip_real_activations(model_and_inputs, precision, split):
     feats = model.run_local(inputs, split=split, precision=precision)
     assert list(feats.tensors) == list(model.split_layout(split))
     meta = inputs.meta.to_wire()
-    for codec in CODECS:
-        cfg = CodecConfig(compression=CompressionConfig(codec=codec))
+    for codec, filt in [(c, f) for c in CODECS for f in FILTERS]:
+        cfg = CodecConfig(compression=CompressionConfig(codec=codec, filter=filt))
         with FrameEncoder(cfg) as enc:
             frame = enc.encode(
                 feats, vehicle_id=1, seq=5, capture_time=1.0, send_time=1.01, meta=meta
             )
         dec = FrameDecoder().decode(frame.data)
+        assert (dec.header.codec, dec.header.filter) == (codec, filt)
         assert FrameMeta.from_wire(dec.header.meta).to_wire() == meta
         back = dec.features()
         assert back.split == split and back.precision == precision
@@ -407,9 +408,9 @@ def test_round_trip_real_activations(model_and_inputs, precision, split):
             src = feats.tensors[entry.name].float() * feats.scales.get(entry.name, 1.0)
             ref = src.clamp(*entry.clip)
             got = back.tensors[entry.name]
-            assert _max_error_ok(got, ref, precision, entry.scale), (codec, entry.name)
+            assert _max_error_ok(got, ref, precision, entry.scale), (codec, filt, entry.name)
         # The cloud half accepts the decoded features.
-        if codec == "zlib":
+        if codec == "zlib" and filt == "none":
             dets = model.run_cloud(back, inputs.meta, split)
             assert dets is not None
 
@@ -642,3 +643,13 @@ def test_fp16_value_range_skips_only_a_no_op_saturation():
     big = np.array([1e6, -1e6, 3.0], np.float32)  # a range beyond fp16 still saturates
     got = quantize(big, "fp16", value_range=(-1e6, 1e6)).data.tolist()
     assert got == [FP16_MAX, -FP16_MAX, 3.0]
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), float("-inf")])
+def test_non_finite_is_refused_when_percentiles_are_sampled(bad):
+    """Above 256 Ki elements the percentiles come from a sample; one bad element is still found."""
+    x = torch.randn(1, (1 << 18) + 1000, generator=torch.Generator().manual_seed(0))
+    x[0, 12345] = bad
+    assert ClipConfig().exact_max_elements < x.numel()
+    with pytest.raises(FrameEncodeError, match="NaN or infinite"):
+        _encode(Feats(1, "fp32", {"x": x}), "fp16", "zstd", clip=True)
