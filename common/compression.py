@@ -30,8 +30,8 @@ Filter (``CompressionConfig.filter``), applied to every chunk before the codec a
   bytes, and so on (the transpose of the ``k x itemsize`` byte matrix). The exponent bytes of
   floats then sit together, which can help the codec; for 1-byte dtypes it is the identity.
   Chunks must hold whole elements, so a shuffled config needs ``chunk_bytes % 4 == 0``. Measured
-  on ``nano`` split 1 with zstd-1: fp16 frames 5 % smaller (ratio 2.16 -> 2.28) for +3 ms, fp32
-  frames 2 % larger and 6 ms slower, so it is off by default.
+  on ``nano`` split 1 with zstd-1: fp16 frames 5 % smaller (ratio 2.16 -> 2.28) for 2-5 ms more,
+  fp32 frames 2 % larger and 6-8 ms slower, so it is off by default.
 """
 
 from __future__ import annotations
