@@ -34,7 +34,11 @@ def profile(
     precisions: str = typer.Option(
         "fp32,fp16,fp8", "--precisions", help="Comma-separated precisions."
     ),
-    codec: str = typer.Option("zlib", "--codec", help="Lossless codec: zlib, zstd, lz4, none."),
+    codec: str = typer.Option(
+        "zstd",
+        "--codec",
+        help="Lossless codec: zstd (the vehicle's default), zlib (the paper's), lz4, none.",
+    ),
     level: int | None = typer.Option(None, "--level", help="Codec level (default: the codec's)."),
     clip: str = typer.Option("10,90", "--clip", help="Clip percentiles LOW,HIGH, or 'off'."),
     frames: int = typer.Option(5, "--frames", help="Measured frames per configuration."),

@@ -82,7 +82,7 @@ class ProfileSettings:
     checkpoint: str | None = None
     splits: tuple[int, ...] = (1, 2, 3, 4, 5)
     precisions: tuple[str, ...] = ("fp32", "fp16", "fp8")
-    codec: str = "zlib"
+    codec: str = "zstd"
     level: int | None = None
     clip: tuple[float, float] | None = (10.0, 90.0)
     frames: int = 5
