@@ -180,14 +180,23 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
     return summary
 
 
-def shaper_accuracy(link_summary: dict[str, Any]) -> dict[str, Any]:
-    """Per-second achieved uplink rate against the trace over the seconds the queue was busy."""
+def shaper_accuracy(link_summary: dict[str, Any], min_busy: float = 0.2) -> dict[str, Any]:
+    """Achieved uplink rate against the trace, per second.
+
+    The demo's traffic comes in bursts (one frame per cycle), so few seconds are busy throughout;
+    for every second the serialiser was busy at least ``min_busy`` of the time, the rate while busy
+    (bits sent / busy time) is compared with the trace's rate in that second.
+    """
     rows = link_summary.get("up", {}).get("seconds", {}).get("rows", [])
-    busy = [r for r in rows if r[3] >= 0.99 and r[2] > 0]
-    errs = [abs(r[1] - r[2]) / r[2] for r in busy]
+    used = [r for r in rows if r[3] >= min_busy and r[2] > 0]
+    errs = [abs(r[1] / r[3] - r[2]) / r[2] for r in used]
+    full = [abs(r[1] - r[2]) / r[2] for r in rows if r[3] >= 0.99 and r[2] > 0]
     return {
-        "busy_seconds": len(busy),
-        "max_rel_error": max(errs) if errs else None,
+        "seconds_compared": len(used),
+        "min_busy_fraction": min_busy,
         "mean_rel_error": sum(errs) / len(errs) if errs else None,
+        "max_rel_error": max(errs) if errs else None,
         "within_3pct": sum(e <= 0.03 for e in errs) / len(errs) if errs else None,
+        "fully_busy_seconds": len(full),
+        "fully_busy_max_rel_error": max(full) if full else None,
     }

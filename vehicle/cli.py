@@ -45,6 +45,12 @@ def run(
     datagram_size: int = typer.Option(
         None, help="Datagram size in bytes (<= 8190). Default: 1400.", rich_help_panel=EP
     ),
+    send_rate_mbps: float = typer.Option(
+        None,
+        "--send-rate-mbps",
+        help="Pace fragment trains at this rate (0: off). Default: 500.",
+        rich_help_panel=EP,
+    ),
     period_ms: float = typer.Option(
         None, "--period-ms", help="Camera cycle. Default: 1000.", rich_help_panel=LOOP
     ),

@@ -363,7 +363,8 @@ class VehicleController:
         fragments: int,
         local: dict[str, float],
     ) -> None:
-        """The frame of ``decision`` left at ``now`` (after the local stages)."""
+        """The frame of ``decision`` started leaving at ``now`` (its first datagram, after the
+        local stages)."""
         r = self._result(decision)
         r.bytes, r.fragments, r.local = frame_bytes, fragments, dict(local)
         self._inflight[decision.seq] = _InFlight(

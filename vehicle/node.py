@@ -36,6 +36,7 @@ from vehicle.summary import summarize
 log = logging.getLogger("bevsplit.vehicle")
 
 RX_QUEUE = 100_000  # datagrams buffered between the receiver thread and the loop
+PACING_CHUNK_BYTES = 64 << 10  # the pacer sleeps at most once per this many bytes sent
 
 
 def resolve_profile(name: str | None, warn: Callable[[str], None]) -> Any:
@@ -299,15 +300,26 @@ class VehicleNode:
             self._emit(ctl.send_failed(d, self.clock(), f"encode_error:{type(exc).__name__}"))
             return
         data = vo.frame.data
+        started = self.clock()  # the round trip starts with the first datagram
         n = self._send(data, d.seq)
-        ctl.sent(d, self.clock(), frame_bytes=len(data), fragments=n, local=vo.timings)
+        ctl.sent(d, started, frame_bytes=len(data), fragments=n, local=vo.timings)
 
     def _send(self, data: bytes, seq: int) -> int:
-        n = 0
+        """Send a message's fragments, paced at ``send_rate_mbps`` (checked every 64 kB)."""
+        rate = self.settings.send_rate_mbps * 1e6 / 8  # bytes/s
+        start = time.perf_counter()
+        n = sent = burst = 0
         for dgram in self.fragmenter.iter_fragments(data, seq):
             if not self.endpoint.send(dgram):
                 self.send_failed += 1
             n += 1
+            sent += len(dgram)
+            burst += len(dgram)
+            if rate > 0 and burst >= PACING_CHUNK_BYTES:
+                burst = 0
+                ahead = start + sent / rate - time.perf_counter()
+                if ahead > 0:
+                    time.sleep(ahead)
         return n
 
     # -- between cycles ------------------------------------------------------------------------

@@ -30,6 +30,12 @@ class VehicleSettings(BaseSettings):
     vehicle_id: int = Field(1, ge=0, lt=1 << 32)
     hmac_key: str | None = Field(None, description="pre-shared key (hex, >= 16 bytes) for HMAC")
     datagram_size: int = Field(1400, ge=64, le=8190)
+    send_rate_mbps: float = Field(
+        500.0,
+        ge=0,
+        description="pace each fragment train at this rate (0: no pacing); a burst of a "
+        "multi-megabyte frame would overflow the next hop's socket buffer",
+    )
 
     # The loop.
     period_ms: float = Field(1000.0, gt=0, description="camera cycle")
