@@ -174,9 +174,9 @@ def test_cli_errors(tmp_path):
 def test_nuscenes_data_with_proxy_and_with_nds(tmp_path):
     pytest.importorskip("nuscenes")
     import torch
+    from nuscenes_fixture import make_nuscenes_dataroot
 
     from common.model import build_model
-    from nuscenes_fixture import make_nuscenes_dataroot
 
     root = tmp_path / "nus"
     make_nuscenes_dataroot(root, num_samples=3)
