@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
-from typing import Any
 
 import typer
+
+from common.node_cli import add_status_command, start_node, write_summary
 
 app = typer.Typer(name="cloud", help="The cloud node.", no_args_is_help=True, add_completion=False)
 
@@ -99,48 +99,20 @@ def serve(
     Every option is also an environment variable: BEVSPLIT_CLOUD_ + its name (LISTEN, MODEL, ...);
     flags win. Ctrl-C or SIGTERM stops it; the summary (JSON) goes to stdout.
     """
-    from pydantic import ValidationError
-
     from cloud.server import CloudServer, summary_json
     from cloud.settings import CloudSettings
     from common.transport import TransportError
 
-    given: dict[str, Any] = {k: v for k, v in locals().items() if k in CloudSettings.model_fields}
-    given = {k: v for k, v in given.items() if v is not None}
-    try:
-        settings = CloudSettings(**given)
-        server = CloudServer(settings)
-    except ValidationError as exc:
-        problems = "; ".join(
-            f"{'.'.join(str(x) for x in e['loc']) or 'settings'}: {e['msg']}" for e in exc.errors()
-        )
-        typer.echo(f"cloud: bad configuration: {problems}", err=True)
-        raise typer.Exit(2) from None
-    except (TransportError, ValueError, OSError, KeyError) as exc:
-        typer.echo(f"cloud: {exc}", err=True)
-        raise typer.Exit(2) from None
+    settings, server = start_node(
+        "cloud",
+        CloudSettings,
+        locals(),
+        CloudServer,
+        (TransportError, ValueError, OSError, KeyError),
+    )
     server.install_signal_handlers()
     server.warmup()
-    result = server.run()
-    text = summary_json(result)
-    if settings.summary is not None:
-        settings.summary.parent.mkdir(parents=True, exist_ok=True)
-        settings.summary.write_text(text + "\n")
-    typer.echo(text)
+    write_summary(summary_json(server.run()), settings.summary)
 
 
-@app.command("status")
-def status_cmd(
-    url: str = typer.Argument(..., help="The cloud's status endpoint, e.g. tcp://127.0.0.1:7200."),
-    timeout_s: float = typer.Option(1.0, "--timeout", help="Seconds to wait for the reply."),
-) -> None:
-    """Ask a running cloud node for its counters and print them as JSON."""
-    from common.status import request_status
-    from common.transport import TransportError
-
-    try:
-        reply = request_status(url, timeout_s=timeout_s)
-    except (TimeoutError, TransportError) as exc:
-        typer.echo(f"cloud status: {exc}", err=True)
-        raise typer.Exit(1) from None
-    typer.echo(json.dumps(reply, indent=2))
+add_status_command(app, "cloud", "tcp://127.0.0.1:7200")

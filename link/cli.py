@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
 
 import typer
+
+from common.node_cli import add_status_command, start_node, write_summary
 
 app = typer.Typer(name="link", help="The link node.", no_args_is_help=True, add_completion=False)
 
@@ -102,47 +103,15 @@ def run(
     flags win. Traces replay from the shaper's start. Ctrl-C or SIGTERM stops it; the summary (JSON)
     goes to stdout and, with --summary, to a file.
     """
-    from pydantic import ValidationError
-
     from common.transport import TransportError
     from link.settings import LinkSettings
     from link.shaper import Shaper
 
-    given: dict[str, Any] = {k: v for k, v in locals().items() if k in LinkSettings.model_fields}
-    given = {k: v for k, v in given.items() if v is not None}
-    try:
-        settings = LinkSettings(**given)
-        shaper = Shaper(settings)
-    except ValidationError as exc:
-        problems = "; ".join(
-            f"{'.'.join(str(x) for x in e['loc']) or 'settings'}: {e['msg']}" for e in exc.errors()
-        )
-        typer.echo(f"link: bad configuration: {problems}", err=True)
-        raise typer.Exit(2) from None
-    except (TransportError, ValueError, OSError) as exc:
-        typer.echo(f"link: {exc}", err=True)
-        raise typer.Exit(2) from None
+    settings, shaper = start_node(
+        "link", LinkSettings, locals(), Shaper, (TransportError, ValueError, OSError)
+    )
     shaper.install_signal_handlers()
-    result = shaper.run()
-    text = json.dumps(result, indent=2)
-    if settings.summary is not None:
-        settings.summary.parent.mkdir(parents=True, exist_ok=True)
-        settings.summary.write_text(text + "\n")
-    typer.echo(text)
+    write_summary(json.dumps(shaper.run(), indent=2), settings.summary)
 
 
-@app.command("status")
-def status_cmd(
-    url: str = typer.Argument(..., help="The node's status endpoint, e.g. tcp://127.0.0.1:7100."),
-    timeout_s: float = typer.Option(1.0, "--timeout", help="Seconds to wait for the reply."),
-) -> None:
-    """Ask a running node (link, cloud or vehicle) for its counters and print them as JSON."""
-    from common.status import request_status
-    from common.transport import TransportError
-
-    try:
-        reply = request_status(url, timeout_s=timeout_s)
-    except (TimeoutError, TransportError) as exc:
-        typer.echo(f"link status: {exc}", err=True)
-        raise typer.Exit(1) from None
-    typer.echo(json.dumps(reply, indent=2))
+add_status_command(app, "link", "tcp://127.0.0.1:7100")

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
 
 import typer
+
+from common.node_cli import add_status_command, start_node
 
 app = typer.Typer(
     name="vehicle", help="The vehicle node.", no_args_is_help=True, add_completion=False
@@ -156,29 +157,23 @@ def run(
     ...); flags win. Writes OUT/telemetry.jsonl (one line per frame) and OUT/summary.json, and
     prints the summary. Ctrl-C or SIGTERM stops it (the summary is still written).
     """
-    from pydantic import ValidationError
-
     from common.profile import ProfileError
     from common.transport import TransportError
     from vehicle.node import VehicleNode
     from vehicle.settings import VehicleSettings
 
-    given: dict[str, Any] = {k: v for k, v in locals().items() if k in VehicleSettings.model_fields}
-    given = {k: v for k, v in given.items() if v is not None}
-    try:
-        settings = VehicleSettings(**given)
-        node = VehicleNode(settings)
-    except ValidationError as exc:
-        problems = "; ".join(
-            f"{'.'.join(str(x) for x in e['loc']) or 'settings'}: {e['msg']}" for e in exc.errors()
-        )
-        typer.echo(f"vehicle: bad configuration: {problems}", err=True)
-        raise typer.Exit(2) from None
-    except (ProfileError, TransportError, ValueError, OSError, KeyError) as exc:
-        typer.echo(f"vehicle: {exc}", err=True)
-        raise typer.Exit(2) from None
+    _, node = start_node(
+        "vehicle",
+        VehicleSettings,
+        locals(),
+        VehicleNode,
+        (ProfileError, TransportError, ValueError, OSError, KeyError),
+    )
     node.install_signal_handlers()
     node.warmup()
     summary = node.run()
     brief = {k: v for k, v in summary.items() if k not in ("node", "settings", "estimates")}
     typer.echo(json.dumps(brief, indent=2))
+
+
+add_status_command(app, "vehicle", "tcp://127.0.0.1:7300")
