@@ -144,8 +144,18 @@ def bench_system(
     frames: int = typer.Option(30, help="Frames of the overhead run."),
     seconds: float = typer.Option(20.0, help="Seconds of each throughput run."),
     pool: int = typer.Option(60, help="Pre-encoded frames per load-generating vehicle."),
+    period_ms: float = typer.Option(
+        2000.0, help="Camera cycle of the overhead run (longer than a frame's compute)."
+    ),
 ) -> None:
     """Per-frame system overhead on an unshaped link; cloud frames/s with 1, 2 and 4 vehicles."""
     from bevsplit.benchmarks import system
 
-    system.run(json_out=json_out, model=model, frames=frames, seconds=seconds, pool=pool)
+    system.run(
+        json_out=json_out,
+        model=model,
+        frames=frames,
+        seconds=seconds,
+        pool=pool,
+        period_ms=period_ms,
+    )

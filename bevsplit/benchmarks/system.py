@@ -4,8 +4,11 @@
   node directly over 127.0.0.1 (no shaper; loopback is the link) and, per delivered frame,
   ``overhead = e2e - vehicle compute - cloud compute - ideal transfer``, where the computes are the
   stages both nodes time (backbone, clip, quantize, compress; decompress, head, CPM) and the ideal
-  transfer on an unshaped loopback is taken as 0, so the overhead is everything else: fragmenting,
-  socket I/O, reassembly, queueing, scheduling, the reply, and Python. Target: under 5 ms.
+  transfer is the frame's bytes at the vehicle's pacing rate (``--send-rate-mbps``, the narrowest
+  point of an unshaped loopback path; 0 = unpaced, ideal transfer 0), so the overhead is everything
+  else: fragmenting, socket I/O, reassembly, scheduling, the reply, and Python. The period must exceed a
+  frame's compute so that frames do not queue at the cloud (that would be load, not overhead).
+  Target: under 5 ms.
 - ``throughput``: cloud frames/s with 1, 2 and 4 vehicles. A vehicle here is a load generator
   that replays one pre-encoded frame (a real one, from the vehicle pipeline) with its own vehicle
   id, keeping one frame in flight (it sends the next when the reply comes or after a timeout), so
@@ -64,7 +67,9 @@ def _stop(proc: subprocess.Popen) -> None:
             proc.kill()
 
 
-def overhead(model: str, frames: int, split: int, precision: str, period_ms: float) -> dict:
+def overhead(
+    model: str, frames: int, split: int, precision: str, period_ms: float, send_rate_mbps: float
+) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         tmpd = Path(tmp)
         port, status = free_port(), free_tcp_port()
@@ -76,7 +81,8 @@ def overhead(model: str, frames: int, split: int, precision: str, period_ms: flo
                 [sys.executable, "-m", "vehicle", "run", "--cloud", f"udp://127.0.0.1:{port}",
                  "--mode", "static", "--split", str(split), "--precision", precision,
                  "--frames", str(frames), "--period-ms", str(period_ms), "--lat-max-ms", "5000",
-                 "--model", model, "--threads", "1", "--out", str(out)],
+                 "--model", model, "--threads", "1", "--out", str(out),
+                 "--send-rate-mbps", str(send_rate_mbps)],
                 check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=600,
                 env={**os.environ, "OMP_NUM_THREADS": "1"},
             )  # fmt: skip
@@ -84,12 +90,20 @@ def overhead(model: str, frames: int, split: int, precision: str, period_ms: flo
         finally:
             _stop(cloud)
     ok = [r for r in recs if not r["lost"] and r.get("e2e_ms") is not None][1:]  # first: warm-up
-    over = np.array([r["e2e_ms"] - (r["local_ms"] or 0) - (r["cloud_ms"] or 0) for r in ok])
+    ideal = [r["bytes"] * 8 / (send_rate_mbps * 1e3) if send_rate_mbps > 0 else 0.0 for r in ok]
+    over = np.array(
+        [
+            r["e2e_ms"] - (r["local_ms"] or 0) - (r["cloud_ms"] or 0) - t
+            for r, t in zip(ok, ideal, strict=True)
+        ]
+    )
     e2e = np.array([r["e2e_ms"] for r in ok])
+    pacing = f"paced at {send_rate_mbps:g} Mbit/s" if send_rate_mbps > 0 else "unpaced"
     return {
-        "benchmark": f"overhead per frame, {model} split={split},{precision}, unshaped loopback",
+        "benchmark": f"overhead per frame, {model} split={split},{precision}, unshaped loopback, {pacing}",
         "frames": len(ok),
         "e2e_p50_ms": float(np.median(e2e)),
+        "ideal_transfer_p50_ms": float(np.median(ideal)),
         "overhead_p50_ms": float(np.median(over)),
         "overhead_mean_ms": float(over.mean()),
         "overhead_p95_ms": float(np.percentile(over, 95)),
@@ -178,9 +192,14 @@ def throughput(
     }
 
 
-def run(json_out: Path | None, model: str, frames: int, seconds: float, pool: int) -> list[dict]:
-    over = overhead(model, frames, split=2, precision="fp16", period_ms=500.0)
-    emit("system overhead per frame (issue 7)", [over], None)
+def run(
+    json_out: Path | None, model: str, frames: int, seconds: float, pool: int, period_ms: float
+) -> list[dict]:
+    over = [
+        overhead(model, frames, split=2, precision="fp16", period_ms=period_ms, send_rate_mbps=rate)
+        for rate in (500.0, 0.0)
+    ]
+    emit("system overhead per frame (issue 7)", over, None)
     rows = [throughput(model, n, seconds, split=2, precision="fp16", pool=pool) for n in (1, 2, 4)]
     emit("cloud throughput (issue 7)", rows, json_out, extra={"overhead": over})
-    return [over, *rows]
+    return [*over, *rows]
