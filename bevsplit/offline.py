@@ -134,6 +134,12 @@ def evaluate(
     rate_hz: float | None = typer.Option(
         None, "--rate-hz", help="Decisions per second (default: one per trace sample)."
     ),
+    down_mbps: float | None = typer.Option(
+        None,
+        "--down-mbps",
+        help="Fixed downlink bandwidth: configurations with a downlink payload (measured profiles: "
+        "the CPM) then take payload / bandwidth instead of their measured C2V time.",
+    ),
     seed: int = typer.Option(0, "--seed", help="Seed of the default synthetic trace."),
     out: Path = typer.Option(Path("out/evaluation"), "--out", help="Output folder."),
     plots: bool = typer.Option(True, "--plots/--no-plots", help="Write the PNG figures."),
@@ -163,6 +169,7 @@ def evaluate(
             grid_b,
             estimator=estimator,
             rate_hz=rate_hz,
+            down_mbps=down_mbps,
             progress=lambda it: track(
                 it, description="evaluating budgets", console=console, transient=True
             ),

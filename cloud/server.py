@@ -17,7 +17,6 @@ import contextlib
 import json
 import logging
 import signal
-import struct
 import sys
 import threading
 import time
@@ -27,6 +26,7 @@ from typing import Any, TextIO
 
 from cloud.scheduler import FairQueue, Job
 from cloud.settings import CloudSettings
+from common.codec import peek_vehicle_id
 from common.fragments import (
     DatagramError,
     Fragmenter,
@@ -51,7 +51,6 @@ log = logging.getLogger("bevsplit.cloud")
 
 RECV_WAIT_S = 0.02  # the receiver wakes at least this often (expiry, stop)
 WORK_WAIT_S = 0.02  # the worker waits at most this long for a frame (status, stop)
-_VID = struct.Struct(">I")
 
 
 @dataclass
@@ -372,7 +371,8 @@ class CloudServer:
 
         start = self.clock()
         queued_ms = max(0.0, (start - job.last_arrival) * 1e3)
-        if len(job.data) >= 12 and _VID.unpack_from(job.data, 8)[0] != job.vehicle_id:
+        vid = peek_vehicle_id(job.data)
+        if vid is not None and vid != job.vehicle_id:
             self._fail(state, job, ReplyStatus.BAD_FRAME, "frame:vehicle_mismatch",
                        "the frame's vehicle id differs from its datagrams'")  # fmt: skip
             return

@@ -129,6 +129,13 @@ _HEADER_KEYS = frozenset(
 _TENSOR_KEYS = frozenset({"name", "dtype", "shape", "scale", "clip", "offset", "length", "chunks"})
 
 
+def peek_vehicle_id(data: bytes | bytearray | memoryview) -> int | None:
+    """The vehicle id in a frame's prefix (unverified), or None if the bytes are too short."""
+    if len(data) < PREFIX_BYTES:
+        return None
+    return int(_PREFIX.unpack_from(data, 0)[4])
+
+
 class FrameDecodeError(ValueError):
     """A frame was refused. ``reason`` is a short code for drop counters; the message says why."""
 

@@ -77,6 +77,7 @@ class EvaluationResult:
     steps: int
     rate_hz: float | None
     p_array: list[ConfigProfile]
+    down_mbps: float | None = None
     rows: list[CellResult] = field(default_factory=list)
     _index: dict[tuple[float, float, str], CellResult] = field(default_factory=dict, repr=False)
 
@@ -102,6 +103,7 @@ class EvaluationResult:
             "profile_source": self.profile.source.description,
             "estimator": self.estimator,
             "decisions": {"steps": self.steps, "rate_hz": self.rate_hz},
+            "downlink_mbps": self.down_mbps,
             "lat_max_ms": list(self.lat_max_ms),
             "budgets": list(self.budgets),
             "p_array": [c.key for c in self.p_array],
@@ -152,8 +154,13 @@ def evaluate(
     estimator_params: dict[str, float] | None = None,
     rate_hz: float | None = None,
     progress: Callable[[Iterable[float]], Iterable[float]] | None = None,
+    down_mbps: float | None = None,
 ) -> EvaluationResult:
-    """Score ``dynamic``, every ``static:KEY`` and ``static-min-violations`` on every cell."""
+    """Score ``dynamic``, every ``static:KEY`` and ``static-min-violations`` on every cell.
+
+    ``down_mbps``: a fixed downlink bandwidth; configurations that declare a downlink payload (the
+    CPM size of measured profiles) then take payload / bandwidth instead of their measured C2V time.
+    """
     lat_max = tuple(float(v) for v in lat_max_ms)
     budget_list = tuple(float(b) for b in budgets)
     if not lat_max or not budget_list:
@@ -162,6 +169,8 @@ def evaluate(
         raise ValueError(f"lat_max values must be positive, got {lat_max}")
     if any(not (b >= 0 and np.isfinite(b)) for b in budget_list):
         raise ValueError(f"budgets must be finite and >= 0, got {budget_list}")
+    if down_mbps is not None and not (down_mbps >= 0 and np.isfinite(down_mbps)):
+        raise ValueError(f"the downlink bandwidth must be finite and >= 0, got {down_mbps}")
     factory = estimator_factory(estimator, **(estimator_params or {}))
 
     p_array = rank(profile.active())
@@ -171,6 +180,7 @@ def evaluate(
     times = decision_times(trace, rate_hz)
     base_bw = np.asarray(trace.rate_at(times), dtype=np.float64)
     lm = np.asarray(lat_max)
+    bw_down = None if down_mbps is None else np.full(len(times), float(down_mbps))
 
     result = EvaluationResult(
         trace=trace,
@@ -181,6 +191,7 @@ def evaluate(
         steps=len(times),
         rate_hz=rate_hz,
         p_array=p_array,
+        down_mbps=down_mbps,
     )
     iterator: Iterable[float] = progress(budget_list) if progress else budget_list
     n_steps = len(times)
@@ -189,8 +200,8 @@ def evaluate(
         est = estimate_series(
             factory(lambda t, b=budget: b * float(trace.rate_at(t))), times, available
         )
-        true_lat = table.totals(available)  # (steps, n)
-        choice = opt_par_many(table, est, None, lm)  # (L, steps)
+        true_lat = table.totals(available, bw_down)  # (steps, n)
+        choice = opt_par_many(table, est, bw_down, lm)  # (L, steps)
         chosen_lat = np.take_along_axis(true_lat[None, :, :], choice[:, :, None], axis=2)[..., 0]
         dyn_viol = (chosen_lat > lm[:, None]).sum(axis=1)
         static_viol = (true_lat[None, :, :] > lm[:, None, None]).sum(axis=1)  # (L, n)

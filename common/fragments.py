@@ -56,6 +56,9 @@ MAGIC = b"BV"
 VERSION = 1
 _HEADER = struct.Struct(">2sBBIQIIIH")
 HEADER_BYTES = _HEADER.size  # 30
+#: What one stored fragment costs beyond its payload (a bytes object and a dict slot), charged
+#: against the memory bounds so that a flood of tiny fragments cannot hold more than the bounds say.
+PART_OVERHEAD_BYTES = 128
 DEFAULT_DATAGRAM_BYTES = 1400
 MAX_FRAME_BYTES = (1 << 32) - 1
 
@@ -345,14 +348,17 @@ class Reassembler:
             if key in self._closed:
                 self._drop(DropReason.LATE)
                 return events
-            if d.frame_len > cfg.max_frame_bytes:
+            if (
+                d.frame_len > cfg.max_frame_bytes
+                or d.frame_len + d.count * PART_OVERHEAD_BYTES > cfg.max_total_bytes
+            ):
                 self._drop(DropReason.FRAME_TOO_LARGE)
                 return events
             while len(self._frames) >= cfg.max_frames_in_flight:
                 events.append(self._lose(next(iter(self._frames)), LossReason.EVICTED_FRAMES))
             f = _Partial(d.frame_len, d.count, now)
             self._frames[key] = f
-        n = len(d.payload)
+        n = len(d.payload) + PART_OVERHEAD_BYTES
         while self._bytes + n > cfg.max_total_bytes:
             # Give up the oldest other frame; the current one fits alone (frame <= total bound).
             victim = next(k for k in self._frames if k != key)

@@ -10,9 +10,11 @@ of the process during each side.
 Accuracy: always the fidelity proxy of :mod:`common.fidelity` against the unsplit fp32 model on the
 same inputs; NDS (nuscenes-devkit) instead when a nuScenes dataroot *and* a checkpoint are given.
 
+Payloads are wire bits: the message plus one fragment header per datagram of the default size.
 Downlink: nothing is sent here, so the profile records the CPM's size as ``downlink_payload_bits``
-and a ``c2v`` component of 0 ms marked as not measured; the latency model then uses the CPM size over
-the downlink bandwidth when one is given.
+and a ``c2v`` component of 0 ms marked as not measured; the latency model uses the CPM size over the
+downlink bandwidth when one is given (``bevsplit evaluate --down-mbps``); the vehicle corrects the
+rest of the round trip online from what it measures.
 
 The run is resumable: after every configuration the measurements so far go to ``OUT.partial.json``
 with the settings; ``resume=True`` continues from it when the settings match.
@@ -245,8 +247,8 @@ class Profiler:
             if not warm:
                 for name, value in {**out.timings, **res.timings}.items():
                     m.ms[name].append(value)
-                m.payload_bits.append(len(out.frame.data) * 8.0)
-                m.cpm_bits.append(sum(len(s) for s in res.cpm) * 8.0)
+                m.payload_bits.append(wire_bits(len(out.frame.data)))
+                m.cpm_bits.append(float(sum(wire_bits(len(s)) for s in res.cpm)))
                 ref_dets, ref_bev = self.references[i]
                 m.agreement.append(
                     box_agreement(ref_dets, res.detections, AGREEMENT_K, AGREEMENT_RADIUS_M)
@@ -269,6 +271,15 @@ class Profiler:
         root = self.settings.dataroot
         nusc = load_nuscenes(root, detect_version(Path(root)))
         return float(evaluate_nds(nusc, dets_by_token).nds)
+
+
+def wire_bits(message_bytes: int) -> float:
+    """Bits a message puts on the wire: its bytes plus one fragment header per datagram of the
+    default size (what the link carries and the vehicle's bandwidth estimate counts)."""
+    from common.fragments import DEFAULT_DATAGRAM_BYTES, HEADER_BYTES, Fragmenter
+
+    count = Fragmenter(0, DEFAULT_DATAGRAM_BYTES).count(message_bytes)
+    return (message_bytes + count * HEADER_BYTES) * 8.0
 
 
 def _clip_config(clip: tuple[float, float] | None):

@@ -45,6 +45,8 @@ from typing import Any
 
 import msgpack
 
+from common.fragments import HEADER_BYTES, fragment_size
+
 FRAME_MAGIC = b"BSFR"
 PROBE_MAGIC = b"BSPB"
 REPLY_MAGIC = b"BSRP"
@@ -101,15 +103,15 @@ class Arrival:
     bytes: int
     fragments: int
 
-    def wire_bytes(self, header_bytes: int = 30) -> int:
+    def wire_bytes(self, header_bytes: int = HEADER_BYTES) -> int:
         """Bytes of all its datagrams: the frame plus one fragment header per datagram."""
         return self.bytes + header_bytes * self.fragments
 
-    def first_wire_bytes(self, header_bytes: int = 30) -> int:
+    def first_wire_bytes(self, header_bytes: int = HEADER_BYTES) -> int:
         """Bytes of the first datagram (fragments are of equal size but the last)."""
-        return -(-self.bytes // self.fragments) + header_bytes
+        return fragment_size(self.bytes, self.fragments) + header_bytes
 
-    def goodput_mbps(self, header_bytes: int = 30) -> float | None:
+    def goodput_mbps(self, header_bytes: int = HEADER_BYTES) -> float | None:
         """Rate of the fragment train, Mbit/s, or None when it cannot be measured.
 
         The first fragment's arrival time already includes its own transmission, so the train

@@ -60,7 +60,10 @@ def test_conservative_is_a_low_quantile():
     assert e.estimate(5.0) == pytest.approx(20.0)
     e.update(60.0, 5.0)  # 50 leaves the window: 10 20 30 40 60
     assert e.estimate(6.0) == pytest.approx(20.0)
-    assert Conservative(quantile=0.0).estimate(0) == 0.0
+    low = Conservative(window=3, quantile=0.0)
+    for i, v in enumerate([7.0, 3.0, 9.0]):
+        low.update(v, float(i))
+    assert low.estimate(3.0) == 3.0  # quantile 0: the window's minimum
 
 
 def test_bad_parameters_and_samples():

@@ -108,7 +108,11 @@ def test_runs_on_all_three_formats(paper, tmp_path):
     csv_text = "time_s,bandwidth_mbps\n" + "".join(
         f"{t * 0.5},{20 + 10 * np.sin(t / 5):.3f}\n" for t in range(200)
     )
-    for text, fmt in ((mahimahi, "mahimahi"), (csv_text, "csv")):
+    gnet = "Timestamp,NetworkMode,DL_bitrate,UL_bitrate\n" + "".join(
+        f"2019.12.14_10.16.{t % 60:02d},5G,{(30 + 20 * np.cos(t / 7)) * 1000:.0f},50\n"
+        for t in range(120)
+    )
+    for text, fmt in ((mahimahi, "mahimahi"), (csv_text, "csv"), (gnet, "gnettrack")):
         trace = parse_trace(text)
         assert trace.meta["format"] == fmt
         res = evaluate(trace, paper, [100], [0.5, 1.0])
@@ -116,13 +120,34 @@ def test_runs_on_all_three_formats(paper, tmp_path):
 
 
 def test_runs_on_real_5g_traces(paper, shared_dir):
-    for f in sorted((shared_dir / "traces" / "ucc-5g-driving").glob("*.csv"))[:4]:
+    files = sorted((shared_dir / "traces" / "ucc-5g-driving").glob("*.csv"))[:4]
+    assert files
+    for f in files:
         res = evaluate(
             __import__("common.traces", fromlist=["load_trace"]).load_trace(f), paper, [100], [1.0]
         )
         dyn = res.row(100, 1.0, DYNAMIC)
         assert 0.43 <= dyn.mean_nds <= 0.52
         assert dyn.violations <= res.row(100, 1.0, MIN_VIOLATIONS).violations
+
+
+def test_downlink_payload_over_a_given_downlink_bandwidth(paper):
+    # Give every configuration a 100 kbit downlink payload (a CPM): at 1 Mbit/s that is 100 ms
+    # instead of the measured C2V time, so latencies grow and violations with them.
+    configs = [c.model_copy(update={"downlink_payload_bits": 1e5}) for c in paper.configs]
+    prof = paper.model_copy(update={"configs": configs})
+    trace = synth_trace(duration_s=200, seed=5)
+    base = evaluate(trace, prof, [150], [1.0])
+    slow = evaluate(trace, prof, [150], [1.0], down_mbps=1.0)
+    lo = static_name("split=5,fp8")
+    c = next(x for x in prof.configs if x.key == "split=5,fp8")
+    assert slow.row(150, 1.0, lo).mean_latency_ms == pytest.approx(
+        base.row(150, 1.0, lo).mean_latency_ms - c.downlink_ms + 100.0
+    )
+    assert slow.row(150, 1.0, DYNAMIC).mean_nds < base.row(150, 1.0, DYNAMIC).mean_nds
+    assert slow.summary()["downlink_mbps"] == 1.0
+    with pytest.raises(ValueError, match="downlink bandwidth"):
+        evaluate(trace, prof, [150], [1.0], down_mbps=-1.0)
 
 
 def test_grid_validation(paper):

@@ -14,6 +14,7 @@ from common.fragments import (
     DEFAULT_DATAGRAM_BYTES,
     HEADER_BYTES,
     MAX_DATAGRAM_BYTES,
+    PART_OVERHEAD_BYTES,
     DatagramError,
     DropReason,
     Fragmenter,
@@ -141,10 +142,10 @@ def test_eviction_by_frame_count_and_bytes():
     assert r.receive(frags[1][0], 0.1) == []
     (ev,) = r.receive(frags[2][0], 0.2)  # third frame: the oldest goes
     assert (ev.seq, ev.reason) == (0, LossReason.EVICTED_FRAMES)
-    r.receive(frags[1][1], 0.3)  # 3000 bytes held; one more 1000-byte fragment exceeds 3500
+    r.receive(frags[1][1], 0.3)  # 3 fragments held (3 x 1128 bytes charged); a 4th exceeds 3500
     (ev,) = r.receive(frags[2][1], 0.4)
     assert (ev.seq, ev.reason) == (1, LossReason.EVICTED_BYTES)
-    assert r.bytes_in_flight == 2000
+    assert r.bytes_in_flight == 2 * (1000 + PART_OVERHEAD_BYTES)  # frame 2's two fragments
     (done,) = r.receive(frags[2][2], 0.5)
     assert done.data == _frame(3000, 2)
     assert r.stats.peak_bytes_in_flight <= 3500
@@ -164,13 +165,14 @@ def test_property_complete_exactly_when_all_fragments_arrive(frame_len, datagram
     dups = data.draw(st.lists(st.integers(0, n - 1), max_size=n), label="dups")
     delivered = [dgs[i] for i in range(n) if kept[i]] + [dgs[i] for i in dups]
     order = data.draw(st.permutations(range(len(delivered))), label="order")
-    cfg = ReassemblerConfig(max_frame_bytes=8000, max_total_bytes=8000)
+    # room for the largest frame in its smallest fragments, each charged its bookkeeping
+    cfg = ReassemblerConfig(max_frame_bytes=8000, max_total_bytes=8000 + 6000 * PART_OVERHEAD_BYTES)
     r = Reassembler(cfg)
     events = []
     for step, k in enumerate(order):
         events += r.receive(delivered[k], now=step * 1e-3)
         assert r.bytes_in_flight <= cfg.max_total_bytes
-        assert r.bytes_in_flight <= frame_len
+        assert r.bytes_in_flight <= frame_len + n * PART_OVERHEAD_BYTES
         assert r.frames_in_flight <= 1
     arrived = {i for i in range(n) if kept[i]} | set(dups)
     events += r.poll(now=100.0)
@@ -192,7 +194,7 @@ def test_property_complete_exactly_when_all_fragments_arrive(frame_len, datagram
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(data=st.data(), max_frames=st.integers(1, 4), total=st.integers(2000, 9000))
+@given(data=st.data(), max_frames=st.integers(1, 4), total=st.integers(6000, 12000))
 def test_property_many_frames_lossy_within_bounds(data, max_frames, total):
     cfg = ReassemblerConfig(max_frames_in_flight=max_frames, max_frame_bytes=2000,
                             max_total_bytes=total, frame_timeout=0.05)  # fmt: skip
@@ -289,3 +291,19 @@ def test_drop_reasons_are_counted():
         assert info.value.reason.value == reason
         assert r.receive(dg, 0.0) == []
     assert r.stats.drops == dict.fromkeys(cases, 1)
+
+
+def test_tiny_fragments_are_charged_their_bookkeeping():
+    # A sender cutting a frame into 1-byte fragments would hold ~100x more memory than its bytes:
+    # every stored fragment is charged PART_OVERHEAD_BYTES, so such a frame does not fit the bound.
+    r = Reassembler(ReassemblerConfig(max_frame_bytes=10_000, max_total_bytes=100_000))
+    tiny = Fragmenter(3, HEADER_BYTES + 1).fragment(_frame(5000), 1)
+    assert len(tiny) == 5000
+    for d in tiny[:100]:
+        assert r.receive(d, 0.0) == []
+    assert r.stats.drops == {"frame_too_large": 100} and r.bytes_in_flight == 0
+    ok = Fragmenter(3, 1400).fragment(_frame(5000), 2)
+    for d in ok[:-1]:
+        r.receive(d, 0.0)
+    held = sum(len(d) - HEADER_BYTES for d in ok[:-1])
+    assert r.bytes_in_flight == held + len(ok[:-1]) * PART_OVERHEAD_BYTES

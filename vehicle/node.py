@@ -132,7 +132,6 @@ class VehicleNode:
         self.bad_replies: dict[str, int] = {}
         self.overruns = 0  # cycles skipped because the previous one ran past its slot
         self.send_failed = 0
-        self.records: list[dict[str, Any]] = []
         self._stop = threading.Event()
         s.out.mkdir(parents=True, exist_ok=True)
         self._telemetry = (s.out / "telemetry.jsonl").open("w")
@@ -378,7 +377,6 @@ class VehicleNode:
         rec["cpm_decoded"] = None
         if s.decode_cpm and r.cpm:
             rec["cpm_objects"], rec["cpm_decoded"] = self._count_objects(r.cpm)
-        self.records.append(rec)
         self._telemetry.write(json.dumps(rec) + "\n")
         self._telemetry.flush()
 
@@ -426,7 +424,9 @@ class VehicleNode:
 
     def _summary(self) -> dict[str, Any]:
         s = self.settings
-        out = summarize(self.records, s.lat_max_ms)
+        # The telemetry file is the record (flushed per frame); nothing grows in memory per frame.
+        with (s.out / "telemetry.jsonl").open() as f:
+            out = summarize((json.loads(line) for line in f if line.strip()), s.lat_max_ms)
         out["node"] = self.status_report()
         out["estimates"] = {
             k: {
