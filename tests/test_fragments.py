@@ -307,3 +307,39 @@ def test_tiny_fragments_are_charged_their_bookkeeping():
         r.receive(d, 0.0)
     held = sum(len(d) - HEADER_BYTES for d in ok[:-1])
     assert r.bytes_in_flight == held + len(ok[:-1]) * PART_OVERHEAD_BYTES
+
+
+_adversarial = st.builds(
+    lambda vid, seq, flen, index, count, body: (
+        struct.pack(">2sBBIQIIIH", b"BV", 1, 0, vid, seq, flen, index, count, len(body)) + body
+    ),
+    vid=st.integers(0, 3),
+    seq=st.integers(0, 5),
+    flen=st.integers(0, 3000),
+    index=st.integers(0, 12),
+    count=st.integers(0, 12),
+    body=st.binary(min_size=0, max_size=400),
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(stream=st.lists(_adversarial, min_size=1, max_size=40), times=st.data())
+def test_fuzz_well_formed_but_adversarial_datagrams(stream, times):
+    """Valid magic, version and length with arbitrary frame fields, many vehicles and frames:
+    every datagram is used or dropped for a reason, completed frames have their declared length,
+    and the bounds hold throughout."""
+    cfg = ReassemblerConfig(max_frames_in_flight=3, max_frame_bytes=2500, max_total_bytes=6000)
+    r = Reassembler(cfg)
+    now = 0.0
+    for dg in stream:
+        now += times.draw(st.sampled_from([0.0, 0.01, 0.3, 2.0]))
+        for ev in r.receive(dg, now):
+            assert isinstance(ev, FrameComplete | FrameLost)
+            if isinstance(ev, FrameComplete):  # completed by this datagram: its declared length
+                d = parse_datagram(dg)
+                assert (ev.vehicle_id, ev.seq, len(ev.data)) == (d.vehicle_id, d.seq, d.frame_len)
+        assert all(isinstance(ev, FrameLost) for ev in r.poll(now))
+        assert r.bytes_in_flight <= cfg.max_total_bytes
+        assert r.frames_in_flight <= cfg.max_frames_in_flight
+    assert r.stats.datagrams == len(stream)
+    assert set(r.stats.drops) <= {reason.value for reason in DropReason}
