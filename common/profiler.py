@@ -34,6 +34,7 @@ from typing import Any
 
 from common.codec import CodecConfig
 from common.compression import CompressionConfig
+from common.memory import peak_rss_mb, reset_peak_rss
 from common.profile import (
     AccuracyMetric,
     Component,
@@ -152,30 +153,6 @@ class Measurement:
         return f"split={self.split},{self.precision}"
 
 
-# ------------------------------------------------------------------------------- peak memory
-
-
-def _reset_peak_rss() -> bool:
-    """Reset the kernel's peak-RSS mark of this process (Linux ``clear_refs`` 5)."""
-    try:
-        Path("/proc/self/clear_refs").write_text("5")
-        return True
-    except OSError:
-        return False
-
-
-def _peak_rss_mb() -> float:
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
 # ------------------------------------------------------------------------------------ frames
 
 
@@ -235,15 +212,15 @@ class Profiler:
         dets_by_token = {}
         for i, frame in enumerate(self.frames):
             warm = i < self.settings.warmup
-            _reset_peak_rss()
+            reset_peak_rss()
             out = self.vehicle.process(
                 frame.inputs, split, precision, seq=i, capture_time=time.time()
             )
-            peak_v = _peak_rss_mb()
-            _reset_peak_rss()
+            peak_v = peak_rss_mb()
+            reset_peak_rss()
             hist = self._history()
             res = self.cloud.process(out.frame.data, history=hist)
-            peak_c = _peak_rss_mb()
+            peak_c = peak_rss_mb()
             if not warm:
                 for name, value in {**out.timings, **res.timings}.items():
                     m.ms[name].append(value)

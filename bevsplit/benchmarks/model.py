@@ -25,14 +25,9 @@ from statistics import median
 from typing import Any
 
 from bevsplit.benchmarks.report import emit
+from common.memory import peak_rss_mb
 
 BYTES = {"fp32": 4, "fp16": 2, "fp8": 1}
-
-
-def _peak_rss_mb() -> float:
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kB
 
 
 def forward_once(name: str, threads: int, repeats: int, slow_s: float) -> dict[str, Any]:
@@ -65,7 +60,7 @@ def forward_once(name: str, threads: int, repeats: int, slow_s: float) -> dict[s
         "runs": len(times),
         "first_s": first,
         "build_s": build_s,
-        "peak_rss_MB": _peak_rss_mb(),
+        "peak_rss_MB": peak_rss_mb(),  # one subprocess per forward: its whole-life peak
         "boxes": len(dets),
     }
 
