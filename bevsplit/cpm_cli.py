@@ -65,8 +65,8 @@ def encode(
     """Encode a JSON list of ego-frame boxes as one CPM (or its segments)."""
     from pydantic import ValidationError
 
-    from common.cpm import CpmEncodeError, StationState, encode_cpm
-    from common.detections import DetectionError, Detections
+    from common.perception.cpm import CpmEncodeError, StationState, encode_cpm
+    from common.perception.detections import DetectionError, Detections
 
     try:
         records = json.loads(detections.read_text())
@@ -117,7 +117,7 @@ def _jsonable(value: Any) -> Any:
 
 
 def decoded_to_json(decoded: Any) -> dict[str, Any]:
-    """A :class:`common.cpm.DecodedCpm` as a JSON-ready dict."""
+    """A :class:`common.perception.cpm.DecodedCpm` as a JSON-ready dict."""
     station = decoded.station.model_dump(mode="json")
     raw = _jsonable(decoded.raw)
     for wrapped in raw["payload"]["cpmContainers"]:
@@ -149,7 +149,7 @@ def decode(
     as_json: bool = typer.Option(False, "--json", help="Print the whole message as JSON."),
 ) -> None:
     """Print a decoded CPM: a summary, or with --json the raw ASN.1 values and ego-frame boxes."""
-    from common.cpm import MAX_CPM_BYTES, CpmDecodeError, decode_cpm
+    from common.perception.cpm import MAX_CPM_BYTES, CpmDecodeError, decode_cpm
 
     try:
         size = file.stat().st_size

@@ -99,7 +99,7 @@ class Node:
 
 
 def _wait_status(url: str, node: Node, timeout_s: float) -> dict[str, Any]:
-    from common.status import request_status
+    from common.net.status import request_status
 
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -113,7 +113,7 @@ def _wait_status(url: str, node: Node, timeout_s: float) -> dict[str, Any]:
 
 
 def prepare_trace(s: DemoSettings) -> Path:
-    from common.traces import load_trace, synth_trace, write_csv
+    from common.adaptation.traces import load_trace, synth_trace, write_csv
 
     s.out.mkdir(parents=True, exist_ok=True)
     dst = s.out / "trace.csv"

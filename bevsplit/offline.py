@@ -32,7 +32,7 @@ def _fail(message: str) -> typer.Exit:
 
 
 def _load(path: Path, fmt: str | None, column: str | None, interval: float):
-    from common.traces import TraceError, load_trace
+    from common.adaptation.traces import TraceError, load_trace
 
     try:
         return load_trace(path, format=fmt, column=column, interval_s=interval)
@@ -51,7 +51,7 @@ def trace_synth(
     seed: int = typer.Option(0, help="Random seed."),
 ) -> None:
     """Write a seeded synthetic trace (log-normal AR(1), exact mean and std)."""
-    from common.traces import TraceError, synth_trace, write_csv
+    from common.adaptation.traces import TraceError, synth_trace, write_csv
 
     try:
         trace = synth_trace(mean, std, duration, interval, autocorr, seed)
@@ -87,7 +87,7 @@ def trace_convert(
     interval: float = IntervalOption,
 ) -> None:
     """Convert a trace to the CSV format."""
-    from common.traces import write_csv
+    from common.adaptation.traces import write_csv
 
     trace = _load(src, fmt, column, interval)
     dst.parent.mkdir(parents=True, exist_ok=True)
@@ -147,10 +147,10 @@ def evaluate(
     """The paper's trace-based evaluation: dynamic vs static policies over (lat_max, budget)."""
     from rich.progress import track
 
-    from common.evaluation import DEFAULT_BUDGETS, DEFAULT_LAT_MAX_MS
-    from common.evaluation import evaluate as run_evaluation
-    from common.profile import ProfileError, load_profile
-    from common.traces import synth_trace
+    from common.adaptation.evaluation import DEFAULT_BUDGETS, DEFAULT_LAT_MAX_MS
+    from common.adaptation.evaluation import evaluate as run_evaluation
+    from common.adaptation.profile import ProfileError, load_profile
+    from common.adaptation.traces import synth_trace
 
     tr = _load(trace, fmt, column, interval) if trace is not None else synth_trace(seed=seed)
     try:
@@ -182,7 +182,7 @@ def evaluate(
     _write_csv(summary["rows"], out / "summary.csv")
     written = ["summary.json", "summary.csv"]
     if plots:
-        from common.evaluation_plots import plot_all
+        from common.reports.evaluation_plots import plot_all
 
         written += [p.name for p in plot_all(result, out)]
     _print_summary(result)
@@ -202,8 +202,8 @@ def _write_csv(rows: list[dict[str, Any]], path: Path) -> None:
 
 
 def _print_summary(result) -> None:
-    from common.evaluation import DYNAMIC, MIN_VIOLATIONS, static_name
-    from common.evaluation_plots import nearest, reference_configs
+    from common.adaptation.evaluation import DYNAMIC, MIN_VIOLATIONS, static_name
+    from common.reports.evaluation_plots import nearest, reference_configs
 
     hi, lo = reference_configs(result)
     metric = result.profile.accuracy_metric.name

@@ -73,9 +73,9 @@ def profile(
         TimeRemainingColumn,
     )
 
-    from common.model import MODEL_NAMES
-    from common.profile_report import print_table
-    from common.profiler import ProfilerError, ProfileSettings, run_profile
+    from common.perception.model import MODEL_NAMES
+    from common.profiling.profiler import ProfilerError, ProfileSettings, run_profile
+    from common.reports.profile_report import print_table
 
     if model not in MODEL_NAMES:
         raise _fail(f"--model must be one of {', '.join(MODEL_NAMES)}, got {model!r}")
@@ -89,7 +89,7 @@ def profile(
         raise _fail(f"--clip: expected LOW,HIGH or off, got {clip!r}") from None
     console = make_console()
     try:
-        from common.profiler import parse_splits
+        from common.profiling.profiler import parse_splits
 
         split_list = parse_splits(splits, 10_000)  # range checked against the model later
         settings = ProfileSettings(
@@ -135,8 +135,8 @@ def show(
     plot: Path | None = typer.Option(None, "--plot", help="Also write a Figure-4-like plot (PNG)."),
 ) -> None:
     """A profile as a latency-breakdown table (and optionally a plot)."""
-    from common.profile import ProfileError, load_profile
-    from common.profile_report import plot_profile, print_table
+    from common.adaptation.profile import ProfileError, load_profile
+    from common.reports.profile_report import plot_profile, print_table
 
     try:
         prof = load_profile(path)

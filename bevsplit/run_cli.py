@@ -41,7 +41,7 @@ def demo(
 ) -> None:
     """Start cloud, link shaper and vehicle on 127.0.0.1, run, stop, report."""
     from bevsplit.demo import DemoSettings, run_demo, shaper_accuracy
-    from common.run_report import write_report
+    from common.reports.run_report import write_report
 
     console = make_console()
     settings = DemoSettings(
@@ -69,7 +69,7 @@ def report(
     ),
 ) -> None:
     """A run as a latency-breakdown table (report.json) and plots over time (timeline.png)."""
-    from common.run_report import RunReportError, write_report
+    from common.reports.run_report import RunReportError, write_report
 
     try:
         write_report(run_dir, make_console())

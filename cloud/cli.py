@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from common.node_cli import add_status_command, start_node, write_summary
+from common.cli.node import add_status_command, start_node, write_summary
 
 app = typer.Typer(name="cloud", help="The cloud node.", no_args_is_help=True, add_completion=False)
 
@@ -101,7 +101,7 @@ def serve(
     """
     from cloud.server import CloudServer, summary_json
     from cloud.settings import CloudSettings
-    from common.transport import TransportError
+    from common.net.transport import TransportError
 
     settings, server = start_node(
         "cloud",

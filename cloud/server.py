@@ -2,10 +2,10 @@
 
 - A receiver thread reads datagrams as they come and stamps their arrival (so the arrival feedback
   the vehicles estimate bandwidth from is not distorted by model compute), reassembles them per
-  vehicle (:class:`common.fragments.Reassembler`, each vehicle with its own memory bound) and
+  vehicle (:class:`common.wire.fragments.Reassembler`, each vehicle with its own memory bound) and
   queues complete frames (:class:`cloud.scheduler.FairQueue`). Probes are answered at once.
-- The main thread takes frames round-robin, runs :class:`common.pipeline.CloudPipeline` with the
-  vehicle's BEV history, replies (:mod:`common.reply`, fragmented like frames) to the address the
+- The main thread takes frames round-robin, runs :class:`common.perception.pipeline.CloudPipeline` with the
+  vehicle's BEV history, replies (:mod:`common.wire.reply`, fragmented like frames) to the address the
   frame came from (through the link shaper's NAT port) and publishes the CPM segments on PUB.
 - Every datagram or frame that is not used is counted by reason and dropped; nothing from the
   network raises out of the loops. SIGINT/SIGTERM stop both threads; the summary is returned.
@@ -26,8 +26,9 @@ from typing import Any, TextIO
 
 from cloud.scheduler import FairQueue, Job
 from cloud.settings import CloudSettings
-from common.codec import peek_vehicle_id
-from common.fragments import (
+from common.codec.frame import peek_vehicle_id
+from common.net.transport import CpmPublisher, open_endpoint
+from common.wire.fragments import (
     DatagramError,
     Fragmenter,
     FrameComplete,
@@ -36,7 +37,7 @@ from common.fragments import (
     ReassemblerConfig,
     parse_datagram,
 )
-from common.reply import (
+from common.wire.reply import (
     Arrival,
     Reply,
     ReplyError,
@@ -45,7 +46,6 @@ from common.reply import (
     encode_reply,
     message_kind,
 )
-from common.transport import CpmPublisher, open_endpoint
 
 log = logging.getLogger("bevsplit.cloud")
 
@@ -71,7 +71,7 @@ class VehicleState:
     """What the cloud keeps per vehicle."""
 
     def __init__(self, vehicle_id: int, settings: CloudSettings, now: float) -> None:
-        from common.model import BEVHistory
+        from common.perception.model import BEVHistory
 
         self.vehicle_id = vehicle_id
         mb = 1 << 20
@@ -105,9 +105,9 @@ class CloudServer:
     ) -> None:
         import torch
 
-        from common.codec import FrameDecoder
-        from common.model import build_model
-        from common.pipeline import CloudPipeline, allowed_shapes
+        from common.codec.frame import FrameDecoder
+        from common.perception.model import build_model
+        from common.perception.pipeline import CloudPipeline, allowed_shapes
 
         self.settings = settings
         self.clock = clock
@@ -122,7 +122,7 @@ class CloudServer:
         self.publisher = CpmPublisher(settings.pub) if settings.pub else None
         self.status = None
         if settings.status:
-            from common.status import StatusResponder
+            from common.net.status import StatusResponder
 
             self.status = StatusResponder(settings.status, self.status_report)
         self.queue = FairQueue(settings.queue_depth, settings.max_wait_ms / 1e3)
@@ -150,8 +150,8 @@ class CloudServer:
     def warmup(self) -> None:
         """Run one synthetic frame through the cloud part and the CPM encoder, so that the first
         vehicle's first frame does not pay for lazy initialisation (the ASN.1 compiler, kernels)."""
-        from common.model import BEVHistory
-        from common.pipeline import VehiclePipeline
+        from common.perception.model import BEVHistory
+        from common.perception.pipeline import VehiclePipeline
 
         vp = VehiclePipeline(self.model, vehicle_id=0)
         try:
@@ -367,7 +367,7 @@ class CloudServer:
                 self._process(st, job)
 
     def _process(self, state: VehicleState, job: Job) -> None:
-        from common.codec import FrameDecodeError
+        from common.codec.frame import FrameDecodeError
 
         start = self.clock()
         queued_ms = max(0.0, (start - job.last_arrival) * 1e3)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from common.node_cli import add_status_command, start_node, write_summary
+from common.cli.node import add_status_command, start_node, write_summary
 
 app = typer.Typer(name="link", help="The link node.", no_args_is_help=True, add_completion=False)
 
@@ -103,7 +103,7 @@ def run(
     flags win. Traces replay from the shaper's start. Ctrl-C or SIGTERM stops it; the summary (JSON)
     goes to stdout and, with --summary, to a file.
     """
-    from common.transport import TransportError
+    from common.net.transport import TransportError
     from link.settings import LinkSettings
     from link.shaper import Shaper
 

@@ -12,7 +12,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from common.link import LinkConfig, RateSchedule
+from common.wire.link_model import LinkConfig, RateSchedule
 
 #: The rate of an "unshaped" direction (neither a trace nor a fixed rate given), in Mbit/s.
 UNSHAPED_MBPS = 10_000.0
@@ -84,7 +84,7 @@ class LinkSettings(BaseSettings):
         trace_path = getattr(self, f"{direction}_trace")
         mbps = getattr(self, f"{direction}_mbps")
         if trace_path is not None:
-            from common.traces import load_trace
+            from common.adaptation.traces import load_trace
 
             trace = load_trace(
                 trace_path,

@@ -1,4 +1,4 @@
-"""The link shaper's driver: sockets and the wall clock around :mod:`common.link`.
+"""The link shaper's driver: sockets and the wall clock around :mod:`common.wire.link_model`.
 
 Datagrams from vehicles go through the uplink model to the cloud, the cloud's replies through the
 downlink model back to the vehicle they answer. With ``udp://`` on both sides the shaper works like a
@@ -23,9 +23,9 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from common.link import LinkPipe, RateMeter
-from common.status import StatusResponder
-from common.transport import Address, DatagramEndpoint, open_endpoint, parse_url, wait_readable
+from common.net.status import StatusResponder
+from common.net.transport import Address, DatagramEndpoint, open_endpoint, parse_url, wait_readable
+from common.wire.link_model import LinkPipe, RateMeter
 from link.settings import LinkSettings
 
 RECV_BATCH = 256  # datagrams read from one socket per wake-up before looking at deadlines

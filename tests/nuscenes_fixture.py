@@ -8,7 +8,7 @@ constant global velocity (so the devkit's velocity estimate is exact). Attribute
 BEVFormer's output rule assigns for the object's speed, so a prediction that copies the box also
 gets the attribute right. Optionally a CAN-bus ``scene-0103_pose.json`` (the expansion's format).
 
-The geometry is plain numpy, written independently of ``common.nuscenes_source`` so that tests can
+The geometry is plain numpy, written independently of ``common.datasets.nuscenes`` so that tests can
 compute expected projections from :class:`FixtureInfo` on their own:
 
 - the ego drives at 10 m/s along its heading, which starts at 0.3 rad and turns at 0.1 rad/s;

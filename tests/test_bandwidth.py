@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import pytest
 
-from common.bandwidth import (
+from common.adaptation.bandwidth import (
     ESTIMATORS,
     Conservative,
     Ewma,

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from common.clipping import (
+from common.codec.clipping import (
     ClipConfig,
     ClipError,
     clip,

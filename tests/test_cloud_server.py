@@ -8,8 +8,8 @@ import pytest
 
 from cloud.server import CloudServer
 from cloud.settings import CloudSettings
-from common.fragments import Fragmenter
-from common.reply import Probe, encode_probe
+from common.wire.fragments import Fragmenter
+from common.wire.reply import Probe, encode_probe
 
 
 @pytest.fixture

@@ -15,8 +15,18 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from common.clipping import ClipConfig
-from common.codec import (
+from common.codec.clipping import ClipConfig
+from common.codec.compression import (
+    CODECS,
+    FILTERS,
+    CompressionConfig,
+    CompressionError,
+    Compressor,
+    decompress_chunk,
+    shuffle_bytes,
+    unshuffle_into,
+)
+from common.codec.frame import (
     MAGIC,
     PREFIX_BYTES,
     VERSION,
@@ -28,17 +38,7 @@ from common.codec import (
     FrameLimits,
     parse_header,
 )
-from common.compression import (
-    CODECS,
-    FILTERS,
-    CompressionConfig,
-    CompressionError,
-    Compressor,
-    decompress_chunk,
-    shuffle_bytes,
-    unshuffle_into,
-)
-from common.quantization import FP8_E4M3_MAX, FP16_MAX, fp8_to_float32, quantize
+from common.codec.quantization import FP8_E4M3_MAX, FP16_MAX, fp8_to_float32, quantize
 
 KEY = b"k" * 32
 META = {"scene": "synthetic", "timestamp_us": 1_700_000_000_000_000, "ego": [0.0, 1.0, 2.0]}
@@ -46,7 +46,7 @@ META = {"scene": "synthetic", "timestamp_us": 1_700_000_000_000_000, "ego": [0.0
 
 @dataclass
 class Feats:
-    """Stand-in with the fields of ``common.model.SplitFeatures``."""
+    """Stand-in with the fields of ``common.perception.model.SplitFeatures``."""
 
     split: int
     precision: str
@@ -330,7 +330,7 @@ def test_decompression_bomb_is_bounded(codec):
     """A chunk that inflates past its declared size fails without allocating the inflated size."""
     bomb_raw = bytes(64 << 20)  # 64 MiB of zeros compresses to a few kB
     cfg = CompressionConfig(codec=codec, chunk_bytes=64 << 20)
-    from common.compression import Compressor
+    from common.codec.compression import Compressor
 
     (bomb,) = Compressor(cfg).compress(memoryview(bomb_raw))
     del bomb_raw
@@ -351,7 +351,7 @@ def test_decompression_bomb_is_bounded(codec):
 def test_decompress_chunk_exact_size():
     raw = b"abc" * 1000
     for codec in ("zlib", "zstd", "lz4"):
-        from common.compression import Compressor
+        from common.codec.compression import Compressor
 
         (c,) = Compressor(CompressionConfig(codec=codec)).compress(memoryview(raw))
         assert decompress_chunk(codec, c, len(raw)) == raw
@@ -377,7 +377,7 @@ def test_bad_compression_configs():
 
 @pytest.fixture(scope="module")
 def model_and_inputs():
-    from common.model import build_model
+    from common.perception.model import build_model
 
     model = build_model("test")
     return model, model.example_inputs(seed=0)
@@ -386,7 +386,7 @@ def model_and_inputs():
 @pytest.mark.parametrize("precision", ["fp32", "fp16", "fp8"])
 @pytest.mark.parametrize("split", [1, 8, 14])  # 8 and 14 also carry c3 (and c4)
 def test_round_trip_real_activations(model_and_inputs, precision, split):
-    from common.model import FrameMeta
+    from common.perception.model import FrameMeta
 
     model, inputs = model_and_inputs
     feats = model.run_local(inputs, split=split, precision=precision)

@@ -74,7 +74,7 @@ def _localise(services: dict, tmp: Path, trace: Path) -> dict[str, dict[str, str
 
 
 def test_compose_services_run_as_local_processes(tmp_path):
-    from common.traces import synth_trace, write_csv
+    from common.adaptation.traces import synth_trace, write_csv
 
     services = _load()["services"]
     trace = tmp_path / "trace.csv"
@@ -95,7 +95,7 @@ def test_compose_services_run_as_local_processes(tmp_path):
                 cmd, env={**env, **envs[name]}, stdout=logs[name], stderr=subprocess.STDOUT
             )
             if name == "cloud":
-                from common.status import request_status
+                from common.net.status import request_status
 
                 url = envs["cloud"]["BEVSPLIT_CLOUD_STATUS"]
                 deadline = time.monotonic() + 60

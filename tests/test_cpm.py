@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from asn1 import module_paths
-from common.cpm import (
+from common.perception.cpm import (
     CpmDecodeError,
     CpmEncodeError,
     StationState,
@@ -26,11 +26,11 @@ from common.cpm import (
     timestamp_its,
     timestamp_its_to_datetime,
 )
-from common.cpm.classes import CONE_MAX_FOOTPRINT_M
-from common.cpm.encoder import perceived_objects
-from common.cpm.timestamp import leap_seconds_since_2004
-from common.cpm.uper_objects import Unsupported, decode_container, encode_container
-from common.detections import CLASS_NAMES, Detections
+from common.perception.cpm.classes import CONE_MAX_FOOTPRINT_M
+from common.perception.cpm.encoder import perceived_objects
+from common.perception.cpm.timestamp import leap_seconds_since_2004
+from common.perception.cpm.uper_objects import Unsupported, decode_container, encode_container
+from common.perception.detections import CLASS_NAMES, Detections
 
 T0 = datetime(2026, 6, 1, 12, 0, 0, 250000, tzinfo=UTC)
 SETTINGS = settings(

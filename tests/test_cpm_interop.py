@@ -1,6 +1,6 @@
 """Interoperability with the official ETSI modules in ../shared/etsi-asn1 (skips without them).
 
-asn1tools mis-compiles two constraints of the CDD (see common/cpm/spec.py); the official modules are
+asn1tools mis-compiles two constraints of the CDD (see common/perception/cpm/spec.py); the official modules are
 compiled with the same correction, otherwise asn1tools would not produce the standard's bytes from
 them either. Everything else is the official text as published.
 """
@@ -15,9 +15,9 @@ import pytest
 from test_cpm import GOLDEN_HEX, random_dets
 
 from asn1 import module_paths
-from common.cpm import StationState, cpm_spec, decode_cpm, encode_cpm
-from common.cpm.spec import compile_modules
-from common.detections import CLASS_NAMES, Detections
+from common.perception.cpm import StationState, cpm_spec, decode_cpm, encode_cpm
+from common.perception.cpm.spec import compile_modules
+from common.perception.detections import CLASS_NAMES, Detections
 
 
 @pytest.fixture(scope="module")

@@ -7,12 +7,18 @@ import pytest
 from typer.testing import CliRunner
 
 from bevsplit.cli import app
-from common.bandwidth import make_estimator
-from common.evaluation import DYNAMIC, MIN_VIOLATIONS, decision_times, evaluate, static_name
-from common.latency import lat_total
-from common.optimizer import opt_par, rank
-from common.profile import load_profile
-from common.traces import parse_trace, synth_trace, write_csv
+from common.adaptation.bandwidth import make_estimator
+from common.adaptation.evaluation import (
+    DYNAMIC,
+    MIN_VIOLATIONS,
+    decision_times,
+    evaluate,
+    static_name,
+)
+from common.adaptation.latency import lat_total
+from common.adaptation.optimizer import opt_par, rank
+from common.adaptation.profile import load_profile
+from common.adaptation.traces import parse_trace, synth_trace, write_csv
 
 HI, LO = static_name("split=1,fp32"), static_name("split=5,fp8")
 
@@ -124,7 +130,10 @@ def test_runs_on_real_5g_traces(paper, shared_dir):
     assert files
     for f in files:
         res = evaluate(
-            __import__("common.traces", fromlist=["load_trace"]).load_trace(f), paper, [100], [1.0]
+            __import__("common.adaptation.traces", fromlist=["load_trace"]).load_trace(f),
+            paper,
+            [100],
+            [1.0],
         )
         dyn = res.row(100, 1.0, DYNAMIC)
         assert 0.43 <= dyn.mean_nds <= 0.52

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from common.fragments import (
+from common.wire.fragments import (
     DEFAULT_DATAGRAM_BYTES,
     HEADER_BYTES,
     MAX_DATAGRAM_BYTES,
@@ -48,7 +48,7 @@ def test_header_layout_and_sizes():
 
 def test_size_limits():
     assert DEFAULT_DATAGRAM_BYTES <= 1500 - 40 - 8  # fits a 1500-byte MTU over IPv6 and UDP
-    assert MAX_DATAGRAM_BYTES == 8190  # common.transport's limit (ZeroMQ UDP)
+    assert MAX_DATAGRAM_BYTES == 8190  # ZeroMQ UDP's limit, the wire layer's
     with pytest.raises(ValueError, match="datagram_size"):
         Fragmenter(1, 8193)
     with pytest.raises(ValueError, match="datagram_size"):

@@ -12,7 +12,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.link import (
+from common.adaptation.traces import synth_trace
+from common.wire.link_model import (
     DropReason,
     LinkConfig,
     LinkModel,
@@ -20,7 +21,6 @@ from common.link import (
     RateMeter,
     RateSchedule,
 )
-from common.traces import synth_trace
 
 
 def step_schedule() -> RateSchedule:

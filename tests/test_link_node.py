@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from common.status import request_status
-from common.transport import BUILD_SCRIPT, has_zmq_draft, open_endpoint
+from common.net.status import request_status
+from common.net.transport import BUILD_SCRIPT, has_zmq_draft, open_endpoint
 
 pytestmark = pytest.mark.integration
 

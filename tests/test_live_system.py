@@ -19,9 +19,9 @@ from pathlib import Path
 
 import pytest
 
-from common.fragments import Fragmenter, Reassembler
-from common.reply import Reply, ReplyStatus, decode_reply
-from common.status import request_status
+from common.net.status import request_status
+from common.wire.fragments import Fragmenter, Reassembler
+from common.wire.reply import Reply, ReplyStatus, decode_reply
 
 ROOT = Path(__file__).resolve().parents[1]
 A, B = "split=3,fp32", "split=5,fp8"
@@ -149,8 +149,8 @@ class System:
 
 
 def test_thirty_frames_delivered_with_cpms_that_decode(procs, tmp_path):
-    from common.cpm import decode_cpm
-    from common.transport import CpmSubscriber
+    from common.net.transport import CpmSubscriber
+    from common.perception.cpm import decode_cpm
 
     sysm = System(procs, tmp_path)
     sysm.start_cloud()

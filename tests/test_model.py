@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from common.detections import CLASS_NAMES, Detections
-from common.model import (
+from common.perception.detections import CLASS_NAMES, Detections
+from common.perception.model import (
     BEVHistory,
     FrameMeta,
     ModelInputError,
@@ -17,8 +17,8 @@ from common.model import (
     SplitFeatures,
     build_model,
 )
-from common.model.bevformer import BEVFormer
-from common.model.configs import CONFIGS
+from common.perception.model.bevformer import BEVFormer
+from common.perception.model.configs import CONFIGS
 
 
 @pytest.fixture(scope="module")

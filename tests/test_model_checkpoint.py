@@ -6,10 +6,15 @@ from __future__ import annotations
 import pytest
 import torch
 
-from common.model import CheckpointError, build_model
-from common.model.bevformer import BEVFormer
-from common.model.checkpoint import compare, load_checkpoint, map_key, official_key_shapes
-from common.model.configs import CONFIGS
+from common.perception.model import CheckpointError, build_model
+from common.perception.model.bevformer import BEVFormer
+from common.perception.model.checkpoint import (
+    compare,
+    load_checkpoint,
+    map_key,
+    official_key_shapes,
+)
+from common.perception.model.configs import CONFIGS
 
 # Written by hand from the official module hierarchy for bevformer_base.py (R101-DCN, 4-level FPN,
 # BEV 200x200, 6+6 layers, 8 heads, 8 SCA points over 4 levels, 4 TSA/decoder points).

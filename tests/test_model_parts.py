@@ -10,11 +10,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from common.model import FrameMeta, FrameMetaError, build_model
-from common.model.attention import ms_deform_attn
-from common.model.dcn import ModulatedDeformConv2d
-from common.model.head import rotate_bev
-from common.model.inputs import normalize_images
+from common.perception.model import FrameMeta, FrameMetaError, build_model
+from common.perception.model.attention import ms_deform_attn
+from common.perception.model.dcn import ModulatedDeformConv2d
+from common.perception.model.head import rotate_bev
+from common.perception.model.inputs import normalize_images
 
 
 def test_dcn_zero_offsets_is_half_a_convolution():
@@ -162,7 +162,7 @@ def test_frame_meta_missing_unknown_and_non_mapping(meta):
 
 
 def test_example_rig_projects_the_bev_into_the_cameras():
-    from common.model.encoder import point_sampling, reference_points_3d
+    from common.perception.model.encoder import point_sampling, reference_points_3d
 
     model = build_model("test")
     cfg = model.config

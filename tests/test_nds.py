@@ -15,14 +15,14 @@ import numpy as np
 import pytest
 from nuscenes_fixture import OBJECTS, make_nuscenes_dataroot, quat_matrix
 
-from common.detections import CLASS_NAMES, Detections
-from common.nds import (
+from common.datasets.nds import (
     NdsInputError,
     NuScenesDevkitMissing,
     RigidTransform,
     bevformer_attribute,
     to_global_boxes,
 )
+from common.perception.detections import CLASS_NAMES, Detections
 
 
 def test_bevformer_attribute_rule():
@@ -93,14 +93,14 @@ def _ego_frame_predictions(info, shift_ego_x: float = 0.0) -> dict[str, Detectio
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     pytest.importorskip("nuscenes", reason="nuscenes-devkit is not installed (extra 'nuscenes')")
-    from common.nds import load_nuscenes
+    from common.datasets.nds import load_nuscenes
 
     info = make_nuscenes_dataroot(tmp_path_factory.mktemp("nuscenes"), num_samples=3)
     return info, load_nuscenes(info.dataroot, info.version)
 
 
 def test_perfect_predictions_score_one(dataset, tmp_path):
-    from common.nds import evaluate_nds
+    from common.datasets.nds import evaluate_nds
 
     info, nusc = dataset
     res = evaluate_nds(nusc, _ego_frame_predictions(info), work_dir=tmp_path)
@@ -129,7 +129,7 @@ def test_perfect_predictions_score_one(dataset, tmp_path):
 
 
 def test_shifted_boxes_score_lower_by_the_expected_amount(dataset):
-    from common.nds import evaluate_nds
+    from common.datasets.nds import evaluate_nds
 
     info, nusc = dataset
     res = evaluate_nds(nusc, _ego_frame_predictions(info, shift_ego_x=1.5))
@@ -148,7 +148,7 @@ def test_shifted_boxes_score_lower_by_the_expected_amount(dataset):
 
 def test_lidar_frame_input_gives_the_same_scores(dataset):
     """Boxes given in the LiDAR frame go through the LIDAR_TOP calibration first."""
-    from common.nds import evaluate_nds
+    from common.datasets.nds import evaluate_nds
 
     info, nusc = dataset
     ego = _ego_frame_predictions(info)
@@ -174,7 +174,7 @@ def test_lidar_frame_input_gives_the_same_scores(dataset):
 
 def test_subset_and_named_split(dataset):
     """Two of three samples score on their own; the devkit's mini_val split needs all three."""
-    from common.nds import evaluate_nds
+    from common.datasets.nds import evaluate_nds
 
     info, nusc = dataset
     preds = _ego_frame_predictions(info)
@@ -198,7 +198,7 @@ def test_subset_and_named_split(dataset):
 
 
 def test_bad_input_is_named(dataset):
-    from common.nds import evaluate_nds
+    from common.datasets.nds import evaluate_nds
 
     info, nusc = dataset
     preds = _ego_frame_predictions(info)

@@ -16,9 +16,7 @@ from nuscenes_fixture import (
     rigid,
 )
 
-from common.model import FrameMeta, get_config
-from common.model.configs import CAFFE_NORM, TORCHVISION_NORM
-from common.nuscenes_source import (
+from common.datasets.nuscenes import (
     EgoMotion,
     NuScenesSourceError,
     can_bus_from_messages,
@@ -27,6 +25,8 @@ from common.nuscenes_source import (
     motion_from_poses,
     prepare_images,
 )
+from common.perception.model import FrameMeta, get_config
+from common.perception.model.configs import CAFFE_NORM, TORCHVISION_NORM
 
 # the "test" model with a 96x54 camera image padded to 96x64: the fixture's 32x18 JPEGs scale by 3
 CONFIG = get_config("test").replace(original_size=(54, 96))
@@ -121,7 +121,7 @@ def test_prepare_images_normalises_pads_and_orders_channels():
 def test_bilinear_resize_matches_half_pixel_downsampling():
     """Halving averages 2x2 blocks (OpenCV INTER_LINEAR at scale 0.5), as BEVFormer-tiny's 0.5."""
     a = np.arange(4 * 6 * 3, dtype=np.float32).reshape(4, 6, 3)
-    from common.nuscenes_source import resize_bilinear
+    from common.datasets.nuscenes import resize_bilinear
 
     out = resize_bilinear(a, (2, 3))
     expected = a.reshape(2, 2, 3, 2, 3).mean(axis=(1, 3))
@@ -134,7 +134,7 @@ def test_bilinear_resize_matches_half_pixel_downsampling():
 @pytest.fixture(scope="module")
 def datasets(tmp_path_factory):
     pytest.importorskip("nuscenes", reason="nuscenes-devkit is not installed (extra 'nuscenes')")
-    from common.nds import load_nuscenes
+    from common.datasets.nds import load_nuscenes
 
     plain = make_nuscenes_dataroot(tmp_path_factory.mktemp("plain"), num_samples=3)
     can = make_nuscenes_dataroot(tmp_path_factory.mktemp("can"), num_samples=3, with_can_bus=True)
@@ -145,7 +145,7 @@ def datasets(tmp_path_factory):
 
 
 def _source(datasets, which="plain", **kw):
-    from common.nuscenes_source import NuScenesSource
+    from common.datasets.nuscenes import NuScenesSource
 
     info, nusc = datasets[which]
     return info, NuScenesSource(
@@ -297,7 +297,7 @@ def test_selection_and_bad_requests(datasets):
 
 
 def test_version_is_detected(tmp_path):
-    from common.nuscenes_source import detect_version
+    from common.datasets.nuscenes import detect_version
 
     with pytest.raises(NuScenesSourceError, match="no nuScenes tables"):
         detect_version(tmp_path)
@@ -314,9 +314,9 @@ def test_version_is_detected(tmp_path):
 def test_readme_example_on_the_fixture(tmp_path):
     """The README's usage, with the test model and no checkpoint, end to end."""
     pytest.importorskip("nuscenes", reason="nuscenes-devkit is not installed (extra 'nuscenes')")
-    from common.model import BEVHistory, build_model
-    from common.nds import evaluate_nds
-    from common.nuscenes_source import NuScenesSource
+    from common.datasets.nds import evaluate_nds
+    from common.datasets.nuscenes import NuScenesSource
+    from common.perception.model import BEVHistory, build_model
 
     make_nuscenes_dataroot(tmp_path, num_samples=2)
     model = build_model("test")
@@ -328,8 +328,8 @@ def test_readme_example_on_the_fixture(tmp_path):
 
 
 def test_missing_image_is_named(datasets, tmp_path):
-    from common.nds import load_nuscenes
-    from common.nuscenes_source import NuScenesSource
+    from common.datasets.nds import load_nuscenes
+    from common.datasets.nuscenes import NuScenesSource
 
     info = make_nuscenes_dataroot(tmp_path, num_samples=2)
     victim = next((tmp_path / "samples" / "CAM_BACK_LEFT").iterdir())
@@ -340,7 +340,7 @@ def test_missing_image_is_named(datasets, tmp_path):
 
 
 def test_frames_run_through_the_test_model(datasets):
-    from common.model import build_model
+    from common.perception.model import build_model
 
     model = build_model("test")
     info, src = _source(datasets, config="test")  # the model's own 96x64 input, no padding
@@ -349,7 +349,7 @@ def test_frames_run_through_the_test_model(datasets):
     dets = model(frame.inputs)
     assert len(dets) > 0 and np.all(np.isfinite(dets.centers))
     # the temporal path: one scene, 0.5 s apart, so the previous BEV is kept across frames
-    from common.model import BEVHistory
+    from common.perception.model import BEVHistory
 
     history = BEVHistory()
     for f in src:

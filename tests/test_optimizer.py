@@ -8,9 +8,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.latency import LatencyTable, lat_total, transfer_ms
-from common.optimizer import opt_par, opt_par_many, rank
-from common.profile import load_profile
+from common.adaptation.latency import LatencyTable, lat_total, transfer_ms
+from common.adaptation.optimizer import opt_par, opt_par_many, rank
+from common.adaptation.profile import load_profile
 
 
 @dataclass(frozen=True)

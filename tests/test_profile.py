@@ -4,7 +4,13 @@ import json
 
 import pytest
 
-from common.profile import ProfileError, builtin_names, load_profile, parse_profile, save_profile
+from common.adaptation.profile import (
+    ProfileError,
+    builtin_names,
+    load_profile,
+    parse_profile,
+    save_profile,
+)
 
 PAPER_E2E = {  # the paper's end-to-end column (tab:delay_performance_breakdown), ms
     "split=1,fp32": 128.7, "split=2,fp32": 119.6, "split=3,fp32": 113.5, "split=4,fp32": 124.7,

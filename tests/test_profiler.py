@@ -7,10 +7,16 @@ import pytest
 from typer.testing import CliRunner
 
 from bevsplit.cli import app
-from common.detections import Detections
-from common.fidelity import box_agreement, relative_error
-from common.profile import load_profile
-from common.profiler import ProfilerError, ProfileSettings, parse_splits, partial_path, run_profile
+from common.adaptation.profile import load_profile
+from common.datasets.fidelity import box_agreement, relative_error
+from common.perception.detections import Detections
+from common.profiling.profiler import (
+    ProfilerError,
+    ProfileSettings,
+    parse_splits,
+    partial_path,
+    run_profile,
+)
 
 runner = CliRunner()
 
@@ -117,7 +123,7 @@ def test_profile_show_table_and_plot(test_profile, tmp_path):
 
 
 def test_resume_continues_where_it_stopped(tmp_path, monkeypatch):
-    from common import profiler as mod
+    from common.profiling import profiler as mod
 
     out = tmp_path / "r.json"
     settings = ProfileSettings(
@@ -176,7 +182,7 @@ def test_nuscenes_data_with_proxy_and_with_nds(tmp_path):
     import torch
     from nuscenes_fixture import make_nuscenes_dataroot
 
-    from common.model import build_model
+    from common.perception.model import build_model
 
     root = tmp_path / "nus"
     make_nuscenes_dataroot(root, num_samples=3)

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.fragments import Fragmenter, FrameComplete, Reassembler
-from common.reply import (
+from common.wire.fragments import Fragmenter, FrameComplete, Reassembler
+from common.wire.reply import (
     MAX_REPLY_BYTES,
     REPLY_MAGIC,
     Arrival,

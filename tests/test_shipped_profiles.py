@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from common.profile import builtin_names, load_profile
-from common.profiler import CLOUD_COMPONENTS, VEHICLE_COMPONENTS
+from common.adaptation.profile import builtin_names, load_profile
+from common.profiling.profiler import CLOUD_COMPONENTS, VEHICLE_COMPONENTS
 
 
 @pytest.fixture(scope="module")

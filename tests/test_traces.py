@@ -5,7 +5,7 @@ import re
 import numpy as np
 import pytest
 
-from common.traces import (
+from common.adaptation.traces import (
     MAHIMAHI_PACKET_BITS,
     Trace,
     TraceError,

@@ -8,8 +8,8 @@ import time
 
 import pytest
 
-from common.status import StatusResponder, request_status
-from common.transport import (
+from common.net.status import StatusResponder, request_status
+from common.net.transport import (
     BUILD_SCRIPT,
     MAX_DATAGRAM_BYTES,
     CpmPublisher,

@@ -7,9 +7,9 @@ import json
 
 import pytest
 
-from common.bandwidth import make_estimator
-from common.profile import parse_profile
-from common.reply import Arrival, Reply, ReplyStatus
+from common.adaptation.bandwidth import make_estimator
+from common.adaptation.profile import parse_profile
+from common.wire.reply import Arrival, Reply, ReplyStatus
 from vehicle.controller import ControllerConfig, VehicleController
 from vehicle.summary import summarize
 

@@ -18,7 +18,7 @@ def test_vehicle_runs_on_nuscenes_samples(tmp_path):
     pytest.importorskip("nuscenes")
     from nuscenes_fixture import make_nuscenes_dataroot
 
-    from common.status import request_status
+    from common.net.status import request_status
 
     root = tmp_path / "nus"
     make_nuscenes_dataroot(root, num_samples=3)  # 6 frames loop over its 3 samples twice

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from common.node_cli import add_status_command, start_node
+from common.cli.node import add_status_command, start_node
 
 app = typer.Typer(
     name="vehicle", help="The vehicle node.", no_args_is_help=True, add_completion=False
@@ -157,8 +157,8 @@ def run(
     ...); flags win. Writes OUT/telemetry.jsonl (one line per frame) and OUT/summary.json, and
     prints the summary. Ctrl-C or SIGTERM stops it (the summary is still written).
     """
-    from common.profile import ProfileError
-    from common.transport import TransportError
+    from common.adaptation.profile import ProfileError
+    from common.net.transport import TransportError
     from vehicle.node import VehicleNode
     from vehicle.settings import VehicleSettings
 

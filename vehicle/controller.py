@@ -6,15 +6,15 @@ from the cloud (:meth:`~VehicleController.on_reply`) and calls :meth:`~VehicleCo
 :meth:`~VehicleController.next_deadline`. Each frame ends as exactly one :class:`FrameResult`.
 
 - **Choice.** ``static``: the paper's Algorithm 1, one (split, precision) throughout. ``adaptive``:
-  Algorithm 4: estimate the uplink bandwidth, then Algorithm 5 (:func:`common.optimizer.opt_par`)
-  over the profile ranked by :func:`common.optimizer.rank`.
+  Algorithm 4: estimate the uplink bandwidth, then Algorithm 5 (:func:`common.adaptation.optimizer.opt_par`)
+  over the profile ranked by :func:`common.adaptation.optimizer.rank`.
 - **Deadlines.** A frame whose reply has not come ``lat_max`` after capture is a violation and is
   abandoned: the loop goes on. Its result waits ``linger`` longer for a late reply (then it is a
   late violation, not lost) and else is reported lost. A reply saying the cloud could not process
   the frame ends it as lost at once.
 - **Bandwidth.** Each frame reply carries the arrival times of the frame's first and last fragment
   on the cloud's clock (for a frame the cloud gave up incomplete: of the fragments it got); the
-  train's goodput (:meth:`common.reply.Arrival.goodput_mbps`) is a sample for the estimator, also
+  train's goodput (:meth:`common.wire.reply.Arrival.goodput_mbps`) is a sample for the estimator, also
   when the reply came too late for its frame (it still says what the link carried, and that the
   cloud is alive).
 - **Online correction.** The latency model's terms of each configuration are exponentially
@@ -42,12 +42,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
-from common.bandwidth import BandwidthEstimator
-from common.fragments import HEADER_BYTES
-from common.latency import lat_total
-from common.optimizer import opt_par, rank
-from common.profile import ConfigProfile, Profile
-from common.reply import Reply, ReplyStatus
+from common.adaptation.bandwidth import BandwidthEstimator
+from common.adaptation.latency import lat_total
+from common.adaptation.optimizer import opt_par, rank
+from common.adaptation.profile import ConfigProfile, Profile
+from common.wire.fragments import HEADER_BYTES
+from common.wire.reply import Reply, ReplyStatus
 
 Mode = Literal["static", "adaptive"]
 ONBOARD = "onboard"

@@ -3,7 +3,7 @@
 
 Every period: the controller decides (static or adaptive, or onboard in fallback); the frame is
 captured (the next synthetic six-camera scene, or nuScenes sample); then either the whole model
-runs onboard, or :class:`common.pipeline.VehiclePipeline` runs the vehicle part and its frame goes
+runs onboard, or :class:`common.perception.pipeline.VehiclePipeline` runs the vehicle part and its frame goes
 out in datagrams. Between cycles the loop hands replies to the controller as they come and expires
 deadlines. A receiver thread stamps each datagram's arrival time so that measured latencies do not
 depend on what the main thread was busy with. Each frame ends as one telemetry line; the summary
@@ -26,9 +26,9 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any, TextIO
 
-from common.fragments import Fragmenter, FrameComplete, Reassembler, ReassemblerConfig
-from common.reply import MAX_REPLY_BYTES, Probe, ReplyError, decode_reply, encode_probe
-from common.transport import open_endpoint
+from common.net.transport import open_endpoint
+from common.wire.fragments import Fragmenter, FrameComplete, Reassembler, ReassemblerConfig
+from common.wire.reply import MAX_REPLY_BYTES, Probe, ReplyError, decode_reply, encode_probe
 from vehicle.controller import ControllerConfig, FrameResult, VehicleController
 from vehicle.settings import DEFAULT_PROFILE, FALLBACK_PROFILE, VehicleSettings
 from vehicle.summary import summarize
@@ -41,7 +41,7 @@ PACING_CHUNK_BYTES = 64 << 10  # the pacer sleeps at most once per this many byt
 
 def resolve_profile(name: str | None, warn: Callable[[str], None]) -> Any:
     """The profile to use: ``name``, else the shipped nano profile, else the paper's (warning)."""
-    from common.profile import builtin_names, load_profile
+    from common.adaptation.profile import builtin_names, load_profile
 
     if name is not None:
         return load_profile(name)
@@ -74,9 +74,9 @@ class VehicleNode:
     ) -> None:
         import torch
 
-        from common.bandwidth import make_estimator
-        from common.model import BEVHistory, build_model
-        from common.pipeline import VehiclePipeline
+        from common.adaptation.bandwidth import make_estimator
+        from common.perception.model import BEVHistory, build_model
+        from common.perception.pipeline import VehiclePipeline
 
         self.settings = s = settings
         self.clock = clock
@@ -101,7 +101,7 @@ class VehicleNode:
             max_backoff=s.max_backoff,
             correction_alpha=s.correction_alpha if s.correct else 0.0,
         )
-        # Sequence numbers never repeat across restarts (see common.fragments).
+        # Sequence numbers never repeat across restarts (see common.wire.fragments).
         self.controller = VehicleController(
             cfg, self.profile, estimator, first_seq=int(self.t0 * 1e6)
         )
@@ -123,7 +123,7 @@ class VehicleNode:
         self.endpoint = open_endpoint(s.listen, s.cloud)
         self.status = None
         if s.status:
-            from common.status import StatusResponder
+            from common.net.status import StatusResponder
 
             self.status = StatusResponder(s.status, self.status_report)
         self.source = self._source()
@@ -144,8 +144,8 @@ class VehicleNode:
         s = self.settings
         if s.trace is None:
             return None
-        from common.link import RateSchedule
-        from common.traces import load_trace
+        from common.adaptation.traces import load_trace
+        from common.wire.link_model import RateSchedule
 
         trace = load_trace(s.trace, format=s.trace_format, column=s.trace_column)
         sched = RateSchedule.from_trace(trace, budget=s.budget, loop=s.trace_loop)
@@ -156,7 +156,7 @@ class VehicleNode:
         s = self.settings
         if s.dataroot is None:
             return synthetic_frames(self.model, s.seed, f"synthetic-vehicle-{s.vehicle_id}")
-        from common.nuscenes_source import NuScenesSource
+        from common.datasets.nuscenes import NuScenesSource
 
         src = NuScenesSource(s.dataroot, s.nuscenes_version, self.model.config)
 
@@ -173,7 +173,7 @@ class VehicleNode:
 
     def warmup(self) -> None:
         """Run the vehicle part once and load the CPM decoder, so the first cycle is typical."""
-        from common.cpm.spec import cpm_spec
+        from common.perception.cpm.spec import cpm_spec
 
         inputs = self.model.example_inputs(seed=self.settings.seed + 10_000)
         self.pipeline.process(inputs, 1, "fp32", seq=0, capture_time=1.2e9)
@@ -259,7 +259,7 @@ class VehicleNode:
 
     # -- one cycle -----------------------------------------------------------------------------
     def _cycle(self, inputs: Any) -> None:
-        from common.pipeline import run_onboard
+        from common.perception.pipeline import run_onboard
 
         ctl = self.controller
         s = self.settings
@@ -382,7 +382,7 @@ class VehicleNode:
 
     @staticmethod
     def _count_objects(segments: tuple[bytes, ...]) -> tuple[int | None, bool]:
-        from common.cpm import decode_cpm
+        from common.perception.cpm import decode_cpm
 
         total = 0
         try:

@@ -71,9 +71,9 @@ def bench_features(
     codecs=CODEC_SETTINGS,
     precisions=PRECISIONS,
 ) -> list[dict]:
-    from common.clipping import ClipConfig
-    from common.codec import CodecConfig, FrameDecoder, FrameEncoder
-    from common.compression import CompressionConfig
+    from common.codec.clipping import ClipConfig
+    from common.codec.compression import CompressionConfig
+    from common.codec.frame import CodecConfig, FrameDecoder, FrameEncoder
 
     rows = []
     shapes = " ".join(f"{n}{tuple(t.shape[1:])}" for n, t in feats.tensors.items())
@@ -159,7 +159,7 @@ def run(
     threads: int = 1,
 ) -> list[dict]:
     """Measure every cell; the JSON file is rewritten after each split (a partial run keeps)."""
-    from common.model import build_model
+    from common.perception.model import build_model
 
     rows: list[dict] = []
     notes: dict[str, Any] = {}

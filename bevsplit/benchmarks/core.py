@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 
 from bevsplit.benchmarks.report import emit
-from common.evaluation import DEFAULT_BUDGETS, DEFAULT_LAT_MAX_MS, evaluate
-from common.optimizer import opt_par, rank
-from common.profile import load_profile
-from common.traces import synth_trace
+from common.adaptation.evaluation import DEFAULT_BUDGETS, DEFAULT_LAT_MAX_MS, evaluate
+from common.adaptation.optimizer import opt_par, rank
+from common.adaptation.profile import load_profile
+from common.adaptation.traces import synth_trace
 
 
 def _per_call_us(fn, args_list, rounds: int = 7) -> tuple[float, float]:

@@ -2,7 +2,7 @@
 
 Target (issue 5): a 100-object CPM encodes and decodes in under 5 ms. For comparison the table also
 times asn1tools alone on the same perceived object container (what the fast container codec in
-``common/cpm/uper_objects.py`` replaces), and the one-off compile of the modules.
+``common/perception/cpm/uper_objects.py`` replaces), and the one-off compile of the modules.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from bevsplit.benchmarks.report import emit
-from common.detections import CLASS_NAMES, Detections
+from common.perception.detections import CLASS_NAMES, Detections
 
 COUNTS = (1, 10, 50, 100, 255)
 TARGET_MS = 5.0
@@ -50,9 +50,9 @@ def _median_ms(fn, rounds: int, number: int) -> float:
 
 def run(json_out: Path | None = None, rounds: int = 7) -> list[dict]:
     from asn1 import module_paths
-    from common.cpm import StationState, cpm_spec, decode_cpm, encode_cpm
-    from common.cpm.encoder import perceived_objects
-    from common.cpm.spec import compile_modules
+    from common.perception.cpm import StationState, cpm_spec, decode_cpm, encode_cpm
+    from common.perception.cpm.encoder import perceived_objects
+    from common.perception.cpm.spec import compile_modules
 
     t0 = time.perf_counter()
     compile_modules(module_paths())

@@ -1,7 +1,7 @@
 """Benchmark of fragmentation + reassembly, and of the codec's encode time against local compute.
 
 Throughput: one process fragments encoded-frame-sized byte strings into datagrams of 1200 bytes
-and of 8 KiB and feeds them, in order, into a :class:`~common.fragments.Reassembler` (no sockets:
+and of 8 KiB and feeds them, in order, into a :class:`~common.wire.fragments.Reassembler` (no sockets:
 the sans-IO cores only); datagrams/s and Gbit/s of frame bytes. Target: at least 1 Gbit/s.
 
 Encode vs compute: the ``nano`` model's local part for split 1 (``run_local``) against the
@@ -22,11 +22,11 @@ from pathlib import Path
 
 from bevsplit.benchmarks.report import emit, machine
 
-DATAGRAM_SIZES = (1200, 8190)  # 8190: common.transport.MAX_DATAGRAM_BYTES
+DATAGRAM_SIZES = (1200, 8190)  # 8190: common.wire.fragments.MAX_DATAGRAM_BYTES
 
 
 def throughput(frame_bytes: int, datagram_size: int, seconds: float) -> dict:
-    from common.fragments import Fragmenter, FrameComplete, Reassembler, ReassemblerConfig
+    from common.wire.fragments import Fragmenter, FrameComplete, Reassembler, ReassemblerConfig
 
     frame = os.urandom(frame_bytes)
     frag = Fragmenter(1, datagram_size)
@@ -74,8 +74,8 @@ ENCODE_SETTINGS: tuple[tuple[str, str], ...] = (
 
 
 def _encode_config(setting: str, threads: int):
-    from common.codec import CodecConfig
-    from common.compression import CompressionConfig
+    from common.codec.compression import CompressionConfig
+    from common.codec.frame import CodecConfig
 
     if setting == "default":
         return (
@@ -99,8 +99,8 @@ def encode_vs_compute(repeats: int, thread_counts: tuple[int, ...] = (1, 2)) -> 
     """
     import torch
 
-    from common.codec import FrameEncoder
-    from common.model import build_model
+    from common.codec.frame import FrameEncoder
+    from common.perception.model import build_model
 
     model = build_model("nano")
     inputs = model.example_inputs(seed=0)

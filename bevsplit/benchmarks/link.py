@@ -1,6 +1,6 @@
 """``bevsplit bench link``: the link model's speed, and the live shaper's rate accuracy and lateness.
 
-Offline: offers per second through :class:`common.link.LinkModel` in virtual time, and vectorised
+Offline: offers per second through :class:`common.wire.link_model.LinkModel` in virtual time, and vectorised
 ``RateSchedule.time_to_send`` queries per second. Live: ``python -m link run`` as a subprocess with a
 synthetic uplink trace x budget; this process offers UDP load above the trace's peak for a while and
 sinks what comes out; the shaper's exit summary gives the per-second achieved rate against the trace
@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 
 from bevsplit.benchmarks.report import emit
-from common.link import LinkConfig, LinkModel, RateSchedule
-from common.traces import synth_trace, write_csv
+from common.adaptation.traces import synth_trace, write_csv
+from common.wire.link_model import LinkConfig, LinkModel, RateSchedule
 
 ROOT = Path(__file__).resolve().parents[2]
 

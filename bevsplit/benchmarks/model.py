@@ -25,7 +25,7 @@ from statistics import median
 from typing import Any
 
 from bevsplit.benchmarks.report import emit
-from common.memory import peak_rss_mb
+from common.profiling.memory import peak_rss_mb
 
 BYTES = {"fp32": 4, "fp16": 2, "fp8": 1}
 
@@ -34,7 +34,7 @@ def forward_once(name: str, threads: int, repeats: int, slow_s: float) -> dict[s
     """Run in a subprocess: build, then time unsplit forwards of the example input."""
     import torch
 
-    from common.model import build_model
+    from common.perception.model import build_model
 
     torch.set_num_threads(threads)
     t0 = time.perf_counter()
@@ -80,8 +80,8 @@ def _forward_subprocess(name: str, threads: int, repeats: int, slow_s: float) ->
 def split_profile(name: str, threads: int, repeats: int) -> list[dict[str, Any]]:
     import torch
 
-    from common.model import build_model
-    from common.model.features import policy, quantize
+    from common.perception.model import build_model
+    from common.perception.model.features import policy, quantize
 
     torch.set_num_threads(threads)
     model = build_model(name)
@@ -171,7 +171,7 @@ def run(
 ) -> None:
     import torch
 
-    from common.model.configs import get_config
+    from common.perception.model.configs import get_config
 
     for name in [*configs, *split_configs]:
         get_config(name)  # unknown names fail before any long measurement

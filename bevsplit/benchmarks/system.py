@@ -44,7 +44,7 @@ def _cloud(model: str, port: int, status: int, log: Path, queue_depth: int = 2) 
 
 
 def _wait_ready(url: str, proc: subprocess.Popen, timeout: float = 120.0) -> None:
-    from common.status import request_status
+    from common.net.status import request_status
 
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -117,11 +117,11 @@ def throughput(
     """Replies per second from one cloud serving ``vehicles`` load generators."""
     import torch
 
-    from common.fragments import Fragmenter, FrameComplete, Reassembler
-    from common.model import build_model
-    from common.pipeline import VehiclePipeline
-    from common.reply import decode_reply
-    from common.transport import open_endpoint
+    from common.net.transport import open_endpoint
+    from common.perception.model import build_model
+    from common.perception.pipeline import VehiclePipeline
+    from common.wire.fragments import Fragmenter, FrameComplete, Reassembler
+    from common.wire.reply import decode_reply
 
     torch.set_num_threads(1)
     m = build_model(model)

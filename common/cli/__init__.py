@@ -1,0 +1,1 @@
+"""Command-line plumbing shared by the node apps (typer)."""

@@ -1,0 +1,460 @@
+"""Datagram endpoints chosen by URL, and the CPM publish/subscribe helpers.
+
+One wire format whatever the backend: a datagram is opaque bytes, at most
+:data:`MAX_DATAGRAM_BYTES`.
+
+* ``udp://HOST:PORT`` (the default): plain UDP sockets. An endpoint binds a local address (or an
+  ephemeral port) and sends to a default peer or to the address a datagram came from.
+* ``zmq+udp://HOST:PORT``: ZeroMQ RADIO/DISH over ZeroMQ's own UDP transport. It needs a libzmq
+  built with the draft API (``zmq.has('draft')``); ``scripts/build-zmq-draft.sh`` builds one and
+  pyzmq against it. The DISH binds the local address, the RADIO connects to the peer; there are no
+  source addresses, so a reply needs a configured peer.
+
+ZeroMQ's UDP engine packs the group name and its length byte into one UDP datagram of at most 8192
+bytes and silently truncates anything longer. With the one-byte group used here that leaves 8190
+bytes, which is the limit both backends enforce, so a datagram that fits one fits the other.
+
+Endpoints never block unless asked to wait: ``recv(timeout)`` returns ``None`` when nothing came.
+:func:`wait_readable` waits on several endpoints (and status or CPM sockets) at once.
+"""
+
+from __future__ import annotations
+
+import errno
+import select
+import socket
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+from urllib.parse import urlsplit
+
+import zmq
+
+from common.wire.fragments import MAX_DATAGRAM_BYTES
+
+ZMQ_GROUP = "b"  # one byte: see the module docstring
+BUILD_SCRIPT = "scripts/build-zmq-draft.sh"
+SCHEMES = ("udp", "zmq+udp")
+
+Address = tuple[str, int]
+
+
+class TransportError(Exception):
+    """A transport could not be set up or used as asked."""
+
+
+class DatagramTooLarge(TransportError, ValueError):
+    """A datagram above :data:`MAX_DATAGRAM_BYTES` was handed to ``send``."""
+
+
+class DraftUnavailable(TransportError):
+    """``zmq+udp://`` was asked for but pyzmq/libzmq lack the draft API."""
+
+
+@dataclass(frozen=True)
+class EndpointUrl:
+    scheme: str
+    host: str
+    port: int
+
+    @property
+    def address(self) -> Address:
+        return (self.host, self.port)
+
+    def __str__(self) -> str:
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"{self.scheme}://{host}:{self.port}"
+
+
+def parse_url(url: str) -> EndpointUrl:
+    """Parse ``udp://HOST:PORT`` or ``zmq+udp://HOST:PORT`` (``*`` means every interface)."""
+    try:
+        parts = urlsplit(url)
+        port = parts.port
+    except ValueError as exc:
+        raise TransportError(f"bad endpoint URL {url!r}: {exc}") from exc
+    if parts.scheme not in SCHEMES:
+        raise TransportError(
+            f"bad endpoint URL {url!r}: scheme must be one of {', '.join(SCHEMES)}"
+        )
+    host = parts.hostname
+    if not host or port is None or parts.path not in ("", "/") or parts.query:
+        raise TransportError(f"bad endpoint URL {url!r}: expected {parts.scheme}://HOST:PORT")
+    if host == "*":
+        host = "0.0.0.0"
+    return EndpointUrl(parts.scheme, host, port)
+
+
+def has_zmq_draft() -> bool:
+    """Whether ZeroMQ's draft sockets (RADIO/DISH, ``udp://``) are usable here."""
+    return bool(zmq.has("draft")) and hasattr(zmq, "RADIO") and hasattr(zmq, "DISH")
+
+
+def require_zmq_draft() -> None:
+    if not has_zmq_draft():
+        raise DraftUnavailable(
+            f"zmq+udp:// needs pyzmq built against a libzmq with the draft API, but "
+            f"zmq.has('draft') is False here (pyzmq {zmq.__version__}, libzmq "
+            f"{zmq.zmq_version()}). Build one with `bash {BUILD_SCRIPT} [VENV]`, or use udp://."
+        )
+
+
+@dataclass
+class EndpointCounters:
+    sent: int = 0
+    sent_bytes: int = 0
+    send_failed: int = 0  # kernel buffer full or peer unreachable: the datagram is lost
+    received: int = 0
+    received_bytes: int = 0
+    received_oversize: int = 0  # dropped: longer than MAX_DATAGRAM_BYTES
+    errors: dict[str, int] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "sent": self.sent,
+            "sent_bytes": self.sent_bytes,
+            "send_failed": self.send_failed,
+            "received": self.received,
+            "received_bytes": self.received_bytes,
+            "received_oversize": self.received_oversize,
+            "errors": dict(self.errors),
+        }
+
+
+@runtime_checkable
+class DatagramEndpoint(Protocol):
+    """What the nodes use, whatever the backend."""
+
+    counters: EndpointCounters
+    max_datagram: int
+
+    @property
+    def local_url(self) -> str | None: ...
+
+    def send(self, data: bytes, addr: Address | None = None) -> bool: ...
+
+    def recv(self, timeout: float | None = 0.0) -> tuple[bytes, Address | None] | None: ...
+
+    def poll_handle(self) -> Any: ...
+
+    def close(self) -> None: ...
+
+
+def _check_payload(data: bytes) -> int:
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise TypeError(f"a datagram is bytes, not {type(data).__name__}")
+    n = len(data)
+    if n > MAX_DATAGRAM_BYTES:
+        raise DatagramTooLarge(
+            f"datagram of {n} bytes exceeds the {MAX_DATAGRAM_BYTES}-byte limit of the wire format"
+        )
+    return n
+
+
+def _resolve(url: EndpointUrl) -> Address:
+    try:
+        infos = socket.getaddrinfo(url.host, url.port, type=socket.SOCK_DGRAM)
+    except socket.gaierror as exc:
+        raise TransportError(f"cannot resolve {url}: {exc}") from exc
+    infos.sort(key=lambda i: i[0] != socket.AF_INET)  # prefer IPv4 where a name has both
+    host, port = infos[0][4][:2]
+    return (host, port)
+
+
+class UdpEndpoint:
+    """A plain UDP socket bound to ``local`` (else an ephemeral port), sending to ``peer`` by default."""
+
+    max_datagram = MAX_DATAGRAM_BYTES
+
+    def __init__(
+        self,
+        local: EndpointUrl | None = None,
+        peer: EndpointUrl | None = None,
+        rcvbuf_bytes: int = 4 << 20,
+    ) -> None:
+        # Names (docker compose service names) are resolved once here, not on every send.
+        self._peer = _resolve(peer) if peer is not None else None
+        local_addr = _resolve(local) if local is not None else None
+        ref = local_addr or self._peer
+        family = socket.AF_INET6 if ref is not None and ":" in ref[0] else socket.AF_INET
+        self._sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            try:
+                self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf_bytes)
+                self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, rcvbuf_bytes)
+            except OSError:  # pragma: no cover - a kernel limit; the default buffer still works
+                pass
+            if local_addr is not None:
+                self._sock.bind(local_addr)
+            else:
+                self._sock.bind(("::" if family == socket.AF_INET6 else "0.0.0.0", 0))
+        except OSError as exc:
+            self._sock.close()
+            raise TransportError(f"cannot bind UDP endpoint {local}: {exc}") from exc
+        self._sock.setblocking(False)
+        self.counters = EndpointCounters()
+
+    @property
+    def local_address(self) -> Address:
+        return self._sock.getsockname()[:2]
+
+    @property
+    def local_url(self) -> str:
+        host, port = self.local_address
+        return str(EndpointUrl("udp", host, port))
+
+    def send(self, data: bytes, addr: Address | None = None) -> bool:
+        """Send one datagram to ``addr`` (else the peer). False when the kernel dropped it."""
+        n = _check_payload(data)
+        dest = addr if addr is not None else self._peer
+        if dest is None:
+            raise TransportError("no destination: give addr or open the endpoint with a peer")
+        try:
+            self._sock.sendto(data, dest)
+        except (BlockingIOError, ConnectionRefusedError, OSError) as exc:
+            self.counters.send_failed += 1
+            key = errno.errorcode.get(exc.errno or 0, type(exc).__name__)
+            self.counters.errors[key] = self.counters.errors.get(key, 0) + 1
+            return False
+        self.counters.sent += 1
+        self.counters.sent_bytes += n
+        return True
+
+    def recv(self, timeout: float | None = 0.0) -> tuple[bytes, Address] | None:
+        """One datagram and its source, or None if none came within ``timeout`` seconds
+        (0: do not wait; None: wait for ever). Oversized datagrams are counted and dropped."""
+        waits = timeout is None or timeout > 0
+        if waits and not select.select([self._sock], [], [], timeout)[0]:
+            return None
+        while True:
+            try:
+                data, src = self._sock.recvfrom(MAX_DATAGRAM_BYTES + 1)
+            except (BlockingIOError, InterruptedError):
+                return None
+            except OSError as exc:  # e.g. ICMP port unreachable reported on the socket
+                key = errno.errorcode.get(exc.errno or 0, type(exc).__name__)
+                self.counters.errors[key] = self.counters.errors.get(key, 0) + 1
+                return None
+            if len(data) > MAX_DATAGRAM_BYTES:
+                self.counters.received_oversize += 1
+                continue
+            self.counters.received += 1
+            self.counters.received_bytes += len(data)
+            return data, src[:2]
+
+    def poll_handle(self) -> int:
+        return self._sock.fileno()
+
+    def fileno(self) -> int:
+        return self._sock.fileno()
+
+    def close(self) -> None:
+        self._sock.close()
+
+
+class ZmqUdpEndpoint:
+    """ZeroMQ RADIO/DISH over ZeroMQ's UDP transport: DISH bound to ``local``, RADIO to ``peer``."""
+
+    max_datagram = MAX_DATAGRAM_BYTES
+
+    def __init__(
+        self,
+        local: EndpointUrl | None = None,
+        peer: EndpointUrl | None = None,
+        context: zmq.Context | None = None,
+    ) -> None:
+        require_zmq_draft()
+        if local is None and peer is None:
+            raise TransportError("a zmq+udp endpoint needs a local address, a peer, or both")
+        self._own_ctx = context is None
+        self._ctx = context if context is not None else zmq.Context()
+        self._dish: zmq.Socket | None = None
+        self._radio: zmq.Socket | None = None
+        self._local = local
+        try:
+            if local is not None:
+                self._dish = self._ctx.socket(zmq.DISH)
+                self._dish.setsockopt(zmq.LINGER, 0)
+                self._dish.setsockopt(zmq.RCVHWM, 10_000)
+                self._dish.bind(f"udp://{local.host}:{local.port}")
+                self._dish.join(ZMQ_GROUP)
+            if peer is not None:
+                self._radio = self._ctx.socket(zmq.RADIO)
+                self._radio.setsockopt(zmq.LINGER, 0)
+                self._radio.setsockopt(zmq.SNDHWM, 10_000)
+                self._radio.connect(f"udp://{peer.host}:{peer.port}")
+        except zmq.ZMQError as exc:
+            self.close()
+            raise TransportError(f"cannot open zmq+udp endpoint ({local}, {peer}): {exc}") from exc
+        self.counters = EndpointCounters()
+
+    @property
+    def local_url(self) -> str | None:
+        return str(self._local) if self._local is not None else None
+
+    def send(self, data: bytes, addr: Address | None = None) -> bool:
+        n = _check_payload(data)
+        if addr is not None:
+            raise TransportError("zmq+udp endpoints send only to their configured peer")
+        if self._radio is None:
+            raise TransportError("this zmq+udp endpoint has no peer to send to")
+        try:
+            self._radio.send(bytes(data), group=ZMQ_GROUP, flags=zmq.NOBLOCK)
+        except zmq.ZMQError as exc:
+            self.counters.send_failed += 1
+            key = zmq.strerror(exc.errno) if exc.errno else "ZMQError"
+            self.counters.errors[key] = self.counters.errors.get(key, 0) + 1
+            return False
+        self.counters.sent += 1
+        self.counters.sent_bytes += n
+        return True
+
+    def recv(self, timeout: float | None = 0.0) -> tuple[bytes, None] | None:
+        if self._dish is None:
+            return None
+        if (timeout is None or timeout > 0) and not self._dish.poll(
+            None if timeout is None else max(1, int(timeout * 1000))
+        ):
+            return None
+        try:
+            frame = self._dish.recv(flags=zmq.NOBLOCK, copy=False)
+        except zmq.Again:
+            return None
+        data = frame.bytes
+        self.counters.received += 1
+        self.counters.received_bytes += len(data)
+        return data, None
+
+    def poll_handle(self) -> Any:
+        return self._dish
+
+    def close(self) -> None:
+        for sock in (self._dish, self._radio):
+            if sock is not None:
+                sock.close(linger=0)
+        self._dish = self._radio = None
+        if self._own_ctx:
+            self._ctx.term()
+            self._own_ctx = False
+
+
+def open_endpoint(local: str | None = None, peer: str | None = None) -> DatagramEndpoint:
+    """A datagram endpoint bound to ``local`` and sending to ``peer`` by default (either may be
+    omitted); the URL scheme picks the backend, and both URLs must share it."""
+    lu = parse_url(local) if local else None
+    pu = parse_url(peer) if peer else None
+    schemes = {u.scheme for u in (lu, pu) if u is not None}
+    if len(schemes) > 1:
+        raise TransportError(f"local {local!r} and peer {peer!r} use different transports")
+    scheme = schemes.pop() if schemes else "udp"
+    if scheme == "zmq+udp":
+        return ZmqUdpEndpoint(lu, pu)
+    return UdpEndpoint(lu, pu)
+
+
+def wait_readable(handles: Sequence[Any], timeout: float | None) -> list[int]:
+    """Wait until any of ``handles`` (socket fds, zmq sockets, or objects with ``poll_handle()``)
+    is readable, at most ``timeout`` seconds (None: for ever). Returns the indices that are."""
+    poller = zmq.Poller()
+    resolved: list[Any] = []
+    for h in handles:
+        r = h.poll_handle() if hasattr(h, "poll_handle") else h
+        resolved.append(r)
+        if r is not None:
+            poller.register(r, zmq.POLLIN)
+    ms = None if timeout is None else max(0, round(timeout * 1000))
+    events = dict(poller.poll(ms))
+    return [i for i, r in enumerate(resolved) if r is not None and events.get(r, 0) & zmq.POLLIN]
+
+
+# -- CPM publish/subscribe (ZeroMQ PUB/SUB over TCP or IPC) ----------------------------------------
+
+CPM_TOPIC_PREFIX = b"cpm/"
+CPM_MAX_BYTES = 1 << 20
+
+
+def cpm_topic(vehicle_id: str | int) -> bytes:
+    return CPM_TOPIC_PREFIX + str(vehicle_id).encode() + b"/"
+
+
+class CpmPublisher:
+    """PUB socket: every CPM under topic ``cpm/<vehicle>/`` for other stations. Never blocks: a slow
+    subscriber loses messages at the high-water mark rather than stalling the cloud."""
+
+    def __init__(self, url: str, context: zmq.Context | None = None, hwm: int = 1000) -> None:
+        self._own_ctx = context is None
+        self._ctx = context if context is not None else zmq.Context()
+        self._sock = self._ctx.socket(zmq.PUB)
+        self._sock.setsockopt(zmq.LINGER, 0)
+        self._sock.setsockopt(zmq.SNDHWM, hwm)
+        try:
+            self._sock.bind(url)
+        except zmq.ZMQError as exc:
+            self.close()
+            raise TransportError(f"cannot bind CPM publisher on {url!r}: {exc}") from exc
+        self.published = 0
+        self.dropped = 0
+
+    @property
+    def url(self) -> str:
+        return self._sock.getsockopt_string(zmq.LAST_ENDPOINT)
+
+    def publish(self, vehicle_id: str | int, cpm: bytes) -> bool:
+        try:
+            self._sock.send_multipart([cpm_topic(vehicle_id), cpm], flags=zmq.NOBLOCK)
+        except zmq.Again:
+            self.dropped += 1
+            return False
+        self.published += 1
+        return True
+
+    def close(self) -> None:
+        if self._sock is not None:
+            self._sock.close(linger=0)
+            self._sock = None
+        if self._own_ctx:
+            self._ctx.term()
+            self._own_ctx = False
+
+
+class CpmSubscriber:
+    """SUB socket for the CPMs of ``vehicles`` (all vehicles when empty)."""
+
+    def __init__(
+        self,
+        url: str,
+        vehicles: Iterable[str | int] = (),
+        context: zmq.Context | None = None,
+    ) -> None:
+        self._own_ctx = context is None
+        self._ctx = context if context is not None else zmq.Context()
+        self._sock = self._ctx.socket(zmq.SUB)
+        self._sock.setsockopt(zmq.LINGER, 0)
+        self._sock.setsockopt(zmq.MAXMSGSIZE, CPM_MAX_BYTES)
+        topics = [cpm_topic(v) for v in vehicles] or [CPM_TOPIC_PREFIX]
+        for t in topics:
+            self._sock.setsockopt(zmq.SUBSCRIBE, t)
+        self._sock.connect(url)
+        self.bad = 0
+
+    def poll_handle(self) -> zmq.Socket:
+        return self._sock
+
+    def recv(self, timeout: float | None = 0.0) -> tuple[str, bytes] | None:
+        """(vehicle id, CPM bytes), or None when nothing came within ``timeout`` seconds."""
+        ms = None if timeout is None else max(0, int(timeout * 1000))
+        while self._sock.poll(ms):
+            parts = self._sock.recv_multipart(flags=zmq.NOBLOCK)
+            ms = 0
+            if len(parts) != 2 or not parts[0].startswith(CPM_TOPIC_PREFIX):
+                self.bad += 1
+                continue
+            vid = parts[0][len(CPM_TOPIC_PREFIX) :].rstrip(b"/").decode("utf-8", "replace")
+            return vid, parts[1]
+        return None
+
+    def close(self) -> None:
+        self._sock.close(linger=0)
+        if self._own_ctx:
+            self._ctx.term()
+            self._own_ctx = False

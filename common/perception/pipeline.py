@@ -1,0 +1,255 @@
+"""The perception pipeline's two halves, shared by the profiler and the live nodes.
+
+- :class:`VehiclePipeline` is the paper's Algorithm 2: backbone to the split at a precision, clip,
+  quantize, compress, frame (:mod:`common.codec.frame`).
+- :class:`CloudPipeline` is Algorithm 3: verify and decode the frame, the rest of BEVFormer, and the
+  detections as an ETSI CPM (:mod:`common.perception.cpm`).
+- :func:`run_onboard` is the whole model on the vehicle plus the CPM (the fallback when the cloud is
+  silent, and the onboard-only configuration).
+
+Each returns its stage timings in milliseconds (``time.perf_counter``), named as the profile's
+components are: ``backbone``, ``clip``, ``quantize``, ``compression`` (compress and pack) on the
+vehicle; ``decompression`` (verify, decompress, dequantize), ``head`` (blocks after the split, neck,
+BEV encoder, decoder) and ``cpm`` on the cloud.
+
+The CPM's originating station state comes from the frame: its position and heading from the ego pose
+(in a local metric map frame, x East, y North, metres, placed on the globe at a configured geodetic
+origin), its reference time from the frame's capture time (UNIX seconds on the vehicle's clock).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import Any
+
+from common.codec.frame import (
+    CodecConfig,
+    DecodedFrame,
+    EncodedFrame,
+    FrameDecoder,
+    FrameEncoder,
+    FrameHeader,
+)
+from common.perception.detections import Detections
+
+#: Default geodetic origin of the map frame: the paper's stationary V2X receiver in Kirchberg,
+#: Luxembourg (latitude 49.626478, longitude 6.161993).
+DEFAULT_ORIGIN = (49.626478, 6.161993, 0.0)
+EARTH_RADIUS_M = 6_378_137.0
+
+
+def _ms(t0: float, t1: float) -> float:
+    return (t1 - t0) * 1e3
+
+
+@dataclass(frozen=True)
+class StationConfig:
+    """How the cloud describes the originating vehicle in its CPMs."""
+
+    origin_lat_deg: float = DEFAULT_ORIGIN[0]
+    origin_lon_deg: float = DEFAULT_ORIGIN[1]
+    origin_alt_m: float = DEFAULT_ORIGIN[2]
+    station_type: int = 5  # passengerCar
+
+
+def station_from_meta(
+    meta: Any, station_id: int, capture_time: float, config: StationConfig | None = None
+):
+    """The CPM station state of a frame: geodetic position and heading from its ego pose, the
+    reference time from ``capture_time`` (UNIX seconds; ``ValueError`` before 2004, the ITS epoch)."""
+    from common.perception.cpm import StationState
+
+    cfg = config or StationConfig()
+    east, north, up = (float(v) for v in meta.ego2global_translation[:3])
+    w, x, y, z = (float(v) for v in meta.ego2global_rotation[:4])
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))  # CCW from East
+    lat0 = math.radians(cfg.origin_lat_deg)
+    lat = cfg.origin_lat_deg + math.degrees(north / EARTH_RADIUS_M)
+    lon = cfg.origin_lon_deg + math.degrees(east / (EARTH_RADIUS_M * math.cos(lat0)))
+    lon = (lon + 180.0) % 360.0 - 180.0
+    lat = max(-90.0, min(90.0, lat))
+    return StationState(
+        station_id=station_id,
+        station_type=cfg.station_type,
+        latitude_deg=lat,
+        longitude_deg=lon,
+        altitude_m=cfg.origin_alt_m + up,
+        heading_deg=(90.0 - math.degrees(yaw)) % 360.0,
+        reference_time=datetime.fromtimestamp(float(capture_time), tz=UTC),
+    )
+
+
+# ------------------------------------------------------------------------------------ vehicle
+
+
+@dataclass(frozen=True)
+class VehicleOutput:
+    frame: EncodedFrame
+    features: Any  # common.perception.model.SplitFeatures, as the backbone produced them
+    timings: dict[str, float]
+
+    @property
+    def local_ms(self) -> float:
+        return sum(self.timings.values())
+
+
+class VehiclePipeline:
+    """Algorithm 2 on the vehicle: ``process(inputs, split, precision) -> frame bytes``."""
+
+    def __init__(
+        self,
+        model: Any,
+        codec: CodecConfig | None = None,
+        *,
+        vehicle_id: int,
+        hmac_key: bytes | None = None,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        self.model = model
+        self.vehicle_id = vehicle_id
+        self.encoder = FrameEncoder(codec, hmac_key=hmac_key)
+        self.clock = clock
+
+    def close(self) -> None:
+        self.encoder.close()
+
+    def process(
+        self, inputs: Any, split: int, precision: str, *, seq: int, capture_time: float
+    ) -> VehicleOutput:
+        t0 = time.perf_counter()
+        feats = self.model.run_local(inputs, split=split, precision=precision)
+        t1 = time.perf_counter()
+        frame = self.encoder.encode(
+            feats,
+            vehicle_id=self.vehicle_id,
+            seq=seq,
+            capture_time=capture_time,
+            send_time=self.clock(),
+            meta=inputs.meta.to_wire(),
+        )
+        et = frame.timings
+        timings = {
+            "backbone": _ms(t0, t1),
+            "clip": et.clip_s * 1e3,
+            "quantize": (et.prepare_s + et.quantize_s) * 1e3,
+            "compression": (et.compress_s + et.pack_s) * 1e3,
+        }
+        return VehicleOutput(frame=frame, features=feats, timings=timings)
+
+
+# -------------------------------------------------------------------------------------- cloud
+
+
+@dataclass(frozen=True)
+class CloudOutput:
+    header: FrameHeader
+    detections: Detections
+    cpm: list[bytes]
+    timings: dict[str, float]
+    decoded: DecodedFrame | None = field(default=None, repr=False)
+
+    @property
+    def cloud_ms(self) -> float:
+        return sum(self.timings.values())
+
+
+class CloudPipeline:
+    """Algorithm 3 in the cloud: ``process(frame bytes) -> detections and CPM``.
+
+    Raises :class:`common.codec.FrameDecodeError` for a frame that fails verification and
+    ``FrameMetaError``/``ModelInputError`` (both ``ValueError``) for valid frames whose content
+    does not fit the model; a node counts and drops all of them.
+    """
+
+    def __init__(
+        self,
+        model: Any,
+        decoder: FrameDecoder | None = None,
+        *,
+        station: StationConfig | None = None,
+        cpm_max_bytes: int | None = None,
+    ) -> None:
+        self.model = model
+        self.decoder = decoder or FrameDecoder(allowed_shapes(model))
+        self.station = station or StationConfig()
+        self.cpm_max_bytes = cpm_max_bytes
+
+    def close(self) -> None:
+        self.decoder.close()
+
+    def process(
+        self, data: bytes, *, history: Any = None, keep_decoded: bool = False
+    ) -> CloudOutput:
+        from common.perception.model import FrameMeta
+
+        t0 = time.perf_counter()
+        decoded = self.decoder.decode(data)
+        header = decoded.header
+        meta = FrameMeta.from_wire(header.meta)
+        t1 = time.perf_counter()
+        dets = self.model.run_cloud(decoded.features(), meta, split=header.split, history=history)
+        t2 = time.perf_counter()
+        cpm = encode_detections(
+            dets, meta, header.vehicle_id, header.capture_time, self.station, self.cpm_max_bytes
+        )
+        t3 = time.perf_counter()
+        timings = {"decompression": _ms(t0, t1), "head": _ms(t1, t2), "cpm": _ms(t2, t3)}
+        return CloudOutput(header, dets, cpm, timings, decoded if keep_decoded else None)
+
+
+def encode_detections(
+    dets: Detections,
+    meta: Any,
+    station_id: int,
+    capture_time: float,
+    station: StationConfig | None = None,
+    max_bytes: int | None = None,
+) -> list[bytes]:
+    from common.perception.cpm import encode_cpm
+
+    state = station_from_meta(meta, station_id, capture_time, station)
+    return encode_cpm(dets, state, max_bytes=max_bytes)
+
+
+def allowed_shapes(model: Any):
+    """FrameLimits that accept exactly the tensors ``model`` expects at every split."""
+    from common.codec.frame import FrameLimits
+
+    shapes: dict[tuple[int, str], tuple[int, ...]] = {}
+    cams = model.config.num_cams
+    for k in range(1, model.num_blocks + 1):
+        for name, shape in model.split_layout(k).items():
+            shapes[(k, name)] = (cams, *shape)
+    return FrameLimits(allowed_shapes=shapes)
+
+
+# ------------------------------------------------------------------------------------ onboard
+
+
+@dataclass(frozen=True)
+class OnboardOutput:
+    detections: Detections
+    cpm: list[bytes]
+    timings: dict[str, float]
+
+
+def run_onboard(
+    model: Any,
+    inputs: Any,
+    *,
+    station_id: int,
+    capture_time: float,
+    history: Any = None,
+    station: StationConfig | None = None,
+) -> OnboardOutput:
+    """The whole model on the vehicle, then the CPM (``inference`` and ``cpm`` timings)."""
+    t0 = time.perf_counter()
+    dets = model(inputs, history=history)
+    t1 = time.perf_counter()
+    cpm = encode_detections(dets, inputs.meta, station_id, capture_time, station)
+    t2 = time.perf_counter()
+    return OnboardOutput(dets, cpm, {"inference": _ms(t0, t1), "cpm": _ms(t1, t2)})

@@ -1,0 +1,1 @@
+"""The profiler: runs the pipelines per configuration and writes a measured profile."""

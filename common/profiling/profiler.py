@@ -1,0 +1,441 @@
+"""Measure the (split, precision) table on the hardware at hand and write it as a profile.
+
+For every configuration the real pipeline runs on ``frames`` inputs after ``warmup`` more:
+the vehicle part (:class:`~common.perception.pipeline.VehiclePipeline`: backbone to the split, clip, quantize,
+compress) and the cloud part (:class:`~common.perception.pipeline.CloudPipeline`: verify and decompress, the rest
+of the model, CPM encoding). Each component's mean, standard deviation and median go into the
+profile, with the payload bits per frame (the encoded frame's size) and the peak resident memory
+of the process during each side.
+
+Accuracy: always the fidelity proxy of :mod:`common.datasets.fidelity` against the unsplit fp32 model on the
+same inputs; NDS (nuscenes-devkit) instead when a nuScenes dataroot *and* a checkpoint are given.
+
+Payloads are wire bits: the message plus one fragment header per datagram of the default size.
+Downlink: nothing is sent here, so the profile records the CPM's size as ``downlink_payload_bits``
+and a ``c2v`` component of 0 ms marked as not measured; the latency model uses the CPM size over the
+downlink bandwidth when one is given (``bevsplit evaluate --down-mbps``); the vehicle corrects the
+rest of the round trip online from what it measures.
+
+The run is resumable: after every configuration the measurements so far go to ``OUT.partial.json``
+with the settings; ``resume=True`` continues from it when the settings match.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import statistics
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from common.adaptation.profile import (
+    AccuracyMetric,
+    Component,
+    ConfigProfile,
+    Profile,
+    Source,
+    save_profile,
+)
+from common.codec.compression import CompressionConfig
+from common.codec.frame import CodecConfig
+from common.profiling.memory import peak_rss_mb, reset_peak_rss
+
+VEHICLE_COMPONENTS = ("backbone", "clip", "quantize", "compression")
+CLOUD_COMPONENTS = ("decompression", "head", "cpm")
+AGREEMENT_K = 100
+AGREEMENT_RADIUS_M = 1.0
+
+
+class ProfilerError(ValueError):
+    """Bad profiler settings (names the option)."""
+
+
+def parse_splits(text: str, num_blocks: int) -> list[int]:
+    """``"1-5,8,12"`` -> [1, 2, 3, 4, 5, 8, 12], each within 1..num_blocks."""
+    out: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        try:
+            if "-" in part:
+                lo, hi = (int(v) for v in part.split("-", 1))
+                if lo > hi:
+                    raise ValueError
+                out.extend(range(lo, hi + 1))
+            else:
+                out.append(int(part))
+        except ValueError:
+            raise ProfilerError(f"--splits: cannot read {part!r} (use e.g. 1-5,8,12)") from None
+    if not out:
+        raise ProfilerError("--splits: no split given")
+    bad = [k for k in out if not 1 <= k <= num_blocks]
+    if bad:
+        raise ProfilerError(f"--splits: {bad} outside 1..{num_blocks} for this model")
+    return sorted(set(out))
+
+
+@dataclass(frozen=True)
+class ProfileSettings:
+    model: str = "nano"
+    checkpoint: str | None = None
+    splits: tuple[int, ...] = (1, 2, 3, 4, 5)
+    precisions: tuple[str, ...] = ("fp32", "fp16", "fp8")
+    codec: str = "zstd"
+    level: int | None = None
+    clip: tuple[float, float] | None = (10.0, 90.0)
+    frames: int = 5
+    warmup: int = 1
+    threads: int = 1
+    device: str = "cpu"
+    data: str = "synthetic"
+    dataroot: str | None = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.frames < 1:
+            raise ProfilerError(f"--frames must be at least 1, got {self.frames}")
+        if self.warmup < 0:
+            raise ProfilerError(f"--warmup must be >= 0, got {self.warmup}")
+        if self.threads < 1:
+            raise ProfilerError(f"--threads must be at least 1, got {self.threads}")
+        if self.data not in ("synthetic", "nuscenes"):
+            raise ProfilerError(f"--data must be synthetic or nuscenes, got {self.data!r}")
+        if self.data == "nuscenes" and not self.dataroot:
+            raise ProfilerError("--data nuscenes needs --dataroot")
+        if self.device not in ("cpu", "cuda"):
+            raise ProfilerError(f"--device must be cpu or cuda, got {self.device!r}")
+        bad = [p for p in self.precisions if p not in ("fp32", "fp16", "fp8")]
+        if bad or not self.precisions:
+            raise ProfilerError(
+                f"--precisions: expected fp32, fp16, fp8, got {list(self.precisions)}"
+            )
+
+    @property
+    def uses_nds(self) -> bool:
+        return self.data == "nuscenes" and self.checkpoint is not None
+
+    def key(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["splits"] = list(self.splits)
+        d["precisions"] = list(self.precisions)
+        d["clip"] = list(self.clip) if self.clip else None
+        return d
+
+
+@dataclass
+class Frame:
+    inputs: Any
+    token: str | None = None  # nuScenes sample token, for NDS
+
+
+@dataclass
+class Measurement:
+    """Raw per-frame numbers of one configuration."""
+
+    split: int
+    precision: str
+    ms: dict[str, list[float]] = field(default_factory=dict)
+    payload_bits: list[float] = field(default_factory=list)
+    cpm_bits: list[float] = field(default_factory=list)
+    agreement: list[float] = field(default_factory=list)
+    bev_rel_error: list[float] = field(default_factory=list)
+    peak_vehicle_mb: float = 0.0
+    peak_cloud_mb: float = 0.0
+    nds: float | None = None
+
+    @property
+    def key(self) -> str:
+        return f"split={self.split},{self.precision}"
+
+
+# ------------------------------------------------------------------------------------ frames
+
+
+def load_frames(settings: ProfileSettings, model: Any) -> list[Frame]:
+    n = settings.frames + settings.warmup
+    if settings.data == "synthetic":
+        return [Frame(model.example_inputs(seed=settings.seed + i)) for i in range(n)]
+    from common.datasets.nuscenes import NuScenesSource
+
+    source = NuScenesSource(settings.dataroot, config=model.config, max_frames=n)
+    frames = [Frame(f.inputs, f.sample_token) for f in source]
+    if len(frames) < n:
+        raise ProfilerError(
+            f"--dataroot has {len(frames)} samples; --frames {settings.frames} + warm-up "
+            f"{settings.warmup} need {n}"
+        )
+    return frames
+
+
+# ---------------------------------------------------------------------------------- profiler
+
+
+class Profiler:
+    """Runs the pipeline configuration by configuration on a fixed set of frames."""
+
+    def __init__(self, settings: ProfileSettings, model: Any, frames: Sequence[Frame]) -> None:
+        from common.perception.model import BEVHistory
+        from common.perception.pipeline import CloudPipeline, VehiclePipeline
+
+        self.settings = settings
+        self.model = model
+        self.frames = list(frames)
+        codec = CodecConfig(
+            clip=_clip_config(settings.clip),
+            compression=CompressionConfig(codec=settings.codec, level=settings.level),
+        )
+        self.vehicle = VehiclePipeline(model, codec, vehicle_id=1)
+        self.cloud = CloudPipeline(model)
+        self._history = BEVHistory
+        self.references = [self._reference(f) for f in self.frames]
+
+    def close(self) -> None:
+        self.vehicle.close()
+        self.cloud.close()
+
+    def _reference(self, frame: Frame):
+        hist = self._history()
+        dets = self.model(frame.inputs, history=hist)
+        return dets, hist.prev_bev
+
+    def measure(
+        self, split: int, precision: str, tick: Callable[[], None] | None = None
+    ) -> Measurement:
+        from common.datasets.fidelity import box_agreement, relative_error
+
+        m = Measurement(split, precision, ms={c: [] for c in VEHICLE_COMPONENTS + CLOUD_COMPONENTS})
+        dets_by_token = {}
+        for i, frame in enumerate(self.frames):
+            warm = i < self.settings.warmup
+            reset_peak_rss()
+            out = self.vehicle.process(
+                frame.inputs, split, precision, seq=i, capture_time=time.time()
+            )
+            peak_v = peak_rss_mb()
+            reset_peak_rss()
+            hist = self._history()
+            res = self.cloud.process(out.frame.data, history=hist)
+            peak_c = peak_rss_mb()
+            if not warm:
+                for name, value in {**out.timings, **res.timings}.items():
+                    m.ms[name].append(value)
+                m.payload_bits.append(wire_bits(len(out.frame.data)))
+                m.cpm_bits.append(float(sum(wire_bits(len(s)) for s in res.cpm)))
+                ref_dets, ref_bev = self.references[i]
+                m.agreement.append(
+                    box_agreement(ref_dets, res.detections, AGREEMENT_K, AGREEMENT_RADIUS_M)
+                )
+                m.bev_rel_error.append(relative_error(hist.prev_bev, ref_bev))
+                m.peak_vehicle_mb = max(m.peak_vehicle_mb, peak_v)
+                m.peak_cloud_mb = max(m.peak_cloud_mb, peak_c)
+                if frame.token is not None:
+                    dets_by_token[frame.token] = res.detections
+            if tick:
+                tick()
+        if self.settings.uses_nds:
+            m.nds = self._nds(dets_by_token)
+        return m
+
+    def _nds(self, dets_by_token) -> float:
+        from common.datasets.nds import evaluate_nds, load_nuscenes
+        from common.datasets.nuscenes import detect_version
+
+        root = self.settings.dataroot
+        nusc = load_nuscenes(root, detect_version(Path(root)))
+        return float(evaluate_nds(nusc, dets_by_token).nds)
+
+
+def wire_bits(message_bytes: int) -> float:
+    """Bits a message puts on the wire: its bytes plus one fragment header per datagram of the
+    default size (what the link carries and the vehicle's bandwidth estimate counts)."""
+    from common.wire.fragments import DEFAULT_DATAGRAM_BYTES, HEADER_BYTES, Fragmenter
+
+    count = Fragmenter(0, DEFAULT_DATAGRAM_BYTES).count(message_bytes)
+    return (message_bytes + count * HEADER_BYTES) * 8.0
+
+
+def _clip_config(clip: tuple[float, float] | None):
+    if clip is None:
+        return None
+    from common.codec.clipping import ClipConfig
+
+    return ClipConfig(low=clip[0], high=clip[1])
+
+
+# ------------------------------------------------------------------------------ to a profile
+
+
+def _component(name: str, stage: str, values: list[float], note: str | None = None) -> Component:
+    return Component(
+        name=name,
+        stage=stage,  # type: ignore[arg-type]
+        mean_ms=statistics.fmean(values),
+        std_ms=statistics.pstdev(values) if len(values) > 1 else None,
+        median_ms=statistics.median(values),
+        samples=len(values),
+        note=note,
+    )
+
+
+def to_config(m: Measurement) -> ConfigProfile:
+    comps = [_component(n, "local", m.ms[n]) for n in VEHICLE_COMPONENTS]
+    comps += [_component(n, "cloud", m.ms[n]) for n in CLOUD_COMPONENTS]
+    comps.append(
+        Component(
+            name="c2v",
+            stage="downlink",
+            mean_ms=0.0,
+            note="not measured (no link in a profile run): the latency model uses "
+            "downlink_payload_bits over the downlink bandwidth when one is given",
+        )
+    )
+    accuracy = m.nds if m.nds is not None else statistics.fmean(m.agreement)
+    fidelity = {
+        "box_agreement": statistics.fmean(m.agreement),
+        "bev_relative_error": statistics.fmean(m.bev_rel_error),
+    }
+    if m.nds is not None:
+        fidelity["nds"] = m.nds
+    return ConfigProfile(
+        split=m.split,
+        precision=m.precision,  # type: ignore[arg-type]
+        accuracy=accuracy,
+        payload_bits=statistics.fmean(m.payload_bits),
+        payload_bits_std=statistics.pstdev(m.payload_bits) if len(m.payload_bits) > 1 else None,
+        downlink_payload_bits=statistics.fmean(m.cpm_bits),
+        components=comps,
+        peak_memory_mb={"vehicle": m.peak_vehicle_mb, "cloud": m.peak_cloud_mb},
+        fidelity=fidelity,
+    )
+
+
+def build_profile(
+    settings: ProfileSettings, measurements: Sequence[Measurement], name: str
+) -> Profile:
+    import torch
+
+    if settings.uses_nds:
+        metric = AccuracyMetric(
+            name="NDS", description="nuScenes Detection Score (nuscenes-devkit)"
+        )
+    else:
+        from common.datasets.fidelity import PROXY_DESCRIPTION, PROXY_NAME
+
+        metric = AccuracyMetric(
+            name=PROXY_NAME,
+            description=PROXY_DESCRIPTION.format(k=AGREEMENT_K, r=AGREEMENT_RADIUS_M),
+        )
+    clip = f"percentile clip {settings.clip}" if settings.clip else "no clipping"
+    source = Source(
+        kind="measurement",
+        description=f"bevsplit profile: {settings.frames} frames per configuration after "
+        f"{settings.warmup} warm-up, {settings.data} inputs",
+        hardware=f"{platform.machine()} {platform.processor() or ''}".strip()
+        + f", {_cpu_count()} CPUs",
+        model=settings.model
+        + ("" if settings.checkpoint else " (random weights)")
+        + f", {settings.device}",
+        checkpoint=settings.checkpoint,
+        device=settings.device,
+        threads=settings.threads,
+        codec=f"{clip} + {settings.codec}" + (f" level {settings.level}" if settings.level else ""),
+        date=datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+    )
+    return Profile(
+        name=name,
+        source=source,
+        accuracy_metric=metric,
+        configs=[to_config(m) for m in measurements],
+        notes=[
+            f"torch {torch.__version__}, {settings.threads} thread(s); peak memory is the process's "
+            "peak resident set during each side (model weights included)",
+            "stage spreads combine component spreads as if independent",
+        ],
+    )
+
+
+def _cpu_count() -> int:
+    import os
+
+    return os.cpu_count() or 1
+
+
+# ------------------------------------------------------------------------------------ running
+
+
+def partial_path(out: Path) -> Path:
+    return out.with_name(out.name + ".partial.json")
+
+
+def _load_partial(path: Path, settings: ProfileSettings) -> list[Measurement]:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ProfilerError(f"--resume: cannot read {path}: {exc}") from None
+    if data.get("settings") != settings.key():
+        raise ProfilerError(
+            f"--resume: {path} was made with other settings ({data.get('settings')}); "
+            "rerun without --resume or with the same options"
+        )
+    return [Measurement(**m) for m in data.get("done", [])]
+
+
+def _save_partial(path: Path, settings: ProfileSettings, done: list[Measurement]) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"settings": settings.key(), "done": [asdict(m) for m in done]}))
+    tmp.replace(path)
+
+
+def configurations(settings: ProfileSettings) -> list[tuple[int, str]]:
+    return [(k, q) for q in settings.precisions for k in settings.splits]
+
+
+def run_profile(
+    settings: ProfileSettings,
+    out: Path,
+    *,
+    resume: bool = False,
+    name: str | None = None,
+    progress: Callable[[int], Callable[[], None]] | None = None,
+) -> Profile:
+    """Profile every configuration and write the profile to ``out``.
+
+    ``progress(total_steps)`` returns a function called once per frame processed.
+    """
+    import torch
+
+    from common.perception.model import build_model
+
+    if settings.device == "cuda" and not torch.cuda.is_available():
+        raise ProfilerError("--device cuda: no CUDA device is available to this torch build")
+    if settings.device == "cuda":
+        raise ProfilerError("--device cuda: the model code runs on the CPU only so far")
+    torch.set_num_threads(settings.threads)
+    model = build_model(settings.model, checkpoint=settings.checkpoint)
+    splits = parse_splits(",".join(map(str, settings.splits)), model.num_blocks)
+    settings = ProfileSettings(**{**asdict(settings), "splits": tuple(splits)})
+    part = partial_path(out)
+    done = _load_partial(part, settings) if resume and part.exists() else []
+    have = {(m.split, m.precision) for m in done}
+    todo = [c for c in configurations(settings) if c not in have]
+    frames = load_frames(settings, model)
+    tick = progress(len(todo) * len(frames)) if progress else None
+    profiler = Profiler(settings, model, frames)
+    try:
+        for split, precision in todo:
+            done.append(profiler.measure(split, precision, tick))
+            out.parent.mkdir(parents=True, exist_ok=True)
+            _save_partial(part, settings, done)
+    finally:
+        profiler.close()
+    order = {c: i for i, c in enumerate(configurations(settings))}
+    done.sort(key=lambda m: order[(m.split, m.precision)])
+    profile = build_profile(settings, done, name or out.stem)
+    save_profile(profile, out)
+    part.unlink(missing_ok=True)
+    return profile

@@ -1,0 +1,1 @@
+"""Wire: datagram fragments and reassembly, replies and probes, the link model. Sans-IO."""

@@ -1,0 +1,390 @@
+"""Fragmentation of encoded frames into UDP datagrams, and their reassembly (sans-IO).
+
+A frame (the bytes of :mod:`common.codec.frame`, or any byte string of 1 .. 2**32 - 1 bytes) is cut
+into ``count`` fragments; each travels in one datagram made of a fixed 30-byte header and the
+fragment's bytes. All integers are big-endian::
+
+    offset  size  field
+    0       2     magic b"BV"
+    2       1     version (1)
+    3       1     flags, must be 0 (reserved)
+    4       4     vehicle id (uint32)
+    8       8     frame sequence number (uint64)
+    16      4     frame length L in bytes (uint32, >= 1)
+    20      4     fragment index i (uint32, 0 <= i < count)
+    24      4     fragment count c (uint32, 1 <= c <= L)
+    28      2     payload length n (uint16): bytes after the header; the datagram is 30 + n bytes
+    30      n     fragment bytes
+
+Fragments are of equal size: with ``P = ceil(L / c)``, fragment ``i < c - 1`` carries bytes
+``[i*P, (i+1)*P)`` and the last one the remaining ``L - (c-1)*P >= 1`` bytes. A receiver can so
+check every datagram on its own (``n`` must be exactly what ``L``, ``c`` and ``i`` imply) and
+knows a frame's size from any one of its fragments. There is no per-datagram checksum: UDP has
+one, and the frame's CRC32/HMAC covers the reassembled frame end to end.
+
+Sizes: a datagram is at most ``datagram_size`` bytes, default 1400 (a 1500-byte path MTU minus
+IPv6 (40) and UDP (8) headers leaves 1452; the rest is room for ZeroMQ's group framing or a
+tunnel); never above :data:`MAX_DATAGRAM_BYTES` (8190: ZeroMQ's UDP engine
+carries at most 8192 bytes including the group name and its length byte), never below 31.
+
+The :class:`Reassembler` takes ``receive(datagram, now)`` and ``poll(now)`` and returns events:
+:class:`FrameComplete` (the frame's bytes, byte-exact, with the arrival times of its first and
+last fragment) and :class:`FrameLost` (with how many fragments were missing and why). It never
+raises on network input: every datagram it throws away is counted by :class:`DropReason`. Its
+memory is bounded (:class:`ReassemblerConfig`): frames in flight, bytes per frame (by the declared
+frame length, checked on the first fragment), fragment bytes held in total (plus about 33 bytes
+of Python object overhead per fragment, and a dict entry); when a new frame or
+fragment would exceed a bound, the oldest incomplete frames are given up first (reported lost,
+``evicted``), as newer perception frames are worth more. Frames expire ``frame_timeout`` seconds
+after their latest fragment, or ``max_frame_age`` seconds after their first. Late fragments of
+completed or expired frames are dropped (``late``) as long as the frame is among the last
+``remember_closed`` frames closed (a bounded memory; older stragglers open a new frame, which
+then expires). So a vehicle must not reuse a sequence number: one that restarts should not start
+again from 0 but from, say, its start time in microseconds.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+#: The largest datagram of the wire format: ZeroMQ's UDP engine carries at most 8192 bytes per
+#: message including the group name and its length byte (a one-byte group leaves 8190).
+MAX_DATAGRAM_BYTES = 8190
+MAGIC = b"BV"
+VERSION = 1
+_HEADER = struct.Struct(">2sBBIQIIIH")
+HEADER_BYTES = _HEADER.size  # 30
+#: What one stored fragment costs beyond its payload (a bytes object and a dict slot), charged
+#: against the memory bounds so that a flood of tiny fragments cannot hold more than the bounds say.
+PART_OVERHEAD_BYTES = 128
+DEFAULT_DATAGRAM_BYTES = 1400
+MAX_FRAME_BYTES = (1 << 32) - 1
+
+
+class DatagramError(ValueError):
+    """A datagram was refused; ``reason`` is a :class:`DropReason` value."""
+
+    def __init__(self, reason: DropReason, detail: str) -> None:
+        super().__init__(f"{reason.value}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+class DropReason(StrEnum):
+    """Why a datagram was not used (counted in :attr:`ReassemblerStats.drops`)."""
+
+    TOO_SHORT = "too_short"
+    TOO_LONG = "too_long"
+    BAD_MAGIC = "bad_magic"
+    BAD_VERSION = "bad_version"
+    BAD_FLAGS = "bad_flags"
+    LENGTH_MISMATCH = "length_mismatch"  # payload length field != bytes present
+    BAD_COUNT = "bad_count"  # count 0, count > L, or index >= count
+    BAD_FRAGMENT_SIZE = "bad_fragment_size"  # n is not what L, c and i imply
+    FRAME_TOO_LARGE = "frame_too_large"  # L above max_frame_bytes
+    INCONSISTENT = "inconsistent"  # L or c differ from the frame's earlier fragments
+    DUPLICATE = "duplicate"
+    LATE = "late"  # fragment of a frame already completed, expired or evicted
+
+
+class LossReason(StrEnum):
+    TIMEOUT = "timeout"
+    MAX_AGE = "max_age"
+    EVICTED_FRAMES = "evicted_frames"  # too many frames in flight
+    EVICTED_BYTES = "evicted_bytes"  # too many bytes in flight
+
+
+@dataclass(frozen=True)
+class Datagram:
+    """A parsed datagram (``payload`` is a view into the received bytes)."""
+
+    vehicle_id: int
+    seq: int
+    frame_len: int
+    index: int
+    count: int
+    payload: memoryview
+
+
+def fragment_size(frame_len: int, count: int) -> int:
+    """Bytes in every fragment but the last (``ceil(L / c)``)."""
+    return -(-frame_len // count)
+
+
+def parse_datagram(data: bytes | bytearray | memoryview) -> Datagram:
+    """Check one datagram completely (it needs no other state); raise :class:`DatagramError`."""
+    view = memoryview(data).cast("B")
+    size = len(view)
+    if size <= HEADER_BYTES:
+        raise DatagramError(DropReason.TOO_SHORT, f"{size} bytes; the header alone is 30")
+    if size > MAX_DATAGRAM_BYTES:
+        raise DatagramError(DropReason.TOO_LONG, f"{size} bytes > {MAX_DATAGRAM_BYTES}")
+    magic, version, flags, vid, seq, flen, index, count, n = _HEADER.unpack_from(view, 0)
+    if magic != MAGIC:
+        raise DatagramError(DropReason.BAD_MAGIC, f"magic {bytes(magic)!r}")
+    if version != VERSION:
+        raise DatagramError(DropReason.BAD_VERSION, f"version {version}, expected {VERSION}")
+    if flags != 0:
+        raise DatagramError(DropReason.BAD_FLAGS, f"flags {flags:#x}, expected 0")
+    if n != size - HEADER_BYTES:
+        raise DatagramError(
+            DropReason.LENGTH_MISMATCH, f"payload length {n}, datagram carries {size - 30}"
+        )
+    if count == 0 or count > flen or index >= count:
+        raise DatagramError(DropReason.BAD_COUNT, f"index {index}, count {count}, length {flen}")
+    p = -(-flen // count)
+    expected = p if index < count - 1 else flen - p * (count - 1)
+    if n != expected:
+        raise DatagramError(
+            DropReason.BAD_FRAGMENT_SIZE,
+            f"fragment {index}/{count} of a {flen}-byte frame must carry {expected} bytes, has {n}",
+        )
+    return Datagram(vid, seq, flen, index, count, view[HEADER_BYTES:])
+
+
+class Fragmenter:
+    """Cuts frames into datagrams of at most ``datagram_size`` bytes."""
+
+    def __init__(self, vehicle_id: int, datagram_size: int = DEFAULT_DATAGRAM_BYTES) -> None:
+        if not 0 <= vehicle_id < 1 << 32:
+            raise ValueError(f"vehicle_id {vehicle_id} is not a uint32")
+        if not HEADER_BYTES < datagram_size <= MAX_DATAGRAM_BYTES:
+            raise ValueError(
+                f"datagram_size must be in [{HEADER_BYTES + 1}, {MAX_DATAGRAM_BYTES}], "
+                f"got {datagram_size}"
+            )
+        self.vehicle_id = vehicle_id
+        self.datagram_size = datagram_size
+        self.max_payload = datagram_size - HEADER_BYTES
+
+    def count(self, frame_len: int) -> int:
+        """Number of datagrams a frame of ``frame_len`` bytes takes."""
+        return -(-frame_len // self.max_payload)
+
+    def fragment(self, frame: bytes | bytearray | memoryview, seq: int) -> list[bytes]:
+        """The datagrams of one frame, in index order."""
+        return list(self.iter_fragments(frame, seq))
+
+    def iter_fragments(self, frame: bytes | bytearray | memoryview, seq: int) -> Iterator[bytes]:
+        """The datagrams of one frame, made one at a time (for pacing a large frame)."""
+        view = memoryview(frame).cast("B")
+        flen = len(view)
+        if not 1 <= flen <= MAX_FRAME_BYTES:
+            raise ValueError(f"frame length {flen} outside 1..{MAX_FRAME_BYTES}")
+        if not 0 <= seq < 1 << 64:
+            raise ValueError(f"seq {seq} is not a uint64")
+        count = -(-flen // self.max_payload)
+        p = -(-flen // count)
+        pack = _HEADER.pack
+        vid = self.vehicle_id
+        last = count - 1
+        for i in range(count):
+            start = i * p
+            n = p if i < last else flen - start
+            yield pack(MAGIC, VERSION, 0, vid, seq, flen, i, count, n) + view[start : start + n]
+
+
+@dataclass(frozen=True)
+class ReassemblerConfig:
+    frame_timeout: float = 0.5
+    max_frame_age: float = 5.0
+    max_frames_in_flight: int = 64
+    # A frame of the codec's largest payload (1 GiB) plus its header; two of them in flight.
+    max_frame_bytes: int = (1 << 30) + (128 << 10)
+    max_total_bytes: int = 2 * ((1 << 30) + (128 << 10))
+    remember_closed: int = 4096
+
+    def __post_init__(self) -> None:
+        if not (self.frame_timeout > 0 and self.max_frame_age > 0):
+            raise ValueError("frame_timeout and max_frame_age must be > 0")
+        if self.max_frames_in_flight < 1 or self.remember_closed < 0:
+            raise ValueError("max_frames_in_flight must be >= 1, remember_closed >= 0")
+        if not 1 <= self.max_frame_bytes <= min(self.max_total_bytes, MAX_FRAME_BYTES):
+            raise ValueError("need 1 <= max_frame_bytes <= max_total_bytes (and < 2**32)")
+
+
+@dataclass(frozen=True)
+class FrameComplete:
+    vehicle_id: int
+    seq: int
+    data: bytes
+    first_arrival: float
+    last_arrival: float
+    fragments: int
+    duplicates: int
+
+
+@dataclass(frozen=True)
+class FrameLost:
+    vehicle_id: int
+    seq: int
+    reason: LossReason
+    frame_len: int
+    fragments: int
+    received: int
+    missing: int
+    first_arrival: float
+    last_arrival: float
+
+
+Event = FrameComplete | FrameLost
+
+
+@dataclass
+class ReassemblerStats:
+    datagrams: int = 0
+    frames_completed: int = 0
+    frames_lost: dict[str, int] = field(default_factory=dict)
+    drops: dict[str, int] = field(default_factory=dict)
+    peak_bytes_in_flight: int = 0
+    peak_frames_in_flight: int = 0
+
+
+class _Partial:
+    __slots__ = ("count", "duplicates", "first", "frame_len", "last", "nbytes", "parts")
+
+    def __init__(self, frame_len: int, count: int, now: float) -> None:
+        self.frame_len = frame_len
+        self.count = count
+        self.parts: dict[int, bytes] = {}
+        self.nbytes = 0
+        self.first = now
+        self.last = now
+        self.duplicates = 0
+
+
+class Reassembler:
+    """Sans-IO reassembly of frames from many vehicles (see the module docstring)."""
+
+    def __init__(self, config: ReassemblerConfig | None = None) -> None:
+        self.config = config or ReassemblerConfig()
+        self.stats = ReassemblerStats()
+        self._frames: dict[tuple[int, int], _Partial] = {}
+        self._closed: dict[tuple[int, int], None] = {}
+        self._bytes = 0
+
+    # -- introspection -------------------------------------------------------------------------
+    @property
+    def bytes_in_flight(self) -> int:
+        return self._bytes
+
+    @property
+    def frames_in_flight(self) -> int:
+        return len(self._frames)
+
+    def next_deadline(self) -> float | None:
+        """When :meth:`poll` next has something to expire (None: nothing in flight)."""
+        cfg = self.config
+        best = None
+        for f in self._frames.values():
+            d = min(f.last + cfg.frame_timeout, f.first + cfg.max_frame_age)
+            if best is None or d < best:
+                best = d
+        return best
+
+    # -- internals -----------------------------------------------------------------------------
+    def _drop(self, reason: DropReason) -> None:
+        drops = self.stats.drops
+        drops[reason.value] = drops.get(reason.value, 0) + 1
+
+    def _close(self, key: tuple[int, int]) -> _Partial:
+        f = self._frames.pop(key)
+        self._bytes -= f.nbytes
+        closed = self._closed
+        if self.config.remember_closed:
+            closed[key] = None
+            if len(closed) > self.config.remember_closed:
+                del closed[next(iter(closed))]
+        return f
+
+    def _lose(self, key: tuple[int, int], reason: LossReason) -> FrameLost:
+        f = self._close(key)
+        lost = self.stats.frames_lost
+        lost[reason.value] = lost.get(reason.value, 0) + 1
+        received = len(f.parts)
+        return FrameLost(
+            key[0], key[1], reason, f.frame_len, f.count, received, f.count - received,
+            f.first, f.last,
+        )  # fmt: skip
+
+    def _expired(self, f: _Partial, now: float) -> LossReason | None:
+        cfg = self.config
+        if now - f.first > cfg.max_frame_age:
+            return LossReason.MAX_AGE
+        if now - f.last > cfg.frame_timeout:
+            return LossReason.TIMEOUT
+        return None
+
+    # -- the API -------------------------------------------------------------------------------
+    def receive(self, datagram: bytes | bytearray | memoryview, now: float) -> list[Event]:
+        """Take one datagram; return the frames it completed or forced out (usually [] or one)."""
+        stats = self.stats
+        stats.datagrams += 1
+        try:
+            d = parse_datagram(datagram)
+        except DatagramError as exc:
+            self._drop(exc.reason)
+            return []
+        cfg = self.config
+        key = (d.vehicle_id, d.seq)
+        events: list[Event] = []
+        f = self._frames.get(key)
+        if f is not None:
+            why = self._expired(f, now)
+            if why is not None:
+                events.append(self._lose(key, why))
+                self._drop(DropReason.LATE)
+                return events
+            if d.frame_len != f.frame_len or d.count != f.count:
+                self._drop(DropReason.INCONSISTENT)
+                return events
+            if d.index in f.parts:
+                f.duplicates += 1
+                self._drop(DropReason.DUPLICATE)
+                return events
+        else:
+            if key in self._closed:
+                self._drop(DropReason.LATE)
+                return events
+            if (
+                d.frame_len > cfg.max_frame_bytes
+                or d.frame_len + d.count * PART_OVERHEAD_BYTES > cfg.max_total_bytes
+            ):
+                self._drop(DropReason.FRAME_TOO_LARGE)
+                return events
+            while len(self._frames) >= cfg.max_frames_in_flight:
+                events.append(self._lose(next(iter(self._frames)), LossReason.EVICTED_FRAMES))
+            f = _Partial(d.frame_len, d.count, now)
+            self._frames[key] = f
+        n = len(d.payload) + PART_OVERHEAD_BYTES
+        while self._bytes + n > cfg.max_total_bytes:
+            # Give up the oldest other frame; the current one fits alone (frame <= total bound).
+            victim = next(k for k in self._frames if k != key)
+            events.append(self._lose(victim, LossReason.EVICTED_BYTES))
+        f.parts[d.index] = bytes(d.payload)  # a copy: the driver may reuse its buffer
+        f.nbytes += n
+        f.last = now
+        self._bytes += n
+        if self._bytes > stats.peak_bytes_in_flight:
+            stats.peak_bytes_in_flight = self._bytes
+        if len(self._frames) > stats.peak_frames_in_flight:
+            stats.peak_frames_in_flight = len(self._frames)
+        if len(f.parts) == f.count:
+            self._close(key)
+            parts = f.parts
+            data = b"".join([parts[i] for i in range(f.count)])
+            stats.frames_completed += 1
+            events.append(FrameComplete(key[0], key[1], data, f.first, now, f.count, f.duplicates))
+        return events
+
+    def poll(self, now: float) -> list[FrameLost]:
+        """Expire frames whose time is up; report each as lost."""
+        out = []
+        for key in list(self._frames):
+            why = self._expired(self._frames[key], now)
+            if why is not None:
+                out.append(self._lose(key, why))
+        return out
