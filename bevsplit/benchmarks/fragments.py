@@ -21,16 +21,32 @@ import time
 from pathlib import Path
 
 from bevsplit.benchmarks.report import emit, machine
+from common.wire.fragments import (
+    MAX_DATAGRAM_BYTES,
+    PART_OVERHEAD_BYTES,
+    Fragmenter,
+    FrameComplete,
+    Reassembler,
+    ReassemblerConfig,
+)
 
-DATAGRAM_SIZES = (1200, 8190)  # 8190: common.wire.fragments.MAX_DATAGRAM_BYTES
+DATAGRAM_SIZES = (1200, MAX_DATAGRAM_BYTES)
+
+
+def reassembler_config_for(frag: Fragmenter, frame_bytes: int) -> ReassemblerConfig:
+    """Bounds that hold exactly one frame of ``frame_bytes`` as ``frag`` cuts it.
+
+    The reassembler charges each stored fragment its payload plus ``PART_OVERHEAD_BYTES`` of
+    bookkeeping against ``max_total_bytes``, so one frame costs more than its length.
+    """
+    held = frame_bytes + frag.count(frame_bytes) * PART_OVERHEAD_BYTES
+    return ReassemblerConfig(max_frame_bytes=frame_bytes, max_total_bytes=held)
 
 
 def throughput(frame_bytes: int, datagram_size: int, seconds: float) -> dict:
-    from common.wire.fragments import Fragmenter, FrameComplete, Reassembler, ReassemblerConfig
-
     frame = os.urandom(frame_bytes)
     frag = Fragmenter(1, datagram_size)
-    reasm = Reassembler(ReassemblerConfig(max_frame_bytes=frame_bytes, max_total_bytes=frame_bytes))
+    reasm = Reassembler(reassembler_config_for(frag, frame_bytes))
     frames = datagrams = 0
     t_frag = t_reasm = 0.0
     seq = 0
