@@ -1,0 +1,417 @@
+"""The link node's sans-IO core: routing, the two link models, drops and statistics.
+
+Datagrams from vehicles go through the uplink model to the cloud, the cloud's replies through the
+downlink model back to the vehicle they answer. With ``udp://`` on the cloud side and no
+``cloud_listen`` the relay works like a NAT: each vehicle address gets its own *cloud side* (a
+cloud-facing socket the driver opens when told), so a reply arriving on a side goes back to that
+side's vehicle and one relay serves several vehicles (who share the modelled link, as cars in one
+cell would). Otherwise (``zmq+udp://``, or a configured ``cloud_listen``) there is one shared side,
+and downlink goes to the configured vehicle peer, or to the latest vehicle heard from.
+
+The NAT table is bounded: at most ``max_vehicles`` sides, a side silent for ``vehicle_idle_s`` is
+closed, and a datagram from a new address when the table is full of live sides is dropped at the
+door (``too_many_vehicles``), so a sender cycling through source ports cannot make the node open
+unbounded sockets. Bytes held per direction are bounded too, each datagram charged its payload plus
+``DATAGRAM_OVERHEAD_BYTES``.
+
+It never touches a socket or a clock, in aioquic's style: the driver passes ``now`` (seconds on the
+link's time axis, 0 at the start, where the traces start) to ``receive_from_vehicle(data, addr,
+now)`` and ``receive_from_cloud(data, side, now)``, sends what ``datagrams_to_send(now)`` returns,
+opens and closes cloud sides as ``next_event()`` says, and calls ``handle_timer(now)`` at
+``get_timer()``.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Hashable
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any
+from urllib.parse import urlsplit
+
+import numpy as np
+
+from common.wire.link_model import LinkConfig, LinkPipe, RateMeter
+from link.settings import LinkSettings
+
+#: What one held datagram costs beyond its payload (its heap entry and records), charged against
+#: ``max_in_flight_bytes`` so that a flood of empty datagrams is bounded as well.
+DATAGRAM_OVERHEAD_BYTES = 256
+#: Per-second rows kept in the summary, per direction.
+SUMMARY_SECONDS = 3600
+#: The id of the one cloud side when the relay is not a NAT.
+SHARED_SIDE = 0
+#: Seconds kept open after a second ends for datagrams still to leave in it, beyond delay + jitter.
+SECOND_GRACE_S = 0.2
+
+#: A vehicle's source address as the driver's transport reports it (``(host, port)`` for UDP).
+Address = Hashable
+
+
+class Way(StrEnum):
+    """A direction of the link."""
+
+    UP = "up"  # vehicle -> cloud
+    DOWN = "down"  # cloud -> vehicle
+
+
+class RelayDrop(StrEnum):
+    """Why the relay (not the link model) dropped a datagram."""
+
+    IN_FLIGHT_CAP = "in_flight_cap"  # the direction holds max_in_flight_bytes already
+    TOO_MANY_VEHICLES = "too_many_vehicles"  # the NAT table is full of live vehicles
+    NO_ROUTE = "no_route"  # a reply with no vehicle to go to
+    UNKNOWN_SIDE = "unknown_side"  # a reply on a cloud side that is closed
+    SEND_FAILED = "send_failed"  # the driver could not send it
+
+
+@dataclass(frozen=True)
+class Outgoing:
+    """A datagram due now. ``destination``: up, the cloud side's id; down, the vehicle's address,
+    or None for the configured vehicle peer."""
+
+    direction: Way
+    destination: int | Address | None
+    data: bytes
+
+
+@dataclass(frozen=True)
+class CloudSideOpened:
+    """Open a cloud-facing endpoint for ``side`` (``shared``: the one configured endpoint)."""
+
+    side: int
+    vehicle: Address | None
+    shared: bool
+
+
+@dataclass(frozen=True)
+class CloudSideClosed:
+    """Close the endpoint of ``side``: its vehicle was silent for ``vehicle_idle_s``."""
+
+    side: int
+    vehicle: Address | None
+
+
+Event = CloudSideOpened | CloudSideClosed
+
+
+@dataclass(frozen=True)
+class RelayConfig:
+    """Both directions' models and the routing rules."""
+
+    up: LinkConfig
+    down: LinkConfig
+    up_description: str = ""
+    down_description: str = ""
+    nat: bool = True  # one cloud side per vehicle address (udp:// without cloud_listen)
+    vehicle_peer: bool = False  # downlink goes to the configured vehicle peer
+    max_vehicles: int = 64
+    vehicle_idle_s: float = 120.0
+    max_in_flight_bytes: int = 64 << 20
+
+    def __post_init__(self) -> None:
+        if self.max_vehicles < 1 or not self.vehicle_idle_s > 0 or self.max_in_flight_bytes < 1:
+            raise ValueError("max_vehicles, vehicle_idle_s and max_in_flight_bytes must be > 0")
+
+    @classmethod
+    def from_settings(cls, settings: LinkSettings) -> RelayConfig:
+        up, up_desc = settings.link_config("up")
+        down, down_desc = settings.link_config("down")
+        return cls(
+            up=up,
+            down=down,
+            up_description=up_desc,
+            down_description=down_desc,
+            nat=urlsplit(settings.cloud).scheme == "udp" and settings.cloud_listen is None,
+            vehicle_peer=settings.vehicle_peer is not None,
+            max_vehicles=settings.max_peers,
+            vehicle_idle_s=settings.peer_idle_s,
+            max_in_flight_bytes=settings.max_in_flight_bytes,
+        )
+
+
+class LatencyStats:
+    """Mean, max and percentiles over a bounded window of recent samples (seconds in, ms out)."""
+
+    def __init__(self, keep: int = 100_000) -> None:
+        self._recent: deque[float] = deque(maxlen=keep)
+        self.count = 0
+        self.total = 0.0
+        self.max = 0.0
+
+    def add(self, seconds: float) -> None:
+        self._recent.append(seconds)
+        self.count += 1
+        self.total += seconds
+        self.max = max(self.max, seconds)
+
+    def as_dict(self) -> dict[str, float | int]:
+        if not self.count:
+            return {"count": 0}
+        a = np.asarray(self._recent) * 1e3
+        return {
+            "count": self.count,
+            "mean_ms": self.total / self.count * 1e3,
+            "p50_ms": float(np.percentile(a, 50)),
+            "p95_ms": float(np.percentile(a, 95)),
+            "max_ms": self.max * 1e3,
+        }
+
+
+@dataclass
+class Direction:
+    """One direction: its model with payloads and routes, rate meter and statistics."""
+
+    way: Way
+    description: str
+    pipe: LinkPipe[tuple[bytes, Any]]
+    meter: RateMeter
+    added: LatencyStats = field(default_factory=LatencyStats)  # pop time - arrival
+    lateness: LatencyStats = field(default_factory=LatencyStats)  # pop time - model's delivery
+    dropped: dict[str, int] = field(default_factory=dict)  # the relay's drops, not the model's
+    held_bytes: int = 0  # payloads in flight plus DATAGRAM_OVERHEAD_BYTES each
+    reported_upto: int = 0
+
+    @classmethod
+    def build(cls, way: Way, config: LinkConfig, description: str) -> Direction:
+        pipe: LinkPipe[tuple[bytes, Any]] = LinkPipe(config)
+        meter = RateMeter(config.schedule)
+        pipe.model.busy_listener = meter.busy
+        return cls(way, description, pipe, meter)
+
+    @property
+    def name(self) -> str:
+        return self.way.value
+
+    def drop(self, reason: RelayDrop) -> None:
+        self.dropped[reason.value] = self.dropped.get(reason.value, 0) + 1
+
+    def close_seconds(self, now: float) -> None:
+        """Close the seconds no datagram can still leave in."""
+        cfg = self.pipe.model.config
+        self.meter.finish(now - cfg.delay_s - cfg.jitter_s - SECOND_GRACE_S)
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "rate": self.description,
+            "model": self.pipe.model.counters.as_dict(),
+            "forwarded": self.pipe.popped,
+            "forwarded_bytes": self.pipe.popped_bytes,
+            "in_flight_at_exit": len(self.pipe),
+            "driver_dropped": dict(self.dropped),
+            "rate_accuracy": self.meter.accuracy(),
+            "added_latency": self.added.as_dict(),
+            "shaper_lateness": self.lateness.as_dict(),
+        }
+
+    def seconds_table(self) -> dict[str, Any]:
+        return {
+            "columns": ["second", "achieved_mbps", "trace_mbps", "busy_fraction"],
+            "rows": [
+                [
+                    x.second,
+                    round(x.achieved_mbps, 4),
+                    round(x.trace_mbps, 4),
+                    round(x.busy_fraction, 3),
+                ]
+                for x in list(self.meter.closed)[-SUMMARY_SECONDS:]
+            ],
+        }
+
+    def report(self) -> str:
+        """One direction's part of the periodic report, over the seconds closed since the last."""
+        recent = [x for x in self.meter.closed if x.second >= self.reported_upto]
+        if recent:
+            self.reported_upto = recent[-1].second + 1
+        busy = [x for x in recent if x.busy_fraction >= 0.99 and x.error is not None]
+        if busy:
+            achieved = sum(x.achieved_mbps for x in busy) / len(busy)
+            trace = sum(x.trace_mbps for x in busy) / len(busy)
+            worst = max(abs(x.error) for x in busy)  # type: ignore[arg-type]
+            rate = (
+                f"{achieved:.2f}/{trace:.2f} Mbit/s over {len(busy)} busy s "
+                f"(worst {worst * 100:.1f}%)"
+            )
+        else:
+            sent = sum(x.achieved_mbps for x in recent) / max(1, len(recent))
+            rate = f"{sent:.2f} Mbit/s (queue not busy)"
+        lat = self.added.as_dict()
+        late = self.lateness.as_dict()
+        return (
+            f"{self.name} {rate}, fwd {self.pipe.popped}, added p50 {lat.get('p50_ms', 0):.1f} ms, "
+            f"shaper p95 {late.get('p95_ms', 0):.2f} ms"
+        )
+
+
+@dataclass
+class CloudSide:
+    """A cloud-facing endpoint and the vehicle its replies go to (None: the configured peer)."""
+
+    vehicle: Address | None
+    last_used: float
+
+
+class Relay:
+    """The link node's rules: both directions' models, the routing table, drops, statistics."""
+
+    def __init__(self, config: RelayConfig) -> None:
+        self.config = config
+        self.up = Direction.build(Way.UP, config.up, config.up_description)
+        self.down = Direction.build(Way.DOWN, config.down, config.down_description)
+        self._events: deque[Event] = deque()
+        self._sides: dict[int, CloudSide] = {}
+        self._side_of: dict[Address, int] = {}  # NAT: vehicle address -> side id
+        self._next_side = SHARED_SIDE + 1
+        if not config.nat:
+            self._sides[SHARED_SIDE] = CloudSide(None, 0.0)
+            self._events.append(CloudSideOpened(SHARED_SIDE, None, shared=True))
+
+    # -- input -----------------------------------------------------------------------------------
+
+    def receive_from_vehicle(self, data: bytes, addr: Address | None, now: float) -> None:
+        """A datagram a vehicle sent from ``addr`` (None where the transport gives no address)."""
+        if self.config.nat and self._side_for(addr, now) is None:
+            self.up.drop(RelayDrop.TOO_MANY_VEHICLES)
+            return
+        self._ingest(self.up, data, addr, now)
+
+    def receive_from_cloud(self, data: bytes, side: int, now: float) -> None:
+        """A datagram the cloud sent to cloud side ``side``."""
+        s = self._sides.get(side)
+        if s is None:
+            self.down.drop(RelayDrop.UNKNOWN_SIDE)
+            return
+        self._ingest(self.down, data, s.vehicle, now)
+
+    def _ingest(self, d: Direction, data: bytes, route: Any, now: float) -> None:
+        cost = len(data) + DATAGRAM_OVERHEAD_BYTES
+        if d.held_bytes + cost > self.config.max_in_flight_bytes:
+            d.drop(RelayDrop.IN_FLIGHT_CAP)
+            return
+        held = len(d.pipe)
+        d.pipe.push((data, route), len(data), now)
+        if len(d.pipe) > held:  # the model accepted it for delivery (not dropped, not lost)
+            d.held_bytes += cost
+
+    # -- the NAT table ---------------------------------------------------------------------------
+
+    def _side_for(self, vehicle: Address | None, now: float) -> int | None:
+        """The side of ``vehicle`` (opened if new), or None when the table is full of live ones."""
+        side = self._side_of.get(vehicle)
+        if side is None:
+            self._expire(now)
+            if len(self._sides) >= self.config.max_vehicles:
+                return None
+            side = self._next_side
+            self._next_side += 1
+            self._sides[side] = CloudSide(vehicle, now)
+            self._side_of[vehicle] = side
+            self._events.append(CloudSideOpened(side, vehicle, shared=False))
+        self._sides[side].last_used = now
+        return side
+
+    def _expire(self, now: float) -> None:
+        if not self.config.nat:
+            return
+        idle = self.config.vehicle_idle_s
+        for side, s in list(self._sides.items()):
+            if now - s.last_used >= idle:
+                del self._sides[side]
+                del self._side_of[s.vehicle]
+                self._events.append(CloudSideClosed(side, s.vehicle))
+
+    @property
+    def vehicles(self) -> int | None:
+        """Vehicles in the NAT table (None when the relay is not a NAT)."""
+        return len(self._sides) if self.config.nat else None
+
+    # -- output ----------------------------------------------------------------------------------
+
+    def datagrams_to_send(self, now: float) -> list[Outgoing]:
+        """Everything both models deliver by ``now``, uplink first; statistics taken at ``now``."""
+        out: list[Outgoing] = []
+        for item in self._pop(self.up, now):
+            data, vehicle = item
+            if self.config.nat:
+                side = self._side_for(vehicle, now)  # reopened if it expired while in flight
+                if side is None:
+                    self.up.drop(RelayDrop.TOO_MANY_VEHICLES)
+                    continue
+            else:
+                side = SHARED_SIDE
+                if vehicle is not None:  # one shared side: replies go to the latest vehicle
+                    self._sides[SHARED_SIDE].vehicle = vehicle
+            out.append(Outgoing(Way.UP, side, data))
+        for item in self._pop(self.down, now):
+            data, vehicle = item
+            if self.config.vehicle_peer:
+                out.append(Outgoing(Way.DOWN, None, data))
+            elif vehicle is None:
+                self.down.drop(RelayDrop.NO_ROUTE)
+            else:
+                out.append(Outgoing(Way.DOWN, vehicle, data))
+        return out
+
+    def _pop(self, d: Direction, now: float) -> list[tuple[bytes, Any]]:
+        items = []
+        for due in d.pipe.pop_due(now):
+            o = due.offer
+            d.held_bytes -= o.size_bytes + DATAGRAM_OVERHEAD_BYTES
+            d.added.add(now - o.arrival_s)
+            d.lateness.add(max(0.0, now - o.delivery_s))  # type: ignore[operator]
+            # Bytes left the serialiser over [start, departure], shifted by how late they left.
+            shift = now - o.delivery_s  # type: ignore[operator]
+            d.meter.record(o.size_bytes, o.start_s + shift, o.departure_s + shift)  # type: ignore[operator]
+            items.append(due.item)
+        return items
+
+    def send_failed(self, direction: Way) -> None:
+        """The driver could not send a datagram ``datagrams_to_send`` gave it."""
+        (self.up if direction is Way.UP else self.down).drop(RelayDrop.SEND_FAILED)
+
+    def next_event(self) -> Event | None:
+        return self._events.popleft() if self._events else None
+
+    # -- time ------------------------------------------------------------------------------------
+
+    def get_timer(self) -> float | None:
+        """The next delivery or NAT expiry, or None when nothing is pending."""
+        pending = (self.up.pipe.next_deadline(), self.down.pipe.next_deadline())
+        times = [t for t in pending if t is not None]
+        if self.config.nat and self._sides:
+            idle = self.config.vehicle_idle_s
+            times.append(min(s.last_used for s in self._sides.values()) + idle)
+        return min(times) if times else None
+
+    def handle_timer(self, now: float) -> None:
+        """Close the sides of vehicles silent for ``vehicle_idle_s``; deliveries due now come out
+        of :meth:`datagrams_to_send`."""
+        self._expire(now)
+
+    # -- statistics ------------------------------------------------------------------------------
+
+    def report(self, now: float) -> str:
+        """The periodic one-line report over the seconds closed since the last one."""
+        for d in (self.up, self.down):
+            d.close_seconds(now)
+        return f"link t={now:.0f}s: " + "; ".join(d.report() for d in (self.up, self.down))
+
+    def snapshot(self, now: float) -> dict[str, Any]:
+        """Counters for the status responder."""
+        return {
+            "node": "link",
+            "uptime_s": now,
+            "vehicles": self.vehicles,
+            "up": self.up.summary(),
+            "down": self.down.summary(),
+        }
+
+    def summary(self, now: float) -> dict[str, Any]:
+        """The snapshot plus the per-second rate rows of both directions."""
+        for d in (self.up, self.down):
+            d.close_seconds(now)
+        out = self.snapshot(now)
+        for d in (self.up, self.down):
+            out[d.name]["seconds"] = d.seconds_table()
+        return out
