@@ -1,4 +1,8 @@
-"""The link shaper as a real process on 127.0.0.1: datagrams both ways, rate, delay, shutdown."""
+"""The link shaper's driver as a real process on 127.0.0.1: sockets, clock, status, signals.
+
+The rules (rate, delay, loss, queue, routing, bounds) are tested on the sans-IO relay in
+``test_link_relay.py``; these check that the driver wires them to real sockets.
+"""
 
 from __future__ import annotations
 
@@ -16,7 +20,7 @@ import pytest
 from common.net.status import request_status
 from common.net.transport import BUILD_SCRIPT, has_zmq_draft, open_endpoint
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.live]
 
 ROOT = Path(__file__).resolve().parents[1]
 UP_MBPS, DOWN_MBPS = 8.0, 4.0

@@ -1,0 +1,302 @@
+"""The link node's sans-IO core: rate, delay, loss, drop-tail, NAT routing and its bounds.
+
+No sockets and no clock: every call gets an injected ``now``; loss and jitter are seeded.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from common.wire.link_model import LinkConfig, RateSchedule
+from link.relay import (
+    DATAGRAM_OVERHEAD_BYTES,
+    SHARED_SIDE,
+    CloudSideClosed,
+    CloudSideOpened,
+    Outgoing,
+    Relay,
+    RelayConfig,
+    Way,
+)
+from link.settings import LinkSettings
+
+CAR_A = ("10.0.0.1", 4000)
+CAR_B = ("10.0.0.2", 4000)
+
+
+def link(mbps: float = 8.0, **kw) -> LinkConfig:
+    return LinkConfig(RateSchedule.fixed(mbps), **kw)
+
+
+def relay(up: LinkConfig | None = None, down: LinkConfig | None = None, **kw) -> Relay:
+    return Relay(RelayConfig(up=up or link(), down=down or link(), **kw))
+
+
+def events(r: Relay) -> list:
+    out = []
+    while (ev := r.next_event()) is not None:
+        out.append(ev)
+    return out
+
+
+def drain(r: Relay, until: float, step: float = 1e-3) -> list[tuple[float, Outgoing]]:
+    """Pop what is due every ``step`` seconds up to ``until``: (pop time, datagram)."""
+    got = []
+    for i in range(round(until / step) + 1):
+        now = i * step
+        got += [(now, o) for o in r.datagrams_to_send(now)]
+    return got
+
+
+# -- the link model's rate, delay, loss and queue ---------------------------------------------------
+
+
+def test_uplink_follows_rate_and_delay():
+    # 8 Mbit/s: a 1000-byte datagram serialises in 1 ms, then 20 ms of delay.
+    r = relay(up=link(8.0, delay_s=0.020))
+    for i in range(10):
+        r.receive_from_vehicle(bytes([i]) * 1000, CAR_A, 0.0)
+    [opened] = events(r)
+    assert opened == CloudSideOpened(opened.side, CAR_A, shared=False)
+    assert r.get_timer() == pytest.approx(0.021)
+    assert r.datagrams_to_send(0.0209) == []
+    out = r.datagrams_to_send(0.0211)
+    assert [o.data[0] for o in out] == [0]
+    assert out[0] == Outgoing(Way.UP, opened.side, bytes([0]) * 1000)
+    assert r.get_timer() == pytest.approx(0.022)
+    rest = r.datagrams_to_send(0.0305)
+    assert [o.data[0] for o in rest] == list(range(1, 10))  # in order, the last at 30 ms
+    assert r.get_timer() == pytest.approx(0.0305 + 120.0)  # only the NAT entry's expiry is left
+    assert r.up.pipe.popped == 10 and r.up.held_bytes == 0
+    added = r.up.added.as_dict()
+    assert added["max_ms"] == pytest.approx(30.5, abs=0.01)  # queueing + serialising + delay
+
+
+def test_downlink_has_its_own_rate_and_delay():
+    r = relay(up=link(100.0), down=link(4.0, delay_s=0.010))
+    r.receive_from_vehicle(b"x", CAR_A, 0.0)
+    [opened] = events(r)
+    for _ in range(5):
+        r.receive_from_cloud(b"r" * 500, opened.side, 0.0)  # 500 B at 4 Mbit/s: 1 ms each
+    times = [t for t, o in drain(r, 0.02) if o.direction is Way.DOWN]
+    assert times == pytest.approx([0.011, 0.012, 0.013, 0.014, 0.015])
+
+
+def test_random_loss_matches_the_configured_probability_and_is_seeded():
+    def run(seed: int) -> list[int]:
+        r = relay(up=link(1000.0, loss=0.25, seed=seed))
+        for i in range(4000):
+            r.receive_from_vehicle(i.to_bytes(4, "big"), CAR_A, i * 1e-3)
+        return [int.from_bytes(o.data, "big") for o in r.datagrams_to_send(10.0)]
+
+    kept = run(7)
+    assert kept == run(7)  # the same seed drops the same datagrams
+    assert kept != run(8)
+    assert 0.70 < len(kept) / 4000 < 0.80
+    assert kept == sorted(kept)
+
+
+def test_drop_tail_queue_drops_the_newest_beyond_its_limit():
+    r = relay(up=link(1.0, queue_limit_bytes=5000))  # 1000 B takes 8 ms at 1 Mbit/s
+    for i in range(10):
+        r.receive_from_vehicle(bytes([i]) * 1000, CAR_A, 0.0)
+    counters = r.up.pipe.model.counters
+    assert counters.dropped["queue"] == 5
+    out = r.datagrams_to_send(1.0)
+    assert [o.data[0] for o in out] == [0, 1, 2, 3, 4]  # the first five, tail dropped
+    # Once the queue has drained, it accepts again.
+    r.receive_from_vehicle(b"\x09" * 1000, CAR_A, 1.0)
+    assert [o.data[0] for o in r.datagrams_to_send(1.01)] == [9]
+
+
+def test_rate_rows_follow_the_schedule_when_saturated():
+    r = relay(up=link(8.0, queue_limit_bytes=20_000))
+    t = 0.0
+    while t < 4.0:  # 1000 B every 0.5 ms: 16 Mbit/s offered into 8
+        r.receive_from_vehicle(b"\x00" * 1000, CAR_A, t)
+        r.datagrams_to_send(t)
+        t += 5e-4
+    s = r.summary(6.0)
+    rows = s["up"]["seconds"]["rows"]
+    busy = [row for row in rows if row[3] >= 0.99]
+    assert len(busy) >= 3
+    for _, achieved, trace, _ in busy:
+        assert trace == 8.0 and achieved == pytest.approx(8.0, rel=0.01)
+    assert s["up"]["rate_accuracy"]["busy_seconds"] == len(busy)
+    assert s["up"]["model"]["dropped"]["queue"] > 0
+
+
+# -- routing -----------------------------------------------------------------------------------------
+
+
+def test_replies_go_to_the_vehicle_they_answer():
+    r = relay()
+    r.receive_from_vehicle(b"from-a", CAR_A, 0.0)
+    r.receive_from_vehicle(b"from-b", CAR_B, 0.0)
+    a, b = events(r)
+    assert (a.vehicle, b.vehicle) == (CAR_A, CAR_B) and a.side != b.side
+    up = {o.data: o.destination for o in r.datagrams_to_send(0.1)}
+    assert up == {b"from-a": a.side, b"from-b": b.side}
+    r.receive_from_cloud(b"to-b", b.side, 0.2)
+    r.receive_from_cloud(b"to-a", a.side, 0.2)
+    down = {o.data: o.destination for o in r.datagrams_to_send(0.3)}
+    assert down == {b"to-a": CAR_A, b"to-b": CAR_B}
+    assert r.vehicles == 2
+    # A vehicle seen again keeps its side.
+    r.receive_from_vehicle(b"again", CAR_A, 0.4)
+    assert events(r) == []
+    assert [o.destination for o in r.datagrams_to_send(0.5)] == [a.side]
+
+
+def test_shared_side_sends_replies_to_the_latest_vehicle_or_the_configured_peer():
+    r = relay(nat=False)
+    assert events(r) == [CloudSideOpened(SHARED_SIDE, None, shared=True)]
+    r.receive_from_cloud(b"early", SHARED_SIDE, 0.0)  # nobody to answer yet
+    assert r.datagrams_to_send(0.1) == []
+    assert r.down.dropped == {"no_route": 1}
+    r.receive_from_vehicle(b"a", CAR_A, 0.2)
+    r.receive_from_vehicle(b"b", CAR_B, 0.2)
+    assert [o.destination for o in r.datagrams_to_send(0.3)] == [SHARED_SIDE, SHARED_SIDE]
+    assert r.vehicles is None and events(r) == []
+    r.receive_from_cloud(b"reply", SHARED_SIDE, 0.4)
+    assert [o.destination for o in r.datagrams_to_send(0.5)] == [CAR_B]
+
+    peer = relay(nat=False, vehicle_peer=True)
+    events(peer)
+    peer.receive_from_cloud(b"reply", SHARED_SIDE, 0.0)
+    assert peer.datagrams_to_send(0.1) == [Outgoing(Way.DOWN, None, b"reply")]
+
+
+def test_datagrams_on_a_closed_side_are_dropped():
+    r = relay(vehicle_idle_s=1.0)
+    r.receive_from_vehicle(b"x", CAR_A, 0.0)
+    [opened] = events(r)
+    r.handle_timer(1.0)
+    assert events(r) == [CloudSideClosed(opened.side, CAR_A)]
+    r.receive_from_cloud(b"late", opened.side, 1.1)
+    r.receive_from_cloud(b"bogus", 999, 1.1)
+    assert r.down.dropped == {"unknown_side": 2}
+    assert r.datagrams_to_send(2.0)[0].direction is Way.UP  # only the uplink datagram
+
+
+def test_send_failures_are_counted_per_direction():
+    r = relay()
+    r.send_failed(Way.UP)
+    r.send_failed(Way.DOWN)
+    r.send_failed(Way.DOWN)
+    s = r.snapshot(0.0)
+    assert s["up"]["driver_dropped"] == {"send_failed": 1}
+    assert s["down"]["driver_dropped"] == {"send_failed": 2}
+
+
+# -- bounds against a hostile sender -----------------------------------------------------------------
+
+
+def test_many_source_ports_open_at_most_max_vehicles_sides():
+    r = relay(max_vehicles=4, vehicle_idle_s=10.0)
+    for port in range(1000, 1100):
+        r.receive_from_vehicle(b"spoof", ("192.0.2.1", port), 0.0)
+    opened = events(r)
+    assert len(opened) == 4 and all(isinstance(e, CloudSideOpened) for e in opened)
+    assert r.vehicles == 4
+    assert r.up.dropped == {"too_many_vehicles": 96}
+    assert len(r.datagrams_to_send(1.0)) == 4  # refused at the door: no link capacity spent
+    # A live vehicle is not evicted by the flood; after the idle time the table frees up.
+    assert r.get_timer() == pytest.approx(11.0)  # delivery at 1.0 counts as use
+    r.handle_timer(10.9)
+    assert r.next_event() is None
+    r.handle_timer(11.0)
+    closed = events(r)
+    assert len(closed) == 4 and all(isinstance(e, CloudSideClosed) for e in closed)
+    assert r.vehicles == 0
+    r.receive_from_vehicle(b"real", CAR_A, 11.5)
+    assert [e.vehicle for e in events(r)] == [CAR_A]
+
+
+def test_a_full_table_forgets_silent_vehicles_for_new_ones():
+    r = relay(max_vehicles=2, vehicle_idle_s=5.0)
+    r.receive_from_vehicle(b"a", CAR_A, 0.0)
+    r.receive_from_vehicle(b"b", CAR_B, 4.0)
+    events(r)
+    r.receive_from_vehicle(b"c", ("10.0.0.3", 1), 5.0)  # A is idle 5 s: its side makes room
+    evs = events(r)
+    assert [type(e) for e in evs] == [CloudSideClosed, CloudSideOpened]
+    assert evs[0].vehicle == CAR_A and evs[1].vehicle == ("10.0.0.3", 1)
+    assert r.vehicles == 2
+
+
+def test_side_expired_while_datagram_in_flight_is_reopened():
+    r = relay(up=link(8.0, delay_s=3.0), vehicle_idle_s=1.0)
+    r.receive_from_vehicle(b"slow", CAR_A, 0.0)
+    [first] = events(r)
+    r.handle_timer(1.0)
+    assert isinstance(r.next_event(), CloudSideClosed)
+    [out] = r.datagrams_to_send(3.1)
+    [again] = events(r)
+    assert isinstance(again, CloudSideOpened) and again.vehicle == CAR_A
+    assert again.side != first.side and out.destination == again.side
+
+
+def test_bytes_held_are_bounded_even_for_empty_datagrams():
+    cap = 10 * DATAGRAM_OVERHEAD_BYTES
+    r = relay(up=link(8.0, delay_s=1.0), max_in_flight_bytes=cap)
+    for _ in range(1000):
+        r.receive_from_vehicle(b"", CAR_A, 0.0)
+    assert len(r.up.pipe) == 10
+    assert r.up.dropped == {"in_flight_cap": 990}
+    assert r.up.held_bytes == cap
+    assert len(r.datagrams_to_send(1.5)) == 10
+    assert r.up.held_bytes == 0
+    r.receive_from_vehicle(b"", CAR_A, 1.5)  # room again once delivered
+    assert len(r.up.pipe) == 1
+
+
+# -- configuration and summary ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("cloud", "cloud_listen", "nat"),
+    [
+        ("udp://127.0.0.1:6000", None, True),
+        ("udp://127.0.0.1:6000", "udp://127.0.0.1:6001", False),
+        ("zmq+udp://127.0.0.1:6000", "zmq+udp://127.0.0.1:6001", False),
+    ],
+)
+def test_config_from_settings_picks_nat_from_the_cloud_endpoint(cloud, cloud_listen, nat):
+    s = LinkSettings(cloud=cloud, cloud_listen=cloud_listen, up_mbps=8, max_peers=3)
+    cfg = RelayConfig.from_settings(s)
+    assert cfg.nat is nat and cfg.max_vehicles == 3 and cfg.vehicle_peer is False
+    assert cfg.up_description == "fixed 8 Mbit/s"
+    assert (Relay(cfg).next_event() is not None) is (not nat)  # the shared side opens at once
+
+
+def test_summary_has_every_key_of_the_status_and_the_seconds():
+    r = relay()
+    r.receive_from_vehicle(b"x" * 100, CAR_A, 0.0)
+    r.datagrams_to_send(0.5)
+    snap = r.snapshot(2.0)
+    assert set(snap) == {"node", "uptime_s", "vehicles", "up", "down"}
+    assert snap["node"] == "link" and snap["vehicles"] == 1
+    keys = {
+        "rate",
+        "model",
+        "forwarded",
+        "forwarded_bytes",
+        "in_flight_at_exit",
+        "driver_dropped",
+        "rate_accuracy",
+        "added_latency",
+        "shaper_lateness",
+    }
+    assert set(snap["up"]) == keys and set(snap["down"]) == keys
+    assert snap["up"]["forwarded"] == 1 and snap["up"]["forwarded_bytes"] == 100
+    s = r.summary(3.0)
+    assert s["up"]["seconds"]["columns"] == [
+        "second",
+        "achieved_mbps",
+        "trace_mbps",
+        "busy_fraction",
+    ]
+    assert [row[0] for row in s["up"]["seconds"]["rows"]] == [0, 1]
+    line = r.report(3.0)
+    assert line.startswith("link t=3s: up ") and "fwd 1" in line
