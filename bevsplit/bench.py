@@ -1,13 +1,20 @@
 """``bevsplit bench ...``: benchmarks that print a table and can write JSON.
 
-Each command is a thin wrapper; the measuring code lives in ``bevsplit/benchmarks/``.
+Each command is a thin wrapper; the measuring code lives in ``bevsplit/benchmarks/`` (imported
+inside each command, so that ``bevsplit --help`` does not load torch). A bad option or an unwritable
+``--json`` path is one line on stderr and exit code 2, found before anything is measured where it can
+be.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import typer
+
+from bevsplit.benchmarks.report import BenchError, check_json_path
 
 app = typer.Typer(
     name="bench", help="Benchmarks (tables on the terminal, --json FILE).", no_args_is_help=True
@@ -16,15 +23,38 @@ app = typer.Typer(
 JsonOption = typer.Option(None, "--json", help="Also write the results as JSON to this file.")
 
 
+@contextmanager
+def _bench(name: str, json_out: Path | None, **counts: int) -> Iterator[None]:
+    """Check the output path and the counts (each at least 1), run, and turn a
+    :class:`BenchError` into one line and exit code 2."""
+    try:
+        check_json_path(json_out)
+        for option, value in counts.items():
+            if value < 1:
+                raise BenchError(f"--{option.replace('_', '-')} must be at least 1, got {value}")
+        yield
+    except BenchError as exc:
+        typer.echo(f"bench {name}: {exc}", err=True)
+        raise typer.Exit(2) from None
+
+
+def _ints(text: str, option: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise BenchError(f"{option} takes comma-separated integers, got {text[:80]!r}") from None
+
+
 @app.command("core")
 def bench_core(
     json_out: Path | None = JsonOption,
     repeats: int = typer.Option(5, help="Repetitions of the whole-grid evaluation."),
 ) -> None:
     """optPar call time and the whole default evaluation grid over a 654-sample trace."""
-    from bevsplit.benchmarks import core
+    with _bench("core", json_out, repeats=repeats):
+        from bevsplit.benchmarks import core
 
-    core.run(json_out=json_out, repeats=repeats)
+        core.run(json_out=json_out, repeats=repeats)
 
 
 @app.command("codec")
@@ -36,15 +66,16 @@ def bench_codec(
     threads: int = typer.Option(1, help="Compression threads for large tensors."),
 ) -> None:
     """Feature size, ratio, encode/decode time per precision x codec x clip, per model and split."""
-    from bevsplit.benchmarks import codec
+    with _bench("codec", json_out, repeats=repeats, threads=threads):
+        from bevsplit.benchmarks import codec
 
-    codec.run(
-        json_out=json_out,
-        models=tuple(m for m in models.split(",") if m),
-        splits=tuple(int(s) for s in splits.split(",") if s) or None,
-        repeats=repeats,
-        threads=threads,
-    )
+        codec.run(
+            json_out=json_out,
+            models=tuple(m for m in models.split(",") if m),
+            splits=_ints(splits, "--splits") or None,
+            repeats=repeats,
+            threads=threads,
+        )
 
 
 @app.command("fragments")
@@ -54,17 +85,22 @@ def bench_fragments(
     seconds: float = typer.Option(2.0, help="Seconds per datagram size."),
     repeats: int = typer.Option(5, help="Repetitions of the nano split-1 compute and encode."),
     skip_model: bool = typer.Option(False, help="Skip the encode-vs-compute comparison."),
+    model: str = typer.Option("nano", help="Model of the encode-vs-compute comparison."),
 ) -> None:
     """Fragment + reassemble throughput (1200 B, 8 KiB) and nano split-1 encode vs compute."""
-    from bevsplit.benchmarks import fragments
+    with _bench("fragments", json_out, repeats=repeats):
+        if not (frame_mb > 0 and seconds > 0):
+            raise BenchError("--frame-mb and --seconds must be above 0")
+        from bevsplit.benchmarks import fragments
 
-    fragments.run(
-        json_out=json_out,
-        frame_mb=frame_mb,
-        seconds=seconds,
-        repeats=repeats,
-        skip_model=skip_model,
-    )
+        fragments.run(
+            json_out=json_out,
+            frame_mb=frame_mb,
+            seconds=seconds,
+            repeats=repeats,
+            skip_model=skip_model,
+            model=model,
+        )
 
 
 @app.command("link")
@@ -74,17 +110,22 @@ def bench_link(
     budget: float = typer.Option(0.5, help="Fraction of the synthetic uplink trace."),
     load_factor: float = typer.Option(1.5, help="Offered load / the trace's peak x budget."),
     skip_live: bool = typer.Option(False, help="Only the offline model measurements."),
+    offers: int = typer.Option(200_000, help="Datagrams offered to the model (offers/s)."),
+    queries: int = typer.Option(1_000_000, help="Vectorised schedule queries (queries/s)."),
 ) -> None:
     """Link model offers/s and schedule queries/s; live shaper rate accuracy and lateness."""
-    from bevsplit.benchmarks import link
+    with _bench("link", json_out, offers=offers, queries=queries):
+        from bevsplit.benchmarks import link
 
-    link.run(
-        json_out=json_out,
-        seconds=seconds,
-        budget=budget,
-        load_factor=load_factor,
-        skip_live=skip_live,
-    )
+        link.run(
+            json_out=json_out,
+            seconds=seconds,
+            budget=budget,
+            load_factor=load_factor,
+            skip_live=skip_live,
+            offers=offers,
+            queries=queries,
+        )
 
 
 @app.command("model")
@@ -112,29 +153,34 @@ def bench_model(
 ) -> None:
     """BEVFormer: unsplit forward per config (1/2 threads, peak RSS), local time and feature size
     per split k for nano and base, and a Figure-4-style plot. base at 1600x928 takes minutes."""
-    from bevsplit.benchmarks import model
+    with _bench("model", json_out, repeats=repeats):
+        from bevsplit.benchmarks import model
 
-    model.run(
-        json_out=json_out,
-        plot_out=plot_out,
-        configs=configs,
-        split_configs=split_configs,
-        threads=threads,
-        repeats=repeats,
-        slow_s=slow_s,
-        split_threads=split_threads,
-    )
+        model.run(
+            json_out=json_out,
+            plot_out=plot_out,
+            configs=configs,
+            split_configs=split_configs,
+            threads=threads,
+            repeats=repeats,
+            slow_s=slow_s,
+            split_threads=split_threads,
+        )
 
 
 @app.command("cpm")
 def bench_cpm(
     json_out: Path | None = JsonOption,
     rounds: int = typer.Option(7, help="Timed rounds per object count (median)."),
+    objects: str = typer.Option(
+        "1,10,50,100,255", help="Comma-separated perceived-object counts (1..255)."
+    ),
 ) -> None:
     """CPM codec: encode and decode time and size for 1, 10, 50, 100, 255 objects."""
-    from bevsplit.benchmarks import cpm
+    with _bench("cpm", json_out, rounds=rounds):
+        from bevsplit.benchmarks import cpm
 
-    cpm.run(json_out=json_out, rounds=rounds)
+        cpm.run(json_out=json_out, rounds=rounds, counts=_ints(objects, "--objects"))
 
 
 @app.command("system")
@@ -147,15 +193,26 @@ def bench_system(
     period_ms: float = typer.Option(
         2000.0, help="Camera cycle of the overhead run (longer than a frame's compute)."
     ),
+    vehicles: str = typer.Option("1,2,4", help="Vehicle counts of the throughput runs."),
+    send_rates: str = typer.Option(
+        "500,0", help="Vehicle pacing of the overhead runs, Mbit/s (0: unpaced)."
+    ),
 ) -> None:
     """Per-frame system overhead on an unshaped link; cloud frames/s with 1, 2 and 4 vehicles."""
-    from bevsplit.benchmarks import system
+    with _bench("system", json_out, frames=frames, pool=pool):
+        try:
+            rates = tuple(float(x) for x in send_rates.split(",") if x.strip())
+        except ValueError:
+            raise BenchError(f"--send-rates takes numbers, got {send_rates[:80]!r}") from None
+        from bevsplit.benchmarks import system
 
-    system.run(
-        json_out=json_out,
-        model=model,
-        frames=frames,
-        seconds=seconds,
-        pool=pool,
-        period_ms=period_ms,
-    )
+        system.run(
+            json_out=json_out,
+            model=model,
+            frames=frames,
+            seconds=seconds,
+            pool=pool,
+            period_ms=period_ms,
+            vehicle_counts=_ints(vehicles, "--vehicles"),
+            send_rates_mbps=rates,
+        )

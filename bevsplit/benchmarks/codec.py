@@ -16,14 +16,13 @@ prediction of the paper's.
 from __future__ import annotations
 
 import gc
-import json
 import statistics
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-from bevsplit.benchmarks.report import emit, machine
+from bevsplit.benchmarks.report import emit, machine, write_json
 
 # (codec, level, filter); ("zstd", 1, "none") is the default CodecConfig()'s compression.
 CODEC_SETTINGS: tuple[tuple[str, int | None, str], ...] = (
@@ -147,8 +146,7 @@ def _write_json(json_out: Path, rows: list[dict], notes: dict, repeats: int, thr
         "+ zstd level 1, no filter (rows with default=true)",
         "rows": rows,
     }
-    json_out.parent.mkdir(parents=True, exist_ok=True)
-    json_out.write_text(json.dumps(payload, indent=2))
+    write_json(json_out, payload)
 
 
 def run(

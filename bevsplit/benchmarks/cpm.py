@@ -14,7 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from bevsplit.benchmarks.report import emit
+from asn1 import module_paths
+from bevsplit.benchmarks.report import BenchError, emit
+from common.perception.cpm import StationState, cpm_spec, decode_cpm, encode_cpm
+from common.perception.cpm.encoder import MAX_OBJECTS_PER_MESSAGE, perceived_objects
+from common.perception.cpm.spec import compile_modules
 from common.perception.detections import CLASS_NAMES, Detections
 
 COUNTS = (1, 10, 50, 100, 255)
@@ -48,12 +52,15 @@ def _median_ms(fn, rounds: int, number: int) -> float:
     return statistics.median(_round_ms(fn, rounds, number))
 
 
-def run(json_out: Path | None = None, rounds: int = 7) -> list[dict]:
-    from asn1 import module_paths
-    from common.perception.cpm import StationState, cpm_spec, decode_cpm, encode_cpm
-    from common.perception.cpm.encoder import perceived_objects
-    from common.perception.cpm.spec import compile_modules
-
+def run(
+    json_out: Path | None = None, rounds: int = 7, counts: tuple[int, ...] = COUNTS
+) -> list[dict]:
+    if rounds < 1:
+        raise BenchError(f"--rounds must be at least 1, got {rounds}")
+    if not counts or any(not 1 <= n <= MAX_OBJECTS_PER_MESSAGE for n in counts):
+        raise BenchError(
+            f"object counts must be within 1..{MAX_OBJECTS_PER_MESSAGE}, got {list(counts)}"
+        )
     t0 = time.perf_counter()
     compile_modules(module_paths())
     compile_ms = (time.perf_counter() - t0) * 1e3
@@ -68,7 +75,7 @@ def run(json_out: Path | None = None, rounds: int = 7) -> list[dict]:
     )
     empty = len(encode_cpm(Detections.empty(), station)[0])  # header and other containers
     rows: list[dict] = []
-    for n in COUNTS:
+    for n in counts:
         dets = _detections(n, seed=n)
         [data] = encode_cpm(dets, station)
         assert len(decode_cpm(data).detections) == n
@@ -106,8 +113,9 @@ def run(json_out: Path | None = None, rounds: int = 7) -> list[dict]:
         extra={"compile_ms": compile_ms, "target": "100 objects: encode + decode < 5 ms"},
     )
     print(f"compiling the ASN.1 modules (once per process): {compile_ms:.0f} ms")
-    row = next(r for r in rows if r["objects"] == 100)
-    verdict = "meets" if row["enc+dec ms"] < TARGET_MS else "misses"
-    total = row["enc+dec ms"]
-    print(f"100 objects: {total:.2f} ms encode + decode, {verdict} the {TARGET_MS} ms target")
+    row = next((r for r in rows if r["objects"] == 100), None)
+    if row is not None:
+        verdict = "meets" if row["enc+dec ms"] < TARGET_MS else "misses"
+        total = row["enc+dec ms"]
+        print(f"100 objects: {total:.2f} ms encode + decode, {verdict} the {TARGET_MS} ms target")
     return rows

@@ -4,7 +4,7 @@ Throughput: one process fragments encoded-frame-sized byte strings into datagram
 and of 8 KiB and feeds them, in order, into a :class:`~common.wire.fragments.Reassembler` (no sockets:
 the sans-IO cores only); datagrams/s and Gbit/s of frame bytes. Target: at least 1 Gbit/s.
 
-Encode vs compute: the ``nano`` model's local part for split 1 (``run_local``) against the
+Encode vs compute: a model's (``nano`` by default) local part for split 1 (``run_local``) against the
 codec's encode time for the same frame, per precision, for the default codec (``CodecConfig()``:
 clip 10/90 + zstd level 1), the default with the byte-shuffle filter, and the paper-like setting
 (clip 10/90 + zlib level 6), with one and two compression threads: per-step times (prepare, clip,
@@ -14,13 +14,14 @@ time (column ``encode_below_local``).
 
 from __future__ import annotations
 
-import json
 import os
 import statistics
 import time
 from pathlib import Path
 
-from bevsplit.benchmarks.report import emit, machine
+from bevsplit.benchmarks.report import emit, machine, write_json
+from common.codec.compression import CompressionConfig
+from common.codec.frame import CodecConfig, FrameEncoder
 from common.wire.fragments import (
     MAX_DATAGRAM_BYTES,
     PART_OVERHEAD_BYTES,
@@ -89,10 +90,7 @@ ENCODE_SETTINGS: tuple[tuple[str, str], ...] = (
 )
 
 
-def _encode_config(setting: str, threads: int):
-    from common.codec.compression import CompressionConfig
-    from common.codec.frame import CodecConfig
-
+def _encode_config(setting: str, threads: int) -> CodecConfig:
     if setting == "default":
         return (
             CodecConfig()
@@ -106,19 +104,22 @@ def _encode_config(setting: str, threads: int):
     raise ValueError(f"unknown encode setting {setting!r}")
 
 
-def encode_vs_compute(repeats: int, thread_counts: tuple[int, ...] = (1, 2)) -> list[dict]:
-    """Per precision: ``nano`` split-1 local compute and the encode of its frame, per setting.
+def encode_vs_compute(
+    repeats: int, thread_counts: tuple[int, ...] = (1, 2), model_name: str = "nano"
+) -> list[dict]:
+    """Per precision: ``model_name``'s split-1 local compute and the encode of its frame, per
+    setting.
 
     Every repetition runs the local part once and then every encoder once, so that a change of
     load on a shared machine affects both sides alike; medians are reported (per-step times are
     those of the median encode).
     """
+    # Lazy: torch and the model are heavy, and only this half of the benchmark needs them.
     import torch
 
-    from common.codec.frame import FrameEncoder
     from common.perception.model import build_model
 
-    model = build_model("nano")
+    model = build_model(model_name)
     inputs = model.example_inputs(seed=0)
     meta = inputs.meta.to_wire()
     cells = [(name, th) for name, _ in ENCODE_SETTINGS for th in thread_counts]
@@ -150,6 +151,7 @@ def encode_vs_compute(repeats: int, thread_counts: tuple[int, ...] = (1, 2)) -> 
             t = frame.timings
             rows.append(
                 {
+                    "model": model_name,
                     "precision": precision,
                     "setting": name,
                     "codec": encoders_cfg[(name, threads)].compression.label,
@@ -177,10 +179,11 @@ def run(
     seconds: float = 2.0,
     repeats: int = 5,
     skip_model: bool = False,
+    model: str = "nano",
 ) -> list[dict]:
     rows = [throughput(int(frame_mb * 1e6), size, seconds) for size in DATAGRAM_SIZES]
     emit("bench fragments: fragment + reassemble in one process", rows, None)
-    enc_rows = [] if skip_model else encode_vs_compute(repeats)
+    enc_rows = [] if skip_model else encode_vs_compute(repeats, model_name=model)
     if enc_rows:
         compact = [
             {
@@ -202,7 +205,7 @@ def run(
         ]
         threads = enc_rows[0]["torch_threads"]
         emit(
-            f"bench fragments: nano split 1, encode vs local compute (torch {threads} threads; "
+            f"bench fragments: {model} split 1, encode vs local compute (torch {threads} threads; "
             "target: enc_ms < local_ms)",
             compact,
             None,
@@ -215,6 +218,5 @@ def run(
             "encode_vs_compute": enc_rows,
             "encode_settings": dict(ENCODE_SETTINGS),
         }
-        json_out.parent.mkdir(parents=True, exist_ok=True)
-        json_out.write_text(json.dumps(payload, indent=2))
+        write_json(json_out, payload)
     return rows + enc_rows

@@ -24,11 +24,13 @@ from typing import Any
 
 import numpy as np
 
-from bevsplit.benchmarks.report import emit
+from bevsplit.benchmarks.report import BenchError, emit
 from common.adaptation.traces import synth_trace, write_csv
+from common.net.status import request_status
 from common.wire.link_model import LinkConfig, LinkModel, RateSchedule
 
 ROOT = Path(__file__).resolve().parents[2]
+STARTUP_TIMEOUT_S = 30.0  # the shaper's interpreter start-up on a loaded machine
 
 
 def _free_port(kind: int) -> int:
@@ -70,6 +72,7 @@ def live(
         tpath = Path(tmp) / "trace.csv"
         write_csv(trace, tpath)
         vport, cport = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_DGRAM)
+        status = f"tcp://127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
         sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sink.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
         sink.bind(("127.0.0.1", cport))
@@ -78,7 +81,7 @@ def live(
             sys.executable, "-m", "link", "run",
             "--vehicle-listen", f"udp://127.0.0.1:{vport}", "--cloud", f"udp://127.0.0.1:{cport}",
             "--up-trace", str(tpath), "--up-budget", str(budget), "--up-delay-ms", "10",
-            "--up-queue-bytes", "200000", "--report-interval", "1000",
+            "--up-queue-bytes", "200000", "--report-interval", "1000", "--status", status,
         ]  # fmt: skip
         env = dict(os.environ, PYTHONPATH=str(ROOT))
         proc = subprocess.Popen(
@@ -100,7 +103,7 @@ def live(
 
         rx = threading.Thread(target=drain, daemon=True)
         try:
-            time.sleep(1.5)  # interpreter start-up
+            _wait_ready(status, proc)
             rx.start()
             tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             gap = size * 8 / (peak * load_factor * 1e6)
@@ -150,6 +153,17 @@ def live(
     return rows, summary
 
 
+def _wait_ready(status: str, proc: subprocess.Popen) -> None:
+    deadline = time.monotonic() + STARTUP_TIMEOUT_S
+    while True:
+        try:
+            request_status(status, timeout_s=0.3)
+            return
+        except TimeoutError:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise BenchError("the link shaper did not start") from None
+
+
 def _sink_errors(
     summary: dict[str, Any], arrivals: list[float], size: int, delay_s: float
 ) -> np.ndarray:
@@ -174,11 +188,16 @@ def run(
     load_factor: float = 1.5,
     size: int = 1200,
     skip_live: bool = False,
-) -> None:
-    rows = offline_rows()
+    offers: int = 200_000,
+    queries: int = 1_000_000,
+) -> list[dict[str, Any]]:
+    if offers < 1 or queries < 1 or not seconds > 0:
+        raise BenchError("--offers and --queries must be at least 1, --seconds above 0")
+    rows = offline_rows(offers, queries)
     extra: dict[str, Any] = {}
     if not skip_live:
         live_rows, summary = live(seconds, budget, mean_mbps, load_factor, size)
         rows += live_rows
         extra["shaper_summary"] = summary
     emit("link model and live shaper", rows, json_out, extra)
+    return rows

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import platform
 from collections.abc import Sequence
 from pathlib import Path
@@ -10,11 +11,15 @@ from typing import Any
 
 from rich.table import Table
 
+from bevsplit.console import make_console
+
+
+class BenchError(Exception):
+    """A benchmark was asked for something it cannot do (bad option, unwritable output)."""
+
 
 def machine() -> dict[str, Any]:
     """What the numbers were measured on."""
-    import os
-
     info: dict[str, Any] = {
         "python": platform.python_version(),
         "machine": platform.machine(),
@@ -22,13 +27,39 @@ def machine() -> dict[str, Any]:
         "cpus": os.cpu_count(),
     }
     try:
-        import torch
+        import torch  # lazy: heavy, and only the model benchmarks need it loaded
 
         info["torch"] = torch.__version__
         info["torch_threads"] = torch.get_num_threads()
     except ImportError:  # pragma: no cover
         pass
     return info
+
+
+def check_json_path(path: Path | None) -> None:
+    """Fail before measuring if ``path`` cannot become a JSON file: it is a directory, or a
+    regular file stands where one of its folders should be."""
+    if path is None:
+        return
+    if path.is_dir():
+        raise BenchError(f"--json {path}: is a directory")
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise BenchError(f"--json {path}: {parent} is not a directory")
+            if not os.access(parent, os.W_OK | os.X_OK):
+                raise BenchError(f"--json {path}: {parent} is not writable")
+            return
+
+
+def write_json(path: Path, payload: dict[str, Any]) -> None:
+    """Write a benchmark's results; any failure is a :class:`BenchError` naming the path."""
+    check_json_path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(payload, indent=2))
+    except OSError as exc:
+        raise BenchError(f"--json {path}: {exc.strerror or exc}") from None
 
 
 def emit(
@@ -48,13 +79,10 @@ def emit(
         table.add_column(col, justify="right")
     for row in rows:
         table.add_row(*(_fmt(row.get(c)) for c in columns))
-    from bevsplit.console import make_console
-
     make_console().print(table)
     if json_out is not None:
         payload = {"benchmark": title, "machine": machine(), "rows": list(rows), **(extra or {})}
-        json_out.parent.mkdir(parents=True, exist_ok=True)
-        json_out.write_text(json.dumps(payload, indent=2))
+        write_json(json_out, payload)
 
 
 def _fmt(value: Any) -> str:

@@ -30,8 +30,15 @@ from typing import Any
 
 import numpy as np
 
-from bevsplit.benchmarks.report import emit
+from bevsplit.benchmarks.report import BenchError, emit
 from bevsplit.demo import free_port, free_tcp_port
+from common.net.status import request_status
+from common.net.transport import open_endpoint
+from common.wire.fragments import Fragmenter, FrameComplete, Reassembler
+from common.wire.reply import decode_reply
+
+VEHICLE_COUNTS = (1, 2, 4)  # load generators of the throughput runs
+SEND_RATES_MBPS = (500.0, 0.0)  # the vehicle's pacing in the overhead runs (0: unpaced)
 
 
 def _cloud(model: str, port: int, status: int, log: Path, queue_depth: int = 2) -> subprocess.Popen:
@@ -44,8 +51,6 @@ def _cloud(model: str, port: int, status: int, log: Path, queue_depth: int = 2) 
 
 
 def _wait_ready(url: str, proc: subprocess.Popen, timeout: float = 120.0) -> None:
-    from common.net.status import request_status
-
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -115,13 +120,11 @@ def throughput(
     model: str, vehicles: int, seconds: float, split: int, precision: str, pool: int
 ) -> dict:
     """Replies per second from one cloud serving ``vehicles`` load generators."""
+    # Lazy: torch and the model are heavy; the overhead runs use them only in the nodes.
     import torch
 
-    from common.net.transport import open_endpoint
     from common.perception.model import build_model
     from common.perception.pipeline import VehiclePipeline
-    from common.wire.fragments import Fragmenter, FrameComplete, Reassembler
-    from common.wire.reply import decode_reply
 
     torch.set_num_threads(1)
     m = build_model(model)
@@ -193,13 +196,24 @@ def throughput(
 
 
 def run(
-    json_out: Path | None, model: str, frames: int, seconds: float, pool: int, period_ms: float
+    json_out: Path | None,
+    model: str,
+    frames: int,
+    seconds: float,
+    pool: int,
+    period_ms: float,
+    vehicle_counts: tuple[int, ...] = VEHICLE_COUNTS,
+    send_rates_mbps: tuple[float, ...] = SEND_RATES_MBPS,
 ) -> list[dict]:
+    if frames < 2 or pool < 1 or not seconds > 0 or not vehicle_counts:
+        raise BenchError("need --frames >= 2 (the first is a warm-up), --pool >= 1, --seconds > 0")
     over = [
         overhead(model, frames, split=2, precision="fp16", period_ms=period_ms, send_rate_mbps=rate)
-        for rate in (500.0, 0.0)
+        for rate in send_rates_mbps
     ]
     emit("system overhead per frame (issue 7)", over, None)
-    rows = [throughput(model, n, seconds, split=2, precision="fp16", pool=pool) for n in (1, 2, 4)]
+    rows = [
+        throughput(model, n, seconds, split=2, precision="fp16", pool=pool) for n in vehicle_counts
+    ]
     emit("cloud throughput (issue 7)", rows, json_out, extra={"overhead": over})
     return [*over, *rows]
