@@ -54,7 +54,8 @@ def recv_n(sock: socket.socket, n: int, size: int) -> tuple[list[bytes], list[fl
 
 
 @pytest.fixture
-def shaper(tmp_path):
+def shaper(tmp_path, request):
+    extra = getattr(request, "param", ())  # more flags, by indirect parametrization
     vport, cport = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
     sport = free_port(socket.SOCK_STREAM)
     cloud = udp_socket(cport)
@@ -66,7 +67,7 @@ def shaper(tmp_path):
         "--status", f"tcp://127.0.0.1:{sport}",
         "--up-mbps", str(UP_MBPS), "--up-delay-ms", str(UP_DELAY_MS),
         "--down-mbps", str(DOWN_MBPS), "--down-delay-ms", str(DOWN_DELAY_MS),
-        "--report-interval", "1", "--summary", str(summary),
+        "--report-interval", "1", "--summary", str(summary), *extra,
     ]  # fmt: skip
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.Popen(
@@ -177,6 +178,29 @@ def test_replies_reach_the_vehicle_they_answer(shaper):
             data, _ = car.recvfrom(65536)
             assert data == f"reply-car{i}".encode()
         assert request_status(shaper["status"], timeout_s=2.0)["vehicles"] == 2
+    finally:
+        for car in cars:
+            car.close()
+
+
+@pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="needs /proc to count sockets")
+@pytest.mark.parametrize("shaper", [("--max-peers", "2")], indirect=True)
+def test_many_source_ports_open_at_most_max_peers_sockets(shaper):
+    """A sender cycling through source ports: the shaper opens two cloud sockets, not fifty."""
+    fds = Path(f"/proc/{shaper['proc'].pid}/fd")
+    before = len(list(fds.iterdir()))
+    cloud = shaper["cloud"]
+    cars = [udp_socket() for _ in range(50)]
+    try:
+        for car in cars:
+            car.sendto(b"hello", shaper["vehicle_addr"])
+        cloud.settimeout(0.5)
+        got, _ = recv_n(cloud, 50, 5)  # waits out the timeout for any beyond two
+        assert len(got) == 2
+        st = request_status(shaper["status"], timeout_s=2.0)
+        assert st["vehicles"] == 2
+        assert st["up"]["driver_dropped"] == {"too_many_vehicles": 48}
+        assert len(list(fds.iterdir())) - before == 2
     finally:
         for car in cars:
             car.close()

@@ -5,6 +5,9 @@ No sockets and no clock: every call gets an injected ``now``; loss and jitter ar
 
 from __future__ import annotations
 
+import ast
+from pathlib import Path
+
 import pytest
 
 from common.wire.link_model import LinkConfig, RateSchedule
@@ -300,3 +303,14 @@ def test_summary_has_every_key_of_the_status_and_the_seconds():
     assert [row[0] for row in s["up"]["seconds"]["rows"]] == [0, 1]
     line = r.report(3.0)
     assert line.startswith("link t=3s: up ") and "fwd 1" in line
+
+
+def test_the_relay_imports_no_io_module():
+    """The core stays sans-IO: no sockets, ZeroMQ, transports, CLI or plotting among its imports."""
+    tree = ast.parse((Path(__file__).resolve().parents[1] / "link" / "relay.py").read_text())
+    names = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    names |= {n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+    forbidden = ("socket", "zmq", "typer", "matplotlib", "common.net", "select", "time", "signal")
+    bad = sorted(m for m in names if m.split(".")[0] in forbidden or m.startswith(forbidden))
+    assert bad == []
+    assert "link.settings" in names  # the check reads real imports
