@@ -246,7 +246,8 @@ class Direction:
 
 @dataclass
 class CloudSide:
-    """A cloud-facing endpoint and the vehicle its replies go to (None: the configured peer)."""
+    """One cloud side's routing entry: the vehicle its replies go to (None: the configured peer,
+    or nobody yet) and when that vehicle last sent."""
 
     vehicle: Address | None
     last_used: float
