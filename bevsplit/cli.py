@@ -6,6 +6,8 @@ body so that ``bevsplit --help`` stays fast.
 
 from __future__ import annotations
 
+from importlib.metadata import PackageNotFoundError, version
+
 import typer
 
 from bevsplit import bench, offline, run_cli
@@ -21,6 +23,35 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
 )
+
+
+def package_version() -> str:
+    """The installed distribution's version (``pyproject.toml``'s, through its metadata)."""
+    try:
+        return version("bevsplit")
+    except PackageNotFoundError:
+        return "unknown (not installed; pip install -e .)"
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        typer.echo(f"bevsplit {package_version()}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    _version: bool = typer.Option(
+        False,
+        "--version",
+        "-V",
+        is_eager=True,
+        callback=_print_version,
+        help="Print the version and exit.",
+    ),
+) -> None:
+    """Bandwidth-adaptive split computing of 360-degree 3D perception (vehicle <-> cloud)."""
+
 
 app.add_typer(vehicle_app, name="vehicle")
 app.add_typer(cloud_app, name="cloud")

@@ -1,6 +1,7 @@
 """``bevsplit cpm encode|decode``: detections JSON <-> ETSI CPM (UPER) files.
 
-asn1tools and numpy are imported inside the commands so that ``bevsplit --help`` stays fast.
+asn1tools and numpy are imported inside the commands so that ``bevsplit --help`` stays fast (the CPM
+codec compiles the ASN.1 modules when imported).
 """
 
 from __future__ import annotations
@@ -12,6 +13,9 @@ from pathlib import Path
 from typing import Any
 
 import typer
+from pydantic import ValidationError
+
+from common.cli.files import check_output, fail, write_output
 
 app = typer.Typer(
     name="cpm",
@@ -21,18 +25,13 @@ app = typer.Typer(
 )
 
 
-def _fail(message: str) -> None:
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(code=2)
-
-
 def _parse_time(text: str | None) -> datetime:
     if text is None:
         return datetime.now(UTC)
     try:
         when = datetime.fromisoformat(text)
     except ValueError:
-        _fail(f"--time {text!r} is not an ISO 8601 date-time")
+        fail(f"--time {text!r} is not an ISO 8601 date-time")
     if when.tzinfo is None:
         when = when.replace(tzinfo=UTC)
     return when
@@ -63,17 +62,16 @@ def encode(
     ),
 ) -> None:
     """Encode a JSON list of ego-frame boxes as one CPM (or its segments)."""
-    from pydantic import ValidationError
-
+    check_output(out, "--out")
     from common.perception.cpm import CpmEncodeError, StationState, encode_cpm
     from common.perception.detections import DetectionError, Detections
 
     try:
         records = json.loads(detections.read_text())
     except (OSError, json.JSONDecodeError) as exc:
-        _fail(f"cannot read detections from {detections}: {exc}")
+        fail(f"cannot read detections from {detections}: {exc}")
     if not isinstance(records, list):
-        _fail(f"{detections}: expected a JSON list of objects, got {type(records).__name__}")
+        fail(f"{detections}: expected a JSON list of objects, got {type(records).__name__}")
     try:
         dets = Detections.from_records(records)
         station = StationState(
@@ -86,13 +84,14 @@ def encode(
         )
         segments = encode_cpm(dets, station, max_bytes=max_bytes)
     except (DetectionError, CpmEncodeError) as exc:
-        _fail(str(exc))
+        fail(str(exc))
     except ValidationError as exc:
-        _fail(f"invalid station state: {exc}")
+        fail(f"invalid station state: {exc}")
     paths = [out] + [out.with_name(f"{out.name}.{i}") for i in range(2, len(segments) + 1)]
-    out.parent.mkdir(parents=True, exist_ok=True)
+    for path in paths:
+        check_output(path, "--out")
     for path, data in zip(paths, segments, strict=True):
-        path.write_bytes(data)
+        write_output(path, data, "--out")
     sizes = ", ".join(f"{p} ({len(d)} B)" for p, d in zip(paths, segments, strict=True))
     typer.echo(f"{len(dets)} objects -> {len(segments)} CPM segment(s): {sizes}")
 
@@ -154,14 +153,14 @@ def decode(
     try:
         size = file.stat().st_size
         if size > MAX_CPM_BYTES:
-            _fail(f"{file}: {size} bytes exceed the CPM limit of {MAX_CPM_BYTES}")
+            fail(f"{file}: {size} bytes exceed the CPM limit of {MAX_CPM_BYTES}")
         data = file.read_bytes()
     except OSError as exc:
-        _fail(f"cannot read {file}: {exc}")
+        fail(f"cannot read {file}: {exc}")
     try:
         decoded = decode_cpm(data)
     except CpmDecodeError as exc:
-        _fail(f"{file}: {exc}")
+        fail(f"{file}: {exc}")
     if as_json:
         json.dump(decoded_to_json(decoded), sys.stdout, indent=2)
         sys.stdout.write("\n")

@@ -11,6 +11,7 @@ import typer
 from rich.table import Table
 
 from bevsplit.console import make_console
+from common.cli.files import check_output, write_output
 
 console = make_console()
 trace_app = typer.Typer(
@@ -51,14 +52,14 @@ def trace_synth(
     seed: int = typer.Option(0, help="Random seed."),
 ) -> None:
     """Write a seeded synthetic trace (log-normal AR(1), exact mean and std)."""
-    from common.adaptation.traces import TraceError, synth_trace, write_csv
+    from common.adaptation.traces import TraceError, synth_trace, to_csv
 
+    check_output(out, "--out")
     try:
         trace = synth_trace(mean, std, duration, interval, autocorr, seed)
     except TraceError as exc:
         raise _fail(str(exc)) from None
-    out.parent.mkdir(parents=True, exist_ok=True)
-    write_csv(trace, out)
+    write_output(out, to_csv(trace), "--out")
     _print_stats(trace, str(out))
 
 
@@ -87,11 +88,11 @@ def trace_convert(
     interval: float = IntervalOption,
 ) -> None:
     """Convert a trace to the CSV format."""
-    from common.adaptation.traces import write_csv
+    from common.adaptation.traces import to_csv
 
+    check_output(dst, "DST")
     trace = _load(src, fmt, column, interval)
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    write_csv(trace, dst)
+    write_output(dst, to_csv(trace), "DST")
     console.print(f"wrote {dst} ({len(trace)} samples, {trace.duration_s:g} s)")
 
 

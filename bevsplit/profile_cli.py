@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from bevsplit.console import make_console
+from common.cli.files import check_output, writing
 
 app = typer.Typer(
     name="profile",
@@ -65,6 +66,7 @@ def profile(
         return
     if out is None:
         raise _fail("--out FILE is required")
+    check_output(out, "--out")
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -138,11 +140,14 @@ def show(
     from common.adaptation.profile import ProfileError, load_profile
     from common.reports.profile_report import plot_profile, print_table
 
+    if plot is not None:
+        check_output(plot, "--plot")
     try:
         prof = load_profile(path)
     except ProfileError as exc:
         raise _fail(str(exc)) from None
     print_table(prof, make_console())
     if plot is not None:
-        plot_profile(prof, plot)
+        with writing(plot, "--plot"):
+            plot_profile(prof, plot)
         typer.echo(f"wrote {plot}")

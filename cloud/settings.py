@@ -1,7 +1,8 @@
 """Configuration of the cloud node: environment variables ``BEVSPLIT_CLOUD_*`` and CLI flags.
 
 Every field is an environment variable named ``BEVSPLIT_CLOUD_`` + the field name in capitals (for
-docker compose) and a ``bevsplit cloud serve`` flag; flags win.
+docker compose) and a ``bevsplit cloud serve`` flag ``--field-name``; flags win. The command is
+generated from these fields (``common.cli.options``): a field's description is its help.
 """
 
 from __future__ import annotations
@@ -12,48 +13,117 @@ from pathlib import Path
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from common.cli.meta import cli
+
+# Help panels of ``bevsplit cloud serve``.
+EP = "Endpoints"
+MODEL = "Model"
+LIM = "Limits"
+RUN = "Run"
+
 
 class CloudSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="BEVSPLIT_CLOUD_", extra="forbid")
 
     # Endpoints.
-    listen: str = Field("udp://0.0.0.0:6000", description="data plane: where frames arrive")
+    listen: str = Field(
+        "udp://0.0.0.0:6000",
+        description="Data plane: where frames arrive.",
+        json_schema_extra=cli(EP),
+    )
     reply_to: str | None = Field(
         None,
-        description="where replies go; udp:// default: the address each frame came from (the "
-        "link shaper's NAT port); required for zmq+udp://",
+        description="Where replies go (udp://: by default the address each frame came from, the "
+        "link shaper's NAT port; zmq+udp://: required).",
+        json_schema_extra=cli(EP),
     )
-    pub: str | None = Field(None, description="PUB endpoint for CPMs, e.g. tcp://0.0.0.0:7201")
-    status: str | None = Field(None, description="status REQ/REP endpoint, e.g. tcp://0.0.0.0:7200")
+    pub: str | None = Field(
+        None,
+        description="PUB endpoint for CPMs, topic cpm/<vehicle>/, e.g. tcp://0.0.0.0:7201.",
+        json_schema_extra=cli(EP),
+    )
+    status: str | None = Field(
+        None,
+        description="Status REQ/REP endpoint, e.g. tcp://0.0.0.0:7200.",
+        json_schema_extra=cli(EP),
+    )
 
     # Model.
-    model: str = Field("nano", description="model configuration (test, nano, tiny, small, base)")
-    checkpoint: Path | None = None
-    threads: int = Field(1, ge=1, description="torch intra-op threads")
-    hmac_keys: Path | None = Field(
-        None, description='JSON file {"<vehicle id>": "<hex key>"}; then every frame needs HMAC'
+    model: str = Field(
+        "nano",
+        description="Model configuration: test, nano, tiny, small, base.",
+        json_schema_extra=cli(MODEL),
     )
-    cpm_max_bytes: int | None = Field(None, gt=0, description="segment CPMs above this size")
+    checkpoint: Path | None = Field(
+        None,
+        description="Official BEVFormer checkpoint (else random weights).",
+        json_schema_extra=cli(MODEL),
+    )
+    threads: int = Field(
+        1, ge=1, description="Torch intra-op threads.", json_schema_extra=cli(MODEL)
+    )
+    hmac_keys: Path | None = Field(
+        None,
+        description='JSON file {"<vehicle id>": "<hex key>"}: then every frame needs its HMAC.',
+        json_schema_extra=cli(MODEL),
+    )
+    cpm_max_bytes: int | None = Field(
+        None, gt=0, description="Segment CPMs above this size, bytes.", json_schema_extra=cli(MODEL)
+    )
 
     # Limits.
-    max_vehicles: int = Field(16, gt=0, description="vehicles served at once")
-    queue_depth: int = Field(2, gt=0, description="frames waiting per vehicle (oldest dropped)")
-    max_wait_ms: float = Field(
-        1000.0, gt=0, description="a frame waiting longer than this is stale and dropped"
+    max_vehicles: int = Field(
+        16, gt=0, description="Vehicles served at once.", json_schema_extra=cli(LIM)
     )
-    max_frame_mb: float = Field(64.0, gt=0, description="largest frame accepted")
+    queue_depth: int = Field(
+        2,
+        gt=0,
+        description="Frames waiting per vehicle; the oldest is dropped.",
+        json_schema_extra=cli(LIM),
+    )
+    max_wait_ms: float = Field(
+        1000.0,
+        gt=0,
+        description="A frame waiting longer than this, ms, is stale and dropped.",
+        json_schema_extra=cli(LIM),
+    )
+    max_frame_mb: float = Field(
+        64.0, gt=0, description="Largest frame accepted, MB.", json_schema_extra=cli(LIM)
+    )
     vehicle_buffer_mb: float = Field(
-        128.0, gt=0, description="bytes of incomplete frames held per vehicle"
+        128.0,
+        gt=0,
+        description="Bytes of incomplete frames held per vehicle, MB.",
+        json_schema_extra=cli(LIM),
     )
     frame_timeout_s: float = Field(
-        0.5, gt=0, description="give up a frame this long after its last fragment"
+        0.5,
+        gt=0,
+        description="Give a frame up this many seconds after its last fragment.",
+        json_schema_extra=cli(LIM, "--frame-timeout"),
     )
-    vehicle_idle_s: float = Field(60.0, gt=0, description="forget a silent vehicle after this")
-    datagram_size: int = Field(1400, ge=64, le=8190, description="reply datagram size")
+    vehicle_idle_s: float = Field(
+        60.0,
+        gt=0,
+        description="Forget a vehicle silent for this many seconds.",
+        json_schema_extra=cli(LIM),
+    )
+    datagram_size: int = Field(
+        1400, ge=64, le=8190, description="Reply datagram size, bytes.", json_schema_extra=cli(LIM)
+    )
 
     # Run.
-    duration_s: float | None = Field(None, gt=0, description="stop after this long")
-    summary: Path | None = Field(None, description="write the exit summary (JSON) here")
+    duration_s: float | None = Field(
+        None,
+        gt=0,
+        description="Stop after this many seconds.",
+        json_schema_extra=cli(RUN, "--duration"),
+    )
+    summary: Path | None = Field(
+        None,
+        description="Also write the exit summary (JSON) to this file.",
+        json_schema_extra=cli(RUN),
+    )
 
     @model_validator(mode="after")
     def _check(self) -> CloudSettings:

@@ -1,7 +1,9 @@
 """Configuration of the link shaper: environment variables ``BEVSPLIT_LINK_*`` and CLI flags.
 
 Every field is an environment variable named ``BEVSPLIT_LINK_`` + the field name in capitals (for
-docker compose), and a ``bevsplit link run`` flag (``--up-mbps`` and so on); flags win.
+docker compose), and a ``bevsplit link run`` flag ``--field-name`` (``--up-mbps`` and so on); flags
+win. The command is generated from these fields (``common.cli.options``): a field's description is
+its help.
 """
 
 from __future__ import annotations
@@ -12,60 +14,165 @@ from typing import Literal
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from common.cli.meta import cli
 from common.wire.link_model import LinkConfig, RateSchedule
 
 #: The rate of an "unshaped" direction (neither a trace nor a fixed rate given), in Mbit/s.
 UNSHAPED_MBPS = 10_000.0
+
+# Help panels of ``bevsplit link run``.
+EP = "Endpoints"
+UP = "Uplink (vehicle -> cloud)"
+DOWN = "Downlink (cloud -> vehicle)"
+RUN = "Run"
 
 
 class LinkSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="BEVSPLIT_LINK_", extra="forbid")
 
     # Endpoints (URL scheme picks the transport: udp:// or zmq+udp://).
-    vehicle_listen: str = Field("udp://0.0.0.0:5000", description="where vehicles send uplink")
+    vehicle_listen: str = Field(
+        "udp://0.0.0.0:5000", description="Where vehicles send to.", json_schema_extra=cli(EP)
+    )
     vehicle_peer: str | None = Field(
         None,
-        description="downlink destination; udp:// default: the address each vehicle sent from "
-        "(needed for zmq+udp://)",
+        description="Downlink destination (udp://: by default the address each vehicle sent "
+        "from; zmq+udp://: required).",
+        json_schema_extra=cli(EP),
     )
-    cloud: str = Field("udp://127.0.0.1:6000", description="the cloud node's uplink address")
+    cloud: str = Field(
+        "udp://127.0.0.1:6000",
+        description="The cloud node's uplink address.",
+        json_schema_extra=cli(EP),
+    )
     cloud_listen: str | None = Field(
         None,
-        description="local address the cloud replies to; udp:// default: one ephemeral port per "
-        "vehicle (needed for zmq+udp://)",
+        description="Local address the cloud replies to (udp://: by default one ephemeral port "
+        "per vehicle; zmq+udp://: required).",
+        json_schema_extra=cli(EP),
     )
-    status: str | None = Field(None, description="status REQ/REP endpoint, e.g. tcp://0.0.0.0:7100")
+    status: str | None = Field(
+        None,
+        description="Status REQ/REP endpoint, e.g. tcp://0.0.0.0:7100.",
+        json_schema_extra=cli(EP),
+    )
 
     # Uplink (vehicle -> cloud).
-    up_trace: Path | None = None
-    up_format: Literal["csv", "mahimahi", "gnettrack"] | None = None
-    up_column: str | None = None
-    up_budget: float = Field(1.0, ge=0.0, description="fraction of the trace's rate")
-    up_mbps: float | None = Field(None, ge=0.0, description="fixed rate instead of a trace")
-    up_delay_ms: float = Field(0.0, ge=0.0)
-    up_jitter_ms: float = Field(0.0, ge=0.0)
-    up_loss: float = Field(0.0, ge=0.0, le=1.0)
-    up_queue_bytes: int = Field(1_000_000, gt=0)
+    up_trace: Path | None = Field(
+        None,
+        description="Uplink trace file (csv, mahimahi, gnettrack).",
+        json_schema_extra=cli(UP),
+    )
+    up_format: Literal["csv", "mahimahi", "gnettrack"] | None = Field(
+        None, description="Format of --up-trace (default: detected).", json_schema_extra=cli(UP)
+    )
+    up_column: str | None = Field(
+        None, description="G-NetTrack rate column of --up-trace.", json_schema_extra=cli(UP)
+    )
+    up_budget: float = Field(
+        1.0, ge=0.0, description="Fraction of the trace's rate.", json_schema_extra=cli(UP)
+    )
+    up_mbps: float | None = Field(
+        None,
+        ge=0.0,
+        description="Fixed rate instead of a trace, Mbit/s (neither: unshaped).",
+        json_schema_extra=cli(UP),
+    )
+    up_delay_ms: float = Field(
+        0.0, ge=0.0, description="Base one-way delay, ms.", json_schema_extra=cli(UP)
+    )
+    up_jitter_ms: float = Field(
+        0.0,
+        ge=0.0,
+        description="Extra delay, uniform in [0, jitter], ms.",
+        json_schema_extra=cli(UP),
+    )
+    up_loss: float = Field(
+        0.0, ge=0.0, le=1.0, description="Random loss probability.", json_schema_extra=cli(UP)
+    )
+    up_queue_bytes: int = Field(
+        1_000_000, gt=0, description="Drop-tail queue limit, bytes.", json_schema_extra=cli(UP)
+    )
 
     # Downlink (cloud -> vehicle).
-    down_trace: Path | None = None
-    down_format: Literal["csv", "mahimahi", "gnettrack"] | None = None
-    down_column: str | None = None
-    down_budget: float = Field(1.0, ge=0.0)
-    down_mbps: float | None = Field(None, ge=0.0)
-    down_delay_ms: float = Field(0.0, ge=0.0)
-    down_jitter_ms: float = Field(0.0, ge=0.0)
-    down_loss: float = Field(0.0, ge=0.0, le=1.0)
-    down_queue_bytes: int = Field(1_000_000, gt=0)
+    down_trace: Path | None = Field(
+        None,
+        description="Downlink trace file (csv, mahimahi, gnettrack).",
+        json_schema_extra=cli(DOWN),
+    )
+    down_format: Literal["csv", "mahimahi", "gnettrack"] | None = Field(
+        None, description="Format of --down-trace (default: detected).", json_schema_extra=cli(DOWN)
+    )
+    down_column: str | None = Field(
+        None, description="G-NetTrack rate column of --down-trace.", json_schema_extra=cli(DOWN)
+    )
+    down_budget: float = Field(
+        1.0, ge=0.0, description="Fraction of the trace's rate.", json_schema_extra=cli(DOWN)
+    )
+    down_mbps: float | None = Field(
+        None,
+        ge=0.0,
+        description="Fixed rate instead of a trace, Mbit/s (neither: unshaped).",
+        json_schema_extra=cli(DOWN),
+    )
+    down_delay_ms: float = Field(
+        0.0, ge=0.0, description="Base one-way delay, ms.", json_schema_extra=cli(DOWN)
+    )
+    down_jitter_ms: float = Field(
+        0.0,
+        ge=0.0,
+        description="Extra delay, uniform in [0, jitter], ms.",
+        json_schema_extra=cli(DOWN),
+    )
+    down_loss: float = Field(
+        0.0, ge=0.0, le=1.0, description="Random loss probability.", json_schema_extra=cli(DOWN)
+    )
+    down_queue_bytes: int = Field(
+        1_000_000, gt=0, description="Drop-tail queue limit, bytes.", json_schema_extra=cli(DOWN)
+    )
 
-    loop: bool = Field(True, description="loop the traces (else the last sample holds)")
-    seed: int = 0
-    duration_s: float | None = Field(None, gt=0.0, description="stop after this long")
-    report_interval_s: float = Field(5.0, gt=0.0)
-    summary: Path | None = Field(None, description="write the exit summary (JSON) here")
-    max_peers: int = Field(64, gt=0, description="vehicles tracked at once (udp:// NAT table)")
-    peer_idle_s: float = Field(120.0, gt=0.0, description="forget a silent vehicle after this")
-    max_in_flight_bytes: int = Field(64 << 20, gt=0, description="bytes held per direction")
+    # Run.
+    loop: bool = Field(
+        True,
+        description="Loop the traces (else the last sample holds).",
+        json_schema_extra=cli(RUN),
+    )
+    seed: int = Field(0, description="Seed of loss and jitter.", json_schema_extra=cli(RUN))
+    duration_s: float | None = Field(
+        None,
+        gt=0.0,
+        description="Stop after this many seconds.",
+        json_schema_extra=cli(RUN, "--duration"),
+    )
+    report_interval_s: float = Field(
+        5.0,
+        gt=0.0,
+        description="Seconds between reports.",
+        json_schema_extra=cli(RUN, "--report-interval"),
+    )
+    summary: Path | None = Field(
+        None,
+        description="Also write the exit summary (JSON) to this file.",
+        json_schema_extra=cli(RUN),
+    )
+    max_peers: int = Field(
+        64,
+        gt=0,
+        description="Vehicles tracked at once (the udp:// NAT table).",
+        json_schema_extra=cli(RUN),
+    )
+    peer_idle_s: float = Field(
+        120.0,
+        gt=0.0,
+        description="Forget a vehicle silent for this many seconds.",
+        json_schema_extra=cli(RUN),
+    )
+    max_in_flight_bytes: int = Field(
+        64 << 20,
+        gt=0,
+        description="Bytes held in flight per direction.",
+        json_schema_extra=cli(RUN),
+    )
 
     @model_validator(mode="after")
     def _one_rate_source(self) -> LinkSettings:

@@ -1,7 +1,8 @@
 """Configuration of the vehicle node: environment variables ``BEVSPLIT_VEHICLE_*`` and CLI flags.
 
 Every field is an environment variable named ``BEVSPLIT_VEHICLE_`` + the field name in capitals
-(for docker compose) and a ``bevsplit vehicle run`` flag; flags win.
+(for docker compose) and a ``bevsplit vehicle run`` flag ``--field-name``; flags win. The command is
+generated from these fields (``common.cli.options``): a field's description is its help.
 """
 
 from __future__ import annotations
@@ -12,73 +13,192 @@ from typing import Literal
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from common.cli.meta import cli
+
 #: The profile used when none is given: the one measured for the nano model on this CPU, when the
 #: project ships it, else the paper's table.
 DEFAULT_PROFILE = "nano-cpu"
 FALLBACK_PROFILE = "paper"
+
+# Help panels of ``bevsplit vehicle run``.
+EP = "Endpoints"
+LOOP = "Perception loop"
+MODEL = "Model and frames"
+OUT = "Output and ground truth"
 
 
 class VehicleSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="BEVSPLIT_VEHICLE_", extra="forbid")
 
     # Endpoints.
-    cloud: str = Field("udp://127.0.0.1:5000", description="where frames go (the link shaper)")
-    listen: str | None = Field(
-        None, description="local address for replies; udp:// default: an ephemeral port"
+    cloud: str = Field(
+        "udp://127.0.0.1:5000",
+        description="Where frames go: the link shaper (or the cloud).",
+        json_schema_extra=cli(EP),
     )
-    status: str | None = Field(None, description="status REQ/REP endpoint, e.g. tcp://0.0.0.0:7300")
-    vehicle_id: int = Field(1, ge=0, lt=1 << 32)
-    hmac_key: str | None = Field(None, description="pre-shared key (hex, >= 16 bytes) for HMAC")
-    datagram_size: int = Field(1400, ge=64, le=8190)
+    listen: str | None = Field(
+        None,
+        description="Local address for replies (udp://: an ephemeral port by default; "
+        "zmq+udp://: required).",
+        json_schema_extra=cli(EP),
+    )
+    status: str | None = Field(
+        None,
+        description="Status REQ/REP endpoint, e.g. tcp://0.0.0.0:7300.",
+        json_schema_extra=cli(EP),
+    )
+    vehicle_id: int = Field(
+        1, ge=0, lt=1 << 32, description="This vehicle's id (uint32).", json_schema_extra=cli(EP)
+    )
+    hmac_key: str | None = Field(
+        None,
+        description="Pre-shared key (hex, at least 16 bytes) to sign frames with HMAC-SHA256.",
+        json_schema_extra=cli(EP),
+    )
+    datagram_size: int = Field(
+        1400, ge=64, le=8190, description="Datagram size, bytes.", json_schema_extra=cli(EP)
+    )
     send_rate_mbps: float = Field(
         500.0,
         ge=0,
-        description="pace each fragment train at this rate (0: no pacing); a burst of a "
-        "multi-megabyte frame would overflow the next hop's socket buffer",
+        description="Pace each fragment train at this rate, Mbit/s (0: no pacing); a burst of a "
+        "multi-megabyte frame would overflow the next hop's socket buffer.",
+        json_schema_extra=cli(EP),
     )
 
     # The loop.
-    period_ms: float = Field(1000.0, gt=0, description="camera cycle")
-    lat_max_ms: float = Field(1000.0, gt=0, description="latency bound (deadline per frame)")
-    mode: Literal["static", "adaptive"] = "adaptive"
-    split: int | None = Field(None, ge=1, description="static mode: backbone blocks on board")
-    precision: Literal["fp32", "fp16", "fp8"] = "fp16"
-    estimator: Literal["oracle", "last", "ewma", "harmonic", "conservative"] = "ewma"
-    prior_mbps: float = Field(10.0, ge=0, description="bandwidth assumed before the first sample")
+    period_ms: float = Field(
+        1000.0, gt=0, description="Camera cycle, ms.", json_schema_extra=cli(LOOP)
+    )
+    lat_max_ms: float = Field(
+        1000.0,
+        gt=0,
+        description="Latency bound (the deadline of each frame), ms.",
+        json_schema_extra=cli(LOOP),
+    )
+    mode: Literal["static", "adaptive"] = Field(
+        "adaptive",
+        description="static (Algorithm 1: --split, --precision) or adaptive (Algorithm 4).",
+        json_schema_extra=cli(LOOP),
+    )
+    split: int | None = Field(
+        None,
+        ge=1,
+        description="Static mode: backbone blocks run on board.",
+        json_schema_extra=cli(LOOP),
+    )
+    precision: Literal["fp32", "fp16", "fp8"] = Field(
+        "fp16", description="Static mode: precision of the features.", json_schema_extra=cli(LOOP)
+    )
+    estimator: Literal["oracle", "last", "ewma", "harmonic", "conservative"] = Field(
+        "ewma",
+        description="Uplink bandwidth estimator (oracle needs --trace).",
+        json_schema_extra=cli(LOOP),
+    )
+    prior_mbps: float = Field(
+        10.0,
+        ge=0,
+        description="Bandwidth assumed before the first sample, Mbit/s.",
+        json_schema_extra=cli(LOOP),
+    )
     profile: str | None = Field(
         None,
-        description=f"profile name or JSON file; default {DEFAULT_PROFILE} if shipped, else paper",
+        description=f"Profile name or JSON file (default: {DEFAULT_PROFILE} if shipped, else "
+        f"{FALLBACK_PROFILE}).",
+        json_schema_extra=cli(LOOP),
     )
-    correct: bool = Field(True, description="correct the profile online from measurements")
-    correction_alpha: float = Field(0.3, gt=0, le=1)
-    fallback_after: int = Field(5, ge=1, description="silent cycles before running onboard")
+    correct: bool = Field(
+        True,
+        description="Correct the profile online from measurements.",
+        json_schema_extra=cli(LOOP),
+    )
+    correction_alpha: float = Field(
+        0.3,
+        gt=0,
+        le=1,
+        description="Weight of a new measurement in the profile correction.",
+        json_schema_extra=cli(LOOP),
+    )
+    fallback_after: int = Field(
+        5, ge=1, description="Silent cycles before running onboard.", json_schema_extra=cli(LOOP)
+    )
     max_backoff: int = Field(
-        64, ge=0, description="adaptive: most periods a configuration is left out after losses"
+        64,
+        ge=0,
+        description="Adaptive: most periods a configuration is left out after lost frames "
+        "(0: never).",
+        json_schema_extra=cli(LOOP),
     )
-    frames: int | None = Field(None, gt=0, description="stop after this many frames")
-    duration_s: float | None = Field(None, gt=0, description="stop after this long")
+    frames: int | None = Field(
+        None, gt=0, description="Stop after this many frames.", json_schema_extra=cli(LOOP)
+    )
+    duration_s: float | None = Field(
+        None,
+        gt=0,
+        description="Stop after this many seconds.",
+        json_schema_extra=cli(LOOP, "--duration"),
+    )
 
     # Model and frames.
-    model: str = Field("nano", description="model configuration (test, nano, tiny, small, base)")
-    checkpoint: Path | None = None
-    threads: int = Field(1, ge=1, description="torch intra-op threads")
-    dataroot: Path | None = Field(None, description="nuScenes dataroot (else synthetic scenes)")
-    nuscenes_version: str | None = None
-    seed: int = 0
-    decode_cpm: bool = Field(True, description="decode the CPMs received and count their objects")
+    model: str = Field(
+        "nano",
+        description="Model configuration: test, nano, tiny, small, base.",
+        json_schema_extra=cli(MODEL),
+    )
+    checkpoint: Path | None = Field(
+        None,
+        description="Official BEVFormer checkpoint (else random weights).",
+        json_schema_extra=cli(MODEL),
+    )
+    threads: int = Field(
+        1, ge=1, description="Torch intra-op threads.", json_schema_extra=cli(MODEL)
+    )
+    dataroot: Path | None = Field(
+        None,
+        description="nuScenes dataroot (else synthetic six-camera scenes).",
+        json_schema_extra=cli(MODEL),
+    )
+    nuscenes_version: str | None = Field(
+        None, description="nuScenes version, e.g. v1.0-mini.", json_schema_extra=cli(MODEL)
+    )
+    seed: int = Field(0, description="Seed of the synthetic scenes.", json_schema_extra=cli(MODEL))
+    decode_cpm: bool = Field(
+        True,
+        description="Decode the CPMs received and count their objects.",
+        json_schema_extra=cli(MODEL),
+    )
 
     # Output and ground truth.
-    out: Path = Field(Path("runs/vehicle"), description="telemetry.jsonl and summary.json go here")
+    out: Path = Field(
+        Path("runs/vehicle"),
+        description="Run folder: telemetry.jsonl and summary.json go here.",
+        json_schema_extra=cli(OUT),
+    )
     trace: Path | None = Field(
-        None, description="the uplink trace the link replays (true bandwidth)"
+        None,
+        description="The uplink trace the link replays (records the true bandwidth).",
+        json_schema_extra=cli(OUT),
     )
-    trace_format: Literal["csv", "mahimahi", "gnettrack"] | None = None
-    trace_column: str | None = None
-    budget: float = Field(1.0, ge=0, description="the link's budget fraction of the trace")
+    trace_format: Literal["csv", "mahimahi", "gnettrack"] | None = Field(
+        None, description="Format of --trace (default: detected).", json_schema_extra=cli(OUT)
+    )
+    trace_column: str | None = Field(
+        None, description="G-NetTrack rate column of --trace.", json_schema_extra=cli(OUT)
+    )
+    budget: float = Field(
+        1.0,
+        ge=0,
+        description="The link's budget fraction of the trace.",
+        json_schema_extra=cli(OUT),
+    )
     trace_t0: float | None = Field(
-        None, description="UNIX time of the trace's start (the link's start); default: ours"
+        None,
+        description="UNIX time the link started the trace (default: the vehicle's start).",
+        json_schema_extra=cli(OUT),
     )
-    trace_loop: bool = True
+    trace_loop: bool = Field(
+        True, description="The link loops the trace.", json_schema_extra=cli(OUT)
+    )
 
     @model_validator(mode="after")
     def _check(self) -> VehicleSettings:

@@ -250,7 +250,13 @@ def load_profile(name_or_path: str | Path) -> Profile:
         raise ProfileError(
             f"{s}: no such profile file, and not a built-in profile ({', '.join(builtin_names())})"
         )
-    return parse_profile(path.read_text(), source=str(path))
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ProfileError(f"{s}: not a text file ({exc.reason} at byte {exc.start})") from None
+    except OSError as exc:
+        raise ProfileError(f"{s}: cannot read the profile: {exc.strerror or exc}") from None
+    return parse_profile(text, source=str(path))
 
 
 def save_profile(profile: Profile, path: str | Path) -> None:

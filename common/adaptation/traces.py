@@ -143,6 +143,8 @@ def load_trace(
         raise TraceError(f"{p}: no such trace file") from None
     except UnicodeDecodeError as exc:
         raise TraceError(f"{p}: not a text file ({exc.reason} at byte {exc.start})") from None
+    except OSError as exc:  # a directory, no permission, ...
+        raise TraceError(f"{p}: cannot read the trace: {exc.strerror or exc}") from None
     return parse_trace(text, format=format, column=column, interval_s=interval_s, source=str(p))
 
 

@@ -89,7 +89,12 @@ def request_status(
     try:
         sock.setsockopt(zmq.LINGER, 0)
         sock.setsockopt(zmq.MAXMSGSIZE, MAX_REPLY_BYTES)
-        sock.connect(url)
+        try:
+            sock.connect(url)
+        except zmq.ZMQError as exc:
+            raise TransportError(
+                f"cannot connect to {url!r} (e.g. tcp://HOST:PORT): {zmq.strerror(exc.errno)}"
+            ) from None
         sock.send(b"status")
         if not sock.poll(max(1, int(timeout_s * 1000))):
             raise TimeoutError(f"no status reply from {url} within {timeout_s} s")
