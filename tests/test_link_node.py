@@ -189,7 +189,7 @@ def test_shaper_rejects_bad_configuration():
         timeout=30,
     )
     assert r.returncode != 0
-    assert "up_loss" in r.stderr
+    assert "BEVSPLIT_LINK_UP_LOSS: Input should be less than or equal to 1" in r.stderr
 
 
 @pytest.mark.skipif(
