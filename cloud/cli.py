@@ -8,6 +8,7 @@ from __future__ import annotations
 import typer
 
 from cloud.settings import CloudSettings
+from common.cli.files import check_output
 from common.cli.node import add_status_command, start_node, write_summary
 from common.cli.options import node_command
 from common.net.transport import TransportError
@@ -32,6 +33,8 @@ def serve(settings: CloudSettings) -> None:
     # Lazy: the server imports torch and the model (seconds), which `--help` should not wait for.
     from cloud.server import CloudServer, summary_json
 
+    if settings.summary is not None:  # fail now, not after the run
+        check_output(settings.summary, "--summary")
     server = start_node(
         "cloud", settings, CloudServer, (TransportError, ValueError, OSError, KeyError)
     )

@@ -129,10 +129,10 @@ class CloudSettings(BaseSettings):
     def _check(self) -> CloudSettings:
         if self.listen.startswith("zmq+udp:") and self.reply_to is None:
             raise ValueError(
-                "a zmq+udp:// listen needs reply_to (ZeroMQ carries no source address)"
+                "a zmq+udp:// --listen needs --reply-to (ZeroMQ carries no source address)"
             )
         if self.max_frame_mb > self.vehicle_buffer_mb:
-            raise ValueError("max_frame_mb must not exceed vehicle_buffer_mb")
+            raise ValueError("--max-frame-mb must not exceed --vehicle-buffer-mb")
         return self
 
     def load_hmac_keys(self) -> dict[int, bytes] | None:

@@ -9,6 +9,7 @@ import json
 
 import typer
 
+from common.cli.files import check_output
 from common.cli.node import add_status_command, start_node, write_summary
 from common.cli.options import node_command
 from common.net.transport import TransportError
@@ -33,6 +34,8 @@ def run(settings: LinkSettings) -> None:
     Traces replay from the shaper's start. Ctrl-C or SIGTERM stops it; the summary (JSON) goes to
     stdout and, with --summary, to a file.
     """
+    if settings.summary is not None:  # fail now, not after the run
+        check_output(settings.summary, "--summary")
     shaper = start_node("link", settings, Shaper, (TransportError, ValueError, OSError))
     shaper.install_signal_handlers()
     write_summary(json.dumps(shaper.run(), indent=2), settings.summary)

@@ -178,12 +178,14 @@ class LinkSettings(BaseSettings):
     def _one_rate_source(self) -> LinkSettings:
         for d in ("up", "down"):
             if getattr(self, f"{d}_trace") is not None and getattr(self, f"{d}_mbps") is not None:
-                raise ValueError(f"give {d}_trace or {d}_mbps, not both")
+                raise ValueError(f"give --{d}-trace or --{d}-mbps, not both")
         # ZeroMQ RADIO/DISH carries no source address, so replies need a configured address.
         if self.vehicle_listen.startswith("zmq+udp:") and self.vehicle_peer is None:
-            raise ValueError("a zmq+udp:// vehicle_listen needs vehicle_peer (downlink address)")
+            raise ValueError(
+                "a zmq+udp:// --vehicle-listen needs --vehicle-peer (downlink address)"
+            )
         if self.cloud.startswith("zmq+udp:") and self.cloud_listen is None:
-            raise ValueError("a zmq+udp:// cloud needs cloud_listen (where the cloud replies)")
+            raise ValueError("a zmq+udp:// --cloud needs --cloud-listen (where the cloud replies)")
         return self
 
     def schedule(self, direction: Literal["up", "down"]) -> tuple[RateSchedule, str]:

@@ -6,6 +6,7 @@ line naming the path or the option, and that no exception escaped the command.
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
 from pathlib import Path
@@ -137,3 +138,22 @@ def test_profile_show_plot_into_a_directory(tmp_path):
 def test_status_with_a_bad_url(node, url):
     line = fails_in_one_line([node, "status", url, "--timeout", "0.1"], url)
     assert line.startswith(f"{node} status: cannot connect")
+
+
+# ----------------------------------------------------------------------------- node --summary
+
+
+@pytest.mark.parametrize(("node", "command"), [("cloud", "serve"), ("link", "run")])
+def test_node_summary_under_a_regular_file_fails_before_the_node_starts(
+    node, command, tmp_path, monkeypatch
+):
+    module = importlib.import_module(f"{node}.cli")
+    monkeypatch.setattr(module, "start_node", _must_not_start)
+    plain = tmp_path / "plain"
+    plain.write_text("x")
+    summary = plain / "summary.json"
+    fails_in_one_line([node, command, "--summary", str(summary)], "--summary", str(plain))
+
+
+def _must_not_start(*args, **kwargs):
+    raise AssertionError("the node was started")

@@ -207,12 +207,14 @@ class VehicleSettings(BaseSettings):
         if self.estimator == "oracle" and self.trace is None:
             raise ValueError("the oracle estimator needs --trace (the true bandwidth)")
         if self.cloud.startswith("zmq+udp:") and self.listen is None:
-            raise ValueError("a zmq+udp:// cloud needs listen (ZeroMQ carries no source address)")
+            raise ValueError(
+                "a zmq+udp:// --cloud needs --listen (ZeroMQ carries no source address)"
+            )
         if self.hmac_key is not None:
             try:
                 key = bytes.fromhex(self.hmac_key)
             except ValueError:
-                raise ValueError("hmac_key must be hex") from None
+                raise ValueError("--hmac-key must be hex") from None
             if len(key) < 16:
-                raise ValueError("hmac_key must be at least 16 bytes")
+                raise ValueError("--hmac-key must be at least 16 bytes")
         return self
