@@ -11,6 +11,7 @@ import typer
 from rich.table import Table
 
 from bevsplit.console import make_console
+from common.adaptation.traces import TraceError, load_trace, synth_trace, to_csv
 from common.cli.files import check_output, write_output
 
 console = make_console()
@@ -33,8 +34,6 @@ def _fail(message: str) -> typer.Exit:
 
 
 def _load(path: Path, fmt: str | None, column: str | None, interval: float):
-    from common.adaptation.traces import TraceError, load_trace
-
     try:
         return load_trace(path, format=fmt, column=column, interval_s=interval)
     except TraceError as exc:
@@ -52,8 +51,6 @@ def trace_synth(
     seed: int = typer.Option(0, help="Random seed."),
 ) -> None:
     """Write a seeded synthetic trace (log-normal AR(1), exact mean and std)."""
-    from common.adaptation.traces import TraceError, synth_trace, to_csv
-
     check_output(out, "--out")
     try:
         trace = synth_trace(mean, std, duration, interval, autocorr, seed)
@@ -88,8 +85,6 @@ def trace_convert(
     interval: float = IntervalOption,
 ) -> None:
     """Convert a trace to the CSV format."""
-    from common.adaptation.traces import to_csv
-
     check_output(dst, "DST")
     trace = _load(src, fmt, column, interval)
     write_output(dst, to_csv(trace), "DST")

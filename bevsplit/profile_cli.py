@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from bevsplit.console import make_console
+from common.adaptation.profile import ProfileError, load_profile
 from common.cli.files import check_output, writing
 
 app = typer.Typer(
@@ -137,7 +138,7 @@ def show(
     plot: Path | None = typer.Option(None, "--plot", help="Also write a Figure-4-like plot (PNG)."),
 ) -> None:
     """A profile as a latency-breakdown table (and optionally a plot)."""
-    from common.adaptation.profile import ProfileError, load_profile
+    # Lazy: the report imports matplotlib, which `--help` should not wait for.
     from common.reports.profile_report import plot_profile, print_table
 
     if plot is not None:
