@@ -7,6 +7,8 @@ from pathlib import Path
 import typer
 
 from bevsplit.console import make_console
+from common.adaptation.profile import ProfileError, load_profile
+from common.cli.files import check_output, writing
 
 app = typer.Typer(
     name="profile",
@@ -65,6 +67,7 @@ def profile(
         return
     if out is None:
         raise _fail("--out FILE is required")
+    check_output(out, "--out")
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -135,14 +138,17 @@ def show(
     plot: Path | None = typer.Option(None, "--plot", help="Also write a Figure-4-like plot (PNG)."),
 ) -> None:
     """A profile as a latency-breakdown table (and optionally a plot)."""
-    from common.adaptation.profile import ProfileError, load_profile
+    # Lazy: the report imports matplotlib, which `--help` should not wait for.
     from common.reports.profile_report import plot_profile, print_table
 
+    if plot is not None:
+        check_output(plot, "--plot")
     try:
         prof = load_profile(path)
     except ProfileError as exc:
         raise _fail(str(exc)) from None
     print_table(prof, make_console())
     if plot is not None:
-        plot_profile(prof, plot)
+        with writing(plot, "--plot"):
+            plot_profile(prof, plot)
         typer.echo(f"wrote {plot}")
