@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -189,9 +190,15 @@ def evaluate(
     console.print(f"wrote {', '.join(written)} to {out}/")
 
 
+#: ``summary.csv``'s columns. ``mean_accuracy`` is in the profile's accuracy metric (the summary's
+#: ``accuracy_metric``); ``mean_nds`` is a deprecated alias of it (same value), kept for one release.
+SUMMARY_COLUMNS = ("lat_max_ms", "budget", "policy", "config", "mean_accuracy", "violations",
+                   "violation_rate", "mean_latency_ms", "p95_latency_ms", "selection",
+                   "mean_nds")  # fmt: skip
+
+
 def _write_csv(rows: list[dict[str, Any]], path: Path) -> None:
-    cols = ["lat_max_ms", "budget", "policy", "config", "mean_nds", "violations", "violation_rate",
-            "mean_latency_ms", "p95_latency_ms", "selection"]  # fmt: skip
+    cols = list(SUMMARY_COLUMNS)
     with path.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols)
         w.writeheader()
@@ -223,9 +230,9 @@ def _print_summary(result) -> None:
             low = result.row(lm, b, static_name(lo))
             m = result.row(lm, b, MIN_VIOLATIONS)
             baselines.add(m.config or "")
-            gain = (d.mean_nds / m.mean_nds - 1) * 100 if m.mean_nds else float("nan")
-            cells = (d.mean_nds, d.violations, h.mean_nds, h.violations, low.mean_nds,
-                     low.violations)  # fmt: skip
+            gain = (d.mean_accuracy / m.mean_accuracy - 1) * 100 if m.mean_accuracy else math.nan
+            cells = (d.mean_accuracy, d.violations, h.mean_accuracy, h.violations,
+                     low.mean_accuracy, low.violations)  # fmt: skip
             table.add_row(f"{lm:g}", f"{b:g}", *(_cell(v) for v in cells), f"{gain:+.1f}")
     table.caption = (
         f"mean accuracy and violations per policy; gain%: dynamic over the fewest-violations "

@@ -39,6 +39,7 @@ from common.codec.frame import (
     parse_header,
 )
 from common.codec.quantization import FP8_E4M3_MAX, FP16_MAX, fp8_to_float32, quantize
+from common.perception.pipeline import split_features
 
 KEY = b"k" * 32
 META = {"scene": "synthetic", "timestamp_us": 1_700_000_000_000_000, "ego": [0.0, 1.0, 2.0]}
@@ -401,7 +402,7 @@ def test_round_trip_real_activations(model_and_inputs, precision, split):
         dec = FrameDecoder().decode(frame.data)
         assert (dec.header.codec, dec.header.filter) == (codec, filt)
         assert FrameMeta.from_wire(dec.header.meta).to_wire() == meta
-        back = dec.features()
+        back = split_features(dec)
         assert back.split == split and back.precision == precision
         assert list(back.tensors) == list(feats.tensors)
         for entry in dec.header.tensors:

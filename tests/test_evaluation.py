@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import csv
 import json
 
 import numpy as np
@@ -17,7 +18,7 @@ from common.adaptation.evaluation import (
 )
 from common.adaptation.latency import lat_total
 from common.adaptation.optimizer import opt_par, rank
-from common.adaptation.profile import load_profile
+from common.adaptation.profile import AccuracyMetric, load_profile
 from common.adaptation.traces import parse_trace, synth_trace, write_csv
 
 HI, LO = static_name("split=1,fp32"), static_name("split=5,fp8")
@@ -36,14 +37,18 @@ def porto(paper):
 
 def test_paper_claims_at_100_ms(porto):
     dyn, hi, lo = (porto.row(100, 1.0, p) for p in (DYNAMIC, HI, LO))
-    assert dyn.mean_nds >= 0.95 * hi.mean_nds  # within 5% of (split=1, fp32)
-    assert dyn.mean_nds >= 1.12 * lo.mean_nds  # at least 12% above (split=5, fp8)
+    assert dyn.mean_accuracy >= 0.95 * hi.mean_accuracy  # within 5% of (split=1, fp32)
+    assert dyn.mean_accuracy >= 1.12 * lo.mean_accuracy  # at least 12% above (split=5, fp8)
     assert dyn.violations <= lo.violations
-    assert porto.row(100, 0.5, DYNAMIC).mean_nds >= 1.07 * porto.row(100, 0.5, LO).mean_nds
+    assert (
+        porto.row(100, 0.5, DYNAMIC).mean_accuracy >= 1.07 * porto.row(100, 0.5, LO).mean_accuracy
+    )
 
 
 def test_paper_claim_at_250_ms(porto):
-    assert porto.row(250, 1.0, DYNAMIC).mean_nds >= 1.18 * porto.row(250, 1.0, LO).mean_nds
+    assert (
+        porto.row(250, 1.0, DYNAMIC).mean_accuracy >= 1.18 * porto.row(250, 1.0, LO).mean_accuracy
+    )
 
 
 def test_selection_shifts_to_accurate_configs_with_budget(porto):
@@ -89,9 +94,9 @@ def test_vectorised_evaluation_equals_the_naive_loop(paper, estimator):
     assert res.steps == 240
     for lm in (60, 100):
         for b in (0.3, 1.0):
-            mean_nds, viol = _naive(trace, paper, lm, b, estimator, rate_hz=2.0)
+            mean_acc, viol = _naive(trace, paper, lm, b, estimator, rate_hz=2.0)
             row = res.row(lm, b, DYNAMIC)
-            assert row.mean_nds == pytest.approx(mean_nds)
+            assert row.mean_accuracy == pytest.approx(mean_acc)
             assert row.violations == viol
 
 
@@ -136,7 +141,7 @@ def test_runs_on_real_5g_traces(paper, shared_dir):
             [1.0],
         )
         dyn = res.row(100, 1.0, DYNAMIC)
-        assert 0.43 <= dyn.mean_nds <= 0.52
+        assert 0.43 <= dyn.mean_accuracy <= 0.52
         assert dyn.violations <= res.row(100, 1.0, MIN_VIOLATIONS).violations
 
 
@@ -149,11 +154,11 @@ def test_downlink_payload_over_a_given_downlink_bandwidth(paper):
     base = evaluate(trace, prof, [150], [1.0])
     slow = evaluate(trace, prof, [150], [1.0], down_mbps=1.0)
     lo = static_name("split=5,fp8")
-    c = next(x for x in prof.configs if x.key == "split=5,fp8")
+    c = next(x for x in prof.configs if str(x.key) == "split=5,fp8")
     assert slow.row(150, 1.0, lo).mean_latency_ms == pytest.approx(
         base.row(150, 1.0, lo).mean_latency_ms - c.downlink_ms + 100.0
     )
-    assert slow.row(150, 1.0, DYNAMIC).mean_nds < base.row(150, 1.0, DYNAMIC).mean_nds
+    assert slow.row(150, 1.0, DYNAMIC).mean_accuracy < base.row(150, 1.0, DYNAMIC).mean_accuracy
     assert slow.summary()["downlink_mbps"] == 1.0
     with pytest.raises(ValueError, match="downlink bandwidth"):
         evaluate(trace, prof, [150], [1.0], down_mbps=-1.0)
@@ -190,17 +195,28 @@ def test_cli_evaluate_writes_summary_csv_and_figures(tmp_path):
         "static:split=1,fp32",
         "static:split=5,fp8",
     } <= policies
+    assert summary["accuracy_metric"] == "NDS"
     row = summary["rows"][0]
     assert set(row) >= {
         "lat_max_ms",
         "budget",
         "policy",
+        "mean_accuracy",
         "mean_nds",
         "violations",
         "violation_rate",
         "selection",
     }
-    assert (out / "summary.csv").read_text().count("\n") == len(summary["rows"]) + 1
+    # mean_nds: the deprecated alias of mean_accuracy, the same value in every row
+    assert all(r["mean_nds"] == r["mean_accuracy"] for r in summary["rows"])
+    with (out / "summary.csv").open(newline="") as f:
+        csv_rows = list(csv.DictReader(f))
+    assert len(csv_rows) == len(summary["rows"])
+    assert {"mean_accuracy", "mean_nds"} <= set(csv_rows[0])
+    for got, want in zip(csv_rows, summary["rows"], strict=True):
+        assert got["policy"] == want["policy"]
+        assert float(got["mean_accuracy"]) == pytest.approx(want["mean_accuracy"])
+        assert got["mean_nds"] == got["mean_accuracy"]
     for png in ("selection.png", "accuracy_violations.png", "gain.png"):
         assert (out / png).read_bytes()[:4] == b"\x89PNG"
 
@@ -215,6 +231,21 @@ def test_cli_evaluate_with_a_profile_file_and_onboard(tmp_path, paper):
     dyn = next(x for x in rows if x["policy"] == "dynamic")
     # 1% of the bandwidth: onboard wins; fp16 (262.7 ms, NDS 0.52) is the best within 300 ms
     assert dyn["selection"]["onboard,fp16"] > 0.5
+
+
+def test_mean_nds_is_a_deprecated_alias_of_mean_accuracy(porto):
+    for row in porto.rows[:50]:
+        assert row.mean_nds == row.mean_accuracy
+        assert row.as_row()["mean_nds"] == row.as_row()["mean_accuracy"] == row.mean_accuracy
+
+
+def test_a_proxy_profile_states_its_metric_beside_mean_accuracy(paper, tmp_path):
+    proxy = paper.model_copy(update={"accuracy_metric": AccuracyMetric(name="proxy:box-agreement")})
+    res = evaluate(synth_trace(duration_s=20, seed=1), proxy, [100], [1.0])
+    summary = res.summary()
+    assert summary["accuracy_metric"] == "proxy:box-agreement"
+    row = res.row(100, 1.0, DYNAMIC)
+    assert 0.43 <= row.mean_accuracy <= 0.52
 
 
 def test_cli_bad_inputs_give_clear_errors(tmp_path):

@@ -30,7 +30,7 @@ def paper():
 
 
 def test_equation_4_on_a_paper_row(paper):
-    c = next(c for c in paper if c.key == "split=1,fp32")
+    c = next(c for c in paper if str(c.key) == "split=1,fp32")
     # 27.9 local + 1.05 Mbit / 25 Mbit/s = 42 ms + 23.4 cloud + 11.6 C2V
     assert lat_total(c, 25.0) == pytest.approx(27.9 + 42.0 + 23.4 + 11.6)
     assert lat_total(c, 25.0, bw_down=100.0) == lat_total(c, 25.0)  # no downlink payload declared
@@ -55,7 +55,7 @@ def test_downlink_payload_used_when_bandwidth_given():
 def test_rank_is_non_increasing_with_stated_tie_break(paper):
     acc = [c.accuracy for c in paper]
     assert acc == sorted(acc, reverse=True)
-    keys = [c.key for c in paper]
+    keys = [str(c.key) for c in paper]
     # 0.43 tie: (5, fp8) and (4, fp8) have equal fixed latency 32.1 ms; the smaller payload wins.
     assert keys.index("split=5,fp8") < keys.index("split=4,fp8")
     # 0.47 tie: (1, fp8) 40.2 ms < (3, fp16) 44.5 ms < (4, fp32) 70.2 ms of fixed latency.
@@ -69,11 +69,11 @@ def test_rank_is_non_increasing_with_stated_tie_break(paper):
 
 
 def test_opt_par_paper_cases(paper):
-    assert opt_par(paper, 1000.0, None, 100).key == "split=1,fp32"
+    assert str(opt_par(paper, 1000.0, None, 100).key) == "split=1,fp32"
     # at 25.8 Mbit/s (split 1, fp32) needs 103.6 ms; (split 1, fp16) needs 86.3 ms
-    assert opt_par(paper, 25.8, None, 100).key == "split=1,fp16"
+    assert str(opt_par(paper, 25.8, None, 100).key) == "split=1,fp16"
     # nothing fits 30 ms: the minimum-latency configuration
-    assert opt_par(paper, 25.8, None, 30).key == "split=5,fp8"
+    assert str(opt_par(paper, 25.8, None, 30).key) == "split=5,fp8"
     # all latencies infinite: Algorithm 5 keeps latMinIdx = 0
     assert opt_par(paper, 0.0, None, 100).key == paper[0].key
     with pytest.raises(ValueError, match="non-empty"):

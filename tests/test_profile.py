@@ -30,7 +30,7 @@ def test_paper_profile_is_builtin_with_15_hybrid_rows(paper):
     assert paper.source.kind == "paper"
     assert paper.accuracy_metric.is_nds
     active = paper.active()
-    assert [c.key for c in active] == list(PAPER_E2E)
+    assert [str(c.key) for c in active] == list(PAPER_E2E)
     assert all(c.mode == "hybrid" for c in active)
 
 
@@ -40,16 +40,16 @@ def test_paper_components_add_up_to_the_papers_end_to_end_column(paper):
     # paper's column says 61.9 ms (the paper's own discrepancy, noted in the profile).
     for c in paper.active():
         total = sum(comp.mean_ms for comp in c.components)
-        assert c.measured_e2e.mean_ms == PAPER_E2E[c.key]
-        if c.key == "split=5,fp8":
+        assert c.measured_e2e.mean_ms == PAPER_E2E[str(c.key)]
+        if str(c.key) == "split=5,fp8":
             assert total == pytest.approx(61.4)
             assert any("61.9" in n for n in c.notes)
         else:
-            assert total == pytest.approx(PAPER_E2E[c.key], abs=0.101), c.key
+            assert total == pytest.approx(PAPER_E2E[str(c.key)], abs=0.101), str(c.key)
 
 
 def test_paper_cells(paper):
-    by = {c.key: c for c in paper.configs}
+    by = {str(c.key): c for c in paper.configs}
     c = by["split=1,fp32"]
     assert (c.accuracy, c.payload_bits) == (0.52, 1_050_000)
     assert c.local_ms == pytest.approx(17.2 + 10.7)
@@ -64,11 +64,11 @@ def test_paper_cells(paper):
 
 def test_onboard_rows_are_off_by_default(paper):
     onboard = [c for c in paper.configs if c.mode == "onboard"]
-    assert [c.key for c in onboard] == ["onboard,fp32", "onboard,fp16", "onboard,fp8"]
+    assert [str(c.key) for c in onboard] == ["onboard,fp32", "onboard,fp16", "onboard,fp8"]
     assert not any(c.enabled for c in onboard)
     enabled = paper.with_enabled(["onboard"])
     assert len(enabled.active()) == 18
-    assert {c.key: c.local_ms for c in enabled.active() if c.mode == "onboard"} == {
+    assert {str(c.key): c.local_ms for c in enabled.active() if c.mode == "onboard"} == {
         "onboard,fp32": 486,
         "onboard,fp16": 257,
         "onboard,fp8": 194,

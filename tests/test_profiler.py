@@ -74,7 +74,7 @@ def test_profile_of_the_test_model(test_profile):
     assert prof.source.kind == "measurement" and "test" in prof.source.model
     assert prof.source.threads == 1 and prof.source.date
     assert prof.accuracy_metric.name == "proxy:box-agreement"
-    assert [c.key for c in prof.configs] == [
+    assert [str(c.key) for c in prof.configs] == [
         f"split={k},{q}" for q in ("fp32", "fp16", "fp8") for k in range(1, 6)
     ]
     for c in prof.configs:
@@ -94,7 +94,7 @@ def test_profile_of_the_test_model(test_profile):
         assert 0.0 <= c.accuracy <= 1.0
         assert set(c.fidelity) == {"box_agreement", "bev_relative_error"}
         assert c.peak_memory_mb["vehicle"] > 50 and c.peak_memory_mb["cloud"] > 50
-    by = {c.key: c for c in prof.configs}
+    by = {str(c.key): c for c in prof.configs}
     # payload shrinks with precision at a fixed split
     for k in range(1, 6):
         assert (
@@ -149,7 +149,7 @@ def test_resume_continues_where_it_stopped(tmp_path, monkeypatch):
     )
     prof = run_profile(settings, out, resume=True)
     assert calls == [(1, "fp32"), (2, "fp32"), (1, "fp8"), (2, "fp8")]  # nothing measured twice
-    assert [c.key for c in prof.configs] == [
+    assert [str(c.key) for c in prof.configs] == [
         "split=1,fp32",
         "split=2,fp32",
         "split=1,fp8",

@@ -24,7 +24,7 @@ def test_provenance(nano):
 
 
 def test_covers_splits_1_to_5_at_three_precisions(nano):
-    keys = {c.key for c in nano.active()}
+    keys = {str(c.key) for c in nano.active()}
     assert keys == {f"split={k},{q}" for k in range(1, 6) for q in ("fp32", "fp16", "fp8")}
     for c in nano.configs:
         assert [x.name for x in c.components] == [*VEHICLE_COMPONENTS, *CLOUD_COMPONENTS, "c2v"]

@@ -8,6 +8,7 @@ import json
 import pytest
 
 from common.adaptation.bandwidth import make_estimator
+from common.adaptation.keys import ConfigKey
 from common.adaptation.profile import parse_profile
 from common.wire.reply import Arrival, Reply, ReplyStatus
 from vehicle.controller import ControllerConfig, VehicleController
@@ -17,6 +18,7 @@ from vehicle.summary import summarize
 # 6.8 Mbit/s, B (0.18 Mbit) above about 0.7 Mbit/s; onboard never fits (400 ms) but is fastest
 # on a dead link.
 A, B = "split=3,fp32", "split=5,fp8"
+KEY_A, KEY_B = ConfigKey.parse(A), ConfigKey.parse(B)
 
 
 def _cfg(split, precision, acc, bits, local, cloud, down=5.0, mode="hybrid"):
@@ -226,14 +228,14 @@ def _run_measured(ctl, cycles=30):
 def test_online_correction_converges_to_the_measurements():
     ctl = controller("static", split=3, precision="fp32", correction_alpha=0.3)
     _run_measured(ctl)
-    est = ctl.estimates[A]
+    est = ctl.estimates[KEY_A]
     assert est.samples == 30
     assert est.cloud_ms == pytest.approx(250.0, rel=0.02)
     assert est.local_ms == pytest.approx(20.0, rel=0.02)
     wire_bits = (200_000 + 30 * -(-200_000 // 1370)) * 8
     assert est.payload_bits == pytest.approx(wire_bits, rel=0.02)
     assert est.downlink_ms == pytest.approx(5.0, abs=1.5)  # 1 ms first arrival + 4 ms back
-    assert ctl.estimates[A].predict_ms(50.0) == pytest.approx(
+    assert ctl.estimates[KEY_A].predict_ms(50.0) == pytest.approx(
         20 + wire_bits / 50e3 + 250 + 5, rel=0.03
     )
 
@@ -244,8 +246,8 @@ def test_online_correction_changes_the_choice():
     ctl = controller(prior=50.0, correction_alpha=0.3)
     chosen = _run_measured(ctl)
     assert chosen[0] == A and chosen[-1] == B
-    assert 2 <= ctl.estimates[A].samples < 30 and ctl.estimates[B].samples > 0
-    assert ctl.estimates[A].predict_ms(50.0) > 300.0
+    assert 2 <= ctl.estimates[KEY_A].samples < 30 and ctl.estimates[KEY_B].samples > 0
+    assert ctl.estimates[KEY_A].predict_ms(50.0) > 300.0
 
 
 def test_correction_off_keeps_the_profile():
@@ -253,7 +255,7 @@ def test_correction_off_keeps_the_profile():
     d = ctl.decide(0.0)
     send(ctl, d, 0.01, local=99.0)
     ctl.on_reply(ok_reply(d, 0.02, 0.03, cloud=(1, 200, 1)), 0.3)
-    assert ctl.estimates[A].cloud_ms == 30.0 and ctl.estimates[A].local_ms == 20.0
+    assert ctl.estimates[KEY_A].cloud_ms == 30.0 and ctl.estimates[KEY_A].local_ms == 20.0
 
 
 def test_a_configuration_whose_frames_are_lost_backs_off_and_returns():
@@ -276,8 +278,8 @@ def test_a_configuration_whose_frames_are_lost_backs_off_and_returns():
     assert ctl.stats.backoffs == 4
     # A delivered frame readmits it at once.
     d = ctl.decide(t)
-    assert d.config == B and ctl.backing_off(A, t)
-    ctl._frame_delivered(A)
+    assert d.config == B and ctl.backing_off(KEY_A, t)
+    ctl._frame_delivered(KEY_A)
     assert ctl.decide(t + 0.1).config == A
 
 

@@ -43,30 +43,31 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 from common.adaptation.bandwidth import BandwidthEstimator
+from common.adaptation.keys import ConfigKey, Precision
 from common.adaptation.latency import lat_total
 from common.adaptation.optimizer import opt_par, rank
 from common.adaptation.profile import ConfigProfile, Profile
-from common.wire.fragments import HEADER_BYTES
+from common.wire.fragments import HEADER_BYTES, wire_bytes
 from common.wire.reply import Reply, ReplyStatus
 
 Mode = Literal["static", "adaptive"]
-ONBOARD = "onboard"
+ONBOARD = str(ConfigKey.onboard())  # the config of a decision to run onboard: "onboard"
 ENDED_MEMORY = 1024  # ended frames whose replies still count (liveness, bandwidth)
 
 
-def config_key(split: int | None, precision: str | None) -> str:
-    """``split=S,fpQ``, or ``onboard``."""
-    return ONBOARD if split is None else f"split={split},{precision}"
+def config_key(split: int | None, precision: Precision | None) -> ConfigKey:
+    """The key of ``split=S,fpQ``, or of ``onboard`` when ``split`` is None."""
+    return ConfigKey.onboard() if split is None else ConfigKey.hybrid(split, precision)
 
 
 @dataclass(frozen=True)
 class ConfigEstimate:
     """One configuration as the latency model sees it now (the profile's values, corrected)."""
 
-    key: str
+    key: ConfigKey
     mode: str
     split: int | None
-    precision: str
+    precision: Precision
     accuracy: float
     local_ms: float
     cloud_ms: float
@@ -138,7 +139,7 @@ class Decision:
     probe_seq: int | None  # send a probe with this sequence number (in fallback)
     bw_estimate_mbps: float
     predicted_ms: float | None  # the latency model's prediction for the chosen configuration
-    profile_key: str | None = None  # the configuration's key in the estimates (None: not in it)
+    profile_key: ConfigKey | None = None  # the configuration's key in the estimates (None: none)
 
     @property
     def onboard(self) -> bool:
@@ -210,7 +211,7 @@ class FrameResult:
 class _InFlight:
     result: FrameResult
     deadline: float
-    profile_key: str | None
+    profile_key: ConfigKey | None
     sent_at: float | None = None
     abandoned: bool = False
 
@@ -248,7 +249,7 @@ class VehicleController:
             if isinstance(profile, Profile)
             else list(profile)
         )
-        self.estimates: dict[str, ConfigEstimate] = {c.key: c for c in configs}
+        self.estimates: dict[ConfigKey, ConfigEstimate] = {c.key: c for c in configs}
         if config.mode == "static":
             key = config_key(config.split, config.precision)
             if key not in self.estimates:  # a static choice outside the profile still runs
@@ -261,8 +262,8 @@ class VehicleController:
         self._inflight: dict[int, _InFlight] = {}
         self._probes: dict[int, float] = {}
         self._ended: dict[int, None] = {}  # recently ended frames (replies still useful)
-        self._loss_streak: dict[str, int] = {}
-        self._backoff_until: dict[str, float] = {}
+        self._loss_streak: dict[ConfigKey, int] = {}
+        self._backoff_until: dict[ConfigKey, float] = {}
         self.fallback = False
         self._silent_cycles = 0
         self._heard_since_cycle = False
@@ -285,10 +286,10 @@ class VehicleController:
         usable = [c for c in known if now is None or not self.backing_off(c.key, now)]
         return opt_par(rank(usable or known), bw_mbps, None, cfg.lat_max_ms)
 
-    def backing_off(self, key: str, now: float) -> bool:
+    def backing_off(self, key: ConfigKey, now: float) -> bool:
         return self._backoff_until.get(key, -math.inf) > now
 
-    def _frame_lost(self, key: str | None, now: float) -> None:
+    def _frame_lost(self, key: ConfigKey | None, now: float) -> None:
         """A frame of ``key`` never came back whole: leave the configuration out for a while
         (one period, doubling with every further loss in a row, at most ``max_backoff`` periods).
         Equation 4 knows nothing of queue limits or loss; a frame larger than what the link
@@ -301,7 +302,7 @@ class VehicleController:
         self._backoff_until[key] = now + cfg.period_s * min(cfg.max_backoff, 2 ** (n - 1))
         self.stats.backoffs += 1
 
-    def _frame_delivered(self, key: str | None) -> None:
+    def _frame_delivered(self, key: ConfigKey | None) -> None:
         if key is not None:
             self._loss_streak.pop(key, None)
             self._backoff_until.pop(key, None)
@@ -346,7 +347,7 @@ class VehicleController:
                 seq, now, deadline, ONBOARD, None, None, False, None, bw, pred_ms, choice.key
             )
         return Decision(
-            seq, now, deadline, choice.key, choice.split, choice.precision, False, None, bw,
+            seq, now, deadline, str(choice.key), choice.split, choice.precision, False, None, bw,
             pred_ms, choice.key,
         )  # fmt: skip
 
@@ -376,7 +377,7 @@ class VehicleController:
         self._correct(
             decision.profile_key,
             local_ms=math.fsum(local.values()),
-            payload_bits=(frame_bytes + self.config.header_bytes * fragments) * 8,
+            payload_bits=wire_bytes(frame_bytes, fragments, self.config.header_bytes) * 8,
         )
 
     def onboard_done(
@@ -523,7 +524,7 @@ class VehicleController:
         return out
 
     # -- online correction ---------------------------------------------------------------------
-    def _correct(self, key: str | None, **measured: float | None) -> None:
+    def _correct(self, key: ConfigKey | None, **measured: float | None) -> None:
         a = self.config.correction_alpha
         est = self.estimates.get(key) if key is not None else None
         if est is None or a <= 0:

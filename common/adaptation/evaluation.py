@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from common.adaptation.bandwidth import BandwidthEstimator, make_estimator
+from common.adaptation.keys import ConfigKey
 from common.adaptation.latency import LatencyTable
 from common.adaptation.optimizer import opt_par_many, rank
 from common.adaptation.profile import ConfigProfile, Profile
@@ -33,16 +34,24 @@ DYNAMIC = "dynamic"
 MIN_VIOLATIONS = "static-min-violations"
 
 
-def static_name(key: str) -> str:
+def static_name(key: ConfigKey | str) -> str:
+    """The policy that always runs ``key``: ``static:split=S,fpQ``."""
     return f"static:{key}"
 
 
 @dataclass(frozen=True)
 class CellResult:
+    """One policy in one (lat_max, budget) cell.
+
+    ``mean_accuracy`` is the mean, over the steps, of the profile's accuracy of the configuration
+    run, in the profile's metric (``EvaluationResult.profile.accuracy_metric``: NDS, or a named
+    proxy). ``selection`` and ``config`` name configurations by their key's string.
+    """
+
     lat_max_ms: float
     budget: float
     policy: str
-    mean_nds: float
+    mean_accuracy: float
     violations: int
     violation_rate: float
     mean_latency_ms: float | None  # None when some step never completes (dead link)
@@ -50,12 +59,19 @@ class CellResult:
     selection: dict[str, float]
     config: str | None = None  # for static-min-violations: which configuration it was
 
+    @property
+    def mean_nds(self) -> float:
+        """Deprecated alias of :attr:`mean_accuracy` (NDS only when the profile's metric is NDS);
+        kept for one release."""
+        return self.mean_accuracy
+
     def as_row(self) -> dict[str, Any]:
         row = {
             "lat_max_ms": self.lat_max_ms,
             "budget": self.budget,
             "policy": self.policy,
-            "mean_nds": self.mean_nds,
+            "mean_accuracy": self.mean_accuracy,
+            "mean_nds": self.mean_accuracy,  # deprecated alias of mean_accuracy, for one release
             "violations": self.violations,
             "violation_rate": self.violation_rate,
             "mean_latency_ms": self.mean_latency_ms,
@@ -106,7 +122,7 @@ class EvaluationResult:
             "downlink_mbps": self.down_mbps,
             "lat_max_ms": list(self.lat_max_ms),
             "budgets": list(self.budgets),
-            "p_array": [c.key for c in self.p_array],
+            "p_array": [str(c.key) for c in self.p_array],
             "rows": [r.as_row() for r in self.rows],
         }
 
@@ -175,7 +191,7 @@ def evaluate(
 
     p_array = rank(profile.active())
     table = LatencyTable.from_configs(p_array)
-    keys = [c.key for c in p_array]
+    keys = [str(c.key) for c in p_array]
     accuracy = table.accuracy
     times = decision_times(trace, rate_hz)
     base_bw = np.asarray(trace.rate_at(times), dtype=np.float64)
@@ -214,7 +230,7 @@ def evaluate(
                     lat_max_ms=lmax,
                     budget=budget,
                     policy=DYNAMIC,
-                    mean_nds=float(accuracy[choice[li]].mean()),
+                    mean_accuracy=float(accuracy[choice[li]].mean()),
                     violations=int(dyn_viol[li]),
                     violation_rate=float(dyn_viol[li]) / n_steps,
                     mean_latency_ms=_finite(_mean_or_inf(chosen_lat[li], axis=0)),
@@ -246,7 +262,7 @@ def _static_rows(
             lat_max_ms=lmax,
             budget=budget,
             policy=static_name(key),
-            mean_nds=float(accuracy[j]),
+            mean_accuracy=float(accuracy[j]),
             violations=int(viol[j]),
             violation_rate=float(viol[j]) / n_steps,
             mean_latency_ms=_finite(mean[j]),

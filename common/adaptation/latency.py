@@ -11,7 +11,7 @@ configuration with no payload (onboard-only) needs no uplink at all.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -56,7 +56,7 @@ def lat_total(config: LatencyTerms, bw_up: float, bw_down: float | None = None) 
 class LatencyTable:
     """Equation 4 for many configurations and many bandwidths at once (numpy)."""
 
-    keys: tuple[str, ...]
+    keys: tuple[Hashable, ...]  # each configuration's ``key`` (its index when it has none)
     accuracy: np.ndarray
     local_ms: np.ndarray
     cloud_ms: np.ndarray

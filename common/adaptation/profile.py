@@ -28,10 +28,10 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from common.adaptation.keys import ConfigKey, Precision
+
 FORMAT = "bevsplit-profile"
 VERSION = 1
-PRECISIONS = ("fp32", "fp16", "fp8")
-Precision = Literal["fp32", "fp16", "fp8"]
 Stage = Literal["local", "uplink", "cloud", "downlink"]
 NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 
@@ -73,6 +73,10 @@ class Source(_Strict):
     device: str | None = None
     threads: int | None = None
     codec: str | None = None
+    #: The datagram size the payloads assume: ``payload_bits`` are wire bits, the message plus one
+    #: fragment header per datagram of this size (:func:`common.wire.fragments.wire_bytes`).
+    #: ``None``: not stated (the paper's table).
+    datagram_bytes: int | None = Field(default=None, gt=0)
     date: str | None = None
 
 
@@ -125,13 +129,10 @@ class ConfigProfile(_Strict):
         return self
 
     @property
-    def key(self) -> str:
-        """``split=S,fpQ`` (or ``onboard,fpQ``), the name used in reports and policies."""
-        return (
-            f"onboard,{self.precision}"
-            if self.mode == "onboard"
-            else f"split={self.split},{self.precision}"
-        )
+    def key(self) -> ConfigKey:
+        """The configuration's key (``str``: ``split=S,fpQ`` or ``onboard,fpQ``, the name used in
+        reports and policies)."""
+        return ConfigKey(self.split, self.precision)
 
     def _stage_sum(self, stage: str) -> tuple[float, float | None]:
         comps = [c for c in self.components if c.stage == stage]
@@ -173,7 +174,7 @@ class Profile(_Strict):
 
     @model_validator(mode="after")
     def _unique_keys(self) -> Profile:
-        seen: set[str] = set()
+        seen: set[ConfigKey] = set()
         for i, c in enumerate(self.configs):
             if c.key in seen:
                 raise ValueError(f"configs[{i}]: configuration {c.key} appears twice")

@@ -78,6 +78,7 @@ from typing import Any, Protocol
 import msgpack
 import numpy as np
 
+from common.adaptation.keys import PRECISIONS
 from common.codec.clipping import ClipConfig, ClipError, clip, clip_thresholds
 from common.codec.compression import (
     CODECS,
@@ -91,7 +92,6 @@ from common.codec.compression import (
 )
 from common.codec.quantization import (
     ITEMSIZE,
-    PRECISIONS,
     WIRE_DTYPES,
     QuantizationError,
     choose_scale,
@@ -237,19 +237,11 @@ class EncodedFrame:
 
 @dataclass(frozen=True)
 class DecodedFrame:
+    """A verified, decoded frame. The model's view of it (``SplitFeatures``) is made in the
+    perception layer: :func:`common.perception.pipeline.split_features`."""
+
     header: FrameHeader
     tensors: dict[str, Any]  # name -> float32 torch tensor, in the frame's order
-
-    def features(self):
-        """The tensors as ``common.perception.model.SplitFeatures`` (float32, scales 1)."""
-        from common.perception.model import SplitFeatures
-
-        return SplitFeatures(
-            split=self.header.split,
-            precision=self.header.precision,
-            tensors=dict(self.tensors),
-            scales={name: 1.0 for name in self.tensors},
-        )
 
 
 # --------------------------------------------------------------------------------------------------

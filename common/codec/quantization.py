@@ -25,8 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-PRECISIONS: tuple[str, ...] = ("fp32", "fp16", "fp8")
-WIRE_DTYPES: dict[str, str] = {"fp32": "float32", "fp16": "float16", "fp8": "float8_e4m3fn"}
+from common.adaptation.keys import PRECISIONS, Precision
+
+WIRE_DTYPES: dict[Precision, str] = {"fp32": "float32", "fp16": "float16", "fp8": "float8_e4m3fn"}
 ITEMSIZE: dict[str, int] = {"float32": 4, "float16": 2, "float8_e4m3fn": 1}
 FP16_MAX = 65504.0
 FP8_E4M3_MAX = 448.0
@@ -49,12 +50,12 @@ class Quantized:
         return memoryview(self.data.reshape(-1).view(np.uint8))
 
 
-def check_precision(precision: str) -> str:
-    if precision not in WIRE_DTYPES:
+def check_precision(precision: str) -> Precision:
+    if precision not in PRECISIONS:
         raise QuantizationError(
             f"unknown precision {precision!r}; expected one of {', '.join(PRECISIONS)}"
         )
-    return precision
+    return precision  # type: ignore[return-value]
 
 
 def choose_scale(precision: str, low: float, high: float) -> float:

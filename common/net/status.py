@@ -15,8 +15,10 @@ import zmq
 
 from common.net.transport import TransportError
 
-MAX_REQUEST_BYTES = 4096
-MAX_REPLY_BYTES = 4 << 20
+#: The largest status request a responder reads (a request is the word ``status``).
+MAX_STATUS_REQUEST_BYTES = 4096
+#: The largest status answer (a node's counters as JSON) a requester reads.
+MAX_STATUS_REPLY_BYTES = 4 << 20
 
 
 class StatusResponder:
@@ -32,7 +34,7 @@ class StatusResponder:
         self._ctx = context if context is not None else zmq.Context()
         self._sock = self._ctx.socket(zmq.REP)
         self._sock.setsockopt(zmq.LINGER, 0)
-        self._sock.setsockopt(zmq.MAXMSGSIZE, MAX_REQUEST_BYTES)
+        self._sock.setsockopt(zmq.MAXMSGSIZE, MAX_STATUS_REQUEST_BYTES)
         self._sock.setsockopt(zmq.SNDTIMEO, 100)
         try:
             self._sock.bind(url)
@@ -88,7 +90,7 @@ def request_status(
     sock = ctx.socket(zmq.REQ)
     try:
         sock.setsockopt(zmq.LINGER, 0)
-        sock.setsockopt(zmq.MAXMSGSIZE, MAX_REPLY_BYTES)
+        sock.setsockopt(zmq.MAXMSGSIZE, MAX_STATUS_REPLY_BYTES)
         sock.connect(url)
         sock.send(b"status")
         if not sock.poll(max(1, int(timeout_s * 1000))):

@@ -31,6 +31,7 @@ from urllib.parse import urlsplit
 import zmq
 
 from common.wire.fragments import MAX_DATAGRAM_BYTES
+from common.wire.reply import MAX_CPM_BYTES
 
 ZMQ_GROUP = "b"  # one byte: see the module docstring
 BUILD_SCRIPT = "scripts/build-zmq-draft.sh"
@@ -370,7 +371,6 @@ def wait_readable(handles: Sequence[Any], timeout: float | None) -> list[int]:
 # -- CPM publish/subscribe (ZeroMQ PUB/SUB over TCP or IPC) ----------------------------------------
 
 CPM_TOPIC_PREFIX = b"cpm/"
-CPM_MAX_BYTES = 1 << 20
 
 
 def cpm_topic(vehicle_id: str | int) -> bytes:
@@ -430,7 +430,7 @@ class CpmSubscriber:
         self._ctx = context if context is not None else zmq.Context()
         self._sock = self._ctx.socket(zmq.SUB)
         self._sock.setsockopt(zmq.LINGER, 0)
-        self._sock.setsockopt(zmq.MAXMSGSIZE, CPM_MAX_BYTES)
+        self._sock.setsockopt(zmq.MAXMSGSIZE, MAX_CPM_BYTES)  # per message part: one CPM
         topics = [cpm_topic(v) for v in vehicles] or [CPM_TOPIC_PREFIX]
         for t in topics:
             self._sock.setsockopt(zmq.SUBSCRIBE, t)

@@ -191,7 +191,9 @@ class CloudPipeline:
         header = decoded.header
         meta = FrameMeta.from_wire(header.meta)
         t1 = time.perf_counter()
-        dets = self.model.run_cloud(decoded.features(), meta, split=header.split, history=history)
+        dets = self.model.run_cloud(
+            split_features(decoded), meta, split=header.split, history=history
+        )
         t2 = time.perf_counter()
         cpm = encode_detections(
             dets, meta, header.vehicle_id, header.capture_time, self.station, self.cpm_max_bytes
@@ -199,6 +201,20 @@ class CloudPipeline:
         t3 = time.perf_counter()
         timings = {"decompression": _ms(t0, t1), "head": _ms(t1, t2), "cpm": _ms(t2, t3)}
         return CloudOutput(header, dets, cpm, timings, decoded if keep_decoded else None)
+
+
+def split_features(decoded: DecodedFrame):
+    """A decoded frame's tensors as the model's ``SplitFeatures`` (float32, every scale 1: the
+    codec has dequantized them), ready for ``model.run_cloud``."""
+    # Lazy, like the other model imports here: the model package imports torch.
+    from common.perception.model.features import SplitFeatures
+
+    return SplitFeatures(
+        split=decoded.header.split,
+        precision=decoded.header.precision,
+        tensors=dict(decoded.tensors),
+        scales={name: 1.0 for name in decoded.tensors},
+    )
 
 
 def encode_detections(

@@ -10,7 +10,9 @@ of the process during each side.
 Accuracy: always the fidelity proxy of :mod:`common.datasets.fidelity` against the unsplit fp32 model on the
 same inputs; NDS (nuscenes-devkit) instead when a nuScenes dataroot *and* a checkpoint are given.
 
-Payloads are wire bits: the message plus one fragment header per datagram of the default size.
+Payloads are wire bits: the message plus one fragment header per datagram
+(:func:`common.wire.fragments.wire_bytes`), for datagrams of ``datagram_bytes`` (default 1400, the
+vehicle's default); the profile records that size (``source.datagram_bytes``).
 Downlink: nothing is sent here, so the profile records the CPM's size as ``downlink_payload_bits``
 and a ``c2v`` component of 0 ms marked as not measured; the latency model uses the CPM size over the
 downlink bandwidth when one is given (``bevsplit evaluate --down-mbps``); the vehicle corrects the
@@ -23,6 +25,7 @@ with the settings; ``resume=True`` continues from it when the settings match.
 from __future__ import annotations
 
 import json
+import os
 import platform
 import statistics
 import time
@@ -32,6 +35,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from common.adaptation.keys import PRECISIONS, ConfigKey, Precision
 from common.adaptation.profile import (
     AccuracyMetric,
     Component,
@@ -40,9 +44,23 @@ from common.adaptation.profile import (
     Source,
     save_profile,
 )
+from common.codec.clipping import ClipConfig
 from common.codec.compression import CompressionConfig
 from common.codec.frame import CodecConfig
+from common.datasets.fidelity import (
+    PROXY_DESCRIPTION,
+    PROXY_NAME,
+    box_agreement,
+    relative_error,
+)
+from common.perception.pipeline import CloudPipeline, VehiclePipeline
 from common.profiling.memory import peak_rss_mb, reset_peak_rss
+from common.wire.fragments import (
+    DEFAULT_DATAGRAM_BYTES,
+    check_datagram_size,
+    fragment_count,
+    wire_bytes,
+)
 
 VEHICLE_COMPONENTS = ("backbone", "clip", "quantize", "compression")
 CLOUD_COMPONENTS = ("decompression", "head", "cpm")
@@ -84,7 +102,7 @@ class ProfileSettings:
     model: str = "nano"
     checkpoint: str | None = None
     splits: tuple[int, ...] = (1, 2, 3, 4, 5)
-    precisions: tuple[str, ...] = ("fp32", "fp16", "fp8")
+    precisions: tuple[Precision, ...] = PRECISIONS
     codec: str = "zstd"
     level: int | None = None
     clip: tuple[float, float] | None = (10.0, 90.0)
@@ -95,6 +113,7 @@ class ProfileSettings:
     data: str = "synthetic"
     dataroot: str | None = None
     seed: int = 0
+    datagram_bytes: int = DEFAULT_DATAGRAM_BYTES  # the payloads' wire bits assume this size
 
     def __post_init__(self) -> None:
         if self.frames < 1:
@@ -109,11 +128,15 @@ class ProfileSettings:
             raise ProfilerError("--data nuscenes needs --dataroot")
         if self.device not in ("cpu", "cuda"):
             raise ProfilerError(f"--device must be cpu or cuda, got {self.device!r}")
-        bad = [p for p in self.precisions if p not in ("fp32", "fp16", "fp8")]
+        bad = [p for p in self.precisions if p not in PRECISIONS]
         if bad or not self.precisions:
             raise ProfilerError(
-                f"--precisions: expected fp32, fp16, fp8, got {list(self.precisions)}"
+                f"--precisions: expected {', '.join(PRECISIONS)}, got {list(self.precisions)}"
             )
+        try:
+            check_datagram_size(self.datagram_bytes)
+        except ValueError as exc:
+            raise ProfilerError(f"--datagram-bytes: {exc}") from None
 
     @property
     def uses_nds(self) -> bool:
@@ -138,7 +161,7 @@ class Measurement:
     """Raw per-frame numbers of one configuration."""
 
     split: int
-    precision: str
+    precision: Precision
     ms: dict[str, list[float]] = field(default_factory=dict)
     payload_bits: list[float] = field(default_factory=list)
     cpm_bits: list[float] = field(default_factory=list)
@@ -149,8 +172,8 @@ class Measurement:
     nds: float | None = None
 
     @property
-    def key(self) -> str:
-        return f"split={self.split},{self.precision}"
+    def key(self) -> ConfigKey:
+        return ConfigKey.hybrid(self.split, self.precision)
 
 
 # ------------------------------------------------------------------------------------ frames
@@ -160,7 +183,7 @@ def load_frames(settings: ProfileSettings, model: Any) -> list[Frame]:
     n = settings.frames + settings.warmup
     if settings.data == "synthetic":
         return [Frame(model.example_inputs(seed=settings.seed + i)) for i in range(n)]
-    from common.datasets.nuscenes import NuScenesSource
+    from common.datasets.nuscenes import NuScenesSource  # lazy: imports the model (torch)
 
     source = NuScenesSource(settings.dataroot, config=model.config, max_frames=n)
     frames = [Frame(f.inputs, f.sample_token) for f in source]
@@ -179,8 +202,7 @@ class Profiler:
     """Runs the pipeline configuration by configuration on a fixed set of frames."""
 
     def __init__(self, settings: ProfileSettings, model: Any, frames: Sequence[Frame]) -> None:
-        from common.perception.model import BEVHistory
-        from common.perception.pipeline import CloudPipeline, VehiclePipeline
+        from common.perception.model import BEVHistory  # lazy: torch
 
         self.settings = settings
         self.model = model
@@ -204,10 +226,8 @@ class Profiler:
         return dets, hist.prev_bev
 
     def measure(
-        self, split: int, precision: str, tick: Callable[[], None] | None = None
+        self, split: int, precision: Precision, tick: Callable[[], None] | None = None
     ) -> Measurement:
-        from common.datasets.fidelity import box_agreement, relative_error
-
         m = Measurement(split, precision, ms={c: [] for c in VEHICLE_COMPONENTS + CLOUD_COMPONENTS})
         dets_by_token = {}
         for i, frame in enumerate(self.frames):
@@ -224,8 +244,9 @@ class Profiler:
             if not warm:
                 for name, value in {**out.timings, **res.timings}.items():
                     m.ms[name].append(value)
-                m.payload_bits.append(wire_bits(len(out.frame.data)))
-                m.cpm_bits.append(float(sum(wire_bits(len(s)) for s in res.cpm)))
+                dgram = self.settings.datagram_bytes
+                m.payload_bits.append(wire_bits(len(out.frame.data), dgram))
+                m.cpm_bits.append(float(sum(wire_bits(len(s), dgram) for s in res.cpm)))
                 ref_dets, ref_bev = self.references[i]
                 m.agreement.append(
                     box_agreement(ref_dets, res.detections, AGREEMENT_K, AGREEMENT_RADIUS_M)
@@ -242,6 +263,7 @@ class Profiler:
         return m
 
     def _nds(self, dets_by_token) -> float:
+        # lazy: nuscenes-devkit (optional) and the model package (torch)
         from common.datasets.nds import evaluate_nds, load_nuscenes
         from common.datasets.nuscenes import detect_version
 
@@ -250,21 +272,15 @@ class Profiler:
         return float(evaluate_nds(nusc, dets_by_token).nds)
 
 
-def wire_bits(message_bytes: int) -> float:
-    """Bits a message puts on the wire: its bytes plus one fragment header per datagram of the
-    default size (what the link carries and the vehicle's bandwidth estimate counts)."""
-    from common.wire.fragments import DEFAULT_DATAGRAM_BYTES, HEADER_BYTES, Fragmenter
-
-    count = Fragmenter(0, DEFAULT_DATAGRAM_BYTES).count(message_bytes)
-    return (message_bytes + count * HEADER_BYTES) * 8.0
+def wire_bits(message_bytes: int, datagram_bytes: int = DEFAULT_DATAGRAM_BYTES) -> float:
+    """Bits a message puts on the wire in datagrams of ``datagram_bytes``: its bytes plus one
+    fragment header per datagram (what the link carries and the vehicle's bandwidth estimate
+    counts)."""
+    return wire_bytes(message_bytes, fragment_count(message_bytes, datagram_bytes)) * 8.0
 
 
-def _clip_config(clip: tuple[float, float] | None):
-    if clip is None:
-        return None
-    from common.codec.clipping import ClipConfig
-
-    return ClipConfig(low=clip[0], high=clip[1])
+def _clip_config(clip: tuple[float, float] | None) -> ClipConfig | None:
+    return None if clip is None else ClipConfig(low=clip[0], high=clip[1])
 
 
 # ------------------------------------------------------------------------------ to a profile
@@ -317,15 +333,13 @@ def to_config(m: Measurement) -> ConfigProfile:
 def build_profile(
     settings: ProfileSettings, measurements: Sequence[Measurement], name: str
 ) -> Profile:
-    import torch
+    import torch  # lazy: torch is heavy, and only its version is needed here
 
     if settings.uses_nds:
         metric = AccuracyMetric(
             name="NDS", description="nuScenes Detection Score (nuscenes-devkit)"
         )
     else:
-        from common.datasets.fidelity import PROXY_DESCRIPTION, PROXY_NAME
-
         metric = AccuracyMetric(
             name=PROXY_NAME,
             description=PROXY_DESCRIPTION.format(k=AGREEMENT_K, r=AGREEMENT_RADIUS_M),
@@ -344,6 +358,7 @@ def build_profile(
         device=settings.device,
         threads=settings.threads,
         codec=f"{clip} + {settings.codec}" + (f" level {settings.level}" if settings.level else ""),
+        datagram_bytes=settings.datagram_bytes,
         date=datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
     )
     return Profile(
@@ -360,8 +375,6 @@ def build_profile(
 
 
 def _cpu_count() -> int:
-    import os
-
     return os.cpu_count() or 1
 
 
@@ -391,7 +404,7 @@ def _save_partial(path: Path, settings: ProfileSettings, done: list[Measurement]
     tmp.replace(path)
 
 
-def configurations(settings: ProfileSettings) -> list[tuple[int, str]]:
+def configurations(settings: ProfileSettings) -> list[tuple[int, Precision]]:
     return [(k, q) for q in settings.precisions for k in settings.splits]
 
 
@@ -407,6 +420,7 @@ def run_profile(
 
     ``progress(total_steps)`` returns a function called once per frame processed.
     """
+    # lazy: torch and the model are heavy; settings and profiles are usable without them
     import torch
 
     from common.perception.model import build_model

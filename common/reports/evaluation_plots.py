@@ -13,6 +13,11 @@ from pathlib import Path
 import numpy as np
 
 from common.adaptation.evaluation import DYNAMIC, MIN_VIOLATIONS, EvaluationResult, static_name
+from common.adaptation.keys import ConfigKey
+
+#: The paper's two static baselines, (split=1, fp32) and (split=5, fp8).
+PAPER_HIGH = ConfigKey.hybrid(1, "fp32")
+PAPER_LOW = ConfigKey.hybrid(5, "fp8")
 
 
 def _pyplot():
@@ -29,11 +34,12 @@ def nearest(values: tuple[float, ...], target: float) -> float:
 
 
 def reference_configs(result: EvaluationResult) -> tuple[str, str]:
-    """The paper's two static baselines when present, else the most and least accurate ones."""
+    """The paper's two static baselines when present, else the most and least accurate ones
+    (the keys' strings, as in the policy names)."""
     keys = [c.key for c in result.p_array]
-    hi = "split=1,fp32" if "split=1,fp32" in keys else keys[0]
-    lo = "split=5,fp8" if "split=5,fp8" in keys else keys[-1]
-    return hi, lo
+    hi = PAPER_HIGH if PAPER_HIGH in keys else keys[0]
+    lo = PAPER_LOW if PAPER_LOW in keys else keys[-1]
+    return str(hi), str(lo)
 
 
 def plot_all(result: EvaluationResult, out_dir: Path, lat_max_ms: float = 100.0) -> list[Path]:
@@ -49,7 +55,7 @@ def plot_all(result: EvaluationResult, out_dir: Path, lat_max_ms: float = 100.0)
 def plot_selection(result: EvaluationResult, path: Path, lat_max_ms: float) -> Path:
     plt = _pyplot()
     budgets = result.budgets
-    keys = [c.key for c in result.p_array]
+    keys = [str(c.key) for c in result.p_array]
     shares = np.array(
         [[result.row(lat_max_ms, b, DYNAMIC).selection.get(k, 0.0) for k in keys] for b in budgets]
     )
@@ -84,7 +90,7 @@ def plot_accuracy_violations(result: EvaluationResult, path: Path, lat_max_ms: f
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
     for policy, label in policies:
         rows = [result.row(lat_max_ms, b, policy) for b in result.budgets]
-        ax1.plot(budgets, [r.mean_nds for r in rows], marker="o", ms=3, label=label)
+        ax1.plot(budgets, [r.mean_accuracy for r in rows], marker="o", ms=3, label=label)
         ax2.plot(budgets, [r.violations for r in rows], marker="o", ms=3, label=label)
     ax1.set_xlabel("bandwidth budget (%)")
     ax1.set_ylabel(f"mean accuracy ({metric})")
@@ -105,8 +111,8 @@ def gain_matrix(result: EvaluationResult) -> np.ndarray:
     g = np.zeros((len(result.lat_max_ms), len(result.budgets)))
     for i, lm in enumerate(result.lat_max_ms):
         for j, b in enumerate(result.budgets):
-            dyn = result.row(lm, b, DYNAMIC).mean_nds
-            base = result.row(lm, b, MIN_VIOLATIONS).mean_nds
+            dyn = result.row(lm, b, DYNAMIC).mean_accuracy
+            base = result.row(lm, b, MIN_VIOLATIONS).mean_accuracy
             g[i, j] = (dyn / base - 1.0) * 100.0 if base else np.nan
     return g
 

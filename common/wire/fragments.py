@@ -26,6 +26,10 @@ Sizes: a datagram is at most ``datagram_size`` bytes, default 1400 (a 1500-byte 
 IPv6 (40) and UDP (8) headers leaves 1452; the rest is room for ZeroMQ's group framing or a
 tunnel); never above :data:`MAX_DATAGRAM_BYTES` (8190: ZeroMQ's UDP engine
 carries at most 8192 bytes including the group name and its length byte), never below 31.
+A frame of ``L`` bytes takes :func:`fragment_count` ``= ceil(L / (datagram_size - 30))``
+datagrams and puts :func:`wire_bytes` ``= L + 30 * count`` bytes on the wire: the size the
+profiler records as a configuration's payload, the vehicle corrects it with, and the bandwidth
+estimate counts (:meth:`common.wire.reply.Arrival.goodput_mbps`).
 
 The :class:`Reassembler` takes ``receive(datagram, now)`` and ``poll(now)`` and returns events:
 :class:`FrameComplete` (the frame's bytes, byte-exact, with the arrival times of its first and
@@ -109,9 +113,38 @@ class Datagram:
     payload: memoryview
 
 
+def _ceil_div(a: int, b: int) -> int:
+    return -(-a // b)
+
+
+def check_datagram_size(datagram_size: int) -> int:
+    """``datagram_size`` if the wire format allows it (31 .. 8190 bytes); ``ValueError`` if not."""
+    if not HEADER_BYTES < datagram_size <= MAX_DATAGRAM_BYTES:
+        raise ValueError(
+            f"datagram_size must be in [{HEADER_BYTES + 1}, {MAX_DATAGRAM_BYTES}], "
+            f"got {datagram_size}"
+        )
+    return datagram_size
+
+
+def fragment_count(frame_len: int, datagram_size: int = DEFAULT_DATAGRAM_BYTES) -> int:
+    """Datagrams a frame of ``frame_len`` bytes takes with datagrams of at most
+    ``datagram_size`` bytes: ``ceil(L / (datagram_size - HEADER_BYTES))``."""
+    if not 1 <= frame_len <= MAX_FRAME_BYTES:
+        raise ValueError(f"frame length {frame_len} outside 1..{MAX_FRAME_BYTES}")
+    return _ceil_div(frame_len, check_datagram_size(datagram_size) - HEADER_BYTES)
+
+
 def fragment_size(frame_len: int, count: int) -> int:
     """Bytes in every fragment but the last (``ceil(L / c)``)."""
-    return -(-frame_len // count)
+    return _ceil_div(frame_len, count)
+
+
+def wire_bytes(frame_len: int, fragments: int, header_bytes: int = HEADER_BYTES) -> int:
+    """Bytes a frame of ``frame_len`` bytes cut into ``fragments`` datagrams puts on the wire:
+    the frame plus one fragment header per datagram. With a datagram size instead of a count:
+    ``wire_bytes(L, fragment_count(L, datagram_size))``."""
+    return frame_len + header_bytes * fragments
 
 
 def parse_datagram(data: bytes | bytearray | memoryview) -> Datagram:
@@ -135,7 +168,7 @@ def parse_datagram(data: bytes | bytearray | memoryview) -> Datagram:
         )
     if count == 0 or count > flen or index >= count:
         raise DatagramError(DropReason.BAD_COUNT, f"index {index}, count {count}, length {flen}")
-    p = -(-flen // count)
+    p = fragment_size(flen, count)
     expected = p if index < count - 1 else flen - p * (count - 1)
     if n != expected:
         raise DatagramError(
@@ -151,18 +184,17 @@ class Fragmenter:
     def __init__(self, vehicle_id: int, datagram_size: int = DEFAULT_DATAGRAM_BYTES) -> None:
         if not 0 <= vehicle_id < 1 << 32:
             raise ValueError(f"vehicle_id {vehicle_id} is not a uint32")
-        if not HEADER_BYTES < datagram_size <= MAX_DATAGRAM_BYTES:
-            raise ValueError(
-                f"datagram_size must be in [{HEADER_BYTES + 1}, {MAX_DATAGRAM_BYTES}], "
-                f"got {datagram_size}"
-            )
         self.vehicle_id = vehicle_id
-        self.datagram_size = datagram_size
+        self.datagram_size = check_datagram_size(datagram_size)
         self.max_payload = datagram_size - HEADER_BYTES
 
     def count(self, frame_len: int) -> int:
-        """Number of datagrams a frame of ``frame_len`` bytes takes."""
-        return -(-frame_len // self.max_payload)
+        """Number of datagrams a frame of ``frame_len`` bytes takes (:func:`fragment_count`)."""
+        return fragment_count(frame_len, self.datagram_size)
+
+    def wire_bytes(self, frame_len: int) -> int:
+        """Bytes a frame of ``frame_len`` bytes puts on the wire (:func:`wire_bytes`)."""
+        return wire_bytes(frame_len, self.count(frame_len))
 
     def fragment(self, frame: bytes | bytearray | memoryview, seq: int) -> list[bytes]:
         """The datagrams of one frame, in index order."""
@@ -172,12 +204,10 @@ class Fragmenter:
         """The datagrams of one frame, made one at a time (for pacing a large frame)."""
         view = memoryview(frame).cast("B")
         flen = len(view)
-        if not 1 <= flen <= MAX_FRAME_BYTES:
-            raise ValueError(f"frame length {flen} outside 1..{MAX_FRAME_BYTES}")
         if not 0 <= seq < 1 << 64:
             raise ValueError(f"seq {seq} is not a uint64")
-        count = -(-flen // self.max_payload)
-        p = -(-flen // count)
+        count = self.count(flen)  # checks 1 <= flen <= MAX_FRAME_BYTES
+        p = fragment_size(flen, count)
         pack = _HEADER.pack
         vid = self.vehicle_id
         last = count - 1

@@ -24,7 +24,8 @@ Reply fields (times in seconds on the *cloud's* clock, durations in milliseconds
 ``seq``         uint64, the sequence number of the frame or probe answered
 ``status``      :class:`ReplyStatus` (0 = ok); anything else: the cloud did not produce a CPM
 ``error``       str (at most 200 characters), empty when ok
-``cpm``         list of bin: the CPM segments (UPER), empty unless ok
+``cpm``         list of bin: the CPM segments (UPER, each at most :data:`MAX_CPM_BYTES`), empty
+                unless ok
 ``objects``     int, detections in the CPM segments
 ``arrival``     nil, or map ``first``, ``last`` (arrival times of the first and last fragment),
                 ``bytes`` (frame length), ``fragments`` (datagrams of the frame)
@@ -45,13 +46,17 @@ from typing import Any
 
 import msgpack
 
-from common.wire.fragments import HEADER_BYTES, fragment_size
+from common.wire.fragments import HEADER_BYTES, fragment_size, wire_bytes
 
 FRAME_MAGIC = b"BSFR"
 PROBE_MAGIC = b"BSPB"
 REPLY_MAGIC = b"BSRP"
 VERSION = 1
+#: The largest reply message (all its datagrams reassembled) a vehicle accepts.
 MAX_REPLY_BYTES = 1 << 20
+#: The largest CPM (UPER bytes of one message or segment): in a reply, on the CPM publish/subscribe
+#: socket (:mod:`common.net.transport`) and in the CPM decoder (:mod:`common.perception.cpm`).
+MAX_CPM_BYTES = 65535
 MAX_CPM_SEGMENTS = 64
 MAX_ERROR_CHARS = 200
 _MAX_TIMINGS = 16
@@ -105,7 +110,7 @@ class Arrival:
 
     def wire_bytes(self, header_bytes: int = HEADER_BYTES) -> int:
         """Bytes of all its datagrams: the frame plus one fragment header per datagram."""
-        return self.bytes + header_bytes * self.fragments
+        return wire_bytes(self.bytes, self.fragments, header_bytes)
 
     def first_wire_bytes(self, header_bytes: int = HEADER_BYTES) -> int:
         """Bytes of the first datagram (fragments are of equal size but the last)."""
@@ -198,6 +203,8 @@ def encode_reply(reply: Reply) -> bytes:
         raise ValueError(f"reply kind must be 'frame' or 'pong', got {reply.kind!r}")
     if len(reply.cpm) > MAX_CPM_SEGMENTS:
         raise ValueError(f"{len(reply.cpm)} CPM segments exceed {MAX_CPM_SEGMENTS}")
+    if any(len(c) > MAX_CPM_BYTES for c in reply.cpm):
+        raise ValueError(f"a CPM segment exceeds {MAX_CPM_BYTES} bytes")
     a = reply.arrival
     body = {
         "kind": reply.kind,
@@ -260,7 +267,7 @@ def decode_reply(data: bytes | bytearray | memoryview) -> Reply:
             raw=False,
             strict_map_key=True,
             max_str_len=1024,
-            max_bin_len=MAX_REPLY_BYTES,
+            max_bin_len=MAX_CPM_BYTES,  # bin values are CPM segments only
             max_array_len=MAX_CPM_SEGMENTS,
             max_map_len=32,
             max_ext_len=0,

@@ -43,8 +43,8 @@ from common.perception.cpm.station import StationState
 from common.perception.cpm.timestamp import timestamp_its_to_datetime
 from common.perception.cpm.uper_objects import Unsupported, decode_container
 from common.perception.detections import CLASS_NAMES, Detections
+from common.wire.reply import MAX_CPM_BYTES
 
-MAX_CPM_BYTES = 65535
 _CONTAINER_TYPES = {
     CONTAINER_ORIGINATING_VEHICLE: "OriginatingVehicleContainer",
     2: "OriginatingRsuContainer",

@@ -20,20 +20,20 @@ from dataclasses import dataclass, field
 
 import torch
 
+from common.adaptation.keys import PRECISIONS, Precision
 from common.perception.model.errors import ModelInputError
 
-PRECISIONS = ("fp32", "fp16", "fp8")
 FP8_MAX = 448.0
 
 
 @dataclass(frozen=True)
 class PrecisionPolicy:
-    name: str
+    name: Precision
     compute: torch.dtype
     output: torch.dtype
 
 
-POLICIES: dict[str, PrecisionPolicy] = {
+POLICIES: dict[Precision, PrecisionPolicy] = {
     "fp32": PrecisionPolicy("fp32", torch.float32, torch.float32),
     "fp16": PrecisionPolicy("fp16", torch.float16, torch.float16),
     "fp8": PrecisionPolicy("fp8", torch.bfloat16, torch.float8_e4m3fn),
@@ -54,7 +54,7 @@ class SplitFeatures:
     neck still needs (``"c3"``, ``"c4"``), each (6, C, h, w) or (B, 6, C, h, w)."""
 
     split: int
-    precision: str
+    precision: Precision
     tensors: dict[str, torch.Tensor]
     scales: dict[str, float] = field(default_factory=dict)
 
