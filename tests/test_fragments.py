@@ -23,7 +23,11 @@ from common.wire.fragments import (
     LossReason,
     Reassembler,
     ReassemblerConfig,
+    check_datagram_size,
+    fragment_count,
+    fragment_size,
     parse_datagram,
+    wire_bytes,
 )
 
 
@@ -343,3 +347,44 @@ def test_fuzz_well_formed_but_adversarial_datagrams(stream, times):
         assert r.frames_in_flight <= cfg.max_frames_in_flight
     assert r.stats.datagrams == len(stream)
     assert set(r.stats.drops) <= {reason.value for reason in DropReason}
+
+
+# ------------------------------------------------------------------------------- wire sizes
+
+
+@settings(max_examples=200, deadline=None, derandomize=True)
+@given(
+    frame_len=st.integers(1, 40_000),
+    datagram_size=st.integers(HEADER_BYTES + 1, MAX_DATAGRAM_BYTES),
+)
+def test_wire_size_is_what_the_fragmenter_puts_on_the_wire(frame_len, datagram_size):
+    frag = Fragmenter(3, datagram_size)
+    dgrams = frag.fragment(_frame(frame_len, seed=frame_len), seq=1)
+    count = fragment_count(frame_len, datagram_size)
+    assert len(dgrams) == count == frag.count(frame_len)
+    assert sum(map(len, dgrams)) == wire_bytes(frame_len, count) == frag.wire_bytes(frame_len)
+    assert max(map(len, dgrams)) <= datagram_size
+    assert len(dgrams[0]) - HEADER_BYTES == fragment_size(frame_len, count)
+
+
+def test_wire_size_examples():
+    # 1400-byte datagrams carry 1370 payload bytes: 200 kB take 146 datagrams.
+    assert fragment_count(200_000) == 146 == fragment_count(200_000, DEFAULT_DATAGRAM_BYTES)
+    assert wire_bytes(200_000, 146) == 200_000 + 30 * 146
+    assert fragment_count(1370) == 1 and fragment_count(1371) == 2
+    # Bigger datagrams: fewer headers for the same frame.
+    assert fragment_count(200_000, 8190) == 25
+    assert wire_bytes(200_000, fragment_count(200_000, 8190)) < wire_bytes(200_000, 146)
+    assert wire_bytes(10, 1, header_bytes=0) == 10
+
+
+def test_wire_size_refuses_what_the_format_cannot_carry():
+    for bad in (HEADER_BYTES, MAX_DATAGRAM_BYTES + 1):
+        with pytest.raises(ValueError, match="datagram_size must be in"):
+            fragment_count(100, bad)
+        with pytest.raises(ValueError, match="datagram_size must be in"):
+            Fragmenter(1, bad)
+    assert check_datagram_size(HEADER_BYTES + 1) == HEADER_BYTES + 1
+    for bad in (0, 1 << 32):
+        with pytest.raises(ValueError, match="frame length"):
+            fragment_count(bad)

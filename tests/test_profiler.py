@@ -16,7 +16,9 @@ from common.profiling.profiler import (
     parse_splits,
     partial_path,
     run_profile,
+    wire_bits,
 )
+from common.wire.fragments import fragment_count
 
 runner = CliRunner()
 
@@ -73,6 +75,7 @@ def test_profile_of_the_test_model(test_profile):
     prof = load_profile(test_profile)
     assert prof.source.kind == "measurement" and "test" in prof.source.model
     assert prof.source.threads == 1 and prof.source.date
+    assert prof.source.datagram_bytes == 1400  # the size the payloads' wire bits assume
     assert prof.accuracy_metric.name == "proxy:box-agreement"
     assert [str(c.key) for c in prof.configs] == [
         f"split={k},{q}" for q in ("fp32", "fp16", "fp8") for k in range(1, 6)
@@ -160,6 +163,33 @@ def test_resume_continues_where_it_stopped(tmp_path, monkeypatch):
     partial_path(out).write_text(json.dumps({"settings": {"model": "nano"}, "done": []}))
     with pytest.raises(ProfilerError, match="made with other settings"):
         run_profile(settings, out, resume=True)
+
+
+def test_wire_bits_count_one_header_per_datagram_of_the_given_size():
+    assert wire_bits(1370) == (1370 + 30) * 8.0
+    assert wire_bits(1371) == (1371 + 60) * 8.0
+    assert wire_bits(1371, 8190) == (1371 + 30) * 8.0
+    assert wire_bits(200_000, 600) == (200_000 + 30 * fragment_count(200_000, 600)) * 8.0
+    with pytest.raises(ProfilerError, match="--datagram-bytes"):
+        ProfileSettings(datagram_bytes=30)
+
+
+def test_the_profile_records_the_datagram_size_its_payloads_assume(tmp_path):
+    def run(dgram):
+        settings = ProfileSettings(
+            model="test", splits=(2,), precisions=("fp16",), frames=1, warmup=0,
+            datagram_bytes=dgram,
+        )  # fmt: skip
+        prof = run_profile(settings, tmp_path / f"d{dgram}.json")
+        assert load_profile(tmp_path / f"d{dgram}.json").source.datagram_bytes == dgram
+        return prof.configs[0].payload_bits
+
+    big, small = run(1400), run(200)
+    assert small > big
+    # Both are the wire bits of one and the same frame length, at their own datagram size.
+    approx = int(big // 8)
+    lengths = [n for n in range(approx - 30 * (approx // 1370 + 2), approx) if wire_bits(n) == big]
+    assert lengths and any(wire_bits(n, 200) == small for n in lengths)
 
 
 def test_cli_errors(tmp_path):

@@ -9,8 +9,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.wire.fragments import Fragmenter, FrameComplete, Reassembler
+from common.net import status, transport
+from common.perception import cpm
+from common.wire.fragments import Fragmenter, FrameComplete, Reassembler, fragment_count, wire_bytes
 from common.wire.reply import (
+    MAX_CPM_BYTES,
     MAX_REPLY_BYTES,
     REPLY_MAGIC,
     Arrival,
@@ -141,6 +144,35 @@ def test_encoder_refuses_what_the_decoder_would():
         encode_reply(_reply(kind="other"))
     with pytest.raises(ValueError, match="segments"):
         encode_reply(_reply(cpm=(b"x",) * 65))
+    with pytest.raises(ValueError, match=f"exceeds {MAX_CPM_BYTES} bytes"):
+        encode_reply(_reply(cpm=(b"x" * (MAX_CPM_BYTES + 1),)))
+
+
+def test_a_cpm_segment_is_bounded_by_the_cpm_limit():
+    ok = _reply(cpm=(b"x" * MAX_CPM_BYTES,))
+    assert decode_reply(encode_reply(ok)) == ok
+    body = _body(cpm=[b"x" * (MAX_CPM_BYTES + 1)])
+    with pytest.raises(ReplyError) as info:
+        decode_reply(_raw(body))
+    assert info.value.reason == "bad_msgpack"
+    assert MAX_CPM_BYTES < MAX_REPLY_BYTES
+
+
+def test_limits_have_one_name_each():
+    assert cpm.MAX_CPM_BYTES is MAX_CPM_BYTES == 65535  # one CPM, wherever it is bounded
+    assert transport.MAX_CPM_BYTES is MAX_CPM_BYTES
+    assert not hasattr(transport, "CPM_MAX_BYTES")
+    # A status message is not a reply: its bounds have names of their own.
+    assert not hasattr(status, "MAX_REPLY_BYTES") and not hasattr(status, "MAX_REQUEST_BYTES")
+    assert status.MAX_STATUS_REPLY_BYTES == 4 << 20 and status.MAX_STATUS_REQUEST_BYTES == 4096
+    assert MAX_REPLY_BYTES == 1 << 20
+
+
+def test_arrival_wire_bytes_is_the_wire_size_function():
+    for n in (1, 1370, 1371, 14_000, 200_000):
+        k = fragment_count(n)
+        a = Arrival(0.0, 1.0, n, k)
+        assert a.wire_bytes() == wire_bytes(n, k) == Fragmenter(0).wire_bytes(n)
 
 
 @settings(max_examples=300, deadline=None, derandomize=True)

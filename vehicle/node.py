@@ -429,7 +429,7 @@ class VehicleNode:
             out = summarize((json.loads(line) for line in f if line.strip()), s.lat_max_ms)
         out["node"] = self.status_report()
         out["estimates"] = {
-            k: {
+            str(k): {
                 "local_ms": c.local_ms,
                 "cloud_ms": c.cloud_ms,
                 "downlink_ms": c.downlink_ms,

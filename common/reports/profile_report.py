@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from common.adaptation.keys import PRECISIONS
 from common.adaptation.profile import ConfigProfile, Profile
 
 
@@ -39,7 +40,7 @@ def table_rows(profile: Profile) -> tuple[list[str], list[list[str]]]:
         ]
         total = sum(v for v in parts if v is not None)
         rows.append(
-            [c.key + ("" if c.enabled else " (off)")]
+            [str(c.key) + ("" if c.enabled else " (off)")]
             + ["-" if v is None else f"{v:.1f}" for v in parts]
             + [
                 f"{total:.1f}",
@@ -83,7 +84,7 @@ def plot_profile(profile: Profile, path: Path) -> Path:
     fig, ax = plt.subplots(figsize=(7.5, 4.2))
     ax2 = ax.twinx()
     colors = {"fp32": "tab:blue", "fp16": "tab:orange", "fp8": "tab:green"}
-    for q in ("fp32", "fp16", "fp8"):
+    for q in PRECISIONS:
         cs: list[ConfigProfile] = sorted(
             (c for c in profile.configs if c.mode == "hybrid" and c.precision == q),
             key=lambda c: c.split or 0,
