@@ -146,6 +146,8 @@ def evaluate(
     plots: bool = typer.Option(True, "--plots/--no-plots", help="Write the PNG figures."),
 ) -> None:
     """The paper's trace-based evaluation: dynamic vs static policies over (lat_max, budget)."""
+    # Lazy: the console script mounts every command; the evaluation's modules (numpy, pydantic,
+    # rich's progress) load only when this command runs (they double the start-up time).
     from rich.progress import track
 
     from common.adaptation.evaluation import DEFAULT_BUDGETS, DEFAULT_LAT_MAX_MS

@@ -41,7 +41,9 @@ from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
+import lz4.block
 import numpy as np
+import zstandard
 
 CODECS: tuple[str, ...] = ("none", "zlib", "zstd", "lz4")
 FILTERS: tuple[str, ...] = ("none", "shuffle")
@@ -138,8 +140,6 @@ def _compress_one(codec: str, level: int | None, data: memoryview, cctx: object 
         if cctx is None:
             cctx = _zstd_compressor(level)
         return cctx.compress(data)  # type: ignore[attr-defined]
-    import lz4.block
-
     if level is None or level == 0:
         return lz4.block.compress(data, store_size=False)
     if level > 0:
@@ -150,8 +150,6 @@ def _compress_one(codec: str, level: int | None, data: memoryview, cctx: object 
 
 
 def _zstd_compressor(level: int | None):
-    import zstandard
-
     return zstandard.ZstdCompressor(
         level=ZSTD_DEFAULT_LEVEL if level is None else level, write_content_size=True
     )
@@ -172,8 +170,6 @@ def decompress_chunk(codec: str, data: bytes | memoryview, raw_size: int) -> byt
                     f"zlib chunk does not decompress to exactly its declared {raw_size} bytes"
                 )
         elif codec == "zstd":
-            import zstandard
-
             declared = zstandard.frame_content_size(data)
             if declared != raw_size:
                 raise CompressionError(
@@ -181,8 +177,6 @@ def decompress_chunk(codec: str, data: bytes | memoryview, raw_size: int) -> byt
                 )
             out = zstandard.ZstdDecompressor().decompress(data, max_output_size=raw_size)
         elif codec == "lz4":
-            import lz4.block
-
             out = lz4.block.decompress(data, uncompressed_size=raw_size)
         else:
             raise CompressionError(f"unknown codec {codec!r}")

@@ -263,7 +263,7 @@ class CodecConfig:
 
 
 def _as_float32(name: str, tensor: Any, scale: float) -> np.ndarray:
-    import torch
+    import torch  # lazy: the codec loads without torch (the cloud's protocol peeks at frames)
 
     t = torch.as_tensor(tensor).detach().cpu()
     if not t.is_floating_point():

@@ -89,7 +89,7 @@ def quantize(
     arr = np.ascontiguousarray(x, dtype=np.float32)
     if precision == "fp32":
         return Quantized(arr, "float32", 1.0)
-    import torch
+    import torch  # lazy: the codec loads without torch (the cloud's protocol peeks at frames)
 
     t = torch.from_numpy(arr)
     if precision == "fp16":
@@ -114,7 +114,7 @@ def fp8_to_float32(bits: np.ndarray, scale: float = 1.0) -> np.ndarray:
     A 256-entry table made with torch's own conversion and float32 multiply, then one gather:
     the same values as ``t.float() * scale`` (NaN patterns give NaN), about 2.5x faster.
     """
-    import torch
+    import torch  # lazy: the codec loads without torch (the cloud's protocol peeks at frames)
 
     lut = torch.arange(256, dtype=torch.uint8).view(torch.float8_e4m3fn).float()
     if scale != 1.0:
@@ -127,7 +127,7 @@ def dequantize(raw: bytearray | memoryview, dtype: str, shape: tuple[int, ...], 
 
     ``raw`` should be writable (a ``bytearray``) so that no copy is needed for float32.
     """
-    import torch
+    import torch  # lazy: the codec loads without torch (the cloud's protocol peeks at frames)
 
     if dtype not in ITEMSIZE:
         raise QuantizationError(f"unknown wire dtype {dtype!r}")

@@ -33,7 +33,9 @@ from common.codec.frame import (
     FrameDecoder,
     FrameEncoder,
     FrameHeader,
+    FrameLimits,
 )
+from common.perception.cpm import StationState, encode_cpm
 from common.perception.detections import Detections
 
 #: Default geodetic origin of the map frame: the paper's stationary V2X receiver in Kirchberg,
@@ -61,8 +63,6 @@ def station_from_meta(
 ):
     """The CPM station state of a frame: geodetic position and heading from its ego pose, the
     reference time from ``capture_time`` (UNIX seconds; ``ValueError`` before 2004, the ITS epoch)."""
-    from common.perception.cpm import StationState
-
     cfg = config or StationConfig()
     east, north, up = (float(v) for v in meta.ego2global_translation[:3])
     w, x, y, z = (float(v) for v in meta.ego2global_rotation[:4])
@@ -184,7 +184,7 @@ class CloudPipeline:
     def process(
         self, data: bytes, *, history: Any = None, keep_decoded: bool = False
     ) -> CloudOutput:
-        from common.perception.model import FrameMeta
+        from common.perception.model import FrameMeta  # lazy: the model package imports torch
 
         t0 = time.perf_counter()
         decoded = self.decoder.decode(data)
@@ -206,8 +206,7 @@ class CloudPipeline:
 def split_features(decoded: DecodedFrame):
     """A decoded frame's tensors as the model's ``SplitFeatures`` (float32, every scale 1: the
     codec has dequantized them), ready for ``model.run_cloud``."""
-    # Lazy, like the other model imports here: the model package imports torch.
-    from common.perception.model.features import SplitFeatures
+    from common.perception.model.features import SplitFeatures  # lazy: torch
 
     return SplitFeatures(
         split=decoded.header.split,
@@ -225,16 +224,12 @@ def encode_detections(
     station: StationConfig | None = None,
     max_bytes: int | None = None,
 ) -> list[bytes]:
-    from common.perception.cpm import encode_cpm
-
     state = station_from_meta(meta, station_id, capture_time, station)
     return encode_cpm(dets, state, max_bytes=max_bytes)
 
 
 def allowed_shapes(model: Any):
     """FrameLimits that accept exactly the tensors ``model`` expects at every split."""
-    from common.codec.frame import FrameLimits
-
     shapes: dict[tuple[int, str], tuple[int, ...]] = {}
     cams = model.config.num_cams
     for k in range(1, model.num_blocks + 1):
