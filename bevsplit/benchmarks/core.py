@@ -42,7 +42,7 @@ def run(json_out: Path | None = None, repeats: int = 5) -> list[dict]:
         "opt_par, random bandwidth 0-60 Mbit/s, lat_max 100 ms": [
             (p_array, b, None, 100.0) for b in bws
         ],
-        "opt_par, worst case (no configuration fits: scans all 15)": [
+        f"opt_par, worst case (no configuration fits: scans all {len(p_array)})": [
             (p_array, b, None, 1.0) for b in bws
         ],
         "opt_par, best case (first configuration fits)": [(p_array, 1e4, None, 1e4)] * 10_000,
@@ -53,6 +53,7 @@ def run(json_out: Path | None = None, repeats: int = 5) -> list[dict]:
             {"benchmark": name, "median": med, "best": best, "unit": "us/call", "target": "< 20"}
         )
 
+    policies = len(p_array) + 2  # dynamic, static-min-violations and one static per configuration
     for estimator in ("oracle", "harmonic"):
         times = []
         for _ in range(repeats):
@@ -62,7 +63,8 @@ def run(json_out: Path | None = None, repeats: int = 5) -> list[dict]:
         cells = len(DEFAULT_LAT_MAX_MS) * len(DEFAULT_BUDGETS)
         rows.append(
             {
-                "benchmark": f"default grid ({cells} cells x {len(trace)} steps x 17 policies), {estimator}",
+                "benchmark": f"default grid ({cells} cells x {len(trace)} steps x {policies} "
+                f"policies), {estimator}",
                 "median": statistics.median(times),
                 "best": min(times),
                 "unit": "s",
