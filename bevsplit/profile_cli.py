@@ -52,6 +52,11 @@ def profile(
         None, "--dataroot", help="nuScenes dataroot (with --data nuscenes)."
     ),
     seed: int = typer.Option(0, "--seed", help="Seed of the synthetic inputs."),
+    datagram_bytes: int = typer.Option(
+        1400,
+        "--datagram-bytes",
+        help="Datagram size the payloads' wire bits assume (the vehicle's --datagram-size).",
+    ),
     out: Path | None = typer.Option(None, "--out", help="Profile JSON to write."),
     name: str | None = typer.Option(
         None, "--name", help="Profile name (default: the file's stem)."
@@ -107,6 +112,7 @@ def profile(
             data=data,
             dataroot=str(dataroot) if dataroot else None,
             seed=seed,
+            datagram_bytes=datagram_bytes,
         )
         with Progress(
             "[progress.description]{task.description}",

@@ -281,6 +281,15 @@ def test_crafted_headers_are_refused_with_a_reason(mutate, reason):
     assert _reasons(_frame(header, payload), FrameDecoder()) == reason
 
 
+def test_errors_quote_a_crafted_header_bounded():
+    header, payload = _valid_header_and_payload()
+    header["precision"] = "fp" + "9" * 30_000
+    with pytest.raises(FrameDecodeError) as info:
+        FrameDecoder().decode(_frame(header, payload))
+    assert info.value.reason == "header_field" and "precision must be one of" in str(info.value)
+    assert len(str(info.value)) < 400 and "characters)" in str(info.value)
+
+
 def test_prefix_checks():
     header, payload = _valid_header_and_payload()
     good = _frame(header, payload)

@@ -148,6 +148,13 @@ def test_encoder_refuses_what_the_decoder_would():
         encode_reply(_reply(cpm=(b"x" * (MAX_CPM_BYTES + 1),)))
 
 
+def test_errors_quote_a_crafted_reply_bounded():
+    with pytest.raises(ReplyError) as info:
+        decode_reply(_raw(_body(kind="k" * 1000)))
+    assert info.value.reason == "bad_field" and "kind must be" in str(info.value)
+    assert len(str(info.value)) < 400 and "characters)" in str(info.value)
+
+
 def test_a_cpm_segment_is_bounded_by_the_cpm_limit():
     ok = _reply(cpm=(b"x" * MAX_CPM_BYTES,))
     assert decode_reply(encode_reply(ok)) == ok

@@ -78,7 +78,7 @@ from typing import Any, Protocol
 import msgpack
 import numpy as np
 
-from common.adaptation.keys import PRECISIONS
+from common.adaptation.keys import PRECISIONS, Precision
 from common.codec.clipping import ClipConfig, ClipError, clip, clip_thresholds
 from common.codec.compression import (
     CODECS,
@@ -196,7 +196,7 @@ class FrameHeader:
     capture_time: float
     send_time: float
     split: int
-    precision: str
+    precision: Precision
     codec: str
     level: int | None
     filter: str
@@ -454,7 +454,12 @@ class FrameEncoder:
 # Decoding
 
 
+_MAX_DETAIL_CHARS = 240  # an error quotes network data, bounded
+
+
 def _fail(reason: str, detail: str) -> FrameDecodeError:
+    if len(detail) > _MAX_DETAIL_CHARS:
+        detail = f"{detail[:_MAX_DETAIL_CHARS]}... ({len(detail)} characters)"
     return FrameDecodeError(reason, detail)
 
 
@@ -540,7 +545,7 @@ def parse_header(
     capture_t = _float(h, "capture_t", "")
     send_t = _float(h, "send_t", "")
     split = _int(h, "split", 0, limits.max_split, "")
-    precision = _str_choice(h, "precision", PRECISIONS)
+    precision: Precision = _str_choice(h, "precision", PRECISIONS)  # type: ignore[assignment]
     codec = _str_choice(h, "codec", CODECS)
     level = h["level"]
     if level is not None and (not isinstance(level, int) or isinstance(level, bool)):

@@ -232,7 +232,12 @@ def encode_reply(reply: Reply) -> bytes:
     return out
 
 
+_MAX_DETAIL_CHARS = 240  # an error quotes network data, bounded
+
+
 def _fail(reason: str, detail: str) -> ReplyError:
+    if len(detail) > _MAX_DETAIL_CHARS:
+        detail = f"{detail[:_MAX_DETAIL_CHARS]}... ({len(detail)} characters)"
     return ReplyError(reason, detail)
 
 
