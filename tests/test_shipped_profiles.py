@@ -20,6 +20,7 @@ def test_provenance(nano):
     assert src.model.startswith("nano") and "random weights" in src.model
     assert src.threads == 1 and src.device == "cpu" and src.date and src.hardware
     assert "zstd" in src.codec and "clip" in src.codec
+    assert src.datagram_bytes == 1400  # the payloads are wire bits of 1400-byte datagrams
     assert nano.accuracy_metric.name.startswith("proxy:")  # random weights: never NDS
 
 

@@ -130,8 +130,8 @@ class ConfigProfile(_Strict):
 
     @property
     def key(self) -> ConfigKey:
-        """The configuration's key (``str``: ``split=S,fpQ`` or ``onboard,fpQ``, the name used in
-        reports and policies)."""
+        """The configuration's identity; ``str(key)`` is ``split=S,fpQ`` or ``onboard,fpQ``, the
+        name used in reports and policies."""
         return ConfigKey(self.split, self.precision)
 
     def _stage_sum(self, stage: str) -> tuple[float, float | None]:
