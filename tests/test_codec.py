@@ -39,6 +39,7 @@ from common.codec.frame import (
     parse_header,
 )
 from common.codec.quantization import FP8_E4M3_MAX, FP16_MAX, fp8_to_float32, quantize
+from common.perception.pipeline import split_features
 
 KEY = b"k" * 32
 META = {"scene": "synthetic", "timestamp_us": 1_700_000_000_000_000, "ego": [0.0, 1.0, 2.0]}
@@ -280,6 +281,15 @@ def test_crafted_headers_are_refused_with_a_reason(mutate, reason):
     assert _reasons(_frame(header, payload), FrameDecoder()) == reason
 
 
+def test_errors_quote_a_crafted_header_bounded():
+    header, payload = _valid_header_and_payload()
+    header["precision"] = "fp" + "9" * 30_000
+    with pytest.raises(FrameDecodeError) as info:
+        FrameDecoder().decode(_frame(header, payload))
+    assert info.value.reason == "header_field" and "precision must be one of" in str(info.value)
+    assert len(str(info.value)) < 400 and "characters)" in str(info.value)
+
+
 def test_prefix_checks():
     header, payload = _valid_header_and_payload()
     good = _frame(header, payload)
@@ -401,7 +411,7 @@ def test_round_trip_real_activations(model_and_inputs, precision, split):
         dec = FrameDecoder().decode(frame.data)
         assert (dec.header.codec, dec.header.filter) == (codec, filt)
         assert FrameMeta.from_wire(dec.header.meta).to_wire() == meta
-        back = dec.features()
+        back = split_features(dec)
         assert back.split == split and back.precision == precision
         assert list(back.tensors) == list(feats.tensors)
         for entry in dec.header.tensors:

@@ -20,11 +20,12 @@ def test_provenance(nano):
     assert src.model.startswith("nano") and "random weights" in src.model
     assert src.threads == 1 and src.device == "cpu" and src.date and src.hardware
     assert "zstd" in src.codec and "clip" in src.codec
+    assert src.datagram_bytes == 1400  # the payloads are wire bits of 1400-byte datagrams
     assert nano.accuracy_metric.name.startswith("proxy:")  # random weights: never NDS
 
 
 def test_covers_splits_1_to_5_at_three_precisions(nano):
-    keys = {c.key for c in nano.active()}
+    keys = {str(c.key) for c in nano.active()}
     assert keys == {f"split={k},{q}" for k in range(1, 6) for q in ("fp32", "fp16", "fp8")}
     for c in nano.configs:
         assert [x.name for x in c.components] == [*VEHICLE_COMPONENTS, *CLOUD_COMPONENTS, "c2v"]

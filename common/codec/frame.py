@@ -78,6 +78,7 @@ from typing import Any, Protocol
 import msgpack
 import numpy as np
 
+from common.adaptation.keys import PRECISIONS, Precision
 from common.codec.clipping import ClipConfig, ClipError, clip, clip_thresholds
 from common.codec.compression import (
     CODECS,
@@ -91,7 +92,6 @@ from common.codec.compression import (
 )
 from common.codec.quantization import (
     ITEMSIZE,
-    PRECISIONS,
     WIRE_DTYPES,
     QuantizationError,
     choose_scale,
@@ -196,7 +196,7 @@ class FrameHeader:
     capture_time: float
     send_time: float
     split: int
-    precision: str
+    precision: Precision
     codec: str
     level: int | None
     filter: str
@@ -237,19 +237,11 @@ class EncodedFrame:
 
 @dataclass(frozen=True)
 class DecodedFrame:
+    """A verified, decoded frame. The model's view of it (``SplitFeatures``) is made in the
+    perception layer: :func:`common.perception.pipeline.split_features`."""
+
     header: FrameHeader
     tensors: dict[str, Any]  # name -> float32 torch tensor, in the frame's order
-
-    def features(self):
-        """The tensors as ``common.perception.model.SplitFeatures`` (float32, scales 1)."""
-        from common.perception.model import SplitFeatures
-
-        return SplitFeatures(
-            split=self.header.split,
-            precision=self.header.precision,
-            tensors=dict(self.tensors),
-            scales={name: 1.0 for name in self.tensors},
-        )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -271,7 +263,7 @@ class CodecConfig:
 
 
 def _as_float32(name: str, tensor: Any, scale: float) -> np.ndarray:
-    import torch
+    import torch  # lazy: the codec loads without torch (the cloud's protocol peeks at frames)
 
     t = torch.as_tensor(tensor).detach().cpu()
     if not t.is_floating_point():
@@ -462,7 +454,12 @@ class FrameEncoder:
 # Decoding
 
 
+_MAX_DETAIL_CHARS = 240  # an error quotes network data, bounded
+
+
 def _fail(reason: str, detail: str) -> FrameDecodeError:
+    if len(detail) > _MAX_DETAIL_CHARS:
+        detail = f"{detail[:_MAX_DETAIL_CHARS]}... ({len(detail)} characters)"
     return FrameDecodeError(reason, detail)
 
 
@@ -548,7 +545,7 @@ def parse_header(
     capture_t = _float(h, "capture_t", "")
     send_t = _float(h, "send_t", "")
     split = _int(h, "split", 0, limits.max_split, "")
-    precision = _str_choice(h, "precision", PRECISIONS)
+    precision: Precision = _str_choice(h, "precision", PRECISIONS)  # type: ignore[assignment]
     codec = _str_choice(h, "codec", CODECS)
     level = h["level"]
     if level is not None and (not isinstance(level, int) or isinstance(level, bool)):

@@ -25,8 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-PRECISIONS: tuple[str, ...] = ("fp32", "fp16", "fp8")
-WIRE_DTYPES: dict[str, str] = {"fp32": "float32", "fp16": "float16", "fp8": "float8_e4m3fn"}
+from common.adaptation.keys import PRECISIONS, Precision
+
+WIRE_DTYPES: dict[Precision, str] = {"fp32": "float32", "fp16": "float16", "fp8": "float8_e4m3fn"}
 ITEMSIZE: dict[str, int] = {"float32": 4, "float16": 2, "float8_e4m3fn": 1}
 FP16_MAX = 65504.0
 FP8_E4M3_MAX = 448.0
@@ -49,12 +50,12 @@ class Quantized:
         return memoryview(self.data.reshape(-1).view(np.uint8))
 
 
-def check_precision(precision: str) -> str:
-    if precision not in WIRE_DTYPES:
+def check_precision(precision: str) -> Precision:
+    if precision not in PRECISIONS:
         raise QuantizationError(
             f"unknown precision {precision!r}; expected one of {', '.join(PRECISIONS)}"
         )
-    return precision
+    return precision  # type: ignore[return-value]
 
 
 def choose_scale(precision: str, low: float, high: float) -> float:
@@ -88,7 +89,7 @@ def quantize(
     arr = np.ascontiguousarray(x, dtype=np.float32)
     if precision == "fp32":
         return Quantized(arr, "float32", 1.0)
-    import torch
+    import torch  # lazy: the codec loads without torch (the cloud's protocol peeks at frames)
 
     t = torch.from_numpy(arr)
     if precision == "fp16":
@@ -113,7 +114,7 @@ def fp8_to_float32(bits: np.ndarray, scale: float = 1.0) -> np.ndarray:
     A 256-entry table made with torch's own conversion and float32 multiply, then one gather:
     the same values as ``t.float() * scale`` (NaN patterns give NaN), about 2.5x faster.
     """
-    import torch
+    import torch  # lazy: the codec loads without torch (the cloud's protocol peeks at frames)
 
     lut = torch.arange(256, dtype=torch.uint8).view(torch.float8_e4m3fn).float()
     if scale != 1.0:
@@ -126,7 +127,7 @@ def dequantize(raw: bytearray | memoryview, dtype: str, shape: tuple[int, ...], 
 
     ``raw`` should be writable (a ``bytearray``) so that no copy is needed for float32.
     """
-    import torch
+    import torch  # lazy: the codec loads without torch (the cloud's protocol peeks at frames)
 
     if dtype not in ITEMSIZE:
         raise QuantizationError(f"unknown wire dtype {dtype!r}")
