@@ -3,9 +3,10 @@
 A vehicle's queue holds at most ``depth`` frames; a new frame pushes out the vehicle's oldest
 (*superseded*: a newer perception frame is worth more), so a vehicle sending faster than the cloud
 computes only ever delays itself. Vehicles with waiting frames take turns, one frame each, so one
-busy or malicious vehicle cannot starve the others. A frame that has waited longer than
-``max_wait_s`` since its last fragment arrived is *stale* and handed back instead of run: its
-vehicle's deadline has passed and computing it would only delay the next.
+busy or malicious vehicle cannot starve the others. A frame is *stale* from ``max_wait_s`` after
+its last fragment arrived: it is handed back instead of run (by :meth:`FairQueue.pop` or
+:meth:`FairQueue.expire`, at :meth:`FairQueue.next_deadline`), as its vehicle's deadline has passed
+and computing it would only delay the next.
 """
 
 from __future__ import annotations
@@ -43,6 +44,14 @@ class FairQueue:
         q = self._queues.get(vehicle_id)
         return len(q) if q else 0
 
+    def deadline(self, job: Job) -> float:
+        """When ``job`` becomes stale."""
+        return job.last_arrival + self.max_wait_s
+
+    def next_deadline(self) -> float | None:
+        """When the next waiting frame becomes stale (None: nothing waits)."""
+        return min((self.deadline(j) for q in self._queues.values() for j in q), default=None)
+
     def push(self, job: Job) -> list[Job]:
         """Queue ``job``; returns the frames it superseded (the vehicle's oldest, if full)."""
         q = self._queues.setdefault(job.vehicle_id, deque())
@@ -52,15 +61,22 @@ class FairQueue:
         q.append(job)
         return out
 
-    def pop(self, now: float) -> tuple[Job | None, list[Job]]:
-        """The next frame to run (round-robin over vehicles) and the stale frames dropped."""
+    def expire(self, now: float) -> list[Job]:
+        """Take out and return the frames stale at ``now`` (at or after their deadline)."""
         stale: list[Job] = []
         for vid in list(self._queues):
             q = self._queues[vid]
-            while q and now - q[0].last_arrival > self.max_wait_s:
-                stale.append(q.popleft())
+            if any(self.deadline(j) <= now for j in q):
+                stale.extend(j for j in q if self.deadline(j) <= now)
+                q = deque(j for j in q if self.deadline(j) > now)
+                self._queues[vid] = q
             if not q:
                 del self._queues[vid]
+        return stale
+
+    def pop(self, now: float) -> tuple[Job | None, list[Job]]:
+        """The next frame to run (round-robin over vehicles) and the stale frames dropped."""
+        stale = self.expire(now)
         if not self._queues:
             return None, stale
         vid, q = next(iter(self._queues.items()))

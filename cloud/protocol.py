@@ -1,0 +1,535 @@
+"""The cloud node's protocol (sans-IO): datagrams in, reply datagrams, events and a timer out.
+
+:class:`CloudProtocol` holds every rule of the cloud's side of the wire and nothing of its I/O, in
+aioquic's style: the driver feeds it ``receive_datagram(data, addr, now)``, sends what
+``datagrams_to_send(now)`` returns, calls ``handle_timer(now)`` when ``get_timer()`` says, and acts
+on ``next_event()`` (:mod:`cloud.events`). Compute stays outside: a :class:`~cloud.events.ComputeFrame`
+asks for one frame when a compute slot is free, and the driver hands the outcome back with
+:meth:`CloudProtocol.frame_computed` (a :class:`ComputeResult`) or :meth:`CloudProtocol.frame_failed`
+(a :class:`FailureKind`). So the same protocol can drive the torch model, an emulated one or a
+simulator's virtual clock.
+
+A datagram goes through four steps, in this order:
+
+1. *parse*: the fragment header alone (:func:`common.wire.fragments.parse_datagram`); no state;
+2. *verify*: the key policy (with keys configured, a vehicle without one is dropped
+   ``unknown_vehicle``). This is the one place where a datagram may be refused before any
+   per-vehicle state is looked up or created;
+3. *admit*: the vehicle's slot (at most ``max_vehicles``; a silent one gives its slot up after
+   ``vehicle_idle_s``), else ``too_many_vehicles``;
+4. *reassemble*: the vehicle's own :class:`~common.wire.fragments.Reassembler` (its own memory
+   bound). A complete message is a probe (answered at once with a pong), a frame (queued in the
+   :class:`~cloud.scheduler.FairQueue`: round-robin over vehicles, ``queue_depth`` frames each, the
+   oldest *superseded*, *stale* after ``max_wait_s``) or something else (counted and dropped).
+
+Every frame gets one reply, to the address its last datagram came from (or to the configured
+peer, destination None): OK with the CPM, or the status that says why not (superseded, stale,
+incomplete, bad frame, bad content, internal). Every reply carries the frame's arrival feedback
+(the vehicle estimates its uplink from it) and the time it waited. Nothing from the network raises:
+what is not used is counted by reason (:meth:`CloudProtocol.status_report`).
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+import re
+from collections import deque
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import TYPE_CHECKING, Any
+
+from cloud.events import ComputeFrame, CpmReady, Event, VehicleAdmitted, VehicleForgotten
+from cloud.scheduler import FairQueue, Job
+from common.codec.frame import peek_vehicle_id
+from common.wire.fragments import (
+    DEFAULT_DATAGRAM_BYTES,
+    Datagram,
+    DatagramError,
+    Fragmenter,
+    FrameComplete,
+    FrameLost,
+    Reassembler,
+    ReassemblerConfig,
+    parse_datagram,
+)
+from common.wire.reply import (
+    MAX_ERROR_CHARS,
+    Arrival,
+    Reply,
+    ReplyError,
+    ReplyStatus,
+    decode_probe,
+    encode_reply,
+    message_kind,
+)
+
+if TYPE_CHECKING:  # the settings need pydantic; the protocol does not
+    from cloud.settings import CloudSettings
+
+log = logging.getLogger("bevsplit.cloud")
+
+_MB = 1 << 20
+#: The reassembler gives a frame up strictly after its deadline, the timer fires at the deadline:
+#: this many ulps cover the rounding of ``deadline - arrival`` (two are enough in practice).
+_DEADLINE_ULPS = 4
+_CODE_RE = re.compile(r"[^A-Za-z0-9_.-]")
+_MAX_CODE_CHARS = 40
+
+
+def _reassembler_config(
+    frame_timeout_s: float = 0.5, max_frame_mb: float = 64.0, vehicle_buffer_mb: float = 128.0
+) -> ReassemblerConfig:
+    frame_bytes = int(max_frame_mb * _MB)
+    return ReassemblerConfig(
+        frame_timeout=frame_timeout_s,
+        max_frame_age=max(5.0, frame_timeout_s),
+        max_frames_in_flight=8,
+        max_frame_bytes=frame_bytes,
+        max_total_bytes=max(frame_bytes, int(vehicle_buffer_mb * _MB)),
+        remember_closed=1024,
+    )
+
+
+@dataclass(frozen=True)
+class CloudProtocolConfig:
+    """The protocol's limits and policies (:meth:`from_settings` builds it from the node's)."""
+
+    max_vehicles: int = 16
+    vehicle_idle_s: float = 60.0
+    queue_depth: int = 2
+    max_wait_s: float = 1.0
+    compute_slots: int = 1  # frames handed out for compute at once
+    datagram_size: int = DEFAULT_DATAGRAM_BYTES  # of replies
+    reassembly: ReassemblerConfig = field(default_factory=_reassembler_config)  # per vehicle
+    key_ids: frozenset[int] | None = None  # vehicles with an HMAC key; None: no keys configured
+    fixed_peer: bool = False  # replies go to the configured peer (destination None)
+
+    def __post_init__(self) -> None:
+        if self.max_vehicles < 1 or self.queue_depth < 1 or self.compute_slots < 1:
+            raise ValueError("max_vehicles, queue_depth and compute_slots must be >= 1")
+        if not (self.vehicle_idle_s > 0 and self.max_wait_s > 0):
+            raise ValueError("vehicle_idle_s and max_wait_s must be > 0")
+        Fragmenter(0, self.datagram_size)  # raises on a size outside the wire format
+
+    @classmethod
+    def from_settings(
+        cls, settings: CloudSettings, key_ids: frozenset[int] | None = None
+    ) -> CloudProtocolConfig:
+        """The node's settings; ``key_ids`` are the vehicles of the loaded HMAC keys, if any."""
+        s = settings
+        return cls(
+            max_vehicles=s.max_vehicles,
+            vehicle_idle_s=s.vehicle_idle_s,
+            queue_depth=s.queue_depth,
+            max_wait_s=s.max_wait_ms / 1e3,
+            datagram_size=s.datagram_size,
+            reassembly=_reassembler_config(s.frame_timeout_s, s.max_frame_mb, s.vehicle_buffer_mb),
+            key_ids=key_ids,
+            fixed_peer=s.reply_to is not None,
+        )
+
+
+@dataclass(frozen=True)
+class ComputeResult:
+    """What the protocol needs of a computed frame to answer it."""
+
+    vehicle_id: int  # from the decoded (verified) frame header
+    seq: int  # likewise
+    cpm: tuple[bytes, ...]  # the CPM segments
+    objects: int  # detections in them
+    timings: dict[str, float] = field(default_factory=dict)  # stage -> ms
+
+    @property
+    def cloud_ms(self) -> float:
+        return math.fsum(self.timings.values())
+
+
+class FailureKind(StrEnum):
+    """How a frame's compute failed, as the driver classifies it (the value prefixes the drop)."""
+
+    BAD_FRAME = "frame"  # verification or decoding refused it (FrameDecodeError)
+    BAD_CONTENT = "content"  # a valid frame the model refused (ValueError)
+    INTERNAL = "internal"  # anything else
+
+
+_FAILURE_STATUS = {
+    FailureKind.BAD_FRAME: ReplyStatus.BAD_FRAME,
+    FailureKind.BAD_CONTENT: ReplyStatus.BAD_CONTENT,
+    FailureKind.INTERNAL: ReplyStatus.INTERNAL,
+}
+
+
+@dataclass
+class VehicleStats:
+    frames: int = 0  # complete frames received
+    processed: int = 0  # answered with a CPM
+    probes: int = 0
+    errors: dict[str, int] = field(default_factory=dict)  # reply status -> count
+    bytes: int = 0
+    cloud_ms_total: float = 0.0
+
+    def count(self, status: ReplyStatus) -> None:
+        k = status.name.lower()
+        self.errors[k] = self.errors.get(k, 0) + 1
+
+
+class _Vehicle:
+    """What the protocol keeps per admitted vehicle."""
+
+    __slots__ = ("addr", "fragmenter", "last_seen", "reassembler", "stats", "vehicle_id")
+
+    def __init__(self, vehicle_id: int, config: CloudProtocolConfig, addr: Any, now: float):
+        self.vehicle_id = vehicle_id
+        self.reassembler = Reassembler(config.reassembly)
+        self.fragmenter = Fragmenter(vehicle_id, config.datagram_size)
+        self.addr = addr  # where its latest datagram came from
+        self.last_seen = now
+        self.stats = VehicleStats()
+
+
+@dataclass(frozen=True)
+class _Computing:
+    job: Job
+    vehicle: _Vehicle  # kept even if the vehicle is forgotten meanwhile: its reply still goes
+    started: float
+
+
+def _arrival(job: Job) -> Arrival:
+    return Arrival(job.first_arrival, job.last_arrival, len(job.data), job.fragments)
+
+
+def _code(text: str) -> str:
+    """A drop-counter code from the driver's classification, bounded and plain."""
+    return _CODE_RE.sub("_", text)[:_MAX_CODE_CHARS] or "unknown"
+
+
+class CloudProtocol:
+    """The cloud's side of the wire, for any number of vehicles (see the module docstring)."""
+
+    def __init__(self, config: CloudProtocolConfig | None = None) -> None:
+        self.config = config or CloudProtocolConfig()
+        self._vehicles: dict[int, _Vehicle] = {}
+        self._queue = FairQueue(self.config.queue_depth, self.config.max_wait_s)
+        self._computing: dict[int, _Computing] = {}
+        self._tickets = itertools.count(1)
+        self._events: deque[Event] = deque()
+        self._outgoing: list[tuple[bytes, Any]] = []
+        self._drops: dict[str, int] = {}  # datagrams and messages not used, by reason
+        self._forgotten = 0
+        self._processed = 0
+        self._replies_sent = 0
+
+    # -- the API: input ------------------------------------------------------------------------
+    def receive_datagram(self, data: bytes, addr: Any, now: float) -> None:
+        """Take one datagram from ``addr`` that arrived at ``now``. Never raises."""
+        try:
+            d = self._parse(data)
+            if d is None or not self._verify(d):
+                return
+            vehicle = self._admit(d.vehicle_id, addr, now)
+            if vehicle is None:
+                return
+            self._reassemble(vehicle, data, addr, now)
+            self._schedule(now)
+        except Exception as exc:  # defence in depth: network input never takes the node down
+            log.exception("datagram handling failed")
+            self._drop(f"internal:{type(exc).__name__}")
+
+    def handle_timer(self, now: float) -> None:
+        """Give up incomplete frames, hand stale ones back, forget idle vehicles (all due at
+        ``now``, deadlines included)."""
+        for vehicle in list(self._vehicles.values()):
+            for lost in self._expire_reassembly(vehicle.reassembler, now):
+                self._lost(vehicle, lost, vehicle.addr, now)
+        for job in self._queue.expire(now):
+            self._stale(job, now)
+        for vehicle in list(self._vehicles.values()):
+            if now >= vehicle.last_seen + self.config.vehicle_idle_s:
+                self._forget(vehicle.vehicle_id, "idle")
+        self._schedule(now)
+
+    def frame_computed(self, ticket: int, result: ComputeResult, now: float) -> None:
+        """The frame of ``ticket`` was computed: answer it (or refuse it if it is not the frame
+        its datagrams said), then hand out the next frame."""
+        c = self._take(ticket)
+        job, vehicle = c.job, c.vehicle
+        if result.vehicle_id != job.vehicle_id:
+            self._refuse(c, ReplyStatus.BAD_FRAME, "frame:vehicle_mismatch",
+                         "the frame's vehicle id differs from its datagrams'", now)  # fmt: skip
+        elif result.seq != job.seq:
+            self._refuse(c, ReplyStatus.BAD_FRAME, "frame:seq_mismatch",
+                         "the frame's sequence number differs from its datagrams'", now)  # fmt: skip
+        else:
+            vehicle.stats.processed += 1
+            vehicle.stats.cloud_ms_total += result.cloud_ms
+            self._processed += 1
+            reply = Reply(
+                "frame", job.vehicle_id, job.seq, ReplyStatus.OK, "", tuple(result.cpm),
+                result.objects, _arrival(job), dict(result.timings),
+                max(0.0, (c.started - job.last_arrival) * 1e3), now,
+            )  # fmt: skip
+            self._send_reply(vehicle, reply, job.addr)
+            if result.cpm:
+                self._events.append(CpmReady(job.vehicle_id, job.seq, tuple(result.cpm)))
+        self._schedule(now)
+
+    def frame_failed(
+        self, ticket: int, kind: FailureKind, code: str, detail: str, now: float
+    ) -> None:
+        """The frame of ``ticket`` could not be computed: ``kind`` says which status answers it,
+        ``code`` (e.g. the decoder's reason) names the drop, ``detail`` is the reply's error."""
+        c = self._take(ticket)
+        self._refuse(c, _FAILURE_STATUS[kind], f"{kind.value}:{_code(code)}", detail, now)
+        self._schedule(now)
+
+    # -- the API: output -----------------------------------------------------------------------
+    def datagrams_to_send(self, now: float) -> list[tuple[bytes, Any]]:
+        """Reply datagrams and their destination (None: the configured peer), oldest first."""
+        out, self._outgoing = self._outgoing, []
+        return out
+
+    def next_event(self) -> Event | None:
+        return self._events.popleft() if self._events else None
+
+    def get_timer(self) -> float | None:
+        """When :meth:`handle_timer` next has something to do (None: nothing is pending)."""
+        deadlines = [v.reassembler.next_deadline() for v in self._vehicles.values()]
+        deadlines.append(self._queue.next_deadline())
+        if self._vehicles:
+            idle = min(v.last_seen for v in self._vehicles.values())
+            deadlines.append(idle + self.config.vehicle_idle_s)
+        return min((d for d in deadlines if d is not None), default=None)
+
+    # -- introspection -------------------------------------------------------------------------
+    @property
+    def vehicle_ids(self) -> frozenset[int]:
+        return frozenset(self._vehicles)
+
+    @property
+    def drops(self) -> dict[str, int]:
+        return dict(self._drops)
+
+    @property
+    def computing(self) -> int:
+        return len(self._computing)
+
+    def status_report(self, now: float) -> dict[str, Any]:
+        """The protocol's counters (the driver adds its own: uptime, endpoint, publisher)."""
+        vehicles = {}
+        reassembly: dict[str, int] = {}
+        for vid, v in self._vehicles.items():
+            rs = v.reassembler.stats
+            for k, n in rs.drops.items():
+                reassembly[k] = reassembly.get(k, 0) + n
+            st = v.stats
+            vehicles[str(vid)] = {
+                "frames": st.frames,
+                "processed": st.processed,
+                "probes": st.probes,
+                "errors": dict(st.errors),
+                "bytes": st.bytes,
+                "mean_cloud_ms": st.cloud_ms_total / st.processed if st.processed else None,
+                "waiting": self._queue.waiting(vid),
+                "idle_s": now - v.last_seen,
+                "reassembly": {
+                    "datagrams": rs.datagrams,
+                    "completed": rs.frames_completed,
+                    "lost": dict(rs.frames_lost),
+                    "drops": dict(rs.drops),
+                    "peak_bytes_in_flight": rs.peak_bytes_in_flight,
+                },
+            }
+        return {
+            "vehicles": vehicles,
+            "drops": dict(self._drops),
+            "reassembly_drops": reassembly,
+            "forgotten_vehicles": self._forgotten,
+            "processed": self._processed,
+            "replies_sent": self._replies_sent,
+            "queued": len(self._queue),
+            "computing": len(self._computing),
+        }
+
+    # -- the steps of a datagram ---------------------------------------------------------------
+    def _parse(self, data: bytes) -> Datagram | None:
+        try:
+            return parse_datagram(data)
+        except DatagramError as exc:
+            self._drop(f"datagram:{exc.reason.value}")
+            return None
+
+    def _verify(self, d: Datagram) -> bool:
+        """Whether the datagram may touch per-vehicle state. Today the key policy only: with keys
+        configured, a vehicle without one cannot send a frame that verifies. (Authenticating
+        every datagram goes here.)"""
+        keys = self.config.key_ids
+        if keys is not None and d.vehicle_id not in keys:
+            self._drop("unknown_vehicle")
+            return False
+        return True
+
+    def _admit(self, vid: int, addr: Any, now: float) -> _Vehicle | None:
+        vehicle = self._vehicles.get(vid)
+        if vehicle is None:
+            if len(self._vehicles) >= self.config.max_vehicles:
+                idle = min(self._vehicles.values(), key=lambda v: v.last_seen)
+                if now < idle.last_seen + self.config.vehicle_idle_s:
+                    self._drop("too_many_vehicles")
+                    return None
+                self._forget(idle.vehicle_id, "idle")
+            vehicle = _Vehicle(vid, self.config, addr, now)
+            self._vehicles[vid] = vehicle
+            self._events.append(VehicleAdmitted(vid, addr))
+        vehicle.last_seen = now
+        vehicle.addr = addr
+        return vehicle
+
+    def _reassemble(self, vehicle: _Vehicle, data: bytes, addr: Any, now: float) -> None:
+        for ev in vehicle.reassembler.receive(data, now):
+            if isinstance(ev, FrameComplete):
+                self._on_message(vehicle, ev, addr, now)
+            else:
+                self._lost(vehicle, ev, addr, now)
+
+    def _on_message(self, vehicle: _Vehicle, ev: FrameComplete, addr: Any, now: float) -> None:
+        kind = message_kind(ev.data)
+        if kind == "probe":
+            self._on_probe(vehicle, ev, addr, now)
+        elif kind == "frame":
+            self._on_frame(vehicle, ev, addr, now)
+        else:
+            self._drop(f"message:{kind}")
+
+    def _on_probe(self, vehicle: _Vehicle, ev: FrameComplete, addr: Any, now: float) -> None:
+        try:
+            probe = decode_probe(ev.data)
+        except ReplyError as exc:
+            self._drop(f"probe:{exc.reason}")
+            return
+        if probe.vehicle_id != vehicle.vehicle_id or probe.seq != ev.seq:
+            self._drop("probe:mismatch")
+            return
+        vehicle.stats.probes += 1
+        self._send_reply(vehicle, Reply("pong", vehicle.vehicle_id, ev.seq, sent=now), addr)
+
+    def _on_frame(self, vehicle: _Vehicle, ev: FrameComplete, addr: Any, now: float) -> None:
+        vehicle.stats.frames += 1
+        vehicle.stats.bytes += len(ev.data)
+        vid = vehicle.vehicle_id
+        job = Job(vid, ev.seq, ev.data, ev.first_arrival, ev.last_arrival, ev.fragments, addr)
+        claimed = peek_vehicle_id(ev.data)
+        if claimed is not None and claimed != vid:  # refused before it costs compute
+            self._drop("frame:vehicle_mismatch")
+            vehicle.stats.count(ReplyStatus.BAD_FRAME)
+            why = "the frame's vehicle id differs from its datagrams'"
+            self._send_reply(vehicle, self._error(job, ReplyStatus.BAD_FRAME, why, now), addr)
+            return
+        for old in self._queue.push(job):
+            vehicle.stats.count(ReplyStatus.SUPERSEDED)
+            reply = self._error(old, ReplyStatus.SUPERSEDED, "a newer frame came", now)
+            self._send_reply(vehicle, reply, old.addr)
+
+    # -- scheduling and endings ----------------------------------------------------------------
+    def _schedule(self, now: float) -> None:
+        """Hand frames out for compute while a slot is free."""
+        while len(self._computing) < self.config.compute_slots:
+            job, stale = self._queue.pop(now)
+            for old in stale:
+                self._stale(old, now)
+            if job is None:
+                return
+            ticket = next(self._tickets)
+            self._computing[ticket] = _Computing(job, self._vehicles[job.vehicle_id], now)
+            frame = ComputeFrame(
+                ticket, job.vehicle_id, job.seq, job.data,
+                job.first_arrival, job.last_arrival, job.fragments,
+            )  # fmt: skip
+            self._events.append(frame)
+
+    def _take(self, ticket: int) -> _Computing:
+        try:
+            return self._computing.pop(ticket)
+        except KeyError:
+            raise ValueError(f"no frame is being computed under ticket {ticket!r}") from None
+
+    def _expire_reassembly(self, reassembler: Reassembler, now: float) -> list[FrameLost]:
+        lost = reassembler.poll(now)
+        at = now
+        for _ in range(_DEADLINE_ULPS):  # a frame due exactly now goes now
+            d = reassembler.next_deadline()
+            if d is None or d > now:
+                break
+            at = math.nextafter(at, math.inf)
+            lost += reassembler.poll(at)
+        return lost
+
+    def _forget(self, vid: int, reason: str) -> None:
+        del self._vehicles[vid]
+        self._queue.remove(vid)  # long stale by now: idle_s is far above max_wait_s
+        self._forgotten += 1
+        self._events.append(VehicleForgotten(vid, reason))
+
+    def _lost(self, vehicle: _Vehicle, ev: FrameLost, addr: Any, now: float) -> None:
+        vehicle.stats.count(ReplyStatus.INCOMPLETE)
+        arrival = None
+        if ev.received >= 1:  # the fragments that came still measure the link
+            per = -(-ev.frame_len // ev.fragments)
+            nbytes = min(ev.frame_len, per * ev.received)
+            arrival = Arrival(ev.first_arrival, ev.last_arrival, nbytes, ev.received)
+        reply = Reply(
+            "frame", vehicle.vehicle_id, ev.seq, ReplyStatus.INCOMPLETE,
+            f"{ev.missing} of {ev.fragments} fragments missing ({ev.reason.value})",
+            arrival=arrival, sent=now,
+        )  # fmt: skip
+        self._send_reply(vehicle, reply, addr)
+
+    def _stale(self, job: Job, now: float) -> None:
+        vehicle = self._vehicles.get(job.vehicle_id)
+        if vehicle is None:  # pragma: no cover - a forgotten vehicle's queue is removed
+            return
+        vehicle.stats.count(ReplyStatus.STALE)
+        reply = self._error(job, ReplyStatus.STALE, "waited too long", now)
+        self._send_reply(vehicle, reply, job.addr)
+
+    def _refuse(
+        self, c: _Computing, status: ReplyStatus, reason: str, why: str, now: float
+    ) -> None:
+        self._drop(reason)
+        c.vehicle.stats.count(status)
+        reply = self._error(c.job, status, why, now, queued_from=c.started)
+        self._send_reply(c.vehicle, reply, c.job.addr)
+
+    @staticmethod
+    def _error(
+        job: Job, status: ReplyStatus, why: str, now: float, queued_from: float | None = None
+    ) -> Reply:
+        """A reply without CPM; ``queued_ms`` runs to ``queued_from`` (the compute start) or
+        ``now`` (a frame never computed)."""
+        end = now if queued_from is None else queued_from
+        return Reply(
+            "frame", job.vehicle_id, job.seq, status, why[:MAX_ERROR_CHARS],
+            arrival=_arrival(job), queued_ms=max(0.0, (end - job.last_arrival) * 1e3), sent=now,
+        )  # fmt: skip
+
+    # -- replies -------------------------------------------------------------------------------
+    def _send_reply(self, vehicle: _Vehicle, reply: Reply, addr: Any) -> None:
+        if self.config.fixed_peer:
+            addr = None
+        elif addr is None:
+            self._drop("reply:no_address")
+            return
+        try:
+            data = encode_reply(reply)
+        except ValueError as exc:  # e.g. too many CPM segments: say so instead of the CPM
+            self._drop("reply:not_encodable")
+            data = encode_reply(
+                Reply("frame", reply.vehicle_id, reply.seq, ReplyStatus.INTERNAL,
+                      str(exc)[:MAX_ERROR_CHARS], arrival=reply.arrival, sent=reply.sent)
+            )  # fmt: skip
+        self._outgoing.extend((d, addr) for d in vehicle.fragmenter.iter_fragments(data, reply.seq))
+        self._replies_sent += 1
+
+    def _drop(self, reason: str) -> None:
+        self._drops[reason] = self._drops.get(reason, 0) + 1
