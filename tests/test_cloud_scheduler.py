@@ -42,3 +42,18 @@ def test_round_robin_over_three_vehicles_and_removal():
     assert [j.seq for j in q.remove(2)] == [2] and len(q) == 2
     with pytest.raises(ValueError):
         FairQueue(depth=0)
+
+
+def test_frames_are_stale_from_their_deadline_and_the_next_deadline_is_known():
+    q = FairQueue(depth=3, max_wait_s=0.5)
+    assert q.next_deadline() is None
+    q.push(job(1, 0, 0.3))
+    q.push(job(1, 1, 0.1))  # completed out of order: not at the head, still due first
+    q.push(job(2, 0, 0.2))
+    assert q.next_deadline() == 0.1 + 0.5
+    assert q.expire(0.59) == []
+    assert [(j.vehicle_id, j.seq) for j in q.expire(0.1 + 0.5)] == [(1, 1)]
+    assert q.next_deadline() == 0.2 + 0.5 and q.waiting(1) == 1
+    nxt, stale = q.pop(0.8)
+    assert nxt is None and [(j.vehicle_id, j.seq) for j in stale] == [(1, 0), (2, 0)]
+    assert len(q) == 0 and q.next_deadline() is None
