@@ -247,7 +247,7 @@ class CloudProtocol:
             self._stale(job, now)
         for vehicle in list(self._vehicles.values()):
             if now >= vehicle.last_seen + self.config.vehicle_idle_s:
-                self._forget(vehicle.vehicle_id, "idle")
+                self._forget(vehicle.vehicle_id, "idle", now)
         self._schedule(now)
 
     def frame_computed(self, ticket: int, result: ComputeResult, now: float) -> None:
@@ -378,7 +378,7 @@ class CloudProtocol:
                 if now < idle.last_seen + self.config.vehicle_idle_s:
                     self._drop("too_many_vehicles")
                     return None
-                self._forget(idle.vehicle_id, "idle")
+                self._forget(idle.vehicle_id, "idle", now)
             vehicle = _Vehicle(vid, self.config, addr, now)
             self._vehicles[vid] = vehicle
             self._events.append(VehicleAdmitted(vid, addr))
@@ -465,9 +465,10 @@ class CloudProtocol:
             lost += reassembler.poll(at)
         return lost
 
-    def _forget(self, vid: int, reason: str) -> None:
-        del self._vehicles[vid]
-        self._queue.remove(vid)  # long stale by now: idle_s is far above max_wait_s
+    def _forget(self, vid: int, reason: str, now: float) -> None:
+        vehicle = self._vehicles.pop(vid)
+        for job in self._queue.remove(vid):  # rare: only when idle_s is below max_wait_s
+            self._stale(job, now, vehicle)
         self._forgotten += 1
         self._events.append(VehicleForgotten(vid, reason))
 
@@ -485,10 +486,8 @@ class CloudProtocol:
         )  # fmt: skip
         self._send_reply(vehicle, reply, addr)
 
-    def _stale(self, job: Job, now: float) -> None:
-        vehicle = self._vehicles.get(job.vehicle_id)
-        if vehicle is None:  # pragma: no cover - a forgotten vehicle's queue is removed
-            return
+    def _stale(self, job: Job, now: float, vehicle: _Vehicle | None = None) -> None:
+        vehicle = vehicle or self._vehicles[job.vehicle_id]  # a queued frame's vehicle is admitted
         vehicle.stats.count(ReplyStatus.STALE)
         reply = self._error(job, ReplyStatus.STALE, "waited too long", now)
         self._send_reply(vehicle, reply, job.addr)

@@ -479,3 +479,17 @@ def test_fuzz_network_input_never_raises_and_state_stays_bounded(stream, steps):
         p.frame_computed(job.ticket, result(job.vehicle_id, job.seq), now)
     p.handle_timer(now + 1e3)
     assert p.get_timer() is None and p.vehicle_ids == set() and p.computing == 0
+
+
+def test_a_forgotten_vehicles_waiting_frames_are_answered_stale():
+    p = CloudProtocol(CloudProtocolConfig(vehicle_idle_s=0.5, max_wait_s=5.0))
+    send(p, 1, 0, frame(1), A, 0.0)
+    (busy,) = computes(p)
+    send(p, 2, 0, frame(2), B, 0.1)  # waits behind vehicle 1's frame
+    p.handle_timer(0.6)  # both fell silent for vehicle_idle_s
+    got = replies(p, 0.6)
+    assert [(r.vehicle_id, r.status, dest) for r, dest in got] == [(2, ReplyStatus.STALE, B)]
+    assert VehicleForgotten(2, "idle") in events(p) and p.vehicle_ids == set()
+    p.frame_computed(busy.ticket, result(1, 0), 0.7)  # a forgotten vehicle's frame is answered
+    ((reply, dest),) = replies(p, 0.7)
+    assert reply.ok and dest == A and computes(p) == []
