@@ -63,6 +63,7 @@ def recv_reply(sock: socket.socket):
             return decode_reply(ev.data)
 
 
+@pytest.mark.live
 def test_the_driver_computes_a_real_frame_and_answers_probes_through_its_socket(model, serving):
     server, sock, addr = serving()
     vp = VehiclePipeline(model, vehicle_id=3)
@@ -87,6 +88,7 @@ def test_the_driver_computes_a_real_frame_and_answers_probes_through_its_socket(
     json.dumps(st)  # the status goes out as JSON
 
 
+@pytest.mark.live
 def test_the_driver_answers_a_garbage_frame_with_bad_frame(serving):
     _, sock, addr = serving()
     for d in Fragmenter(66, 1400).fragment(b"BSFR" + bytes(4) + (66).to_bytes(4) + bytes(200), 7):
@@ -95,6 +97,7 @@ def test_the_driver_answers_a_garbage_frame_with_bad_frame(serving):
     assert (reply.vehicle_id, reply.seq, reply.status) == (66, 7, ReplyStatus.BAD_FRAME)
 
 
+@pytest.mark.live
 def test_hmac_keys_reach_the_protocol(serving, tmp_path):
     keys = tmp_path / "keys.json"
     keys.write_text(json.dumps({"5": "00" * 16}))

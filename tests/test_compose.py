@@ -18,7 +18,11 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 import yaml
+
+#: Real processes, sockets or time: run with the live set (``pytest -m live``).
+pytestmark = pytest.mark.live
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "docker-compose.yml"

@@ -20,7 +20,7 @@ import pytest
 from common.net.status import request_status
 from common.net.transport import BUILD_SCRIPT, has_zmq_draft, open_endpoint
 
-pytestmark = [pytest.mark.integration, pytest.mark.live]
+pytestmark = pytest.mark.live
 
 ROOT = Path(__file__).resolve().parents[1]
 UP_MBPS, DOWN_MBPS = 8.0, 4.0

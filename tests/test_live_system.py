@@ -23,6 +23,9 @@ from common.net.status import request_status
 from common.wire.fragments import Fragmenter, Reassembler
 from common.wire.reply import Reply, ReplyStatus, decode_reply
 
+#: Real processes, sockets or time: run with the live set (``pytest -m live``).
+pytestmark = pytest.mark.live
+
 ROOT = Path(__file__).resolve().parents[1]
 A, B = "split=3,fp32", "split=5,fp8"
 

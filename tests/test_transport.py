@@ -24,6 +24,9 @@ from common.net.transport import (
     wait_readable,
 )
 
+#: Real processes, sockets or time: run with the live set (``pytest -m live``).
+pytestmark = pytest.mark.live
+
 
 def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:

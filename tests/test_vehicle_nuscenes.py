@@ -13,6 +13,9 @@ import pytest
 
 from bevsplit.demo import free_port, free_tcp_port
 
+#: Real processes, sockets or time: run with the live set (``pytest -m live``).
+pytestmark = pytest.mark.live
+
 
 def test_vehicle_runs_on_nuscenes_samples(tmp_path):
     pytest.importorskip("nuscenes")
