@@ -11,6 +11,7 @@ from common.adaptation.bandwidth import make_estimator
 from common.adaptation.profile import parse_profile
 from common.wire.reply import Arrival, Reply, ReplyStatus
 from vehicle.controller import ControllerConfig, VehicleController
+from vehicle.events import FallbackEntered, FallbackLeft
 from vehicle.summary import summarize
 
 # Two hybrid configurations and an onboard one. At lat_max 300 ms: A (1.6 Mbit) fits above about
@@ -177,7 +178,9 @@ def test_fallback_after_silent_cycles_then_probe_and_return():
         t += 0.1
     d = ctl.decide(t)
     assert d.fallback and d.onboard and d.config == "onboard" and d.probe_seq is not None
-    assert ctl.stats.fallbacks == 1 and ctl.events
+    (entered,) = ctl.pop_events()
+    assert ctl.stats.fallbacks == 1 and entered == FallbackEntered(t, 3)
+    assert ctl.pop_events() == []  # taken once
     r = ctl.onboard_done(d, t + 0.05, local={"inference": 50.0}, objects=4)
     assert r.fallback and r.e2e_ms == pytest.approx(50.0) and not r.violation
     # Still silent: the next cycle probes again (a new probe sequence number).
@@ -188,6 +191,7 @@ def test_fallback_after_silent_cycles_then_probe_and_return():
     # The cloud answers the probe: back to hybrid at the next cycle.
     ctl.on_reply(Reply("pong", 1, d2.probe_seq, sent=0.0), t + 0.15)
     assert not ctl.fallback and ctl.stats.recoveries == 1
+    assert ctl.pop_events() == [FallbackLeft(t + 0.15)]
     d3 = ctl.decide(t + 0.2)
     assert not d3.fallback and d3.config == A
 

@@ -1,6 +1,7 @@
 """The vehicle's decision logic (sans-IO): no sockets, no clock, every call takes ``now``.
 
-Per cycle the driver asks :meth:`VehicleController.decide` what to run, reports what it did
+Per cycle its caller (:class:`vehicle.protocol.VehicleProtocol`) asks
+:meth:`VehicleController.decide` what to run, reports what it did
 (:meth:`~VehicleController.sent`, :meth:`~VehicleController.onboard_done`), hands over every message
 from the cloud (:meth:`~VehicleController.on_reply`) and calls :meth:`~VehicleController.poll` at
 :meth:`~VehicleController.next_deadline`. Each frame ends as exactly one :class:`FrameResult`.
@@ -32,7 +33,11 @@ from the cloud (:meth:`~VehicleController.on_reply`) and calls :meth:`~VehicleCo
 - **Fallback.** When ``fallback_after`` cycles in a row pass without any message from the cloud
   while frames were outstanding, the vehicle runs the whole model onboard (``config ==
   "onboard"``, ``fallback`` true) and sends a probe every cycle; the first message from the cloud
-  brings it back to hybrid.
+  brings it back to hybrid. Both changes come out as typed events (:class:`vehicle.events.
+  FallbackEntered`, :class:`vehicle.events.FallbackLeft`) from :meth:`VehicleController.pop_events`.
+
+The network side around it (fragments, reply reassembly and decoding, pacing, the period) is
+:class:`vehicle.protocol.VehicleProtocol`'s.
 """
 
 from __future__ import annotations
@@ -48,6 +53,7 @@ from common.adaptation.optimizer import opt_par, rank
 from common.adaptation.profile import ConfigProfile, Profile
 from common.wire.fragments import HEADER_BYTES
 from common.wire.reply import Reply, ReplyStatus
+from vehicle.events import ControllerEvent, FallbackEntered, FallbackLeft
 
 Mode = Literal["static", "adaptive"]
 ONBOARD = "onboard"
@@ -267,7 +273,12 @@ class VehicleController:
         self._silent_cycles = 0
         self._heard_since_cycle = False
         self._outstanding_in_cycle = False
-        self.events: list[str] = []  # human-readable state changes, for the driver to log
+        self._events: list[ControllerEvent] = []  # state changes, taken by pop_events()
+
+    def pop_events(self) -> list[ControllerEvent]:
+        """The state changes since the last call (fallback entered or left), oldest first."""
+        out, self._events = self._events, []
+        return out
 
     # -- configuration choice ------------------------------------------------------------------
     def _next_seq(self) -> int:
@@ -318,9 +329,7 @@ class VehicleController:
             if self._silent_cycles >= cfg.fallback_after:
                 self.fallback = True
                 self.stats.fallbacks += 1
-                self.events.append(
-                    f"cloud silent for {self._silent_cycles} cycles: falling back to onboard"
-                )
+                self._events.append(FallbackEntered(now, self._silent_cycles))
         self._heard_since_cycle = False
         self._outstanding_in_cycle = bool(self._inflight and not self.fallback)
         bw = float(self.estimator.estimate(now))
@@ -412,13 +421,13 @@ class VehicleController:
         )  # fmt: skip
 
     # -- messages from the cloud ---------------------------------------------------------------
-    def _heard(self) -> None:
+    def _heard(self, now: float) -> None:
         self._heard_since_cycle = True
         self._silent_cycles = 0
         if self.fallback:
             self.fallback = False
             self.stats.recoveries += 1
-            self.events.append("the cloud answers again: back to hybrid")
+            self._events.append(FallbackLeft(now))
 
     def on_reply(self, reply: Reply, now: float) -> FrameResult | None:
         """A reply (or pong) arrived at ``now``; returns the frame it ends, if any."""
@@ -427,7 +436,7 @@ class VehicleController:
                 self.stats.unknown_replies += 1
                 return None
             self.stats.pongs += 1
-            self._heard()
+            self._heard(now)
             return None
         entry = self._inflight.pop(reply.seq, None)
         if entry is None:
@@ -437,11 +446,11 @@ class VehicleController:
             # A reply for a frame already given up: too late for the frame, but the cloud is
             # alive and the arrival feedback still says what the link carried.
             self.stats.expired_replies += 1
-            self._heard()
+            self._heard(now)
             self._sample(reply, now)
             return None
         self.stats.replies += 1
-        self._heard()
+        self._heard(now)
         r = entry.result
         self._remember(r.seq)
         r.ended_at = now
@@ -473,6 +482,8 @@ class VehicleController:
         if reply.arrival is None:
             return None
         sample = reply.arrival.goodput_mbps(self.config.header_bytes)
+        if sample is not None and not math.isfinite(sample):
+            return None  # arrival times a few ulps apart: no rate worth believing
         if sample is not None:
             self.estimator.update(sample, now)
             self.stats.bw_samples += 1
