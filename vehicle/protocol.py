@@ -381,8 +381,8 @@ class VehicleProtocol:
     def _skip_passed(self, now: float) -> None:
         """Skip the slots whose start has passed (overruns): the next cycle is due at the next
         start on the grid after ``now``."""
-        if self._start is None:
-            return
+        if self._start is None or not self._cycling:
+            return  # no cycle to come: nothing is skipped
         upcoming = math.floor((now - self._start) / self._period + _SLOT_EPS) + 1
         if upcoming > self._slot:
             self.stats.overruns += upcoming - self._slot
