@@ -1,4 +1,5 @@
-"""The exit summary of a vehicle run, from its telemetry lines (pure)."""
+"""A vehicle run's records (pure): a frame's telemetry line, the node's counters, and the exit
+summary from the telemetry lines."""
 
 from __future__ import annotations
 
@@ -8,6 +9,77 @@ from collections.abc import Iterable, Mapping
 from typing import Any
 
 import numpy as np
+
+from common.perception.cpm import decode_cpm
+from vehicle.controller import ConfigEstimate, FrameResult
+from vehicle.protocol import VehicleProtocol
+
+_CONTROLLER_COUNTERS = (
+    "cycles", "frames", "replies", "pongs", "probes", "late_replies", "expired_replies",
+    "unknown_replies", "fallbacks", "recoveries", "bw_samples", "backoffs",
+)  # fmt: skip
+
+
+def count_cpm_objects(segments: Iterable[bytes]) -> tuple[int | None, bool]:
+    """Objects in the CPM segments, and whether they all decoded (else ``None, False``)."""
+    total = 0
+    try:
+        for seg in segments:
+            total += len(decode_cpm(seg).objects)
+    except ValueError:
+        return None, False
+    return total, True
+
+
+def telemetry_line(
+    r: FrameResult,
+    *,
+    vehicle_id: int,
+    lat_max_ms: float,
+    bw_true_mbps: float | None,
+    decode_cpm: bool,
+) -> dict[str, Any]:
+    """One frame's telemetry line: its result, and what the node knows around it."""
+    rec = r.telemetry()
+    rec["vehicle"] = vehicle_id
+    rec["mode"] = "fallback" if r.fallback else "hybrid"
+    rec["lat_max_ms"] = lat_max_ms
+    rec["bw_true_mbps"] = bw_true_mbps
+    rec["cpm_objects"] = None
+    rec["cpm_decoded"] = None
+    if decode_cpm and r.cpm:
+        rec["cpm_objects"], rec["cpm_decoded"] = count_cpm_objects(r.cpm)
+    return rec
+
+
+def protocol_status(p: VehicleProtocol, now: float) -> dict[str, Any]:
+    """The protocol's and the controller's counters (the driver adds its own)."""
+    ctl = p.controller
+    return {
+        "fallback": ctl.fallback,
+        **{k: getattr(ctl.stats, k) for k in _CONTROLLER_COUNTERS},
+        "bw_estimate_mbps": ctl.estimator.estimate(now),
+        "overruns": p.stats.overruns,
+        "bad_replies": dict(p.stats.bad_replies),
+        "reply_reassembly": {
+            "lost": dict(p.reassembler.stats.frames_lost),
+            "drops": dict(p.reassembler.stats.drops),
+        },
+    }
+
+
+def estimates_summary(estimates: Mapping[str, ConfigEstimate]) -> dict[str, dict[str, Any]]:
+    """The latency model's terms of each configuration at the end of the run."""
+    return {
+        k: {
+            "local_ms": c.local_ms,
+            "cloud_ms": c.cloud_ms,
+            "downlink_ms": c.downlink_ms,
+            "payload_bits": c.payload_bits,
+            "samples": c.samples,
+        }
+        for k, c in estimates.items()
+    }
 
 
 def _pct(values: list[float], q: float) -> float | None:
