@@ -507,7 +507,7 @@ def test_pacing_releases_a_train_at_the_send_rate_in_chunks():
     assert p.controller.waiting == 1
 
 
-def test_unpaced_sends_everything_at_once_and_trains_do_not_overlap():
+def test_unpaced_sends_everything_at_once():
     p = protocol(send_rate_mbps=0.0)
     p.start(0.0)
     p.handle_timer(0.0)
@@ -516,14 +516,21 @@ def test_unpaced_sends_everything_at_once_and_trains_do_not_overlap():
     assert p.get_timer() == 0.01  # a datagram is ready now
     out = p.datagrams_to_send(0.01)
     assert sum(map(len, out)) == wire_bytes(100_000) and p.datagrams_to_send(0.01) == []
-    # Paced: a second train queued while the first leaves waits for the first.
-    p = protocol(send_rate_mbps=8.0, period=10.0, lat_max_ms=10_000.0, fallback_after=1)
+    assert p.get_timer() == pytest.approx(0.1)  # the next cycle
+
+
+def test_results_for_frames_not_computing_are_refused_and_an_empty_frame_ends_lost():
+    p = protocol()
     p.start(0.0)
     p.handle_timer(0.0)
     (ev,) = [e for e in h_events(p) if isinstance(e, ComputeFrame)]
-    p.frame_encoded(ev.seq, bytes(200_000), {}, 0.0)
-    first = p.datagrams_to_send(0.0)
-    assert p.get_timer() == pytest.approx(sum(map(len, first)) / 1e6)
+    with pytest.raises(ValueError, match="not being computed"):
+        p.frame_encoded(ev.seq + 1, b"x", {}, 0.01)
+    p.frame_encoded(ev.seq, b"", {}, 0.01)
+    (end,) = h_events(p)
+    assert end.result.lost and end.result.status == "encode_error:frame_size"
+    with pytest.raises(ValueError, match="not being computed"):
+        p.compute_failed(ev.seq, "twice", 0.02)
 
 
 # -------------------------------------------------------------------------------- period

@@ -21,7 +21,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, TextIO
@@ -31,7 +31,6 @@ import torch
 from common.adaptation.bandwidth import make_estimator
 from common.adaptation.profile import builtin_names, load_profile
 from common.adaptation.traces import load_trace
-from common.datasets.nuscenes import NuScenesSource
 from common.net.status import StatusResponder
 from common.net.transport import open_endpoint
 from common.perception.cpm import cpm_spec
@@ -40,6 +39,7 @@ from common.perception.pipeline import VehiclePipeline, run_onboard
 from common.wire.link_model import RateSchedule
 from vehicle.controller import ControllerConfig, FrameResult
 from vehicle.events import ComputeFrame, FallbackEntered, FallbackLeft, FrameEnded
+from vehicle.frames import nuscenes_frames, synthetic_frames
 from vehicle.protocol import VehicleProtocol, VehicleProtocolConfig
 from vehicle.settings import DEFAULT_PROFILE, FALLBACK_PROFILE, VehicleSettings
 from vehicle.summary import estimates_summary, protocol_status, summarize, telemetry_line
@@ -62,21 +62,6 @@ def resolve_profile(name: str | None, warn: Callable[[str], None]) -> Any:
         f"({FALLBACK_PROFILE}), whose numbers are not this machine's (online correction applies)"
     )
     return load_profile(FALLBACK_PROFILE)
-
-
-def synthetic_frames(model: Any, seed: int, scene: str) -> Iterator[Any]:
-    """Endless synthetic six-camera scenes: new images and pose every frame (``seed + i``)."""
-    i = 0
-    while True:
-        inputs = model.example_inputs(seed=seed + i)
-        yield replace(inputs, meta=replace(inputs.meta, scene_token=scene))
-        i += 1
-
-
-def nuscenes_frames(src: NuScenesSource) -> Iterator[Any]:
-    while True:
-        for f in src:
-            yield f.inputs
 
 
 class VehicleNode:
@@ -102,24 +87,15 @@ class VehicleNode:
             **({} if s.estimator == "oracle" else {"prior": s.prior_mbps}),
         )
         ctl = ControllerConfig(
-            period_s=s.period_ms / 1e3,
-            lat_max_ms=s.lat_max_ms,
-            mode=s.mode,
-            split=s.split,
-            precision=s.precision,
-            fallback_after=s.fallback_after,
-            max_backoff=s.max_backoff,
+            period_s=s.period_ms / 1e3, lat_max_ms=s.lat_max_ms, mode=s.mode, split=s.split,
+            precision=s.precision, fallback_after=s.fallback_after, max_backoff=s.max_backoff,
             correction_alpha=s.correction_alpha if s.correct else 0.0,
-        )
+        )  # fmt: skip
         cfg = VehicleProtocolConfig(
-            vehicle_id=s.vehicle_id,
-            controller=ctl,
-            datagram_size=s.datagram_size,
-            send_rate_mbps=s.send_rate_mbps,
+            vehicle_id=s.vehicle_id, controller=ctl, datagram_size=s.datagram_size,
+            send_rate_mbps=s.send_rate_mbps, frames=s.frames, duration_s=s.duration_s,
             first_seq=int(self.t0 * 1e6),  # never repeats across restarts
-            frames=s.frames,
-            duration_s=s.duration_s,
-        )
+        )  # fmt: skip
         self.protocol = VehicleProtocol(cfg, self.profile, estimator)
         key = bytes.fromhex(s.hmac_key) if s.hmac_key else None
         self.pipeline = VehiclePipeline(
@@ -128,11 +104,11 @@ class VehicleNode:
         self.history = BEVHistory()  # for onboard runs
         self.endpoint = open_endpoint(s.listen, s.cloud)
         self.status = StatusResponder(s.status, self.status_report) if s.status else None
-        if s.dataroot is None:
-            self.source = synthetic_frames(self.model, s.seed, f"synthetic-vehicle-{s.vehicle_id}")
-        else:
-            src = NuScenesSource(s.dataroot, s.nuscenes_version, self.model.config)
-            self.source = nuscenes_frames(src)
+        self.source = (
+            synthetic_frames(self.model, s.seed, f"synthetic-vehicle-{s.vehicle_id}")
+            if s.dataroot is None
+            else nuscenes_frames(self.model, s.dataroot, s.nuscenes_version)
+        )
         self._inputs: Any = None  # the next frame's inputs, prepared while the loop is idle
         self._rx: queue.Queue[tuple[bytes, float]] = queue.Queue(RX_QUEUE)
         self.rx_overflow = 0
@@ -207,7 +183,7 @@ class VehicleNode:
                 self._wait()
         finally:
             p.close(self.clock())
-            self._handle_events()
+            self._handle_events(compute=False)
             self._stop.set()
             rx.join(timeout=2.0)
             summary = self._summary()
@@ -227,22 +203,22 @@ class VehicleNode:
             if not self.endpoint.send(dgram):
                 self.send_failed += 1
 
-    def _handle_events(self) -> None:
+    def _handle_events(self, compute: bool = True) -> None:
         vid = self.settings.vehicle_id
         while (ev := self.protocol.next_event()) is not None:
-            if isinstance(ev, ComputeFrame):
-                self._compute(ev)
-                self._send()  # the frame's first datagrams leave at once
-            elif isinstance(ev, FrameEnded):
-                self._emit(ev.result)
-            elif isinstance(ev, FallbackEntered):
-                self._log(
-                    f"vehicle {vid}: cloud silent for {ev.silent_cycles} cycles: "
-                    "falling back to onboard"
-                )
-            elif isinstance(ev, FallbackLeft):
-                self._log(f"vehicle {vid}: the cloud answers again: back to hybrid")
-            # ReplyDropped: counted by the protocol (status_report's bad_replies)
+            match ev:
+                case ComputeFrame() if compute:
+                    self._compute(ev)
+                    self._send()  # the frame's first datagrams leave at once
+                case FrameEnded(result=r):
+                    self._emit(r)
+                case FallbackEntered(silent_cycles=n):
+                    self._log(
+                        f"vehicle {vid}: cloud silent for {n} cycles: falling back to onboard"
+                    )
+                case FallbackLeft():
+                    self._log(f"vehicle {vid}: the cloud answers again: back to hybrid")
+                # ReplyDropped: counted by the protocol (status_report's bad_replies)
 
     def _wait(self) -> None:
         """Hand over datagrams until the protocol's timer (at most MAX_WAIT_S)."""
