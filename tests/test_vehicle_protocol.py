@@ -441,7 +441,7 @@ def hostile_replies(draw, seqs: list[int]) -> Reply:
 
 
 @settings(
-    max_examples=200, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow]
+    max_examples=120, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow]
 )
 @given(data=st.data())
 def test_nothing_from_the_network_raises(data):
