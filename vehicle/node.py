@@ -29,19 +29,16 @@ from typing import Any, TextIO
 import torch
 
 from common.adaptation.bandwidth import make_estimator
-from common.adaptation.profile import builtin_names, load_profile
-from common.adaptation.traces import load_trace
 from common.net.status import StatusResponder
 from common.net.transport import open_endpoint
 from common.perception.cpm import cpm_spec
 from common.perception.model import BEVHistory, build_model
 from common.perception.pipeline import VehiclePipeline, run_onboard
-from common.wire.link_model import RateSchedule
 from vehicle.controller import ControllerConfig, FrameResult
 from vehicle.events import ComputeFrame, FallbackEntered, FallbackLeft, FrameEnded
-from vehicle.frames import nuscenes_frames, synthetic_frames
 from vehicle.protocol import VehicleProtocol, VehicleProtocolConfig
-from vehicle.settings import DEFAULT_PROFILE, FALLBACK_PROFILE, VehicleSettings
+from vehicle.settings import VehicleSettings
+from vehicle.sources import nuscenes_frames, resolve_profile, synthetic_frames, trace_bandwidth
 from vehicle.summary import estimates_summary, protocol_status, summarize, telemetry_line
 
 log = logging.getLogger("bevsplit.vehicle")
@@ -49,19 +46,6 @@ log = logging.getLogger("bevsplit.vehicle")
 RX_QUEUE = 100_000  # datagrams buffered between the receiver thread and the loop
 MAX_WAIT_S = 0.05  # the loop wakes at least this often (status requests, stop)
 PREPARE_IDLE_S = 0.005  # prepare the next inputs when nothing is due for this long
-
-
-def resolve_profile(name: str | None, warn: Callable[[str], None]) -> Any:
-    """The profile to use: ``name``, else the shipped nano profile, else the paper's (warning)."""
-    if name is not None:
-        return load_profile(name)
-    if DEFAULT_PROFILE in builtin_names():
-        return load_profile(DEFAULT_PROFILE)
-    warn(
-        f"vehicle: no {DEFAULT_PROFILE} profile is shipped yet; using the paper's table "
-        f"({FALLBACK_PROFILE}), whose numbers are not this machine's (online correction applies)"
-    )
-    return load_profile(FALLBACK_PROFILE)
 
 
 class VehicleNode:
@@ -80,7 +64,15 @@ class VehicleNode:
         self.model = model if model is not None else build_model(s.model, s.checkpoint)
         self.profile = resolve_profile(s.profile, self._log)
         self.t0 = clock()
-        self._truth = self._load_truth()
+        # The trace's time axis starts with the link (trace_t0), else with our loop (run()).
+        self._trace_t0 = s.trace_t0 if s.trace_t0 is not None else self.t0
+        self._truth: Callable[[float], float] | None = None
+        if s.trace is not None:
+            rate = trace_bandwidth(
+                s.trace, format=s.trace_format, column=s.trace_column, budget=s.budget,
+                loop=s.trace_loop,
+            )  # fmt: skip
+            self._truth = lambda now: rate(now - self._trace_t0)
         estimator = make_estimator(
             s.estimator,
             truth=(lambda now: self._truth(now)) if self._truth else None,  # type: ignore[misc]
@@ -119,15 +111,6 @@ class VehicleNode:
 
     def _log(self, msg: str) -> None:
         print(msg, file=self.out, flush=True)
-
-    def _load_truth(self) -> Callable[[float], float] | None:
-        s = self.settings
-        if s.trace is None:
-            return None
-        trace = load_trace(s.trace, format=s.trace_format, column=s.trace_column)
-        sched = RateSchedule.from_trace(trace, budget=s.budget, loop=s.trace_loop)
-        self._trace_t0 = s.trace_t0 if s.trace_t0 is not None else self.t0
-        return lambda now: float(sched.rate_at(max(0.0, now - self._trace_t0))) / 1e6
 
     # -- lifecycle -----------------------------------------------------------------------------
     def stop(self) -> None:
@@ -172,7 +155,7 @@ class VehicleNode:
         )
         start = self.clock()
         if s.trace_t0 is None:
-            self._trace_t0 = start  # the trace's time axis starts with the loop
+            self._trace_t0 = start
         self._inputs = next(self.source)
         p.start(start)
         try:

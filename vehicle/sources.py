@@ -1,0 +1,55 @@
+"""What the vehicle node reads besides the network: its profile, its camera frames (endless
+synthetic six-camera scenes, or the samples of a nuScenes dataroot in a loop), and the true uplink
+bandwidth (the trace the link replays; ground truth for the oracle estimator and the telemetry)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from common.adaptation.profile import Profile, builtin_names, load_profile
+from common.adaptation.traces import load_trace
+from common.datasets.nuscenes import NuScenesSource
+from common.wire.link_model import RateSchedule
+from vehicle.settings import DEFAULT_PROFILE, FALLBACK_PROFILE
+
+
+def resolve_profile(name: str | None, warn: Callable[[str], None]) -> Profile:
+    """The profile to use: ``name``, else the shipped nano profile, else the paper's (warning)."""
+    if name is not None:
+        return load_profile(name)
+    if DEFAULT_PROFILE in builtin_names():
+        return load_profile(DEFAULT_PROFILE)
+    warn(
+        f"vehicle: no {DEFAULT_PROFILE} profile is shipped yet; using the paper's table "
+        f"({FALLBACK_PROFILE}), whose numbers are not this machine's (online correction applies)"
+    )
+    return load_profile(FALLBACK_PROFILE)
+
+
+def synthetic_frames(model: Any, seed: int, scene: str) -> Iterator[Any]:
+    """Endless synthetic six-camera scenes: new images and pose every frame (``seed + i``)."""
+    i = 0
+    while True:
+        inputs = model.example_inputs(seed=seed + i)
+        yield replace(inputs, meta=replace(inputs.meta, scene_token=scene))
+        i += 1
+
+
+def nuscenes_frames(model: Any, dataroot: Path, version: str | None) -> Iterator[Any]:
+    """The dataroot's samples as model inputs, over and over."""
+    src = NuScenesSource(dataroot, version, model.config)
+    while True:
+        for f in src:
+            yield f.inputs
+
+
+def trace_bandwidth(
+    path: Path, *, format: str | None, column: str | None, budget: float, loop: bool
+) -> Callable[[float], float]:
+    """The link's uplink rate (Mbit/s) ``t`` seconds after it started replaying the trace."""
+    trace = load_trace(path, format=format, column=column)
+    sched = RateSchedule.from_trace(trace, budget=budget, loop=loop)
+    return lambda t: float(sched.rate_at(max(0.0, t))) / 1e6
