@@ -189,7 +189,7 @@ class Harness:
                     t += 1e-6  # strictly after its deadline
                 self.now = self._timer_at = t
                 p.handle_timer(t)
-            self._pump()
+            self.pump()
 
     def _handle(self, what: str, payload) -> None:
         p, now = self.p, self.now
@@ -206,7 +206,8 @@ class Harness:
                 frame = bytes(SIZES[ev.split])
                 p.frame_encoded(ev.seq, frame, {"backbone": self.compute_s * 1e3}, now)
 
-    def _pump(self) -> None:
+    def pump(self) -> None:
+        """Send what the protocol releases now and take its events."""
         while True:
             out = self.p.datagrams_to_send(self.now)
             for d in out:
@@ -233,6 +234,14 @@ class Harness:
         started = [e.seq for e in self.of(ComputeFrame)]
         ended = [r.seq for r in self.results]
         assert sorted(ended) == sorted(started) and len(set(ended)) == len(ended)
+
+
+def drain_events(p: VehicleProtocol) -> list:
+    """Every event the protocol has, oldest first."""
+    out = []
+    while (e := p.next_event()) is not None:
+        out.append(e)
+    return out
 
 
 def wire_bytes(n: int) -> int:
@@ -366,22 +375,17 @@ def test_replies_of_another_vehicle_are_ignored_and_counted():
     for d in _reply_datagrams(mine, 2, seq=ev.seq + 8):  # ours inside, theirs outside
         p.receive_datagram(d, None, 0.04)
     assert p.stats.bad_replies == {"other_vehicle": 3}
-    assert [e.reason for e in h_events(p) if isinstance(e, ReplyDropped)] == ["other_vehicle"] * 3
+    assert [e.reason for e in drain_events(p) if isinstance(e, ReplyDropped)] == [
+        "other_vehicle"
+    ] * 3
     assert p.controller.stats.replies == 0 and p.controller.waiting == 1
     ok = Reply(
         "frame", VID, ev.seq, objects=4, arrival=Arrival(0.01, 0.02, SIZES[5], 17), sent=0.03
     )
     for d in _reply_datagrams(ok, VID):
         p.receive_datagram(d, None, 0.05)
-    (end,) = [e for e in h_events(p) if isinstance(e, FrameEnded)]
+    (end,) = [e for e in drain_events(p) if isinstance(e, FrameEnded)]
     assert end.result.objects == 4 and not end.result.lost
-
-
-def h_events(p: VehicleProtocol) -> list:
-    out = []
-    while (e := p.next_event()) is not None:
-        out.append(e)
-    return out
 
 
 def test_malformed_and_oversized_reply_datagrams_are_counted():
@@ -466,7 +470,7 @@ def test_nothing_from_the_network_raises(data):
     h.now = t
     h.run(t + 1.0)
     p.close(h.now)
-    h._pump()
+    h.pump()
     h.check_one_end_per_frame()
     assert p.done
 
@@ -479,7 +483,7 @@ def test_pacing_releases_a_train_at_the_send_rate_in_chunks():
     p = protocol(send_rate_mbps=rate, period=10.0, lat_max_ms=10_000.0)
     p.start(0.0)
     p.handle_timer(0.0)
-    (ev,) = [e for e in h_events(p) if isinstance(e, ComputeFrame)]
+    (ev,) = [e for e in drain_events(p) if isinstance(e, ComputeFrame)]
     n = 500_000
     p.frame_encoded(ev.seq, bytes(n), {}, 0.0)
     releases, t = [], 0.0
@@ -511,7 +515,7 @@ def test_unpaced_sends_everything_at_once():
     p = protocol(send_rate_mbps=0.0)
     p.start(0.0)
     p.handle_timer(0.0)
-    (ev,) = [e for e in h_events(p) if isinstance(e, ComputeFrame)]
+    (ev,) = [e for e in drain_events(p) if isinstance(e, ComputeFrame)]
     p.frame_encoded(ev.seq, bytes(100_000), {}, 0.01)
     assert p.get_timer() == 0.01  # a datagram is ready now
     out = p.datagrams_to_send(0.01)
@@ -523,11 +527,11 @@ def test_results_for_frames_not_computing_are_refused_and_an_empty_frame_ends_lo
     p = protocol()
     p.start(0.0)
     p.handle_timer(0.0)
-    (ev,) = [e for e in h_events(p) if isinstance(e, ComputeFrame)]
+    (ev,) = [e for e in drain_events(p) if isinstance(e, ComputeFrame)]
     with pytest.raises(ValueError, match="not being computed"):
         p.frame_encoded(ev.seq + 1, b"x", {}, 0.01)
     p.frame_encoded(ev.seq, b"", {}, 0.01)
-    (end,) = h_events(p)
+    (end,) = drain_events(p)
     assert end.result.lost and end.result.status == "encode_error:frame_size"
     with pytest.raises(ValueError, match="not being computed"):
         p.compute_failed(ev.seq, "twice", 0.02)
@@ -568,14 +572,14 @@ def test_a_driver_late_by_a_whole_slot_skips_it():
     p = protocol()
     p.start(0.0)
     p.handle_timer(0.0)
-    (ev,) = [e for e in h_events(p) if isinstance(e, ComputeFrame)]
+    (ev,) = [e for e in drain_events(p) if isinstance(e, ComputeFrame)]
     p.compute_failed(ev.seq, "encode_error:Test", 0.01)
     assert p.get_timer() == pytest.approx(0.1)
     p.handle_timer(0.25)  # slot 1 (0.1 .. 0.2) has passed entirely
-    assert not [e for e in h_events(p) if isinstance(e, ComputeFrame)]
+    assert not [e for e in drain_events(p) if isinstance(e, ComputeFrame)]
     assert p.stats.overruns == 2 and p.get_timer() == pytest.approx(0.3)
     p.handle_timer(p.get_timer())
-    (ev,) = [e for e in h_events(p) if isinstance(e, ComputeFrame)]
+    (ev,) = [e for e in drain_events(p) if isinstance(e, ComputeFrame)]
     assert ev.capture_time == pytest.approx(0.3)
 
 
@@ -613,7 +617,7 @@ def test_close_ends_every_frame_once():
     assert p.computing == 1 and p.controller.waiting == 2 and not p.done
     before = len(h.results)
     p.close(0.51)
-    h._pump()
+    h.pump()
     h.check_one_end_per_frame()
     closed = h.results[before:]
     assert sorted(r.status for r in closed) == ["closed"] + ["no_reply"] * (len(closed) - 1)
