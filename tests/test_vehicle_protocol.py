@@ -422,25 +422,37 @@ _floats = st.floats(allow_nan=True, allow_infinity=True) | st.sampled_from(
 )
 
 
+def _mostly(value, other):
+    """``value`` three times in four, else one of ``other`` (a strategy)."""
+    return st.integers(0, 3).flatmap(lambda i: st.just(value) if i else other)
+
+
 @st.composite
 def hostile_replies(draw, seqs: list[int]) -> Reply:
-    first, last = draw(_floats), draw(_floats)
+    """Well-formed replies, mostly for frames in flight, with hostile numbers: arrival spans of
+    a few ulps (an infinite rate), huge or negative times, any status."""
+    first = draw(_mostly(0.0, _floats))
+    last = first + draw(st.sampled_from([0.0, 5e-324, 1e-300, 1e-12]) | _floats)
     arrival = None
-    if draw(st.booleans()):
+    if draw(st.integers(0, 3)):
         nbytes = draw(st.integers(1, (1 << 32) - 1))
         arrival = Arrival(first, last, nbytes, draw(st.integers(1, min(nbytes, (1 << 32) - 1))))
     return Reply(
-        draw(st.sampled_from(["frame", "pong"])),
-        draw(st.sampled_from([VID, VID, 2])),
-        draw(st.sampled_from(seqs) | st.integers(0, (1 << 64) - 1)),
-        draw(st.sampled_from(list(ReplyStatus))),
+        draw(_mostly("frame", st.just("pong"))),
+        draw(_mostly(VID, st.integers(0, (1 << 32) - 1))),
+        draw(
+            _mostly(None, st.integers(0, (1 << 64) - 1)).flatmap(
+                lambda s: st.sampled_from(seqs) if s is None else st.just(s)
+            )
+        ),
+        draw(_mostly(ReplyStatus.OK, st.sampled_from(list(ReplyStatus)))),
         "",
         tuple(draw(st.lists(st.binary(min_size=1, max_size=8), max_size=3))),
         draw(st.integers(0, (1 << 32) - 1)),
         arrival,
-        {"head": draw(_floats)},
-        draw(_floats),
-        draw(_floats),
+        {"head": draw(_mostly(20.0, _floats))},
+        draw(_mostly(0.0, _floats)),
+        draw(_mostly(1.0, _floats)),
     )
 
 
@@ -455,14 +467,15 @@ def test_nothing_from_the_network_raises(data):
     h.cloud.alive = False
     h.run(0.25)
     p = h.p
-    seqs = [e.seq for e in h.of(ComputeFrame)] + list(range(1000, 1012))
+    seqs = [e.seq for e in h.of(ComputeFrame)]  # in flight, or ended (their replies still count)
+    fragment_seq = itertools.count(1 << 40)  # each message its own (the cloud's replies share)
     t = h.now
     for _ in range(data.draw(st.integers(1, 8))):
         t += data.draw(st.floats(0.0, 0.2))
         if data.draw(st.booleans()):
-            for d in Fragmenter(data.draw(st.sampled_from([VID, 2])), 1400).fragment(
-                encode_reply(data.draw(hostile_replies(seqs))), data.draw(st.sampled_from(seqs))
-            ):
+            vid = data.draw(_mostly(VID, st.just(2)))
+            msg = encode_reply(data.draw(hostile_replies(seqs)))
+            for d in Fragmenter(vid, 1400).fragment(msg, next(fragment_seq)):
                 p.receive_datagram(d, None, t)
         else:
             p.receive_datagram(data.draw(st.binary(max_size=9000)), None, t)
