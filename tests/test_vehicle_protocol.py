@@ -37,6 +37,7 @@ from common.wire.reply import (
 from vehicle.controller import ControllerConfig, FrameResult
 from vehicle.events import ComputeFrame, FallbackEntered, FallbackLeft, FrameEnded, ReplyDropped
 from vehicle.protocol import VehicleProtocol, VehicleProtocolConfig
+from vehicle.summary import protocol_status, telemetry_line
 
 A, B = "split=3,fp32", "split=5,fp8"
 # Frame bytes of the two configurations; the profile's payload bits are about these.
@@ -638,3 +639,26 @@ def test_close_ends_every_frame_once():
     assert p.done and p.get_timer() is None and p.datagrams_to_send(1.0) == []
     p.handle_timer(1.0)
     assert p.next_event() is None  # no cycle after close
+
+
+# -------------------------------------------------------------------------------- records
+
+
+def test_records_keep_the_keys_their_readers_use():
+    h = harness(frames=2)
+    h.run(2.0)
+    r = h.results[0]
+    line = telemetry_line(r, vehicle_id=VID, lat_max_ms=300.0, bw_true_mbps=None, decode_cpm=False)
+    for key in ("seq", "capture_time", "config", "mode", "bytes", "fragments", "backbone_ms",
+                "head_ms", "local_ms", "cloud_ms", "upload_ms", "residence_ms", "network_ms",
+                "e2e_ms", "predicted_ms", "violation", "lost", "late", "status", "objects",
+                "cpm_segments", "cpm_objects", "cpm_decoded", "bw_estimate_mbps",
+                "bw_sample_mbps", "bw_true_mbps", "vehicle", "lat_max_ms"):  # fmt: skip
+        assert key in line, key
+    assert line["mode"] == "hybrid" and line["config"] == B and json.dumps(line)
+    st_ = protocol_status(h.p, h.now)
+    for key in ("fallback", "cycles", "frames", "replies", "pongs", "probes", "late_replies",
+                "expired_replies", "unknown_replies", "fallbacks", "recoveries", "bw_samples",
+                "backoffs", "bw_estimate_mbps", "overruns", "bad_replies", "reply_reassembly"):  # fmt: skip
+        assert key in st_, key
+    assert (st_["cycles"], st_["replies"], st_["overruns"]) == (2, 2, 0)
