@@ -260,12 +260,8 @@ def test_reply_in_time_ends_the_frame_with_its_breakdown():
     h = harness(frames=1)
     h.run(1.0)
     (compute,) = h.of(ComputeFrame)
-    assert (compute.split, compute.precision, compute.onboard, compute.fallback) == (
-        5,
-        "fp8",
-        False,
-        False,
-    )
+    assert (compute.split, compute.precision) == (5, "fp8") and compute.config == B
+    assert not compute.onboard and not compute.fallback and not compute.probe
     (r,) = h.results
     # Computed in 10 ms, then the train crosses the 100 Mbit/s link (paced faster, so back to
     # back), 5 ms each way, 20 ms in the cloud.
