@@ -658,3 +658,12 @@ def test_records_keep_the_keys_their_readers_use():
                 "backoffs", "bw_estimate_mbps", "overruns", "bad_replies", "reply_reassembly"):  # fmt: skip
         assert key in st_, key
     assert (st_["cycles"], st_["replies"], st_["overruns"]) == (2, 2, 0)
+
+
+def test_config_refuses_what_the_protocol_cannot_run():
+    ctl = ControllerConfig(period_s=0.1, lat_max_ms=300.0)
+    for bad in ({"vehicle_id": 1 << 32}, {"send_rate_mbps": -1.0}, {"send_rate_mbps": math.inf},
+                {"frames": 0}, {"duration_s": 0.0}, {"pacing_chunk_bytes": 0},
+                {"first_seq": 1 << 63}):  # fmt: skip
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            VehicleProtocolConfig(**{"vehicle_id": VID, "controller": ctl, **bad})
