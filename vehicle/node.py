@@ -34,7 +34,7 @@ from common.net.transport import open_endpoint
 from common.perception.cpm import cpm_spec
 from common.perception.model import BEVHistory, build_model
 from common.perception.pipeline import VehiclePipeline, run_onboard
-from vehicle.controller import ControllerConfig, FrameResult
+from vehicle.controller import FrameResult
 from vehicle.events import ComputeFrame, FallbackEntered, FallbackLeft, FrameEnded
 from vehicle.protocol import VehicleProtocol, VehicleProtocolConfig
 from vehicle.settings import VehicleSettings
@@ -78,16 +78,8 @@ class VehicleNode:
             truth=(lambda now: self._truth(now)) if self._truth else None,  # type: ignore[misc]
             **({} if s.estimator == "oracle" else {"prior": s.prior_mbps}),
         )
-        ctl = ControllerConfig(
-            period_s=s.period_ms / 1e3, lat_max_ms=s.lat_max_ms, mode=s.mode, split=s.split,
-            precision=s.precision, fallback_after=s.fallback_after, max_backoff=s.max_backoff,
-            correction_alpha=s.correction_alpha if s.correct else 0.0,
-        )  # fmt: skip
-        cfg = VehicleProtocolConfig(
-            vehicle_id=s.vehicle_id, controller=ctl, datagram_size=s.datagram_size,
-            send_rate_mbps=s.send_rate_mbps, frames=s.frames, duration_s=s.duration_s,
-            first_seq=int(self.t0 * 1e6),  # never repeats across restarts
-        )  # fmt: skip
+        # Sequence numbers never repeat across restarts: they start at the start time in us.
+        cfg = VehicleProtocolConfig.from_settings(s, first_seq=int(self.t0 * 1e6))
         self.protocol = VehicleProtocol(cfg, self.profile, estimator)
         key = bytes.fromhex(s.hmac_key) if s.hmac_key else None
         self.pipeline = VehiclePipeline(

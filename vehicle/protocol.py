@@ -39,7 +39,7 @@ import math
 from collections import deque
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from common.adaptation.bandwidth import BandwidthEstimator
 from common.adaptation.profile import Profile
@@ -60,6 +60,9 @@ from vehicle.controller import (
     VehicleController,
 )
 from vehicle.events import ComputeFrame, Event, FrameEnded, ReplyDropped
+
+if TYPE_CHECKING:  # the settings need pydantic; the protocol does not
+    from vehicle.settings import VehicleSettings
 
 #: Bytes released per call of ``datagrams_to_send`` when paced: coarse enough for a Python
 #: driver to keep up with hundreds of Mbit/s, fine enough not to overflow a socket buffer.
@@ -103,6 +106,20 @@ class VehicleProtocolConfig:
             raise ValueError(f"pacing_chunk_bytes must be >= 1, got {self.pacing_chunk_bytes}")
         if not 0 <= self.first_seq < 1 << 63:
             raise ValueError(f"first_seq {self.first_seq} leaves no room in a uint64")
+
+    @classmethod
+    def from_settings(cls, s: VehicleSettings, *, first_seq: int) -> VehicleProtocolConfig:
+        """The protocol's part of the node's settings."""
+        controller = ControllerConfig(
+            period_s=s.period_ms / 1e3, lat_max_ms=s.lat_max_ms, mode=s.mode, split=s.split,
+            precision=s.precision, fallback_after=s.fallback_after, max_backoff=s.max_backoff,
+            correction_alpha=s.correction_alpha if s.correct else 0.0,
+        )  # fmt: skip
+        return cls(
+            vehicle_id=s.vehicle_id, controller=controller, datagram_size=s.datagram_size,
+            send_rate_mbps=s.send_rate_mbps, frames=s.frames, duration_s=s.duration_s,
+            first_seq=first_seq,
+        )  # fmt: skip
 
 
 @dataclass
