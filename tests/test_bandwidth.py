@@ -79,3 +79,52 @@ def test_bad_parameters_and_samples():
         LastSample().update(-1.0, 0.0)
     with pytest.raises(ValueError, match="finite and >= 0"):
         HarmonicMean().update(float("nan"), 0.0)
+
+
+@pytest.mark.parametrize("name", ESTIMATORS[1:])
+@pytest.mark.parametrize(
+    ("sample", "now", "text"),
+    [
+        (float("inf"), 0.0, "finite and >= 0"),
+        (float("nan"), 0.0, "finite and >= 0"),
+        (-1e-9, 0.0, "finite and >= 0"),
+        ("5", 0.0, "real number, got a str"),
+        (True, 0.0, "real number, got a bool"),
+        (5.0, float("nan"), "time of a sample must be a finite number"),
+        (5.0, float("inf"), "time of a sample must be a finite number"),
+    ],
+)
+def test_update_refuses_bad_values_naming_the_estimator(name, sample, now, text):
+    e = make_estimator(name, prior=3.0)
+    with pytest.raises(ValueError, match=text) as info:
+        e.update(sample, now)
+    assert str(info.value).startswith(f"{name}:")
+    assert e.estimate(1.0) == 3.0  # a refused sample changes nothing
+
+
+def test_oracle_refuses_bad_samples_too():
+    est = make_estimator("oracle", truth=lambda t: 1.0)
+    with pytest.raises(ValueError, match="oracle: a bandwidth sample"):
+        est.update(float("inf"), 0.0)
+
+
+@pytest.mark.parametrize("name", ESTIMATORS[1:])
+def test_extreme_finite_samples_never_raise(name):
+    """Every finite sample >= 0 is valid: the smallest subnormal and the largest float as well.
+    A harmonic mean over 5e-324 once overflowed (1/5e-324 is inf; fsum of big inverses raises)."""
+    e = make_estimator(name)
+    for i, s in enumerate([5e-324, 1e-308, 1e-308, 1.7e308, 1.7e308, 0.0, 5e-324, 1.0]):
+        e.update(s, float(i))
+        est = e.estimate(float(i))
+        assert est >= 0.0 and est == est  # neither negative nor NaN
+
+
+def test_harmonic_mean_of_samples_near_zero_is_zero():
+    e = HarmonicMean(k=3)
+    for i, s in enumerate([1e-308, 1e-308, 1e-308]):
+        e.update(s, float(i))
+    assert e.estimate(3.0) == 0.0
+    e = HarmonicMean(k=2)
+    e.update(5e-324, 0.0)
+    e.update(100.0, 1.0)
+    assert e.estimate(1.0) == 0.0  # 2 / (inf + 0.01)

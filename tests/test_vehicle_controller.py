@@ -4,13 +4,25 @@ fallback and probing, online correction; and the run summary."""
 from __future__ import annotations
 
 import json
+import math
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from common.adaptation.bandwidth import make_estimator
 from common.adaptation.keys import ConfigKey
 from common.adaptation.profile import parse_profile
-from common.wire.reply import Arrival, Reply, ReplyStatus
+from common.wire.reply import (
+    MAX_CLOCK_S,
+    MAX_DURATION_MS,
+    MAX_GOODPUT_MBPS,
+    Arrival,
+    Reply,
+    ReplyStatus,
+    decode_reply,
+    encode_reply,
+)
 from vehicle.controller import ControllerConfig, VehicleController
 from vehicle.events import FallbackEntered, FallbackLeft
 from vehicle.summary import summarize
@@ -311,3 +323,121 @@ def test_summary_counts_and_percentiles():
     assert s["estimator_error"]["samples"] == 11
     assert s["estimator_error"]["mean_abs_mbps"] == pytest.approx(20 / 11)
     assert s["by_config"][A]["mean_abs_prediction_error_ms"] == pytest.approx(10.0)
+
+
+# -- hostile replies: samples refused and counted, never raised ------------------------------------
+
+
+class StrictEstimator:
+    """Records what it is fed and fails the test on anything outside the controller's promise."""
+
+    name = "strict"
+
+    def __init__(self, prior: float = 50.0) -> None:
+        self.samples: list[float] = []
+        self.prior = prior
+
+    def update(self, sample: float, now: float) -> None:
+        assert isinstance(sample, float) and math.isfinite(sample), sample
+        assert 0 < sample <= MAX_GOODPUT_MBPS, sample
+        assert math.isfinite(now)
+        self.samples.append(sample)
+
+    def estimate(self, now: float) -> float:
+        return self.samples[-1] if self.samples else self.prior
+
+
+def strict_controller(**kw) -> VehicleController:
+    cfg = ControllerConfig(period_s=0.1, lat_max_ms=300.0, **kw)
+    return VehicleController(cfg, profile(), StrictEstimator(), first_seq=1000)
+
+
+def test_a_train_of_5e_324_seconds_ends_its_frame_and_counts_a_refused_sample():
+    """The issue's finding: a well-formed reply whose arrival span is 5e-324 s gave an infinite
+    sample, the estimator raised ValueError and the vehicle exited. Now the frame ends normally,
+    without a sample, and the refusal is counted."""
+    ctl = controller(prior=50.0)
+    d = ctl.decide(0.0)
+    send(ctl, d, 0.01)
+    rep = decode_reply(encode_reply(ok_reply(d, 0.02, 0.02 + 5e-324)))
+    r = ctl.on_reply(rep, 0.06)
+    assert r is not None and not r.lost and r.e2e_ms == pytest.approx(60.0)
+    assert r.bw_sample_mbps is None
+    assert ctl.stats.bw_refused == {"short_span": 1} and ctl.stats.bw_samples == 0
+    assert ctl.estimator.estimate(0.1) == 50.0  # the estimate did not move
+    assert json.dumps(r.telemetry(), allow_nan=False)
+
+
+def test_a_rate_faster_than_any_link_is_refused_and_counted():
+    ctl = controller(prior=50.0)
+    d = ctl.decide(0.0)
+    send(ctl, d, 0.01)
+    r = ctl.on_reply(ok_reply(d, 0.02, 0.0202, nbytes=1 << 30, frags=20), 0.06)
+    assert r.bw_sample_mbps is None and ctl.stats.bw_refused == {"too_fast": 1}
+    assert ctl.estimator.estimate(0.1) == 50.0
+    # A second reply for the ended frame (a duplicate) is checked the same way.
+    assert ctl.on_reply(ok_reply(d, 0.5, 0.5 + 1e-6), 0.9) is None
+    assert ctl.stats.bw_refused == {"too_fast": 1, "short_span": 1}
+    assert ctl.stats.expired_replies == 1
+
+
+def test_a_usable_sample_still_feeds_the_estimator():
+    ctl = strict_controller()
+    d = ctl.decide(0.0)
+    send(ctl, d, 0.01)
+    r = ctl.on_reply(ok_reply(d, 0.02, 0.03), 0.06)
+    assert r.bw_sample_mbps == pytest.approx(Arrival(0.02, 0.03, 20_000, 15).goodput_mbps())
+    assert ctl.estimator.samples == [r.bw_sample_mbps] and ctl.stats.bw_refused == {}
+
+
+_clock = st.floats(-MAX_CLOCK_S, MAX_CLOCK_S)
+_duration = st.floats(0.0, MAX_DURATION_MS)
+
+
+@st.composite
+def hostile_replies(draw, seqs):
+    """Any reply :func:`decode_reply` accepts, aimed at the frames in flight or not."""
+    nbytes = draw(st.integers(1, (1 << 32) - 1))
+    first = draw(_clock)
+    last = draw(st.floats(first, MAX_CLOCK_S) if first < MAX_CLOCK_S else st.just(first))
+    arrival = draw(
+        st.none() | st.just(Arrival(first, last, nbytes, draw(st.integers(1, min(nbytes, 4096)))))
+    )
+    return Reply(
+        kind=draw(st.sampled_from(["frame", "pong"])),
+        vehicle_id=1,
+        seq=draw(st.sampled_from(seqs) | st.integers(0, (1 << 64) - 1)),
+        status=draw(st.sampled_from(list(ReplyStatus))),
+        cpm=(b"x",),
+        objects=draw(st.integers(0, (1 << 32) - 1)),
+        arrival=arrival,
+        timings=draw(st.dictionaries(st.sampled_from(["head", "cpm", "x"]), _duration)),
+        queued_ms=draw(_duration),
+        sent=draw(_clock),
+    )
+
+
+@settings(max_examples=200, deadline=None, derandomize=True)
+@given(st.data())
+def test_no_decodable_reply_makes_the_controller_raise_or_feed_a_bad_sample(data):
+    ctl = strict_controller()
+    results = []
+    t = 0.0
+    for _ in range(3):
+        d = ctl.decide(t)
+        send(ctl, d, t + 0.01)
+        seqs = [d.seq, d.seq - 1, 1000]
+        for _ in range(3):
+            reply = decode_reply(encode_reply(data.draw(hostile_replies(seqs))))
+            r = ctl.on_reply(reply, t + 0.05)
+            if r is not None:
+                results.append(r)
+        results += ctl.poll(t + 0.09)
+        t += 0.1
+    results += ctl.drain(t)
+    for r in results:
+        line = r.telemetry()
+        assert json.dumps(line, allow_nan=False)  # every number in the line is finite
+    s = ctl.stats
+    assert s.bw_samples == len(ctl.estimator.samples)
+    assert set(s.bw_refused) <= {"short_span", "too_fast", "not_positive", "bad_arrival"}

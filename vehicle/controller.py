@@ -17,7 +17,11 @@ from the cloud (:meth:`~VehicleController.on_reply`) and calls :meth:`~VehicleCo
   on the cloud's clock (for a frame the cloud gave up incomplete: of the fragments it got); the
   train's goodput (:meth:`common.wire.reply.Arrival.goodput_mbps`) is a sample for the estimator, also
   when the reply came too late for its frame (it still says what the link carried, and that the
-  cloud is alive).
+  cloud is alive). A sample is checked where it is made (a train of at least
+  :data:`common.wire.reply.MIN_TRAIN_SPAN_S`, a rate finite, positive and at most
+  :data:`common.wire.reply.MAX_GOODPUT_MBPS`) and again here before the estimator sees it; a
+  refused one is counted in :attr:`ControllerStats.bw_refused` by its
+  :class:`common.wire.reply.SampleRefusal`, and nothing a reply carries makes the controller raise.
 - **Online correction.** The latency model's terms of each configuration are exponentially
   weighted averages that start at the profile's values and move to what is measured: the local
   time (the vehicle's stages) and the payload (bits on the wire) when a frame is sent; from its
@@ -53,7 +57,7 @@ from common.adaptation.latency import lat_total
 from common.adaptation.optimizer import opt_par, rank
 from common.adaptation.profile import ConfigProfile, Profile
 from common.wire.fragments import HEADER_BYTES, wire_bytes
-from common.wire.reply import Reply, ReplyStatus
+from common.wire.reply import Reply, ReplyStatus, SampleRefusal, goodput_refusal
 from vehicle.events import ControllerEvent, FallbackEntered, FallbackLeft
 
 Mode = Literal["static", "adaptive"]
@@ -235,6 +239,8 @@ class ControllerStats:
     fallbacks: int = 0  # times the vehicle fell back to onboard
     recoveries: int = 0  # times it came back to hybrid
     bw_samples: int = 0
+    # Arrival feedback refused as a bandwidth sample, by reason (a SampleRefusal value).
+    bw_refused: dict[str, int] = field(default_factory=dict)
     backoffs: int = 0  # configurations left out for a while after a lost frame
 
 
@@ -479,16 +485,26 @@ class VehicleController:
         return r
 
     def _sample(self, reply: Reply, now: float) -> float | None:
-        """Feed the estimator with the goodput of the reply's fragment train, if it has one."""
+        """Feed the estimator with the goodput of the reply's fragment train, if it has a usable
+        one; count a refused one. The estimator sees only finite rates in (0, MAX_GOODPUT_MBPS]."""
         if reply.arrival is None:
             return None
-        sample = reply.arrival.goodput_mbps(self.config.header_bytes)
-        if sample is not None and not math.isfinite(sample):
-            return None  # arrival times a few ulps apart: no rate worth believing
-        if sample is not None:
-            self.estimator.update(sample, now)
-            self.stats.bw_samples += 1
-        return sample
+        g = reply.arrival.goodput(self.config.header_bytes)
+        refused = g.refused
+        if refused is None and g.mbps is not None:
+            refused = goodput_refusal(g.mbps)  # checked where made; checked again where used
+        if refused is not None:
+            self._refuse(refused)
+            return None
+        if g.mbps is None:
+            return None  # one fragment: no train, nothing to measure
+        self.estimator.update(g.mbps, now)
+        self.stats.bw_samples += 1
+        return g.mbps
+
+    def _refuse(self, why: SampleRefusal) -> None:
+        refused = self.stats.bw_refused
+        refused[why.value] = refused.get(why.value, 0) + 1
 
     def _remember(self, seq: int) -> None:
         self._ended[seq] = None

@@ -17,7 +17,7 @@ from vehicle.protocol import VehicleProtocol
 
 _CONTROLLER_COUNTERS = (
     "cycles", "frames", "replies", "pongs", "probes", "late_replies", "expired_replies",
-    "unknown_replies", "fallbacks", "recoveries", "bw_samples", "backoffs",
+    "unknown_replies", "fallbacks", "recoveries", "bw_samples", "bw_refused", "backoffs",
 )  # fmt: skip
 
 

@@ -4,6 +4,13 @@ A sample is a measured rate (Mbit/s) at time ``now`` (seconds), e.g. the goodput
 fragment train. Before the first sample an estimator returns its ``prior`` (default 0: nothing is
 known, so assume the link is dead). Zero samples are valid (a dead link).
 
+``update`` takes a real number, finite and >= 0, at a finite ``now``; anything else is a
+programming error of the caller and raises ``ValueError`` naming the estimator and the value. It
+is the caller's job to measure: the vehicle checks a sample from the network where it is made
+(:meth:`common.wire.reply.Arrival.goodput`) and where it is used
+(:class:`vehicle.controller.VehicleController`), and feeds only good ones. Every finite sample
+>= 0 is handled without overflow (a harmonic mean over samples near 0 is 0).
+
 - ``oracle``: the true value at ``now`` from a callable (the paper assumes a reliable estimator);
 - ``last``: the last sample;
 - ``ewma``: exponentially weighted moving average with a half-life in seconds (time-aware, so
@@ -16,6 +23,7 @@ known, so assume the link is dead). Zero samples are valid (a dead link).
 from __future__ import annotations
 
 import math
+import numbers
 from collections import deque
 from collections.abc import Callable
 from typing import Protocol
@@ -29,11 +37,25 @@ class BandwidthEstimator(Protocol):
     def estimate(self, now: float) -> float: ...
 
 
-def _check(sample: float) -> float:
+def _check(sample: float, what: str = "a bandwidth sample") -> float:
+    """``sample`` as a float if it is a real number, finite and >= 0; ``ValueError`` if not."""
+    if not isinstance(sample, numbers.Real) or isinstance(sample, bool):
+        raise ValueError(f"{what} must be a real number, got a {type(sample).__name__}")
     s = float(sample)
     if not (math.isfinite(s) and s >= 0):
-        raise ValueError(f"a bandwidth sample must be finite and >= 0, got {sample!r}")
+        raise ValueError(f"{what} must be finite and >= 0 (Mbit/s), got {s!r}")
     return s
+
+
+def _check_time(now: float, name: str) -> float:
+    if not isinstance(now, numbers.Real) or isinstance(now, bool) or not math.isfinite(now):
+        raise ValueError(f"{name}: the time of a sample must be a finite number, got {now!r:.40}")
+    return float(now)
+
+
+def _check_update(sample: float, now: float, name: str) -> float:
+    _check_time(now, name)
+    return _check(sample, f"{name}: a bandwidth sample")
 
 
 class Oracle:
@@ -45,7 +67,7 @@ class Oracle:
         self._truth = truth
 
     def update(self, sample: float, now: float) -> None:
-        _check(sample)
+        _check_update(sample, now, self.name)
 
     def estimate(self, now: float) -> float:
         return float(self._truth(now))
@@ -55,10 +77,10 @@ class LastSample:
     name = "last"
 
     def __init__(self, prior: float = 0.0) -> None:
-        self._value = _check(prior)
+        self._value = _check(prior, "a prior")
 
     def update(self, sample: float, now: float) -> None:
-        self._value = _check(sample)
+        self._value = _check_update(sample, now, self.name)
 
     def estimate(self, now: float) -> float:
         return self._value
@@ -73,11 +95,11 @@ class Ewma:
         if not half_life_s > 0:
             raise ValueError(f"half-life must be positive, got {half_life_s}")
         self.half_life_s = half_life_s
-        self._value = _check(prior)
+        self._value = _check(prior, "a prior")
         self._last: float | None = None
 
     def update(self, sample: float, now: float) -> None:
-        s = _check(sample)
+        s = _check_update(sample, now, self.name)
         if self._last is None:
             self._value = s
         else:
@@ -97,10 +119,10 @@ class HarmonicMean:
         if k < 1:
             raise ValueError(f"k must be >= 1, got {k}")
         self._window: deque[float] = deque(maxlen=k)
-        self._prior = _check(prior)
+        self._prior = _check(prior, "a prior")
 
     def update(self, sample: float, now: float) -> None:
-        self._window.append(_check(sample))
+        self._window.append(_check_update(sample, now, self.name))
 
     def estimate(self, now: float) -> float:
         w = self._window
@@ -108,7 +130,10 @@ class HarmonicMean:
             return self._prior
         if min(w) == 0.0:
             return 0.0
-        return len(w) / math.fsum(1.0 / s for s in w)
+        try:
+            return len(w) / math.fsum(1.0 / s for s in w)
+        except (OverflowError, ZeroDivisionError):  # inverses beyond float: samples near 0
+            return 0.0
 
 
 class Conservative:
@@ -123,10 +148,10 @@ class Conservative:
             raise ValueError(f"quantile must be in [0, 1], got {quantile}")
         self._window: deque[float] = deque(maxlen=window)
         self.quantile = quantile
-        self._prior = _check(prior)
+        self._prior = _check(prior, "a prior")
 
     def update(self, sample: float, now: float) -> None:
-        self._window.append(_check(sample))
+        self._window.append(_check_update(sample, now, self.name))
 
     def estimate(self, now: float) -> float:
         if not self._window:

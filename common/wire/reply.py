@@ -12,9 +12,27 @@ says what it is:
 - ``b"BSRP"``: a :class:`Reply`, cloud to vehicle: the answer to a frame or a probe.
 
 After the magic comes one byte of format version (1) and a msgpack map with string keys. Parsing is
-bounded (at most :data:`MAX_REPLY_BYTES` in all, bounded msgpack lengths) and strict (every key
-required, types and ranges checked, nothing else allowed); a failure raises :class:`ReplyError`
-whose ``reason`` is a short code for drop counters.
+bounded and strict, and :class:`ReplyError` (whose ``reason`` is a short code for drop counters) is
+the only exception :func:`decode_reply` and :func:`decode_probe` raise, whatever the bytes:
+
+- at most :data:`MAX_REPLY_BYTES` in all;
+- the msgpack body's *shape* is checked on the bytes before msgpack builds a single object
+  (:func:`_check_shape`): containers nest at most :data:`MAX_NESTING` deep (the body map, and the
+  ``arrival``/``timings`` maps and ``cpm`` list in it), at most :data:`MAX_ITEMS` values in all, no
+  ext types, no bytes after the body. msgpack itself bounds lengths (``max_str_len``,
+  ``max_bin_len``, ``max_array_len``, ``max_map_len``, ``max_ext_len``) but not depth: its C
+  unpacker nests up to 1024 containers, and the object built can be some 60 times the bytes it
+  came from (an empty list from each byte). With the shape checked first, decoding a reply of
+  ``n`` bytes allocates about ``n`` (the CPM bytes) plus a few hundred small objects;
+- every key required, types and ranges checked, nothing else allowed; clock readings finite and
+  within :data:`MAX_CLOCK_S`, durations within :data:`MAX_DURATION_MS` (so that every difference
+  and sum the vehicle makes of them stays finite);
+- error messages quote the network's values only bounded, in length and in depth (:func:`_shown`).
+
+The arrival feedback gives the vehicle's bandwidth samples (:meth:`Arrival.goodput`), each checked
+where it is made: a fragment train of at least two datagrams spanning at least
+:data:`MIN_TRAIN_SPAN_S`, a rate finite, positive and at most :data:`MAX_GOODPUT_MBPS`; anything
+else is a :class:`SampleRefusal`, which the vehicle counts, never an error.
 
 Reply fields (times in seconds on the *cloud's* clock, durations in milliseconds):
 
@@ -38,10 +56,11 @@ Reply fields (times in seconds on the *cloud's* clock, durations in milliseconds
 
 from __future__ import annotations
 
+import itertools
 import math
 import struct
 from dataclasses import dataclass, field
-from enum import IntEnum
+from enum import IntEnum, StrEnum
 from typing import Any
 
 import msgpack
@@ -60,6 +79,30 @@ MAX_CPM_BYTES = 65535
 MAX_CPM_SEGMENTS = 64
 MAX_ERROR_CHARS = 200
 _MAX_TIMINGS = 16
+#: How deep containers nest in a reply's body: the body map (1), and in it the ``arrival`` and
+#: ``timings`` maps and the ``cpm`` list (2). Nothing in the format nests deeper.
+MAX_NESTING = 2
+#: Values (keys, map values, list items, containers) in a reply's body, at most: the body's 11 keys
+#: and values, 64 CPM segments, 16 timings (keys and values), 4 arrival fields (keys and values)
+#: come to 132; twice that leaves room and still bounds the objects msgpack may build.
+MAX_ITEMS = 256
+#: A clock reading of the cloud's (s) beyond this is no clock (``time.time()`` is about 1.8e9);
+#: the bound keeps every difference of two readings finite.
+MAX_CLOCK_S = 1e12
+#: A duration of the cloud's (ms) beyond this (about 11.6 days) is no measurement; the bound keeps
+#: the sum of a reply's durations finite.
+MAX_DURATION_MS = 1e9
+#: The shortest fragment train whose rate is believed (s). The cloud stamps each datagram when its
+#: receive loop reads it, one datagram per pass of some 10 to 50 us of Python, so a burst that waited
+#: in the socket buffer is stamped back to back: a span of a few passes measures the reader's loop,
+#: not the link. 100 us is still short enough to measure the frames this system sends: at 1 Gbit/s
+#: it is 9 datagrams of 1400 bytes, and a feature frame is tens to hundreds of kB.
+MIN_TRAIN_SPAN_S = 1e-4
+#: The fastest rate a goodput sample may show (Mbit/s): 100 Gbit/s, ten times IMT-2020's (5G) peak
+#: uplink rate (10 Gbit/s) and above any network interface a vehicle or an ordinary cloud host has.
+#: A faster sample comes from clock stamps, not from a link (or is forged), and would make the
+#: optimizer send the biggest payload into a link that cannot carry it.
+MAX_GOODPUT_MBPS = 1e5
 _PROBE = struct.Struct(">4sBIQd")  # magic, version, vehicle, seq, send time
 PROBE_BYTES = _PROBE.size
 _REPLY_KEYS = frozenset(
@@ -99,6 +142,9 @@ class ReplyStatus(IntEnum):
     INTERNAL = 6  # the cloud failed while processing it
 
 
+_STATUS_VALUES = frozenset(int(s) for s in ReplyStatus)
+
+
 @dataclass(frozen=True)
 class Arrival:
     """When and how a frame reached the cloud (cloud clock)."""
@@ -116,18 +162,63 @@ class Arrival:
         """Bytes of the first datagram (fragments are of equal size but the last)."""
         return fragment_size(self.bytes, self.fragments) + header_bytes
 
-    def goodput_mbps(self, header_bytes: int = HEADER_BYTES) -> float | None:
-        """Rate of the fragment train, Mbit/s, or None when it cannot be measured.
+    def goodput(self, header_bytes: int = HEADER_BYTES) -> Goodput:
+        """The rate of the fragment train (Mbit/s) as a checked sample.
 
         The first fragment's arrival time already includes its own transmission, so the train
         from the first to the last arrival carries every datagram but the first:
-        ``(wire bytes - first datagram) * 8 / (last - first)``. One fragment, or arrivals with no
-        time between them, give no sample."""
-        span = self.last - self.first
-        if self.fragments < 2 or not span > 0:
-            return None
+        ``(wire bytes - first datagram) * 8 / (last - first)``. One fragment is no train (no
+        sample, nothing refused); a train shorter than :data:`MIN_TRAIN_SPAN_S`, a rate above
+        :data:`MAX_GOODPUT_MBPS` or arrival fields that make no rate are refused with the reason.
+        Never raises."""
+        first, last, nbytes, frags = self.first, self.last, self.bytes, self.fragments
+        if not (
+            isinstance(nbytes, int) and isinstance(frags, int) and 1 <= frags <= nbytes
+        ) or not (isinstance(first, int | float) and isinstance(last, int | float)):
+            return Goodput(None, SampleRefusal.BAD_ARRIVAL)
+        if frags < 2:
+            return Goodput(None, None)
+        span = last - first
+        if not math.isfinite(span) or span < 0:
+            return Goodput(None, SampleRefusal.BAD_ARRIVAL)
+        if span < MIN_TRAIN_SPAN_S:
+            return Goodput(None, SampleRefusal.SHORT_SPAN)
         bits = (self.wire_bytes(header_bytes) - self.first_wire_bytes(header_bytes)) * 8
-        return bits / span / 1e6
+        mbps = bits / span / 1e6
+        refused = goodput_refusal(mbps)
+        return Goodput(None, refused) if refused is not None else Goodput(mbps, None)
+
+    def goodput_mbps(self, header_bytes: int = HEADER_BYTES) -> float | None:
+        """The rate of :meth:`goodput`, or None when there is no sample or it was refused."""
+        return self.goodput(header_bytes).mbps
+
+
+class SampleRefusal(StrEnum):
+    """Why arrival feedback gave no bandwidth sample (the vehicle counts them by this value)."""
+
+    SHORT_SPAN = "short_span"  # the train spans less than MIN_TRAIN_SPAN_S
+    TOO_FAST = "too_fast"  # a rate above MAX_GOODPUT_MBPS
+    NOT_POSITIVE = "not_positive"  # a rate of 0 or less, or not finite
+    BAD_ARRIVAL = "bad_arrival"  # arrival fields that make no rate (not from decode_reply)
+
+
+@dataclass(frozen=True)
+class Goodput:
+    """A fragment train's rate: ``mbps`` when it is a usable sample, else None, with ``refused``
+    saying why (None when there was no train: one fragment)."""
+
+    mbps: float | None
+    refused: SampleRefusal | None = None
+
+
+def goodput_refusal(mbps: float) -> SampleRefusal | None:
+    """Why ``mbps`` is no usable bandwidth sample (not finite, not positive, faster than any
+    link: :data:`MAX_GOODPUT_MBPS`), or None when it is one."""
+    if not isinstance(mbps, int | float) or not (math.isfinite(mbps) and mbps > 0):
+        return SampleRefusal.NOT_POSITIVE
+    if mbps > MAX_GOODPUT_MBPS:
+        return SampleRefusal.TOO_FAST
+    return None
 
 
 @dataclass(frozen=True)
@@ -186,7 +277,7 @@ def decode_probe(data: bytes | bytearray | memoryview) -> Probe:
         raise ReplyError("bad_length", f"a probe is {PROBE_BYTES} bytes, got {len(view)}")
     magic, version, vid, seq, sent = _PROBE.unpack_from(view, 0)
     if magic != PROBE_MAGIC:
-        raise ReplyError("bad_magic", f"magic {bytes(magic)!r}, expected {PROBE_MAGIC!r}")
+        raise _fail("bad_magic", f"magic {_shown(bytes(magic))}, expected {PROBE_MAGIC!r}")
     if version != VERSION:
         raise ReplyError("bad_version", f"version {version}, this reader reads {VERSION}")
     if not math.isfinite(sent):
@@ -232,7 +323,42 @@ def encode_reply(reply: Reply) -> bytes:
     return out
 
 
-_MAX_DETAIL_CHARS = 240  # an error quotes network data, bounded
+_MAX_DETAIL_CHARS = 240  # an error message's detail, at most (it quotes network data)
+_QUOTE_CHARS = 40  # characters of one string or byte string an error quotes
+_QUOTE_ITEMS = 4  # items of one list or map an error quotes
+_QUOTE_DEPTH = 2  # containers an error quotes into
+
+
+def _shown(value: Any, depth: int = _QUOTE_DEPTH) -> str:
+    """A short repr-like text of a decoded network value, bounded in length and depth: strings and
+    byte strings cut to :data:`_QUOTE_CHARS`, containers to :data:`_QUOTE_ITEMS` items and
+    :data:`_QUOTE_DEPTH` levels, anything else by its type. It never calls ``repr`` on a container
+    (whose repr recurses without bound and can be any size)."""
+    kind = type(value)
+    if value is None or kind is bool or kind is float:
+        return repr(value)
+    if kind is int:  # msgpack's ints have at most 20 digits; guard any other
+        return repr(value) if abs(value) < 1 << 64 else f"<int of {value.bit_length()} bits>"
+    if kind is str or kind is bytes:
+        text = repr(value[:_QUOTE_CHARS])  # cut before the repr: a long value is never copied
+        if len(value) > _QUOTE_CHARS:
+            text += f"... ({len(value)} {'characters' if kind is str else 'bytes'})"
+        return text
+    if kind is list or kind is tuple or kind is dict:
+        if depth <= 0:
+            return f"<{kind.__name__} of {len(value)}>"
+        if kind is dict:
+            items = [
+                f"{_shown(k, depth - 1)}: {_shown(v, depth - 1)}"
+                for k, v in itertools.islice(value.items(), _QUOTE_ITEMS)
+            ]
+        else:
+            items = [_shown(v, depth - 1) for v in itertools.islice(value, _QUOTE_ITEMS)]
+        if len(value) > _QUOTE_ITEMS:
+            items.append(f"... ({len(value)} items)")
+        opening, closing = "{}" if kind is dict else "[]"
+        return opening + ", ".join(items) + closing
+    return f"<{kind.__name__}>"
 
 
 def _fail(reason: str, detail: str) -> ReplyError:
@@ -241,34 +367,101 @@ def _fail(reason: str, detail: str) -> ReplyError:
     return ReplyError(reason, detail)
 
 
+# msgpack's first byte: (how many more bytes give a length, length of the fixed part) for strings,
+# byte strings and exts; fixed-size scalars by size. Containers are handled in _check_shape.
+_FIXED_SIZE = {
+    0xC0: 0, 0xC2: 0, 0xC3: 0,  # nil, false, true
+    0xCA: 4, 0xCB: 8,  # float 32, 64
+    0xCC: 1, 0xCD: 2, 0xCE: 4, 0xCF: 8,  # uint 8..64
+    0xD0: 1, 0xD1: 2, 0xD2: 4, 0xD3: 8,  # int 8..64
+}  # fmt: skip
+_SIZED = {0xD9: 1, 0xDA: 2, 0xDB: 4, 0xC4: 1, 0xC5: 2, 0xC6: 4}  # str 8..32, bin 8..32
+_ARRAYS = {0xDC: 2, 0xDD: 4}  # array 16, 32: bytes of the count
+_MAPS = {0xDE: 2, 0xDF: 4}  # map 16, 32
+
+
+def _check_shape(view: memoryview) -> None:
+    """Walk a msgpack value's bytes (no object is built): at most :data:`MAX_NESTING` containers
+    deep, :data:`MAX_ITEMS` values in all, no ext types, nothing truncated, no trailing bytes.
+    Raise :class:`ReplyError` (``bad_msgpack``) otherwise."""
+    size = len(view)
+    pending = [1]  # values still to read at each open level; the first is the top value
+    pos = items = 0
+    while pending:
+        if pending[-1] == 0:
+            pending.pop()
+            continue
+        pending[-1] -= 1
+        items += 1
+        if items > MAX_ITEMS:
+            raise _fail("bad_msgpack", f"more than {MAX_ITEMS} values")
+        if pos >= size:
+            raise _fail("bad_msgpack", f"truncated at byte {pos}")
+        b = view[pos]
+        pos += 1
+        children = -1  # not a container
+        if b <= 0x7F or b >= 0xE0:  # positive and negative fixint
+            continue
+        if b <= 0x8F:
+            children = 2 * (b & 0x0F)
+        elif b <= 0x9F:
+            children = b & 0x0F
+        elif b <= 0xBF:  # fixstr
+            pos += b & 0x1F
+        elif b in _FIXED_SIZE:
+            pos += _FIXED_SIZE[b]
+        elif b in _SIZED or b in _ARRAYS or b in _MAPS:
+            width = _SIZED.get(b) or _ARRAYS.get(b) or _MAPS[b]
+            if pos + width > size:
+                raise _fail("bad_msgpack", f"truncated at byte {pos}")
+            n = int.from_bytes(view[pos : pos + width], "big")
+            pos += width
+            if b in _SIZED:
+                pos += n
+            else:
+                children = n if b in _ARRAYS else 2 * n
+        else:  # 0xC1 (never used) and every ext type
+            raise _fail("bad_msgpack", f"type byte {b:#04x} at byte {pos - 1} is not allowed")
+        if pos > size:
+            raise _fail("bad_msgpack", f"truncated at byte {pos}")
+        if children >= 0:
+            if len(pending) > MAX_NESTING:
+                raise _fail("bad_msgpack", f"containers nest deeper than {MAX_NESTING}")
+            if items + children > MAX_ITEMS:
+                raise _fail("bad_msgpack", f"a container of {children} values exceeds {MAX_ITEMS}")
+            pending.append(children)
+    if pos != size:
+        raise _fail("bad_msgpack", f"{size - pos} bytes after the body")
+
+
 def _uint(d: dict[str, Any], key: str, bits: int) -> int:
     v = d[key]
     if type(v) is not int or not 0 <= v < 1 << bits:
-        raise _fail("bad_field", f"{key} must be a uint{bits}, got {v!r}")
+        raise _fail("bad_field", f"{key} must be a uint{bits}, got {_shown(v)}")
     return v
 
 
-def _finite(v: Any, key: str, nonneg: bool = False) -> float:
-    if type(v) not in (int, float) or not math.isfinite(v) or (nonneg and v < 0):
-        what = "a finite number >= 0" if nonneg else "a finite number"
-        raise _fail("bad_field", f"{key} must be {what}, got {v!r}")
+def _number(v: Any, key: str, bound: float, nonneg: bool = False) -> float:
+    """A finite int or float of magnitude at most ``bound`` (and >= 0 with ``nonneg``)."""
+    if type(v) not in (int, float) or not (-bound <= v <= bound) or (nonneg and v < 0):
+        low = "0" if nonneg else f"-{bound:g}"
+        raise _fail("bad_field", f"{key} must be a number in [{low}, {bound:g}], got {_shown(v)}")
     return float(v)
 
 
-def decode_reply(data: bytes | bytearray | memoryview) -> Reply:
-    """Parse a reply (bounded, strict); raise :class:`ReplyError` naming what is wrong."""
-    view = memoryview(data).cast("B")
-    if len(view) > MAX_REPLY_BYTES:
-        raise _fail("too_large", f"{len(view)} bytes exceed {MAX_REPLY_BYTES}")
-    if len(view) < 6:
-        raise _fail("truncated", f"{len(view)} bytes is shorter than any reply")
-    if bytes(view[:4]) != REPLY_MAGIC:
-        raise _fail("bad_magic", f"magic {bytes(view[:4])!r}, expected {REPLY_MAGIC!r}")
-    if view[4] != VERSION:
-        raise _fail("bad_version", f"version {view[4]}, this reader reads {VERSION}")
+def _clock(v: Any, key: str) -> float:
+    return _number(v, key, MAX_CLOCK_S)
+
+
+def _duration(v: Any, key: str) -> float:
+    return _number(v, key, MAX_DURATION_MS, nonneg=True)
+
+
+def _unpack_body(view: memoryview) -> Any:
+    _check_shape(view)
     try:
-        body = msgpack.unpackb(
-            view[5:],
+        return msgpack.unpackb(
+            view,
             raw=False,
             strict_map_key=True,
             max_str_len=1024,
@@ -277,23 +470,39 @@ def decode_reply(data: bytes | bytearray | memoryview) -> Reply:
             max_map_len=32,
             max_ext_len=0,
         )
-    except Exception as exc:  # msgpack raises several types (ValueError, ExtraData, ...)
-        raise _fail("bad_msgpack", f"{type(exc).__name__}: {exc}") from None
+    except Exception as exc:  # msgpack raises several types (ValueError, UnicodeDecodeError, ...)
+        raise _fail("bad_msgpack", f"{type(exc).__name__}: {str(exc)[:_QUOTE_CHARS]}") from None
+
+
+def decode_reply(data: bytes | bytearray | memoryview) -> Reply:
+    """Parse a reply (bounded, strict); raise :class:`ReplyError`, and only that, naming what is
+    wrong (for any bytes: see the module docstring)."""
+    view = memoryview(data).cast("B")
+    if len(view) > MAX_REPLY_BYTES:
+        raise _fail("too_large", f"{len(view)} bytes exceed {MAX_REPLY_BYTES}")
+    if len(view) < 6:
+        raise _fail("truncated", f"{len(view)} bytes is shorter than any reply")
+    if bytes(view[:4]) != REPLY_MAGIC:
+        raise _fail("bad_magic", f"magic {_shown(bytes(view[:4]))}, expected {REPLY_MAGIC!r}")
+    if view[4] != VERSION:
+        raise _fail("bad_version", f"version {view[4]}, this reader reads {VERSION}")
+    body = _unpack_body(view[5:])
     if not isinstance(body, dict):
         raise _fail("bad_schema", f"the body must be a map, got {type(body).__name__}")
     keys = set(body)
     if keys != _REPLY_KEYS:
-        missing, extra = sorted(_REPLY_KEYS - keys), sorted(keys - _REPLY_KEYS, key=str)
-        raise _fail("bad_schema", f"missing keys {missing}, unexpected keys {extra}")
+        missing = sorted(_REPLY_KEYS - keys)
+        extra = [_shown(k) for k in itertools.islice(keys - _REPLY_KEYS, _QUOTE_ITEMS)]
+        raise _fail("bad_schema", f"missing keys {missing}, unexpected keys [{', '.join(extra)}]")
     kind = body["kind"]
     if kind not in ("frame", "pong"):
-        raise _fail("bad_field", f"kind must be 'frame' or 'pong', got {kind!r}")
+        raise _fail("bad_field", f"kind must be 'frame' or 'pong', got {_shown(kind)}")
     vid = _uint(body, "vehicle", 32)
     seq = _uint(body, "seq", 64)
-    try:
-        status = ReplyStatus(body["status"])
-    except ValueError:
-        raise _fail("bad_field", f"unknown status {body['status']!r}") from None
+    raw_status = body["status"]
+    if type(raw_status) is not int or raw_status not in _STATUS_VALUES:
+        raise _fail("bad_field", f"unknown status {_shown(raw_status)}")
+    status = ReplyStatus(raw_status)
     error = body["error"]
     if not isinstance(error, str) or len(error) > MAX_ERROR_CHARS:
         raise _fail("bad_field", f"error must be a string of at most {MAX_ERROR_CHARS} chars")
@@ -306,10 +515,10 @@ def decode_reply(data: bytes | bytearray | memoryview) -> Reply:
     if a is not None:
         if not isinstance(a, dict) or set(a) != _ARRIVAL_KEYS:
             raise _fail("bad_field", f"arrival must be a map of {sorted(_ARRIVAL_KEYS)}")
-        first, last = _finite(a["first"], "arrival.first"), _finite(a["last"], "arrival.last")
+        first, last = _clock(a["first"], "arrival.first"), _clock(a["last"], "arrival.last")
         nbytes, frags = _uint(a, "bytes", 32), _uint(a, "fragments", 32)
         if last < first or nbytes < 1 or not 1 <= frags <= nbytes:
-            raise _fail("bad_field", f"inconsistent arrival {a!r}")
+            raise _fail("bad_field", f"inconsistent arrival {_shown(a)}")
         arrival = Arrival(first, last, nbytes, frags)
     timings = body["timings"]
     if not isinstance(timings, dict) or len(timings) > _MAX_TIMINGS:
@@ -317,8 +526,8 @@ def decode_reply(data: bytes | bytearray | memoryview) -> Reply:
     clean = {}
     for k, v in timings.items():
         if not isinstance(k, str) or not 0 < len(k) <= 32:
-            raise _fail("bad_field", f"timing name {k!r}")
-        clean[k] = _finite(v, f"timings.{k}", nonneg=True)
+            raise _fail("bad_field", f"timing name {_shown(k)}")
+        clean[k] = _duration(v, f"timings.{k}")
     return Reply(
         kind=kind,
         vehicle_id=vid,
@@ -329,6 +538,6 @@ def decode_reply(data: bytes | bytearray | memoryview) -> Reply:
         objects=objects,
         arrival=arrival,
         timings=clean,
-        queued_ms=_finite(body["queued_ms"], "queued_ms", nonneg=True),
-        sent=_finite(body["sent"], "sent"),
+        queued_ms=_duration(body["queued_ms"], "queued_ms"),
+        sent=_clock(body["sent"], "sent"),
     )
