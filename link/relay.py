@@ -8,11 +8,26 @@ side's vehicle and one relay serves several vehicles (who share the modelled lin
 cell would). Otherwise (``zmq+udp://``, or a configured ``cloud_listen``) there is one shared side,
 and downlink goes to the configured vehicle peer, or to the latest vehicle heard from.
 
-The NAT table is bounded: at most ``max_vehicles`` sides, a side silent for ``vehicle_idle_s`` is
-closed, and a datagram from a new address when the table is full of live sides is dropped at the
-door (``too_many_vehicles``), so a sender cycling through source ports cannot make the node open
-unbounded sockets. Bytes held per direction are bounded too, each datagram charged its payload plus
+The NAT table is bounded and never locks a vehicle out: at most ``max_vehicles`` sides (so at most
+that many cloud-facing sockets, however many source ports a sender cycles through), a side silent
+for ``vehicle_idle_s`` is closed, and a datagram from a new address when the table is full closes
+the side of the least recently active vehicle (LRU) to make room (:class:`CloudSideClosed` with
+``evicted``). A new or restarted vehicle is so always let in; the price, without authentication at
+the link, is that a flood of new addresses can push out a live vehicle's side: its next datagram
+takes a side again at once (a new cloud-facing port), and only what was on its way through the
+closed side is lost. Eviction happens only when a datagram arrives: one that comes due for a
+vehicle whose side closed while it was in flight reopens a side if the table has room, and is
+dropped (``no_side``) if not, so that a flood's datagrams in flight cannot evict the vehicles that
+came after them. Bytes held per direction are bounded too, each datagram charged its payload plus
 ``DATAGRAM_OVERHEAD_BYTES``.
+
+Nothing a datagram carries can make the relay raise: the payload is opaque bytes (any length,
+empty included; the link model drops one larger than its queue), the source address only a
+dictionary key, and a datagram on a side that is closed or was never opened is dropped
+(``unknown_side``), as is one on a cloud side from another address than the cloud's
+(``not_from_cloud``, once the driver has set :attr:`Relay.cloud_address`: a cloud-facing port is
+open to any sender, and would else relay anyone's datagrams to the vehicle as the cloud's). Every
+drop is counted by :class:`RelayDrop`.
 
 It never touches a socket or a clock, in aioquic's style: the driver passes ``now`` (seconds on the
 link's time axis, 0 at the start, where the traces start) to ``receive_from_vehicle(data, addr,
@@ -23,7 +38,7 @@ opens and closes cloud sides as ``next_event()`` says, and calls ``handle_timer(
 
 from __future__ import annotations
 
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import Hashable
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -32,6 +47,7 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
+from common.wire.fragments import MAX_DATAGRAM_BYTES
 from common.wire.link_model import LinkConfig, LinkPipe, RateMeter
 from link.settings import LinkSettings
 
@@ -59,10 +75,12 @@ class Way(StrEnum):
 class RelayDrop(StrEnum):
     """Why the relay (not the link model) dropped a datagram."""
 
+    OVERSIZE = "oversize"  # above MAX_DATAGRAM_BYTES: no transport of the wire format sends it
     IN_FLIGHT_CAP = "in_flight_cap"  # the direction holds max_in_flight_bytes already
-    TOO_MANY_VEHICLES = "too_many_vehicles"  # the NAT table is full of live vehicles
+    NO_SIDE = "no_side"  # its vehicle's side closed while it was in flight, and the table is full
     NO_ROUTE = "no_route"  # a reply with no vehicle to go to
     UNKNOWN_SIDE = "unknown_side"  # a reply on a cloud side that is closed
+    NOT_FROM_CLOUD = "not_from_cloud"  # on a cloud side, from another address than the cloud's
     SEND_FAILED = "send_failed"  # the driver could not send it
 
 
@@ -87,10 +105,14 @@ class CloudSideOpened:
 
 @dataclass(frozen=True)
 class CloudSideClosed:
-    """Close the endpoint of ``side``: its vehicle was silent for ``vehicle_idle_s``."""
+    """Close the endpoint of ``side``: its vehicle was silent for ``vehicle_idle_s``, or
+    (``evicted``) it was the least recently active when a new vehicle needed a side in a full
+    table, or (``failed``) the driver could not open it."""
 
     side: int
     vehicle: Address | None
+    evicted: bool = False
+    failed: bool = False
 
 
 Event = CloudSideOpened | CloudSideClosed
@@ -253,6 +275,24 @@ class CloudSide:
     last_used: float
 
 
+@dataclass
+class PeerTableStats:
+    """What happened to the NAT table: sides opened, closed idle, evicted (LRU) and failed."""
+
+    opened: int = 0
+    expired: int = 0
+    evicted: int = 0
+    failed: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return {
+            "opened": self.opened,
+            "expired": self.expired,
+            "evicted": self.evicted,
+            "failed": self.failed,
+        }
+
+
 class Relay:
     """The link node's rules: both directions' models, the routing table, drops, statistics."""
 
@@ -261,9 +301,13 @@ class Relay:
         self.up = Direction.build(Way.UP, config.up, config.up_description)
         self.down = Direction.build(Way.DOWN, config.down, config.down_description)
         self._events: deque[Event] = deque()
-        self._sides: dict[int, CloudSide] = {}
+        # Sides in order of their vehicle's last datagram, least recently active first (NAT).
+        self._sides: OrderedDict[int, CloudSide] = OrderedDict()
         self._side_of: dict[Address, int] = {}  # NAT: vehicle address -> side id
         self._next_side = SHARED_SIDE + 1
+        self.peers = PeerTableStats()
+        #: The cloud's address as the driver's transport reports sources (None: not checked).
+        self.cloud_address: Address | None = None
         if not config.nat:
             self._sides[SHARED_SIDE] = CloudSide(None, 0.0)
             self._events.append(CloudSideOpened(SHARED_SIDE, None, shared=True))
@@ -272,20 +316,31 @@ class Relay:
 
     def receive_from_vehicle(self, data: bytes, addr: Address | None, now: float) -> None:
         """A datagram a vehicle sent from ``addr`` (None where the transport gives no address)."""
-        if self.config.nat and self._side_for(addr, now) is None:
-            self.up.drop(RelayDrop.TOO_MANY_VEHICLES)
+        if len(data) > MAX_DATAGRAM_BYTES:  # before it takes a side: it would go nowhere
+            self.up.drop(RelayDrop.OVERSIZE)
             return
+        if self.config.nat:
+            self._side_for(addr, now, evict=True)
         self._ingest(self.up, data, addr, now)
 
-    def receive_from_cloud(self, data: bytes, side: int, now: float) -> None:
-        """A datagram the cloud sent to cloud side ``side``."""
+    def receive_from_cloud(
+        self, data: bytes, side: int, now: float, source: Address | None = None
+    ) -> None:
+        """A datagram that came to cloud side ``side`` from ``source`` (None where the transport
+        gives no address): the cloud's reply, if it came from :attr:`cloud_address`."""
         s = self._sides.get(side)
         if s is None:
             self.down.drop(RelayDrop.UNKNOWN_SIDE)
             return
+        if self.cloud_address is not None and source is not None and source != self.cloud_address:
+            self.down.drop(RelayDrop.NOT_FROM_CLOUD)
+            return
         self._ingest(self.down, data, s.vehicle, now)
 
     def _ingest(self, d: Direction, data: bytes, route: Any, now: float) -> None:
+        if len(data) > MAX_DATAGRAM_BYTES:
+            d.drop(RelayDrop.OVERSIZE)
+            return
         cost = len(data) + DATAGRAM_OVERHEAD_BYTES
         if d.held_bytes + cost > self.config.max_in_flight_bytes:
             d.drop(RelayDrop.IN_FLIGHT_CAP)
@@ -297,30 +352,56 @@ class Relay:
 
     # -- the NAT table ---------------------------------------------------------------------------
 
-    def _side_for(self, vehicle: Address | None, now: float) -> int | None:
-        """The side of ``vehicle`` (opened if new), or None when the table is full of live ones."""
+    def _side_for(self, vehicle: Address | None, now: float, *, evict: bool) -> int | None:
+        """The side of ``vehicle``, marked as used at ``now``; opened if it has none, after closing
+        idle sides and, if the table is still full, the least recently active one (``evict``) or
+        else giving up (None)."""
         side = self._side_of.get(vehicle)
         if side is None:
             self._expire(now)
-            if len(self._sides) >= self.config.max_vehicles:
-                return None
+            while len(self._sides) >= self.config.max_vehicles:
+                if not evict:
+                    return None
+                lru = next(iter(self._sides))
+                self._close_side(lru, evicted=True)
             side = self._next_side
             self._next_side += 1
             self._sides[side] = CloudSide(vehicle, now)
             self._side_of[vehicle] = side
+            self.peers.opened += 1
             self._events.append(CloudSideOpened(side, vehicle, shared=False))
-        self._sides[side].last_used = now
+        else:
+            self._sides.move_to_end(side)
+        entry = self._sides[side]
+        entry.last_used = max(entry.last_used, now)
         return side
+
+    def _close_side(self, side: int, *, evicted: bool = False, failed: bool = False) -> None:
+        s = self._sides.pop(side)
+        del self._side_of[s.vehicle]
+        if evicted:
+            self.peers.evicted += 1
+        elif failed:
+            self.peers.failed += 1
+        else:
+            self.peers.expired += 1
+        self._events.append(CloudSideClosed(side, s.vehicle, evicted=evicted, failed=failed))
 
     def _expire(self, now: float) -> None:
         if not self.config.nat:
             return
         idle = self.config.vehicle_idle_s
-        for side, s in list(self._sides.items()):
-            if now - s.last_used >= idle:
-                del self._sides[side]
-                del self._side_of[s.vehicle]
-                self._events.append(CloudSideClosed(side, s.vehicle))
+        while self._sides:
+            side, s = next(iter(self._sides.items()))
+            if now - s.last_used < idle:
+                break  # in LRU order: every later side was active more recently
+            self._close_side(side)
+
+    def side_failed(self, side: int) -> None:
+        """The driver could not open the endpoint of ``side`` (say, out of file descriptors):
+        forget the side, so that its vehicle's next datagram opens a new one."""
+        if self.config.nat and side in self._sides:
+            self._close_side(side, failed=True)
 
     @property
     def vehicles(self) -> int | None:
@@ -335,9 +416,11 @@ class Relay:
         for item in self._pop(self.up, now):
             data, vehicle = item
             if self.config.nat:
-                side = self._side_for(vehicle, now)  # reopened if it expired while in flight
+                # Reopened if it closed while in flight and there is room: never evicting here,
+                # so no side an earlier datagram of this batch goes to is closed under it.
+                side = self._side_for(vehicle, now, evict=False)
                 if side is None:
-                    self.up.drop(RelayDrop.TOO_MANY_VEHICLES)
+                    self.up.drop(RelayDrop.NO_SIDE)
                     continue
             else:
                 side = SHARED_SIDE
@@ -381,8 +464,8 @@ class Relay:
         pending = (self.up.pipe.next_deadline(), self.down.pipe.next_deadline())
         times = [t for t in pending if t is not None]
         if self.config.nat and self._sides:
-            idle = self.config.vehicle_idle_s
-            times.append(min(s.last_used for s in self._sides.values()) + idle)
+            lru = next(iter(self._sides.values()))  # the least recently active expires first
+            times.append(lru.last_used + self.config.vehicle_idle_s)
         return min(times) if times else None
 
     def handle_timer(self, now: float) -> None:
@@ -404,6 +487,7 @@ class Relay:
             "node": "link",
             "uptime_s": now,
             "vehicles": self.vehicles,
+            "peer_table": self.peers.as_dict(),
             "up": self.up.summary(),
             "down": self.down.summary(),
         }

@@ -5,11 +5,17 @@ The relay holds every rule (the two link models, NAT-like routing, drops, statis
 reads the sockets, stamps arrival times on the link's time axis (0 = the shaper's start, where the
 traces start), opens and closes the cloud-facing endpoints the relay asks for, sends what is due,
 answers status requests and prints the periodic report.
+
+Nothing from the network ends it: the relay takes any datagram; a cloud-facing endpoint that cannot
+be opened (out of file descriptors, the cloud's name not resolving for a while) is reported to the
+relay (:meth:`link.relay.Relay.side_failed`) and logged, at most once per
+:data:`LOG_INTERVAL_S`; a send that fails, or has no endpoint, is counted as ``send_failed``.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import signal
 import sys
 import time
@@ -17,7 +23,7 @@ from collections.abc import Callable
 from typing import Any, TextIO
 
 from common.net.status import StatusResponder
-from common.net.transport import DatagramEndpoint, open_endpoint, wait_readable
+from common.net.transport import DatagramEndpoint, TransportError, open_endpoint, wait_readable
 from link.relay import (
     CloudSideClosed,
     CloudSideOpened,
@@ -31,6 +37,7 @@ from link.settings import LinkSettings
 
 RECV_BATCH = 256  # datagrams read from one socket per wake-up before looking at deadlines
 MAX_WAIT_S = 0.05  # the loop wakes at least this often (signals, reports, status)
+LOG_INTERVAL_S = 10.0  # a repeated failure is logged at most this often
 
 
 class Shaper:
@@ -49,6 +56,8 @@ class Shaper:
         self.relay = Relay(RelayConfig.from_settings(settings))
         self._closers: list[Callable[[], None]] = []
         self._clouds: dict[int, DatagramEndpoint] = {}  # cloud side id -> endpoint
+        self.open_failures = 0  # cloud-facing endpoints that could not be opened
+        self._logged_failure_at = -math.inf
         self.status: StatusResponder | None = None
         try:
             self.vehicle_ep = open_endpoint(settings.vehicle_listen, settings.vehicle_peer)
@@ -89,20 +98,47 @@ class Shaper:
         while (ev := self.relay.next_event()) is not None:
             match ev:
                 case CloudSideOpened(side=side, shared=True):
-                    self._clouds[side] = open_endpoint(
-                        self.settings.cloud_listen, self.settings.cloud
+                    self._opened(
+                        side, open_endpoint(self.settings.cloud_listen, self.settings.cloud)
                     )
                 case CloudSideOpened(side=side):
-                    self._clouds[side] = open_endpoint(None, self.settings.cloud)
+                    try:
+                        self._opened(side, open_endpoint(None, self.settings.cloud))
+                    except (TransportError, OSError) as exc:
+                        self._open_failed(side, exc)
                 case CloudSideClosed(side=side):
                     ep = self._clouds.pop(side, None)
                     if ep is not None:
                         ep.close()
 
+    def _opened(self, side: int, ep: DatagramEndpoint) -> None:
+        self._clouds[side] = ep
+        # Replies must come from the cloud's address (as resolved now: a name may move).
+        peer = getattr(ep, "peer_address", None)  # UDP only; zmq+udp gives no source addresses
+        if peer is not None:
+            self.relay.cloud_address = peer
+
+    def _open_failed(self, side: int, exc: Exception) -> None:
+        """A cloud side could not get its endpoint: the relay forgets it (the vehicle's next
+        datagram tries again) and the first failure of every LOG_INTERVAL_S is logged."""
+        self.open_failures += 1
+        self.relay.side_failed(side)
+        now = self._clock()
+        if now - self._logged_failure_at >= LOG_INTERVAL_S:
+            self._logged_failure_at = now
+            self._say(
+                f"link: cannot open a cloud-facing endpoint ({self.open_failures} so far): {exc}"
+            )
+
     def _send(self, out: Outgoing) -> bool:
-        if out.direction is Way.DOWN:
-            return self.vehicle_ep.send(out.data, out.destination)  # type: ignore[arg-type]
-        return self._clouds[out.destination].send(out.data)  # type: ignore[index]
+        """Send one due datagram; False when it could not be (counted by the caller)."""
+        try:
+            if out.direction is Way.DOWN:
+                return self.vehicle_ep.send(out.data, out.destination)  # type: ignore[arg-type]
+            ep = self._clouds.get(out.destination)  # type: ignore[arg-type]
+            return ep is not None and ep.send(out.data)
+        except TransportError:  # e.g. a datagram too large for this transport
+            return False
 
     def _flush(self) -> None:
         outs = self.relay.datagrams_to_send(self.now())
@@ -128,13 +164,13 @@ class Shaper:
                 self.relay.receive_from_vehicle(got[0], got[1], self.now())
             self._handle_events()
         for i, (side, ep) in enumerate(clouds, start=1):
-            if i not in ready:
+            if i not in ready or self._clouds.get(side) is not ep:  # closed since the wait
                 continue
             for _ in range(RECV_BATCH):
                 got = ep.recv(0)
                 if got is None:
                     break
-                self.relay.receive_from_cloud(got[0], side, self.now())
+                self.relay.receive_from_cloud(got[0], side, self.now(), got[1])
         self.relay.handle_timer(self.now())
         self._flush()
         if self.status is not None:
@@ -171,12 +207,14 @@ class Shaper:
         """Counters for the status responder."""
         out = self.relay.snapshot(self.now())
         out["vehicle_endpoint"] = self.vehicle_ep.counters.as_dict()
+        out["cloud_endpoint_open_failures"] = self.open_failures
         return out
 
     def summary(self) -> dict[str, Any]:
         """The exit summary: counters, per-second rates, the settings and the start time."""
         out = self.relay.summary(self.now())
         out["vehicle_endpoint"] = self.vehicle_ep.counters.as_dict()
+        out["cloud_endpoint_open_failures"] = self.open_failures
         out["settings"] = json.loads(self.settings.model_dump_json())
         out["started_unix"] = self.wall_start
         return out

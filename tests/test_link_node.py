@@ -6,6 +6,7 @@ The rules (rate, delay, loss, queue, routing, bounds) are tested on the sans-IO 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -51,6 +52,23 @@ def recv_n(sock: socket.socket, n: int, size: int) -> tuple[list[bytes], list[fl
     except TimeoutError:
         pass
     return data, times
+
+
+def udp_sockets(pid: int) -> int:
+    """UDP sockets process ``pid`` holds: its socket fds whose inodes the kernel lists as UDP (the
+    status responder's TCP and ZeroMQ's own descriptors are not counted)."""
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        with contextlib.suppress(OSError):  # an fd closed while we look
+            link = os.readlink(fd)
+            if link.startswith("socket:["):
+                inodes.add(link[8:-1])
+    udp = set()
+    for table in ("udp", "udp6"):
+        path = Path(f"/proc/{pid}/net/{table}")
+        if path.exists():
+            udp |= {line.split()[9] for line in path.read_text().splitlines()[1:]}
+    return len(inodes & udp)
 
 
 @pytest.fixture
@@ -186,24 +204,68 @@ def test_replies_reach_the_vehicle_they_answer(shaper):
 @pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="needs /proc to count sockets")
 @pytest.mark.parametrize("shaper", [("--max-peers", "2")], indirect=True)
 def test_many_source_ports_open_at_most_max_peers_sockets(shaper):
-    """A sender cycling through source ports: the shaper opens two cloud sockets, not fifty."""
-    fds = Path(f"/proc/{shaper['proc'].pid}/fd")
-    before = len(list(fds.iterdir()))
+    """A sender cycling through source ports: the shaper holds two cloud sockets, not fifty, and a
+    vehicle that comes after the flood is let in at once (not after --peer-idle-s)."""
+    pid = shaper["proc"].pid
+    assert udp_sockets(pid) == 1  # the vehicle-facing one
     cloud = shaper["cloud"]
     cars = [udp_socket() for _ in range(50)]
+    real = udp_socket()
     try:
         for car in cars:
             car.sendto(b"hello", shaper["vehicle_addr"])
         cloud.settimeout(0.5)
         got, _ = recv_n(cloud, 50, 5)  # waits out the timeout for any beyond two
+        # Each newcomer took a side from the least recently active; of the datagrams in flight
+        # only the last two still had one when they came due.
         assert len(got) == 2
         st = request_status(shaper["status"], timeout_s=2.0)
         assert st["vehicles"] == 2
-        assert st["up"]["driver_dropped"] == {"too_many_vehicles": 48}
-        assert len(list(fds.iterdir())) - before == 2
+        assert st["peer_table"]["evicted"] == 48
+        assert st["up"]["driver_dropped"] == {"no_side": 48}
+        assert udp_sockets(pid) == 1 + 2
+        # The lockout of the issue (finding 4): a new vehicle now is served at once.
+        real.sendto(b"real", shaper["vehicle_addr"])
+        data, src = cloud.recvfrom(65536)
+        assert data == b"real"
+        cloud.sendto(b"answer", src)
+        real.settimeout(2.0)
+        assert real.recvfrom(65536)[0] == b"answer"
+        assert udp_sockets(pid) == 1 + 2
     finally:
-        for car in cars:
+        for car in [*cars, real]:
             car.close()
+
+
+def test_hostile_datagrams_do_not_end_the_shaper(shaper):
+    """Oversized, empty and junk datagrams from both sides, and datagrams to a cloud-facing port
+    from a stranger: the shaper drops what it must, relays the rest, and keeps running."""
+    cloud = shaper["cloud"]
+    vehicle, stranger = udp_socket(), udp_socket()
+    try:
+        vehicle.sendto(b"first", shaper["vehicle_addr"])
+        data, side_addr = cloud.recvfrom(65536)
+        assert data == b"first"
+        for junk in (b"", b"\xff" * 9000, os.urandom(60_000), b"\x00" * 8190):
+            vehicle.sendto(junk, shaper["vehicle_addr"])
+            cloud.sendto(junk, side_addr)
+        stranger.sendto(b"forged-reply", side_addr)  # not the cloud: not relayed to the vehicle
+        cloud.sendto(b"real-reply", side_addr)
+        vehicle.settimeout(1.0)
+        down, _ = recv_n(vehicle, 10, 0)
+        assert b"forged-reply" not in down and down[-1] == b"real-reply"
+        assert sorted(map(len, down)) == [0, 10, 8190]  # the empty and the largest go through
+        st = request_status(shaper["status"], timeout_s=2.0)
+        assert st["down"]["driver_dropped"] == {"not_from_cloud": 1}
+        assert st["vehicle_endpoint"]["received_oversize"] == 2
+        assert shaper["proc"].poll() is None
+        vehicle.sendto(b"still-here", shaper["vehicle_addr"])
+        cloud.settimeout(2.0)
+        got = [cloud.recvfrom(65536)[0] for _ in range(3)]
+        assert got[-1] == b"still-here"
+    finally:
+        vehicle.close()
+        stranger.close()
 
 
 def test_shaper_rejects_bad_configuration():

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from common.wire.fragments import MAX_DATAGRAM_BYTES
 from common.wire.link_model import LinkConfig, RateSchedule
 from link.relay import (
     DATAGRAM_OVERHEAD_BYTES,
@@ -195,25 +196,150 @@ def test_send_failures_are_counted_per_direction():
 # -- bounds against a hostile sender -----------------------------------------------------------------
 
 
+class SideBook:
+    """Follows the relay's open and close events as a driver would: the endpoints it holds."""
+
+    def __init__(self) -> None:
+        self.open: dict[int, object] = {}
+        self.most_open = 0
+        self.opened = self.closed = 0
+
+    def take(self, r: Relay) -> list:
+        evs = events(r)
+        for e in evs:
+            if isinstance(e, CloudSideOpened):
+                assert e.side not in self.open  # a side id is never reused
+                self.open[e.side] = e.vehicle
+                self.opened += 1
+            else:
+                assert self.open.pop(e.side) == e.vehicle
+                self.closed += 1
+            self.most_open = max(self.most_open, len(self.open))
+        return evs
+
+
 def test_many_source_ports_open_at_most_max_vehicles_sides():
+    """A sender cycling through source ports: at most max_vehicles endpoints are ever open (the
+    driver's sockets), and no datagram is refused for want of a side."""
     r = relay(max_vehicles=4, vehicle_idle_s=10.0)
+    book = SideBook()
     for port in range(1000, 1100):
-        r.receive_from_vehicle(b"spoof", ("192.0.2.1", port), 0.0)
-    opened = events(r)
-    assert len(opened) == 4 and all(isinstance(e, CloudSideOpened) for e in opened)
-    assert r.vehicles == 4
-    assert r.up.dropped == {"too_many_vehicles": 96}
-    assert len(r.datagrams_to_send(1.0)) == 4  # refused at the door: no link capacity spent
-    # A live vehicle is not evicted by the flood; after the idle time the table frees up.
-    assert r.get_timer() == pytest.approx(11.0)  # delivery at 1.0 counts as use
-    r.handle_timer(10.9)
-    assert r.next_event() is None
-    r.handle_timer(11.0)
-    closed = events(r)
-    assert len(closed) == 4 and all(isinstance(e, CloudSideClosed) for e in closed)
-    assert r.vehicles == 0
-    r.receive_from_vehicle(b"real", CAR_A, 11.5)
-    assert [e.vehicle for e in events(r)] == [CAR_A]
+        r.receive_from_vehicle(b"spoof", ("192.0.2.1", port), port * 1e-3)
+        book.take(r)
+    assert book.most_open == 4 and book.opened == 100 and book.closed == 96
+    assert r.vehicles == 4 == len(book.open)
+    assert r.peers.as_dict() == {"opened": 100, "expired": 0, "evicted": 96, "failed": 0}
+    out = r.datagrams_to_send(2.0)
+    assert book.take(r) == []  # delivery evicts nobody
+    # The four with a side go out; the 96 whose sides were evicted find the table full.
+    assert [o.destination for o in out] == sorted(book.open)
+    assert r.up.dropped == {"no_side": 96}
+
+
+def test_a_new_vehicle_is_let_in_when_spoofed_ports_fill_the_table():
+    """The issue's finding 4: 64 source ports filled the table and a new vehicle was dropped for
+    120 s. Now the least recently active side makes room at once."""
+    r = relay()  # the defaults: 64 vehicles, 120 s idle
+    for port in range(64):
+        r.receive_from_vehicle(b"junk", ("192.0.2.66", 2000 + port), 0.0)
+    events(r)
+    r.receive_from_vehicle(b"real", CAR_A, 1.0)  # one second later, nothing idle yet
+    closed, opened = events(r)
+    assert closed == CloudSideClosed(closed.side, ("192.0.2.66", 2000), evicted=True)
+    assert opened.vehicle == CAR_A and r.vehicles == 64
+    up = [o for o in r.datagrams_to_send(1.5) if o.data == b"real"]
+    assert [o.destination for o in up] == [opened.side]
+    r.receive_from_cloud(b"answer", opened.side, 1.6)
+    assert [o.destination for o in r.datagrams_to_send(2.0)] == [CAR_A]
+
+
+def test_eviction_takes_the_least_recently_active_vehicle():
+    car_c, car_d = ("10.0.0.3", 4000), ("10.0.0.4", 4000)
+    r = relay(max_vehicles=3, vehicle_idle_s=100.0)
+    r.receive_from_vehicle(b"a", CAR_A, 0.0)
+    r.receive_from_vehicle(b"b", CAR_B, 1.0)
+    r.receive_from_vehicle(b"c", car_c, 2.0)
+    r.receive_from_vehicle(b"a", CAR_A, 3.0)  # A is now the most recently active
+    sides = {e.vehicle: e.side for e in events(r)}
+    r.receive_from_vehicle(b"d", car_d, 4.0)
+    closed, opened = events(r)
+    assert (closed.vehicle, closed.side, closed.evicted) == (CAR_B, sides[CAR_B], True)
+    assert opened.vehicle == car_d
+    # A reply on B's closed side is dropped, not sent to whoever has the port now.
+    r.receive_from_cloud(b"for-b", sides[CAR_B], 4.1)
+    assert r.down.dropped == {"unknown_side": 1}
+    # B comes back: it gets a new side, and C (now the least recently active) makes room.
+    r.receive_from_vehicle(b"b", CAR_B, 5.0)
+    closed, opened = events(r)
+    assert closed.vehicle == car_c and opened.vehicle == CAR_B and opened.side != sides[CAR_B]
+    assert r.vehicles == 3
+
+
+def test_the_idle_timer_follows_the_least_recently_active_side():
+    r = relay(max_vehicles=3, vehicle_idle_s=10.0)
+    r.receive_from_vehicle(b"a", CAR_A, 0.0)
+    r.receive_from_vehicle(b"b", CAR_B, 2.0)
+    r.datagrams_to_send(0.0)  # nothing due yet (the uplink takes a few us)
+    r.datagrams_to_send(5.0)  # delivering counts as use: both at 5.0
+    assert r.get_timer() == pytest.approx(15.0)
+    events(r)
+    r.receive_from_vehicle(b"a", CAR_A, 7.0)
+    r.datagrams_to_send(7.5)
+    assert r.get_timer() == pytest.approx(15.0)  # B (5.0) expires first now
+    r.handle_timer(15.0)
+    assert [(type(e), e.vehicle) for e in events(r)] == [(CloudSideClosed, CAR_B)]
+    assert r.get_timer() == pytest.approx(17.5)
+    r.handle_timer(17.5)
+    assert r.vehicles == 0 and r.peers.expired == 2 and r.peers.evicted == 0
+
+
+def test_more_vehicles_due_at_once_than_sides_never_sends_to_a_closed_side():
+    """Three vehicles' datagrams due in one batch after their sides expired, two sides: two
+    reopen, the third finds the table full and is dropped; none goes to a closed side."""
+    car_c = ("10.0.0.3", 4000)
+    r = relay(up=link(1000.0, delay_s=1.0), max_vehicles=2, vehicle_idle_s=0.5)
+    book = SideBook()
+    for car in (CAR_A, CAR_B, car_c):
+        r.receive_from_vehicle(car[0].encode(), car, 0.0)
+    book.take(r)
+    r.handle_timer(0.9)  # every side idle: closed while their datagrams are in flight
+    book.take(r)
+    assert book.open == {}
+    out = r.datagrams_to_send(1.1)
+    book.take(r)
+    assert all(o.destination in book.open for o in out)
+    assert len(out) == 2 and r.up.dropped == {"no_side": 1}
+    assert book.most_open == 2
+
+
+def test_a_side_the_driver_cannot_open_is_forgotten_and_reopened_later():
+    r = relay()
+    r.receive_from_vehicle(b"x", CAR_A, 0.0)
+    [opened] = events(r)
+    r.side_failed(opened.side)
+    assert events(r) == [CloudSideClosed(opened.side, CAR_A, failed=True)]
+    assert r.vehicles == 0 and r.peers.failed == 1
+    r.receive_from_vehicle(b"y", CAR_A, 0.1)
+    [again] = events(r)
+    assert again.vehicle == CAR_A and again.side != opened.side
+    r.side_failed(12345)  # unknown: nothing happens
+    assert events(r) == []
+
+
+@pytest.mark.parametrize("way", ["up", "down"])
+def test_oversized_and_empty_datagrams_are_handled(way):
+    r = relay()
+    r.receive_from_vehicle(b"", CAR_A, 0.0)  # empty: forwarded (the cloud decides)
+    [opened] = events(r)
+    big = b"x" * (MAX_DATAGRAM_BYTES + 1)
+    if way == "up":
+        r.receive_from_vehicle(big, ("10.9.9.9", 1), 0.0)
+        assert r.up.dropped == {"oversize": 1} and events(r) == []  # took no side
+    else:
+        r.receive_from_cloud(big, opened.side, 0.0)
+        assert r.down.dropped == {"oversize": 1}
+    r.receive_from_vehicle(b"y" * MAX_DATAGRAM_BYTES, CAR_A, 0.0)  # the largest is forwarded
+    assert [len(o.data) for o in r.datagrams_to_send(1.0)] == [0, MAX_DATAGRAM_BYTES]
 
 
 def test_a_full_table_forgets_silent_vehicles_for_new_ones():
@@ -278,8 +404,9 @@ def test_summary_has_every_key_of_the_status_and_the_seconds():
     r.receive_from_vehicle(b"x" * 100, CAR_A, 0.0)
     r.datagrams_to_send(0.5)
     snap = r.snapshot(2.0)
-    assert set(snap) == {"node", "uptime_s", "vehicles", "up", "down"}
+    assert set(snap) == {"node", "uptime_s", "vehicles", "peer_table", "up", "down"}
     assert snap["node"] == "link" and snap["vehicles"] == 1
+    assert snap["peer_table"] == {"opened": 1, "expired": 0, "evicted": 0, "failed": 0}
     keys = {
         "rate",
         "model",
@@ -314,3 +441,19 @@ def test_the_relay_imports_no_io_module():
     bad = sorted(m for m in names if m.split(".")[0] in forbidden or m.startswith(forbidden))
     assert bad == []
     assert "link.settings" in names  # the check reads real imports
+
+
+def test_a_cloud_side_takes_only_the_clouds_datagrams_once_its_address_is_known():
+    cloud = ("10.1.1.1", 6000)
+    r = relay()
+    r.receive_from_vehicle(b"x", CAR_A, 0.0)
+    [opened] = events(r)
+    r.receive_from_cloud(b"anyone", opened.side, 0.1, ("203.0.113.9", 5555))  # not yet checked
+    r.cloud_address = cloud
+    r.receive_from_cloud(b"spoof", opened.side, 0.2, ("203.0.113.9", 5555))
+    r.receive_from_cloud(b"spoof", opened.side, 0.2, ("10.1.1.1", 6001))
+    r.receive_from_cloud(b"real", opened.side, 0.3, cloud)
+    r.receive_from_cloud(b"no-address", opened.side, 0.3)  # zmq+udp gives none: not checked
+    down = [o.data for o in r.datagrams_to_send(1.0) if o.direction is Way.DOWN]
+    assert down == [b"anyone", b"real", b"no-address"]
+    assert r.down.dropped == {"not_from_cloud": 2}

@@ -204,6 +204,11 @@ class UdpEndpoint:
         host, port = self.local_address
         return str(EndpointUrl("udp", host, port))
 
+    @property
+    def peer_address(self) -> Address | None:
+        """The peer's address as resolved when the endpoint was opened (None: no peer)."""
+        return self._peer
+
     def send(self, data: bytes, addr: Address | None = None) -> bool:
         """Send one datagram to ``addr`` (else the peer). False when the kernel dropped it."""
         n = _check_payload(data)
