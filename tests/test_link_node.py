@@ -7,6 +7,7 @@ The rules (rate, delay, loss, queue, routing, bounds) are tested on the sans-IO 
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import os
 import signal
@@ -20,6 +21,9 @@ import pytest
 
 from common.net.status import request_status
 from common.net.transport import BUILD_SCRIPT, has_zmq_draft, open_endpoint
+from link import shaper as shaper_module
+from link.settings import LinkSettings
+from link.shaper import Shaper
 
 pytestmark = pytest.mark.live
 
@@ -330,3 +334,47 @@ def test_shaper_over_zmq_udp_both_ways(tmp_path):
     assert proc.returncode == 0
     summary = json.loads(out)
     assert summary["up"]["forwarded"] == 20 and summary["down"]["forwarded"] == 1
+
+
+def test_a_cloud_endpoint_that_cannot_be_opened_does_not_end_the_shaper(monkeypatch):
+    """Out of file descriptors (or the cloud's name not resolving) when a vehicle's cloud side
+    opens: the shaper logs it once, the relay forgets the side, and the datagram reopens one."""
+    vport, cport = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
+    cloud, car = udp_socket(cport), udp_socket()
+    settings = LinkSettings(
+        vehicle_listen=f"udp://127.0.0.1:{vport}",
+        cloud=f"udp://127.0.0.1:{cport}",
+        up_mbps=100.0,
+        down_mbps=100.0,
+        up_delay_ms=5.0,
+    )
+    log = io.StringIO()
+    real_open = shaper_module.open_endpoint
+    calls = []
+
+    def open_or_fail(local, peer):
+        calls.append(peer)
+        if len(calls) == 1:
+            raise OSError(24, "Too many open files")
+        return real_open(local, peer)
+
+    s = Shaper(settings, log=log)
+    monkeypatch.setattr(shaper_module, "open_endpoint", open_or_fail)
+    try:
+        car.sendto(b"first", ("127.0.0.1", vport))
+        deadline = time.monotonic() + 3.0
+        cloud.settimeout(0.01)
+        got = None
+        while got is None and time.monotonic() < deadline:
+            s.step()
+            with contextlib.suppress(TimeoutError):
+                got = cloud.recvfrom(65536)[0]
+        assert got == b"first"  # the side reopened when the datagram came due
+        assert s.open_failures == 1 and len(calls) == 2
+        assert log.getvalue().count("cannot open a cloud-facing endpoint") == 1
+        assert s.relay.peers.as_dict() == {"opened": 2, "expired": 0, "evicted": 0, "failed": 1}
+        assert s.summary()["cloud_endpoint_open_failures"] == 1
+    finally:
+        s.close()
+        cloud.close()
+        car.close()
