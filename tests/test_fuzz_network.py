@@ -185,6 +185,16 @@ def _raw_with(body: dict, key: str, value: bytes) -> bytes:
     return REPLY_MAGIC + bytes([VERSION]) + b"".join(parts)
 
 
+def empty_list_tree() -> bytes:
+    """A reply of 986 kB whose body is a tree of 921,600 empty lists, four levels deep, every
+    list within msgpack's length limit: before the shape check, msgpack built all of it (60 MiB,
+    about 2 s) before the schema refused it."""
+    leaf = b"\x9f" + b"\x90" * 15  # a list of 15 empty lists
+    level3 = b"\xdc\x00\x40" + leaf * 64
+    level2 = b"\xdc\x00\x40" + level3 * 64
+    return REPLY_MAGIC + bytes([VERSION]) + b"\xdc\x00\x0f" + level2 * 15
+
+
 @FUZZ
 @given(replies())
 def test_valid_replies_round_trip(reply):
@@ -245,6 +255,7 @@ def test_decoding_allocates_at_most_the_reply_and_a_slack(data):
         encode_reply(Reply("frame", 1, 1, cpm=(b"\x01" * 65535,) * 15, sent=0.0)),  # ~1 MB
         REPLY_MAGIC + b"\x01" + b"\xdc\x00\x40" + b"\x90" * (MAX_REPLY_BYTES - 8),
         REPLY_MAGIC + b"\x01" + b"\x91" * (MAX_REPLY_BYTES - 6),
+        empty_list_tree(),
     ]
     for blob in candidates:
         tracemalloc.start()

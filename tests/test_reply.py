@@ -6,6 +6,7 @@ import contextlib
 import math
 import struct
 import time
+import tracemalloc
 
 import msgpack
 import pytest
@@ -405,3 +406,23 @@ def test_probe_errors_quote_bounded():
     assert len(str(info.value)) < 200
     with pytest.raises(ReplyError, match="not finite"):
         decode_probe(struct.pack(">4sBIQd", b"BSPB", 1, 1, 1, math.nan))
+
+
+def test_a_tree_of_empty_lists_is_refused_before_msgpack_builds_it():
+    """986 kB of nested empty lists (each list within msgpack's length limits) once made msgpack
+    build 921,600 lists, 60 MiB and 2 s, before the schema refused the body."""
+    leaf = b"\x9f" + b"\x90" * 15
+    level3 = b"\xdc\x00\x40" + leaf * 64
+    level2 = b"\xdc\x00\x40" + level3 * 64
+    data = REPLY_MAGIC + b"\x01" + b"\xdc\x00\x0f" + level2 * 15
+    assert len(data) <= MAX_REPLY_BYTES
+    tracemalloc.start()
+    try:
+        t0 = time.perf_counter()
+        with pytest.raises(ReplyError, match="nest deeper"):
+            decode_reply(data)
+        took = time.perf_counter() - t0
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 64 << 10 and took < 0.05
