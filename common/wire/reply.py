@@ -93,10 +93,12 @@ MAX_CLOCK_S = 1e12
 #: the sum of a reply's durations finite.
 MAX_DURATION_MS = 1e9
 #: The shortest fragment train whose rate is believed (s). The cloud stamps each datagram when its
-#: receive loop reads it, one datagram per pass of some 10 to 50 us of Python, so a burst that waited
-#: in the socket buffer is stamped back to back: a span of a few passes measures the reader's loop,
-#: not the link. 100 us is still short enough to measure the frames this system sends: at 1 Gbit/s
-#: it is 9 datagrams of 1400 bytes, and a feature frame is tens to hundreds of kB.
+#: receive loop reads it, one datagram per pass (7 us for the bare read and reassembly of a
+#: 1400-byte datagram on the development machine; more with the cloud's protocol around it), so a
+#: burst that waited in the socket buffer is stamped back to back: a span of a few passes measures
+#: the reader's loop, not the link. 100 us is some 5 to 15 passes, and still short enough to
+#: measure the frames this system sends: at 1 Gbit/s it is 9 datagrams of 1400 bytes, and a
+#: feature frame is tens to hundreds of kB.
 MIN_TRAIN_SPAN_S = 1e-4
 #: The fastest rate a goodput sample may show (Mbit/s): 100 Gbit/s, ten times IMT-2020's (5G) peak
 #: uplink rate (10 Gbit/s) and above any network interface a vehicle or an ordinary cloud host has.
