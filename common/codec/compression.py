@@ -37,7 +37,7 @@ Filter (``CompressionConfig.filter``), applied to every chunk before the codec a
 from __future__ import annotations
 
 import zlib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -50,6 +50,11 @@ FILTERS: tuple[str, ...] = ("none", "shuffle")
 ZSTD_DEFAULT_LEVEL = 1
 MAX_CHUNK_BYTES = 64 << 20
 MIN_CHUNK_BYTES = 4 << 10
+CHUNK_ALIGN = (
+    4  # chunk_bytes is a multiple of the largest wire itemsize: chunks hold whole elements
+)
+ZSTD_BLOCK_BYTES = 128 << 10  # zstd's largest block (Block_Maximum_Size)
+_INFLATE_STEP = 1 << 20  # bytes zlib inflates per call: bounds its temporaries
 
 
 class CompressionError(ValueError):
@@ -76,9 +81,10 @@ class CompressionConfig:
             raise CompressionError(
                 f"unknown filter {self.filter!r}; expected one of {', '.join(FILTERS)}"
             )
-        if self.filter == "shuffle" and self.chunk_bytes % 4:
+        if self.chunk_bytes % CHUNK_ALIGN:
             raise CompressionError(
-                f"a shuffled config needs chunk_bytes divisible by 4, got {self.chunk_bytes}"
+                f"chunk_bytes must be divisible by {CHUNK_ALIGN} (whole elements of every wire "
+                f"dtype), got {self.chunk_bytes}"
             )
         if not (MIN_CHUNK_BYTES <= self.chunk_bytes <= MAX_CHUNK_BYTES):
             raise CompressionError(
@@ -155,38 +161,114 @@ def _zstd_compressor(level: int | None):
     )
 
 
-def decompress_chunk(codec: str, data: bytes | memoryview, raw_size: int) -> bytes:
-    """``data`` decompressed; allocates at most ``raw_size`` bytes and must yield exactly that."""
+def min_compressed_bytes(codec: str, raw_size: int) -> int:
+    """The fewest bytes any chunk of ``raw_size`` raw bytes takes in ``codec`` (a lower bound).
+
+    A chunk shorter than this is corrupt whatever it holds, so the decoder refuses it before it
+    allocates anything. ``zlib``: 2 header + 4 Adler-32 bytes, and deflate spends at least 2 bits
+    (a length and a distance symbol) on at most 258 bytes; ``zstd``: a 6-byte frame header (magic,
+    descriptor, content size) and at least 4 bytes per block of at most 128 KiB (an RLE block);
+    ``lz4``: a byte of the block stands for at most 255 bytes; ``none``: the raw size itself.
+    """
+    if codec == "none":
+        return raw_size
+    if codec == "zlib":
+        return 6 + raw_size // 1032
+    if codec == "zstd":
+        return 6 + 4 * -(-raw_size // ZSTD_BLOCK_BYTES)
+    if codec == "lz4":
+        return max(1, raw_size // 256)
+    raise CompressionError(f"unknown codec {codec!r}")
+
+
+def check_chunk(codec: str, data: bytes | memoryview, raw_size: int) -> None:
+    """Cheap checks of a chunk's framing against its declared raw size; allocates nothing.
+
+    The size floor (:func:`min_compressed_bytes`; a zero-length chunk never passes), the zlib
+    header (deflate, a window of at most 32 KiB, the check bits, no preset dictionary) and the
+    zstd frame header (its content size must be present and equal ``raw_size``).
+    """
+    floor = min_compressed_bytes(codec, raw_size)
+    if len(data) < floor:
+        raise CompressionError(
+            f"{codec} chunk of {len(data)} bytes cannot hold {raw_size} raw bytes "
+            f"(at least {floor})"
+        )
+    if codec == "zlib":
+        cmf, flg = data[0], data[1]
+        if cmf & 0x0F != 8 or cmf >> 4 > 7 or ((cmf << 8) | flg) % 31 or flg & 0x20:
+            raise CompressionError("zlib chunk has an invalid header")
+    elif codec == "zstd":
+        try:
+            declared = zstandard.frame_content_size(data)
+        except zstandard.ZstdError:
+            raise CompressionError("zstd chunk has an invalid frame header") from None
+        if declared != raw_size:
+            what = "no content size" if declared < 0 else f"{declared} content bytes"
+            raise CompressionError(f"zstd frame declares {what}, header declares {raw_size}")
+
+
+def _inflate_into(data: bytes | memoryview, dst: memoryview) -> None:
+    """zlib-decompress ``data`` into ``dst`` in steps of at most 1 MiB; exactly ``len(dst)``
+    bytes, one stream, nothing after it."""
+    d = zlib.decompressobj()
+    pos, n = 0, len(dst)
+    src: bytes | memoryview = data
+    while pos < n:
+        piece = d.decompress(src, min(_INFLATE_STEP, n - pos))
+        if not piece:
+            raise CompressionError(f"zlib chunk ends after {pos} of its declared {n} bytes")
+        dst[pos : pos + len(piece)] = piece
+        pos += len(piece)
+        src = d.unconsumed_tail
+    # The output is full: what is left must be the stream's end (no output, then eof).
+    if not d.eof and (d.decompress(src, 1) or not d.eof):
+        raise CompressionError(f"zlib chunk holds more than its declared {n} bytes")
+    if d.unused_data or d.unconsumed_tail:
+        raise CompressionError("zlib chunk has bytes after the end of its stream")
+
+
+def decompress_chunk_into(codec: str, data: bytes | memoryview, dst: memoryview) -> None:
+    """Decompress ``data`` into ``dst``, which it must fill exactly.
+
+    Trailing bytes are refused in every codec (zlib: after the stream; zstd: after the first
+    frame; lz4: the block must end where the chunk ends). The temporaries are at most one copy
+    of ``dst`` (zstd: exactly its size; lz4: two copies while its library works; zlib: 1 MiB
+    steps written straight into ``dst``), so a decompression bomb cannot allocate more.
+    """
+    raw_size = len(dst)
     if codec == "none":
         if len(data) != raw_size:
             raise CompressionError(f"uncompressed chunk is {len(data)} bytes, declared {raw_size}")
-        return bytes(data)
+        dst[:] = data
+        return
+    check_chunk(codec, data, raw_size)
     try:
         if codec == "zlib":
-            d = zlib.decompressobj()
-            out = d.decompress(data, raw_size)
-            if not d.eof or d.unconsumed_tail or d.unused_data:
-                raise CompressionError(
-                    f"zlib chunk does not decompress to exactly its declared {raw_size} bytes"
-                )
-        elif codec == "zstd":
-            declared = zstandard.frame_content_size(data)
-            if declared != raw_size:
-                raise CompressionError(
-                    f"zstd frame declares {declared} content bytes, header declares {raw_size}"
-                )
-            out = zstandard.ZstdDecompressor().decompress(data, max_output_size=raw_size)
-        elif codec == "lz4":
+            _inflate_into(data, dst)
+            return
+        if codec == "zstd":
+            out = zstandard.ZstdDecompressor().decompress(
+                data, max_output_size=raw_size, allow_extra_data=False
+            )
+        else:  # lz4: the block decoder refuses input it does not consume
             out = lz4.block.decompress(data, uncompressed_size=raw_size)
-        else:
-            raise CompressionError(f"unknown codec {codec!r}")
     except CompressionError:
         raise
     except Exception as exc:  # each library has its own error type; all mean "corrupt chunk"
-        raise CompressionError(f"{codec} chunk is corrupt: {type(exc).__name__}: {exc}") from None
+        raise CompressionError(f"{codec} chunk is corrupt: {type(exc).__name__}") from None
     if len(out) != raw_size:
         raise CompressionError(f"{codec} chunk gave {len(out)} bytes, declared {raw_size}")
-    return out
+    dst[:] = out
+
+
+def decompress_chunk(codec: str, data: bytes | memoryview, raw_size: int) -> bytes:
+    """``data`` decompressed: exactly ``raw_size`` bytes (:func:`decompress_chunk_into`)."""
+    if codec not in CODECS:
+        raise CompressionError(f"unknown codec {codec!r}")
+    out = bytearray(raw_size)
+    decompress_chunk_into(codec, data, memoryview(out))
+    return bytes(out)
 
 
 def chunk_sizes(total: int, chunk_bytes: int) -> list[int]:
@@ -244,11 +326,19 @@ class Compressor:
         cctx = _zstd_compressor(cfg.level) if cfg.codec == "zstd" else None
         return [one(p, cctx) for p in pieces]
 
+    def for_each(self, work: Callable[[int], None], count: int, total_bytes: int) -> None:
+        """``work(0) .. work(count - 1)``, in the pool when ``total_bytes`` is large enough."""
+        if self._parallel(total_bytes, count):
+            list(self._executor().map(work, range(count)))
+        else:
+            for i in range(count):
+                work(i)
+
     def decompress_into(
         self,
-        out: bytearray,
+        out: bytearray | memoryview,
         codec: str,
-        chunks: Sequence[memoryview],
+        chunks: Sequence[bytes | memoryview],
         raw_sizes: Sequence[int],
         *,
         filter: str = "none",
@@ -257,10 +347,14 @@ class Compressor:
         """Decompress ``chunks`` into ``out`` (whose length is the sum of ``raw_sizes``).
 
         ``filter``/``itemsize`` are what the chunks were compressed with (undone per chunk).
+        Every chunk's framing is checked (:func:`check_chunk`) before any is decompressed.
         """
         if filter not in FILTERS:
             raise CompressionError(f"unknown filter {filter!r}")
-        unshuffle = filter == "shuffle" and itemsize > 1
+        if codec not in CODECS:
+            raise CompressionError(f"unknown codec {codec!r}")
+        if len(chunks) != len(raw_sizes):
+            raise CompressionError(f"{len(chunks)} chunks for {len(raw_sizes)} raw sizes")
         offsets = []
         pos = 0
         for s in raw_sizes:
@@ -268,19 +362,19 @@ class Compressor:
             pos += s
         if pos != len(out):
             raise CompressionError(f"chunks declare {pos} raw bytes, buffer holds {len(out)}")
-        dst = memoryview(out)
-        dst_np = np.frombuffer(out, np.uint8) if unshuffle and len(out) else None
+        if codec != "none":
+            for c, s in zip(chunks, raw_sizes, strict=True):
+                check_chunk(codec, c, s)
+        unshuffle = filter == "shuffle" and itemsize > 1
+        dst = memoryview(out).cast("B")
 
         def work(i: int) -> None:
-            got = decompress_chunk(codec, chunks[i], raw_sizes[i])
             a, b = offsets[i], offsets[i] + raw_sizes[i]
-            if dst_np is not None:
-                unshuffle_into(dst_np[a:b], got, itemsize)
-            else:
-                dst[a:b] = got
+            if not unshuffle:
+                decompress_chunk_into(codec, chunks[i], dst[a:b])
+                return
+            scratch = np.empty(raw_sizes[i], np.uint8)
+            decompress_chunk_into(codec, chunks[i], memoryview(scratch))
+            unshuffle_into(np.frombuffer(dst[a:b], np.uint8), scratch, itemsize)
 
-        if self._parallel(len(out), len(chunks)):
-            list(self._executor().map(work, range(len(chunks))))
-        else:
-            for i in range(len(chunks)):
-                work(i)
+        self.for_each(work, len(chunks), len(out))

@@ -81,6 +81,7 @@ import numpy as np
 from common.adaptation.keys import PRECISIONS, Precision
 from common.codec.clipping import ClipConfig, ClipError, clip, clip_thresholds
 from common.codec.compression import (
+    CHUNK_ALIGN,
     CODECS,
     FILTERS,
     MAX_CHUNK_BYTES,
@@ -88,17 +89,23 @@ from common.codec.compression import (
     CompressionConfig,
     CompressionError,
     Compressor,
+    check_chunk,
     chunk_sizes,
+    decompress_chunk_into,
+    min_compressed_bytes,
+    unshuffle_into,
 )
 from common.codec.quantization import (
     ITEMSIZE,
     WIRE_DTYPES,
     QuantizationError,
     choose_scale,
-    dequantize,
+    dequantize_into,
+    fp8_table,
     fp8_to_float32,
     quantize,
 )
+from common.codec.quote import quote
 
 MAGIC = b"BSFR"
 VERSION = 2
@@ -151,7 +158,15 @@ class FrameEncodeError(ValueError):
 
 @dataclass(frozen=True)
 class FrameLimits:
-    """Bounds on what a frame may declare; both sides use them (the encoder refuses to exceed)."""
+    """Bounds on what a frame may declare; both sides use them (the encoder refuses to exceed).
+
+    ``max_raw_bytes`` bounds what decoding a frame yields: its tensors as float32, 4 bytes per
+    element whatever the wire precision (at fp32 that is the decompressed size; an fp8 frame
+    decompresses to a quarter of it). A decode's peak memory stays below about twice this bound
+    for every precision and codec; ``bevsplit bench decoder`` measures it. No chunk may
+    decompress to more than :attr:`max_chunk_raw_bytes`. ``max_depth`` bounds the nesting of the
+    msgpack header and meta.
+    """
 
     max_header_bytes: int = 64 << 10
     max_meta_bytes: int = 16 << 10
@@ -160,8 +175,16 @@ class FrameLimits:
     max_tensors: int = 16
     max_ndim: int = 6
     max_split: int = 255
+    max_depth: int = 8
     # (split, tensor name) -> shape; when set, a frame's tensors must be exactly these.
     allowed_shapes: Mapping[tuple[int, str], tuple[int, ...]] | None = None
+
+    @property
+    def max_chunk_raw_bytes(self) -> int:
+        """The most raw bytes one chunk may hold: a quarter of ``max_raw_bytes`` (at least
+        4 KiB), so that a chunk's temporaries (two copies of it with lz4) stay within half of
+        the bound while the output fills the other half."""
+        return max(MIN_CHUNK_BYTES, self.max_raw_bytes // 4)
 
 
 class FeaturesLike(Protocol):
@@ -185,8 +208,18 @@ class TensorEntry:
     chunks: tuple[int, ...]
 
     @property
+    def elements(self) -> int:
+        return math.prod(self.shape)
+
+    @property
     def raw_length(self) -> int:
-        return math.prod(self.shape) * ITEMSIZE[self.dtype]
+        """Decompressed bytes on the wire (the wire dtype's size per element)."""
+        return self.elements * ITEMSIZE[self.dtype]
+
+    @property
+    def decoded_length(self) -> int:
+        """Bytes of the decoded float32 tensor."""
+        return self.elements * 4
 
 
 @dataclass(frozen=True)
@@ -208,6 +241,11 @@ class FrameHeader:
     @property
     def raw_bytes(self) -> int:
         return sum(t.raw_length for t in self.tensors)
+
+    @property
+    def decoded_bytes(self) -> int:
+        """What decoding yields: the float32 bytes of every tensor (bounded by ``max_raw_bytes``)."""
+        return sum(t.decoded_length for t in self.tensors)
 
     @property
     def payload_bytes(self) -> int:
@@ -341,6 +379,7 @@ class FrameEncoder:
         offset = 0
         float32_bytes = 0
         raw_bytes = 0
+        tensor_raw_lengths: list[int] = []
         t_prep = t_clip = t_quant = t_comp = 0.0
         for name, tensor in features.tensors.items():
             if not _NAME_RE.match(name):
@@ -394,13 +433,20 @@ class FrameEncoder:
             offset += length
             float32_bytes += x.size * 4
             raw_bytes += q.data.nbytes
+            tensor_raw_lengths.append(q.data.nbytes)
         t4 = time.perf_counter()
-        if raw_bytes > limits.max_raw_bytes or offset > limits.max_payload_bytes:
+        if float32_bytes > limits.max_raw_bytes or offset > limits.max_payload_bytes:
             raise FrameEncodeError(
-                f"frame of {raw_bytes} raw / {offset} payload bytes exceeds the limits "
-                f"({limits.max_raw_bytes} / {limits.max_payload_bytes})"
+                f"frame of {float32_bytes} decoded (float32) / {offset} payload bytes exceeds "
+                f"the limits ({limits.max_raw_bytes} / {limits.max_payload_bytes})"
             )
         comp = cfg.compression
+        largest_chunk = max(min(q_len, comp.chunk_bytes) for q_len in tensor_raw_lengths)
+        if largest_chunk > limits.max_chunk_raw_bytes:
+            raise FrameEncodeError(
+                f"chunks of {largest_chunk} raw bytes exceed the limit of "
+                f"{limits.max_chunk_raw_bytes} (a quarter of max_raw_bytes): lower chunk_bytes"
+            )
         header_map = {
             "vehicle": vehicle_id,
             "seq": seq,
@@ -467,9 +513,23 @@ def _reject_ext(code: int, data: bytes) -> Any:
     raise ValueError(f"msgpack extension type {code} is not allowed")
 
 
-def _unpack(buf: bytes | memoryview, max_len: int, what: str) -> Any:
+def _deeper_than(value: Any, limit: int) -> bool:
+    """Whether lists and maps nest more than ``limit`` levels (iterative: no recursion)."""
+    stack = [(value, 1)]
+    while stack:
+        v, depth = stack.pop()
+        children = v.values() if isinstance(v, dict) else v
+        if depth > limit:
+            return True
+        stack.extend((c, depth + 1) for c in children if isinstance(c, (list, dict)))
+    return False
+
+
+def _unpack(buf: bytes | memoryview, max_len: int, max_depth: int, what: str) -> Any:
+    """Bounded msgpack: lengths by msgpack's own limits, nesting checked after (msgpack has no
+    depth option; its C unpacker stops only at 1024 levels), no extension types."""
     try:
-        return msgpack.unpackb(
+        value = msgpack.unpackb(
             buf,
             raw=False,
             strict_map_key=True,
@@ -484,19 +544,22 @@ def _unpack(buf: bytes | memoryview, max_len: int, what: str) -> Any:
         )
     except Exception as exc:  # msgpack raises ValueError, ExtraData, FormatError, StackError...
         raise _fail(what, f"{what} is not valid bounded msgpack: {type(exc).__name__}") from None
+    if isinstance(value, (list, dict)) and _deeper_than(value, max_depth):
+        raise _fail(what, f"{what} nests deeper than {max_depth} levels")
+    return value
 
 
 def _int(d: Mapping[str, Any], key: str, lo: int, hi: int, where: str) -> int:
     v = d.get(key)
     if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
-        raise _fail("header_field", f"{where}{key} must be an int in [{lo}, {hi}], got {v!r}")
+        raise _fail("header_field", f"{where}{key} must be an int in [{lo}, {hi}], got {quote(v)}")
     return v
 
 
 def _float(d: Mapping[str, Any], key: str, where: str) -> float:
     v = d.get(key)
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise _fail("header_field", f"{where}{key} must be a finite number, got {v!r}")
+        raise _fail("header_field", f"{where}{key} must be a finite number, got {quote(v)}")
     return float(v)
 
 
@@ -516,8 +579,8 @@ def _pair(v: Any, what: str) -> tuple[float, float] | None:
 
 def _str_choice(d: Mapping[str, Any], key: str, choices: tuple[str, ...], where: str = "") -> str:
     v = d.get(key)
-    if v not in choices or not isinstance(v, str):
-        raise _fail("header_field", f"{where}{key} must be one of {choices}, got {v!r}")
+    if not isinstance(v, str) or v not in choices:
+        raise _fail("header_field", f"{where}{key} must be one of {choices}, got {quote(v)}")
     return v
 
 
@@ -531,12 +594,12 @@ def parse_header(
     """Validate a msgpack header; ``vehicle_id``/``payload_len`` are the prefix's, if known."""
     if len(header_bin) > limits.max_header_bytes:
         raise _fail("header_too_large", f"{len(header_bin)} > {limits.max_header_bytes} bytes")
-    h = _unpack(header_bin, limits.max_header_bytes, "header_msgpack")
+    h = _unpack(header_bin, limits.max_header_bytes, limits.max_depth, "header_msgpack")
     if not isinstance(h, dict):
         raise _fail("header_field", f"header must be a map, got {type(h).__name__}")
     if set(h) != _HEADER_KEYS:
         missing = sorted(_HEADER_KEYS - set(h))
-        extra = sorted(map(str, set(h) - _HEADER_KEYS))
+        extra = [quote(k) for k in sorted(map(str, set(h) - _HEADER_KEYS))[:4]]
         raise _fail("header_field", f"header keys wrong: missing {missing}, unexpected {extra}")
     vid = _int(h, "vehicle", 0, (1 << 32) - 1, "")
     if vehicle_id is not None and vid != vehicle_id:
@@ -549,9 +612,11 @@ def parse_header(
     codec = _str_choice(h, "codec", CODECS)
     level = h["level"]
     if level is not None and (not isinstance(level, int) or isinstance(level, bool)):
-        raise _fail("header_field", f"level must be nil or an int, got {level!r}")
+        raise _fail("header_field", f"level must be nil or an int, got {quote(level)}")
     filt = _str_choice(h, "filter", FILTERS)
     chunk = _int(h, "chunk", MIN_CHUNK_BYTES, MAX_CHUNK_BYTES, "")
+    if chunk % CHUNK_ALIGN:
+        raise _fail("header_field", f"chunk {chunk} is not a multiple of {CHUNK_ALIGN} bytes")
     clip_pct = _pair(h["clip_pct"], "clip_pct")
     if clip_pct is not None and not (clip_pct[0] >= 0.0 and clip_pct[1] <= 100.0):
         raise _fail("header_field", f"clip_pct {clip_pct} outside [0, 100]")
@@ -560,7 +625,7 @@ def parse_header(
         raise _fail("meta", "meta must be msgpack bin")
     if len(meta_bin) > limits.max_meta_bytes:
         raise _fail("meta", f"meta is {len(meta_bin)} bytes; the limit is {limits.max_meta_bytes}")
-    meta = _unpack(meta_bin, limits.max_meta_bytes, "meta")
+    meta = _unpack(meta_bin, limits.max_meta_bytes, limits.max_depth, "meta")
     if not isinstance(meta, dict):
         raise _fail("meta", f"meta must be a map, got {type(meta).__name__}")
 
@@ -568,69 +633,24 @@ def parse_header(
     if not isinstance(tensors_raw, list) or not 1 <= len(tensors_raw) <= limits.max_tensors:
         raise _fail("header_field", f"tensors must be a list of 1..{limits.max_tensors} maps")
     wire_dtype = WIRE_DTYPES[precision]
-    if filt == "shuffle" and chunk % ITEMSIZE[wire_dtype]:
-        raise _fail("header_field", f"shuffled chunks of {chunk} bytes split {wire_dtype} elements")
     entries: list[TensorEntry] = []
     names: set[str] = set()
     offset = 0
-    raw_total = 0
+    decoded_total = 0
     for i, t in enumerate(tensors_raw):
-        where = f"tensors[{i}]."
-        if not isinstance(t, dict) or set(t) != _TENSOR_KEYS:
+        entry = _parse_tensor(t, i, limits, split, wire_dtype, precision, offset)
+        if entry.name in names:
+            raise _fail("header_field", f"tensors[{i}].name {quote(entry.name)} repeated")
+        names.add(entry.name)
+        decoded_total += entry.decoded_length
+        if decoded_total > limits.max_raw_bytes:
             raise _fail(
-                "header_field", f"tensors[{i}] must be a map with keys {sorted(_TENSOR_KEYS)}"
+                "raw_too_large",
+                f"tensors decode to more than {limits.max_raw_bytes} bytes (float32)",
             )
-        name = t["name"]
-        if not isinstance(name, str) or not _NAME_RE.match(name) or name in names:
-            raise _fail("header_field", f"{where}name {name!r} invalid or repeated")
-        names.add(name)
-        if t["dtype"] != wire_dtype:
-            raise _fail(
-                "dtype", f"{where}dtype {t['dtype']!r}; precision {precision} sends {wire_dtype}"
-            )
-        shape = t["shape"]
-        if (
-            not isinstance(shape, list)
-            or not 1 <= len(shape) <= limits.max_ndim
-            or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 1 for d in shape)
-        ):
-            raise _fail("shape", f"{where}shape {shape!r}: need 1..{limits.max_ndim} ints >= 1")
-        shape_t = tuple(shape)
-        if limits.allowed_shapes is not None:
-            want = limits.allowed_shapes.get((split, name))
-            if want is None or tuple(want) != shape_t:
-                raise _fail("shape", f"{where}{name} shape {shape_t} not allowed at split {split}")
-        raw_len = math.prod(shape_t) * ITEMSIZE[wire_dtype]
-        raw_total += raw_len
-        if raw_total > limits.max_raw_bytes:
-            raise _fail(
-                "raw_too_large", f"tensors declare > {limits.max_raw_bytes} decompressed bytes"
-            )
-        scale = _float(t, "scale", where)
-        # fp8: stored values reach +-448, so scale * 448 must stay a finite float32.
-        if not 0 < scale <= _MAX_FP8_SCALE or (precision != "fp8" and scale != 1.0):
-            raise _fail("header_field", f"{where}scale {scale} invalid for {precision}")
-        clip_th = _pair(t["clip"], f"{where}clip")
-        if t["offset"] != offset:
-            raise _fail("layout", f"{where}offset {t['offset']!r}, expected {offset}")
-        length = _int(t, "length", 0, limits.max_payload_bytes, where)
-        chunks = t["chunks"]
-        raw_chunks = chunk_sizes(raw_len, chunk)
-        if (
-            not isinstance(chunks, list)
-            or len(chunks) != len(raw_chunks)
-            or not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in chunks)
-            or sum(chunks) != length
-        ):
-            raise _fail(
-                "layout", f"{where}chunks must be {len(raw_chunks)} sizes summing to {length}"
-            )
-        if codec == "none" and chunks != raw_chunks:
-            raise _fail("layout", f"{where}uncompressed chunks must equal their raw sizes")
-        entries.append(
-            TensorEntry(name, wire_dtype, shape_t, scale, clip_th, offset, length, tuple(chunks))
-        )
-        offset += length
+        _check_chunk_table(entry, t["chunks"], i, codec, chunk, limits)
+        entries.append(entry)
+        offset += entry.length
     if payload_len is not None and offset != payload_len:
         raise _fail(
             "layout", f"tensors cover {offset} payload bytes, prefix declares {payload_len}"
@@ -652,12 +672,85 @@ def parse_header(
     )
 
 
-def _has_non_finite(buf: bytearray, dtype: str) -> bool:
-    """Whether wire bytes hold a NaN or inf (checked on the stored values, before scaling)."""
-    if dtype == "float8_e4m3fn":  # e4m3fn has no inf; NaN is S.1111.111
-        return bool(np.any((np.frombuffer(buf, np.uint8) & 0x7F) == 0x7F))
-    arr = np.frombuffer(buf, np.float32 if dtype == "float32" else np.float16)
-    return not bool(np.isfinite(arr).all())
+def _parse_tensor(
+    t: Any, i: int, limits: FrameLimits, split: int, wire_dtype: str, precision: str, offset: int
+) -> TensorEntry:
+    """One entry of ``tensors``: name, dtype, shape, scale, clip and byte range (not the chunks)."""
+    where = f"tensors[{i}]."
+    if not isinstance(t, dict) or set(t) != _TENSOR_KEYS:
+        raise _fail("header_field", f"tensors[{i}] must be a map with keys {sorted(_TENSOR_KEYS)}")
+    name = t["name"]
+    if not isinstance(name, str) or not _NAME_RE.match(name):
+        raise _fail("header_field", f"{where}name {quote(name)} invalid")
+    if t["dtype"] != wire_dtype:
+        raise _fail(
+            "dtype", f"{where}dtype {quote(t['dtype'])}; precision {precision} sends {wire_dtype}"
+        )
+    shape = t["shape"]
+    if (
+        not isinstance(shape, list)
+        or not 1 <= len(shape) <= limits.max_ndim
+        or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 1 for d in shape)
+    ):
+        raise _fail("shape", f"{where}shape {quote(shape)}: need 1..{limits.max_ndim} ints >= 1")
+    shape_t = tuple(shape)
+    if limits.allowed_shapes is not None:
+        want = limits.allowed_shapes.get((split, name))
+        if want is None or tuple(want) != shape_t:
+            raise _fail(
+                "shape", f"{where}{name} shape {quote(shape_t)} not allowed at split {split}"
+            )
+    if math.prod(shape_t) * 4 > limits.max_raw_bytes:
+        raise _fail(
+            "raw_too_large",
+            f"{where}shape {quote(shape_t)} decodes to more than {limits.max_raw_bytes} bytes",
+        )
+    scale = _float(t, "scale", where)
+    # fp8: stored values reach +-448, so scale * 448 must stay a finite float32.
+    if not 0 < scale <= _MAX_FP8_SCALE or (precision != "fp8" and scale != 1.0):
+        raise _fail("header_field", f"{where}scale {scale} invalid for {precision}")
+    clip_th = _pair(t["clip"], f"{where}clip")
+    if t["offset"] != offset:
+        raise _fail("layout", f"{where}offset {quote(t['offset'])}, expected {offset}")
+    length = _int(t, "length", 1, limits.max_payload_bytes, where)
+    chunks = t["chunks"]
+    chunks_t = tuple(chunks) if isinstance(chunks, list) else ()
+    return TensorEntry(name, wire_dtype, shape_t, scale, clip_th, offset, length, chunks_t)
+
+
+def _check_chunk_table(
+    entry: TensorEntry, chunks: Any, i: int, codec: str, chunk: int, limits: FrameLimits
+) -> None:
+    """A tensor's chunk sizes against its shape, the codec and the limits (before any byte of
+    it is read): one size per chunk of its raw bytes, each at least what the codec needs for
+    that many raw bytes (so never 0), summing to its length."""
+    where = f"tensors[{i}]."
+    raw_len = entry.raw_length
+    count = -(-raw_len // chunk)
+    if (
+        not isinstance(chunks, list)
+        or len(chunks) != count
+        or not all(isinstance(c, int) and not isinstance(c, bool) for c in chunks)
+        or sum(chunks) != entry.length
+    ):
+        raise _fail("layout", f"{where}chunks must be {count} sizes summing to {entry.length}")
+    largest = min(chunk, raw_len)
+    if largest > limits.max_chunk_raw_bytes:
+        raise _fail(
+            "layout",
+            f"{where}chunks of {largest} raw bytes exceed {limits.max_chunk_raw_bytes}"
+            " (a quarter of max_raw_bytes)",
+        )
+    last = raw_len - (count - 1) * chunk
+    floor_full, floor_last = min_compressed_bytes(codec, chunk), min_compressed_bytes(codec, last)
+    for k, c in enumerate(chunks):
+        floor = floor_last if k == count - 1 else floor_full
+        if c != floor if codec == "none" else c < floor:
+            raw = last if k == count - 1 else chunk
+            raise _fail(
+                "layout",
+                f"{where}chunks[{k}] is {c} bytes; {codec} needs at least {floor} for {raw} raw bytes",
+            )
 
 
 class FrameDecoder:
@@ -666,6 +759,13 @@ class FrameDecoder:
     ``hmac_keys`` maps vehicle id -> pre-shared key. When it is given, every frame must carry an
     HMAC-SHA256 made with its vehicle's key: CRC-only frames and unknown vehicles are refused.
     Without keys, CRC32 frames are accepted and HMAC frames refused (they cannot be verified).
+
+    Memory: nothing is allocated for a tensor before the whole chunk table is validated (against
+    the shapes, the codec's smallest possible chunk and the bytes present) and every chunk's
+    framing is checked (:func:`common.codec.compression.check_chunk`); then each chunk is
+    decompressed into the float32 output (fp32) or a chunk-sized scratch converted into it, so
+    the peak is the output plus about one chunk (``threads`` chunks in parallel). Any failure,
+    whatever the input, is a :class:`FrameDecodeError`.
     """
 
     def __init__(
@@ -692,13 +792,30 @@ class FrameDecoder:
 
     def parse(self, data: bytes | bytearray | memoryview) -> tuple[FrameHeader, memoryview]:
         """Check prefix, tag and header; return the header and the (still compressed) payload."""
+        try:
+            return self._parse(data)
+        except FrameDecodeError:
+            raise
+        except Exception as exc:  # a bug, not the sender's fault: still only our error escapes
+            raise _fail("decoder_error", f"{type(exc).__name__} while parsing") from exc
+
+    def decode(self, data: bytes | bytearray | memoryview) -> DecodedFrame:
+        """Verified float32 tensors of a frame, or :class:`FrameDecodeError`."""
+        try:
+            return self._decode(data)
+        except FrameDecodeError:
+            raise
+        except Exception as exc:  # a bug, not the sender's fault: still only our error escapes
+            raise _fail("decoder_error", f"{type(exc).__name__} while decoding") from exc
+
+    def _parse(self, data: bytes | bytearray | memoryview) -> tuple[FrameHeader, memoryview]:
         view = memoryview(data).cast("B")
         limits = self.limits
         if len(view) < PREFIX_BYTES + 4:
             raise _fail("truncated", f"{len(view)} bytes is shorter than any frame")
         magic, version, kind, reserved, vid, hlen, plen = _PREFIX.unpack_from(view, 0)
         if magic != MAGIC:
-            raise _fail("bad_magic", f"magic {magic!r}, expected {MAGIC!r}")
+            raise _fail("bad_magic", f"magic {quote(magic)}, expected {MAGIC!r}")
         if version != VERSION:
             raise _fail("bad_version", f"version {version}, this decoder reads {VERSION}")
         if kind not in TAG_BYTES:
@@ -734,30 +851,76 @@ class FrameDecoder:
         )
         return header, view[PREFIX_BYTES + hlen : end]
 
-    def decode(self, data: bytes | bytearray | memoryview) -> DecodedFrame:
-        """Verified float32 tensors of a frame, or :class:`FrameDecodeError`."""
-        header, payload = self.parse(data)
+    def _decode(self, data: bytes | bytearray | memoryview) -> DecodedFrame:
+        header, payload = self._parse(data)
+        chunks = {entry.name: _chunk_views(entry, payload) for entry in header.tensors}
+        for entry in header.tensors:  # every chunk's framing, before anything is allocated
+            raw_sizes = chunk_sizes(entry.raw_length, header.chunk_bytes)
+            for k, (c, r) in enumerate(zip(chunks[entry.name], raw_sizes, strict=True)):
+                try:
+                    check_chunk(header.codec, c, r)
+                except CompressionError as exc:
+                    raise _fail("decompress", f"tensor {entry.name}, chunk {k}: {exc}") from None
         tensors: dict[str, Any] = {}
         for entry in header.tensors:
-            raw_sizes = chunk_sizes(entry.raw_length, header.chunk_bytes)
-            chunks = []
-            pos = entry.offset
-            for c in entry.chunks:
-                chunks.append(payload[pos : pos + c])
-                pos += c
-            buf = bytearray(entry.raw_length)
-            try:
-                self._compressor.decompress_into(
-                    buf,
-                    header.codec,
-                    chunks,
-                    raw_sizes,
-                    filter=header.filter,
-                    itemsize=ITEMSIZE[entry.dtype],
-                )
-            except CompressionError as exc:
-                raise _fail("decompress", f"tensor {entry.name!r}: {exc}") from None
-            if self.check_finite and _has_non_finite(buf, entry.dtype):
-                raise _fail("non_finite", f"tensor {entry.name!r} holds NaN or inf")
-            tensors[entry.name] = dequantize(buf, entry.dtype, entry.shape, entry.scale)
+            out = self._decode_tensor(header, entry, chunks[entry.name])
+            if self.check_finite and not _all_finite(out):
+                raise _fail("non_finite", f"tensor {entry.name} holds NaN or inf")
+            tensors[entry.name] = _as_torch(out, entry.shape)
         return DecodedFrame(header, tensors)
+
+    def _decode_tensor(
+        self, header: FrameHeader, entry: TensorEntry, chunks: list[memoryview]
+    ) -> np.ndarray:
+        """The float32 values of one tensor, chunk by chunk (1-D)."""
+        dtype, codec = entry.dtype, header.codec
+        itemsize = ITEMSIZE[dtype]
+        raw_sizes = chunk_sizes(entry.raw_length, header.chunk_bytes)
+        out = np.empty(entry.elements, np.float32)
+        out_bytes = out.view(np.uint8)
+        unshuffle = header.filter == "shuffle" and itemsize > 1
+        table = fp8_table(entry.scale) if dtype == "float8_e4m3fn" else None
+
+        def work(k: int) -> None:
+            a = k * header.chunk_bytes  # every chunk but the last is chunk_bytes long
+            size = raw_sizes[k]
+            if dtype == "float32" and not unshuffle:  # straight into the output
+                decompress_chunk_into(codec, chunks[k], memoryview(out_bytes[a : a + size]))
+                return
+            scratch = np.empty(size, np.uint8)
+            decompress_chunk_into(codec, chunks[k], memoryview(scratch))
+            if unshuffle:
+                if dtype == "float32":
+                    unshuffle_into(out_bytes[a : a + size], scratch, itemsize)
+                    return
+                plain = np.empty(size, np.uint8)
+                unshuffle_into(plain, scratch, itemsize)
+                scratch = plain
+            dequantize_into(out[a // itemsize : (a + size) // itemsize], scratch, dtype, table)
+
+        try:
+            self._compressor.for_each(work, len(raw_sizes), entry.raw_length)
+        except (CompressionError, QuantizationError) as exc:
+            raise _fail("decompress", f"tensor {entry.name}: {exc}") from None
+        return out
+
+
+def _chunk_views(entry: TensorEntry, payload: memoryview) -> list[memoryview]:
+    views = []
+    pos = entry.offset
+    for c in entry.chunks:
+        views.append(payload[pos : pos + c])
+        pos += c
+    return views
+
+
+def _all_finite(x: np.ndarray) -> bool:
+    """min and max propagate NaN and show +-inf: both finite <=> every element finite (and no
+    temporary, unlike ``np.isfinite``)."""
+    return bool(np.isfinite(x.min()) and np.isfinite(x.max()))
+
+
+def _as_torch(x: np.ndarray, shape: tuple[int, ...]) -> Any:
+    import torch  # lazy: the codec loads without torch (the cloud's protocol peeks at frames)
+
+    return torch.from_numpy(x).reshape(shape)

@@ -108,41 +108,55 @@ def quantize(
     )
 
 
-def fp8_to_float32(bits: np.ndarray, scale: float = 1.0) -> np.ndarray:
-    """float32 values ``fp8(bits) * scale`` of ``float8_e4m3fn`` bit patterns (uint8 array).
+def fp8_table(scale: float = 1.0) -> np.ndarray:
+    """The 256 float32 values ``fp8(bits) * scale`` of every ``float8_e4m3fn`` bit pattern.
 
-    A 256-entry table made with torch's own conversion and float32 multiply, then one gather:
-    the same values as ``t.float() * scale`` (NaN patterns give NaN), about 2.5x faster.
+    Made with torch's own conversion and float32 multiply: the same values as
+    ``t.float() * scale`` (NaN patterns give NaN).
     """
     import torch  # lazy: the codec loads without torch (the cloud's protocol peeks at frames)
 
     lut = torch.arange(256, dtype=torch.uint8).view(torch.float8_e4m3fn).float()
     if scale != 1.0:
         lut.mul_(float(scale))
-    return np.take(lut.numpy(), np.asarray(bits, dtype=np.uint8))
+    return lut.numpy()
 
 
-def dequantize(raw: bytearray | memoryview, dtype: str, shape: tuple[int, ...], scale: float):
-    """float32 torch tensor of ``shape`` from the wire bytes ``raw`` (shares memory when it can).
+def fp8_to_float32(bits: np.ndarray, scale: float = 1.0) -> np.ndarray:
+    """float32 values ``fp8(bits) * scale`` of ``float8_e4m3fn`` bit patterns (uint8 array).
 
-    ``raw`` should be writable (a ``bytearray``) so that no copy is needed for float32.
+    A table lookup (:func:`fp8_table`) done in blocks, so the only temporary is one block's
+    indices (the gather needs them as intp), never an int64 copy of the whole input.
     """
-    import torch  # lazy: the codec loads without torch (the cloud's protocol peeks at frames)
+    bits = np.asarray(bits, dtype=np.uint8)
+    out = np.empty(bits.shape, np.float32)
+    dequantize_into(out.reshape(-1), bits.reshape(-1), "float8_e4m3fn", fp8_table(scale))
+    return out
 
+
+# Elements converted per step: bounds a conversion's temporaries to about 0.5 MiB.
+BLOCK_ELEMENTS = 1 << 16
+
+
+def dequantize_into(
+    out: np.ndarray, raw: np.ndarray, dtype: str, table: np.ndarray | None = None
+) -> None:
+    """Write the float32 values of the wire bytes ``raw`` (uint8) into ``out`` (float32, 1-D).
+
+    ``table`` is :func:`fp8_table` of the tensor's scale (fp8 only; fp32 and fp16 have scale 1).
+    Nothing as large as the input is allocated: fp16 is cast in place and fp8 is looked up
+    block by block.
+    """
     if dtype not in ITEMSIZE:
         raise QuantizationError(f"unknown wire dtype {dtype!r}")
-    n = 1
-    for d in shape:
-        n *= d
-    if len(raw) != n * ITEMSIZE[dtype]:
-        raise QuantizationError(
-            f"{len(raw)} bytes cannot hold a {dtype} tensor of shape {tuple(shape)}"
-        )
-    if n == 0:
-        return torch.zeros(shape, dtype=torch.float32)
+    if raw.size != out.size * ITEMSIZE[dtype]:
+        raise QuantizationError(f"{raw.size} bytes cannot hold {out.size} {dtype} values")
     if dtype == "float32":
-        return torch.frombuffer(raw, dtype=torch.float32).reshape(shape)
-    if dtype == "float16":
-        return torch.frombuffer(raw, dtype=torch.float16).reshape(shape).float()
-    bits = np.frombuffer(raw, dtype=np.uint8).reshape(shape)
-    return torch.from_numpy(fp8_to_float32(bits, scale))
+        out.view(np.uint8)[...] = raw
+    elif dtype == "float16":
+        np.copyto(out, raw.view(np.float16), casting="safe")
+    else:
+        lut = fp8_table() if table is None else table
+        for a in range(0, out.size, BLOCK_ELEMENTS):
+            b = min(a + BLOCK_ELEMENTS, out.size)
+            np.take(lut, raw[a:b], out=out[a:b])
