@@ -78,6 +78,30 @@ def bench_codec(
         )
 
 
+@app.command("decoder")
+def bench_decoder(
+    json_out: Path | None = JsonOption,
+    max_raw_mb: float = typer.Option(
+        64.0, help="FrameLimits.max_raw_bytes in MiB: frames are built at this limit."
+    ),
+    precisions: str = typer.Option("fp32,fp16,fp8", help="Comma-separated precisions."),
+    codecs: str = typer.Option("none,zlib,zstd,lz4", help="Comma-separated codecs."),
+) -> None:
+    """Frame decoder peak memory vs max_raw_bytes, valid and adversarial frames (target 2x)."""
+    with _bench("decoder", json_out):
+        from bevsplit.benchmarks import decoder
+
+        chosen_p = tuple(x for x in precisions.split(",") if x.strip())
+        chosen_c = tuple(x for x in codecs.split(",") if x.strip())
+        bad = [x for x in chosen_p if x not in decoder.PRECISIONS]
+        bad += [x for x in chosen_c if x not in decoder.CODECS]
+        if bad or not chosen_p or not chosen_c:
+            raise BenchError(f"unknown or no precisions/codecs: {', '.join(bad)[:80]}")
+        if not 0.0625 <= max_raw_mb <= 4096:
+            raise BenchError(f"--max-raw-mb must be in [0.0625, 4096], got {max_raw_mb}")
+        decoder.run(json_out=json_out, max_raw_mb=max_raw_mb, precisions=chosen_p, codecs=chosen_c)
+
+
 @app.command("fragments")
 def bench_fragments(
     json_out: Path | None = JsonOption,

@@ -20,7 +20,7 @@ from bevsplit.benchmarks.report import BenchError, write_json
 from bevsplit.cli import app
 
 ROOT = Path(__file__).resolve().parents[1]
-COVERED = ("core", "codec", "fragments", "link", "model", "cpm", "system")
+COVERED = ("core", "codec", "decoder", "fragments", "link", "model", "cpm", "system")
 runner = CliRunner()
 
 
@@ -82,6 +82,24 @@ def test_bench_codec(tmp_path):
     fp32 = next(r for r in rows if r["precision"] == "fp32")
     fp16 = next(r for r in rows if r["precision"] == "fp16")
     assert fp16["raw_MB"] == pytest.approx(fp32["raw_MB"] / 2)
+
+
+def test_bench_decoder(tmp_path):
+    doc = bench(tmp_path, "decoder", "--max-raw-mb", "0.0625")
+    rows = doc["rows"]
+    has_columns(rows, "precision", "codec", "case", "frame_B", "outcome", "peak_MB", "peak_x")
+    assert len(rows) == 3 * 4 * 8  # precisions x codecs x cases
+    assert doc["max_raw_bytes"] == 64 << 10 and not doc["escaped"]
+    by_case: dict[str, set[str]] = {}
+    for r in rows:
+        by_case.setdefault(r["case"], set()).add(r["outcome"])
+        assert r["peak_x"] == pytest.approx(r["peak_MB"] * 1e6 / (64 << 10))
+    assert by_case["valid"] == by_case["all_zero"] == by_case["many_chunks"] == {"ok"}
+    assert by_case["declared_huge"] == {"layout"} and by_case["over_limit"] == {"raw_too_large"}
+    assert "ok" not in by_case["bad_last_chunk"] | by_case["huge_floor_chunks"]
+    # At 64 KiB the decoder's fixed costs (the header's objects, conversion blocks of 128 KiB)
+    # are as large as the limit: twice the limit plus 256 KiB.
+    assert doc["worst_peak_x"] > 1.0 and all(r["peak_MB"] * 1e6 < (384 << 10) for r in rows)
 
 
 def test_bench_fragments(tmp_path):
@@ -182,7 +200,9 @@ def test_bench_cpm_json_under_a_file_fails_before_measuring(tmp_path):
     assert "CPM codec" not in runner.invoke(app, ["bench", "cpm", "--json", str(target)]).output
 
 
-@pytest.mark.parametrize("command", ["core", "codec", "fragments", "link", "model", "system"])
+@pytest.mark.parametrize(
+    "command", ["core", "codec", "decoder", "fragments", "link", "model", "system"]
+)
 def test_every_bench_checks_its_json_path_first(tmp_path, command):
     line = one_error_line(runner.invoke(app, ["bench", command, "--json", str(tmp_path)]))
     assert line == f"bench {command}: --json {tmp_path}: is a directory"

@@ -54,7 +54,7 @@ CHUNK_ALIGN = (
     4  # chunk_bytes is a multiple of the largest wire itemsize: chunks hold whole elements
 )
 ZSTD_BLOCK_BYTES = 128 << 10  # zstd's largest block (Block_Maximum_Size)
-_INFLATE_STEP = 1 << 20  # bytes zlib inflates per call: bounds its temporaries
+_INFLATE_STEP = 64 << 10  # bytes zlib inflates per call: bounds its temporaries
 
 
 class CompressionError(ValueError):
@@ -209,23 +209,28 @@ def check_chunk(codec: str, data: bytes | memoryview, raw_size: int) -> None:
 
 
 def _inflate_into(data: bytes | memoryview, dst: memoryview) -> None:
-    """zlib-decompress ``data`` into ``dst`` in steps of at most 1 MiB; exactly ``len(dst)``
-    bytes, one stream, nothing after it."""
+    """zlib-decompress ``data`` into ``dst``: exactly ``len(dst)`` bytes, one stream, nothing
+    after it. Input is fed and output taken in steps of at most 64 KiB (zlib copies what it has
+    not consumed, so feeding it all at once would copy the chunk once per step)."""
     d = zlib.decompressobj()
-    pos, n = 0, len(dst)
-    src: bytes | memoryview = data
-    while pos < n:
-        piece = d.decompress(src, min(_INFLATE_STEP, n - pos))
-        if not piece:
-            raise CompressionError(f"zlib chunk ends after {pos} of its declared {n} bytes")
-        dst[pos : pos + len(piece)] = piece
-        pos += len(piece)
-        src = d.unconsumed_tail
-    # The output is full: what is left must be the stream's end (no output, then eof).
-    if not d.eof and (d.decompress(src, 1) or not d.eof):
-        raise CompressionError(f"zlib chunk holds more than its declared {n} bytes")
-    if d.unused_data or d.unconsumed_tail:
-        raise CompressionError("zlib chunk has bytes after the end of its stream")
+    n, pos = len(dst), 0
+    src = memoryview(data)
+    for start in range(0, len(src), _INFLATE_STEP):
+        buf: bytes | memoryview = src[start : start + _INFLATE_STEP]
+        while buf and not d.eof:
+            room = n - pos  # when 0, ask for 1 byte: any output is more than declared
+            piece = d.decompress(buf, min(_INFLATE_STEP, room) if room else 1)
+            if len(piece) > room:
+                raise CompressionError(f"zlib chunk holds more than its declared {n} bytes")
+            dst[pos : pos + len(piece)] = piece
+            pos += len(piece)
+            buf = d.unconsumed_tail
+        if d.eof:
+            if d.unused_data or start + _INFLATE_STEP < len(src):
+                raise CompressionError("zlib chunk has bytes after the end of its stream")
+            break
+    if not d.eof or pos != n:
+        raise CompressionError(f"zlib chunk ends after {pos} of its declared {n} bytes")
 
 
 def decompress_chunk_into(codec: str, data: bytes | memoryview, dst: memoryview) -> None:
@@ -233,7 +238,7 @@ def decompress_chunk_into(codec: str, data: bytes | memoryview, dst: memoryview)
 
     Trailing bytes are refused in every codec (zlib: after the stream; zstd: after the first
     frame; lz4: the block must end where the chunk ends). The temporaries are at most one copy
-    of ``dst`` (zstd: exactly its size; lz4: two copies while its library works; zlib: 1 MiB
+    of ``dst`` (zstd: exactly its size; lz4: two copies while its library works; zlib: 64 KiB
     steps written straight into ``dst``), so a decompression bomb cannot allocate more.
     """
     raw_size = len(dst)

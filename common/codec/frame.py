@@ -712,7 +712,7 @@ def _parse_tensor(
     clip_th = _pair(t["clip"], f"{where}clip")
     if t["offset"] != offset:
         raise _fail("layout", f"{where}offset {quote(t['offset'])}, expected {offset}")
-    length = _int(t, "length", 1, limits.max_payload_bytes, where)
+    length = _int(t, "length", 0, limits.max_payload_bytes, where)
     chunks = t["chunks"]
     chunks_t = tuple(chunks) if isinstance(chunks, list) else ()
     return TensorEntry(name, wire_dtype, shape_t, scale, clip_th, offset, length, chunks_t)

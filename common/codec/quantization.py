@@ -134,8 +134,9 @@ def fp8_to_float32(bits: np.ndarray, scale: float = 1.0) -> np.ndarray:
     return out
 
 
-# Elements converted per step: bounds a conversion's temporaries to about 0.5 MiB.
-BLOCK_ELEMENTS = 1 << 16
+# Elements converted per step: bounds a conversion's temporaries (the gather's intp indices)
+# to 128 KiB.
+BLOCK_ELEMENTS = 1 << 14
 
 
 def dequantize_into(
@@ -159,4 +160,5 @@ def dequantize_into(
         lut = fp8_table() if table is None else table
         for a in range(0, out.size, BLOCK_ELEMENTS):
             b = min(a + BLOCK_ELEMENTS, out.size)
-            np.take(lut, raw[a:b], out=out[a:b])
+            # mode="clip": every uint8 index is in range, and "raise" would buffer ``out``.
+            np.take(lut, raw[a:b], out=out[a:b], mode="clip")
