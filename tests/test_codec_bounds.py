@@ -30,7 +30,7 @@ from common.codec.compression import (
     decompress_chunk,
     min_compressed_bytes,
 )
-from common.codec.frame import FrameDecodeError, FrameDecoder, FrameLimits
+from common.codec.frame import FrameDecodeError, FrameDecoder, FrameEncodeError, FrameLimits
 from common.codec.quantization import fp8_table, fp8_to_float32
 from common.codec.quote import quote
 
@@ -352,3 +352,14 @@ def test_fuzz_chunk_tables(seed, codec, precision, shape, chunk, sizes, payload_
     elif payload_delta < 0:
         payload = payload[:payload_delta]
     _check(crc_frame(header, payload))
+
+
+def test_chunks_larger_than_a_quarter_of_the_limit_are_refused_on_both_sides():
+    """A chunk's temporaries (two copies of it with lz4) must fit in half of the bound."""
+    limit = 1 * MiB
+    values = np.zeros(limit // 4, np.float32)
+    with pytest.raises(FrameEncodeError, match="a quarter of max_raw_bytes"):
+        encoded_frame("fp32", "lz4", values, limit // 2, limit)
+    data = encoded_frame("fp32", "lz4", values, limit // 2, 4 * limit)  # fine at 4 MiB
+    assert reason(FrameDecoder(FrameLimits(max_raw_bytes=limit)), data) == "layout"
+    assert FrameDecoder(FrameLimits(max_raw_bytes=4 * limit)).decode(data).header.seq == 1

@@ -6,7 +6,8 @@ larger at fp32, 1 % at fp16, 4 % smaller at fp8) and it compresses 11-19x faster
 keeps the codec's encode time below the model's local compute time (``bevsplit bench
 fragments``). The paper's codec is ``CompressionConfig(codec="zlib")`` (level 6).
 
-Bytes are compressed in independent chunks of ``chunk_bytes`` raw bytes (the last one shorter).
+Bytes are compressed in independent chunks of ``chunk_bytes`` raw bytes (the last one shorter;
+``chunk_bytes`` is a multiple of 4, so chunks hold whole elements of every wire dtype).
 Chunking does two things: every chunk's decompressed size is known in advance, so decompression
 is bounded per chunk (no decompression bombs), and large tensors can be compressed by several
 threads at once: zlib, zstandard and lz4 all release the GIL while they work, so a
@@ -21,6 +22,13 @@ Levels (``CompressionConfig.level``; ``None`` means the codec's default):
 - ``lz4``: block format without a size prefix; ``None`` or 0 = the default fast mode, 1-12 = the
   high-compression mode at that level, a negative value ``-a`` = fast mode with acceleration ``a``;
 - ``none``: chunks are the raw bytes.
+
+Decoding a chunk (:func:`decompress_chunk_into`) fills a destination of its declared size exactly
+and refuses anything else: a chunk shorter than its codec's smallest encoding of that size
+(:func:`min_compressed_bytes`; so never an empty one), a bad zlib header or a zstd frame without
+the same content size (:func:`check_chunk`, checked before anything is allocated), more or less
+output than declared, and bytes after the end (zlib: after the stream; zstd: after the first
+frame; lz4: the block must end where the chunk ends).
 
 Filter (``CompressionConfig.filter``), applied to every chunk before the codec and undone after:
 

@@ -36,28 +36,36 @@ Header fields (msgpack map, string keys; every one required, nothing else allowe
 ``filter``     ``"none"`` | ``"shuffle"``: the byte filter applied to every chunk before the
                codec (``shuffle``: bytes grouped by significance over the wire dtype's elements;
                the identity for fp8; ``chunk`` must then be a multiple of the dtype's size)
-``chunk``      int, raw bytes per compression chunk (4 KiB .. 64 MiB)
+``chunk``      int, raw bytes per compression chunk (4 KiB .. 64 MiB, a multiple of 4, so that
+               chunks hold whole elements; no chunk may exceed a quarter of ``max_raw_bytes``)
 ``clip_pct``   nil (no clipping) or [low, high] percentiles
 ``tensors``    list of maps, in the model's order: ``name`` (str, ``[A-Za-z0-9_.:/-]``, at most
                64 chars), ``dtype`` (the precision's wire dtype), ``shape`` (list of ints >= 1),
                ``scale`` (float > 0; real value = stored value * scale; 1 unless fp8),
                ``clip`` (nil or [low, high] thresholds applied), ``offset`` and ``length`` (its
                byte range in the payload; tensors are contiguous and cover the payload),
-               ``chunks`` (list of the compressed size of every chunk)
+               ``chunks`` (list of the compressed size of every chunk, each at least what
+               its codec needs for its raw size: never 0)
 ``meta``       bin: the msgpack encoding of the frame metadata (``FrameMeta.to_wire()``: camera
                calibration, ego pose, scene, timestamp), at most ``max_meta_bytes``; the codec
                treats it as opaque, the cloud validates it with ``FrameMeta.from_wire``
 =============  ===========================================================================
 
-Limits (:class:`FrameLimits`, defaults): header 64 KiB, meta 16 KiB, payload 1 GiB, decompressed
-total 1 GiB, 16 tensors, 6 dimensions; optionally the exact shape of every (split, tensor name).
+Limits (:class:`FrameLimits`, defaults): header 64 KiB, meta 16 KiB, payload 1 GiB, decoded
+total 1 GiB (the tensors as float32, whatever the wire precision), 16 tensors, 6 dimensions,
+msgpack nesting 8 levels; optionally the exact shape of every (split, tensor name).
 
 Decoding order: prefix (magic, version, kind, reserved, lengths against the limits and the
 buffer), then the tag (so no unauthenticated byte reaches msgpack when a key is set), then the
-header (bounded msgpack, schema, layout: byte ranges, chunk counts, sizes implied by shape and
-dtype, the total decompressed size), then each chunk is decompressed into a buffer of its declared
-size (never more) and, with ``filter = "shuffle"``, unshuffled into it, then dequantized; non-finite results are refused. Any failure raises
-:class:`FrameDecodeError` with a short ``reason`` code (for drop counters) and a message.
+header (bounded msgpack: lengths and depth; schema; layout: byte ranges, chunk counts and sizes
+against the shapes, the codec's smallest chunk and the bytes present, the decoded total), then
+every chunk's framing (zlib header, zstd content size), and only then the output is allocated:
+each chunk is decompressed straight into it (fp32) or into a scratch buffer of the chunk's size
+(never more; trailing bytes refused) that is unshuffled and converted into it; non-finite results
+are refused. Peak memory is the output plus about one chunk: at most about twice
+``max_raw_bytes`` (``bevsplit bench decoder``). Any failure, for any input, raises
+:class:`FrameDecodeError` with a short ``reason`` code (for drop counters) and a message that
+quotes network data only bounded (:func:`common.codec.quote.quote`).
 
 Non-finite features (NaN, +-inf) are refused by the encoder (:class:`FrameEncodeError`).
 """

@@ -14,6 +14,10 @@ precision  wire dtype         bytes/el  what happens to values the format cannot
                                         scale 1. e4m3fn has no infinity.
 =========  =================  ========  ==========================================================
 
+Decoding (:func:`dequantize_into`) writes float32 values into a given output, a chunk at a time,
+without temporaries as large as the input: fp16 is cast in place, fp8 goes through a 256-entry
+table (:func:`fp8_table`) in blocks of 16 Ki elements.
+
 Rounding is round-to-nearest-even in every case. The conversions run in torch (one pass each; a
 known ``value_range`` inside +-65504 skips fp16's saturation pass). NaN and infinite inputs are not quantized: the
 codec rejects non-finite features before they get here (:class:`QuantizationError` if they do).
