@@ -87,7 +87,9 @@ def test_bench_codec(tmp_path):
 def test_bench_decoder(tmp_path):
     doc = bench(tmp_path, "decoder", "--max-raw-mb", "0.0625")
     rows = doc["rows"]
-    has_columns(rows, "precision", "codec", "case", "frame_B", "outcome", "peak_MB", "peak_x")
+    has_columns(
+        rows, "precision", "codec", "case", "frame_B", "outcome", "peak_MB", "peak_x", "rss_MB"
+    )
     assert len(rows) == 3 * 4 * 8  # precisions x codecs x cases
     assert doc["max_raw_bytes"] == 64 << 10 and not doc["escaped"]
     by_case: dict[str, set[str]] = {}

@@ -5,7 +5,9 @@ valid and adversarial, are decoded under ``tracemalloc`` (which sees what Python
 codec bindings allocate: the output, the chunk scratch buffers and every ``bytes`` a codec
 returns; not libzstd's or zlib's internal state of a few hundred kB). The peak is reported in MB
 and as a multiple of ``max_raw_bytes`` (target: at most 2x), with the outcome (``ok`` or the drop
-reason) and the decode time (a second, untraced decode).
+reason); a second, untraced decode gives the time and the growth of the process's peak RSS
+(Linux: reset through ``/proc/self/clear_refs``), which sees every allocator, torch's and the
+codec libraries' included, but only pages actually written.
 
 Cases (``max_raw_bytes`` = R; a frame "at the limit" decodes to R bytes of float32):
 
@@ -232,8 +234,27 @@ def frame_for(case: str, precision: str, codec: str, limit: int, values: np.ndar
     raise ValueError(f"unknown case {case!r}")
 
 
-def measure(decoder: FrameDecoder, data: bytes) -> tuple[str, int, float]:
-    """(outcome, tracemalloc peak bytes, seconds of an untraced decode)."""
+def _status_bytes(field: str) -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) * 1024
+    raise OSError(f"no {field} in /proc/self/status")
+
+
+def _rss_peak_reset() -> int | None:
+    """Reset the process's peak RSS (Linux: ``clear_refs`` 5) and return the current RSS; None
+    where that is not possible."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return _status_bytes("VmRSS")
+    except OSError:
+        return None
+
+
+def measure(decoder: FrameDecoder, data: bytes) -> tuple[str, int, float, int | None]:
+    """(outcome, tracemalloc peak bytes, seconds and RSS peak growth of an untraced decode)."""
 
     def once() -> str:
         try:
@@ -250,9 +271,12 @@ def measure(decoder: FrameDecoder, data: bytes) -> tuple[str, int, float]:
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
+    base = _rss_peak_reset()
     t0 = time.perf_counter()
     once()
-    return outcome, peak, time.perf_counter() - t0
+    seconds = time.perf_counter() - t0
+    rss = None if base is None else max(0, _status_bytes("VmHWM") - base)
+    return outcome, peak, seconds, rss
 
 
 def run(
@@ -272,10 +296,14 @@ def run(
                 try:
                     data = frame_for(case, precision, codec, limit, values)
                 except Exception as exc:  # e.g. a header over its limit: say so, measure the rest
-                    rows.append(_row(precision, codec, case, 0, f"not built: {exc}", 0, 0.0, limit))
+                    rows.append(
+                        _row(precision, codec, case, 0, f"not built: {exc}", 0, 0.0, None, limit)
+                    )
                     continue
-                outcome, peak, seconds = measure(decoder, data)
-                rows.append(_row(precision, codec, case, len(data), outcome, peak, seconds, limit))
+                outcome, peak, seconds, rss = measure(decoder, data)
+                rows.append(
+                    _row(precision, codec, case, len(data), outcome, peak, seconds, rss, limit)
+                )
                 del data
             gc.collect()  # once per codec: a collection takes 0.1 s once torch is loaded
             print(f"[bench decoder] {precision} {codec} done", file=sys.stderr, flush=True)
@@ -290,9 +318,10 @@ def run(
             "target_peak_x": 2.0,
             "worst_peak_x": worst,
             "escaped": [r for r in rows if r["outcome"].startswith("ESCAPED")],
-            "measure": "tracemalloc peak of one decode (Python, numpy and codec-binding "
-            "allocations; not the codec libraries' internal state); ms from a second, "
-            "untraced decode",
+            "measure": "peak_*: tracemalloc peak of one decode (Python, numpy and codec-binding "
+            "allocations; not torch's or the codec libraries' own); rss_*: growth of the "
+            "process's peak RSS over a second, untraced decode (Linux clear_refs; pages "
+            "touched, so an allocation never written does not count); ms: that decode",
             "cases": {
                 "valid": "seeded normal values at the limit, 1 MiB chunks",
                 "valid_big_chunks": "the same with the largest allowed chunks (limit / 4)",
@@ -319,6 +348,7 @@ def _row(
     outcome: str,
     peak: int,
     seconds: float,
+    rss: int | None,
     limit: int,
 ) -> dict[str, Any]:
     return {
@@ -329,5 +359,7 @@ def _row(
         "outcome": outcome,
         "peak_MB": peak / 1e6,
         "peak_x": peak / limit,
+        "rss_MB": None if rss is None else rss / 1e6,
+        "rss_x": None if rss is None else rss / limit,
         "ms": seconds * 1e3,
     }
