@@ -252,7 +252,7 @@ class FrameHeader:
 
     @property
     def decoded_bytes(self) -> int:
-        """What decoding yields: the float32 bytes of every tensor (bounded by ``max_raw_bytes``)."""
+        """What decoding yields: the float32 bytes of every tensor (at most ``max_raw_bytes``)."""
         return sum(t.decoded_length for t in self.tensors)
 
     @property
@@ -755,9 +755,9 @@ def _check_chunk_table(
         floor = floor_last if k == count - 1 else floor_full
         if c != floor if codec == "none" else c < floor:
             raw = last if k == count - 1 else chunk
+            need = "exactly" if codec == "none" else "at least"
             raise _fail(
-                "layout",
-                f"{where}chunks[{k}] is {c} bytes; {codec} needs at least {floor} for {raw} raw bytes",
+                "layout", f"{where}chunks[{k}] is {c} bytes; {codec} needs {need} {floor} for {raw}"
             )
 
 
