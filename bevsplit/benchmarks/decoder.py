@@ -7,7 +7,8 @@ returns; not libzstd's or zlib's internal state of a few hundred kB). The peak i
 and as a multiple of ``max_raw_bytes`` (target: at most 2x), with the outcome (``ok`` or the drop
 reason); a second, untraced decode gives the time and the growth of the process's peak RSS
 (Linux: reset through ``/proc/self/clear_refs``), which sees every allocator, torch's and the
-codec libraries' included, but only pages actually written.
+codec libraries' included, but only pages actually written, and is a lower bound: memory the
+allocator kept from an earlier case is reused without growing the RSS.
 
 Cases (``max_raw_bytes`` = R; a frame "at the limit" decodes to R bytes of float32):
 
@@ -321,7 +322,8 @@ def run(
             "measure": "peak_*: tracemalloc peak of one decode (Python, numpy and codec-binding "
             "allocations; not torch's or the codec libraries' own); rss_*: growth of the "
             "process's peak RSS over a second, untraced decode (Linux clear_refs; pages "
-            "touched, so an allocation never written does not count); ms: that decode",
+            "touched, so an allocation never written does not count; a lower bound, since memory "
+            "the allocator kept from an earlier case is reused unseen); ms: that decode",
             "cases": {
                 "valid": "seeded normal values at the limit, 1 MiB chunks",
                 "valid_big_chunks": "the same with the largest allowed chunks (limit / 4)",
