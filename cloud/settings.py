@@ -14,6 +14,8 @@ from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from common.cli.meta import cli
+from common.wire.fragments import MAX_FRAME_BYTES
+from common.wire.reply import MAX_CPM_BYTES
 
 # Help panels of ``bevsplit cloud serve``.
 EP = "Endpoints"
@@ -21,9 +23,30 @@ MODEL = "Model"
 LIM = "Limits"
 RUN = "Run"
 
+# Bounds of the settings, where a larger (or smaller) value would break the node; each field's
+# description states its own. Sizes are MiB (2**20 bytes), as the protocol converts them.
+_MIB = 1 << 20
+#: A frame's length is a uint32 on the wire and in the reassembler (MAX_FRAME_BYTES = 2**32 - 1):
+#: any max_frame_mb below 4096 floors to at most that many bytes.
+MAX_FRAME_MB = (MAX_FRAME_BYTES + 1) / _MIB
+#: The reassembler holds at most 8 frames per vehicle: more buffer than 8 of the largest is moot.
+MAX_VEHICLE_BUFFER_MB = 8 * MAX_FRAME_MB
+#: The encoder needs about 120 bytes for the containers and one object; a CPM is at most
+#: MAX_CPM_BYTES (its length in a reply and on the publish socket).
+MIN_CPM_BYTES = 256
+MAX_WAIT_MS = 3_600_000.0  # an hour
+MAX_TIMEOUT_S = 3600.0  # an hour
+MAX_IDLE_S = 86_400.0  # a day
+MAX_QUEUE_DEPTH = 1 << 16
+MAX_THREADS = 1024  # torch crashes spawning a million threads
+
 
 class CloudSettings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="BEVSPLIT_CLOUD_", extra="forbid")
+    # allow_inf_nan=False: every float setting must be finite (inf overflows the byte limits,
+    # nan compares false with every bound).
+    model_config = SettingsConfigDict(
+        env_prefix="BEVSPLIT_CLOUD_", extra="forbid", allow_inf_nan=False
+    )
 
     # Endpoints.
     listen: str = Field(
@@ -60,7 +83,11 @@ class CloudSettings(BaseSettings):
         json_schema_extra=cli(MODEL),
     )
     threads: int = Field(
-        1, ge=1, description="Torch intra-op threads.", json_schema_extra=cli(MODEL)
+        1,
+        ge=1,
+        le=MAX_THREADS,
+        description=f"Torch intra-op threads (at most {MAX_THREADS}).",
+        json_schema_extra=cli(MODEL),
     )
     hmac_keys: Path | None = Field(
         None,
@@ -68,7 +95,12 @@ class CloudSettings(BaseSettings):
         json_schema_extra=cli(MODEL),
     )
     cpm_max_bytes: int | None = Field(
-        None, gt=0, description="Segment CPMs above this size, bytes.", json_schema_extra=cli(MODEL)
+        None,
+        ge=MIN_CPM_BYTES,
+        le=MAX_CPM_BYTES,
+        description=f"Segment CPMs above this size, bytes ({MIN_CPM_BYTES} to {MAX_CPM_BYTES}: "
+        "the containers and one object need about 120).",
+        json_schema_extra=cli(MODEL),
     )
 
     # Limits.
@@ -78,34 +110,47 @@ class CloudSettings(BaseSettings):
     queue_depth: int = Field(
         2,
         gt=0,
-        description="Frames waiting per vehicle; the oldest is dropped.",
+        le=MAX_QUEUE_DEPTH,
+        description="Frames waiting per vehicle; the oldest is dropped "
+        f"(at most {MAX_QUEUE_DEPTH}).",
         json_schema_extra=cli(LIM),
     )
     max_wait_ms: float = Field(
         1000.0,
         gt=0,
-        description="A frame waiting longer than this, ms, is stale and dropped.",
+        le=MAX_WAIT_MS,
+        description="A frame waiting longer than this, ms, is stale and dropped (at most an "
+        "hour: 3600000).",
         json_schema_extra=cli(LIM),
     )
     max_frame_mb: float = Field(
-        64.0, gt=0, description="Largest frame accepted, MB.", json_schema_extra=cli(LIM)
+        64.0,
+        gt=0,
+        lt=MAX_FRAME_MB,
+        description="Largest frame accepted, MiB (below 4096: a frame's length is a uint32 on the "
+        "wire; the decoder refuses payloads above 1 GiB anyway).",
+        json_schema_extra=cli(LIM),
     )
     vehicle_buffer_mb: float = Field(
         128.0,
         gt=0,
-        description="Bytes of incomplete frames held per vehicle, MB.",
+        le=MAX_VEHICLE_BUFFER_MB,
+        description="Bytes of incomplete frames held per vehicle, MiB (at least --max-frame-mb, "
+        "at most 32768: 8 frames in flight of the largest).",
         json_schema_extra=cli(LIM),
     )
     frame_timeout_s: float = Field(
         0.5,
         gt=0,
-        description="Give a frame up this many seconds after its last fragment.",
+        le=MAX_TIMEOUT_S,
+        description="Give a frame up this many seconds after its last fragment (at most an hour).",
         json_schema_extra=cli(LIM, "--frame-timeout"),
     )
     vehicle_idle_s: float = Field(
         60.0,
         gt=0,
-        description="Forget a vehicle silent for this many seconds.",
+        le=MAX_IDLE_S,
+        description="Forget a vehicle silent for this many seconds (at most a day).",
         json_schema_extra=cli(LIM),
     )
     datagram_size: int = Field(
@@ -116,7 +161,7 @@ class CloudSettings(BaseSettings):
     duration_s: float | None = Field(
         None,
         gt=0,
-        description="Stop after this many seconds.",
+        description="Stop after this many seconds (finite).",
         json_schema_extra=cli(RUN, "--duration"),
     )
     summary: Path | None = Field(

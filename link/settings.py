@@ -26,9 +26,22 @@ UP = "Uplink (vehicle -> cloud)"
 DOWN = "Downlink (cloud -> vehicle)"
 RUN = "Run"
 
+# Bounds of the settings, where a larger value would break the link; each field's description
+# states its own.
+MAX_RATE_MBPS = 1_000_000.0  # 1 Tbit/s
+MAX_BUDGET = 1000.0  # a trace scaled beyond this is not the trace any more
+MAX_DELAY_MS = 3_600_000.0  # an hour, one way
+MAX_INTERVAL_S = 86_400.0  # a day
+#: udp:// opens one socket toward the cloud per vehicle: within the ephemeral port range.
+MAX_PEERS = 16_384
+
 
 class LinkSettings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="BEVSPLIT_LINK_", extra="forbid")
+    # allow_inf_nan=False: every float setting must be finite (an infinite delay holds every
+    # datagram for ever, nan compares false with every bound).
+    model_config = SettingsConfigDict(
+        env_prefix="BEVSPLIT_LINK_", extra="forbid", allow_inf_nan=False
+    )
 
     # Endpoints (URL scheme picks the transport: udp:// or zmq+udp://).
     vehicle_listen: str = Field(
@@ -70,21 +83,31 @@ class LinkSettings(BaseSettings):
         None, description="G-NetTrack rate column of --up-trace.", json_schema_extra=cli(UP)
     )
     up_budget: float = Field(
-        1.0, ge=0.0, description="Fraction of the trace's rate.", json_schema_extra=cli(UP)
+        1.0,
+        ge=0.0,
+        le=MAX_BUDGET,
+        description="Fraction of the trace's rate (at most 1000).",
+        json_schema_extra=cli(UP),
     )
     up_mbps: float | None = Field(
         None,
         ge=0.0,
-        description="Fixed rate instead of a trace, Mbit/s (neither: unshaped).",
+        le=MAX_RATE_MBPS,
+        description="Fixed rate instead of a trace, Mbit/s, at most 1e6 (neither: unshaped).",
         json_schema_extra=cli(UP),
     )
     up_delay_ms: float = Field(
-        0.0, ge=0.0, description="Base one-way delay, ms.", json_schema_extra=cli(UP)
+        0.0,
+        ge=0.0,
+        le=MAX_DELAY_MS,
+        description="Base one-way delay, ms (at most an hour: 3600000).",
+        json_schema_extra=cli(UP),
     )
     up_jitter_ms: float = Field(
         0.0,
         ge=0.0,
-        description="Extra delay, uniform in [0, jitter], ms.",
+        le=MAX_DELAY_MS,
+        description="Extra delay, uniform in [0, jitter], ms (at most an hour: 3600000).",
         json_schema_extra=cli(UP),
     )
     up_loss: float = Field(
@@ -107,21 +130,31 @@ class LinkSettings(BaseSettings):
         None, description="G-NetTrack rate column of --down-trace.", json_schema_extra=cli(DOWN)
     )
     down_budget: float = Field(
-        1.0, ge=0.0, description="Fraction of the trace's rate.", json_schema_extra=cli(DOWN)
+        1.0,
+        ge=0.0,
+        le=MAX_BUDGET,
+        description="Fraction of the trace's rate (at most 1000).",
+        json_schema_extra=cli(DOWN),
     )
     down_mbps: float | None = Field(
         None,
         ge=0.0,
-        description="Fixed rate instead of a trace, Mbit/s (neither: unshaped).",
+        le=MAX_RATE_MBPS,
+        description="Fixed rate instead of a trace, Mbit/s, at most 1e6 (neither: unshaped).",
         json_schema_extra=cli(DOWN),
     )
     down_delay_ms: float = Field(
-        0.0, ge=0.0, description="Base one-way delay, ms.", json_schema_extra=cli(DOWN)
+        0.0,
+        ge=0.0,
+        le=MAX_DELAY_MS,
+        description="Base one-way delay, ms (at most an hour: 3600000).",
+        json_schema_extra=cli(DOWN),
     )
     down_jitter_ms: float = Field(
         0.0,
         ge=0.0,
-        description="Extra delay, uniform in [0, jitter], ms.",
+        le=MAX_DELAY_MS,
+        description="Extra delay, uniform in [0, jitter], ms (at most an hour: 3600000).",
         json_schema_extra=cli(DOWN),
     )
     down_loss: float = Field(
@@ -137,17 +170,23 @@ class LinkSettings(BaseSettings):
         description="Loop the traces (else the last sample holds).",
         json_schema_extra=cli(RUN),
     )
-    seed: int = Field(0, description="Seed of loss and jitter.", json_schema_extra=cli(RUN))
+    seed: int = Field(
+        0,
+        ge=0,
+        description="Seed of loss and jitter (>= 0, as numpy's generators need).",
+        json_schema_extra=cli(RUN),
+    )
     duration_s: float | None = Field(
         None,
         gt=0.0,
-        description="Stop after this many seconds.",
+        description="Stop after this many seconds (finite).",
         json_schema_extra=cli(RUN, "--duration"),
     )
     report_interval_s: float = Field(
         5.0,
         gt=0.0,
-        description="Seconds between reports.",
+        le=MAX_INTERVAL_S,
+        description="Seconds between reports (at most a day).",
         json_schema_extra=cli(RUN, "--report-interval"),
     )
     summary: Path | None = Field(
@@ -158,13 +197,16 @@ class LinkSettings(BaseSettings):
     max_peers: int = Field(
         64,
         gt=0,
-        description="Vehicles tracked at once (the udp:// NAT table).",
+        le=MAX_PEERS,
+        description=f"Vehicles tracked at once (the udp:// NAT table; at most {MAX_PEERS}, one "
+        "socket toward the cloud each).",
         json_schema_extra=cli(RUN),
     )
     peer_idle_s: float = Field(
         120.0,
         gt=0.0,
-        description="Forget a vehicle silent for this many seconds.",
+        le=MAX_INTERVAL_S,
+        description="Forget a vehicle silent for this many seconds (at most a day).",
         json_schema_extra=cli(RUN),
     )
     max_in_flight_bytes: int = Field(

@@ -10,15 +10,25 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from common.cli.meta import cli
+from vehicle.checks import check_split, model_config
 
 #: The profile used when none is given: the one measured for the nano model on this CPU, when the
 #: project ships it, else the paper's table.
 DEFAULT_PROFILE = "nano-cpu"
 FALLBACK_PROFILE = "paper"
+
+# Bounds of the settings, where a larger (or smaller) value would break the node; each field's
+# description states its own.
+MAX_RATE_MBPS = 1_000_000.0  # 1 Tbit/s: no link the vehicle drives is faster
+MIN_SEND_RATE_MBPS = 0.001  # 1 kbit/s: slower, a datagram's pacing interval overflows to inf
+MAX_PERIOD_MS = 86_400_000.0  # a day
+MAX_LAT_MAX_MS = 3_600_000.0  # an hour (a lost frame is given up one more bound later)
+MAX_BACKOFF_PERIODS = 1 << 20  # periods; the backoff's end is period * 2**n, a float
+MAX_THREADS = 1024  # torch crashes spawning a million threads
 
 # Help panels of ``bevsplit vehicle run``.
 EP = "Endpoints"
@@ -28,7 +38,11 @@ OUT = "Output and ground truth"
 
 
 class VehicleSettings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="BEVSPLIT_VEHICLE_", extra="forbid")
+    # allow_inf_nan=False: every float setting must be finite (inf hangs the loop, nan compares
+    # false with every bound).
+    model_config = SettingsConfigDict(
+        env_prefix="BEVSPLIT_VEHICLE_", extra="forbid", allow_inf_nan=False
+    )
 
     # Endpoints.
     cloud: str = Field(
@@ -61,19 +75,26 @@ class VehicleSettings(BaseSettings):
     send_rate_mbps: float = Field(
         500.0,
         ge=0,
-        description="Pace each fragment train at this rate, Mbit/s (0: no pacing); a burst of a "
-        "multi-megabyte frame would overflow the next hop's socket buffer.",
+        le=MAX_RATE_MBPS,
+        description="Pace each fragment train at this rate, Mbit/s (0: no pacing, else 0.001 to "
+        "1e6); a burst of a multi-megabyte frame would overflow the next hop's socket buffer.",
         json_schema_extra=cli(EP),
     )
 
     # The loop.
     period_ms: float = Field(
-        1000.0, gt=0, description="Camera cycle, ms.", json_schema_extra=cli(LOOP)
+        1000.0,
+        gt=0,
+        le=MAX_PERIOD_MS,
+        description="Camera cycle, ms (at most a day: 86400000).",
+        json_schema_extra=cli(LOOP),
     )
     lat_max_ms: float = Field(
         1000.0,
         gt=0,
-        description="Latency bound (the deadline of each frame), ms.",
+        le=MAX_LAT_MAX_MS,
+        description="Latency bound (the deadline of each frame), ms (at most an hour: 3600000; a "
+        "frame with no reply ends lost one more bound after its deadline).",
         json_schema_extra=cli(LOOP),
     )
     mode: Literal["static", "adaptive"] = Field(
@@ -84,7 +105,8 @@ class VehicleSettings(BaseSettings):
     split: int | None = Field(
         None,
         ge=1,
-        description="Static mode: backbone blocks run on board.",
+        description="Static mode: backbone blocks run on board (1 to the model's blocks: 16 for "
+        "test, nano and tiny, 33 for small and base).",
         json_schema_extra=cli(LOOP),
     )
     precision: Literal["fp32", "fp16", "fp8"] = Field(
@@ -98,7 +120,8 @@ class VehicleSettings(BaseSettings):
     prior_mbps: float = Field(
         10.0,
         ge=0,
-        description="Bandwidth assumed before the first sample, Mbit/s.",
+        le=MAX_RATE_MBPS,
+        description="Bandwidth assumed before the first sample, Mbit/s (at most 1e6).",
         json_schema_extra=cli(LOOP),
     )
     profile: str | None = Field(
@@ -125,8 +148,9 @@ class VehicleSettings(BaseSettings):
     max_backoff: int = Field(
         64,
         ge=0,
+        le=MAX_BACKOFF_PERIODS,
         description="Adaptive: most periods a configuration is left out after lost frames "
-        "(0: never).",
+        f"(0: never; at most {MAX_BACKOFF_PERIODS}).",
         json_schema_extra=cli(LOOP),
     )
     frames: int | None = Field(
@@ -135,7 +159,7 @@ class VehicleSettings(BaseSettings):
     duration_s: float | None = Field(
         None,
         gt=0,
-        description="Stop after this many seconds.",
+        description="Stop after this many seconds (finite).",
         json_schema_extra=cli(LOOP, "--duration"),
     )
 
@@ -151,7 +175,11 @@ class VehicleSettings(BaseSettings):
         json_schema_extra=cli(MODEL),
     )
     threads: int = Field(
-        1, ge=1, description="Torch intra-op threads.", json_schema_extra=cli(MODEL)
+        1,
+        ge=1,
+        le=MAX_THREADS,
+        description=f"Torch intra-op threads (at most {MAX_THREADS}).",
+        json_schema_extra=cli(MODEL),
     )
     dataroot: Path | None = Field(
         None,
@@ -161,7 +189,12 @@ class VehicleSettings(BaseSettings):
     nuscenes_version: str | None = Field(
         None, description="nuScenes version, e.g. v1.0-mini.", json_schema_extra=cli(MODEL)
     )
-    seed: int = Field(0, description="Seed of the synthetic scenes.", json_schema_extra=cli(MODEL))
+    seed: int = Field(
+        0,
+        ge=0,
+        description="Seed of the synthetic scenes (>= 0, as numpy's generators need).",
+        json_schema_extra=cli(MODEL),
+    )
     decode_cpm: bool = Field(
         True,
         description="Decode the CPMs received and count their objects.",
@@ -193,17 +226,33 @@ class VehicleSettings(BaseSettings):
     )
     trace_t0: float | None = Field(
         None,
-        description="UNIX time the link started the trace (default: the vehicle's start).",
+        ge=0,
+        description="UNIX time the link started the trace, s (default: the vehicle's start).",
         json_schema_extra=cli(OUT),
     )
     trace_loop: bool = Field(
         True, description="The link loops the trace.", json_schema_extra=cli(OUT)
     )
 
+    @field_validator("send_rate_mbps")
+    @classmethod
+    def _paced_or_not(cls, v: float) -> float:
+        if 0 < v < MIN_SEND_RATE_MBPS:
+            raise ValueError(f"0 (no pacing) or at least {MIN_SEND_RATE_MBPS:g} Mbit/s")
+        return v
+
+    @field_validator("model")
+    @classmethod
+    def _known_model(cls, v: str) -> str:
+        model_config(v)
+        return v
+
     @model_validator(mode="after")
     def _check(self) -> VehicleSettings:
         if self.mode == "static" and self.split is None:
             raise ValueError("static mode needs --split")
+        if self.split is not None:
+            check_split(self.split, model_config(self.model))
         if self.estimator == "oracle" and self.trace is None:
             raise ValueError("the oracle estimator needs --trace (the true bandwidth)")
         if self.cloud.startswith("zmq+udp:") and self.listen is None:
