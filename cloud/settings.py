@@ -154,7 +154,11 @@ class CloudSettings(BaseSettings):
         json_schema_extra=cli(LIM),
     )
     datagram_size: int = Field(
-        1400, ge=64, le=8190, description="Reply datagram size, bytes.", json_schema_extra=cli(LIM)
+        1400,
+        ge=64,
+        le=8190,
+        description="Reply datagram size, bytes (64 to 8190).",
+        json_schema_extra=cli(LIM),
     )
 
     # Run.

@@ -111,7 +111,11 @@ class LinkSettings(BaseSettings):
         json_schema_extra=cli(UP),
     )
     up_loss: float = Field(
-        0.0, ge=0.0, le=1.0, description="Random loss probability.", json_schema_extra=cli(UP)
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="Random loss probability (0 to 1).",
+        json_schema_extra=cli(UP),
     )
     up_queue_bytes: int = Field(
         1_000_000, gt=0, description="Drop-tail queue limit, bytes.", json_schema_extra=cli(UP)
@@ -158,7 +162,11 @@ class LinkSettings(BaseSettings):
         json_schema_extra=cli(DOWN),
     )
     down_loss: float = Field(
-        0.0, ge=0.0, le=1.0, description="Random loss probability.", json_schema_extra=cli(DOWN)
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="Random loss probability (0 to 1).",
+        json_schema_extra=cli(DOWN),
     )
     down_queue_bytes: int = Field(
         1_000_000, gt=0, description="Drop-tail queue limit, bytes.", json_schema_extra=cli(DOWN)

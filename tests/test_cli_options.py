@@ -86,14 +86,15 @@ def candidates(info) -> list[Any]:
     if typing.get_origin(t) is typing.Literal:
         return [c for c in typing.get_args(t) if c != d]
     if t is int:
-        return [v for v in ([d + 1, d + 2] if d is not None else [3, 2, 1]) if v != d]
+        return [v for v in ([d + 1, d + 2] if d is not None else [3, 2, 1, 300, 1000]) if v != d]
     if t is float:
         base = [d + 1, d + 2, d / 2, d / 4] if d else [2.5, 1.5, 0.5, 0.25]
         return [v for v in base if v != d]
     if t is Path:
         return [Path("some/where"), Path("else/where")]
     if t is str:
-        return ["udp://127.0.0.1:7", "udp://127.0.0.1:8", "ab" * 16, "cd" * 16]
+        # endpoints, hex keys, model names
+        return ["udp://127.0.0.1:7", "udp://127.0.0.1:8", "ab" * 16, "cd" * 16, "tiny", "small"]
     raise AssertionError(f"no sample values for {t!r}: extend the test")
 
 

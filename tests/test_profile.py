@@ -90,20 +90,21 @@ def test_errors_name_the_field(paper):
     d = _data(paper)
     d["configs"][3]["accuracy"] = "high"
     with pytest.raises(
-        ProfileError, match=r"p\.json: configs\[3\]\.accuracy: Input should be a valid number"
+        ProfileError,
+        match=r"p\.json: configs\[3\] \(split=4,fp32\): accuracy: Input should be a valid number",
     ):
         parse_profile(json.dumps(d), source="p.json")
     d = _data(paper)
     d["configs"][0]["components"][1]["mean_ms"] = -1
-    with pytest.raises(ProfileError, match=r"configs\[0\]\.components\[1\]\.mean_ms"):
+    with pytest.raises(ProfileError, match=r"configs\[0\] \(split=1,fp32\): components\[1\]\.mean_ms"):
         parse_profile(json.dumps(d))
     d = _data(paper)
     d["configs"][0]["precision"] = "fp4"
-    with pytest.raises(ProfileError, match=r"configs\[0\]\.precision"):
+    with pytest.raises(ProfileError, match=r"configs\[0\] \(split=1,fp4\): precision"):
         parse_profile(json.dumps(d))
     d = _data(paper)
     d["configs"][0]["colour"] = "red"
-    with pytest.raises(ProfileError, match=r"configs\[0\]\.colour: Extra inputs"):
+    with pytest.raises(ProfileError, match=r"configs\[0\] \(split=1,fp32\): colour: Extra inputs"):
         parse_profile(json.dumps(d))
 
 

@@ -25,11 +25,12 @@ if TYPE_CHECKING:  # the configs' package imports torch; see model_config
     from common.perception.model.configs import ModelConfig
     from vehicle.settings import VehicleSettings
 
-_MAX_QUOTED = 40  # characters of a bad name quoted in an error
+_MAX_NAME = 40  # characters of a model's name quoted in an error
+_MAX_PATH = 200  # characters of a profile's name or path quoted in an error
 
 
-def _quote(text: str) -> str:
-    return repr(text) if len(text) <= _MAX_QUOTED else repr(text[:_MAX_QUOTED]) + "..."
+def _quote(text: str, limit: int) -> str:
+    return repr(text) if len(text) <= limit else repr(text[:limit]) + "..."
 
 
 def model_config(name: str) -> ModelConfig:
@@ -40,7 +41,7 @@ def model_config(name: str) -> ModelConfig:
 
     config = CONFIGS.get(name)
     if config is None:
-        raise ValueError(f"unknown model {_quote(name)}; expected one of {', '.join(MODEL_NAMES)}")
+        raise ValueError(f"unknown model {_quote(name, _MAX_NAME)}; expected one of {', '.join(MODEL_NAMES)}")
     return config
 
 
@@ -59,7 +60,7 @@ def check_profile(profile: Profile, config: ModelConfig, where: str | None = Non
     :class:`ProfileError` names ``where`` (default: the profile's name), the entry and the
     model; an onboard entry (no split) fits every model.
     """
-    where = where or f"profile {_quote(profile.name)}"
+    where = where or f"profile {_quote(profile.name, _MAX_PATH)}"
     n = config.num_blocks
     for i, c in enumerate(profile.configs):
         if c.split is not None and c.split > n:
@@ -78,5 +79,5 @@ def check_against_model(
     config = config if config is not None else model_config(settings.model)
     if settings.split is not None:
         check_split(settings.split, config)
-    where = f"--profile {_quote(settings.profile)}" if settings.profile else None
+    where = f"--profile {_quote(settings.profile, _MAX_PATH)}" if settings.profile else None
     check_profile(profile, config, where)

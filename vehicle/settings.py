@@ -70,14 +70,19 @@ class VehicleSettings(BaseSettings):
         json_schema_extra=cli(EP),
     )
     datagram_size: int = Field(
-        1400, ge=64, le=8190, description="Datagram size, bytes.", json_schema_extra=cli(EP)
+        1400,
+        ge=64,
+        le=8190,
+        description="Datagram size, bytes (64 to 8190).",
+        json_schema_extra=cli(EP),
     )
     send_rate_mbps: float = Field(
         500.0,
         ge=0,
         le=MAX_RATE_MBPS,
-        description="Pace each fragment train at this rate, Mbit/s (0: no pacing, else 0.001 to "
-        "1e6); a burst of a multi-megabyte frame would overflow the next hop's socket buffer.",
+        description="Pace each fragment train at this rate, Mbit/s (0: no pacing, else at least "
+        "0.001, at most 1e6); a burst of a multi-megabyte frame would overflow the next hop's "
+        "socket buffer.",
         json_schema_extra=cli(EP),
     )
 
@@ -139,7 +144,7 @@ class VehicleSettings(BaseSettings):
         0.3,
         gt=0,
         le=1,
-        description="Weight of a new measurement in the profile correction.",
+        description="Weight of a new measurement in the profile correction (above 0, at most 1).",
         json_schema_extra=cli(LOOP),
     )
     fallback_after: int = Field(

@@ -41,7 +41,8 @@ class ProfileError(ValueError):
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # allow_inf_nan=False: every number of a profile is finite (JSON's NaN and Infinity included).
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class Component(_Strict):
@@ -115,7 +116,9 @@ class ConfigProfile(_Strict):
     enabled: bool = True
     notes: list[str] = Field(default_factory=list)
 
-    model_config = ConfigDict(extra="forbid", frozen=True, ignored_types=(cached_property,))
+    model_config = ConfigDict(
+        extra="forbid", frozen=True, allow_inf_nan=False, ignored_types=(cached_property,)
+    )
 
     @model_validator(mode="after")
     def _check_mode(self) -> ConfigProfile:
@@ -228,14 +231,40 @@ def parse_profile(text: str, source: str = "<profile>") -> Profile:
     try:
         return Profile.model_validate(data)
     except ValidationError as exc:
-        raise ProfileError(f"{source}: {_describe(exc)}") from None
+        raise ProfileError(f"{source}: {_describe(exc, data)}") from None
 
 
-def _describe(exc: ValidationError) -> str:
+def _entry(data: dict, i: int) -> str:
+    """``configs[i]`` and, when its fields can be read, the configuration it claims to be."""
+    name = f"configs[{i}]"
+    entry = data["configs"][i] if isinstance(data.get("configs"), list) else None
+    if not isinstance(entry, dict):
+        return name
+    split, precision = entry.get("split"), entry.get("precision")
+    q = precision if isinstance(precision, str) and len(precision) <= 8 else "?"
+    if entry.get("mode") == "onboard":
+        return f"{name} (onboard,{q})"
+    if type(split) is int and -(10**9) < split < 10**9:
+        return f"{name} (split={split},{q})"
+    return name
+
+
+def _describe(exc: ValidationError, data: dict) -> str:
+    """At most five problems, each ``where: what``; an entry of ``configs`` is named by its index
+    and the configuration it claims (``configs[3] (split=999,fp16): split: ...``)."""
     parts = []
     for err in exc.errors()[:5]:
-        loc = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in err["loc"]).lstrip(".")
-        parts.append(f"{loc or '(profile)'}: {err['msg']}")
+        loc = err["loc"]
+        msg = str(err["msg"])
+        if err.get("type") == "value_error":
+            msg = msg.removeprefix("Value error, ")
+        if len(loc) >= 2 and loc[0] == "configs" and isinstance(loc[1], int):
+            head, loc = _entry(data, loc[1]), loc[2:]
+        else:
+            head = ""
+        path = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in loc).lstrip(".")
+        where = ": ".join(x for x in (head, path) if x)
+        parts.append(f"{where}: {msg}" if where else msg)
     more = exc.error_count() - len(parts)
     return "; ".join(parts) + (f" (and {more} more)" if more > 0 else "")
 
