@@ -96,7 +96,9 @@ def test_errors_name_the_field(paper):
         parse_profile(json.dumps(d), source="p.json")
     d = _data(paper)
     d["configs"][0]["components"][1]["mean_ms"] = -1
-    with pytest.raises(ProfileError, match=r"configs\[0\] \(split=1,fp32\): components\[1\]\.mean_ms"):
+    with pytest.raises(
+        ProfileError, match=r"configs\[0\] \(split=1,fp32\): components\[1\]\.mean_ms"
+    ):
         parse_profile(json.dumps(d))
     d = _data(paper)
     d["configs"][0]["precision"] = "fp4"

@@ -41,7 +41,9 @@ def model_config(name: str) -> ModelConfig:
 
     config = CONFIGS.get(name)
     if config is None:
-        raise ValueError(f"unknown model {_quote(name, _MAX_NAME)}; expected one of {', '.join(MODEL_NAMES)}")
+        raise ValueError(
+            f"unknown model {_quote(name, _MAX_NAME)}; expected one of {', '.join(MODEL_NAMES)}"
+        )
     return config
 
 
