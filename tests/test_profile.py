@@ -1,11 +1,19 @@
 from __future__ import annotations
 
 import json
+import math
+import typing
 
 import pytest
+from pydantic import ValidationError
 
 from common.adaptation.profile import (
+    Component,
+    ConfigProfile,
+    Profile,
     ProfileError,
+    Source,
+    Timing,
     builtin_names,
     load_profile,
     parse_profile,
@@ -133,3 +141,108 @@ def test_structural_errors(paper):
         parse_profile(json.dumps(d))
     with pytest.raises(ProfileError, match="no such profile file, and not a built-in profile"):
         load_profile("no-such-profile")
+
+
+# ------------------------------------------------------------------------ entries validated
+
+
+def _set(path: tuple, value):
+    def change(d):
+        target = d["configs"][3]
+        for key in path[:-1]:
+            target = target[key]
+        target[path[-1]] = value
+
+    return change
+
+
+BAD_ENTRIES = {
+    "split 0": (_set(("split",), 0), "split: Input should be greater than or equal to 1"),
+    "split -1": (_set(("split",), -1), "split: Input should be greater than or equal to 1"),
+    "unknown precision": (_set(("precision",), "fp4"), "precision: Input should be 'fp32'"),
+    "nan accuracy": (_set(("accuracy",), math.nan), "accuracy: Input should be a finite number"),
+    "inf accuracy": (_set(("accuracy",), math.inf), "accuracy: Input should be a finite number"),
+    "inf payload": (_set(("payload_bits",), math.inf), "payload_bits: Input should be a finite"),
+    "negative payload": (_set(("payload_bits",), -8.0), "payload_bits: Input should be greater"),
+    "nan latency": (
+        _set(("components", 0, "mean_ms"), math.nan),
+        "components[0].mean_ms: Input should be a finite number",
+    ),
+    "inf latency spread": (
+        _set(("components", 1, "std_ms"), math.inf),
+        "components[1].std_ms: Input should be a finite number",
+    ),
+    "negative latency": (
+        _set(("components", 2, "mean_ms"), -1.0),
+        "components[2].mean_ms: Input should be greater than or equal to 0",
+    ),
+    "nan fidelity": (_set(("fidelity",), {"iou": math.nan}), "fidelity.iou: Input should be a"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_ENTRIES))
+def test_a_bad_entry_is_one_error_naming_the_file_and_the_entry(paper, tmp_path, case):
+    change, what = BAD_ENTRIES[case]
+    d = _data(paper)
+    change(d)
+    key = f"split={d['configs'][3]['split']},{d['configs'][3]['precision']}"
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(d))  # nan and inf as JSON's NaN and Infinity
+    with pytest.raises(ProfileError) as err:
+        load_profile(path)
+    msg = str(err.value)
+    assert "\n" not in msg
+    assert msg.startswith(f"{path}: configs[3] ({key}): {what}"), msg
+
+
+def _floats(annotation) -> str | None:
+    """ "float" for a (possibly optional, constrained) float, "map" for a dict of them."""
+    if typing.get_origin(annotation) is typing.Annotated:
+        return _floats(typing.get_args(annotation)[0])
+    if annotation is float:
+        return "float"
+    if typing.get_origin(annotation) is dict:
+        return "map" if _floats(typing.get_args(annotation)[1]) == "float" else None
+    kinds = {_floats(a) for a in typing.get_args(annotation) if a is not type(None)}
+    return kinds.pop() if len(kinds) == 1 else None
+
+
+def test_profile_numbers_refuse_nan_and_inf_everywhere():
+    """Every float field of every profile model (and every map of floats), found by looping over
+    ``model_fields``: a new field is covered without a new test."""
+    found = []
+    for model in (Profile, ConfigProfile, Component, Timing, Source):
+        for name, info in model.model_fields.items():
+            kind = _floats(info.annotation)
+            if kind is None:
+                continue
+            found.append(f"{model.__name__}.{name}")
+            for bad in (math.inf, -math.inf, math.nan):
+                value = {"x": bad} if kind == "map" else bad
+                with pytest.raises(ValidationError) as err:
+                    model.model_validate({name: value})
+                finite = [e for e in err.value.errors() if e["loc"][:1] == (name,)]
+                assert [e["type"] for e in finite] == ["finite_number"], (found[-1], bad, finite)
+    assert len(found) >= 12, found
+
+
+def test_an_entry_without_readable_fields_is_named_by_its_index(paper):
+    d = _data(paper)
+    d["configs"][2] = ["not", "an", "entry"]
+    with pytest.raises(ProfileError, match=r"^p: configs\[2\]: Input should be a valid dict"):
+        parse_profile(json.dumps(d), source="p")
+    d = _data(paper)
+    d["configs"][2]["split"] = "x" * 10_000
+    d["configs"][2]["precision"] = "y" * 10_000
+    with pytest.raises(ProfileError) as err:
+        parse_profile(json.dumps(d), source="p")
+    assert str(err.value).startswith("p: configs[2]: split: Input should be a valid integer")
+    assert len(str(err.value)) < 1000
+
+
+def test_a_split_beyond_every_model_loads_the_model_check_refuses_it(paper):
+    """The profile knows no model: split 999 is checked against the model the vehicle runs
+    (vehicle.checks, tested in test_settings_validation)."""
+    d = _data(paper)
+    d["configs"][3]["split"] = 999
+    assert parse_profile(json.dumps(d)).configs[3].split == 999
