@@ -37,7 +37,6 @@ MIN_CPM_BYTES = 256
 MAX_WAIT_MS = 3_600_000.0  # an hour
 MAX_TIMEOUT_S = 3600.0  # an hour
 MAX_IDLE_S = 86_400.0  # a day
-MAX_QUEUE_DEPTH = 1 << 16
 MAX_THREADS = 1024  # torch crashes spawning a million threads
 
 
@@ -110,9 +109,7 @@ class CloudSettings(BaseSettings):
     queue_depth: int = Field(
         2,
         gt=0,
-        le=MAX_QUEUE_DEPTH,
-        description="Frames waiting per vehicle; the oldest is dropped "
-        f"(at most {MAX_QUEUE_DEPTH}).",
+        description="Frames waiting per vehicle; the oldest is dropped.",
         json_schema_extra=cli(LIM),
     )
     max_wait_ms: float = Field(

@@ -32,6 +32,7 @@ MAX_RATE_MBPS = 1_000_000.0  # 1 Tbit/s
 MAX_BUDGET = 1000.0  # a trace scaled beyond this is not the trace any more
 MAX_DELAY_MS = 3_600_000.0  # an hour, one way
 MAX_INTERVAL_S = 86_400.0  # a day
+MIN_REPORT_INTERVAL_S = 0.1  # each report is a line: a shorter interval floods the log
 #: udp:// opens one socket toward the cloud per vehicle: within the ephemeral port range.
 MAX_PEERS = 16_384
 
@@ -192,9 +193,9 @@ class LinkSettings(BaseSettings):
     )
     report_interval_s: float = Field(
         5.0,
-        gt=0.0,
+        ge=MIN_REPORT_INTERVAL_S,
         le=MAX_INTERVAL_S,
-        description="Seconds between reports (at most a day).",
+        description="Seconds between reports (at least 0.1, at most a day).",
         json_schema_extra=cli(RUN, "--report-interval"),
     )
     summary: Path | None = Field(

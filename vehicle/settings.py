@@ -25,10 +25,12 @@ FALLBACK_PROFILE = "paper"
 # description states its own.
 MAX_RATE_MBPS = 1_000_000.0  # 1 Tbit/s: no link the vehicle drives is faster
 MIN_SEND_RATE_MBPS = 0.001  # 1 kbit/s: slower, a datagram's pacing interval overflows to inf
+MIN_PERIOD_MS = 1.0  # no camera cycles faster; a shorter period only spins the loop
 MAX_PERIOD_MS = 86_400_000.0  # a day
 MAX_LAT_MAX_MS = 3_600_000.0  # an hour (a lost frame is given up one more bound later)
 MAX_BACKOFF_PERIODS = 1 << 20  # periods; the backoff's end is period * 2**n, a float
 MAX_THREADS = 1024  # torch crashes spawning a million threads
+MAX_BUDGET = 1000.0  # as the link's: a larger factor is not the trace any more
 
 # Help panels of ``bevsplit vehicle run``.
 EP = "Endpoints"
@@ -89,9 +91,9 @@ class VehicleSettings(BaseSettings):
     # The loop.
     period_ms: float = Field(
         1000.0,
-        gt=0,
+        ge=MIN_PERIOD_MS,
         le=MAX_PERIOD_MS,
-        description="Camera cycle, ms (at most a day: 86400000).",
+        description="Camera cycle, ms (at least 1, at most a day: 86400000).",
         json_schema_extra=cli(LOOP),
     )
     lat_max_ms: float = Field(
@@ -226,7 +228,8 @@ class VehicleSettings(BaseSettings):
     budget: float = Field(
         1.0,
         ge=0,
-        description="The link's budget fraction of the trace.",
+        le=MAX_BUDGET,
+        description="The link's budget fraction of the trace (at most 1000).",
         json_schema_extra=cli(OUT),
     )
     trace_t0: float | None = Field(
