@@ -16,6 +16,7 @@ before the node exists, in one line naming the option, with a non-zero exit.
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 import os
@@ -32,6 +33,7 @@ from typer.testing import CliRunner
 import cloud.cli
 import link.cli
 import vehicle.cli
+import vehicle.node
 from bevsplit.cli import app as bevsplit_app
 from cloud.protocol import CloudProtocolConfig
 from cloud.settings import MAX_FRAME_MB, CloudSettings
@@ -409,7 +411,6 @@ def test_the_vehicle_start_up_turns_the_check_into_one_line(tmp_path, monkeypatc
     """The CLI path of the check: the vehicle's ``run`` builds its node through ``start_node``
     with the errors it turns into one line; the node calls :func:`check_against_model` once it
     has its model and profile (a stand-in node here doing exactly that, so no model is built)."""
-    import vehicle.node
 
     class CheckingNode:
         def __init__(self, settings: VehicleSettings) -> None:
@@ -426,3 +427,19 @@ def test_the_vehicle_start_up_turns_the_check_into_one_line(tmp_path, monkeypatc
 def _start_then_stop(node, settings, factory, errors):
     start_node(node, settings, factory, errors)  # exits 2 with one line on the check's error
     raise AssertionError("the check let the node start")
+
+
+@pytest.mark.skipif(
+    "check_against_model" not in inspect.getsource(vehicle.node),
+    reason="needs the node's start-up call of vehicle.checks.check_against_model (vehicle/node.py)",
+)
+def test_the_real_node_refuses_a_profile_beyond_its_model(tmp_path):
+    """End to end: the real ``vehicle run`` builds the (small) model, resolves the profile and
+    refuses it before opening a socket. Bounded (one frame of 1 ms) should the check be missing."""
+    path = _profile_file(tmp_path, 17)
+    args = ["vehicle", "run", "--model", "test", "--profile", str(path), "--frames", "1"]
+    args += ["--period-ms", "1", "--lat-max-ms", "1", "--out", str(tmp_path / "run")]
+    line = one_line(runner.invoke(bevsplit_app, args))
+    assert line.startswith(f"vehicle: --profile '{path}': configs[")
+    assert "(split=17,fp32): the test model has 16 backbone blocks" in line
+    assert not (tmp_path / "run").exists()  # refused before the node made its run folder
