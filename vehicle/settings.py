@@ -24,11 +24,12 @@ FALLBACK_PROFILE = "paper"
 # Bounds of the settings, where a larger (or smaller) value would break the node; each field's
 # description states its own.
 MAX_RATE_MBPS = 1_000_000.0  # 1 Tbit/s: no link the vehicle drives is faster
-MIN_SEND_RATE_MBPS = 0.001  # 1 kbit/s: slower, a datagram's pacing interval overflows to inf
+#: 1 kbit/s: slower, a frame takes days to leave; near 0 the pacing interval overflows to inf.
+MIN_SEND_RATE_MBPS = 0.001
 MIN_PERIOD_MS = 1.0  # no camera cycles faster; a shorter period only spins the loop
 MAX_PERIOD_MS = 86_400_000.0  # a day
 MAX_LAT_MAX_MS = 3_600_000.0  # an hour (a lost frame is given up one more bound later)
-MAX_BACKOFF_PERIODS = 1 << 20  # periods; the backoff's end is period * 2**n, a float
+MAX_BACKOFF_PERIODS = 1 << 20  # periods; period * min(max_backoff, 2**n) must stay a float
 MAX_THREADS = 1024  # torch crashes spawning a million threads
 MAX_BUDGET = 1000.0  # as the link's: a larger factor is not the trace any more
 
