@@ -23,7 +23,9 @@ class VehicleForgotten:
     """A vehicle lost its slot; the driver drops what it keeps for it (the model's history)."""
 
     vehicle_id: int
-    reason: str  # "idle": silent for vehicle_idle_s (on the timer, or when a newcomer needs a slot)
+    # "idle": silent for vehicle_idle_s (on the timer, or when a newcomer needs a slot);
+    # "evicted": the least recently active, for a newcomer when every slot is live (no keys).
+    reason: str
 
 
 @dataclass(frozen=True)

@@ -12,18 +12,29 @@ simulator's virtual clock.
 A datagram goes through four steps, in this order:
 
 1. *parse*: the fragment header alone (:func:`common.wire.fragments.parse_datagram`); no state;
-2. *verify*: the key policy (with keys configured, a vehicle without one is dropped
-   ``unknown_vehicle``). This is the one place where a datagram may be refused before any
-   per-vehicle state is looked up or created;
+2. *verify* (:mod:`common.wire.auth`), before any per-vehicle state is looked up or created. With
+   keys: a vehicle without one is dropped ``unknown_vehicle``, a datagram without a tag
+   ``auth:no_tag``, one whose tag does not verify with the vehicle's uplink key ``auth:bad_tag``;
+   then the vehicle's replay window (:class:`~common.wire.auth.ReplayWindow`, kept per key for the
+   node's life, not per slot, so a vehicle that gives its slot up keeps it): a datagram of a
+   message already complete or lost is dropped ``replay:closed``, one ``replay_window`` messages
+   or more below the vehicle's highest ``replay:old``; only a datagram that passes moves the
+   window. Without keys a tagged datagram cannot be checked and is dropped ``auth:no_key``, and
+   there is no replay window (anyone can forge any sequence number: a window would only let a
+   forger lock a vehicle out); the reassembler's memory of closed frames drops duplicates;
 3. *admit*: the vehicle's slot (at most ``max_vehicles``; a silent one gives its slot up after
-   ``vehicle_idle_s``), else ``too_many_vehicles``;
+   ``vehicle_idle_s``). When the table is full of live vehicles, without keys the least recently
+   active one is evicted (``VehicleForgotten(..., "evicted")``) so that spoofed ids cannot lock a
+   new or restarted vehicle out; with keys only authenticated vehicles ever hold slots, and a
+   newcomer is refused ``too_many_vehicles`` (the operator gave out more keys than slots);
 4. *reassemble*: the vehicle's own :class:`~common.wire.fragments.Reassembler` (its own memory
    bound). A complete message is a probe (answered at once with a pong), a frame (queued in the
    :class:`~cloud.scheduler.FairQueue`: round-robin over vehicles, ``queue_depth`` frames each, the
    oldest *superseded*, *stale* after ``max_wait_s``) or something else (counted and dropped).
 
 Every frame gets one reply, to the address its last datagram came from (or to the configured
-peer, destination None): OK with the CPM, or the status that says why not (superseded, stale,
+peer, destination None; with keys, the address of its last authenticated datagram), signed with
+the vehicle's downlink key when there are keys: OK with the CPM, or the status that says why not (superseded, stale,
 incomplete, bad frame, bad content, internal). Every reply carries the frame's arrival feedback
 (the vehicle estimates its uplink from it) and the time it waited. Nothing from the network raises:
 what is not used is counted by reason (:meth:`CloudProtocol.status_report`).
@@ -36,6 +47,7 @@ import logging
 import math
 import re
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import TYPE_CHECKING, Any
@@ -43,6 +55,7 @@ from typing import TYPE_CHECKING, Any
 from cloud.events import ComputeFrame, CpmReady, Event, VehicleAdmitted, VehicleForgotten
 from cloud.scheduler import FairQueue, Job
 from common.codec.frame import peek_vehicle_id
+from common.wire.auth import DEFAULT_WINDOW, KeyPair, ReplayWindow
 from common.wire.fragments import (
     DEFAULT_DATAGRAM_BYTES,
     Datagram,
@@ -52,6 +65,8 @@ from common.wire.fragments import (
     FrameLost,
     Reassembler,
     ReassemblerConfig,
+    check_datagram_size,
+    datagram_overhead,
     parse_datagram,
 )
 from common.wire.reply import (
@@ -103,7 +118,9 @@ class CloudProtocolConfig:
     compute_slots: int = 1  # frames handed out for compute at once
     datagram_size: int = DEFAULT_DATAGRAM_BYTES  # of replies
     reassembly: ReassemblerConfig = field(default_factory=_reassembler_config)  # per vehicle
-    key_ids: frozenset[int] | None = None  # vehicles with an HMAC key; None: no keys configured
+    #: Vehicle id -> pre-shared key; None: no keys (anyone can send as any vehicle).
+    keys: Mapping[int, bytes] | None = field(default=None, repr=False, hash=False)
+    replay_window: int = DEFAULT_WINDOW  # messages per vehicle (with keys)
     fixed_peer: bool = False  # replies go to the configured peer (destination None)
 
     def __post_init__(self) -> None:
@@ -111,13 +128,21 @@ class CloudProtocolConfig:
             raise ValueError("max_vehicles, queue_depth and compute_slots must be >= 1")
         if not (self.vehicle_idle_s > 0 and self.max_wait_s > 0):
             raise ValueError("vehicle_idle_s and max_wait_s must be > 0")
-        Fragmenter(0, self.datagram_size)  # raises on a size outside the wire format
+        if self.replay_window < 1:
+            raise ValueError("replay_window must be >= 1")
+        # Raises on a size outside the wire format (with room for a tag when signing).
+        check_datagram_size(self.datagram_size, datagram_overhead(self.keys is not None))
+
+    @property
+    def key_ids(self) -> frozenset[int] | None:
+        """The vehicles with a key; None: no keys configured."""
+        return None if self.keys is None else frozenset(self.keys)
 
     @classmethod
     def from_settings(
-        cls, settings: CloudSettings, key_ids: frozenset[int] | None = None
+        cls, settings: CloudSettings, keys: Mapping[int, bytes] | None = None
     ) -> CloudProtocolConfig:
-        """The node's settings; ``key_ids`` are the vehicles of the loaded HMAC keys, if any."""
+        """The node's settings; ``keys`` are the loaded pre-shared keys, if any."""
         s = settings
         return cls(
             max_vehicles=s.max_vehicles,
@@ -126,7 +151,7 @@ class CloudProtocolConfig:
             max_wait_s=s.max_wait_ms / 1e3,
             datagram_size=s.datagram_size,
             reassembly=_reassembler_config(s.frame_timeout_s, s.max_frame_mb, s.vehicle_buffer_mb),
-            key_ids=key_ids,
+            keys=keys,
             fixed_peer=s.reply_to is not None,
         )
 
@@ -180,10 +205,18 @@ class _Vehicle:
 
     __slots__ = ("addr", "fragmenter", "last_seen", "reassembler", "stats", "vehicle_id")
 
-    def __init__(self, vehicle_id: int, config: CloudProtocolConfig, addr: Any, now: float):
+    def __init__(
+        self,
+        vehicle_id: int,
+        config: CloudProtocolConfig,
+        addr: Any,
+        now: float,
+        keys: KeyPair | None = None,
+    ):
         self.vehicle_id = vehicle_id
         self.reassembler = Reassembler(config.reassembly)
-        self.fragmenter = Fragmenter(vehicle_id, config.datagram_size)
+        down = keys.down if keys is not None else None
+        self.fragmenter = Fragmenter(vehicle_id, config.datagram_size, down)  # replies, signed
         self.addr = addr  # where its latest datagram came from
         self.last_seen = now
         self.stats = VehicleStats()
@@ -210,6 +243,10 @@ class CloudProtocol:
 
     def __init__(self, config: CloudProtocolConfig | None = None) -> None:
         self.config = config or CloudProtocolConfig()
+        keys = self.config.keys
+        # Both directions' keys, derived once per vehicle; None: no keys.
+        self._keys = None if keys is None else {v: KeyPair.from_psk(k) for v, k in keys.items()}
+        self._windows: dict[int, ReplayWindow] = {}  # per vehicle with a key, for the node's life
         self._vehicles: dict[int, _Vehicle] = {}
         self._queue = FairQueue(self.config.queue_depth, self.config.max_wait_s)
         self._computing: dict[int, _Computing] = {}
@@ -226,7 +263,7 @@ class CloudProtocol:
         """Take one datagram from ``addr`` that arrived at ``now``. Never raises."""
         try:
             d = self._parse(data)
-            if d is None or not self._verify(d):
+            if d is None or not self._verify(d, data):
                 return
             vehicle = self._admit(d.vehicle_id, addr, now)
             if vehicle is None:
@@ -242,6 +279,7 @@ class CloudProtocol:
         ``now``, deadlines included)."""
         for vehicle in list(self._vehicles.values()):
             for lost in self._expire_reassembly(vehicle.reassembler, now):
+                self._close_message(vehicle.vehicle_id, lost.seq)
                 self._lost(vehicle, lost, vehicle.addr, now)
         for job in self._queue.expire(now):
             self._stale(job, now)
@@ -360,26 +398,55 @@ class CloudProtocol:
             self._drop(f"datagram:{exc.reason.value}")
             return None
 
-    def _verify(self, d: Datagram) -> bool:
-        """Whether the datagram may touch per-vehicle state. Today the key policy only: with keys
-        configured, a vehicle without one cannot send a frame that verifies. (Authenticating
-        every datagram goes here.)"""
-        keys = self.config.key_ids
-        if keys is not None and d.vehicle_id not in keys:
+    def _verify(self, d: Datagram, data: bytes) -> bool:
+        """Whether the datagram may touch per-vehicle state: its tag and the replay window with
+        keys, no tag without (see the module docstring). Nothing is looked up or created for a
+        datagram refused here, and only one that passes moves its vehicle's window."""
+        if self._keys is None:
+            if d.tagged:
+                self._drop("auth:no_key")
+                return False
+            return True
+        pair = self._keys.get(d.vehicle_id)
+        if pair is None:
             self._drop("unknown_vehicle")
             return False
+        if not d.tagged:
+            self._drop("auth:no_tag")
+            return False
+        if not pair.up.verify(data):
+            self._drop("auth:bad_tag")
+            return False
+        window = self._windows.get(d.vehicle_id)
+        if window is None:
+            window = self._windows[d.vehicle_id] = ReplayWindow(self.config.replay_window)
+        why = window.check(d.seq)
+        if why is not None:
+            self._drop(f"replay:{why}")
+            return False
+        window.accept(d.seq)
         return True
+
+    def _close_message(self, vid: int, seq: int) -> None:
+        """A message of ``vid`` is complete or lost: its datagrams are replays from now on."""
+        window = self._windows.get(vid)
+        if window is not None:
+            window.close(seq)
 
     def _admit(self, vid: int, addr: Any, now: float) -> _Vehicle | None:
         vehicle = self._vehicles.get(vid)
         if vehicle is None:
             if len(self._vehicles) >= self.config.max_vehicles:
-                idle = min(self._vehicles.values(), key=lambda v: v.last_seen)
-                if now < idle.last_seen + self.config.vehicle_idle_s:
+                lru = min(self._vehicles.values(), key=lambda v: v.last_seen)
+                if now >= lru.last_seen + self.config.vehicle_idle_s:
+                    self._forget(lru.vehicle_id, "idle", now)
+                elif self._keys is None:  # no lockouts: spoofed ids cannot keep a newcomer out
+                    self._forget(lru.vehicle_id, "evicted", now)
+                else:
                     self._drop("too_many_vehicles")
                     return None
-                self._forget(idle.vehicle_id, "idle", now)
-            vehicle = _Vehicle(vid, self.config, addr, now)
+            pair = self._keys.get(vid) if self._keys is not None else None
+            vehicle = _Vehicle(vid, self.config, addr, now, pair)
             self._vehicles[vid] = vehicle
             self._events.append(VehicleAdmitted(vid, addr))
         vehicle.last_seen = now
@@ -388,6 +455,7 @@ class CloudProtocol:
 
     def _reassemble(self, vehicle: _Vehicle, data: bytes, addr: Any, now: float) -> None:
         for ev in vehicle.reassembler.receive(data, now):
+            self._close_message(vehicle.vehicle_id, ev.seq)
             if isinstance(ev, FrameComplete):
                 self._on_message(vehicle, ev, addr, now)
             else:
@@ -467,6 +535,8 @@ class CloudProtocol:
 
     def _forget(self, vid: int, reason: str, now: float) -> None:
         vehicle = self._vehicles.pop(vid)
+        for lost in vehicle.reassembler.poll(math.inf):  # its frames in flight end unanswered
+            self._close_message(vid, lost.seq)
         for job in self._queue.remove(vid):  # rare: only when idle_s is below max_wait_s
             self._stale(job, now, vehicle)
         self._forgotten += 1

@@ -36,6 +36,12 @@ from common.perception.pipeline import CloudPipeline, VehiclePipeline, allowed_s
 
 log = logging.getLogger("bevsplit.cloud")
 
+#: Said once at start when the node runs without keys.
+NO_KEYS_WARNING = (
+    "cloud: WARNING: no --hmac-keys: datagrams are not authenticated, so any host that can reach "
+    "this node can impersonate any vehicle (send frames as it, steal its replies). Generate keys "
+    "with `bevsplit keys generate --vehicles N --out keys.json` and pass --hmac-keys keys.json."
+)
 RECV_WAIT_S = 0.02  # the receiver wakes at least this often (timer, stop)
 WORK_WAIT_S = 0.02  # the main thread waits at most this long for an event (status, stop)
 
@@ -68,8 +74,9 @@ class CloudServer:
         )
         decoder = FrameDecoder(allowed_shapes(self.model), hmac_keys=keys)
         self.pipeline = CloudPipeline(self.model, decoder, cpm_max_bytes=settings.cpm_max_bytes)
-        key_ids = None if keys is None else frozenset(keys)
-        self.protocol = CloudProtocol(CloudProtocolConfig.from_settings(settings, key_ids))
+        self.protocol = CloudProtocol(CloudProtocolConfig.from_settings(settings, keys))
+        if keys is None:
+            self._log(NO_KEYS_WARNING)
         self.endpoint = open_endpoint(settings.listen, settings.reply_to)
         self.publisher = CpmPublisher(settings.pub) if settings.pub else None
         self.status = (

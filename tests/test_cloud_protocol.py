@@ -16,7 +16,8 @@ from hypothesis import strategies as st
 from cloud.events import ComputeFrame, CpmReady, VehicleAdmitted, VehicleForgotten
 from cloud.protocol import CloudProtocol, CloudProtocolConfig, ComputeResult, FailureKind
 from cloud.settings import CloudSettings
-from common.wire.fragments import Fragmenter, Reassembler, ReassemblerConfig
+from common.wire.auth import KeyPair
+from common.wire.fragments import Fragmenter, Reassembler, ReassemblerConfig, parse_datagram
 from common.wire.reply import (
     MAX_CPM_SEGMENTS,
     Arrival,
@@ -40,17 +41,27 @@ def frame(vid: int, size: int = 3000) -> bytes:
     return struct.pack(">4sBBHIIQ", b"BSFR", 2, 0, 0, vid, 0, 0) + bytes(size - 24)
 
 
+KEYS = {5: bytes(range(32)), 7: bytes(range(32, 64))}
+
+
+def datagrams(vid: int, seq: int, message: bytes, key: bytes | None = None, size=1400) -> list:
+    """The datagrams of ``message`` as vehicle ``vid`` sends them (signed with ``key``)."""
+    up = KeyPair.from_psk(key).up if key is not None else None
+    return Fragmenter(vid, size, up).fragment(message, seq)
+
+
 def send(p: CloudProtocol, vid: int, seq: int, message: bytes, addr, now: float, **kw) -> int:
-    """All datagrams of ``message`` at ``now`` (or spread by ``gap``); returns how many."""
+    """All datagrams of ``message`` at ``now`` (or spread by ``gap``), signed with ``key`` if
+    given; returns how many."""
     gap = kw.get("gap", 0.0)
-    dgrams = Fragmenter(vid, kw.get("size", 1400)).fragment(message, seq)
+    dgrams = datagrams(vid, seq, message, kw.get("key"), kw.get("size", 1400))
     for i, d in enumerate(dgrams):
         p.receive_datagram(d, addr, now + i * gap)
     return len(dgrams)
 
 
-def probe(p: CloudProtocol, vid: int, seq: int, addr, now: float) -> None:
-    send(p, vid, seq, encode_probe(Probe(vid, seq, 0.0)), addr, now)
+def probe(p: CloudProtocol, vid: int, seq: int, addr, now: float, key=None) -> None:
+    send(p, vid, seq, encode_probe(Probe(vid, seq, 0.0)), addr, now, key=key)
 
 
 def events(p: CloudProtocol) -> list:
@@ -64,11 +75,16 @@ def computes(p: CloudProtocol) -> list[ComputeFrame]:
     return [e for e in events(p) if isinstance(e, ComputeFrame)]
 
 
-def replies(p: CloudProtocol, now: float) -> list[tuple[Reply, object]]:
-    """The replies in ``datagrams_to_send``, reassembled per destination and decoded."""
+def replies(p: CloudProtocol, now: float, keys=None) -> list[tuple[Reply, object]]:
+    """The replies in ``datagrams_to_send``, reassembled per destination and decoded; with
+    ``keys``, each datagram must be signed with its vehicle's downlink key."""
     got: dict[object, Reassembler] = {}
     out = []
     for data, dest in p.datagrams_to_send(now):
+        d = parse_datagram(data)
+        assert d.tagged == (keys is not None)
+        if keys is not None:
+            assert KeyPair.from_psk(keys[d.vehicle_id]).down.verify(data)
         for ev in got.setdefault(dest, Reassembler()).receive(data, now):
             out.append((decode_reply(ev.data), dest))
     assert all(r.frames_in_flight == 0 for r in got.values()), "a reply came in part"
@@ -206,17 +222,18 @@ def test_more_compute_slots_hand_out_more_frames_at_once():
     assert [j.vehicle_id for j in computes(p)] == [3]
 
 
-def test_vehicles_beyond_the_limit_are_dropped_and_an_idle_one_gives_its_slot_up():
-    cfg = CloudProtocolConfig(max_vehicles=2, vehicle_idle_s=60.0)
+def test_with_keys_vehicles_beyond_the_limit_are_refused_and_an_idle_one_gives_its_slot_up():
+    keys = {vid: bytes([vid]) * 32 for vid in (1, 2, 3)}
+    cfg = CloudProtocolConfig(max_vehicles=2, vehicle_idle_s=60.0, keys=keys)
     p = CloudProtocol(cfg)
     for vid in (1, 2, 3):
-        probe(p, vid, 10, A, 1.0)
-    assert [r.vehicle_id for r, _ in replies(p, 1.0)] == [1, 2]  # pongs, at once
+        probe(p, vid, 10, A, 1.0, key=keys[vid])
+    assert [r.vehicle_id for r, _ in replies(p, 1.0, keys)] == [1, 2]  # pongs, at once
     assert p.vehicle_ids == {1, 2} and p.drops == {"too_many_vehicles": 1}
     assert events(p) == [VehicleAdmitted(1, A), VehicleAdmitted(2, A)]
-    probe(p, 2, 11, A, 30.0)
+    probe(p, 2, 11, A, 30.0, key=keys[2])
     # After the idle time the least recently heard vehicle gives its slot to a newcomer.
-    probe(p, 3, 12, A, 61.0)
+    probe(p, 3, 12, A, 61.0, key=keys[3])
     assert p.vehicle_ids == {2, 3}
     assert events(p) == [VehicleForgotten(1, "idle"), VehicleAdmitted(3, A)]
     # On the timer, too: every silent vehicle is forgotten at its deadline.
@@ -228,14 +245,26 @@ def test_vehicles_beyond_the_limit_are_dropped_and_an_idle_one_gives_its_slot_up
     assert p.status_report(121.0)["forgotten_vehicles"] == 3
 
 
+def test_without_keys_a_full_table_evicts_the_least_recently_active_vehicle():
+    p = CloudProtocol(CloudProtocolConfig(max_vehicles=2, vehicle_idle_s=60.0))
+    probe(p, 1, 10, A, 1.0)
+    probe(p, 2, 10, A, 2.0)
+    probe(p, 1, 11, A, 3.0)  # vehicle 2 is now the least recently active
+    events(p)
+    probe(p, 3, 12, B, 4.0)  # a newcomer while every slot is live: served, not refused
+    assert p.vehicle_ids == {1, 3} and "too_many_vehicles" not in p.drops
+    assert events(p) == [VehicleForgotten(2, "evicted"), VehicleAdmitted(3, B)]
+    assert [(r.kind, r.vehicle_id, dest) for r, dest in replies(p, 4.0)][-1] == ("pong", 3, B)
+
+
 def test_with_hmac_keys_a_vehicle_without_one_touches_no_state():
-    p = CloudProtocol(CloudProtocolConfig(key_ids=frozenset({5})))
+    p = CloudProtocol(CloudProtocolConfig(keys=KEYS))
     probe(p, 6, 1, A, 1.0)
     send(p, 6, 2, frame(6), A, 1.0)
     assert p.drops == {"unknown_vehicle": 4} and p.vehicle_ids == set()
     assert events(p) == [] and p.datagrams_to_send(1.0) == [] and p.get_timer() is None
-    probe(p, 5, 1, A, 1.0)
-    ((reply, _),) = replies(p, 1.0)
+    probe(p, 5, 1, A, 1.0, key=KEYS[5])
+    ((reply, _),) = replies(p, 1.0, KEYS)
     assert (reply.kind, reply.vehicle_id, reply.seq) == ("pong", 5, 1)
 
 
@@ -382,7 +411,7 @@ def test_the_config_follows_the_node_settings():
         max_vehicles=3, queue_depth=4, max_wait_ms=250, frame_timeout_s=0.2, max_frame_mb=1,
         vehicle_buffer_mb=2, vehicle_idle_s=9, datagram_size=512, reply_to="udp://127.0.0.1:9",
     )  # fmt: skip
-    cfg = CloudProtocolConfig.from_settings(s, key_ids=frozenset({1}))
+    cfg = CloudProtocolConfig.from_settings(s, keys={1: bytes(32)})
     assert (cfg.max_vehicles, cfg.queue_depth, cfg.max_wait_s) == (3, 4, 0.25)
     assert (cfg.vehicle_idle_s, cfg.datagram_size, cfg.fixed_peer) == (9, 512, True)
     assert cfg.reassembly.frame_timeout == 0.2 and cfg.reassembly.max_frame_bytes == 1 << 20

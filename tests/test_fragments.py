@@ -283,7 +283,7 @@ def test_drop_reasons_are_counted():
         "too_long": good + bytes(9000),
         "bad_magic": b"XX" + good[2:],
         "bad_version": good[:2] + b"\x02" + good[3:],
-        "bad_flags": good[:3] + b"\x01" + good[4:],
+        "bad_flags": good[:3] + b"\x80" + good[4:],
         "length_mismatch": good + b"\x00",
         "bad_count": good[:24] + struct.pack(">I", 0) + good[28:],
         "bad_fragment_size": struct.pack(">2sBBIQIIIH", b"BV", 1, 0, 1, 1, 500, 0, 6, 10)

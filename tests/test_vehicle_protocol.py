@@ -404,10 +404,13 @@ def test_malformed_and_oversized_reply_datagrams_are_counted():
     junk += Fragmenter(VID, 8190).fragment(big, 9)[:3]
     for d in junk:
         p.receive_datagram(d, None, 0.06)
-    drops = p.reassembler.stats.drops
-    assert drops["too_short"] == 2 and drops["bad_magic"] == 1 and drops["too_long"] == 1
-    assert drops["length_mismatch"] == 1 and drops["frame_too_large"] == 3
-    assert p.stats.bad_replies == {"bad_magic": 1, "bad_msgpack": 1, "bad_schema": 1}
+    # Malformed datagrams are refused before reassembly; messages the reassembler refuses by its
+    # bounds, or whose reply does not decode, are counted too.
+    assert p.stats.bad_replies == {
+        "datagram:too_short": 2, "datagram:bad_magic": 1, "datagram:too_long": 1,
+        "datagram:length_mismatch": 1, "bad_magic": 1, "bad_msgpack": 1, "bad_schema": 1,
+    }  # fmt: skip
+    assert p.reassembler.stats.drops == {"frame_too_large": 3}
     assert p.reassembler.bytes_in_flight == 0
     # The frames of the run are still served.
     h.run(2.0)

@@ -38,7 +38,13 @@ from vehicle.controller import FrameResult
 from vehicle.events import ComputeFrame, FallbackEntered, FallbackLeft, FrameEnded
 from vehicle.protocol import VehicleProtocol, VehicleProtocolConfig
 from vehicle.settings import VehicleSettings
-from vehicle.sources import nuscenes_frames, resolve_profile, synthetic_frames, trace_bandwidth
+from vehicle.sources import (
+    nuscenes_frames,
+    resolve_profile,
+    synthetic_frames,
+    trace_bandwidth,
+    vehicle_key,
+)
 from vehicle.summary import estimates_summary, protocol_status, summarize, telemetry_line
 
 log = logging.getLogger("bevsplit.vehicle")
@@ -46,6 +52,13 @@ log = logging.getLogger("bevsplit.vehicle")
 RX_QUEUE = 100_000  # datagrams buffered between the receiver thread and the loop
 MAX_WAIT_S = 0.05  # the loop wakes at least this often (status requests, stop)
 PREPARE_IDLE_S = 0.005  # prepare the next inputs when nothing is due for this long
+#: Said once at start when the node runs without a key.
+NO_KEY_WARNING = (
+    "vehicle: WARNING: no --hmac-key or --hmac-keys: datagrams are not authenticated, so any "
+    "host can impersonate this vehicle to the cloud (and the cloud to it). Generate keys with "
+    "`bevsplit keys generate --vehicles N --out keys.json` and pass --hmac-keys keys.json here "
+    "and to the cloud."
+)
 
 
 class VehicleNode:
@@ -78,15 +91,21 @@ class VehicleNode:
             truth=(lambda now: self._truth(now)) if self._truth else None,  # type: ignore[misc]
             **({} if s.estimator == "oracle" else {"prior": s.prior_mbps}),
         )
-        # Sequence numbers never repeat across restarts: they start at the start time in us.
-        cfg = VehicleProtocolConfig.from_settings(s, first_seq=int(self.t0 * 1e6))
-        self.protocol = VehicleProtocol(cfg, self.profile, estimator)
-        key = bytes.fromhex(s.hmac_key) if s.hmac_key else None
+        key = vehicle_key(s)
+        if key is None:
+            self._log(NO_KEY_WARNING)
         self.pipeline = VehiclePipeline(
             self.model, vehicle_id=s.vehicle_id, hmac_key=key, clock=clock
         )
         self.history = BEVHistory()  # for onboard runs
         self.endpoint = open_endpoint(s.listen, s.cloud)
+        # Sequence numbers never repeat across restarts: they start at the start time in us (the
+        # cloud's replay window then moves up to them). Replies count only from the address
+        # datagrams go to (None with zmq+udp://: no source addresses).
+        cfg = VehicleProtocolConfig.from_settings(
+            s, first_seq=int(self.t0 * 1e6), key=key, peer=self.endpoint.peer_address
+        )
+        self.protocol = VehicleProtocol(cfg, self.profile, estimator)
         self.status = StatusResponder(s.status, self.status_report) if s.status else None
         self.source = (
             synthetic_frames(self.model, s.seed, f"synthetic-vehicle-{s.vehicle_id}")
@@ -94,7 +113,7 @@ class VehicleNode:
             else nuscenes_frames(self.model, s.dataroot, s.nuscenes_version)
         )
         self._inputs: Any = None  # the next frame's inputs, prepared while the loop is idle
-        self._rx: queue.Queue[tuple[bytes, float]] = queue.Queue(RX_QUEUE)
+        self._rx: queue.Queue[tuple[bytes, Any, float]] = queue.Queue(RX_QUEUE)
         self.rx_overflow = 0
         self.send_failed = 0
         self._stop = threading.Event()
@@ -129,7 +148,7 @@ class VehicleNode:
             if got is None:
                 continue
             try:
-                self._rx.put_nowait((got[0], self.clock()))
+                self._rx.put_nowait((got[0], got[1], self.clock()))
             except queue.Full:
                 self.rx_overflow += 1
 
@@ -206,16 +225,16 @@ class VehicleNode:
             self._inputs = next(self.source)  # prepared while the reply is on its way
             return
         try:
-            data, t = self._rx.get(timeout=wait) if wait > 0 else self._rx.get_nowait()
+            data, src, t = self._rx.get(timeout=wait) if wait > 0 else self._rx.get_nowait()
         except queue.Empty:
             return
-        p.receive_datagram(data, None, t)
+        p.receive_datagram(data, src, t)
         for _ in range(1000):  # what else came meanwhile, without waiting
             try:
-                data, t = self._rx.get_nowait()
+                data, src, t = self._rx.get_nowait()
             except queue.Empty:
                 return
-            p.receive_datagram(data, None, t)
+            p.receive_datagram(data, src, t)
 
     def _compute(self, ev: ComputeFrame) -> None:
         s, p = self.settings, self.protocol

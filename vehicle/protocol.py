@@ -4,12 +4,21 @@
 core :class:`vehicle.controller.VehicleController`; it never touches a socket, a clock, a thread
 or the model, and every call takes ``now`` (seconds, the driver's clock). In aioquic's shape:
 
-- :meth:`~VehicleProtocol.receive_datagram`: a datagram from the cloud. Replies are reassembled
-  (:class:`common.wire.fragments.Reassembler`, bounded), decoded
-  (:func:`common.wire.reply.decode_reply`, strict) and filtered by vehicle id (the datagram's
-  and the reply's must both be ours) before the controller sees them. Whatever is refused is
-  counted by reason in :attr:`VehicleProtocolStats.bad_replies` (and reported as a
-  :class:`~vehicle.events.ReplyDropped` event); nothing from the network raises.
+- :meth:`~VehicleProtocol.receive_datagram`: a datagram from the cloud. Before anything keeps
+  it, it must come from the configured peer address (``wrong_source``; the address this
+  vehicle sends to: the link shaper or the cloud. With ``zmq+udp://`` there is no source
+  address, ``peer`` is None and any source passes), be well formed (``datagram:<reason>``), carry
+  our vehicle id (``other_vehicle``) and, with a key, a tag that verifies with this vehicle's
+  downlink key (``auth:no_tag``, ``auth:bad_tag``; without a key a tagged datagram is
+  ``auth:no_key``). Then replies are reassembled (:class:`common.wire.fragments.Reassembler`,
+  bounded), decoded (:func:`common.wire.reply.decode_reply`, strict) and filtered by vehicle id
+  again (the reply's own) before the controller sees them. Whatever is refused is counted by
+  reason in :attr:`VehicleProtocolStats.bad_replies` (and reported as a
+  :class:`~vehicle.events.ReplyDropped` event); nothing from the network raises (an unforeseen
+  failure is counted ``internal:<type>``). Replays: with a key only the cloud's own datagrams
+  reach the reassembler, whose memory of the last ``remember_closed`` replies refuses a replayed
+  one (``late`` in its counters); a reply older than that is for a frame the controller no
+  longer knows (``unknown_replies``).
 - :meth:`~VehicleProtocol.datagrams_to_send`: the datagrams whose time has come. Frames and
   probes are cut into datagrams here (:class:`common.wire.fragments.Fragmenter`) and paced at
   ``send_rate_mbps`` in chunks of ``pacing_chunk_bytes`` (a burst of a multi-megabyte frame would
@@ -38,18 +47,22 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
 from common.adaptation.bandwidth import BandwidthEstimator
 from common.adaptation.profile import Profile
+from common.wire.auth import KeyPair
 from common.wire.fragments import (
     DEFAULT_DATAGRAM_BYTES,
     MAX_FRAME_BYTES,
+    DatagramError,
     Fragmenter,
     FrameComplete,
     Reassembler,
     ReassemblerConfig,
+    datagram_overhead,
+    parse_datagram,
 )
 from common.wire.reply import MAX_REPLY_BYTES, Probe, ReplyError, decode_reply, encode_probe
 from vehicle.controller import (
@@ -77,6 +90,7 @@ REPLY_REASSEMBLY = ReassemblerConfig(
     max_total_bytes=8 * MAX_REPLY_BYTES,
 )
 OTHER_VEHICLE = "other_vehicle"  # a reply (or its datagrams) for another vehicle id
+WRONG_SOURCE = "wrong_source"  # a datagram from an address other than the configured peer
 UNUSABLE = "unusable"  # a well-formed reply whose values the controller could not use
 _SLOT_EPS = 1e-9  # float slack when placing a time on the period's grid
 
@@ -92,6 +106,11 @@ class VehicleProtocolConfig:
     duration_s: float | None = None  # no cycle starts this long after start; None: until closed
     pacing_chunk_bytes: int = PACING_CHUNK_BYTES
     reply_reassembly: ReassemblerConfig = REPLY_REASSEMBLY
+    #: The pre-shared key: datagrams out are signed, datagrams in must verify. None: no key.
+    key: bytes | None = field(default=None, repr=False)
+    #: The only source address replies are taken from (the one datagrams are sent to); None:
+    #: any (``zmq+udp://`` carries no source address).
+    peer: Any = None
 
     def __post_init__(self) -> None:
         if not 0 <= self.vehicle_id < 1 << 32:
@@ -108,8 +127,16 @@ class VehicleProtocolConfig:
             raise ValueError(f"first_seq {self.first_seq} leaves no room in a uint64")
 
     @classmethod
-    def from_settings(cls, s: VehicleSettings, *, first_seq: int) -> VehicleProtocolConfig:
-        """The protocol's part of the node's settings."""
+    def from_settings(
+        cls,
+        s: VehicleSettings,
+        *,
+        first_seq: int,
+        key: bytes | None = None,
+        peer: Any = None,
+    ) -> VehicleProtocolConfig:
+        """The protocol's part of the node's settings; ``key`` and ``peer`` are resolved by the
+        driver (the key file, the peer's address)."""
         controller = ControllerConfig(
             period_s=s.period_ms / 1e3, lat_max_ms=s.lat_max_ms, mode=s.mode, split=s.split,
             precision=s.precision, fallback_after=s.fallback_after, max_backoff=s.max_backoff,
@@ -118,7 +145,7 @@ class VehicleProtocolConfig:
         return cls(
             vehicle_id=s.vehicle_id, controller=controller, datagram_size=s.datagram_size,
             send_rate_mbps=s.send_rate_mbps, frames=s.frames, duration_s=s.duration_s,
-            first_seq=first_seq,
+            first_seq=first_seq, key=key, peer=peer,
         )  # fmt: skip
 
 
@@ -161,10 +188,16 @@ class VehicleProtocol:
         estimator: BandwidthEstimator,
     ) -> None:
         self.config = config
+        keys = KeyPair.from_psk(config.key) if config.key is not None else None
+        self._down = keys.down if keys is not None else None  # verifies the cloud's datagrams
+        # The controller counts each datagram's overhead as the wire does (the tag included).
+        controller = replace(config.controller, header_bytes=datagram_overhead(keys is not None))
         self.controller = VehicleController(
-            config.controller, profile, estimator, first_seq=config.first_seq
+            controller, profile, estimator, first_seq=config.first_seq
         )
-        self.fragmenter = Fragmenter(config.vehicle_id, config.datagram_size)
+        self.fragmenter = Fragmenter(
+            config.vehicle_id, config.datagram_size, keys.up if keys is not None else None
+        )
         self.reassembler = Reassembler(config.reply_reassembly)
         self.stats = VehicleProtocolStats()
         self._rate = config.send_rate_mbps * 1e6 / 8  # bytes/s; 0: unpaced
@@ -226,11 +259,43 @@ class VehicleProtocol:
 
     # -- datagrams in --------------------------------------------------------------------------
     def receive_datagram(self, data: bytes, addr: Any, now: float) -> None:
-        """A datagram from the cloud arrived at ``now``. ``addr`` (where it came from) is not used:
-        replies are told apart by the vehicle id and sequence number they carry."""
-        for ev in self.reassembler.receive(data, now):
-            if isinstance(ev, FrameComplete):  # FrameLost: that frame ends by its deadline
-                self._on_message(ev, now)
+        """A datagram from ``addr`` arrived at ``now`` (the checks: the module docstring).
+        Never raises."""
+        try:
+            if not self._admissible(data, addr, now):
+                return
+            for ev in self.reassembler.receive(data, now):
+                if isinstance(ev, FrameComplete):  # FrameLost: that frame ends by its deadline
+                    self._on_message(ev, now)
+        except Exception as exc:  # defence in depth: network input never takes the node down
+            self._drop(f"internal:{type(exc).__name__}", now)
+
+    def _admissible(self, data: bytes, addr: Any, now: float) -> bool:
+        """Whether a datagram may reach the reassembler: its source, format, vehicle and tag."""
+        peer = self.config.peer
+        if peer is not None and addr != peer:
+            self._drop(WRONG_SOURCE, now)
+            return False
+        try:
+            d = parse_datagram(data)
+        except DatagramError as exc:
+            self._drop(f"datagram:{exc.reason.value}", now)
+            return False
+        if d.vehicle_id != self.config.vehicle_id:
+            self._drop(OTHER_VEHICLE, now)
+            return False
+        down = self._down
+        if down is None:
+            if d.tagged:
+                self._drop("auth:no_key", now)
+                return False
+        elif not d.tagged:
+            self._drop("auth:no_tag", now)
+            return False
+        elif not down.verify(data):
+            self._drop("auth:bad_tag", now)
+            return False
+        return True
 
     def _on_message(self, ev: FrameComplete, now: float) -> None:
         vid = self.config.vehicle_id

@@ -55,6 +55,12 @@ class VehicleSettings(BaseSettings):
         description="Pre-shared key (hex, at least 16 bytes) to sign frames with HMAC-SHA256.",
         json_schema_extra=cli(EP),
     )
+    hmac_keys: Path | None = Field(
+        None,
+        description="Key file of `bevsplit keys generate` (the cloud's --hmac-keys): this "
+        "vehicle's entry is its key (instead of --hmac-key).",
+        json_schema_extra=cli(EP),
+    )
     datagram_size: int = Field(
         1400, ge=64, le=8190, description="Datagram size, bytes.", json_schema_extra=cli(EP)
     )

@@ -1,4 +1,4 @@
-"""What the vehicle node reads besides the network: its profile, its camera frames (endless
+"""What the vehicle node reads besides the network: its key, its profile, its camera frames (endless
 synthetic six-camera scenes, or the samples of a nuScenes dataroot in a loop), and the true uplink
 bandwidth (the trace the link replays; ground truth for the oracle estimator and the telemetry)."""
 
@@ -12,8 +12,28 @@ from typing import Any
 from common.adaptation.profile import Profile, builtin_names, load_profile
 from common.adaptation.traces import load_trace
 from common.datasets.nuscenes import NuScenesSource
+from common.wire.auth import MIN_KEY_BYTES
+from common.wire.auth import vehicle_key as key_from_file
 from common.wire.link_model import RateSchedule
-from vehicle.settings import DEFAULT_PROFILE, FALLBACK_PROFILE
+from vehicle.settings import DEFAULT_PROFILE, FALLBACK_PROFILE, VehicleSettings
+
+
+def vehicle_key(s: VehicleSettings) -> bytes | None:
+    """The vehicle's pre-shared key: ``--hmac-key`` (hex), or its entry in ``--hmac-keys`` (a key
+    file); None without either. ``ValueError`` (one line) when both are given or the key is bad."""
+    if s.hmac_key is not None and s.hmac_keys is not None:
+        raise ValueError("give --hmac-key or --hmac-keys, not both")
+    if s.hmac_keys is not None:
+        return key_from_file(s.hmac_keys, s.vehicle_id)
+    if s.hmac_key is None:
+        return None
+    try:
+        key = bytes.fromhex(s.hmac_key)
+    except ValueError:
+        raise ValueError("--hmac-key must be hex") from None
+    if len(key) < MIN_KEY_BYTES:
+        raise ValueError(f"--hmac-key must be at least {MIN_KEY_BYTES} bytes")
+    return key
 
 
 def resolve_profile(name: str | None, warn: Callable[[str], None]) -> Profile:

@@ -204,6 +204,11 @@ class UdpEndpoint:
         host, port = self.local_address
         return str(EndpointUrl("udp", host, port))
 
+    @property
+    def peer_address(self) -> Address | None:
+        """The default peer as resolved (datagrams from it come from this address), or None."""
+        return self._peer
+
     def send(self, data: bytes, addr: Address | None = None) -> bool:
         """Send one datagram to ``addr`` (else the peer). False when the kernel dropped it."""
         n = _check_payload(data)
@@ -292,6 +297,11 @@ class ZmqUdpEndpoint:
     @property
     def local_url(self) -> str | None:
         return str(self._local) if self._local is not None else None
+
+    @property
+    def peer_address(self) -> None:
+        """None: ZeroMQ carries no source addresses to compare with."""
+        return None
 
     def send(self, data: bytes, addr: Address | None = None) -> bool:
         n = _check_payload(data)

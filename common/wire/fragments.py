@@ -1,35 +1,41 @@
 """Fragmentation of encoded frames into UDP datagrams, and their reassembly (sans-IO).
 
 A frame (the bytes of :mod:`common.codec.frame`, or any byte string of 1 .. 2**32 - 1 bytes) is cut
-into ``count`` fragments; each travels in one datagram made of a fixed 30-byte header and the
-fragment's bytes. All integers are big-endian::
+into ``count`` fragments; each travels in one datagram made of a fixed 30-byte header, the
+fragment's bytes and, when authenticated, a 16-byte tag. All integers are big-endian::
 
     offset  size  field
     0       2     magic b"BV"
     2       1     version (1)
-    3       1     flags, must be 0 (reserved)
+    3       1     flags: 0, or FLAG_MAC (0x01): a tag follows the payload; other bits must be 0
     4       4     vehicle id (uint32)
     8       8     frame sequence number (uint64)
     16      4     frame length L in bytes (uint32, >= 1)
     20      4     fragment index i (uint32, 0 <= i < count)
     24      4     fragment count c (uint32, 1 <= c <= L)
-    28      2     payload length n (uint16): bytes after the header; the datagram is 30 + n bytes
+    28      2     payload length n (uint16): fragment bytes after the header
     30      n     fragment bytes
+    30+n    16    tag (FLAG_MAC only): keyed BLAKE2b-128 over bytes 0 .. 30+n with the key of the
+                  vehicle and the direction (:mod:`common.wire.auth`)
 
-Fragments are of equal size: with ``P = ceil(L / c)``, fragment ``i < c - 1`` carries bytes
-``[i*P, (i+1)*P)`` and the last one the remaining ``L - (c-1)*P >= 1`` bytes. A receiver can so
-check every datagram on its own (``n`` must be exactly what ``L``, ``c`` and ``i`` imply) and
-knows a frame's size from any one of its fragments. There is no per-datagram checksum: UDP has
-one, and the frame's CRC32/HMAC covers the reassembled frame end to end.
+A datagram is so ``30 + n`` bytes, or ``30 + n + 16`` with ``FLAG_MAC``. Fragments are of equal
+size: with ``P = ceil(L / c)``, fragment ``i < c - 1`` carries bytes ``[i*P, (i+1)*P)`` and the
+last one the remaining ``L - (c-1)*P >= 1`` bytes. A receiver can so check every datagram on its
+own (``n`` must be exactly what ``L``, ``c`` and ``i`` imply) and knows a frame's size from any
+one of its fragments. Without a key there is no per-datagram check beyond UDP's checksum (the
+frame's CRC32 covers the reassembled frame); with one, the tag is checked by the node's protocol
+before the datagram reaches any state (reassembly included), so forged datagrams cost nothing but
+the check. :func:`parse_datagram` checks the format, not the tag (it needs no key).
 
 Sizes: a datagram is at most ``datagram_size`` bytes, default 1400 (a 1500-byte path MTU minus
 IPv6 (40) and UDP (8) headers leaves 1452; the rest is room for ZeroMQ's group framing or a
 tunnel); never above :data:`MAX_DATAGRAM_BYTES` (8190: ZeroMQ's UDP engine
-carries at most 8192 bytes including the group name and its length byte), never below 31.
-A frame of ``L`` bytes takes :func:`fragment_count` ``= ceil(L / (datagram_size - 30))``
-datagrams and puts :func:`wire_bytes` ``= L + 30 * count`` bytes on the wire: the size the
-profiler records as a configuration's payload, the vehicle corrects it with, and the bandwidth
-estimate counts (:meth:`common.wire.reply.Arrival.goodput_mbps`).
+carries at most 8192 bytes including the group name and its length byte), never below the
+per-datagram overhead plus one (31, or 47 authenticated). With an overhead ``h`` of 30 (46
+authenticated, :func:`datagram_overhead`) a frame of ``L`` bytes takes :func:`fragment_count`
+``= ceil(L / (datagram_size - h))`` datagrams and puts :func:`wire_bytes` ``= L + h * count``
+bytes on the wire: the size the profiler records as a configuration's payload, the vehicle
+corrects it with, and the bandwidth estimate counts (:meth:`common.wire.reply.Arrival.goodput_mbps`).
 
 The :class:`Reassembler` takes ``receive(datagram, now)`` and ``poll(now)`` and returns events:
 :class:`FrameComplete` (the frame's bytes, byte-exact, with the arrival times of its first and
@@ -44,7 +50,8 @@ after their latest fragment, or ``max_frame_age`` seconds after their first. Lat
 completed or expired frames are dropped (``late``) as long as the frame is among the last
 ``remember_closed`` frames closed (a bounded memory; older stragglers open a new frame, which
 then expires). So a vehicle must not reuse a sequence number: one that restarts should not start
-again from 0 but from, say, its start time in microseconds.
+again from 0 but from, say, its start time in microseconds. (Against replays by an attacker, this
+memory is not the defence: the cloud's replay window is, :class:`common.wire.auth.ReplayWindow`.)
 """
 
 from __future__ import annotations
@@ -54,11 +61,15 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from enum import StrEnum
 
+from common.wire.auth import TAG_BYTES, DatagramKey
+
 #: The largest datagram of the wire format: ZeroMQ's UDP engine carries at most 8192 bytes per
 #: message including the group name and its length byte (a one-byte group leaves 8190).
 MAX_DATAGRAM_BYTES = 8190
 MAGIC = b"BV"
 VERSION = 1
+#: Flag bit: the datagram ends in a :data:`~common.wire.auth.TAG_BYTES`-byte tag.
+FLAG_MAC = 0x01
 _HEADER = struct.Struct(">2sBBIQIIIH")
 HEADER_BYTES = _HEADER.size  # 30
 #: What one stored fragment costs beyond its payload (a bytes object and a dict slot), charged
@@ -111,28 +122,36 @@ class Datagram:
     index: int
     count: int
     payload: memoryview
+    tagged: bool = False  # FLAG_MAC: a tag follows the payload (checked by the protocol, not here)
 
 
 def _ceil_div(a: int, b: int) -> int:
     return -(-a // b)
 
 
-def check_datagram_size(datagram_size: int) -> int:
-    """``datagram_size`` if the wire format allows it (31 .. 8190 bytes); ``ValueError`` if not."""
-    if not HEADER_BYTES < datagram_size <= MAX_DATAGRAM_BYTES:
+def datagram_overhead(authenticated: bool = False) -> int:
+    """Bytes of a datagram that are not fragment bytes: the header, and the tag if any."""
+    return HEADER_BYTES + (TAG_BYTES if authenticated else 0)
+
+
+def check_datagram_size(datagram_size: int, overhead: int = HEADER_BYTES) -> int:
+    """``datagram_size`` if the wire format allows it (``overhead`` + 1 .. 8190 bytes);
+    ``ValueError`` if not."""
+    if not overhead < datagram_size <= MAX_DATAGRAM_BYTES:
         raise ValueError(
-            f"datagram_size must be in [{HEADER_BYTES + 1}, {MAX_DATAGRAM_BYTES}], "
-            f"got {datagram_size}"
+            f"datagram_size must be in [{overhead + 1}, {MAX_DATAGRAM_BYTES}], got {datagram_size}"
         )
     return datagram_size
 
 
-def fragment_count(frame_len: int, datagram_size: int = DEFAULT_DATAGRAM_BYTES) -> int:
+def fragment_count(
+    frame_len: int, datagram_size: int = DEFAULT_DATAGRAM_BYTES, overhead: int = HEADER_BYTES
+) -> int:
     """Datagrams a frame of ``frame_len`` bytes takes with datagrams of at most
-    ``datagram_size`` bytes: ``ceil(L / (datagram_size - HEADER_BYTES))``."""
+    ``datagram_size`` bytes: ``ceil(L / (datagram_size - overhead))`` (:func:`datagram_overhead`)."""
     if not 1 <= frame_len <= MAX_FRAME_BYTES:
         raise ValueError(f"frame length {frame_len} outside 1..{MAX_FRAME_BYTES}")
-    return _ceil_div(frame_len, check_datagram_size(datagram_size) - HEADER_BYTES)
+    return _ceil_div(frame_len, check_datagram_size(datagram_size, overhead) - overhead)
 
 
 def fragment_size(frame_len: int, count: int) -> int:
@@ -148,7 +167,8 @@ def wire_bytes(frame_len: int, fragments: int, header_bytes: int = HEADER_BYTES)
 
 
 def parse_datagram(data: bytes | bytearray | memoryview) -> Datagram:
-    """Check one datagram completely (it needs no other state); raise :class:`DatagramError`."""
+    """Check one datagram's format completely (it needs no other state, and no key: the tag of a
+    ``FLAG_MAC`` datagram is the protocol's to check); raise :class:`DatagramError`."""
     view = memoryview(data).cast("B")
     size = len(view)
     if size <= HEADER_BYTES:
@@ -160,11 +180,13 @@ def parse_datagram(data: bytes | bytearray | memoryview) -> Datagram:
         raise DatagramError(DropReason.BAD_MAGIC, f"magic {bytes(magic)!r}")
     if version != VERSION:
         raise DatagramError(DropReason.BAD_VERSION, f"version {version}, expected {VERSION}")
-    if flags != 0:
-        raise DatagramError(DropReason.BAD_FLAGS, f"flags {flags:#x}, expected 0")
-    if n != size - HEADER_BYTES:
+    if flags & ~FLAG_MAC:
+        raise DatagramError(DropReason.BAD_FLAGS, f"flags {flags:#x}, expected 0 or {FLAG_MAC}")
+    tagged = flags == FLAG_MAC
+    carried = size - HEADER_BYTES - (TAG_BYTES if tagged else 0)
+    if n != carried:
         raise DatagramError(
-            DropReason.LENGTH_MISMATCH, f"payload length {n}, datagram carries {size - 30}"
+            DropReason.LENGTH_MISMATCH, f"payload length {n}, datagram carries {carried}"
         )
     if count == 0 or count > flen or index >= count:
         raise DatagramError(DropReason.BAD_COUNT, f"index {index}, count {count}, length {flen}")
@@ -175,26 +197,34 @@ def parse_datagram(data: bytes | bytearray | memoryview) -> Datagram:
             DropReason.BAD_FRAGMENT_SIZE,
             f"fragment {index}/{count} of a {flen}-byte frame must carry {expected} bytes, has {n}",
         )
-    return Datagram(vid, seq, flen, index, count, view[HEADER_BYTES:])
+    return Datagram(vid, seq, flen, index, count, view[HEADER_BYTES : HEADER_BYTES + n], tagged)
 
 
 class Fragmenter:
-    """Cuts frames into datagrams of at most ``datagram_size`` bytes."""
+    """Cuts frames into datagrams of at most ``datagram_size`` bytes; with ``key``, each one
+    flagged ``FLAG_MAC`` and signed (the key of this vehicle and direction)."""
 
-    def __init__(self, vehicle_id: int, datagram_size: int = DEFAULT_DATAGRAM_BYTES) -> None:
+    def __init__(
+        self,
+        vehicle_id: int,
+        datagram_size: int = DEFAULT_DATAGRAM_BYTES,
+        key: DatagramKey | None = None,
+    ) -> None:
         if not 0 <= vehicle_id < 1 << 32:
             raise ValueError(f"vehicle_id {vehicle_id} is not a uint32")
         self.vehicle_id = vehicle_id
-        self.datagram_size = check_datagram_size(datagram_size)
-        self.max_payload = datagram_size - HEADER_BYTES
+        self.key = key
+        self.overhead = datagram_overhead(key is not None)
+        self.datagram_size = check_datagram_size(datagram_size, self.overhead)
+        self.max_payload = datagram_size - self.overhead
 
     def count(self, frame_len: int) -> int:
         """Number of datagrams a frame of ``frame_len`` bytes takes (:func:`fragment_count`)."""
-        return fragment_count(frame_len, self.datagram_size)
+        return fragment_count(frame_len, self.datagram_size, self.overhead)
 
     def wire_bytes(self, frame_len: int) -> int:
         """Bytes a frame of ``frame_len`` bytes puts on the wire (:func:`wire_bytes`)."""
-        return wire_bytes(frame_len, self.count(frame_len))
+        return wire_bytes(frame_len, self.count(frame_len), self.overhead)
 
     def fragment(self, frame: bytes | bytearray | memoryview, seq: int) -> list[bytes]:
         """The datagrams of one frame, in index order."""
@@ -211,10 +241,20 @@ class Fragmenter:
         pack = _HEADER.pack
         vid = self.vehicle_id
         last = count - 1
+        if self.key is None:
+            for i in range(count):
+                start = i * p
+                n = p if i < last else flen - start
+                yield pack(MAGIC, VERSION, 0, vid, seq, flen, i, count, n) + view[start : start + n]
+            return
+        sign = self.key.sign
         for i in range(count):
             start = i * p
             n = p if i < last else flen - start
-            yield pack(MAGIC, VERSION, 0, vid, seq, flen, i, count, n) + view[start : start + n]
+            yield sign(
+                pack(MAGIC, VERSION, FLAG_MAC, vid, seq, flen, i, count, n)
+                + view[start : start + n]
+            )
 
 
 @dataclass(frozen=True)
