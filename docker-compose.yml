@@ -1,5 +1,8 @@
 # bevsplit end to end: vehicle -> link shaper -> cloud, each node a container of the same image.
+#   bevsplit keys generate --vehicles 1 --out keys/keys.json     (once: the pre-shared keys)
 #   docker compose up --build        (the vehicle's run lands in ./runs/vehicle)
+# Secure by default: the cloud and the vehicle read ./keys/keys.json (mounted read-only) and
+# authenticate every datagram with it; without the file the cloud stops at start and says so.
 # Every node is configured by its BEVSPLIT_<NODE>_* environment variables (pydantic settings; the
 # names are the CLI flags'). tests/test_compose.py runs these services' commands as local processes
 # with the service names mapped to 127.0.0.1, so this file cannot drift from the code.
@@ -18,6 +21,9 @@ services:
       BEVSPLIT_CLOUD_PUB: tcp://0.0.0.0:47201
       BEVSPLIT_CLOUD_MODEL: nano
       BEVSPLIT_CLOUD_THREADS: "1"
+      BEVSPLIT_CLOUD_HMAC_KEYS: /keys/keys.json
+    volumes:
+      - ./keys:/keys:ro
 
   link:
     <<: *node
@@ -48,5 +54,8 @@ services:
       BEVSPLIT_VEHICLE_DURATION_S: "120"
       BEVSPLIT_VEHICLE_TRACE: /opt/bevsplit/traces/porto-x4.csv
       BEVSPLIT_VEHICLE_OUT: /runs/vehicle
+      BEVSPLIT_VEHICLE_VEHICLE_ID: "1"
+      BEVSPLIT_VEHICLE_HMAC_KEYS: /keys/keys.json
     volumes:
       - ./runs:/runs
+      - ./keys:/keys:ro

@@ -12,6 +12,7 @@ import typer
 
 from bevsplit import bench, offline, run_cli
 from bevsplit.cpm_cli import app as cpm_app
+from bevsplit.keys_cli import app as keys_app
 from bevsplit.profile_cli import app as profile_app
 from cloud.cli import app as cloud_app
 from link.cli import app as link_app
@@ -60,6 +61,7 @@ app.add_typer(offline.trace_app, name="trace")
 app.add_typer(bench.app, name="bench")
 app.add_typer(cpm_app, name="cpm")
 app.add_typer(profile_app, name="profile")
+app.add_typer(keys_app, name="keys")
 app.command("evaluate")(offline.evaluate)
 app.command("demo")(run_cli.demo)
 app.command("report")(run_cli.report)

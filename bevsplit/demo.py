@@ -5,7 +5,9 @@ processes share this machine's two cores), waits for the cloud to answer its sta
 the vehicle for ``duration`` seconds, stops all three, and writes into the run folder:
 ``telemetry.jsonl`` and ``summary.json`` (the vehicle's), ``link.json`` and ``cloud.json`` (the
 other two nodes' exit summaries), ``trace.csv`` (the uplink trace replayed), ``report.json`` and
-``timeline.png`` (``bevsplit report``).
+``timeline.png`` (``bevsplit report``), and ``keys.json``: a fresh key for the vehicle (mode
+0600), which the cloud and the vehicle take with ``--hmac-keys``, so every datagram of the demo is
+authenticated.
 
 Embedded defaults: the nano model with random weights, the shipped nano profile of this CPU,
 synthetic six-camera scenes, and a synthetic uplink trace with the paper's Porto statistics (mean
@@ -27,6 +29,8 @@ from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from common.wire.auth import generate_keys, write_key_file
 
 #: Scale of the Porto trace in the demo: mean 25.8 x 4 = 103 Mbit/s, std 48 Mbit/s.
 DEFAULT_TRACE_SCALE = 4.0
@@ -126,9 +130,22 @@ def prepare_trace(s: DemoSettings) -> Path:
     return dst
 
 
+#: The demo's one vehicle (the vehicle node's default id).
+DEMO_VEHICLE_ID = 1
+
+
+def prepare_keys(s: DemoSettings) -> Path:
+    """A fresh key file for the demo's vehicle in the run folder (replacing an older one)."""
+    s.out.mkdir(parents=True, exist_ok=True)
+    path = s.out / "keys.json"
+    write_key_file(path, generate_keys([DEMO_VEHICLE_ID]), overwrite=True)
+    return path
+
+
 def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
     """Run the three nodes; returns the vehicle's summary with the link's and cloud's attached."""
     trace = prepare_trace(s)
+    keys = prepare_keys(s)
     p_cloud, p_link = free_port(), free_port()
     st_cloud, st_link, pub = free_tcp_port(), free_tcp_port(), free_tcp_port()
     py = ["-m"]
@@ -137,7 +154,8 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
             "cloud",
             [*py, "cloud", "serve", "--listen", f"udp://127.0.0.1:{p_cloud}",
              "--status", f"tcp://127.0.0.1:{st_cloud}", "--pub", f"tcp://127.0.0.1:{pub}",
-             "--model", s.model, "--threads", "1", "--summary", str(s.out / "cloud.json")],
+             "--model", s.model, "--threads", "1", "--summary", str(s.out / "cloud.json"),
+             "--hmac-keys", str(keys)],
             s.out / "cloud.log",
         )  # fmt: skip
         stack.callback(cloud.stop)
@@ -159,7 +177,8 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
                         "--lat-max-ms", str(s.lat_max_ms), "--model", s.model,
                         "--estimator", s.estimator, "--threads", "1", "--seed", str(s.seed),
                         "--out", str(s.out), "--trace", str(trace), "--budget", str(s.budget),
-                        "--trace-t0", repr(trace_t0)]  # fmt: skip
+                        "--trace-t0", repr(trace_t0), "--hmac-keys", str(keys),
+                        "--vehicle-id", str(DEMO_VEHICLE_ID)]  # fmt: skip
         if s.profile:
             vehicle_args += ["--profile", s.profile]
         say(f"running the vehicle for {s.duration_s:g} s (period {s.period_ms:g} ms, "

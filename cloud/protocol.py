@@ -268,7 +268,7 @@ class CloudProtocol:
             vehicle = self._admit(d.vehicle_id, addr, now)
             if vehicle is None:
                 return
-            self._reassemble(vehicle, data, addr, now)
+            self._reassemble(vehicle, d, addr, now)
             self._schedule(now)
         except Exception as exc:  # defence in depth: network input never takes the node down
             log.exception("datagram handling failed")
@@ -453,8 +453,8 @@ class CloudProtocol:
         vehicle.addr = addr
         return vehicle
 
-    def _reassemble(self, vehicle: _Vehicle, data: bytes, addr: Any, now: float) -> None:
-        for ev in vehicle.reassembler.receive(data, now):
+    def _reassemble(self, vehicle: _Vehicle, d: Datagram, addr: Any, now: float) -> None:
+        for ev in vehicle.reassembler.receive_parsed(d, now):
             self._close_message(vehicle.vehicle_id, ev.seq)
             if isinstance(ev, FrameComplete):
                 self._on_message(vehicle, ev, addr, now)

@@ -88,11 +88,18 @@ def test_bench_fragments(tmp_path):
     args = ("--frame-mb", "0.05", "--seconds", "0.05", "--repeats", "1", "--model", "test")
     doc = bench(tmp_path, "fragments", *args)
     rows = doc["rows"]
-    has_columns(rows, "datagram_B", "frames", "datagrams", "Gbit_s", "frag_Gbit_s")
-    assert [r["datagram_B"] for r in rows] == [1200, 8190]
+    has_columns(rows, "datagram_B", "auth", "frames", "datagrams", "Gbit_s", "frag_Gbit_s")
+    assert [(r["datagram_B"], r["auth"]) for r in rows] == [
+        (size, auth) for size in (1200, 1400, 8190) for auth in (False, True)
+    ]
     for r in rows:
         assert r["frames"] >= 1 and positive(r["Gbit_s"]) and positive(r["reasm_Gbit_s"])
-        assert r["datagrams"] == r["frames"] * math.ceil(50_000 / (r["datagram_B"] - 30))
+        overhead = 30 + (16 if r["auth"] else 0)  # header, and the tag when authenticated
+        assert r["datagrams"] == r["frames"] * math.ceil(50_000 / (r["datagram_B"] - overhead))
+    macs = doc["mac_cost"]
+    has_columns(macs, "mac", "datagram_B", "us_per_datagram")
+    assert "used" in macs[0]["mac"] and len(macs) == 6
+    assert all(r["datagram_B"] == 1400 and positive(r["us_per_datagram"]) for r in macs)
     enc = doc["encode_vs_compute"]
     assert len(enc) == 3 * 3 * 2  # precisions x settings x codec threads
     has_columns(enc, "model", "precision", "setting", "encode_ms", "local_ms", "frame_MB")

@@ -1,7 +1,8 @@
 """docker-compose.yml run without an engine: each service's command as a local process.
 
 Service names become 127.0.0.1, 0.0.0.0 binds become 127.0.0.1, the compose ports are remapped to
-free ones, the image's paths to this test's folder, and the model to the small ``test``
+free ones, the image's paths to this test's folder (the mounted key file to one made by
+``bevsplit keys generate``, as the file's header says to), and the model to the small ``test``
 configuration; everything else (commands, variable names, URLs) is the file's own.
 """
 
@@ -46,6 +47,13 @@ def test_compose_declares_the_three_nodes_from_one_image():
         assert svc["build"] == "." and svc["image"] == "bevsplit:latest"
         assert all(k.startswith(f"BEVSPLIT_{name.upper()}_") for k in svc["environment"])
     assert "./runs:/runs" in services["vehicle"]["volumes"]
+    # Secure by default: both ends of the data plane authenticate with the mounted key file.
+    for name, option in (
+        ("cloud", "BEVSPLIT_CLOUD_HMAC_KEYS"),
+        ("vehicle", "BEVSPLIT_VEHICLE_HMAC_KEYS"),
+    ):
+        assert services[name]["environment"][option] == "/keys/keys.json"
+        assert "./keys:/keys:ro" in services[name]["volumes"]
     assert (ROOT / "Dockerfile").is_file()
 
 
@@ -66,6 +74,7 @@ def _localise(services: dict, tmp: Path, trace: Path) -> dict[str, dict[str, str
 
         value = re.sub(r"(udp|tcp)://127\.0\.0\.1:(\d+)", port, value)
         value = value.replace("/opt/bevsplit/traces/porto-x4.csv", str(trace))
+        value = value.replace("/keys/", f"{tmp}/keys/")
         return value.replace("/runs/", f"{tmp}/runs/")
 
     for name, svc in services.items():
@@ -84,10 +93,15 @@ def test_compose_services_run_as_local_processes(tmp_path):
     trace = tmp_path / "trace.csv"
     write_csv(synth_trace(mean_mbps=60, std_mbps=20, duration_s=60, seed=1), trace)
     envs = _localise(services, tmp_path, trace)
+    exe = shutil.which("bevsplit", path=str(Path(sys.executable).parent)) or "bevsplit"
+    keys = tmp_path / "keys" / "keys.json"
+    made = subprocess.run(
+        [exe, "keys", "generate", "--vehicles", "1", "--out", str(keys)], capture_output=True
+    )
+    assert made.returncode == 0, made.stderr
     envs["vehicle"].update(
         BEVSPLIT_VEHICLE_DURATION_S="6", BEVSPLIT_VEHICLE_PERIOD_MS="400", BEVSPLIT_VEHICLE_LAT_MAX_MS="800"
     )  # fmt: skip
-    exe = shutil.which("bevsplit", path=str(Path(sys.executable).parent)) or "bevsplit"
     procs: dict[str, subprocess.Popen] = {}
     logs = {}
     try:
@@ -129,3 +143,8 @@ def test_compose_services_run_as_local_processes(tmp_path):
     lines = [json.loads(x) for x in (out / "telemetry.jsonl").read_text().splitlines()]
     hybrid = [r for r in lines if r["config"] != "onboard" and not r["lost"]]
     assert hybrid and all(r["objects"] is not None for r in hybrid)
+    # Every datagram was authenticated: the cloud refused none for want of a tag or key.
+    cloud_log = (tmp_path / "cloud.log").read_text()
+    assert "WARNING: no --hmac-keys" not in cloud_log
+    vehicle_log = (tmp_path / "vehicle.log").read_text()
+    assert "WARNING" not in vehicle_log

@@ -56,6 +56,7 @@ from common.wire.auth import KeyPair
 from common.wire.fragments import (
     DEFAULT_DATAGRAM_BYTES,
     MAX_FRAME_BYTES,
+    Datagram,
     DatagramError,
     Fragmenter,
     FrameComplete,
@@ -262,40 +263,42 @@ class VehicleProtocol:
         """A datagram from ``addr`` arrived at ``now`` (the checks: the module docstring).
         Never raises."""
         try:
-            if not self._admissible(data, addr, now):
+            d = self._admissible(data, addr, now)
+            if d is None:
                 return
-            for ev in self.reassembler.receive(data, now):
+            for ev in self.reassembler.receive_parsed(d, now):
                 if isinstance(ev, FrameComplete):  # FrameLost: that frame ends by its deadline
                     self._on_message(ev, now)
         except Exception as exc:  # defence in depth: network input never takes the node down
             self._drop(f"internal:{type(exc).__name__}", now)
 
-    def _admissible(self, data: bytes, addr: Any, now: float) -> bool:
-        """Whether a datagram may reach the reassembler: its source, format, vehicle and tag."""
+    def _admissible(self, data: bytes, addr: Any, now: float) -> Datagram | None:
+        """The datagram if it may reach the reassembler (its source, format, vehicle and tag),
+        else None (counted)."""
         peer = self.config.peer
         if peer is not None and addr != peer:
             self._drop(WRONG_SOURCE, now)
-            return False
+            return None
         try:
             d = parse_datagram(data)
         except DatagramError as exc:
             self._drop(f"datagram:{exc.reason.value}", now)
-            return False
+            return None
         if d.vehicle_id != self.config.vehicle_id:
             self._drop(OTHER_VEHICLE, now)
-            return False
+            return None
         down = self._down
         if down is None:
             if d.tagged:
                 self._drop("auth:no_key", now)
-                return False
+                return None
         elif not d.tagged:
             self._drop("auth:no_tag", now)
-            return False
+            return None
         elif not down.verify(data):
             self._drop("auth:bad_tag", now)
-            return False
-        return True
+            return None
+        return d
 
     def _on_message(self, ev: FrameComplete, now: float) -> None:
         vid = self.config.vehicle_id

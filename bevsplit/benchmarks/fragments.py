@@ -1,8 +1,17 @@
 """Benchmark of fragmentation + reassembly, and of the codec's encode time against local compute.
 
-Throughput: one process fragments encoded-frame-sized byte strings into datagrams of 1200 bytes
-and of 8 KiB and feeds them, in order, into a :class:`~common.wire.fragments.Reassembler` (no sockets:
-the sans-IO cores only); datagrams/s and Gbit/s of frame bytes. Target: at least 1 Gbit/s.
+Throughput: one process fragments encoded-frame-sized byte strings into datagrams of 1200, 1400
+and 8190 bytes and feeds them, in order, into a :class:`~common.wire.fragments.Reassembler` (no
+sockets: the sans-IO cores only); datagrams/s and Gbit/s of frame bytes. Each size is measured
+without and with authentication (``auth``: every datagram signed when cut, and its format and tag
+checked before it is reassembled, as the nodes' protocols do: one core does both ends here).
+Target: at least 1 Gbit/s, authenticated too.
+
+MAC cost: microseconds per tag of one 1400-byte datagram for the constructions the standard library
+offers (:mod:`common.wire.auth` says which is used and why): HMAC-SHA256/128 from copied inner and
+outer states (used), through ``hmac.digest`` and through a copied ``hmac.new`` object; keyed
+BLAKE2b-128 (a copied keyed state, and one call); keyed BLAKE2s-128. Rounds are interleaved and
+the best is kept, so that load on a shared machine shows less.
 
 Encode vs compute: a model's (``nano`` by default) local part for split 1 (``run_local``) against the
 codec's encode time for the same frame, per precision, for the default codec (``CodecConfig()``:
@@ -14,6 +23,9 @@ time (column ``encode_below_local``).
 
 from __future__ import annotations
 
+import hashlib
+import hmac
+import math
 import os
 import statistics
 import time
@@ -22,16 +34,21 @@ from pathlib import Path
 from bevsplit.benchmarks.report import emit, machine, write_json
 from common.codec.compression import CompressionConfig
 from common.codec.frame import CodecConfig, FrameEncoder
+from common.wire.auth import TAG_BYTES, DatagramKey, Direction, KeyPair
 from common.wire.fragments import (
+    DEFAULT_DATAGRAM_BYTES,
     MAX_DATAGRAM_BYTES,
     PART_OVERHEAD_BYTES,
     Fragmenter,
     FrameComplete,
     Reassembler,
     ReassemblerConfig,
+    parse_datagram,
 )
 
-DATAGRAM_SIZES = (1200, MAX_DATAGRAM_BYTES)
+DATAGRAM_SIZES = (1200, DEFAULT_DATAGRAM_BYTES, MAX_DATAGRAM_BYTES)
+#: The benchmark's key (any 32 bytes: the cost does not depend on it).
+_KEY = bytes(range(32))
 
 
 def reassembler_config_for(frag: Fragmenter, frame_bytes: int) -> ReassemblerConfig:
@@ -44,10 +61,12 @@ def reassembler_config_for(frag: Fragmenter, frame_bytes: int) -> ReassemblerCon
     return ReassemblerConfig(max_frame_bytes=frame_bytes, max_total_bytes=held)
 
 
-def throughput(frame_bytes: int, datagram_size: int, seconds: float) -> dict:
+def throughput(frame_bytes: int, datagram_size: int, seconds: float, auth: bool = False) -> dict:
     frame = os.urandom(frame_bytes)
-    frag = Fragmenter(1, datagram_size)
+    keys = KeyPair.from_psk(_KEY) if auth else None
+    frag = Fragmenter(1, datagram_size, keys.up if keys is not None else None)
     reasm = Reassembler(reassembler_config_for(frag, frame_bytes))
+    verify = keys.up.verify if keys is not None else None
     frames = datagrams = 0
     t_frag = t_reasm = 0.0
     seq = 0
@@ -58,7 +77,11 @@ def throughput(frame_bytes: int, datagram_size: int, seconds: float) -> dict:
         t1 = time.perf_counter()
         done = None
         for d in dgs:
-            ev = reasm.receive(d, 0.0)
+            # The protocols' verify step (format and tag), then reassembly.
+            parsed = parse_datagram(d)
+            if verify is not None and not (parsed.tagged and verify(d)):
+                raise RuntimeError("a datagram did not verify in the benchmark")
+            ev = reasm.receive_parsed(parsed, 0.0)
             if ev:
                 done = ev[0]
         t2 = time.perf_counter()
@@ -72,6 +95,7 @@ def throughput(frame_bytes: int, datagram_size: int, seconds: float) -> dict:
     total = t_frag + t_reasm
     return {
         "datagram_B": datagram_size,
+        "auth": auth,
         "frame_MB": frame_bytes / 1e6,
         "frames": frames,
         "datagrams": datagrams,
@@ -81,6 +105,72 @@ def throughput(frame_bytes: int, datagram_size: int, seconds: float) -> dict:
         "reasm_Gbit_s": frames * frame_bytes * 8 / t_reasm / 1e9,
         ">=1_Gbit_s": frames * frame_bytes * 8 / total / 1e9 >= 1.0,
     }
+
+
+def _hmac_copy(key: bytes):
+    base = hmac.new(key, digestmod="sha256")
+
+    def tag(msg: bytes) -> bytes:
+        h = base.copy()
+        h.update(msg)
+        return h.digest()[:TAG_BYTES]
+
+    return tag
+
+
+def _blake2b_copy(key: bytes):
+    base = hashlib.blake2b(key=key, digest_size=TAG_BYTES)
+
+    def tag(msg: bytes) -> bytes:
+        h = base.copy()
+        h.update(msg)
+        return h.digest()
+
+    return tag
+
+
+#: name -> tag function of a key (made once per key, as a node would).
+MAC_CONSTRUCTIONS = {
+    "hmac-sha256/128 (states copied, used)": lambda k: (
+        DatagramKey(k, Direction.VEHICLE_TO_CLOUD).tag
+    ),
+    "blake2b-128 keyed (state copied)": _blake2b_copy,
+    "blake2b-128 keyed (one call)": lambda k: (
+        lambda m: hashlib.blake2b(m, key=k, digest_size=TAG_BYTES).digest()
+    ),
+    "hmac-sha256/128 (hmac.digest)": lambda k: lambda m: hmac.digest(k, m, "sha256")[:TAG_BYTES],
+    "hmac-sha256/128 (hmac.new copied)": _hmac_copy,
+    "blake2s-128 keyed": lambda k: (
+        lambda m: hashlib.blake2s(m, key=k, digest_size=TAG_BYTES).digest()
+    ),
+}
+
+
+def mac_cost(seconds: float, datagram_size: int = DEFAULT_DATAGRAM_BYTES) -> list[dict]:
+    """Microseconds per tag of one ``datagram_size``-byte datagram, per construction: the best of
+    five interleaved rounds (of at least 100 tags each) in about ``seconds`` in all."""
+    msg = os.urandom(datagram_size - TAG_BYTES)
+    tags = {name: make(_KEY) for name, make in MAC_CONSTRUCTIONS.items()}
+    best = dict.fromkeys(tags, math.inf)
+    budget = max(seconds / 5 / len(tags), 1e-3)
+    for _ in range(5):
+        for name, tag in tags.items():
+            n = 0
+            start = time.perf_counter()
+            while (elapsed := time.perf_counter() - start) < budget or n < 100:
+                for _ in range(100):
+                    tag(msg)
+                n += 100
+            best[name] = min(best[name], elapsed / n)
+    return [
+        {
+            "mac": name,
+            "datagram_B": datagram_size,
+            "us_per_datagram": t * 1e6,
+            "Gbit_s_one_core": datagram_size * 8 / t / 1e9,
+        }
+        for name, t in best.items()
+    ]
 
 
 ENCODE_SETTINGS: tuple[tuple[str, str], ...] = (
@@ -181,8 +271,14 @@ def run(
     skip_model: bool = False,
     model: str = "nano",
 ) -> list[dict]:
-    rows = [throughput(int(frame_mb * 1e6), size, seconds) for size in DATAGRAM_SIZES]
-    emit("bench fragments: fragment + reassemble in one process", rows, None)
+    rows = [
+        throughput(int(frame_mb * 1e6), size, seconds, auth)
+        for size in DATAGRAM_SIZES
+        for auth in (False, True)
+    ]
+    emit("bench fragments: fragment + reassemble in one process (auth: sign + verify)", rows, None)
+    macs = mac_cost(seconds)
+    emit(f"bench fragments: MAC cost per {DEFAULT_DATAGRAM_BYTES}-byte datagram", macs, None)
     enc_rows = [] if skip_model else encode_vs_compute(repeats, model_name=model)
     if enc_rows:
         compact = [
@@ -215,6 +311,7 @@ def run(
             "benchmark": "bench fragments",
             "machine": machine(),
             "rows": rows,
+            "mac_cost": macs,
             "encode_vs_compute": enc_rows,
             "encode_settings": dict(ENCODE_SETTINGS),
         }

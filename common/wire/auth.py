@@ -2,29 +2,34 @@
 
 **The MAC.** With a pre-shared key every datagram of the wire format (:mod:`common.wire.fragments`:
 frame and probe fragments from the vehicle, reply and pong fragments from the cloud) ends in a
-:data:`TAG_BYTES`-byte tag over its header and payload: keyed BLAKE2b with a 16-byte digest
-(``hashlib.blake2b(header + payload, key=k, digest_size=16)``). Why this construction, measured on
-this project's machine (2 shared cores, Python 3.11, 1400-byte datagrams, microseconds per MAC;
-``bevsplit bench fragments`` prints the figures again):
+:data:`TAG_BYTES`-byte tag over its header and payload: HMAC-SHA256 (RFC 2104) truncated to its
+first 128 bits, computed from the key's inner and outer SHA-256 states, which are made once per
+key and copied per datagram. Why this construction, measured on this project's machine (2 shared
+cores with SHA extensions, Python 3.11, OpenSSL's SHA-256, a 1400-byte datagram, microseconds per
+tag, best of 15 interleaved rounds; ``bevsplit bench fragments`` prints them again):
 
-==============================================  ===========
-keyed BLAKE2b-128, one call                      ~2.0
-HMAC-SHA256 (``hmac.digest``) truncated to 16    ~2.4
-HMAC-SHA256, a keyed object copied per datagram  ~2.1
-keyed BLAKE2s-128                                ~3.0
-==============================================  ===========
+=================================================  =====
+HMAC-SHA256/128, inner/outer states copied (used)   1.57
+keyed BLAKE2b-128, a keyed state copied             1.81
+keyed BLAKE2b-128, one call                         1.96
+HMAC-SHA256/128, ``hmac.new(...).copy()``           2.10
+HMAC-SHA256/128, ``hmac.digest`` (one call)         2.41
+keyed BLAKE2s-128                                   ~3.0
+(plain SHA-256 of the same bytes, no key)           1.15
+=================================================  =====
 
-Keyed BLAKE2b is a MAC by design (the key is absorbed as the first block, no nested hash as in
-HMAC), so one C call per datagram does it, with no per-call key set-up in Python; it is the
-fastest of what the standard library offers at this size and leaves fragment + reassembly well
-above 1 Gbit/s. A 16-byte tag (128 bits) is beyond forgery by guessing; a longer one only costs
-wire bytes. Poly1305 or AES-GMAC would be faster per byte but are not in the standard library.
-Tags are compared with :func:`hmac.compare_digest`.
+SHA-256 runs on the CPU's SHA instructions through OpenSSL, so the HMAC costs one SHA-256 of the
+datagram plus two state copies and one 32-byte block, less than BLAKE2b in software; ``hmac.digest``
+and ``hmac.new`` lose that lead to their per-call key set-up and Python wrapper. (Without SHA
+instructions keyed BLAKE2b would be the faster; the benchmark shows both.) 128 bits of tag are
+beyond forgery by guessing (RFC 2104 allows truncation to half the hash); more would only cost wire
+bytes. Poly1305 or AES-GMAC are faster per byte but not in the standard library. Tags are compared
+with :func:`hmac.compare_digest`.
 
 **Keys and directions.** A vehicle's pre-shared key (at least :data:`MIN_KEY_BYTES`; ``bevsplit
 keys generate`` makes 32 random bytes) is never used as the datagram key itself: each direction has
-its own key derived from it, ``BLAKE2b-256(psk, person=label)`` with the labels ``bevsplit dgm
-v2c`` (vehicle to cloud) and ``bevsplit dgm c2v`` (cloud to vehicle) (:class:`Direction`). So a
+its own key derived from it, ``HMAC-SHA256(psk, label)`` with the labels ``bevsplit datagram v2c``
+(vehicle to cloud) and ``bevsplit datagram c2v`` (cloud to vehicle) (:class:`Direction`). So a
 reply captured on the downlink cannot be reflected to the cloud as a frame (or a frame back to a
 vehicle as a reply), and the datagram MAC and the frame's end-to-end HMAC-SHA256
 (:mod:`common.codec.frame`, which keeps the raw key) never share a key.
@@ -69,35 +74,54 @@ class Direction(StrEnum):
 
     @property
     def label(self) -> bytes:
-        return f"bevsplit dgm {self.value}".encode()  # 16 bytes: BLAKE2b's personalisation size
+        return f"bevsplit datagram {self.value}".encode()
+
+
+_BLOCK = 64  # SHA-256's block size (RFC 2104's B)
 
 
 class DatagramKey:
-    """The MAC key of one vehicle in one direction: signs and verifies whole datagrams."""
+    """The MAC key of one vehicle in one direction: signs and verifies whole datagrams
+    (HMAC-SHA256/128 from precomputed inner and outer states: see the module docstring)."""
 
-    __slots__ = ("_key", "direction")
+    __slots__ = ("_inner", "_outer", "direction")
 
     def __init__(self, psk: bytes, direction: Direction) -> None:
         if len(psk) < MIN_KEY_BYTES:
             raise ValueError(f"a key must be at least {MIN_KEY_BYTES} bytes, got {len(psk)}")
         self.direction = direction
-        self._key = hashlib.blake2b(psk, digest_size=32, person=direction.label).digest()
+        key = hmac.digest(psk, direction.label, "sha256").ljust(_BLOCK, b"\0")  # 32 < 64 bytes
+        self._inner = hashlib.sha256(bytes(b ^ 0x36 for b in key))
+        self._outer = hashlib.sha256(bytes(b ^ 0x5C for b in key))
 
-    def tag(self, body: bytes | bytearray | memoryview) -> bytes:
-        """The tag of ``body`` (a datagram's header and payload)."""
-        return hashlib.blake2b(body, key=self._key, digest_size=TAG_BYTES).digest()
+    def tag(self, *parts: bytes | bytearray | memoryview) -> bytes:
+        """The tag of the concatenation of ``parts`` (a datagram's header and payload)."""
+        inner = self._inner.copy()
+        for p in parts:
+            inner.update(p)
+        outer = self._outer.copy()
+        outer.update(inner.digest())
+        return outer.digest()[:TAG_BYTES]
 
-    def sign(self, body: bytes) -> bytes:
-        """``body`` with its tag appended."""
-        return body + hashlib.blake2b(body, key=self._key, digest_size=TAG_BYTES).digest()
+    def sign(self, header: bytes, payload: bytes | memoryview = b"") -> bytes:
+        """``header + payload`` with its tag appended."""
+        inner = self._inner.copy()
+        inner.update(header)
+        inner.update(payload)
+        outer = self._outer.copy()
+        outer.update(inner.digest())
+        return b"".join((header, payload, outer.digest()[:TAG_BYTES]))
 
     def verify(self, datagram: bytes | bytearray | memoryview) -> bool:
         """Whether ``datagram`` ends in the tag of what comes before it."""
-        view = memoryview(datagram)
-        if len(view) < TAG_BYTES:
+        if len(datagram) < TAG_BYTES:
             return False
-        body, tag = view[:-TAG_BYTES], view[-TAG_BYTES:]
-        return hmac.compare_digest(self.tag(body), tag)
+        view = memoryview(datagram)
+        inner = self._inner.copy()
+        inner.update(view[:-TAG_BYTES])
+        outer = self._outer.copy()
+        outer.update(inner.digest())
+        return hmac.compare_digest(outer.digest()[:TAG_BYTES], view[-TAG_BYTES:])
 
     def __repr__(self) -> str:  # never the key
         return f"DatagramKey({self.direction.value})"

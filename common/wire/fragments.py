@@ -15,7 +15,7 @@ fragment's bytes and, when authenticated, a 16-byte tag. All integers are big-en
     24      4     fragment count c (uint32, 1 <= c <= L)
     28      2     payload length n (uint16): fragment bytes after the header
     30      n     fragment bytes
-    30+n    16    tag (FLAG_MAC only): keyed BLAKE2b-128 over bytes 0 .. 30+n with the key of the
+    30+n    16    tag (FLAG_MAC only): HMAC-SHA256/128 over bytes 0 .. 30+n with the key of the
                   vehicle and the direction (:mod:`common.wire.auth`)
 
 A datagram is so ``30 + n`` bytes, or ``30 + n + 16`` with ``FLAG_MAC``. Fragments are of equal
@@ -60,6 +60,7 @@ import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from enum import StrEnum
+from typing import NamedTuple
 
 from common.wire.auth import TAG_BYTES, DatagramKey
 
@@ -112,9 +113,9 @@ class LossReason(StrEnum):
     EVICTED_BYTES = "evicted_bytes"  # too many bytes in flight
 
 
-@dataclass(frozen=True)
-class Datagram:
-    """A parsed datagram (``payload`` is a view into the received bytes)."""
+class Datagram(NamedTuple):
+    """A parsed datagram (``payload`` is a view into the received bytes). A named tuple, not a
+    frozen dataclass: it is made for every datagram, and this costs half as much."""
 
     vehicle_id: int
     seq: int
@@ -252,8 +253,7 @@ class Fragmenter:
             start = i * p
             n = p if i < last else flen - start
             yield sign(
-                pack(MAGIC, VERSION, FLAG_MAC, vid, seq, flen, i, count, n)
-                + view[start : start + n]
+                pack(MAGIC, VERSION, FLAG_MAC, vid, seq, flen, i, count, n), view[start : start + n]
             )
 
 
@@ -391,13 +391,19 @@ class Reassembler:
     # -- the API -------------------------------------------------------------------------------
     def receive(self, datagram: bytes | bytearray | memoryview, now: float) -> list[Event]:
         """Take one datagram; return the frames it completed or forced out (usually [] or one)."""
-        stats = self.stats
-        stats.datagrams += 1
         try:
             d = parse_datagram(datagram)
         except DatagramError as exc:
+            self.stats.datagrams += 1
             self._drop(exc.reason)
             return []
+        return self.receive_parsed(d, now)
+
+    def receive_parsed(self, d: Datagram, now: float) -> list[Event]:
+        """:meth:`receive` of a datagram already parsed (:func:`parse_datagram`), for a caller
+        that parsed it to check it first (a node's protocol: its tag)."""
+        stats = self.stats
+        stats.datagrams += 1
         cfg = self.config
         key = (d.vehicle_id, d.seq)
         events: list[Event] = []
