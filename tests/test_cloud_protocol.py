@@ -3,6 +3,7 @@ datagrams, events and deadlines out (the live scenarios, with injected time)."""
 
 from __future__ import annotations
 
+import itertools
 import math
 import struct
 import subprocess
@@ -522,3 +523,213 @@ def test_a_forgotten_vehicles_waiting_frames_are_answered_stale():
     p.frame_computed(busy.ticket, result(1, 0), 0.7)  # a forgotten vehicle's frame is answered
     ((reply, dest),) = replies(p, 0.7)
     assert reply.ok and dest == A and computes(p) == []
+
+
+# ------------------------------------------------------------- authentication, replay, lockouts
+
+EVIL = ("198.51.100.66", 6666)  # the attacker's address
+
+
+def keyed(**kw) -> CloudProtocol:
+    return CloudProtocol(CloudProtocolConfig(keys=KEYS, **kw))
+
+
+def forgeries(vid: int, seq: int, now_key: bytes | None = None) -> list[bytes]:
+    """Datagrams claiming vehicle ``vid``, message ``seq``, that no holder of its key sent:
+    unsigned; signed with another key; a tag cut or flipped; a reply of the cloud (signed with
+    the vehicle's downlink key) reflected back; first fragments of a huge frame."""
+    msg = frame(vid, 3000)
+    other = bytes(32)
+    out = datagrams(vid, seq, msg)  # unsigned
+    out += datagrams(vid, seq, msg, key=other)
+    good = datagrams(vid, seq, msg, key=KEYS[vid])
+    out += [d[:-1] + bytes([d[-1] ^ 1]) for d in good]
+    out += [d[:30] + bytes([d[30] ^ 1]) + d[31:] for d in good]  # payload changed
+    down = KeyPair.from_psk(KEYS[vid]).down
+    out += Fragmenter(vid, 1400, down).fragment(msg, seq)  # reflected direction
+    huge = struct.pack(">2sBBIQIIIH", b"BV", 1, 1, vid, seq, 1 << 30, 0, 1 << 20, 1024)
+    out.append(huge + bytes(1024) + bytes(16))  # a huge frame's first fragment, bad tag
+    return out
+
+
+def serve_one(p: CloudProtocol, vid: int, seq: int, now: float, addr=A, **kw):
+    """Vehicle ``vid`` sends a signed frame; returns its ComputeFrame (or None)."""
+    send(p, vid, seq, frame(vid), addr, now, key=KEYS[vid], **kw)
+    jobs = computes(p)
+    return jobs[0] if jobs else None
+
+
+def test_spoofed_datagrams_for_a_keyed_vehicle_change_nothing_it_sees():
+    """The issue's finding 3: with keys, forged datagrams for vehicle 5 (on its current and next
+    sequence numbers, from the attacker's address) reach no state: its frames are all computed
+    and answered at its own address, nothing forged is computed or published, no reply goes to
+    the attacker, its queue and reassembler see only its own datagrams."""
+    p = keyed(queue_depth=1)
+    delivered = []
+    real_datagrams = 0
+    for k in range(20):
+        seq, now = 1000 + k, 1.0 + 0.1 * k
+        for d in forgeries(5, seq) + forgeries(5, seq + 1) + forgeries(5, seq + 50):
+            p.receive_datagram(d, EVIL, now)
+        real_datagrams += send(p, 5, seq, frame(5), A, now, key=KEYS[5], gap=0.001)
+        for d in forgeries(5, seq + 1):  # junk on its next sequence number, after it
+            p.receive_datagram(d, EVIL, now + 0.01)
+        jobs = [e for e in events(p) if isinstance(e, ComputeFrame)]
+        assert [(j.vehicle_id, j.seq) for j in jobs] == [(5, seq)]  # only the real frame
+        assert p.status_report(now)["queued"] == 0
+        p.frame_computed(jobs[0].ticket, result(5, seq), now + 0.05)
+        for reply, dest in replies(p, now + 0.05, KEYS):
+            assert dest == A  # never the attacker
+            delivered.append((reply.seq, reply.status))
+        assert all(not isinstance(e, ComputeFrame) for e in events(p))
+    assert delivered == [(1000 + k, ReplyStatus.OK) for k in range(20)]
+    st = p.status_report(3.0)
+    v = st["vehicles"]["5"]
+    assert v["processed"] == 20 and v["errors"] == {}
+    assert v["reassembly"]["datagrams"] == real_datagrams and v["reassembly"]["lost"] == {}
+    assert set(st["drops"]) == {"auth:no_tag", "auth:bad_tag"}
+    # Only the idle deadline is left, from its last real datagram: forgeries refresh nothing.
+    assert p.get_timer() == pytest.approx(2.9 + 0.002 + 60.0)
+
+
+def test_a_captured_signed_frame_replayed_after_any_amount_of_junk_is_refused():
+    p = keyed()
+    captured = datagrams(5, 77, frame(5), key=KEYS[5])
+    for d in captured:
+        p.receive_datagram(d, A, 1.0)
+    (job,) = computes(p)
+    p.frame_computed(job.ticket, result(5, 77), 1.1)
+    replies(p, 1.1, KEYS)
+    for i in range(5000):  # junk on every sequence number around it cannot flush the window
+        p.receive_datagram(datagrams(5, 70 + i % 100, b"junk" * 10)[0], EVIL, 1.2)
+    for d in captured + captured[:1]:  # the whole frame again, and any one datagram of it
+        p.receive_datagram(d, EVIL, 2.0)
+    assert computes(p) == [] and p.datagrams_to_send(2.0) == []
+    assert p.drops["replay:closed"] == len(captured) + 1 and p.drops["auth:no_tag"] == 5000
+    # Also after the vehicle has sent more than a window of messages since: too old.
+    p2 = keyed(replay_window=4)
+    for d in captured:
+        p2.receive_datagram(d, A, 1.0)
+    for seq in range(78, 83):
+        probe(p2, 5, seq, A, 1.5, key=KEYS[5])
+    events(p2)
+    p2.datagrams_to_send(1.5)
+    p2.receive_datagram(captured[0], EVIL, 2.0)
+    assert p2.drops == {"replay:old": 1} and computes(p2) == []
+
+
+def test_a_message_in_flight_passes_the_window_and_its_replayed_datagrams_are_duplicates():
+    p = keyed()
+    dgrams = datagrams(5, 10, frame(5, 5000), key=KEYS[5])  # 4 datagrams
+    p.receive_datagram(dgrams[0], A, 1.0)
+    p.receive_datagram(dgrams[0], EVIL, 1.01)  # replayed while in flight: a duplicate, nothing more
+    probe(p, 5, 11, A, 1.02, key=KEYS[5])  # a newer message meanwhile
+    for d in dgrams[1:]:
+        p.receive_datagram(d, A, 1.03)
+    (job,) = computes(p)
+    assert job.seq == 10 and job.fragments == 4
+    st = p.status_report(1.03)
+    assert st["vehicles"]["5"]["reassembly"]["drops"] == {"duplicate": 1} and st["drops"] == {}
+
+
+def test_the_window_outlives_the_slot_and_a_restarted_vehicle_starts_above_it():
+    p = keyed(vehicle_idle_s=1.0)
+    captured = datagrams(5, 500, frame(5), key=KEYS[5])
+    for d in captured[:2]:  # the frame is in flight when the vehicle falls silent
+        p.receive_datagram(d, A, 0.0)
+    p.handle_timer(5.0)
+    assert p.vehicle_ids == set() and VehicleForgotten(5, "idle") in events(p)
+    for d in captured:  # all of it replayed later: its frame was closed when forgotten
+        p.receive_datagram(d, EVIL, 6.0)
+    assert p.vehicle_ids == set() and p.drops == {"replay:closed": len(captured)}
+    # The vehicle restarts: its sequence numbers start at its start time in microseconds.
+    restart = int(7.0 * 1e6)
+    assert serve_one(p, 5, restart, 7.0) is not None and p.vehicle_ids == {5}
+
+
+def test_with_keys_spoofed_ids_cannot_take_slots():
+    p = keyed(max_vehicles=2)
+    for vid in range(1000):  # unknown ids, and the known ones without their keys
+        for d in datagrams(vid, 1, encode_probe(Probe(vid, 1, 0.0)), key=bytes(32)):
+            p.receive_datagram(d, EVIL, 1.0)
+    assert p.vehicle_ids == set() and p.get_timer() is None and events(p) == []
+    assert p.drops == {"unknown_vehicle": 998, "auth:bad_tag": 2}
+    assert serve_one(p, 5, 1, 2.0) is not None and serve_one(p, 7, 1, 2.0) is None  # one slot
+    assert p.vehicle_ids == {5, 7}
+
+
+def test_without_keys_a_new_and_a_restarted_vehicle_are_served_while_spoofed_ids_flood():
+    """The issue's finding 4: one datagram per spoofed id used to hold a slot for a minute.
+    Now the least recently active vehicle gives its slot up: vehicles that keep sending keep
+    theirs, and a newcomer always gets one."""
+    p = CloudProtocol(CloudProtocolConfig(max_vehicles=16, queue_depth=4))
+    spoof = itertools.count(10_000)
+    now = 0.0
+
+    def flood(n: int) -> None:
+        for _ in range(n):
+            vid = next(spoof)
+            p.receive_datagram(datagrams(vid, 1, encode_probe(Probe(vid, 1, 0.0)))[0], EVIL, now)
+
+    flood(16)  # the table is full of spoofed ids
+    served = {1: 0, 2: 0}
+    first_seq = {1: 0, 2: 0}
+    for k in range(30):
+        now = 1.0 + 0.1 * k
+        if k == 15:
+            first_seq[1] = 10**12  # vehicle 1 restarts: new sequence numbers
+        for vid in (1, 2) if k >= 5 else (1,):  # vehicle 2 is new, from the sixth cycle
+            msg = frame(vid, 3000)
+            for d in datagrams(vid, first_seq[vid] + k, msg):
+                flood(6)  # spoofed ids between every two of its datagrams
+                p.receive_datagram(d, A if vid == 1 else B, now)
+        for job in computes(p):
+            p.frame_computed(job.ticket, result(job.vehicle_id, job.seq), now)
+            served[job.vehicle_id] += 1
+        for job in computes(p):
+            p.frame_computed(job.ticket, result(job.vehicle_id, job.seq), now)
+            served[job.vehicle_id] += 1
+    assert served == {1: 30, 2: 25}
+    assert "too_many_vehicles" not in p.drops and len(p.vehicle_ids) == 16
+    assert p.status_report(now)["forgotten_vehicles"] > 100  # the spoofed ones, evicted
+
+
+def test_replies_and_pongs_are_signed_with_the_vehicles_downlink_key():
+    p = keyed()
+    probe(p, 7, 1, A, 1.0, key=KEYS[7])
+    send(p, 7, 2, frame(7), A, 1.0, key=KEYS[7])
+    (job,) = computes(p)
+    p.frame_computed(job.ticket, result(7, 2), 1.1)
+    out = p.datagrams_to_send(1.1)
+    down, up = KeyPair.from_psk(KEYS[7]).down, KeyPair.from_psk(KEYS[7]).up
+    assert len(out) == 2 and all(down.verify(d) and not up.verify(d) for d, _ in out)
+
+
+def test_without_keys_tagged_datagrams_are_refused_and_with_keys_untagged_ones():
+    p = CloudProtocol()
+    send(p, 5, 1, frame(5), A, 1.0, key=KEYS[5])
+    assert p.drops == {"auth:no_key": 3} and p.vehicle_ids == set()
+    p = keyed()
+    send(p, 5, 1, frame(5), A, 1.0)
+    assert p.drops == {"auth:no_tag": 3} and p.vehicle_ids == set()
+    with pytest.raises(ValueError):  # no room for a tag
+        CloudProtocolConfig(keys=KEYS, datagram_size=46)
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(stream=datagram_streams(), steps=st.lists(st.floats(0.0, 0.2), min_size=1, max_size=30))
+def test_fuzz_keyed_network_input_never_raises_and_forged_input_touches_no_state(stream, steps):
+    """The fuzz stream (unsigned, as an attacker without keys sends it) against a keyed
+    protocol: nothing raises, nothing is admitted, queued or answered."""
+    p = CloudProtocol(
+        CloudProtocolConfig(
+            keys={vid: bytes([vid + 1]) * 16 for vid in range(6)}, max_vehicles=3,
+            datagram_size=300, reassembly=FUZZ_REASSEMBLY,
+        )
+    )  # fmt: skip
+    now = 0.0
+    for i, data in enumerate(stream):
+        now += steps[i % len(steps)]
+        p.receive_datagram(data, EVIL, now)
+    assert p.vehicle_ids == set() and events(p) == [] and p.datagrams_to_send(now) == []
+    assert not any(k.startswith("internal") for k in p.drops), p.drops
