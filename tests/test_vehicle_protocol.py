@@ -23,7 +23,14 @@ from hypothesis import strategies as st
 
 from common.adaptation.bandwidth import make_estimator
 from common.adaptation.profile import parse_profile
-from common.wire.fragments import HEADER_BYTES, Fragmenter, FrameComplete, Reassembler
+from common.wire.auth import TAG_BYTES, KeyPair
+from common.wire.fragments import (
+    HEADER_BYTES,
+    Fragmenter,
+    FrameComplete,
+    Reassembler,
+    parse_datagram,
+)
 from common.wire.reply import (
     MAX_REPLY_BYTES,
     REPLY_MAGIC,
@@ -43,6 +50,9 @@ A, B = "split=3,fp32", "split=5,fp8"
 # Frame bytes of the two configurations; the profile's payload bits are about these.
 SIZES = {3: 200_000, 5: 22_000}
 VID = 1
+KEY = bytes(range(100, 132))
+CLOUD_ADDR = ("cloud", 5000)  # where the harness's replies come from
+EVIL = ("198.51.100.66", 6666)
 
 
 def _cfg(split, precision, acc, bits):
@@ -75,7 +85,7 @@ PROFILE = parse_profile(
 def protocol(
     mode="static", split=5, precision="fp8", *, period=0.1, lat_max_ms=300.0, prior=50.0,
     send_rate_mbps=500.0, frames=None, duration_s=None, fallback_after=5, linger_s=None,
-    correction_alpha=0.0, max_backoff=64, vehicle_id=VID,
+    correction_alpha=0.0, max_backoff=64, vehicle_id=VID, key=None, peer=None,
 ) -> VehicleProtocol:  # fmt: skip
     ctl = ControllerConfig(
         period_s=period, lat_max_ms=lat_max_ms, mode=mode, split=split, precision=precision,
@@ -84,7 +94,7 @@ def protocol(
     )  # fmt: skip
     cfg = VehicleProtocolConfig(
         vehicle_id=vehicle_id, controller=ctl, send_rate_mbps=send_rate_mbps, first_seq=1000,
-        frames=frames, duration_s=duration_s,
+        frames=frames, duration_s=duration_s, key=key, peer=peer,
     )  # fmt: skip
     return VehicleProtocol(cfg, PROFILE, make_estimator("last", prior=prior))
 
@@ -109,7 +119,8 @@ class Cloud:
     a pong; ``alive`` false drops everything; ``incomplete(frame_len)`` true answers a frame with
     status INCOMPLETE (as the cloud does for a frame it gave up)."""
 
-    def __init__(self, cloud_ms: float = 20.0, down_delay_s: float = 0.005):
+    def __init__(self, cloud_ms: float = 20.0, down_delay_s: float = 0.005, key=None):
+        self.keys = KeyPair.from_psk(key) if key is not None else None
         self.reassembler = Reassembler()
         self.cloud_ms = cloud_ms
         self.down_delay_s = down_delay_s
@@ -122,6 +133,8 @@ class Cloud:
         """Datagrams to the vehicle, with the time each arrives there."""
         if not self.alive:
             return []
+        if self.keys is not None:  # the vehicle signs every datagram with its uplink key
+            assert self.keys.up.verify(dgram) and not self.keys.down.verify(dgram)
         out = []
         for ev in self.reassembler.receive(dgram, now):
             if not isinstance(ev, FrameComplete):
@@ -143,7 +156,8 @@ class Cloud:
                     {"head": self.cloud_ms} if ok else {}, 0.0, sent,
                 )  # fmt: skip
             at = reply.sent + self.down_delay_s
-            for d in Fragmenter(ev.vehicle_id, 1400).fragment(encode_reply(reply), ev.seq):
+            down = self.keys.down if self.keys is not None else None
+            for d in Fragmenter(ev.vehicle_id, 1400, down).fragment(encode_reply(reply), ev.seq):
                 out.append((at, d))
         return out
 
@@ -198,7 +212,7 @@ class Harness:
             for at, d in self.cloud.receive(payload, now):
                 self.at(at, "to_vehicle", d)
         elif what == "to_vehicle":
-            p.receive_datagram(payload, ("cloud", 5000), now)
+            p.receive_datagram(payload, CLOUD_ADDR, now)
         elif what == "computed":
             ev: ComputeFrame = payload
             if ev.onboard:
@@ -250,7 +264,8 @@ def wire_bytes(n: int) -> int:
 
 
 def harness(proto=None, mbps=100.0, cloud_ms=20.0, compute_s=0.01, **kw) -> Harness:
-    return Harness(proto or protocol(**kw), Link(mbps), Cloud(cloud_ms), compute_s)
+    cloud = Cloud(cloud_ms, key=kw.get("key"))
+    return Harness(proto or protocol(**kw), Link(mbps), cloud, compute_s)
 
 
 # ------------------------------------------------------------------------------- deadlines
@@ -460,10 +475,12 @@ def hostile_replies(draw, seqs: list[int]) -> Reply:
     max_examples=120, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow]
 )
 @given(data=st.data())
-def test_nothing_from_the_network_raises(data):
+@pytest.mark.parametrize("key", [None, KEY], ids=["no_key", "key"])
+def test_nothing_from_the_network_raises(key, data):
     """Replies with hostile values for frames in flight, and raw bytes: never an exception,
-    every frame still ends exactly once, the reply reassembly stays within its bounds."""
-    h = harness(fallback_after=2, duration_s=0.5, mbps=1000.0)
+    every frame still ends exactly once, the reply reassembly stays within its bounds. With a
+    key, hostile replies come signed (a cloud that holds the key) or not (anyone else)."""
+    h = harness(fallback_after=2, duration_s=0.5, mbps=1000.0, key=key, peer=CLOUD_ADDR)
     h.cloud.alive = False
     h.run(0.25)
     p = h.p
@@ -475,10 +492,13 @@ def test_nothing_from_the_network_raises(data):
         if data.draw(st.booleans()):
             vid = data.draw(_mostly(VID, st.just(2)))
             msg = encode_reply(data.draw(hostile_replies(seqs)))
-            for d in Fragmenter(vid, 1400).fragment(msg, next(fragment_seq)):
-                p.receive_datagram(d, None, t)
+            sign = key is not None and data.draw(st.booleans())
+            down = KeyPair.from_psk(key).down if sign else None
+            src = data.draw(_mostly(CLOUD_ADDR, st.just(EVIL)))
+            for d in Fragmenter(vid, 1400, down).fragment(msg, next(fragment_seq)):
+                p.receive_datagram(d, src, t)
         else:
-            p.receive_datagram(data.draw(st.binary(max_size=9000)), None, t)
+            p.receive_datagram(data.draw(st.binary(max_size=9000)), CLOUD_ADDR, t)
         assert p.reassembler.bytes_in_flight <= p.reassembler.config.max_total_bytes
     h.now = t
     h.run(t + 1.0)
@@ -670,3 +690,115 @@ def test_config_refuses_what_the_protocol_cannot_run():
                 {"first_seq": 1 << 63}):  # fmt: skip
         with pytest.raises(ValueError, match=next(iter(bad))):
             VehicleProtocolConfig(**{"vehicle_id": VID, "controller": ctl, **bad})
+
+
+# ------------------------------------------------------------------------- authentication
+
+
+def signed_reply(reply: Reply, key: bytes = KEY, seq: int | None = None) -> list[bytes]:
+    down = KeyPair.from_psk(key).down
+    return Fragmenter(reply.vehicle_id, 1400, down).fragment(
+        encode_reply(reply), reply.seq if seq is None else seq
+    )
+
+
+def test_with_a_key_every_datagram_is_signed_and_frames_are_delivered_as_without():
+    h = harness(frames=5, key=KEY, peer=CLOUD_ADDR)
+    h.run(3.0)
+    up = KeyPair.from_psk(KEY).up
+    assert h.sent and all(parse_datagram(d).tagged and up.verify(d) for _, d in h.sent)
+    assert len(h.results) == 5 and not any(r.lost or r.violation for r in h.results)
+    h.check_one_end_per_frame()
+    (r, *_) = h.results
+    # The tag is counted as the wire carries it: the estimate is still the link's rate.
+    overhead = HEADER_BYTES + TAG_BYTES
+    assert r.fragments == -(-SIZES[5] // (1400 - overhead))
+    assert r.bw_sample_mbps == pytest.approx(100.0)
+    assert h.p.stats.bad_replies == {}
+
+
+def _in_flight(**kw) -> tuple[Harness, ComputeFrame]:
+    h = harness(frames=1, **kw)
+    h.hold_compute = True
+    h.run(0.001)
+    (ev,) = h.of(ComputeFrame)
+    h.p.frame_encoded(ev.seq, bytes(SIZES[5]), {}, 0.01)
+    assert h.p.datagrams_to_send(0.01)
+    return h, ev
+
+
+def test_with_a_key_forged_replies_are_dropped_before_reassembly():
+    """The issue's finding 1 and 3, at the vehicle: replies that are not the cloud's own reach
+    nothing (not the reassembler, not the controller), whatever they say."""
+    h, ev = _in_flight(key=KEY, peer=CLOUD_ADDR)
+    p = h.p
+    forged = Reply(
+        "frame", VID, ev.seq, objects=9, arrival=Arrival(0.01, 0.0100001, SIZES[5], 17), sent=0.03
+    )
+    msg = encode_reply(forged)
+    cases = {
+        "auth:no_tag": Fragmenter(VID, 1400).fragment(msg, ev.seq),
+        "auth:bad_tag": signed_reply(forged, key=bytes(32))  # another key
+        + Fragmenter(VID, 1400, KeyPair.from_psk(KEY).up).fragment(msg, ev.seq),  # reflected
+    }
+    for dgrams in cases.values():
+        for d in dgrams:
+            p.receive_datagram(d, CLOUD_ADDR, 0.04)
+    for d in signed_reply(forged):  # even signed, from another address than the peer
+        p.receive_datagram(d, EVIL, 0.04)
+    assert p.stats.bad_replies == {"auth:no_tag": 1, "auth:bad_tag": 2, "wrong_source": 1}
+    assert p.reassembler.stats.datagrams == 0 and p.controller.stats.replies == 0
+    assert p.controller.waiting == 1 and not [
+        e for e in drain_events(p) if isinstance(e, FrameEnded)
+    ]
+    # The cloud's own reply still ends the frame.
+    ok = Reply(
+        "frame", VID, ev.seq, objects=4, arrival=Arrival(0.01, 0.02, SIZES[5], 17), sent=0.03
+    )
+    for d in signed_reply(ok):
+        p.receive_datagram(d, CLOUD_ADDR, 0.05)
+    (end,) = [e for e in drain_events(p) if isinstance(e, FrameEnded)]
+    assert end.result.objects == 4 and not end.result.lost
+
+
+def test_a_replayed_reply_of_the_cloud_is_refused():
+    h, ev = _in_flight(key=KEY, peer=CLOUD_ADDR)
+    p = h.p
+    ok = Reply(
+        "frame", VID, ev.seq, objects=4, arrival=Arrival(0.01, 0.02, SIZES[5], 17), sent=0.03
+    )
+    captured = signed_reply(ok)
+    for d in captured:
+        p.receive_datagram(d, CLOUD_ADDR, 0.05)
+    before = (p.controller.stats.replies, p.controller.stats.expired_replies)
+    for d in captured * 3:  # replayed from the peer's address (spoofed source)
+        p.receive_datagram(d, CLOUD_ADDR, 0.5)
+    assert (p.controller.stats.replies, p.controller.stats.expired_replies) == before
+    assert p.reassembler.stats.drops == {"late": 3 * len(captured)}
+
+
+def test_replies_count_only_from_the_peer_address_without_a_key_too():
+    h, ev = _in_flight(peer=CLOUD_ADDR)
+    p = h.p
+    forged = Reply("frame", VID, ev.seq, objects=9, arrival=Arrival(0.01, 0.02, SIZES[5], 17))
+    for d in _reply_datagrams(forged, VID):
+        p.receive_datagram(d, EVIL, 0.04)
+    for d in signed_reply(forged):  # a tag this vehicle cannot check
+        p.receive_datagram(d, CLOUD_ADDR, 0.04)
+    assert p.stats.bad_replies == {"wrong_source": 1, "auth:no_key": 1}
+    assert p.reassembler.stats.datagrams == 0 and p.controller.waiting == 1
+    for d in _reply_datagrams(forged, VID):
+        p.receive_datagram(d, CLOUD_ADDR, 0.05)
+    assert p.controller.stats.replies == 1
+
+
+def test_the_config_takes_the_key_and_peer_from_the_driver():
+    from vehicle.settings import VehicleSettings
+
+    cfg = VehicleProtocolConfig.from_settings(
+        VehicleSettings(), first_seq=7, key=KEY, peer=("127.0.0.1", 5000)
+    )
+    assert cfg.key == KEY and cfg.peer == ("127.0.0.1", 5000) and KEY.hex() not in repr(cfg)
+    p = VehicleProtocol(cfg, PROFILE, make_estimator("last", prior=10.0))
+    assert p.controller.config.header_bytes == HEADER_BYTES + TAG_BYTES
+    assert p.fragmenter.overhead == HEADER_BYTES + TAG_BYTES
