@@ -102,15 +102,16 @@ class CloudServer:
     def warmup(self) -> None:
         """Run one synthetic frame through the cloud part and the CPM encoder, so that the first
         vehicle's first frame does not pay for lazy initialisation (the ASN.1 compiler, kernels)."""
-        vp = VehiclePipeline(self.model, vehicle_id=0)
+        keys = self.pipeline.decoder.hmac_keys
+        # With keys the decoder takes only signed frames: sign the synthetic one as a known
+        # vehicle would, so that the CPM encoder is warmed up too.
+        vid, key = next(iter(keys.items())) if keys else (0, None)
+        vp = VehiclePipeline(self.model, vehicle_id=vid, hmac_key=key)
         try:
             frame = vp.process(self.model.example_inputs(), 1, "fp32", seq=0, capture_time=1.2e9)
         finally:
             vp.close()
-        if self.pipeline.decoder.hmac_keys is None:  # an HMAC-only decoder refuses a CRC frame
-            self.pipeline.process(frame.frame.data, history=BEVHistory())
-        else:
-            self.model.run_cloud(frame.features, self.model.example_inputs().meta, 1)
+        self.pipeline.process(frame.frame.data, history=BEVHistory())
 
     def install_signal_handlers(self) -> None:
         for sig in (signal.SIGINT, signal.SIGTERM):

@@ -15,6 +15,7 @@ from cloud.settings import CloudSettings
 from common.codec.frame import FrameDecodeError
 from common.perception.model import FrameMetaError, build_model
 from common.perception.pipeline import VehiclePipeline
+from common.wire.auth import KeyPair
 from common.wire.fragments import Fragmenter, Reassembler
 from common.wire.reply import Probe, ReplyStatus, decode_reply, encode_probe
 
@@ -103,7 +104,8 @@ def test_hmac_keys_reach_the_protocol(serving, tmp_path):
     keys.write_text(json.dumps({"5": "00" * 16}))
     server, sock, addr = serving(hmac_keys=keys)
     assert server.protocol.config.key_ids == {5}
-    (d,) = Fragmenter(5).fragment(encode_probe(Probe(5, 1, 0.0)), 1)
+    up = KeyPair.from_psk(bytes(16)).up
+    (d,) = Fragmenter(5, 1400, up).fragment(encode_probe(Probe(5, 1, 0.0)), 1)
     sock.sendto(d, addr)
     assert recv_reply(sock).kind == "pong"
 
