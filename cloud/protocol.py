@@ -380,6 +380,7 @@ class CloudProtocol:
                 },
             }
         return {
+            "authenticated": self._keys is not None,  # every datagram carries a verified tag
             "vehicles": vehicles,
             "drops": dict(self._drops),
             "reassembly_drops": reassembly,

@@ -139,9 +139,10 @@ def test_the_window_refuses_closed_and_old_messages_and_lets_in_flight_ones_pass
     w.accept(101)
     w.close(100)
     assert w.check(100) == "closed" and w.check(101) is None
-    assert w.check(99) is None  # reordered: never seen, inside the window
-    assert w.check(94) is None and w.check(93) == "old"  # the window: 94 .. 101
+    assert w.check(99) == "closed"  # below the first message the window saw
+    assert w.check(94) == "closed" and w.check(93) == "old"  # the window: 94 .. 101
     w.accept(105)
+    assert w.check(102) is None and w.check(104) is None  # reordered: not seen yet
     assert w.check(100) == "closed" and w.check(97) == "old"
     w.accept(10**12)  # a restarted vehicle: its start time in microseconds
     assert w.check(10**12) is None and w.check(105) == "old" and w.highest == 10**12
@@ -155,11 +156,11 @@ def test_the_window_refuses_closed_and_old_messages_and_lets_in_flight_ones_pass
     size=st.integers(1, 16),
 )
 def test_the_window_agrees_with_a_set_of_closed_messages(ops, size):
-    """Against a model: what is closed stays refused while in the window, what is below it is
-    old, everything else passes."""
+    """Against a model: what is closed (or below the first message) stays refused while in the
+    window, what is below the window is old, everything else passes."""
     w = ReplayWindow(size)
     closed: set[int] = set()
-    top = None
+    top = first = None
     for op, seq in ops:
         if op == "accept":
             if w.check(seq) is not None:
@@ -170,11 +171,13 @@ def test_the_window_agrees_with_a_set_of_closed_messages(ops, size):
                 continue
             w.close(seq)
             closed.add(seq)
+        first = seq if first is None else first
         top = seq if top is None else max(top, seq)
         for s in range(0, 60):
             want = None
             if s <= top:
-                want = "old" if top - s >= size else ("closed" if s in closed else None)
+                shut = s in closed or s < first
+                want = "old" if top - s >= size else ("closed" if shut else None)
             assert w.check(s) == want, (s, top)
 
 

@@ -733,3 +733,14 @@ def test_fuzz_keyed_network_input_never_raises_and_forged_input_touches_no_state
         p.receive_datagram(data, EVIL, now)
     assert p.vehicle_ids == set() and events(p) == [] and p.datagrams_to_send(now) == []
     assert not any(k.startswith("internal") for k in p.drops), p.drops
+
+
+def test_after_a_cloud_restart_frames_captured_before_are_refused_once_the_vehicle_is_heard():
+    captured = datagrams(5, 150, frame(5), key=KEYS[5])  # from before the restart
+    p = keyed()  # the restarted cloud: no window yet
+    job = serve_one(p, 5, 200, 1.0)
+    assert job is not None
+    for d in captured:
+        p.receive_datagram(d, EVIL, 1.1)
+    assert p.drops == {"replay:closed": len(captured)} and computes(p) == []
+    assert p.status_report(1.1)["authenticated"] is True

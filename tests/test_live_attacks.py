@@ -222,3 +222,39 @@ def test_spoofed_and_replayed_datagrams_change_nothing_the_vehicle_sees(tmp_path
     assert drops["auth:no_tag"] > 0 and drops["auth:bad_tag"] > 0
     assert drops["replay:closed"] + drops.get("replay:old", 0) >= len(relay.captured)
     assert not any(k.startswith("internal") for k in drops), drops
+
+
+def test_a_node_without_keys_says_once_that_anyone_can_impersonate_any_vehicle(tmp_path):
+    import io
+
+    from cloud.server import CloudServer
+    from cloud.settings import CloudSettings
+    from common.perception.model import build_model
+    from vehicle.node import VehicleNode
+    from vehicle.settings import VehicleSettings
+
+    model = build_model("test")
+    keys = tmp_path / "keys.json"
+    write_key_file(keys, generate_keys([VID]))
+    said = {}
+    for name, hmac_keys in (("plain", None), ("keyed", keys)):
+        out = io.StringIO()
+        cloud = CloudServer(
+            CloudSettings(listen="udp://127.0.0.1:0", model="test", hmac_keys=hmac_keys),
+            model=model, out=out,
+        )  # fmt: skip
+        cloud.close()
+        vout = io.StringIO()
+        vehicle = VehicleNode(
+            VehicleSettings(
+                cloud=f"udp://127.0.0.1:{free_port()}", model="test", hmac_keys=hmac_keys,
+                out=tmp_path / name,
+            ),
+            model=model, out=vout,
+        )  # fmt: skip
+        vehicle._close()
+        said[name] = (out.getvalue(), vout.getvalue())
+    cloud_text, vehicle_text = said["plain"]
+    assert cloud_text.count("WARNING") == 1 and "impersonate any vehicle" in cloud_text
+    assert vehicle_text.count("WARNING") == 1 and "impersonate this vehicle" in vehicle_text
+    assert "WARNING" not in "".join(said["keyed"])

@@ -42,6 +42,23 @@ complete, lost or given up, after which every datagram of it is refused (``repla
 anything ``size`` or more below the highest (``replay:old``). Datagrams of a message still in
 flight pass the window (the reassembler drops exact duplicates). The window moves only on
 authenticated datagrams (the MAC is checked first), so junk cannot flush it, whatever its amount.
+
+How it meets the rest of the protocol:
+
+- *A new window* (the cloud has not heard from the vehicle since it started) counts everything
+  below the first message it sees as closed: a frame captured before a cloud restart is refused as
+  soon as the vehicle's first datagram since has come. (Windows live in memory: a replay that
+  arrives after a cloud restart and before any datagram of the vehicle is taken once.)
+- *A restarted vehicle* starts its sequence numbers at its start time in microseconds, far above
+  anything it sent before (a vehicle sends far fewer than 10**6 messages a second), so its first
+  datagram moves the window there and all of its previous run becomes ``old``. A vehicle whose
+  clock went back by more than its previous run's messages is refused ``replay:old`` until the
+  cloud restarts: keep clocks monotonic across restarts.
+- *The reassembler's frames in flight* are unaffected by the window moving up; a frame still in
+  flight when ``size`` newer messages have come loses its later datagrams (``replay:old``) and
+  expires as incomplete. Every frame the reassembler completes, gives up or evicts is closed in
+  the window, and so are the frames in flight of a vehicle that gives its slot up (the window
+  itself stays, one per key, for the node's life).
 """
 
 from __future__ import annotations
@@ -167,8 +184,9 @@ class ReplayWindow:
     def accept(self, seq: int) -> None:
         """An authenticated datagram of ``seq`` passed :meth:`check`: move the window up to it."""
         top = self.highest
-        if top is None:
+        if top is None:  # a new window: everything below the first message counts as closed
             self.highest = seq
+            self._closed = ((1 << self.size) - 1) & ~1
         elif seq > top:
             shift = seq - top
             self._closed = (
