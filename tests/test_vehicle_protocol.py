@@ -802,3 +802,33 @@ def test_the_config_takes_the_key_and_peer_from_the_driver():
     p = VehicleProtocol(cfg, PROFILE, make_estimator("last", prior=10.0))
     assert p.controller.config.header_bytes == HEADER_BYTES + TAG_BYTES
     assert p.fragmenter.overhead == HEADER_BYTES + TAG_BYTES
+
+
+def test_the_one_datagram_kill_is_a_counted_drop(monkeypatch):
+    """The issue's finding 1: a 1,141-byte reply nesting a value 1000 deep ends nothing, and
+    whatever a decoder might raise (a RecursionError) is a counted drop: the frame in flight
+    still ends, with the cloud's real reply. (Hostile estimator samples: the fuzz test.)"""
+    h, ev = _in_flight()
+    p = h.p
+    deep = REPLY_MAGIC + b"\x01" + b"\x91" * 1000 + b"\xc0"
+    for d in Fragmenter(VID, 1400).fragment(deep, ev.seq):
+        p.receive_datagram(d, CLOUD_ADDR, 0.04)
+    assert sum(p.stats.bad_replies.values()) == 1
+    tiny = Reply("frame", VID, ev.seq, arrival=Arrival(0.01, 0.02, SIZES[5], 17))
+
+    def boom(*_a, **_k):
+        raise RecursionError("maximum recursion depth exceeded")
+
+    monkeypatch.setattr("vehicle.protocol.decode_reply", boom)  # whatever a decoder might raise
+    for d in _reply_datagrams(tiny, VID, seq=ev.seq + 101):
+        p.receive_datagram(d, CLOUD_ADDR, 0.04)
+    monkeypatch.undo()
+    assert sum(p.stats.bad_replies.values()) == 2
+    assert p.stats.bad_replies["internal:RecursionError"] == 1
+    ok = Reply(
+        "frame", VID, ev.seq, objects=4, arrival=Arrival(0.01, 0.02, SIZES[5], 17), sent=0.03
+    )
+    for d in _reply_datagrams(ok, VID, seq=ev.seq + 102):
+        p.receive_datagram(d, CLOUD_ADDR, 0.05)
+    (end,) = [e for e in drain_events(p) if isinstance(e, FrameEnded)]
+    assert end.result.objects == 4 and not end.result.lost
