@@ -36,6 +36,12 @@ from common.perception.pipeline import CloudPipeline, VehiclePipeline, allowed_s
 
 log = logging.getLogger("bevsplit.cloud")
 
+#: Said once at start when the node runs without keys.
+NO_KEYS_WARNING = (
+    "cloud: WARNING: no --hmac-keys: datagrams are not authenticated, so any host that can reach "
+    "this node can impersonate any vehicle (send frames as it, steal its replies). Generate keys "
+    "with `bevsplit keys generate --vehicles N --out keys.json` and pass --hmac-keys keys.json."
+)
 RECV_WAIT_S = 0.02  # the receiver wakes at least this often (timer, stop)
 WORK_WAIT_S = 0.02  # the main thread waits at most this long for an event (status, stop)
 
@@ -68,8 +74,9 @@ class CloudServer:
         )
         decoder = FrameDecoder(allowed_shapes(self.model), hmac_keys=keys)
         self.pipeline = CloudPipeline(self.model, decoder, cpm_max_bytes=settings.cpm_max_bytes)
-        key_ids = None if keys is None else frozenset(keys)
-        self.protocol = CloudProtocol(CloudProtocolConfig.from_settings(settings, key_ids))
+        self.protocol = CloudProtocol(CloudProtocolConfig.from_settings(settings, keys))
+        if keys is None:
+            self._log(NO_KEYS_WARNING)
         self.endpoint = open_endpoint(settings.listen, settings.reply_to)
         self.publisher = CpmPublisher(settings.pub) if settings.pub else None
         self.status = (
@@ -95,15 +102,16 @@ class CloudServer:
     def warmup(self) -> None:
         """Run one synthetic frame through the cloud part and the CPM encoder, so that the first
         vehicle's first frame does not pay for lazy initialisation (the ASN.1 compiler, kernels)."""
-        vp = VehiclePipeline(self.model, vehicle_id=0)
+        keys = self.pipeline.decoder.hmac_keys
+        # With keys the decoder takes only signed frames: sign the synthetic one as a known
+        # vehicle would, so that the CPM encoder is warmed up too.
+        vid, key = next(iter(keys.items())) if keys else (0, None)
+        vp = VehiclePipeline(self.model, vehicle_id=vid, hmac_key=key)
         try:
             frame = vp.process(self.model.example_inputs(), 1, "fp32", seq=0, capture_time=1.2e9)
         finally:
             vp.close()
-        if self.pipeline.decoder.hmac_keys is None:  # an HMAC-only decoder refuses a CRC frame
-            self.pipeline.process(frame.frame.data, history=BEVHistory())
-        else:
-            self.model.run_cloud(frame.features, self.model.example_inputs().meta, 1)
+        self.pipeline.process(frame.frame.data, history=BEVHistory())
 
     def install_signal_handlers(self) -> None:
         for sig in (signal.SIGINT, signal.SIGTERM):

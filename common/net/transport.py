@@ -298,6 +298,11 @@ class ZmqUdpEndpoint:
     def local_url(self) -> str | None:
         return str(self._local) if self._local is not None else None
 
+    @property
+    def peer_address(self) -> None:
+        """None: ZeroMQ carries no source addresses to compare with."""
+        return None
+
     def send(self, data: bytes, addr: Address | None = None) -> bool:
         n = _check_payload(data)
         if addr is not None:
