@@ -34,6 +34,7 @@ from common.net.transport import open_endpoint
 from common.perception.cpm import cpm_spec
 from common.perception.model import BEVHistory, build_model
 from common.perception.pipeline import VehiclePipeline, run_onboard
+from vehicle.checks import check_against_model
 from vehicle.controller import FrameResult
 from vehicle.events import ComputeFrame, FallbackEntered, FallbackLeft, FrameEnded
 from vehicle.protocol import VehicleProtocol, VehicleProtocolConfig
@@ -74,8 +75,10 @@ class VehicleNode:
         self.clock = clock
         self.out = out if out is not None else sys.stderr
         torch.set_num_threads(s.threads)
-        self.model = model if model is not None else build_model(s.model, s.checkpoint)
+        # The profile is checked against the model before the model is built (one clear line).
         self.profile = resolve_profile(s.profile, self._log)
+        check_against_model(s, self.profile, model.config if model is not None else None)
+        self.model = model if model is not None else build_model(s.model, s.checkpoint)
         self.t0 = clock()
         # The trace's time axis starts with the link (trace_t0), else with our loop (run()).
         self._trace_t0 = s.trace_t0 if s.trace_t0 is not None else self.t0
