@@ -80,11 +80,13 @@ def test_split_equivalence_every_block_test(test_model):
     assert not np.allclose(changed.scores, ref.scores, rtol=0, atol=1e-6)
 
 
-def test_split_equivalence_every_block_nano(nano_model):
+def test_split_equivalence_at_every_layout_change_nano(nano_model):
+    # The test model (same ResNet-50 layout) checks every block; nano checks the first and last
+    # block and both sides of every stage boundary, where the tensors that travel change.
     x = nano_model.example_inputs(seed=0)
     ref = nano_model(x)
     check_sensible(ref, nano_model, x.meta)
-    for k in range(1, nano_model.num_blocks + 1):
+    for k in (1, 3, 4, 7, 8, 13, 14, nano_model.num_blocks):
         feats = nano_model.run_local(x, split=k)
         assert_same_detections(nano_model.run_cloud(feats, x.meta, split=k), ref)
 

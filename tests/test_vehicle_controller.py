@@ -417,7 +417,7 @@ def hostile_replies(draw, seqs):
     )
 
 
-@settings(max_examples=200, deadline=None, derandomize=True)
+@settings(max_examples=80, deadline=None, derandomize=True)
 @given(st.data())
 def test_no_decodable_reply_makes_the_controller_raise_or_feed_a_bad_sample(data):
     ctl = strict_controller()

@@ -122,8 +122,7 @@ def bench_features(
                         "local_fp32_ms": local_s * 1e3,
                     }
                 )
-                del frame
-                gc.collect()
+                del frame  # freed by its reference count; a gc pass per cell costs 0.1 s
     decoder.close()
     return rows
 
