@@ -7,13 +7,13 @@ generated from these fields (``common.cli.options``): a field's description is i
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from common.cli.meta import cli
+from common.wire.auth import load_key_file
 from common.wire.fragments import MAX_FRAME_BYTES
 from common.wire.reply import MAX_CPM_BYTES
 
@@ -182,26 +182,6 @@ class CloudSettings(BaseSettings):
         return self
 
     def load_hmac_keys(self) -> dict[int, bytes] | None:
-        """The pre-shared keys, or None; ``ValueError`` naming the file and entry when malformed."""
-        if self.hmac_keys is None:
-            return None
-        try:
-            data = json.loads(self.hmac_keys.read_text())
-        except (OSError, ValueError) as exc:
-            raise ValueError(f"{self.hmac_keys}: cannot read HMAC keys: {exc}") from None
-        if not isinstance(data, dict) or not data:
-            raise ValueError(f"{self.hmac_keys}: expected a JSON object of vehicle id -> hex key")
-        keys = {}
-        for k, v in data.items():
-            try:
-                vid, key = int(k), bytes.fromhex(v)
-            except (TypeError, ValueError):
-                raise ValueError(
-                    f"{self.hmac_keys}: entry {k!r}: need an integer id and hex key"
-                ) from None
-            if not 0 <= vid < 1 << 32 or len(key) < 16:
-                raise ValueError(
-                    f"{self.hmac_keys}: entry {k!r}: id must be uint32, key >= 16 bytes"
-                )
-            keys[vid] = key
-        return keys
+        """The pre-shared keys, or None; ``ValueError`` naming the file and entry when malformed
+        (:func:`common.wire.auth.load_key_file`, the one reader of key files)."""
+        return None if self.hmac_keys is None else load_key_file(self.hmac_keys)

@@ -244,7 +244,7 @@ def parse_key_file(text: str, source: str) -> dict[int, bytes]:
     try:
         data = json.loads(text)
     except ValueError as exc:
-        raise KeyFileError(f"{source}: not JSON: {exc}") from None
+        raise KeyFileError(f"{source}: cannot read the key file: not JSON: {exc}") from None
     if not isinstance(data, dict) or not data:
         raise KeyFileError(f"{source}: expected a JSON object of vehicle id -> hex key")
     keys: dict[int, bytes] = {}
