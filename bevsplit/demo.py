@@ -14,6 +14,13 @@ synthetic six-camera scenes, and a synthetic uplink trace with the paper's Porto
 25.8, std 12.1 Mbit/s) scaled by ``trace_scale``: the nano model's frames are megabytes (random
 weights compress worse than trained features), so the trace is scaled up until the choice between
 configurations is visible.
+
+``engine``: ``torch`` runs the model in the cloud and the vehicle; ``emulated`` builds no model
+(:mod:`common.compute.emulated`): both nodes draw their stage times from the profile (the cloud is
+given the vehicle's ``--profile``), frames and replies have the profile's sizes. With
+``--profile paper`` the trace keeps the paper's Porto statistics (scale 1), so
+``bevsplit demo --engine emulated --profile paper --period-ms 100 --lat-max-ms 100`` runs the
+paper's regime live.
 """
 
 from __future__ import annotations
@@ -30,10 +37,19 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from common.compute.base import ENGINES
 from common.wire.auth import generate_keys, write_key_file
 
 #: Scale of the Porto trace in the demo: mean 25.8 x 4 = 103 Mbit/s, std 48 Mbit/s.
 DEFAULT_TRACE_SCALE = 4.0
+#: The profile of the vehicle when the demo names none (the vehicle node's default).
+DEFAULT_DEMO_PROFILE = "nano-cpu"
+__all__ = ["ENGINES", "DemoSettings", "default_trace_scale", "run_demo", "shaper_accuracy"]
+
+
+def default_trace_scale(profile: str | None) -> float:
+    """1 for the paper's profile (its payloads fit the Porto trace as it is), else 4."""
+    return 1.0 if profile == "paper" else DEFAULT_TRACE_SCALE
 
 
 @dataclass(frozen=True)
@@ -53,6 +69,7 @@ class DemoSettings:
     down_delay_ms: float = 5.0
     loss: float = 0.0
     seed: int = 0
+    engine: str = "torch"
 
 
 def free_port() -> int:
@@ -155,7 +172,8 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
             [*py, "cloud", "serve", "--listen", f"udp://127.0.0.1:{p_cloud}",
              "--status", f"tcp://127.0.0.1:{st_cloud}", "--pub", f"tcp://127.0.0.1:{pub}",
              "--model", s.model, "--threads", "1", "--summary", str(s.out / "cloud.json"),
-             "--hmac-keys", str(keys)],
+             "--hmac-keys", str(keys), "--engine", s.engine,
+             "--profile", s.profile or DEFAULT_DEMO_PROFILE, "--seed", str(s.seed)],
             s.out / "cloud.log",
         )  # fmt: skip
         stack.callback(cloud.stop)
@@ -166,7 +184,8 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
                      "--up-queue-bytes", str(64 << 20),
                      "--down-mbps", str(s.down_mbps), "--down-delay-ms", str(s.down_delay_ms),
                      "--seed", str(s.seed), "--summary", str(s.out / "link.json")]  # fmt: skip
-        say(f"starting the cloud ({s.model}) and the link shaper on 127.0.0.1 ...")
+        what = s.model if s.engine == "torch" else f"emulated, {s.profile or DEFAULT_DEMO_PROFILE}"
+        say(f"starting the cloud ({what}) and the link shaper on 127.0.0.1 ...")
         _wait_status(f"tcp://127.0.0.1:{st_cloud}", cloud, timeout_s=120)
         link = Node("link", link_args, s.out / "link.log")
         stack.callback(link.stop)
@@ -178,7 +197,7 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
                         "--estimator", s.estimator, "--threads", "1", "--seed", str(s.seed),
                         "--out", str(s.out), "--trace", str(trace), "--budget", str(s.budget),
                         "--trace-t0", repr(trace_t0), "--hmac-keys", str(keys),
-                        "--vehicle-id", str(DEMO_VEHICLE_ID)]  # fmt: skip
+                        "--vehicle-id", str(DEMO_VEHICLE_ID), "--engine", s.engine]  # fmt: skip
         if s.profile:
             vehicle_args += ["--profile", s.profile]
         say(f"running the vehicle for {s.duration_s:g} s (period {s.period_ms:g} ms, "

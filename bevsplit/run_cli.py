@@ -22,13 +22,22 @@ def demo(
         "--trace",
         help="Uplink trace (default: the paper's Porto statistics x --trace-scale).",
     ),
-    trace_scale: float = typer.Option(
-        4.0, "--trace-scale", help="Scale of the default synthetic trace."
+    trace_scale: float | None = typer.Option(
+        None,
+        "--trace-scale",
+        help="Scale of the default synthetic trace (default: 1 with --profile paper, whose "
+        "payloads are the paper's; else 4, for the nano model's megabyte frames).",
     ),
     budget: float = typer.Option(1.0, "--budget", help="Bandwidth budget fraction of the trace."),
     period_ms: float = typer.Option(2000.0, "--period-ms", help="Camera cycle of the vehicle."),
     lat_max_ms: float = typer.Option(2000.0, "--lat-max-ms", help="Latency bound."),
-    model: str = typer.Option("nano", "--model", help="Model configuration."),
+    engine: str = typer.Option(
+        "torch",
+        "--engine",
+        help="Compute engine of the cloud and the vehicle: torch (the model) or emulated (no "
+        "model: the profile's stage times and sizes).",
+    ),
+    model: str = typer.Option("nano", "--model", help="Model configuration (torch engine)."),
     profile: str | None = typer.Option(
         None, "--profile", help="Profile (default: the vehicle's, nano-cpu)."
     ),
@@ -40,14 +49,17 @@ def demo(
     out: Path = typer.Option(Path("runs/demo"), "--out", help="Run folder."),
 ) -> None:
     """Start cloud, link shaper and vehicle on 127.0.0.1, run, stop, report."""
-    from bevsplit.demo import DemoSettings, run_demo, shaper_accuracy
+    from bevsplit.demo import ENGINES, DemoSettings, default_trace_scale, run_demo, shaper_accuracy
     from common.reports.run_report import write_report
 
+    if engine not in ENGINES:
+        raise _fail(f"--engine {engine[:40]!r}: expected one of {', '.join(ENGINES)}")
     console = make_console()
     settings = DemoSettings(
-        duration_s=duration, out=out, trace=trace, trace_scale=trace_scale, budget=budget,
-        period_ms=period_ms, lat_max_ms=lat_max_ms, model=model, profile=profile,
-        estimator=estimator, loss=loss, seed=seed,
+        duration_s=duration, out=out, trace=trace,
+        trace_scale=default_trace_scale(profile) if trace_scale is None else trace_scale,
+        budget=budget, period_ms=period_ms, lat_max_ms=lat_max_ms, model=model, profile=profile,
+        estimator=estimator, loss=loss, seed=seed, engine=engine,
     )  # fmt: skip
     try:
         summary = run_demo(settings, say=console.print)

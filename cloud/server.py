@@ -4,9 +4,12 @@
 - A receiver thread reads datagrams as they come and stamps their arrival, so the arrival feedback
   the vehicles estimate bandwidth from is not distorted by model compute; it feeds the protocol,
   fires its timer and sends the datagrams it has.
-- The main thread acts on the protocol's events: runs :class:`common.perception.pipeline.CloudPipeline`
-  for each :class:`~cloud.events.ComputeFrame` (with the vehicle's BEV history) and hands the result
-  back, publishes :class:`~cloud.events.CpmReady` segments on PUB, and answers status requests.
+- The main thread acts on the protocol's events: runs its compute engine (``--engine``,
+  :mod:`common.compute`) for each :class:`~cloud.events.ComputeFrame` and hands the result back:
+  ``torch`` runs :class:`common.perception.pipeline.CloudPipeline` with the vehicle's BEV history;
+  ``emulated`` (no model) verifies and decodes the frame, draws the cloud stage times from
+  ``--profile``, and the thread waits out what is left of them (an ``Event`` wait, no spinning)
+  before it answers. It also publishes :class:`~cloud.events.CpmReady` segments on PUB, and answers status requests.
 - One lock guards the protocol; sending happens outside it. SIGINT/SIGTERM stop both threads; the
   summary is returned.
 """
@@ -28,7 +31,11 @@ import torch
 from cloud.events import ComputeFrame, CpmReady, VehicleAdmitted, VehicleForgotten
 from cloud.protocol import CloudProtocol, CloudProtocolConfig, ComputeResult, FailureKind
 from cloud.settings import CloudSettings
+from common.adaptation.profile import load_profile
 from common.codec.frame import FrameDecodeError, FrameDecoder
+from common.compute.base import CloudEngine
+from common.compute.emulated import EmulatedCloudEngine, emulated_limits
+from common.compute.torch_engine import TorchCloudEngine
 from common.net.status import StatusResponder
 from common.net.transport import CpmPublisher, open_endpoint
 from common.perception.model import BEVHistory, build_model
@@ -69,11 +76,7 @@ class CloudServer:
         self.out = out if out is not None else sys.stderr
         torch.set_num_threads(settings.threads)
         keys = settings.load_hmac_keys()
-        self.model = (
-            model if model is not None else build_model(settings.model, settings.checkpoint)
-        )
-        decoder = FrameDecoder(allowed_shapes(self.model), hmac_keys=keys)
-        self.pipeline = CloudPipeline(self.model, decoder, cpm_max_bytes=settings.cpm_max_bytes)
+        self.engine = self._make_engine(model, keys)
         self.protocol = CloudProtocol(CloudProtocolConfig.from_settings(settings, keys))
         if keys is None:
             self._log(NO_KEYS_WARNING)
@@ -82,7 +85,6 @@ class CloudServer:
         self.status = (
             StatusResponder(settings.status, self.status_report) if settings.status else None
         )
-        self.histories: dict[int, BEVHistory] = {}  # the model's state per vehicle (main thread)
         self.reply_datagrams_failed = 0
         self._lock = threading.Lock()  # guards the protocol
         self._send_lock = threading.Lock()  # the endpoint's sends (a ZeroMQ socket is not shared)
@@ -90,6 +92,35 @@ class CloudServer:
         self._stop = threading.Event()
         self._started = clock()
         self._receiver: threading.Thread | None = None
+
+    def _make_engine(self, model: Any, keys: dict[int, bytes] | None) -> CloudEngine:
+        s = self.settings
+        if s.engine == "emulated":  # no model: the profile is the compute
+            profile = load_profile(s.profile)
+            limits = emulated_limits(profile, authenticated=keys is not None)
+            return EmulatedCloudEngine(
+                profile, FrameDecoder(limits, hmac_keys=keys), seed=s.seed,
+                cpm_max_bytes=s.cpm_max_bytes,
+            )  # fmt: skip
+        model = model if model is not None else build_model(s.model, s.checkpoint)
+        decoder = FrameDecoder(allowed_shapes(model), hmac_keys=keys)
+        pipeline = CloudPipeline(model, decoder, cpm_max_bytes=s.cpm_max_bytes)
+        return TorchCloudEngine(
+            pipeline, BEVHistory, warmup_frame=lambda: self._warmup_frame(model, keys)
+        )
+
+    @staticmethod
+    def _warmup_frame(model: Any, keys: dict[int, bytes] | None) -> bytes:
+        """A synthetic frame, signed as a known vehicle would (with keys the decoder takes only
+        signed frames), so that the warm-up reaches the CPM encoder."""
+        vid, key = next(iter(keys.items())) if keys else (0, None)
+        vp = VehiclePipeline(model, vehicle_id=vid, hmac_key=key)
+        try:
+            return vp.process(
+                model.example_inputs(), 1, "fp32", seq=0, capture_time=1.2e9
+            ).frame.data
+        finally:
+            vp.close()
 
     # -- lifecycle -----------------------------------------------------------------------------
     @property
@@ -100,18 +131,10 @@ class CloudServer:
         self._stop.set()
 
     def warmup(self) -> None:
-        """Run one synthetic frame through the cloud part and the CPM encoder, so that the first
-        vehicle's first frame does not pay for lazy initialisation (the ASN.1 compiler, kernels)."""
-        keys = self.pipeline.decoder.hmac_keys
-        # With keys the decoder takes only signed frames: sign the synthetic one as a known
-        # vehicle would, so that the CPM encoder is warmed up too.
-        vid, key = next(iter(keys.items())) if keys else (0, None)
-        vp = VehiclePipeline(self.model, vehicle_id=vid, hmac_key=key)
-        try:
-            frame = vp.process(self.model.example_inputs(), 1, "fp32", seq=0, capture_time=1.2e9)
-        finally:
-            vp.close()
-        self.pipeline.process(frame.frame.data, history=BEVHistory())
+        """Warm the engine up (a synthetic frame through the model and the CPM encoder, or the
+        emulated replies' sizing), so that the first vehicle's first frame does not pay for lazy
+        initialisation (the ASN.1 compiler, kernels)."""
+        self.engine.warmup()
 
     def install_signal_handlers(self) -> None:
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -126,7 +149,7 @@ class CloudServer:
         self._receiver = threading.Thread(target=self._receive_loop, name="cloud-recv", daemon=True)
         self._receiver.start()
         self._log(
-            f"cloud: serving {s.model} on {self.local_url}"
+            f"cloud: serving {self._engine_text()} on {self.local_url}"
             + (f", CPMs on {s.pub}" if s.pub else "")
         )
         end = None if s.duration_s is None else self._started + s.duration_s
@@ -144,13 +167,17 @@ class CloudServer:
         return summary
 
     def close(self) -> None:
-        for closer in (self.endpoint.close, self.pipeline.close):
+        for closer in (self.endpoint.close, self.engine.close):
             with contextlib.suppress(Exception):  # closing must not mask the run's result
                 closer()
         if self.publisher is not None:
             self.publisher.close()
         if self.status is not None:
             self.status.close()
+
+    def _engine_text(self) -> str:
+        d = self.engine.describe()
+        return f"{d['name']} ({d.get('model') or d.get('profile')})"
 
     def _log(self, msg: str) -> None:
         print(msg, file=self.out, flush=True)
@@ -196,21 +223,22 @@ class CloudServer:
         elif isinstance(ev, CpmReady) and self.publisher is not None:
             for seg in ev.segments:
                 self.publisher.publish(ev.vehicle_id, seg)
-        elif isinstance(ev, VehicleAdmitted):
-            self.histories[ev.vehicle_id] = BEVHistory()
-        elif isinstance(ev, VehicleForgotten):
-            self.histories.pop(ev.vehicle_id, None)
+        elif isinstance(ev, (VehicleAdmitted, VehicleForgotten)):
+            self.engine.forget(ev.vehicle_id)  # a new vehicle starts without history
 
     def _compute(self, ev: ComputeFrame) -> None:
-        history = self.histories.setdefault(ev.vehicle_id, BEVHistory())
         result: ComputeResult | None = None
         failure: tuple[FailureKind, str, str] = (FailureKind.INTERNAL, "no_result", "")
+        started = time.perf_counter()
         try:
-            done = self.pipeline.process(ev.data, history=history)
-            h = done.header
+            done = self.engine.process(ev.data, ev.vehicle_id)
             result = ComputeResult(
-                h.vehicle_id, h.seq, tuple(done.cpm), len(done.detections), dict(done.timings)
+                done.vehicle_id, done.seq, done.cpm, done.objects, dict(done.timings)
             )
+            # An emulated engine's work takes the time it drew: wait out what is left of it.
+            left = done.duration_s - (time.perf_counter() - started)
+            if left > 0:
+                self._stop.wait(left)
         except Exception as exc:  # never let one frame take the node down
             kind, code = classify(exc)
             if kind is FailureKind.INTERNAL:
@@ -232,6 +260,8 @@ class CloudServer:
             report = self.protocol.status_report(now)
         return {
             "node": "cloud",
+            "engine": self.engine.name,
+            "engine_config": self.engine.describe(),
             "model": self.settings.model,
             "uptime_s": now - self._started,
             "listen": self.local_url,

@@ -8,6 +8,7 @@ generated from these fields (``common.cli.options``): a field's description is i
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -71,6 +72,23 @@ class CloudSettings(BaseSettings):
     )
 
     # Model.
+    engine: Literal["torch", "emulated"] = Field(
+        "torch",
+        description="Compute engine: torch (the model) or emulated (no model: stage times and "
+        "reply sizes drawn from --profile, seeded by --seed).",
+        json_schema_extra=cli(MODEL),
+    )
+    profile: str = Field(
+        "nano-cpu",
+        description="Emulated engine: profile name or JSON file (the vehicles' profile).",
+        json_schema_extra=cli(MODEL),
+    )
+    seed: int = Field(
+        0,
+        ge=0,
+        description="Emulated engine: seed of the stage times (>= 0).",
+        json_schema_extra=cli(MODEL),
+    )
     model: str = Field(
         "nano",
         description="Model configuration: test, nano, tiny, small, base.",

@@ -39,6 +39,7 @@ PACKAGES = ("common", "vehicle", "cloud", "link", "bevsplit")
 #: - wire: fragments, replies, the link model;
 #: - perception: the model, the pipelines (codec frames in, CPMs out), detections, the CPM;
 #: - datasets: nuScenes inputs for the model, NDS, fidelity against the model's detections;
+#: - compute: the engines the nodes and the simulator run (the pipelines, or a profile's emulation);
 #: - profiling: runs the pipelines on datasets' inputs and writes profiles;
 #: - net: the only modules with sockets (ZeroMQ), framing datagrams of the wire layer;
 #: - reports: figures (matplotlib) of evaluations and profiles;
@@ -51,6 +52,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("common.wire",),
     ("common.perception",),
     ("common.datasets",),
+    ("common.compute",),
     ("common.profiling",),
     ("common.net",),
     ("common.reports",),
@@ -64,6 +66,7 @@ SANS_IO_PACKAGES = (
     "common.wire",
     "common.perception",
     "common.datasets",
+    "common.compute",
 )
 #: The node protocols (those that exist are checked).
 SANS_IO_MODULES = (

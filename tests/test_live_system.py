@@ -389,3 +389,46 @@ def test_malformed_and_oversized_datagrams_are_counted_and_others_still_served(p
     reply = decode_reply(ev.data)
     assert isinstance(reply, Reply) and (reply.vehicle_id, reply.seq) == (66, 7)
     assert reply.status == ReplyStatus.BAD_FRAME and reply.error and not reply.cpm
+
+
+def test_emulated_engine_runs_the_three_nodes_at_the_papers_period(procs, tmp_path):
+    from common.adaptation.profile import load_profile
+    from common.compute.emulated import frame_wire_bytes
+    from common.wire.auth import generate_keys, write_key_file
+
+    keys = tmp_path / "keys.json"
+    write_key_file(keys, generate_keys([3]))
+    emulated = ("--engine", "emulated", "--profile", "paper", "--hmac-keys", str(keys))
+    sysm = System(procs, tmp_path)
+    sysm.start_cloud(*emulated)
+    sysm.start_link("--up-mbps", "200", "--up-delay-ms", "2", "--down-delay-ms", "2")
+    sysm.start_vehicle(
+        *emulated, "--vehicle-id", "3", "--mode", "static", "--split", "2", "--precision",
+        "fp16", "--period-ms", "100", "--lat-max-ms", "100", "--frames", "30",
+    )  # fmt: skip
+    assert procs.wait("vehicle", 60) == 0, procs.log("vehicle")
+    summary = json.loads((sysm.out / "summary.json").read_text())
+    rows = telemetry(sysm.out)
+    assert summary["frames"] == len(rows) == 30 and summary["delivered"] >= 28, summary
+    assert summary["engine"] == "emulated" and summary["engine_config"]["profile"] == "paper"
+    p = load_profile("paper")
+    c = next(x for x in p.configs if str(x.key) == "split=2,fp16")
+    want_bytes = c.payload_bits / 8
+    for r in rows:
+        assert r["engine"] == "emulated" and r["config"] == "split=2,fp16"
+        assert abs(frame_wire_bytes(p, r["bytes"]) - want_bytes) <= 12
+        assert set(k for k in r if k.endswith("_ms") and r[k] is not None) >= {
+            "backbone_ms", "compression_ms", "local_ms"
+        }  # fmt: skip
+    done = [r for r in rows if not r["lost"]]
+    # The drawn stage times, and the vehicle waits them out: the e2e covers local + cloud.
+    local = sum(r["local_ms"] for r in done) / len(done)
+    cloud = sum(r["cloud_ms"] for r in done) / len(done)
+    assert local == pytest.approx(c.local_ms, rel=0.15) and cloud == pytest.approx(
+        c.cloud_ms, rel=0.15
+    )
+    assert all(r["e2e_ms"] >= r["local_ms"] + r["cloud_ms"] for r in done)
+    assert all(r["cpm_decoded"] and r["cpm_objects"] == r["objects"] > 0 for r in done)
+    st = request_status(sysm.cloud_status)
+    assert st["engine"] == "emulated" and st["drops"] == {}
+    assert st["vehicles"]["3"]["processed"] >= 28

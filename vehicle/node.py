@@ -6,7 +6,10 @@ The loop sleeps until the protocol's timer or the next datagram, whichever comes
 :meth:`~vehicle.protocol.VehicleProtocol.datagrams_to_send` releases; and answers each
 :class:`~vehicle.events.ComputeFrame` by capturing the next synthetic six-camera scene (or
 nuScenes sample) and running the vehicle part of the model
-(:class:`common.perception.pipeline.VehiclePipeline`) or, onboard, the whole model. A receiver
+(:class:`common.perception.pipeline.VehiclePipeline`) or, onboard, the whole model, through its
+compute engine (``--engine``: :mod:`common.compute`): ``torch`` runs the model; ``emulated`` builds
+no model, draws the stage times from the profile, and the driver waits out what is left of them
+(an ``Event`` wait, which does not spin a core) before it hands the frame over. A receiver
 thread stamps each datagram's arrival so that measured latencies do not depend on what the main
 thread was busy with. Each frame ends as one telemetry line; the summary is written at exit.
 """
@@ -22,18 +25,19 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import replace
 from pathlib import Path
 from typing import Any, TextIO
 
 import torch
 
 from common.adaptation.bandwidth import make_estimator
+from common.compute.base import VehicleEngine
+from common.compute.emulated import EmulatedVehicleEngine
+from common.compute.torch_engine import TorchVehicleEngine
 from common.net.status import StatusResponder
 from common.net.transport import open_endpoint
 from common.perception.cpm import cpm_spec
 from common.perception.model import BEVHistory, build_model
-from common.perception.pipeline import VehiclePipeline, run_onboard
 from vehicle.checks import check_against_model
 from vehicle.controller import FrameResult
 from vehicle.events import ComputeFrame, FallbackEntered, FallbackLeft, FrameEnded
@@ -75,10 +79,11 @@ class VehicleNode:
         self.clock = clock
         self.out = out if out is not None else sys.stderr
         torch.set_num_threads(s.threads)
-        # The profile is checked against the model before the model is built (one clear line).
         self.profile = resolve_profile(s.profile, self._log)
-        check_against_model(s, self.profile, model.config if model is not None else None)
-        self.model = model if model is not None else build_model(s.model, s.checkpoint)
+        if s.engine == "torch":
+            # The profile is checked against the model before the model is built (one clear
+            # line); the emulated engine has no model (the profile is its compute).
+            check_against_model(s, self.profile, model.config if model is not None else None)
         self.t0 = clock()
         # The trace's time axis starts with the link (trace_t0), else with our loop (run()).
         self._trace_t0 = s.trace_t0 if s.trace_t0 is not None else self.t0
@@ -97,10 +102,7 @@ class VehicleNode:
         key = vehicle_key(s)
         if key is None:
             self._log(NO_KEY_WARNING)
-        self.pipeline = VehiclePipeline(
-            self.model, vehicle_id=s.vehicle_id, hmac_key=key, clock=clock
-        )
-        self.history = BEVHistory()  # for onboard runs
+        self.engine = self._make_engine(model, key)
         self.endpoint = open_endpoint(s.listen, s.cloud)
         # Sequence numbers never repeat across restarts: they start at the start time in us (the
         # cloud's replay window then moves up to them). Replies count only from the address
@@ -110,18 +112,29 @@ class VehicleNode:
         )
         self.protocol = VehicleProtocol(cfg, self.profile, estimator)
         self.status = StatusResponder(s.status, self.status_report) if s.status else None
-        self.source = (
-            synthetic_frames(self.model, s.seed, f"synthetic-vehicle-{s.vehicle_id}")
-            if s.dataroot is None
-            else nuscenes_frames(self.model, s.dataroot, s.nuscenes_version)
-        )
-        self._inputs: Any = None  # the next frame's inputs, prepared while the loop is idle
         self._rx: queue.Queue[tuple[bytes, Any, float]] = queue.Queue(RX_QUEUE)
         self.rx_overflow = 0
         self.send_failed = 0
         self._stop = threading.Event()
         s.out.mkdir(parents=True, exist_ok=True)
         self._telemetry = (s.out / "telemetry.jsonl").open("w")
+
+    def _make_engine(self, model: Any, key: bytes | None) -> VehicleEngine:
+        s = self.settings
+        if s.engine == "emulated":  # no model: the profile is the compute
+            return EmulatedVehicleEngine(
+                self.profile, vehicle_id=s.vehicle_id, hmac_key=key, seed=s.seed
+            )
+        model = model if model is not None else build_model(s.model, s.checkpoint)
+        source = (
+            synthetic_frames(model, s.seed, f"synthetic-vehicle-{s.vehicle_id}")
+            if s.dataroot is None
+            else nuscenes_frames(model, s.dataroot, s.nuscenes_version)
+        )
+        return TorchVehicleEngine(
+            model, source, vehicle_id=s.vehicle_id, hmac_key=key, history=BEVHistory(),
+            stamp_capture=s.dataroot is None, warmup_seed=s.seed + 10_000, clock=self.clock,
+        )  # fmt: skip
 
     def _log(self, msg: str) -> None:
         print(msg, file=self.out, flush=True)
@@ -131,9 +144,8 @@ class VehicleNode:
         self._stop.set()
 
     def warmup(self) -> None:
-        """Run the vehicle part once and load the CPM decoder, so the first cycle is typical."""
-        inputs = self.model.example_inputs(seed=self.settings.seed + 10_000)
-        self.pipeline.process(inputs, 1, "fp32", seq=0, capture_time=1.2e9)
+        """Warm the engine up and load the CPM decoder, so the first cycle is typical."""
+        self.engine.warmup()
         if self.settings.decode_cpm:
             cpm_spec()
 
@@ -165,12 +177,12 @@ class VehicleNode:
         )
         self._log(
             f"vehicle {s.vehicle_id}: {mode}, period {s.period_ms:g} ms, lat_max {s.lat_max_ms:g} ms,"
-            f" profile {self.profile.name}, model {s.model}, to {s.cloud}"
+            f" profile {self.profile.name}, engine {self._engine_text()}, to {s.cloud}"
         )
         start = self.clock()
         if s.trace_t0 is None:
             self._trace_t0 = start
-        self._inputs = next(self.source)
+        self.engine.prepare()
         p.start(start)
         try:
             while not self._stop.is_set() and not p.done:
@@ -188,7 +200,7 @@ class VehicleNode:
         return summary
 
     def _close(self) -> None:
-        for closer in (self.endpoint.close, self.pipeline.close, self._telemetry.close):
+        for closer in (self.endpoint.close, self.engine.close, self._telemetry.close):
             with contextlib.suppress(Exception):
                 closer()
         if self.status is not None:
@@ -224,9 +236,8 @@ class VehicleNode:
             self.status.handle(0.0)
         timer, now = p.get_timer(), self.clock()
         wait = MAX_WAIT_S if timer is None else min(max(timer - now, 0.0), MAX_WAIT_S)
-        if self._inputs is None and wait >= PREPARE_IDLE_S:
-            self._inputs = next(self.source)  # prepared while the reply is on its way
-            return
+        if wait >= PREPARE_IDLE_S and self.engine.prepare():
+            return  # the next inputs were prepared while the reply is on its way
         try:
             data, src, t = self._rx.get(timeout=wait) if wait > 0 else self._rx.get_nowait()
         except queue.Empty:
@@ -240,35 +251,37 @@ class VehicleNode:
             p.receive_datagram(data, src, t)
 
     def _compute(self, ev: ComputeFrame) -> None:
-        s, p = self.settings, self.protocol
-        inputs = self._inputs if self._inputs is not None else next(self.source)
-        self._inputs = None
-        if (
-            s.dataroot is None
-        ):  # synthetic scenes take the capture time; dataset samples keep theirs
-            inputs = replace(inputs, meta=replace(inputs.meta, timestamp=ev.capture_time))
-        if ev.onboard:
-            try:
-                out = run_onboard(
-                    self.model, inputs, station_id=s.vehicle_id, capture_time=ev.capture_time,
-                    history=self.history,
-                )  # fmt: skip
-            except Exception as exc:  # the model refusing an input is this frame's loss only
-                log.exception("onboard run failed")
-                p.compute_failed(ev.seq, f"onboard_error:{type(exc).__name__}", self.clock())
-                return
-            p.onboard_done(ev.seq, out.timings, len(out.detections), out.cpm, self.clock())
-            return
-        assert ev.split is not None and ev.precision is not None
+        p = self.protocol
+        started = time.perf_counter()
         try:
-            vo = self.pipeline.process(
-                inputs, ev.split, ev.precision, seq=ev.seq, capture_time=ev.capture_time
-            )
-        except Exception as exc:
-            log.exception("vehicle pipeline failed")
-            p.compute_failed(ev.seq, f"encode_error:{type(exc).__name__}", self.clock())
+            if ev.onboard:
+                out = self.engine.onboard(
+                    seq=ev.seq, precision=ev.precision, capture_time=ev.capture_time
+                )
+            else:
+                assert ev.split is not None and ev.precision is not None
+                res = self.engine.encode(
+                    seq=ev.seq, split=ev.split, precision=ev.precision,
+                    capture_time=ev.capture_time, send_time=self.clock(),
+                )  # fmt: skip
+        except Exception as exc:  # the engine refusing an input is this frame's loss only
+            log.exception("vehicle compute failed")
+            kind = "onboard_error" if ev.onboard else "encode_error"
+            p.compute_failed(ev.seq, f"{kind}:{type(exc).__name__}", self.clock())
             return
-        p.frame_encoded(ev.seq, vo.frame.data, vo.timings, self.clock())
+        # An emulated engine's work takes the time it drew: wait out what is left of it.
+        self._wait_out(started, out.duration_s if ev.onboard else res.duration_s)
+        if ev.onboard:
+            p.onboard_done(ev.seq, out.timings, out.objects, out.cpm, self.clock())
+        else:
+            p.frame_encoded(ev.seq, res.frame, res.timings, self.clock())
+
+    def _wait_out(self, started: float, duration_s: float) -> None:
+        """Block (without spinning) until ``duration_s`` after ``started`` (perf_counter); a
+        measured engine's duration has passed already."""
+        left = duration_s - (time.perf_counter() - started)
+        if left > 0:
+            self._stop.wait(left)
 
     # -- records -------------------------------------------------------------------------------
     def _emit(self, r: FrameResult) -> None:
@@ -276,13 +289,19 @@ class VehicleNode:
         rec = telemetry_line(
             r, vehicle_id=s.vehicle_id, lat_max_ms=s.lat_max_ms, decode_cpm=s.decode_cpm,
             bw_true_mbps=self._truth(r.capture_time) if self._truth else None,
+            engine=self.engine.name,
         )  # fmt: skip
         self._telemetry.write(json.dumps(rec) + "\n")
         self._telemetry.flush()
 
+    def _engine_text(self) -> str:
+        d = self.engine.describe()
+        return f"{d['name']} ({d.get('model') or d.get('profile')})"
+
     def status_report(self) -> dict[str, Any]:
         return {
             "node": "vehicle",
+            "engine": self.engine.name,
             "vehicle_id": self.settings.vehicle_id,
             **protocol_status(self.protocol, self.clock()),
             "send_failed": self.send_failed,
@@ -299,6 +318,8 @@ class VehicleNode:
         out["estimates"] = estimates_summary(self.protocol.controller.estimates)
         out["settings"] = json.loads(s.model_dump_json())
         out["profile"] = self.profile.name
+        out["engine"] = self.engine.name
+        out["engine_config"] = self.engine.describe()
         path: Path = s.out / "summary.json"
         path.write_text(json.dumps(out, indent=2) + "\n")
         return out

@@ -178,6 +178,12 @@ class VehicleSettings(BaseSettings):
     )
 
     # Model and frames.
+    engine: Literal["torch", "emulated"] = Field(
+        "torch",
+        description="Compute engine: torch (the model) or emulated (no model: stage times, frame "
+        "and reply sizes drawn from --profile, seeded by --seed).",
+        json_schema_extra=cli(MODEL),
+    )
     model: str = Field(
         "nano",
         description="Model configuration: test, nano, tiny, small, base.",

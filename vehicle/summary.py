@@ -39,9 +39,12 @@ def telemetry_line(
     lat_max_ms: float,
     bw_true_mbps: float | None,
     decode_cpm: bool,
+    engine: str = "torch",
 ) -> dict[str, Any]:
-    """One frame's telemetry line: its result, and what the node knows around it."""
+    """One frame's telemetry line: its result, and what the node knows around it (the compute
+    engine that made it included)."""
     rec = r.telemetry()
+    rec["engine"] = engine
     rec["vehicle"] = vehicle_id
     rec["mode"] = "fallback" if r.fallback else "hybrid"
     rec["lat_max_ms"] = lat_max_ms

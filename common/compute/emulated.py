@@ -1,0 +1,437 @@
+"""The ``emulated`` engine: a profile's stage times, payload and reply sizes, and accuracy, with real
+frames and real CPMs, and no model.
+
+**Stage times.** Each of a configuration's components is drawn on its own from a log-normal
+distribution with the component's mean and standard deviation (exactly: a log-normal's mean and
+spread are matched, and it is never negative), from a seeded ``numpy`` generator. Where a profile
+states no spread for a component (the paper's onboard rows), the engine assumes a coefficient of
+variation of :data:`DEFAULT_CV` (10 %); a component of mean 0 takes no time, one of spread 0 takes
+exactly its mean. The engine's :meth:`~EmulatedVehicleEngine.describe` (the run's summary) states
+this. The vehicle draws the ``local`` components (hybrid) or the onboard row's ``local``
+components and its ``cpm`` component (onboard); the cloud draws the ``cloud`` components of the
+frame's configuration. ``uplink`` and ``downlink`` components are transfer times: the link (live
+or modelled) makes those.
+
+**Frames.** The vehicle's frame is a frame of the codec's wire format
+(:class:`common.codec.frame.FrameEncoder`, no clipping, no compression) holding one tensor
+``emulated_<precision>`` of zeros, sized so that the frame on the wire (the frame plus one fragment
+header per datagram of the profile's ``datagram_bytes``, or the frame alone when the profile states
+none, as the paper's does) is the configuration's ``payload_bits``, within one element. It is
+signed with the vehicle's key, so the cloud's checks (vehicle id, seq, HMAC, reassembly) apply as
+they do to a model's frames; the cloud decodes it with a :class:`~common.codec.frame.FrameDecoder`
+whose allowed shapes are exactly these tensors (:func:`emulated_limits`), and runs no model.
+
+**Replies.** The CPM is a real ETSI CPM (:func:`common.perception.cpm.encode_cpm`) of a station at
+the map origin with N fixed synthetic objects, N chosen once per size (the largest whose segments
+together are at most the configuration's ``downlink_payload_bits``; :data:`DEFAULT_CPM_OBJECTS`
+objects where the profile states no downlink size, as the paper's does).
+
+**Accuracy** is the profile's: the vehicle's controller reads it from the same profile.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+
+from common.adaptation.keys import ConfigKey
+from common.adaptation.profile import Component, ConfigProfile, Profile
+from common.codec.compression import CompressionConfig
+from common.codec.frame import CodecConfig, FrameDecoder, FrameEncoder, FrameLimits
+from common.compute.base import CloudFailure, CloudResult, LocalResult, OnboardResult
+from common.perception.cpm import StationState, encode_cpm
+from common.perception.detections import Detections
+from common.perception.pipeline import DEFAULT_ORIGIN
+from common.wire.fragments import fragment_count, wire_bytes
+
+#: Coefficient of variation assumed for a component whose profile states no spread.
+DEFAULT_CV = 0.10
+#: Objects in the CPM where the profile states no downlink size.
+DEFAULT_CPM_OBJECTS = 20
+#: The most objects a sized CPM holds (its segments carry at most 255 each).
+MAX_CPM_OBJECTS = 4096
+TENSOR_PREFIX = "emulated_"
+_ITEMSIZE = {"fp32": 4, "fp16": 2, "fp8": 1}
+_CODEC = CodecConfig(clip=None, compression=CompressionConfig(codec="none"))
+_META = {"engine": "emulated"}
+_SIZING_KEY = bytes(32)  # sizes a signed frame (a tag is as long whatever the key)
+
+
+# ------------------------------------------------------------------------------------ stage times
+
+
+def lognormal_params(mean: float, std: float) -> tuple[float, float]:
+    """``(mu, sigma)`` of the log-normal distribution with this mean and standard deviation."""
+    sigma2 = math.log1p((std / mean) ** 2)
+    return math.log(mean) - sigma2 / 2.0, math.sqrt(sigma2)
+
+
+def spread_ms(c: Component, default_cv: float = DEFAULT_CV) -> float:
+    """The standard deviation drawn for ``c``: the profile's, else ``default_cv`` of its mean."""
+    return c.std_ms if c.std_ms is not None else default_cv * c.mean_ms
+
+
+class StageSampler:
+    """Draws components' times (ms) from ``rng`` (see the module docstring)."""
+
+    def __init__(self, rng: np.random.Generator, default_cv: float = DEFAULT_CV) -> None:
+        if not 0 <= default_cv < 10:
+            raise ValueError(f"default_cv {default_cv} outside [0, 10)")
+        self.rng = rng
+        self.default_cv = default_cv
+
+    def draw(self, c: Component) -> float:
+        std = spread_ms(c, self.default_cv)
+        if c.mean_ms == 0 or std == 0:
+            return float(c.mean_ms)
+        mu, sigma = lognormal_params(c.mean_ms, std)
+        return float(self.rng.lognormal(mu, sigma))
+
+    def draw_all(self, components: list[Component]) -> dict[str, float]:
+        return {c.name: self.draw(c) for c in components}
+
+
+def _seconds(timings: Mapping[str, float]) -> float:
+    return math.fsum(timings.values()) / 1e3
+
+
+def _describe(profile: Profile, sampler: StageSampler, seed: int) -> dict[str, Any]:
+    return {
+        "name": "emulated",
+        "profile": profile.name,
+        "seed": seed,
+        "distribution": "lognormal (each component's mean and std)",
+        "default_cv": sampler.default_cv,
+        "default_cv_applies_to": sorted(
+            {f"{c.key}:{m.name}" for c in profile.configs for m in c.components if m.std_ms is None}
+        ),
+    }
+
+
+# ----------------------------------------------------------------------------------------- frames
+
+
+def target_frame_bytes(profile: Profile, config: ConfigProfile) -> int:
+    """Frame length whose wire size is ``config.payload_bits`` (see the module docstring)."""
+    want = max(1, round(config.payload_bits / 8))
+    dgram = profile.source.datagram_bytes
+    if dgram is None:
+        return want
+    n = want
+    for _ in range(8):  # the fragment count settles in a step or two
+        nxt = max(1, want - (wire_bytes(n, fragment_count(n, dgram)) - n))
+        if nxt == n:
+            break
+        n = nxt
+    return n
+
+
+def frame_wire_bytes(profile: Profile, frame_len: int) -> int:
+    """What a frame of ``frame_len`` bytes counts as against a profile's payload."""
+    dgram = profile.source.datagram_bytes
+    return frame_len if dgram is None else wire_bytes(frame_len, fragment_count(frame_len, dgram))
+
+
+@dataclass(frozen=True)
+class _Features:
+    """What :class:`FrameEncoder` takes (``FeaturesLike``): one tensor of zeros."""
+
+    split: int
+    precision: str
+    tensors: Mapping[str, Any]
+    scales: Mapping[str, float] = field(default_factory=dict)
+
+
+def tensor_name(precision: str) -> str:
+    return TENSOR_PREFIX + precision
+
+
+def _hybrid(profile: Profile) -> list[ConfigProfile]:
+    return [c for c in profile.configs if c.mode == "hybrid"]
+
+
+class FrameSizer:
+    """Element counts per hybrid configuration so that its frames have the profile's size."""
+
+    def __init__(self, profile: Profile, encoder: FrameEncoder) -> None:
+        self.profile = profile
+        self.encoder = encoder
+        self._elements: dict[ConfigKey, int] = {}
+
+    def elements(self, config: ConfigProfile) -> int:
+        n = self._elements.get(config.key)
+        if n is None:
+            n = self._elements[config.key] = self._calibrate(config)
+        return n
+
+    def encode(self, config: ConfigProfile, n: int, **frame: Any) -> bytes:
+        assert config.split is not None
+        feats = _Features(
+            config.split, config.precision, {tensor_name(config.precision): np.zeros(n, np.float32)}
+        )
+        return self.encoder.encode(feats, meta=_META, **frame).data
+
+    def _calibrate(self, config: ConfigProfile) -> int:
+        target = target_frame_bytes(self.profile, config)
+        size = _ITEMSIZE[config.precision]
+        n = 1
+        for _ in range(6):  # the header grows with the chunk table: a few steps
+            got = len(self.encode(config, n, **_CALIBRATION_FRAME))
+            step = (target - got) // size
+            if step == 0 or (n == 1 and step < 0):
+                break
+            n = max(1, n + step)
+        return n
+
+
+#: Header values of the calibration frames: as wide in msgpack as a live frame's.
+_CALIBRATION_FRAME = {
+    "vehicle_id": 1 << 31,
+    "seq": 1 << 62,
+    "capture_time": 1.7e9,
+    "send_time": 1.7e9,
+}
+
+
+def emulated_limits(
+    profile: Profile, *, authenticated: bool, base: FrameLimits | None = None
+) -> FrameLimits:
+    """``base`` (default limits) with the allowed shapes of the emulated frames of ``profile``.
+
+    The shapes come from the profile's payloads, as the vehicle's engine sizes them: with an HMAC
+    tag when ``authenticated`` (a cloud with keys), else with a CRC."""
+    sizer = FrameSizer(
+        profile, FrameEncoder(_CODEC, hmac_key=_SIZING_KEY if authenticated else None)
+    )
+    try:
+        shapes = {
+            (c.split, tensor_name(c.precision)): (sizer.elements(c),)
+            for c in _hybrid(profile)
+            if c.split is not None
+        }
+    finally:
+        sizer.encoder.close()
+    b = base or FrameLimits()
+    return FrameLimits(
+        max_header_bytes=b.max_header_bytes, max_meta_bytes=b.max_meta_bytes,
+        max_payload_bytes=b.max_payload_bytes, max_raw_bytes=b.max_raw_bytes,
+        max_tensors=b.max_tensors, max_ndim=b.max_ndim, max_split=b.max_split,
+        max_depth=b.max_depth, allowed_shapes=shapes,
+    )  # fmt: skip
+
+
+# ------------------------------------------------------------------------------------------- CPMs
+
+
+def _objects(n: int) -> Detections:
+    """``n`` fixed synthetic boxes around the station (cars on a grid, headings varied)."""
+    rng = np.random.default_rng(12)
+    return Detections(
+        centers=np.column_stack(
+            [rng.uniform(-50, 50, n), rng.uniform(-50, 50, n), rng.uniform(-1.0, 1.0, n)]
+        ),
+        sizes=np.column_stack(
+            [rng.uniform(1.6, 2.2, n), rng.uniform(3.8, 5.2, n), rng.uniform(1.4, 1.9, n)]
+        ),
+        yaw=rng.uniform(-math.pi, math.pi, n),
+        velocity=rng.uniform(-10, 10, (n, 2)),
+        scores=rng.uniform(0.3, 1.0, n),
+        labels=rng.integers(0, 10, n),
+    )
+
+
+def _station(station_id: int, capture_time: float) -> StationState:
+    return StationState(
+        station_id=station_id,
+        latitude_deg=DEFAULT_ORIGIN[0],
+        longitude_deg=DEFAULT_ORIGIN[1],
+        altitude_m=DEFAULT_ORIGIN[2],
+        heading_deg=0.0,
+        reference_time=datetime.fromtimestamp(float(capture_time), tz=UTC),
+    )
+
+
+class CpmSizer:
+    """CPMs of a given total size: the object count per size is found once, by bisection."""
+
+    def __init__(self, max_bytes: int | None = None) -> None:
+        self.max_bytes = max_bytes
+        self._counts: dict[int | None, int] = {}
+        self._all = _objects(MAX_CPM_OBJECTS)
+
+    def _dets(self, n: int) -> Detections:
+        a = self._all
+        return Detections(
+            a.centers[:n], a.sizes[:n], a.yaw[:n], a.velocity[:n], a.scores[:n], a.labels[:n]
+        )
+
+    def encode(self, n: int, station_id: int, capture_time: float) -> list[bytes]:
+        return encode_cpm(
+            self._dets(n), _station(station_id, capture_time), max_bytes=self.max_bytes
+        )
+
+    def objects_for(self, target_bytes: int | None) -> int:
+        """Objects for CPMs of at most ``target_bytes`` in all (at least one object)."""
+        n = self._counts.get(target_bytes)
+        if n is None:
+            n = self._counts[target_bytes] = self._search(target_bytes)
+        return n
+
+    def _search(self, target: int | None) -> int:
+        if target is None:
+            return DEFAULT_CPM_OBJECTS
+        lo, hi = 1, MAX_CPM_OBJECTS  # the answer is in [lo, hi]
+        while lo < hi:
+            mid = (lo + hi + 1) // 2
+            if sum(map(len, self.encode(mid, 1, 1.7e9))) <= target:
+                lo = mid
+            else:
+                hi = mid - 1
+        return lo
+
+
+def downlink_bytes(config: ConfigProfile) -> int | None:
+    bits = config.downlink_payload_bits
+    return None if bits is None else round(bits / 8)
+
+
+# ---------------------------------------------------------------------------------------- engines
+
+
+def _config(profile: Profile, key: ConfigKey) -> ConfigProfile | None:
+    return next((c for c in profile.configs if c.key == key), None)
+
+
+class EmulatedVehicleEngine:
+    """The vehicle side (see the module docstring); ``seed`` seeds its stage times."""
+
+    name = "emulated"
+
+    def __init__(
+        self,
+        profile: Profile,
+        *,
+        vehicle_id: int,
+        hmac_key: bytes | None,
+        seed: int,
+        default_cv: float = DEFAULT_CV,
+    ) -> None:
+        self.profile = profile
+        self.vehicle_id = vehicle_id
+        self.seed = seed
+        self.sampler = StageSampler(np.random.default_rng([seed, vehicle_id]), default_cv)
+        self.encoder = FrameEncoder(_CODEC, hmac_key=hmac_key)
+        self.frames = FrameSizer(profile, self.encoder)
+        self.cpms = CpmSizer()
+
+    def prepare(self) -> bool:
+        return False  # nothing to capture
+
+    def warmup(self) -> None:
+        """Size every enabled configuration's frame and the onboard CPMs now, not mid-run."""
+        for c in self.profile.active():
+            if c.mode == "hybrid":
+                self.frames.elements(c)
+        for c in self.profile.configs:
+            if c.mode == "onboard":
+                self.cpms.objects_for(downlink_bytes(c))
+        self.cpms.encode(1, self.vehicle_id, 1.7e9)  # loads the ASN.1 compiler
+
+    def _find(self, split: int | None, precision: str) -> ConfigProfile:
+        c = _config(self.profile, ConfigKey(split, precision))  # type: ignore[arg-type]
+        if c is None:
+            raise ValueError(
+                f"profile {self.profile.name} has no configuration {split},{precision}"
+            )
+        return c
+
+    def _onboard_row(self, precision: str | None) -> ConfigProfile:
+        """The onboard row of ``precision``; for the fallback (None), the first onboard row of
+        the profile (file order: the paper's lists fp32 first)."""
+        if precision is not None:
+            return self._find(None, precision)
+        row = next((c for c in self.profile.configs if c.mode == "onboard"), None)
+        if row is None:
+            raise ValueError(f"profile {self.profile.name} has no onboard configuration")
+        return row
+
+    def encode(
+        self, *, seq: int, split: int, precision: str, capture_time: float, send_time: float
+    ) -> LocalResult:
+        c = self._find(split, precision)
+        timings = self.sampler.draw_all([m for m in c.components if m.stage == "local"])
+        data = self.frames.encode(
+            c, self.frames.elements(c), vehicle_id=self.vehicle_id, seq=seq,
+            capture_time=capture_time, send_time=send_time,
+        )  # fmt: skip
+        return LocalResult(data, timings, _seconds(timings))
+
+    def onboard(self, *, seq: int, precision: str | None, capture_time: float) -> OnboardResult:
+        c = self._onboard_row(precision)
+        comps = [m for m in c.components if m.stage == "local" or m.name == "cpm"]
+        timings = self.sampler.draw_all(comps)
+        n = self.cpms.objects_for(downlink_bytes(c))
+        cpm = self.cpms.encode(n, self.vehicle_id, capture_time)
+        return OnboardResult(tuple(cpm), n, timings, _seconds(timings))
+
+    def describe(self) -> dict[str, Any]:
+        return _describe(self.profile, self.sampler, self.seed)
+
+    def close(self) -> None:
+        self.encoder.close()
+
+
+class EmulatedCloudEngine:
+    """The cloud side: verify and decode the frame with ``decoder`` (built with
+    :func:`emulated_limits` and the node's keys), draw the configuration's cloud stage times,
+    answer with a CPM of its downlink size."""
+
+    name = "emulated"
+
+    def __init__(
+        self,
+        profile: Profile,
+        decoder: FrameDecoder,
+        *,
+        seed: int,
+        cpm_max_bytes: int | None = None,
+        default_cv: float = DEFAULT_CV,
+    ) -> None:
+        self.profile = profile
+        self.decoder = decoder
+        self.seed = seed
+        self.sampler = StageSampler(np.random.default_rng([seed, 1 << 32]), default_cv)
+        self.cpms = CpmSizer(cpm_max_bytes)
+
+    def warmup(self) -> None:
+        """Size the replies of every enabled configuration, and encode one (the ASN.1 compiler
+        loads on first use: a second, which the first frame must not pay)."""
+        for c in self.profile.active():
+            if c.mode == "hybrid":
+                self.cpms.objects_for(downlink_bytes(c))
+        self.cpms.encode(1, 1, 1.7e9)
+
+    def process(self, data: bytes, vehicle_id: int) -> CloudResult:
+        decoded = self.decoder.decode(data)
+        h = decoded.header
+        c = _config(self.profile, ConfigKey(h.split, h.precision))
+        if c is None or c.mode != "hybrid":
+            raise CloudFailure(f"no profile configuration split={h.split},{h.precision}")
+        timings = self.sampler.draw_all([m for m in c.components if m.stage == "cloud"])
+        n = self.cpms.objects_for(downlink_bytes(c))
+        cpm = self.cpms.encode(n, h.vehicle_id, h.capture_time)
+        return CloudResult(h.vehicle_id, h.seq, tuple(cpm), n, timings, _seconds(timings))
+
+    def forget(self, vehicle_id: int) -> None:
+        pass  # no state per vehicle
+
+    def describe(self) -> dict[str, Any]:
+        return _describe(self.profile, self.sampler, self.seed)
+
+    def close(self) -> None:
+        self.decoder.close()
