@@ -10,7 +10,7 @@ from importlib.metadata import PackageNotFoundError, version
 
 import typer
 
-from bevsplit import bench, offline, run_cli
+from bevsplit import bench, offline, run_cli, simulate_cli
 from bevsplit.cpm_cli import app as cpm_app
 from bevsplit.keys_cli import app as keys_app
 from bevsplit.profile_cli import app as profile_app
@@ -65,6 +65,7 @@ app.add_typer(keys_app, name="keys")
 app.command("evaluate")(offline.evaluate)
 app.command("demo")(run_cli.demo)
 app.command("report")(run_cli.report)
+app.command("simulate")(simulate_cli.simulate)
 
 
 def main() -> None:

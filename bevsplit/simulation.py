@@ -1,0 +1,405 @@
+"""``bevsplit simulate``: the live system as a discrete-event simulation on virtual time.
+
+The same cores run as live: each vehicle is a :class:`vehicle.protocol.VehicleProtocol` with its
+estimator and an :class:`~common.compute.emulated.EmulatedVehicleEngine`; the cloud is one
+:class:`cloud.protocol.CloudProtocol` with ``workers`` compute slots and an
+:class:`~common.compute.emulated.EmulatedCloudEngine`; between them, each vehicle has its own
+uplink and downlink :class:`common.wire.link_model.LinkPipe` (the link shaper's model: trace x
+budget, delay, jitter, loss, drop-tail queue), seeded per vehicle and direction. Every datagram is
+signed with a per-vehicle key derived from the seed, so the cloud's and the vehicles' checks run as
+they do live.
+
+Time is virtual: a heap of timed events (a protocol's timer, a datagram's delivery, a compute's end
+at the time the engine drew), no sockets and no sleeping. The clock the protocols see starts at
+:data:`EPOCH` (a fixed UNIX time, so capture times and CPM timestamps are valid and the same in
+every run); the links' axis starts at 0 with it, as the live link's trace starts with the run.
+
+Output: the run folder of a live vehicle (``telemetry.jsonl`` in the vehicle node's record format,
+``summary.json``, and the report and plots of :mod:`common.reports.run_report`), one folder per
+vehicle (``vehicle-<id>/``) when there are several, and the top-level ``summary.json`` holding the
+fleet's figures. Nothing in the files depends on the wall clock: the same settings and seed give the
+same bytes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import heapq
+import itertools
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, TextIO
+
+from cloud.events import ComputeFrame as CloudCompute
+from cloud.events import VehicleAdmitted, VehicleForgotten
+from cloud.protocol import CloudProtocol, CloudProtocolConfig, ComputeResult, FailureKind
+from common.adaptation.bandwidth import make_estimator
+from common.adaptation.profile import Profile, load_profile
+from common.adaptation.traces import load_trace, synth_trace, write_csv
+from common.codec.frame import FrameDecodeError, FrameDecoder
+from common.compute.emulated import EmulatedCloudEngine, EmulatedVehicleEngine, emulated_limits
+from common.wire.link_model import LinkConfig, LinkPipe, RateSchedule
+from vehicle.controller import ControllerConfig
+from vehicle.events import ComputeFrame, FrameEnded
+from vehicle.protocol import VehicleProtocol, VehicleProtocolConfig
+from vehicle.summary import estimates_summary, protocol_status, summarize, telemetry_line
+
+#: The virtual clock's start (UNIX seconds, 2027-01-15): the protocols' ``now`` at time 0.
+EPOCH = 1_800_000_000.0
+
+
+@dataclass(frozen=True)
+class SimSettings:
+    """What ``bevsplit simulate`` takes (the demo's and the nodes' names)."""
+
+    out: Path = Path("runs/simulate")
+    profile: str = "paper"
+    trace: Path | None = None
+    trace_scale: float = 1.0  # of the default synthetic Porto trace
+    budget: float = 1.0
+    period_ms: float = 100.0
+    lat_max_ms: float = 100.0
+    estimator: str = "ewma"
+    prior_mbps: float = 10.0
+    mode: str = "adaptive"
+    split: int | None = None
+    precision: str = "fp16"
+    duration_s: float = 30.0
+    vehicles: int = 1
+    workers: int = 1
+    up_delay_ms: float = 5.0
+    up_jitter_ms: float = 0.0
+    loss: float = 0.0
+    queue_bytes: int = 64 << 20
+    down_mbps: float = 50.0
+    down_delay_ms: float = 5.0
+    down_jitter_ms: float = 0.0
+    queue_depth: int = 2
+    max_wait_ms: float = 1000.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.vehicles < 1 or self.workers < 1:
+            raise ValueError("--vehicles and --workers must be at least 1")
+        if not self.duration_s > 0 or not self.period_ms > 0 or not self.lat_max_ms > 0:
+            raise ValueError("--duration, --period-ms and --lat-max-ms must be > 0")
+        if self.mode == "static" and self.split is None:
+            raise ValueError("static mode needs --split")
+
+
+def sim_key(seed: int, vehicle_id: int) -> bytes:
+    """The pre-shared key of a simulated vehicle (derived: the same in every run of a seed)."""
+    return hashlib.sha256(f"bevsplit-simulate:{seed}:{vehicle_id}".encode()).digest()
+
+
+@dataclass
+class _Vehicle:
+    vid: int
+    protocol: VehicleProtocol
+    engine: EmulatedVehicleEngine
+    up: LinkPipe[bytes]
+    down: LinkPipe[bytes]
+    telemetry: TextIO
+    folder: Path
+    timer: float | None = None  # the timer last scheduled
+
+
+class Simulation:
+    """One run: build with settings, :meth:`run` to the end, read :attr:`summary`."""
+
+    def __init__(self, s: SimSettings, profile: Profile, uplink: RateSchedule) -> None:
+        self.s = s
+        self.profile = profile
+        self._up_schedule = uplink
+        self._heap: list[tuple[float, int, str, Any]] = []
+        self._order = itertools.count()
+        self.now = EPOCH
+        keys = {vid: sim_key(s.seed, vid) for vid in self._ids()}
+        self.cloud = CloudProtocol(
+            CloudProtocolConfig(
+                max_vehicles=max(16, s.vehicles),
+                queue_depth=s.queue_depth,
+                max_wait_s=s.max_wait_ms / 1e3,
+                compute_slots=s.workers,
+                keys=keys,
+            )
+        )
+        self.cloud_engine = EmulatedCloudEngine(
+            profile,
+            FrameDecoder(emulated_limits(profile, authenticated=True), hmac_keys=keys),
+            seed=s.seed,
+        )
+        self._cloud_timer: float | None = None
+        self.vehicles = {vid: self._vehicle(vid, keys[vid]) for vid in self._ids()}
+
+    def _ids(self) -> range:
+        return range(1, self.s.vehicles + 1)
+
+    def _link(self, sched: RateSchedule, delay_ms: float, jitter_ms: float, loss: float, seed):
+        return LinkPipe(
+            LinkConfig(
+                schedule=sched,
+                delay_s=delay_ms / 1e3,
+                jitter_s=jitter_ms / 1e3,
+                loss=loss,
+                queue_limit_bytes=self.s.queue_bytes,
+                seed=seed,
+            )
+        )
+
+    def _vehicle(self, vid: int, key: bytes) -> _Vehicle:
+        s = self.s
+        controller = ControllerConfig(
+            period_s=s.period_ms / 1e3, lat_max_ms=s.lat_max_ms, mode=s.mode,  # type: ignore[arg-type]
+            split=s.split, precision=s.precision,
+        )  # fmt: skip
+        cfg = VehicleProtocolConfig(
+            vehicle_id=vid, controller=controller, duration_s=s.duration_s,
+            first_seq=int(EPOCH * 1e6), key=key, peer=("link", vid),
+        )  # fmt: skip
+        estimator = make_estimator(
+            s.estimator,
+            truth=lambda now: self.rate(now - EPOCH),
+            **({} if s.estimator == "oracle" else {"prior": s.prior_mbps}),
+        )
+        folder = s.out if s.vehicles == 1 else s.out / f"vehicle-{vid}"
+        folder.mkdir(parents=True, exist_ok=True)
+        engine = EmulatedVehicleEngine(self.profile, vehicle_id=vid, hmac_key=key, seed=s.seed)
+        engine.warmup()
+        seed = (s.seed * 1000 + vid) * 2
+        return _Vehicle(
+            vid=vid,
+            protocol=VehicleProtocol(cfg, self.profile, estimator),
+            engine=engine,
+            up=self._link(self._up_schedule, s.up_delay_ms, s.up_jitter_ms, s.loss, seed),
+            down=self._link(
+                RateSchedule.fixed(s.down_mbps), s.down_delay_ms, s.down_jitter_ms, 0.0, seed + 1
+            ),
+            telemetry=(folder / "telemetry.jsonl").open("w"),
+            folder=folder,
+        )
+
+    def rate(self, t: float) -> float:
+        """The uplink's true rate, Mbit/s, at link time ``t``."""
+        return float(self._up_schedule.rate_at(max(0.0, t))) / 1e6
+
+    # -- the event heap ------------------------------------------------------------------------
+    def _at(self, t: float, kind: str, what: Any) -> None:
+        heapq.heappush(self._heap, (t, next(self._order), kind, what))
+
+    def run(self) -> None:
+        for v in self.vehicles.values():
+            v.protocol.start(EPOCH)
+            self._after_vehicle(v)
+        end = EPOCH + self.s.duration_s + 10 * self.s.lat_max_ms / 1e3 + 5.0
+        while self._heap and not all(v.protocol.done for v in self.vehicles.values()):
+            t, _, kind, what = heapq.heappop(self._heap)
+            if t > end:
+                break
+            self.now = max(self.now, t)
+            self._handle(kind, what)
+        for v in self.vehicles.values():
+            v.protocol.close(self.now)
+            self._drain_vehicle(v, compute=False)
+
+    def _handle(self, kind: str, what: Any) -> None:
+        now = self.now
+        if kind == "vtimer":
+            v = self.vehicles[what]
+            if v.timer is not None and v.timer <= now:
+                v.timer = None
+                v.protocol.handle_timer(now)
+                self._after_vehicle(v)
+        elif kind == "vdone":
+            v, ev, result = what
+            if ev.onboard:
+                v.protocol.onboard_done(ev.seq, result.timings, result.objects, result.cpm, now)
+            else:
+                v.protocol.frame_encoded(ev.seq, result.frame, result.timings, now)
+            self._after_vehicle(v)
+        elif kind == "up":  # ``what``: the vehicle and the link time of the delivery (exact)
+            vid, link_t = what
+            for d in self.vehicles[vid].up.pop_due(link_t):
+                self.cloud.receive_datagram(d.item, ("link", vid), now)
+            self._after_cloud()
+        elif kind == "down":
+            vid, link_t = what
+            v = self.vehicles[vid]
+            for d in v.down.pop_due(link_t):
+                v.protocol.receive_datagram(d.item, ("link", v.vid), now)
+            self._after_vehicle(v)
+        elif kind == "ctimer":
+            if self._cloud_timer is not None and self._cloud_timer <= now:
+                self._cloud_timer = None
+                self.cloud.handle_timer(now)
+                self._after_cloud()
+        elif kind == "cdone":
+            ticket, result = what
+            if isinstance(result, ComputeResult):
+                self.cloud.frame_computed(ticket, result, now)
+            else:
+                self.cloud.frame_failed(ticket, *result, now)
+            self._after_cloud()
+
+    # -- a vehicle's outputs -------------------------------------------------------------------
+    def _after_vehicle(self, v: _Vehicle) -> None:
+        now = self.now
+        self._drain_vehicle(v)
+        for dgram in v.protocol.datagrams_to_send(now):
+            offer = v.up.push(dgram, len(dgram), now - EPOCH)
+            if offer.delivery_s is not None:
+                self._at(EPOCH + offer.delivery_s, "up", (v.vid, offer.delivery_s))
+        timer = v.protocol.get_timer()
+        if timer is not None and timer != v.timer:
+            v.timer = timer
+            self._at(max(timer, now), "vtimer", v.vid)
+
+    def _drain_vehicle(self, v: _Vehicle, compute: bool = True) -> None:
+        while (ev := v.protocol.next_event()) is not None:
+            if isinstance(ev, ComputeFrame) and compute:
+                self._compute_vehicle(v, ev)
+            elif isinstance(ev, FrameEnded):
+                self._emit(v, ev)
+
+    def _compute_vehicle(self, v: _Vehicle, ev: ComputeFrame) -> None:
+        try:
+            if ev.onboard:
+                res: Any = v.engine.onboard(
+                    seq=ev.seq, precision=ev.precision, capture_time=ev.capture_time
+                )
+            else:
+                assert ev.split is not None and ev.precision is not None
+                res = v.engine.encode(
+                    seq=ev.seq, split=ev.split, precision=ev.precision,
+                    capture_time=ev.capture_time, send_time=self.now,
+                )  # fmt: skip
+        except ValueError as exc:
+            kind = "onboard_error" if ev.onboard else "encode_error"
+            v.protocol.compute_failed(ev.seq, f"{kind}:{type(exc).__name__}", self.now)
+            return
+        self._at(self.now + res.duration_s, "vdone", (v, ev, res))
+
+    def _emit(self, v: _Vehicle, ev: FrameEnded) -> None:
+        r = ev.result
+        rec = telemetry_line(
+            r, vehicle_id=v.vid, lat_max_ms=self.s.lat_max_ms, decode_cpm=True,
+            bw_true_mbps=self.rate(r.capture_time - EPOCH), engine=v.engine.name,
+        )  # fmt: skip
+        v.telemetry.write(json.dumps(rec) + "\n")
+
+    # -- the cloud's outputs -------------------------------------------------------------------
+    def _after_cloud(self) -> None:
+        now = self.now
+        while (ev := self.cloud.next_event()) is not None:
+            if isinstance(ev, CloudCompute):
+                self._compute_cloud(ev)
+            elif isinstance(ev, (VehicleAdmitted, VehicleForgotten)):
+                self.cloud_engine.forget(ev.vehicle_id)
+        for data, dest in self.cloud.datagrams_to_send(now):
+            v = self.vehicles.get(dest[1]) if isinstance(dest, tuple) else None
+            if v is None:
+                continue
+            offer = v.down.push(data, len(data), now - EPOCH)
+            if offer.delivery_s is not None:
+                self._at(EPOCH + offer.delivery_s, "down", (v.vid, offer.delivery_s))
+        timer = self.cloud.get_timer()
+        if timer is not None and timer != self._cloud_timer:
+            self._cloud_timer = timer
+            self._at(max(timer, now), "ctimer", None)
+
+    def _compute_cloud(self, ev: CloudCompute) -> None:
+        try:
+            done = self.cloud_engine.process(ev.data, ev.vehicle_id)
+        except FrameDecodeError as exc:
+            self._at(self.now, "cdone", (ev.ticket, (FailureKind.BAD_FRAME, exc.reason, "")))
+            return
+        except ValueError as exc:
+            failure = (FailureKind.BAD_CONTENT, type(exc).__name__, "")
+            self._at(self.now, "cdone", (ev.ticket, failure))
+            return
+        result = ComputeResult(
+            done.vehicle_id, done.seq, done.cpm, done.objects, dict(done.timings)
+        )
+        self._at(self.now + done.duration_s, "cdone", (ev.ticket, result))
+
+    # -- records -------------------------------------------------------------------------------
+    def finish(self) -> dict[str, Any]:
+        """Close the telemetry files, write each vehicle's summary; the fleet's summary."""
+        per_vehicle = {}
+        for v in self.vehicles.values():
+            v.telemetry.close()
+            with (v.folder / "telemetry.jsonl").open() as f:
+                out = summarize((json.loads(x) for x in f if x.strip()), self.s.lat_max_ms)
+            out["node"] = {"node": "vehicle", "vehicle_id": v.vid, "engine": v.engine.name,
+                           **protocol_status(v.protocol, self.now)}  # fmt: skip
+            out["estimates"] = estimates_summary(v.protocol.controller.estimates)
+            out["settings"] = _settings_json(self.s)
+            out["profile"] = self.profile.name
+            out["engine"] = v.engine.name
+            out["engine_config"] = v.engine.describe()
+            out["level"] = "simulated"
+            (v.folder / "summary.json").write_text(json.dumps(out, indent=2) + "\n")
+            per_vehicle[v.vid] = out
+        return per_vehicle
+
+    def cloud_report(self) -> dict[str, Any]:
+        return {
+            "engine": self.cloud_engine.name,
+            "engine_config": self.cloud_engine.describe(),
+            "workers": self.s.workers,
+            **self.cloud.status_report(self.now),
+        }
+
+
+def _settings_json(s: SimSettings) -> dict[str, Any]:
+    return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(s).items()}
+
+
+def fleet_summary(per_vehicle: dict[int, dict[str, Any]], s: SimSettings) -> dict[str, Any]:
+    frames = sum(x["frames"] for x in per_vehicle.values())
+    bad = sum(x["violations"] + x["lost"] for x in per_vehicle.values())
+    return {
+        "level": "simulated",
+        "vehicles": s.vehicles,
+        "workers": s.workers,
+        "frames": frames,
+        "delivered": sum(x["delivered"] for x in per_vehicle.values()),
+        "lost": sum(x["lost"] for x in per_vehicle.values()),
+        "violations": sum(x["violations"] for x in per_vehicle.values()),
+        "violation_rate": bad / frames if frames else None,
+        "lat_max_ms": s.lat_max_ms,
+        "by_vehicle": {
+            str(k): {k2: v[k2] for k2 in ("frames", "delivered", "lost", "violations", "selection")}
+            for k, v in per_vehicle.items()
+        },
+        "settings": _settings_json(s),
+    }
+
+
+def prepare_trace(s: SimSettings) -> Path:
+    """The uplink trace into the run folder (``trace.csv``): ``--trace`` or the synthetic one."""
+    s.out.mkdir(parents=True, exist_ok=True)
+    trace = load_trace(s.trace) if s.trace is not None else synth_trace(seed=s.seed)
+    if s.trace is None:
+        trace = trace.scaled(s.trace_scale)
+    dst = s.out / "trace.csv"
+    write_csv(trace, dst)
+    return dst
+
+
+def run_simulation(s: SimSettings) -> dict[str, Any]:
+    """Simulate, write the run folder; returns the top-level summary (with the cloud's)."""
+    profile = load_profile(s.profile)
+    trace = load_trace(prepare_trace(s))
+    sched = RateSchedule.from_trace(trace, budget=s.budget, loop=True)
+    sim = Simulation(s, profile, sched)
+    sim.run()
+    per_vehicle = sim.finish()
+    cloud = sim.cloud_report()
+    (s.out / "cloud.json").write_text(json.dumps(cloud, indent=2, default=str) + "\n")
+    if s.vehicles == 1:
+        return {**per_vehicle[1], "cloud": cloud}
+    summary = fleet_summary(per_vehicle, s)
+    (s.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return {**summary, "cloud": cloud}

@@ -1,0 +1,116 @@
+"""``bevsplit simulate``: the live cores on virtual time. Seeded; no sockets, no sleeping."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import shutil
+from collections import Counter
+from pathlib import Path
+
+from typer.testing import CliRunner
+
+from bevsplit.cli import app
+from bevsplit.simulation import SimSettings, run_simulation
+
+
+def write_trace(path: Path, steps: list[tuple[float, float]], until: float = 60.0) -> Path:
+    """A CSV trace of one row a second: (start s, Mbit/s) steps, each holding until the next (the
+    last until ``until``; the link loops the trace after that)."""
+    lines = ["time_s,bandwidth_mbps"]
+    t_end = until
+    for (t0, mbps), nxt in zip(steps, [*steps[1:], (t_end, 0.0)], strict=True):
+        t = t0
+        while t < nxt[0]:
+            lines.append(f"{t:g},{mbps:g}")
+            t += 1.0
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def rows(folder: Path) -> list[dict]:
+    return [json.loads(x) for x in (folder / "telemetry.jsonl").read_text().splitlines()]
+
+
+def sim(tmp: Path, name: str, **kw) -> dict:
+    return run_simulation(SimSettings(out=tmp / name, **kw))
+
+
+def test_same_seed_same_files_byte_for_byte_and_the_report_opens(tmp_path):
+    out = tmp_path / "run"
+    args = ["simulate", "--duration", "5", "--seed", "4", "--loss", "0.01", "--out", str(out)]
+    runner = CliRunner()
+    first = runner.invoke(app, args)
+    assert first.exit_code == 0, first.output
+    shutil.move(out, tmp_path / "first")
+    second = runner.invoke(app, args)
+    assert second.exit_code == 0, second.output
+    names = sorted(p.name for p in out.iterdir())
+    assert {"telemetry.jsonl", "summary.json", "report.json", "timeline.png"} <= set(names)
+    assert names == sorted(p.name for p in (tmp_path / "first").iterdir())
+    for name in names:
+        assert (out / name).read_bytes() == (tmp_path / "first" / name).read_bytes(), name
+    again = runner.invoke(app, ["report", str(out)])
+    assert again.exit_code == 0, again.output
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["engine"] == "emulated" and summary["level"] == "simulated"
+    assert summary["frames"] == 50
+    # Another seed, other draws.
+    other = sim(tmp_path, "other", duration_s=5, seed=5, loss=0.01)
+    assert other["latency_ms"] != summary["latency_ms"]
+
+
+def test_the_loop_meets_its_period_and_deadlines_on_a_generous_link(tmp_path):
+    trace = write_trace(tmp_path / "fast.csv", [(0, 400.0)])
+    s = sim(tmp_path, "run", trace=trace, duration_s=10, period_ms=100, lat_max_ms=100)
+    r = rows(tmp_path / "run")
+    assert s["frames"] == len(r) == 100
+    assert s["violations"] == 0 and s["lost"] == 0 and s["delivered"] == 100
+    gaps = {round(b["capture_time"] - a["capture_time"], 6) for a, b in itertools.pairwise(r)}
+    assert gaps == {0.1}
+    assert all(x["e2e_ms"] <= 100 and x["engine"] == "emulated" for x in r)
+    assert s["node"]["overruns"] == 0
+
+
+def test_a_bandwidth_step_changes_the_adaptive_configuration(tmp_path):
+    # 60 Mbit/s carries the paper's largest payload (1.05 Mbit) in time; 15 Mbit/s does not.
+    trace = write_trace(tmp_path / "step.csv", [(0, 60.0), (10, 15.0)])
+    # The oracle knows the trace: what changes is the choice, not the estimator's lag (EWMA
+    # follows the step too, over some seconds of late frames).
+    sim(tmp_path, "run", trace=trace, duration_s=20, estimator="oracle")
+    r = rows(tmp_path / "run")
+    t = lambda x: x["capture_time"] - r[0]["capture_time"]  # noqa: E731
+    before = [x for x in r if t(x) < 9.0]
+    after = [x for x in r if t(x) > 11.0]
+    top_before = Counter(x["config"] for x in before).most_common(1)[0][0]
+    top_after = Counter(x["config"] for x in after).most_common(1)[0][0]
+    assert top_before != top_after
+    mean_bytes = lambda xs: sum(x["bytes"] for x in xs) / len(xs)  # noqa: E731
+    assert mean_bytes(after) < 0.75 * mean_bytes(before)  # smaller frames
+    assert sum(x["violation"] for x in after) / len(after) < 0.1  # it adapted, not failed
+
+
+def test_loss_and_a_small_queue_lose_frames(tmp_path):
+    trace = write_trace(tmp_path / "t.csv", [(0, 25.0)])
+    clean = sim(tmp_path, "clean", trace=trace, duration_s=10, mode="static", split=1,
+                precision="fp32")  # fmt: skip
+    assert clean["lost"] == 0
+    lossy = sim(tmp_path, "lossy", trace=trace, duration_s=10, mode="static", split=1,
+                precision="fp32", loss=0.02)  # fmt: skip
+    assert lossy["lost"] >= 20  # 94 datagrams a frame: most frames lose one
+    queued = sim(tmp_path, "queue", trace=trace, duration_s=10, mode="static", split=1,
+                 precision="fp32", queue_bytes=30_000)  # fmt: skip
+    assert queued["lost"] >= 50  # a 131 kB frame through a 30 kB drop-tail queue
+    statuses = Counter(x["status"] for x in rows(tmp_path / "queue"))
+    assert statuses["ok"] < 50, statuses
+
+
+def test_more_workers_serve_more_vehicles(tmp_path):
+    trace = write_trace(tmp_path / "fast.csv", [(0, 400.0)])
+    kw = dict(trace=trace, duration_s=5, vehicles=8, mode="static", split=1, precision="fp32")
+    one = sim(tmp_path, "w1", workers=1, **kw)
+    four = sim(tmp_path, "w4", workers=4, **kw)
+    assert one["frames"] == four["frames"] == 8 * 50
+    assert four["violation_rate"] < 0.05 < 0.5 < one["violation_rate"], (one, four)
+    assert four["delivered"] > one["delivered"] or four["violations"] < one["violations"]
+    assert (tmp_path / "w4" / "vehicle-8" / "telemetry.jsonl").is_file()
