@@ -51,6 +51,7 @@ def simulate(
     down_mbps: float = typer.Option(50.0, "--down-mbps", help="Downlink rate."),
     down_delay_ms: float = typer.Option(5.0, "--down-delay-ms", help="Downlink base delay."),
     down_jitter_ms: float = typer.Option(0.0, "--down-jitter-ms", help="Downlink jitter."),
+    down_loss: float = typer.Option(0.0, "--down-loss", help="Random downlink loss rate."),
     seed: int = typer.Option(0, "--seed", help="Seed of the trace, the stage times and the links."),
     out: Path = typer.Option(Path("runs/simulate"), "--out", help="Run folder."),
 ) -> None:
@@ -74,7 +75,7 @@ def simulate(
             mode=mode, split=split, precision=precision, duration_s=duration, vehicles=vehicles,
             workers=workers, up_delay_ms=up_delay_ms, up_jitter_ms=up_jitter_ms, loss=loss,
             queue_bytes=queue_bytes, down_mbps=down_mbps, down_delay_ms=down_delay_ms,
-            down_jitter_ms=down_jitter_ms, seed=seed,
+            down_jitter_ms=down_jitter_ms, down_loss=down_loss, seed=seed,
         )  # fmt: skip
         summary = run_simulation(settings)
     except (ProfileError, ValueError, OSError) as exc:

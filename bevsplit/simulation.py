@@ -75,6 +75,7 @@ class SimSettings:
     down_mbps: float = 50.0
     down_delay_ms: float = 5.0
     down_jitter_ms: float = 0.0
+    down_loss: float = 0.0
     queue_depth: int = 2
     max_wait_ms: float = 1000.0
     seed: int = 0
@@ -174,7 +175,11 @@ class Simulation:
             engine=engine,
             up=self._link(self._up_schedule, s.up_delay_ms, s.up_jitter_ms, s.loss, seed),
             down=self._link(
-                RateSchedule.fixed(s.down_mbps), s.down_delay_ms, s.down_jitter_ms, 0.0, seed + 1
+                RateSchedule.fixed(s.down_mbps),
+                s.down_delay_ms,
+                s.down_jitter_ms,
+                s.down_loss,
+                seed + 1,
             ),
             telemetry=(folder / "telemetry.jsonl").open("w"),
             folder=folder,

@@ -224,3 +224,15 @@ def test_torch_engine_is_the_pipeline(test_model):
     engine.close()
     cl.close()
     ref_cloud.close()
+
+
+def test_an_emulated_static_configuration_must_be_the_profiles():
+    from vehicle.checks import check_static_in_profile
+    from vehicle.settings import VehicleSettings
+
+    ok = VehicleSettings(engine="emulated", mode="static", split=5, precision="fp8")
+    check_static_in_profile(ok, paper())
+    bad = VehicleSettings(engine="emulated", mode="static", split=9, precision="fp16")
+    with pytest.raises(ValueError, match="--split 9 --precision fp16: not a configuration"):
+        check_static_in_profile(bad, paper())
+    check_static_in_profile(VehicleSettings(engine="emulated"), paper())  # adaptive: any

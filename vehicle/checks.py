@@ -10,6 +10,8 @@ on the configuration alone, before any weight is built.
   A profile that does not fit the model (measured for another one) is refused, naming the entry:
   leaving entries out would run optPar on a table nobody measured.
 - :func:`check_against_model`: both, for the node once it knows its model and its profile.
+- :func:`check_static_in_profile`: with the emulated engine (no model), a static configuration
+  is one of the profile's (the engine has nothing else to draw from).
 
 Every refusal is one line: ``ValueError`` naming the option, :class:`ProfileError` for the
 profile (a ``ValueError`` too, which the node's start-up turns into one line and exit code 2).
@@ -83,3 +85,16 @@ def check_against_model(
         check_split(settings.split, config)
     where = f"--profile {_quote(settings.profile, _MAX_PATH)}" if settings.profile else None
     check_profile(profile, config, where)
+
+
+def check_static_in_profile(settings: VehicleSettings, profile: Profile) -> None:
+    """Static mode with the emulated engine: ``--split``/``--precision`` is a configuration of
+    ``profile``; ``ValueError`` naming both otherwise."""
+    if settings.mode != "static":
+        return
+    want = f"split={settings.split},{settings.precision}"
+    if not any(str(c.key) == want for c in profile.configs):
+        raise ValueError(
+            f"--split {settings.split} --precision {settings.precision}: not a configuration of "
+            f"the profile {_quote(profile.name, _MAX_PATH)}, which the emulated engine runs"
+        )

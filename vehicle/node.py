@@ -38,7 +38,7 @@ from common.net.status import StatusResponder
 from common.net.transport import open_endpoint
 from common.perception.cpm import cpm_spec
 from common.perception.model import BEVHistory, build_model
-from vehicle.checks import check_against_model
+from vehicle.checks import check_against_model, check_static_in_profile
 from vehicle.controller import FrameResult
 from vehicle.events import ComputeFrame, FallbackEntered, FallbackLeft, FrameEnded
 from vehicle.protocol import VehicleProtocol, VehicleProtocolConfig
@@ -84,6 +84,8 @@ class VehicleNode:
             # The profile is checked against the model before the model is built (one clear
             # line); the emulated engine has no model (the profile is its compute).
             check_against_model(s, self.profile, model.config if model is not None else None)
+        else:
+            check_static_in_profile(s, self.profile)
         self.t0 = clock()
         # The trace's time axis starts with the link (trace_t0), else with our loop (run()).
         self._trace_t0 = s.trace_t0 if s.trace_t0 is not None else self.t0
