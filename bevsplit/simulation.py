@@ -197,10 +197,11 @@ class Simulation:
         for v in self.vehicles.values():
             v.protocol.start(EPOCH)
             self._after_vehicle(v)
-        end = EPOCH + self.s.duration_s + 10 * self.s.lat_max_ms / 1e3 + 5.0
-        while self._heap and not all(v.protocol.done for v in self.vehicles.values()):
+        last_cycle = EPOCH + self.s.duration_s  # no vehicle is done before
+        end = last_cycle + 10 * self.s.lat_max_ms / 1e3 + 5.0
+        while self._heap:
             t, _, kind, what = heapq.heappop(self._heap)
-            if t > end:
+            if t > end or (t > last_cycle and all(v.protocol.done for v in self.vehicles.values())):
                 break
             self.now = max(self.now, t)
             self._handle(kind, what)
