@@ -336,7 +336,12 @@ class Simulation:
         for v in self.vehicles.values():
             v.telemetry.close()
             with (v.folder / "telemetry.jsonl").open() as f:
-                out = summarize((json.loads(x) for x in f if x.strip()), self.s.lat_max_ms)
+                records = [json.loads(x) for x in f if x.strip()]
+            out = summarize(records, self.s.lat_max_ms)
+            # Frames that missed the bound or never got their reply (a lost frame is both).
+            bad = sum(1 for r in records if r.get("violation") or r.get("lost"))
+            out["violated_or_lost"] = bad
+            out["violation_rate"] = bad / len(records) if records else None
             out["node"] = {"node": "vehicle", "vehicle_id": v.vid, "engine": v.engine.name,
                            **protocol_status(v.protocol, self.now)}  # fmt: skip
             out["estimates"] = estimates_summary(v.protocol.controller.estimates)
@@ -364,7 +369,7 @@ def _settings_json(s: SimSettings) -> dict[str, Any]:
 
 def fleet_summary(per_vehicle: dict[int, dict[str, Any]], s: SimSettings) -> dict[str, Any]:
     frames = sum(x["frames"] for x in per_vehicle.values())
-    bad = sum(x["violations"] + x["lost"] for x in per_vehicle.values())
+    bad = sum(x["violated_or_lost"] for x in per_vehicle.values())
     return {
         "level": "simulated",
         "vehicles": s.vehicles,
@@ -373,10 +378,21 @@ def fleet_summary(per_vehicle: dict[int, dict[str, Any]], s: SimSettings) -> dic
         "delivered": sum(x["delivered"] for x in per_vehicle.values()),
         "lost": sum(x["lost"] for x in per_vehicle.values()),
         "violations": sum(x["violations"] for x in per_vehicle.values()),
+        "violated_or_lost": bad,
         "violation_rate": bad / frames if frames else None,
         "lat_max_ms": s.lat_max_ms,
         "by_vehicle": {
-            str(k): {k2: v[k2] for k2 in ("frames", "delivered", "lost", "violations", "selection")}
+            str(k): {
+                k2: v[k2]
+                for k2 in (
+                    "frames",
+                    "delivered",
+                    "lost",
+                    "violations",
+                    "violation_rate",
+                    "selection",
+                )
+            }
             for k, v in per_vehicle.items()
         },
         "settings": _settings_json(s),
