@@ -236,3 +236,13 @@ def test_an_emulated_static_configuration_must_be_the_profiles():
     with pytest.raises(ValueError, match="--split 9 --precision fp16: not a configuration"):
         check_static_in_profile(bad, paper())
     check_static_in_profile(VehicleSettings(engine="emulated"), paper())  # adaptive: any
+
+
+def test_demo_refuses_an_unknown_engine():
+    from typer.testing import CliRunner
+
+    from bevsplit.cli import app
+
+    result = CliRunner().invoke(app, ["demo", "--engine", "tensorflow", "--duration", "1"])
+    assert result.exit_code == 2
+    assert "--engine 'tensorflow': expected one of torch, emulated" in result.stderr
