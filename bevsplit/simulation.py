@@ -27,10 +27,12 @@ import hashlib
 import heapq
 import itertools
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
+from bevsplit.demo import default_trace_scale
+from bevsplit.simulation_settings import SimSettings
 from cloud.events import ComputeFrame as CloudCompute
 from cloud.events import VehicleAdmitted, VehicleForgotten
 from cloud.protocol import CloudProtocol, CloudProtocolConfig, ComputeResult, FailureKind
@@ -47,46 +49,6 @@ from vehicle.summary import estimates_summary, protocol_status, summarize, telem
 
 #: The virtual clock's start (UNIX seconds, 2027-01-15): the protocols' ``now`` at time 0.
 EPOCH = 1_800_000_000.0
-
-
-@dataclass(frozen=True)
-class SimSettings:
-    """What ``bevsplit simulate`` takes (the demo's and the nodes' names)."""
-
-    out: Path = Path("runs/simulate")
-    profile: str = "paper"
-    trace: Path | None = None
-    trace_scale: float = 1.0  # of the default synthetic Porto trace
-    budget: float = 1.0
-    period_ms: float = 100.0
-    lat_max_ms: float = 100.0
-    estimator: str = "ewma"
-    prior_mbps: float = 10.0
-    mode: str = "adaptive"
-    split: int | None = None
-    precision: str = "fp16"
-    duration_s: float = 30.0
-    vehicles: int = 1
-    workers: int = 1
-    up_delay_ms: float = 5.0
-    up_jitter_ms: float = 0.0
-    loss: float = 0.0
-    queue_bytes: int = 64 << 20
-    down_mbps: float = 50.0
-    down_delay_ms: float = 5.0
-    down_jitter_ms: float = 0.0
-    down_loss: float = 0.0
-    queue_depth: int = 2
-    max_wait_ms: float = 1000.0
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        if self.vehicles < 1 or self.workers < 1:
-            raise ValueError("--vehicles and --workers must be at least 1")
-        if not self.duration_s > 0 or not self.period_ms > 0 or not self.lat_max_ms > 0:
-            raise ValueError("--duration, --period-ms and --lat-max-ms must be > 0")
-        if self.mode == "static" and self.split is None:
-            raise ValueError("static mode needs --split")
 
 
 def sim_key(seed: int, vehicle_id: int) -> bytes:
@@ -364,7 +326,7 @@ class Simulation:
 
 
 def _settings_json(s: SimSettings) -> dict[str, Any]:
-    return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(s).items()}
+    return json.loads(s.model_dump_json())
 
 
 def fleet_summary(per_vehicle: dict[int, dict[str, Any]], s: SimSettings) -> dict[str, Any]:
@@ -404,7 +366,9 @@ def prepare_trace(s: SimSettings) -> Path:
     s.out.mkdir(parents=True, exist_ok=True)
     trace = load_trace(s.trace) if s.trace is not None else synth_trace(seed=s.seed)
     if s.trace is None:
-        trace = trace.scaled(s.trace_scale)
+        trace = trace.scaled(
+            s.trace_scale if s.trace_scale is not None else default_trace_scale(s.profile)
+        )
     dst = s.out / "trace.csv"
     write_csv(trace, dst)
     return dst

@@ -8,10 +8,12 @@ import shutil
 from collections import Counter
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from bevsplit.cli import app
-from bevsplit.simulation import SimSettings, run_simulation
+from bevsplit.simulation import run_simulation
+from bevsplit.simulation_settings import SimSettings
 
 
 def write_trace(path: Path, steps: list[tuple[float, float]], until: float = 60.0) -> Path:
@@ -114,3 +116,43 @@ def test_more_workers_serve_more_vehicles(tmp_path):
     assert four["violation_rate"] < 0.05 < 0.5 < one["violation_rate"], (one, four)
     assert four["delivered"] > one["delivered"] or four["violations"] < one["violations"]
     assert (tmp_path / "w4" / "vehicle-8" / "telemetry.jsonl").is_file()
+
+
+def test_the_command_is_generated_from_its_settings():
+    import typer
+    import typer.main
+
+    from bevsplit.cli import app
+
+    cmd = typer.main.get_command(app).commands["simulate"]
+    params = {p.name: p for p in cmd.params}
+    ctx = typer.Context(cmd)
+    for field, info in SimSettings.model_fields.items():
+        assert field in params, f"no flag for {field}"
+        _, text = params[field].get_help_record(ctx)
+        assert f"BEVSPLIT_SIMULATE_{field.upper()}" in text.replace("\n", "")
+        assert info.description
+
+
+@pytest.mark.parametrize(
+    ("args", "env", "needle"),
+    [
+        (["--period-ms", "inf"], {}, "--period-ms"),
+        (["--vehicles", "0"], {}, "--vehicles"),
+        (["--mode", "static"], {}, "--split"),
+        ([], {"BEVSPLIT_SIMULATE_DURATION": "3"}, "BEVSPLIT_SIMULATE_DURATION_S"),
+        ([], {"BEVSPLIT_SIMULATE_LOSS": "2"}, "BEVSPLIT_SIMULATE_LOSS"),
+    ],
+)
+def test_bad_options_are_one_line_naming_the_option(tmp_path, monkeypatch, args, env, needle):
+    from typer.testing import CliRunner
+
+    from bevsplit.cli import app
+
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    result = CliRunner().invoke(app, ["simulate", "--out", str(tmp_path / "x"), *args])
+    assert result.exit_code == 2, result.output
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("simulate: ") and needle in lines[0], lines
+    assert not (tmp_path / "x").exists()

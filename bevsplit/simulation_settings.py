@@ -1,0 +1,133 @@
+"""The settings of ``bevsplit simulate`` (pydantic): one field per option, as the nodes' settings.
+
+Kept apart from :mod:`bevsplit.simulation` so that the command's flags can be generated at start-up
+without importing the simulation (and torch through the CPM and pipeline modules).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from common.adaptation.keys import Precision
+from common.cli.meta import cli
+
+LINK = "Links"
+RUN = "Run"
+LOOP = "Perception loop"
+#: The most simulated seconds, vehicles and workers one run takes (bounds, not targets).
+MAX_DURATION_S = 7 * 86400.0
+MAX_VEHICLES = 100_000
+
+
+class SimSettings(BaseSettings):
+    """What ``bevsplit simulate`` takes (the demo's and the nodes' names); the command's flags and
+    ``BEVSPLIT_SIMULATE_*`` variables are generated from these fields (:mod:`common.cli.options`)."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="BEVSPLIT_SIMULATE_", extra="forbid", allow_inf_nan=False, frozen=True
+    )
+
+    duration_s: float = Field(
+        30.0, gt=0, le=MAX_DURATION_S, description="Simulated seconds each vehicle runs (at most a week).",
+        json_schema_extra=cli(RUN, "--duration"),
+    )  # fmt: skip
+    profile: str = Field(
+        "paper", description="Profile the emulated engine runs (name or JSON file).",
+        json_schema_extra=cli(RUN),
+    )  # fmt: skip
+    trace: Path | None = Field(
+        None, description="Uplink trace (default: the paper's Porto statistics x --trace-scale).",
+        json_schema_extra=cli(LINK),
+    )  # fmt: skip
+    trace_scale: float | None = Field(
+        None, gt=0, le=1000,
+        description="Scale of the default synthetic trace (default: 1 with --profile paper, else 4, as the demo).",
+        json_schema_extra=cli(LINK),
+    )  # fmt: skip
+    budget: float = Field(
+        1.0, gt=0, le=1000, description="Bandwidth budget: the fraction of the trace available.",
+        json_schema_extra=cli(LINK),
+    )  # fmt: skip
+    period_ms: float = Field(
+        100.0, ge=1, le=86_400_000, description="Camera cycle of the vehicles (1 ms to a day).",
+        json_schema_extra=cli(LOOP),
+    )  # fmt: skip
+    lat_max_ms: float = Field(
+        100.0, gt=0, le=3_600_000, description="Latency bound (deadline per frame; at most an hour).",
+        json_schema_extra=cli(LOOP),
+    )  # fmt: skip
+    estimator: Literal["oracle", "last", "ewma", "harmonic", "conservative"] = Field(
+        "ewma", description="Bandwidth estimator.", json_schema_extra=cli(LOOP)
+    )
+    prior_mbps: float = Field(
+        10.0, ge=0, le=1e6, description="Bandwidth assumed before the first sample.",
+        json_schema_extra=cli(LOOP),
+    )  # fmt: skip
+    mode: Literal["adaptive", "static"] = Field(
+        "adaptive", description="adaptive (optPar) or static (with --split).",
+        json_schema_extra=cli(LOOP),
+    )  # fmt: skip
+    split: int | None = Field(
+        None,
+        ge=1,
+        description="Static mode: backbone blocks on board.",
+        json_schema_extra=cli(LOOP),
+    )
+    precision: Precision = Field(
+        "fp16", description="Static mode: the precision.", json_schema_extra=cli(LOOP)
+    )
+    vehicles: int = Field(
+        1, ge=1, le=MAX_VEHICLES, description="Vehicles, each with its own link.",
+        json_schema_extra=cli(RUN),
+    )  # fmt: skip
+    workers: int = Field(
+        1, ge=1, le=4096, description="The cloud's compute slots.", json_schema_extra=cli(RUN)
+    )
+    up_delay_ms: float = Field(
+        5.0, ge=0, le=3_600_000, description="Uplink base delay.", json_schema_extra=cli(LINK)
+    )
+    up_jitter_ms: float = Field(
+        0.0, ge=0, le=3_600_000, description="Uplink jitter (uniform).", json_schema_extra=cli(LINK)
+    )
+    loss: float = Field(
+        0.0, ge=0, le=1, description="Random uplink loss rate.", json_schema_extra=cli(LINK)
+    )
+    queue_bytes: int = Field(
+        64 << 20, ge=1, le=1 << 40, description="Drop-tail queue limit of each link direction, bytes.",
+        json_schema_extra=cli(LINK),
+    )  # fmt: skip
+    down_mbps: float = Field(
+        50.0, gt=0, le=1e6, description="Downlink rate.", json_schema_extra=cli(LINK)
+    )
+    down_delay_ms: float = Field(
+        5.0, ge=0, le=3_600_000, description="Downlink base delay.", json_schema_extra=cli(LINK)
+    )
+    down_jitter_ms: float = Field(
+        0.0, ge=0, le=3_600_000, description="Downlink jitter.", json_schema_extra=cli(LINK)
+    )
+    down_loss: float = Field(
+        0.0, ge=0, le=1, description="Random downlink loss rate.", json_schema_extra=cli(LINK)
+    )
+    queue_depth: int = Field(
+        2, ge=1, le=1024, description="Frames waiting per vehicle at the cloud (oldest dropped).",
+        json_schema_extra=cli(RUN),
+    )  # fmt: skip
+    max_wait_ms: float = Field(
+        1000.0, gt=0, le=3_600_000, description="A frame waiting longer than this is stale.",
+        json_schema_extra=cli(RUN),
+    )  # fmt: skip
+    seed: int = Field(
+        0, ge=0, description="Seed of the trace, the stage times and the links.",
+        json_schema_extra=cli(RUN),
+    )  # fmt: skip
+    out: Path = Field(Path("runs/simulate"), description="Run folder.", json_schema_extra=cli(RUN))
+
+    @model_validator(mode="after")
+    def _check(self) -> SimSettings:
+        if self.mode == "static" and self.split is None:
+            raise ValueError("static mode needs --split")
+        return self
