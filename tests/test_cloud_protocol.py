@@ -504,8 +504,11 @@ def test_fuzz_network_input_never_raises_and_state_stays_bounded(stream, steps):
         assert report["computing"] <= FUZZ.compute_slots
         for v in report["vehicles"].values():
             assert v["reassembly"]["peak_bytes_in_flight"] <= FUZZ.reassembly.max_total_bytes
-    # Every frame handed out for compute is still answerable, and the timer drains everything.
-    for job in computing + computes(p):
+    # Every frame handed out for compute is still answerable, and the timer drains everything
+    # (answering a frame frees its slot, which may hand out the next queued frame: answer until
+    # none is left).
+    while computing or (computing := computes(p)):
+        job = computing.pop(0)
         p.frame_computed(job.ticket, result(job.vehicle_id, job.seq), now)
     p.handle_timer(now + 1e3)
     assert p.get_timer() is None and p.vehicle_ids == set() and p.computing == 0
