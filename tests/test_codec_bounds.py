@@ -32,7 +32,7 @@ from common.codec.compression import (
 )
 from common.codec.frame import FrameDecodeError, FrameDecoder, FrameEncodeError, FrameLimits
 from common.codec.quantization import fp8_table, fp8_to_float32
-from common.codec.quote import quote
+from common.quote import quote
 
 MiB = 1 << 20
 PRECISIONS = ("fp32", "fp16", "fp8")

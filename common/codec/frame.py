@@ -65,7 +65,7 @@ each chunk is decompressed straight into it (fp32) or into a scratch buffer of t
 are refused. Peak memory is the output plus about one chunk: at most about twice
 ``max_raw_bytes`` (``bevsplit bench decoder``). Any failure, for any input, raises
 :class:`FrameDecodeError` with a short ``reason`` code (for drop counters) and a message that
-quotes network data only bounded (:func:`common.codec.quote.quote`).
+quotes network data only bounded (:func:`common.quote.quote`).
 
 Non-finite features (NaN, +-inf) are refused by the encoder (:class:`FrameEncodeError`).
 """
@@ -113,7 +113,7 @@ from common.codec.quantization import (
     fp8_to_float32,
     quantize,
 )
-from common.codec.quote import quote
+from common.quote import quote
 
 MAGIC = b"BSFR"
 VERSION = 2

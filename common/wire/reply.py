@@ -65,6 +65,7 @@ from typing import Any
 
 import msgpack
 
+from common.quote import quote
 from common.wire.fragments import HEADER_BYTES, fragment_size, wire_bytes
 
 FRAME_MAGIC = b"BSFR"
@@ -326,41 +327,15 @@ def encode_reply(reply: Reply) -> bytes:
 
 
 _MAX_DETAIL_CHARS = 240  # an error message's detail, at most (it quotes network data)
-_QUOTE_CHARS = 40  # characters of one string or byte string an error quotes
-_QUOTE_ITEMS = 4  # items of one list or map an error quotes
+_QUOTE_CHARS = 40  # characters of a library error message an error quotes
 _QUOTE_DEPTH = 2  # containers an error quotes into
+_QUOTE_ITEMS = 4  # items of one list or map an error quotes
 
 
-def _shown(value: Any, depth: int = _QUOTE_DEPTH) -> str:
-    """A short repr-like text of a decoded network value, bounded in length and depth: strings and
-    byte strings cut to :data:`_QUOTE_CHARS`, containers to :data:`_QUOTE_ITEMS` items and
-    :data:`_QUOTE_DEPTH` levels, anything else by its type. It never calls ``repr`` on a container
-    (whose repr recurses without bound and can be any size)."""
-    kind = type(value)
-    if value is None or kind is bool or kind is float:
-        return repr(value)
-    if kind is int:  # msgpack's ints have at most 20 digits; guard any other
-        return repr(value) if abs(value) < 1 << 64 else f"<int of {value.bit_length()} bits>"
-    if kind is str or kind is bytes:
-        text = repr(value[:_QUOTE_CHARS])  # cut before the repr: a long value is never copied
-        if len(value) > _QUOTE_CHARS:
-            text += f"... ({len(value)} {'characters' if kind is str else 'bytes'})"
-        return text
-    if kind is list or kind is tuple or kind is dict:
-        if depth <= 0:
-            return f"<{kind.__name__} of {len(value)}>"
-        if kind is dict:
-            items = [
-                f"{_shown(k, depth - 1)}: {_shown(v, depth - 1)}"
-                for k, v in itertools.islice(value.items(), _QUOTE_ITEMS)
-            ]
-        else:
-            items = [_shown(v, depth - 1) for v in itertools.islice(value, _QUOTE_ITEMS)]
-        if len(value) > _QUOTE_ITEMS:
-            items.append(f"... ({len(value)} items)")
-        opening, closing = "{}" if kind is dict else "[]"
-        return opening + ", ".join(items) + closing
-    return f"<{kind.__name__}>"
+def _shown(value: Any) -> str:
+    """A decoded network value for an error message, bounded in length and depth
+    (:func:`common.quote.quote`)."""
+    return quote(value, max_depth=_QUOTE_DEPTH, max_items=_QUOTE_ITEMS)
 
 
 def _fail(reason: str, detail: str) -> ReplyError:
