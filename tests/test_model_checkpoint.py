@@ -77,7 +77,7 @@ TINY_KEYS = {
     "img_backbone.layer3.5.conv2.weight": (256, 256, 3, 3),  # ResNet-50: 6 blocks, no DCN
     "img_neck.lateral_convs.0.conv.weight": (256, 2048, 1, 1),  # C5 only
     "pts_bbox_head.bev_embedding.weight": (2500, 256),
-    "pts_bbox_head.transformer.level_embeds": (1, 256),
+    "pts_bbox_head.transformer.level_embeds": (4, 256),  # num_feature_levels=4 (default)
     "pts_bbox_head.transformer.encoder.layers.2.attentions.1.deformable_attention"
     ".sampling_offsets.weight": (128, 256),  # 8 heads x 1 level x 8 points x 2
 }

@@ -278,10 +278,10 @@ class BEVFormer(nn.Module):
         return dets if batched else dets[0]
 
 
-def load_into(model: BEVFormer, checkpoint: str | Path):
+def load_into(model: BEVFormer, checkpoint: str | Path, *, trust: bool = False):
     from common.perception.model.checkpoint import load_checkpoint
 
-    report = load_checkpoint(model, checkpoint)
+    report = load_checkpoint(model, checkpoint, trust=trust)
     model._local_copies.clear()
     return report
 

@@ -18,6 +18,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import torch
+
 from common.perception.model.configs import CONFIGS, ModelConfig
 from common.perception.model.errors import CheckpointError
 
@@ -86,7 +88,7 @@ def official_key_shapes(cfg: ModelConfig) -> dict[str, tuple[int, ...]]:
     k[h + "positional_encoding.row_embed.weight"] = (cfg.bev_h, d // 2)
     k[h + "positional_encoding.col_embed.weight"] = (cfg.bev_w, d // 2)
     t = h + "transformer."
-    k[t + "level_embeds"] = (cfg.num_levels, d)
+    k[t + "level_embeds"] = (cfg.num_feature_levels, d)
     k[t + "cams_embeds"] = (cfg.num_cams, d)
     k[t + "reference_points.weight"] = (3, d)
     k[t + "reference_points.bias"] = (3,)
@@ -150,6 +152,7 @@ class LoadReport:
     unexpected: list[str] = field(default_factory=list)
     mismatched: list[tuple[str, tuple[int, ...], tuple[int, ...]]] = field(default_factory=list)
     guessed_config: str | None = None
+    unpickled_fully: bool = False  # the file was trusted and unpickled beyond weights_only
 
     @property
     def ok(self) -> bool:
@@ -201,27 +204,68 @@ def compare(model_shapes, ckpt_shapes) -> LoadReport:
     return rep
 
 
-def load_checkpoint(model, path: str | Path) -> LoadReport:
-    """Load an official BEVFormer checkpoint (``torch.load(weights_only=True)``) into ``model``.
+# Shown of a refused pickled global's name and of the list of them: at most this many characters.
+MAX_QUOTED = 200
+TRUST_FLAG = "--trust-checkpoint"
 
-    Raises :class:`CheckpointError` with the report if any key is missing, unexpected or
-    mis-shaped: a checkpoint of another configuration is rejected, never half-loaded.
+
+def _unsafe_globals(path: Path) -> list[str]:
+    """The pickled globals ``weights_only`` loading would refuse, read without unpickling."""
+    try:
+        return list(torch.serialization.get_unsafe_globals_in_checkpoint(path))
+    except Exception:  # not a zip checkpoint (legacy or garbage): nothing to name
+        return []
+
+
+def read_checkpoint(path: str | Path, *, trust: bool = False) -> tuple[dict, bool]:
+    """The object saved in ``path`` and whether it had to be unpickled fully.
+
+    ``torch.load(weights_only=True)`` first. A file it refuses because it pickles other objects
+    (mmcv checkpoints can carry ``ConfigDict``\\ s and the like in their ``meta``) raises one
+    :class:`CheckpointError` naming the file, the objects and the opt-in flag, unless ``trust`` is
+    given: then, and only then, the file is unpickled fully (which runs code from the file).
     """
-    import torch
-
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
     try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises several types for a bad file
-        raise CheckpointError(f"cannot read checkpoint {path}: {exc}") from None
+        return torch.load(path, map_location="cpu", weights_only=True), False
+    except Exception as exc:  # torch raises several types for a refused or a bad file
+        refused = _unsafe_globals(path)
+        if not refused:
+            raise CheckpointError(
+                f"cannot read checkpoint {path}: {str(exc)[:MAX_QUOTED]}"
+            ) from None
+    if not trust:
+        names = ", ".join(refused)[:MAX_QUOTED]
+        raise CheckpointError(
+            f"checkpoint {path} pickles objects that safe loading (weights_only) refuses: {names}; "
+            f"if you trust this file, load it with {TRUST_FLAG} (trust_checkpoint=True), "
+            "which unpickles it fully"
+        )
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False), True
+    except Exception as exc:  # a trusted file may still need a module that is not installed
+        raise CheckpointError(
+            f"cannot read trusted checkpoint {path}: {str(exc)[:MAX_QUOTED]}"
+        ) from None
+
+
+def load_checkpoint(model, path: str | Path, *, trust: bool = False) -> LoadReport:
+    """Load an official BEVFormer checkpoint into ``model`` (see :func:`read_checkpoint`).
+
+    Raises :class:`CheckpointError` with the report if any key is missing, unexpected or
+    mis-shaped: a checkpoint of another configuration is rejected, never half-loaded.
+    """
+    path = Path(path)
+    obj, unpickled = read_checkpoint(path, trust=trust)
     state = obj.get("state_dict", obj) if isinstance(obj, dict) else None
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise CheckpointError(f"{path} holds no state dict of tensors")
     own = model.state_dict()
     ckpt_shapes = {k: tuple(v.shape) for k, v in state.items()}
     rep = compare({k: tuple(v.shape) for k, v in own.items()}, ckpt_shapes)
+    rep.unpickled_fully = unpickled
     if not rep.ok:
         rep.guessed_config = guess_config({map_key(k) or k: s for k, s in ckpt_shapes.items()})
         raise CheckpointError(f"{path} does not fit BEVFormer-{model.config.name}: {rep.summary()}")

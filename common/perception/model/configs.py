@@ -11,7 +11,9 @@ The official values were read from fundamentalvision/BEVFormer,
 - base: ResNet-101-DCN (caffe style, DCNv2 in stages 3 and 4), C3-C5 into a 4-level FPN
   (``add_extra_convs='on_output'``, ``relu_before_extra_convs=True``), 1600x900 padded to 1600x928,
   BEV 200x200, 6 encoder layers.
-- all three: 256-d embeddings, 8 heads, FFN 512, 6 decoder layers, 900 queries, 10 classes,
+- all three: ``level_embeds`` of 4 rows (``PerceptionTransformer(num_feature_levels=4)``, the
+  default no config overrides; tiny and small use row 0 only), the 2022 temporal shift (their
+  checkpoints were trained with it, see :class:`TemporalShift`), 256-d embeddings, 8 heads, FFN 512, 6 decoder layers, 900 queries, 10 classes,
   4 points per pillar, 8 sampling points in spatial cross-attention, 4 in temporal self-attention
   and in the decoder, top-300 NMS-free decoding, point-cloud range [-51.2, -51.2, -5, 51.2, 51.2, 3],
   post-centre range [-61.2, -61.2, -10, 61.2, 61.2, 10], ``rotate_center=[100, 100]`` (the
@@ -26,11 +28,35 @@ images, a smaller BEV grid and fewer layers and queries.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from enum import StrEnum
 
 PC_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
 POST_CENTER_RANGE = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)
 CAFFE_NORM = ((103.530, 116.280, 123.675), (1.0, 1.0, 1.0), False)
 TORCHVISION_NORM = ((123.675, 116.28, 103.53), (58.395, 57.12, 57.375), True)
+
+
+class TemporalShift(StrEnum):
+    """How the temporal self-attention's reference points follow the ego motion.
+
+    ``V1_2022``: the code the released checkpoints were trained with (2022) writes
+    ``shift_ref_2d = ref_2d`` and shifts it in place, so both halves of the hybrid reference points
+    (the previous BEV's and the current query's) move by the shift, with or without a previous BEV.
+    ``V2_2023``: upstream's 2023 "V2" commit writes ``ref_2d.clone()``: only the previous BEV's half
+    moves, as the paper describes.
+    """
+
+    V1_2022 = "2022"
+    V2_2023 = "2023"
+
+    @classmethod
+    def parse(cls, text: str) -> TemporalShift:
+        try:
+            return cls(str(text))
+        except ValueError:
+            raise ValueError(
+                f"unknown temporal shift {str(text)[:20]!r}; expected 2022 or 2023"
+            ) from None
 
 
 @dataclass(frozen=True)
@@ -53,6 +79,11 @@ class ModelConfig:
     num_cams: int = 6
     img_norm: tuple[tuple[float, ...], tuple[float, ...], bool] = CAFFE_NORM  # mean, std, to_rgb
     # transformer
+    # PerceptionTransformer's ``num_feature_levels`` (rows of ``level_embeds``): 4 by default and
+    # never overridden by the official configs, so tiny and small (1 FPN level) carry 4 rows and
+    # use the first ``num_levels``.
+    num_feature_levels: int = 4
+    temporal_shift: TemporalShift = TemporalShift.V2_2023
     embed_dims: int = 256
     num_heads: int = 8
     ffn_dims: int = 512
@@ -97,7 +128,8 @@ class ModelConfig:
 
 
 def _official(name: str, **kw) -> ModelConfig:
-    return ModelConfig(name=name, base_width=64, **kw)
+    # The released tiny/small/base checkpoints were trained with the 2022 in-place shift.
+    return ModelConfig(name=name, base_width=64, temporal_shift=TemporalShift.V1_2022, **kw)
 
 
 CONFIGS: dict[str, ModelConfig] = {

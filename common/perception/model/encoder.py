@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 from common.perception.model.attention import SpatialCrossAttention, TemporalSelfAttention
+from common.perception.model.configs import TemporalShift
 
 
 class FFN(nn.Module):
@@ -126,7 +127,11 @@ class BEVFormerEncoder(nn.Module):
         )
 
     def forward(self, bev_query, bev_pos, feats, shapes, lidar2img, img_hw, prev_bev, shift):
-        """bev_query/bev_pos/prev_bev (B, Q, C); feats (B, cams, S, C); shift (B, 2)."""
+        """bev_query/bev_pos/prev_bev (B, Q, C); feats (B, cams, S, C); shift (B, 2).
+
+        The previous BEV's reference points move by ``shift``; with ``cfg.temporal_shift`` 2022 the
+        current query's move too (see :class:`~common.perception.model.configs.TemporalShift`).
+        """
         cfg = self.cfg
         b, dev, dt = bev_query.shape[0], bev_query.device, bev_query.dtype
         h, w = cfg.bev_h, cfg.bev_w
@@ -136,9 +141,12 @@ class BEVFormerEncoder(nn.Module):
         ref_cam, bev_mask = point_sampling(ref_3d, cfg.pc_range, lidar2img, img_hw)
         ref_cam = ref_cam.to(dt)
         nq = h * w
+        shifted = ref_2d + shift[:, None, None, :].to(dt)
+        if cfg.temporal_shift == TemporalShift.V1_2022:
+            # The released checkpoints' code shifted ref_2d in place: both halves move.
+            ref_2d = shifted
         if prev_bev is not None:
             value = torch.stack([prev_bev, bev_query], 1).reshape(b * 2, nq, -1)
-            shifted = ref_2d + shift[:, None, None, :].to(dt)
             hybrid = torch.stack([shifted, ref_2d], 1).reshape(b * 2, nq, 1, 2)
         else:
             value = None

@@ -62,7 +62,13 @@ class PerceptionTransformer(nn.Module):
         d = cfg.embed_dims
         self.encoder = BEVFormerEncoder(cfg)
         self.decoder = DetectionTransformerDecoder(cfg)
-        self.level_embeds = nn.Parameter(torch.empty(cfg.num_levels, d).normal_())
+        if cfg.num_levels > cfg.num_feature_levels:
+            raise ValueError(
+                f"{cfg.num_levels} FPN levels need num_feature_levels >= {cfg.num_levels}"
+            )
+        # One row per feature level the transformer supports (4 in every official config, also
+        # where the FPN has a single output); level l adds row l.
+        self.level_embeds = nn.Parameter(torch.empty(cfg.num_feature_levels, d).normal_())
         self.cams_embeds = nn.Parameter(torch.empty(cfg.num_cams, d).normal_())
         self.reference_points = nn.Linear(d, 3)
         self.can_bus_mlp = nn.Sequential(
