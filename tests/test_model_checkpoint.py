@@ -1,7 +1,13 @@
 """Checkpoint key map against key names and shapes written down from the official BEVFormer source
-(mmdet ResNet + DCNv2, mmdet FPN, projects/mmdet3d_plugin/bevformer/*), and loading."""
+(mmdet ResNet + DCNv2, mmdet FPN, projects/mmdet3d_plugin/bevformer/*), and loading.
+
+``tests/data/bevformer_official_layout.json`` is written by ``scripts/derive_checkpoint_layout.py``
+from the upstream configs and module sources (not from this project's model)."""
 
 from __future__ import annotations
+
+import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -10,9 +16,11 @@ from common.perception.model import CheckpointError, build_model
 from common.perception.model.bevformer import BEVFormer
 from common.perception.model.checkpoint import (
     compare,
+    guess_config,
     load_checkpoint,
     map_key,
     official_key_shapes,
+    read_checkpoint,
 )
 from common.perception.model.configs import CONFIGS
 
@@ -165,3 +173,104 @@ def test_missing_unexpected_and_unreadable(tmp_path):
     torch.save([1, 2, 3], tmp_path / "list.pth")
     with pytest.raises(CheckpointError, match="no state dict"):
         build_model("test", checkpoint=tmp_path / "list.pth")
+
+
+LAYOUT_FILE = Path(__file__).parent / "data" / "bevformer_official_layout.json"
+# Pinned: the independent derivation's key counts (parameters and buffers).
+OFFICIAL_COUNTS = {"tiny": 643, "small": 1001, "base": 1089}
+
+
+def _official_layout(name: str) -> dict[str, tuple[int, ...]]:
+    data = json.loads(LAYOUT_FILE.read_text())
+    return {k: tuple(v) for k, v in data["layouts"][name].items()}
+
+
+def test_layout_file_has_the_pinned_counts():
+    data = json.loads(LAYOUT_FILE.read_text())
+    assert data["counts"] == OFFICIAL_COUNTS
+    assert {n: len(keys) for n, keys in data["layouts"].items()} == OFFICIAL_COUNTS
+
+
+@pytest.mark.parametrize("name", ["tiny", "small", "base"])
+def test_model_state_dict_is_the_independently_derived_layout(name):
+    model = _meta_model(name)
+    ours = {k: tuple(v.shape) for k, v in model.state_dict().items()}  # parameters and buffers
+    official = _official_layout(name)
+    assert len(ours) == OFFICIAL_COUNTS[name]
+    assert sorted(set(official) - set(ours)) == [] and sorted(set(ours) - set(official)) == []
+    wrong = {k: (official[k], ours[k]) for k in official if official[k] != ours[k]}
+    assert wrong == {}
+    assert official["pts_bbox_head.transformer.level_embeds"] == (4, 256)
+
+
+@pytest.mark.parametrize("name", ["tiny", "small", "base"])
+def test_guess_config_names_the_independent_layouts(name):
+    assert guess_config(_official_layout(name)) == name
+    shapes = dict(_official_layout(name))
+    shapes["pts_bbox_head.transformer.level_embeds"] = (1, 256)  # the old, wrong allocation
+    assert guess_config(shapes) is None
+
+
+def _mmcv_like_file(path: Path, layout: dict[str, tuple[int, ...]], seed: int = 0) -> dict:
+    gen = torch.Generator().manual_seed(seed)
+    state = {
+        f"module.{k}" if i % 7 == 0 else k: (
+            torch.zeros((), dtype=torch.int64)
+            if k.endswith("num_batches_tracked")
+            else torch.randn(shape, generator=gen)
+        )
+        for i, (k, shape) in enumerate(layout.items())
+    }
+    meta = {"mmcv_version": "1.4.0", "CLASSES": ("car", "truck"), "epoch": 24, "iter": 84408}
+    torch.save({"meta": meta, "state_dict": state}, path)
+    return state
+
+
+def test_a_file_with_the_official_tiny_layout_loads(tmp_path):
+    path = tmp_path / "bevformer_tiny_epoch_24.pth"
+    state = _mmcv_like_file(path, _official_layout("tiny"))
+    model = build_model("tiny", checkpoint=path)
+    rep = model.load_report
+    assert rep.ok and rep.loaded == OFFICIAL_COUNTS["tiny"] and not rep.unpickled_fully
+    own = model.state_dict()
+    for key in ("pts_bbox_head.transformer.level_embeds", "img_backbone.layer4.2.conv3.weight"):
+        want = state.get(key, state.get(f"module.{key}"))
+        assert torch.equal(own[key], want), key
+    # Into another configuration: rejected, and the report names the file's configuration.
+    with pytest.raises(CheckpointError, match="looks like BEVFormer-tiny"):
+        load_checkpoint(_meta_model("small"), path)
+
+
+class Pickled:
+    """Not on torch's weights_only allowlist (like mmcv's ConfigDict in a checkpoint's meta)."""
+
+    unpickled = 0
+
+    def __init__(self, text: str = "cfg") -> None:
+        self.text = text
+
+    def __setstate__(self, state) -> None:
+        Pickled.unpickled += 1
+        self.__dict__.update(state)
+
+
+def test_a_pickled_object_is_refused_unless_trusted(tmp_path):
+    src = build_model("test")
+    path = tmp_path / "mmcv_meta.pth"
+    torch.save({"meta": {"config": Pickled()}, "state_dict": src.state_dict()}, path)
+    Pickled.unpickled = 0
+    with pytest.raises(CheckpointError) as err:
+        build_model("test", checkpoint=path)
+    msg = str(err.value)
+    assert str(path) in msg and "--trust-checkpoint" in msg and "Pickled" in msg
+    assert "\n" not in msg and len(msg) < 600
+    assert Pickled.unpickled == 0  # never unpickled silently
+    model = build_model("test", checkpoint=path, trust_checkpoint=True)
+    assert Pickled.unpickled == 1
+    assert model.load_report.ok and model.load_report.unpickled_fully
+    obj, unpickled = read_checkpoint(path, trust=True)
+    assert unpickled and obj["meta"]["config"].text == "cfg"
+    # A weights-only file loads without the flag and reports it was not unpickled fully.
+    plain = tmp_path / "plain.pth"
+    torch.save({"meta": {"epoch": 1}, "state_dict": src.state_dict()}, plain)
+    assert read_checkpoint(plain, trust=True)[1] is False
