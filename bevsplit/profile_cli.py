@@ -32,6 +32,12 @@ def profile(
     checkpoint: Path | None = typer.Option(
         None, "--checkpoint", help="Official BEVFormer checkpoint (.pth)."
     ),
+    trust_checkpoint: bool = typer.Option(
+        False,
+        "--trust-checkpoint",
+        help="Unpickle --checkpoint fully when safe (weights-only) loading refuses it: trusted "
+        "files only.",
+    ),
     splits: str = typer.Option("1-5", "--splits", help="Splits to profile, e.g. 1-5,8,12."),
     precisions: str = typer.Option(
         "fp32,fp16,fp8", "--precisions", help="Comma-separated precisions."
@@ -103,6 +109,7 @@ def profile(
         settings = ProfileSettings(
             model=model,
             checkpoint=str(checkpoint) if checkpoint else None,
+            trust_checkpoint=trust_checkpoint,
             splits=tuple(split_list),
             precisions=tuple(p.strip() for p in precisions.split(",") if p.strip()),
             codec=codec,

@@ -102,7 +102,9 @@ class CloudServer:
                 profile, FrameDecoder(limits, hmac_keys=keys), seed=s.seed,
                 cpm_max_bytes=s.cpm_max_bytes,
             )  # fmt: skip
-        model = model if model is not None else build_model(s.model, s.checkpoint)
+        if model is None:
+            shift, trust = s.temporal_shift, s.trust_checkpoint
+            model = build_model(s.model, s.checkpoint, trust_checkpoint=trust, temporal_shift=shift)
         decoder = FrameDecoder(allowed_shapes(model), hmac_keys=keys)
         pipeline = CloudPipeline(model, decoder, cpm_max_bytes=s.cpm_max_bytes)
         return TorchCloudEngine(

@@ -99,6 +99,18 @@ class CloudSettings(BaseSettings):
         description="Official BEVFormer checkpoint (else random weights).",
         json_schema_extra=cli(MODEL),
     )
+    trust_checkpoint: bool = Field(
+        False,
+        description="Unpickle --checkpoint fully when it holds objects safe (weights-only) "
+        "loading refuses, such as mmcv metadata: only for files you trust.",
+        json_schema_extra=cli(MODEL),
+    )
+    temporal_shift: Literal["2022", "2023"] | None = Field(
+        None,
+        description="Temporal self-attention shift: 2022 (in place, both halves; the released "
+        "tiny/small/base checkpoints) or 2023 (clone, upstream V2); default: the model's.",
+        json_schema_extra=cli(MODEL),
+    )
     threads: int = Field(
         1,
         ge=1,

@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from cloud.settings import CloudSettings
 from common.perception.model import CheckpointError, build_model
 from common.perception.model.bevformer import BEVFormer
 from common.perception.model.checkpoint import (
@@ -22,7 +23,8 @@ from common.perception.model.checkpoint import (
     official_key_shapes,
     read_checkpoint,
 )
-from common.perception.model.configs import CONFIGS
+from common.perception.model.configs import CONFIGS, TemporalShift
+from vehicle.settings import VehicleSettings
 
 # Written by hand from the official module hierarchy for bevformer_base.py (R101-DCN, 4-level FPN,
 # BEV 200x200, 6+6 layers, 8 heads, 8 SCA points over 4 levels, 4 TSA/decoder points).
@@ -274,3 +276,23 @@ def test_a_pickled_object_is_refused_unless_trusted(tmp_path):
     plain = tmp_path / "plain.pth"
     torch.save({"meta": {"epoch": 1}, "state_dict": src.state_dict()}, plain)
     assert read_checkpoint(plain, trust=True)[1] is False
+
+
+def test_temporal_shift_defaults_and_override():
+    for name in ("tiny", "small", "base"):  # their released checkpoints: the 2022 code
+        assert CONFIGS[name].temporal_shift == TemporalShift.V1_2022
+    for name in ("test", "nano"):  # no released weights: the corrected geometry
+        assert CONFIGS[name].temporal_shift == TemporalShift.V2_2023
+    assert build_model("test", temporal_shift="2022").config.temporal_shift == "2022"
+    with pytest.raises(ValueError, match="unknown temporal shift '2024'; expected 2022 or 2023"):
+        build_model("test", temporal_shift="2024")
+
+
+@pytest.mark.parametrize("settings_cls", [VehicleSettings, CloudSettings])
+def test_node_settings_carry_the_trust_flag_and_the_shift(settings_cls):
+    s = settings_cls()
+    assert s.trust_checkpoint is False and s.temporal_shift is None  # never unpickle by default
+    s = settings_cls(trust_checkpoint=True, temporal_shift="2022")
+    assert s.trust_checkpoint and s.temporal_shift == "2022"
+    with pytest.raises(ValueError, match="temporal_shift"):
+        settings_cls(temporal_shift="2021")

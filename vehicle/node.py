@@ -127,7 +127,9 @@ class VehicleNode:
             return EmulatedVehicleEngine(
                 self.profile, vehicle_id=s.vehicle_id, hmac_key=key, seed=s.seed
             )
-        model = model if model is not None else build_model(s.model, s.checkpoint)
+        if model is None:
+            shift, trust = s.temporal_shift, s.trust_checkpoint
+            model = build_model(s.model, s.checkpoint, trust_checkpoint=trust, temporal_shift=shift)
         source = (
             synthetic_frames(model, s.seed, f"synthetic-vehicle-{s.vehicle_id}")
             if s.dataroot is None

@@ -101,6 +101,7 @@ def parse_splits(text: str, num_blocks: int) -> list[int]:
 class ProfileSettings:
     model: str = "nano"
     checkpoint: str | None = None
+    trust_checkpoint: bool = False  # unpickle a checkpoint weights_only refuses (trusted files)
     splits: tuple[int, ...] = (1, 2, 3, 4, 5)
     precisions: tuple[Precision, ...] = PRECISIONS
     codec: str = "zstd"
@@ -430,7 +431,9 @@ def run_profile(
     if settings.device == "cuda":
         raise ProfilerError("--device cuda: the model code runs on the CPU only so far")
     torch.set_num_threads(settings.threads)
-    model = build_model(settings.model, checkpoint=settings.checkpoint)
+    model = build_model(
+        settings.model, checkpoint=settings.checkpoint, trust_checkpoint=settings.trust_checkpoint
+    )
     splits = parse_splits(",".join(map(str, settings.splits)), model.num_blocks)
     settings = ProfileSettings(**{**asdict(settings), "splits": tuple(splits)})
     part = partial_path(out)
