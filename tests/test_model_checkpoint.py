@@ -7,6 +7,9 @@ from the upstream configs and module sources (not from this project's model)."""
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -296,3 +299,15 @@ def test_node_settings_carry_the_trust_flag_and_the_shift(settings_cls):
     assert s.trust_checkpoint and s.temporal_shift == "2022"
     with pytest.raises(ValueError, match="temporal_shift"):
         settings_cls(temporal_shift="2021")
+
+
+@pytest.mark.skipif(
+    not os.environ.get("BEVSPLIT_BEVFORMER_SOURCE"),
+    reason="set BEVSPLIT_BEVFORMER_SOURCE to a BEVFormer checkout or git directory",
+)
+def test_the_derivation_script_reproduces_the_layout_file(tmp_path):
+    out = tmp_path / "layout.json"
+    script = Path(__file__).parent.parent / "scripts" / "derive_checkpoint_layout.py"
+    cmd = [sys.executable, str(script), os.environ["BEVSPLIT_BEVFORMER_SOURCE"], "--out", str(out)]
+    subprocess.run(cmd, check=True, capture_output=True, timeout=120)
+    assert json.loads(out.read_text())["layouts"] == json.loads(LAYOUT_FILE.read_text())["layouts"]
