@@ -15,6 +15,9 @@ synthetic six-camera scenes, and a synthetic uplink trace with the paper's Porto
 weights compress worse than trained features), so the trace is scaled up until the choice between
 configurations is visible.
 
+``vehicle_device``, ``cloud_device``: where each node's model computes (``--device`` of the node:
+cpu, cuda or cuda:N), independently.
+
 ``engine``: ``torch`` runs the model in the cloud and the vehicle; ``emulated`` builds no model
 (:mod:`common.compute.emulated`): both nodes draw their stage times from the profile (the cloud is
 given the vehicle's ``--profile``), frames and replies have the profile's sizes. With
@@ -70,6 +73,8 @@ class DemoSettings:
     loss: float = 0.0
     seed: int = 0
     engine: str = "torch"
+    vehicle_device: str = "cpu"  # where each node's model computes (torch engine)
+    cloud_device: str = "cpu"
 
 
 def free_port() -> int:
@@ -172,7 +177,7 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
             [*py, "cloud", "serve", "--listen", f"udp://127.0.0.1:{p_cloud}",
              "--status", f"tcp://127.0.0.1:{st_cloud}", "--pub", f"tcp://127.0.0.1:{pub}",
              "--model", s.model, "--threads", "1", "--summary", str(s.out / "cloud.json"),
-             "--hmac-keys", str(keys), "--engine", s.engine,
+             "--hmac-keys", str(keys), "--engine", s.engine, "--device", s.cloud_device,
              "--profile", s.profile or DEFAULT_DEMO_PROFILE, "--seed", str(s.seed)],
             s.out / "cloud.log",
         )  # fmt: skip
@@ -197,7 +202,8 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
                         "--estimator", s.estimator, "--threads", "1", "--seed", str(s.seed),
                         "--out", str(s.out), "--trace", str(trace), "--budget", str(s.budget),
                         "--trace-t0", repr(trace_t0), "--hmac-keys", str(keys),
-                        "--vehicle-id", str(DEMO_VEHICLE_ID), "--engine", s.engine]  # fmt: skip
+                        "--vehicle-id", str(DEMO_VEHICLE_ID), "--engine", s.engine,
+                        "--device", s.vehicle_device]  # fmt: skip
         if s.profile:
             vehicle_args += ["--profile", s.profile]
         say(f"running the vehicle for {s.duration_s:g} s (period {s.period_ms:g} ms, "

@@ -8,6 +8,7 @@ from pathlib import Path
 import typer
 
 from bevsplit.console import make_console
+from common.perception.device import parse_device, resolve_device
 
 
 def _fail(message: str) -> typer.Exit:
@@ -38,6 +39,12 @@ def demo(
         "model: the profile's stage times and sizes).",
     ),
     model: str = typer.Option("nano", "--model", help="Model configuration (torch engine)."),
+    vehicle_device: str = typer.Option(
+        "cpu", "--vehicle-device", help="The vehicle's model: cpu, cuda or cuda:N (torch engine)."
+    ),
+    cloud_device: str = typer.Option(
+        "cpu", "--cloud-device", help="The cloud's model: cpu, cuda or cuda:N (torch engine)."
+    ),
     profile: str | None = typer.Option(
         None, "--profile", help="Profile (default: the vehicle's, nano-cpu)."
     ),
@@ -54,12 +61,18 @@ def demo(
 
     if engine not in ENGINES:
         raise _fail(f"--engine {engine[:40]!r}: expected one of {', '.join(ENGINES)}")
+    try:  # checked before any node starts (torch engine: that the device is there)
+        devices = [check_device(d, o, engine) for d, o in
+                   ((vehicle_device, "--vehicle-device"), (cloud_device, "--cloud-device"))]  # fmt: skip
+    except ValueError as exc:
+        raise _fail(str(exc)) from None
     console = make_console()
     settings = DemoSettings(
         duration_s=duration, out=out, trace=trace,
         trace_scale=default_trace_scale(profile) if trace_scale is None else trace_scale,
         budget=budget, period_ms=period_ms, lat_max_ms=lat_max_ms, model=model, profile=profile,
         estimator=estimator, loss=loss, seed=seed, engine=engine,
+        vehicle_device=devices[0], cloud_device=devices[1],
     )  # fmt: skip
     try:
         summary = run_demo(settings, say=console.print)
@@ -73,6 +86,13 @@ def demo(
     console.print_json(json.dumps({k: v for k, v in summary.items() if k != "by_config"}))
     console.print(f"link shaper, uplink rate vs trace over busy seconds: {accuracy}")
     console.print(f"wrote {out}/ (telemetry.jsonl, summary.json, report.json, timeline.png, ...)")
+
+
+def check_device(text: str, option: str, engine: str) -> str:
+    """The device's canonical name; with the torch engine, checked against this machine."""
+    if engine == "torch":
+        resolve_device(text, option)
+    return parse_device(text, option)
 
 
 def report(

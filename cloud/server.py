@@ -38,6 +38,7 @@ from common.compute.emulated import EmulatedCloudEngine, emulated_limits
 from common.compute.torch_engine import TorchCloudEngine
 from common.net.status import StatusResponder
 from common.net.transport import CpmPublisher, open_endpoint
+from common.perception.device import resolve_device
 from common.perception.model import BEVHistory, build_model
 from common.perception.pipeline import CloudPipeline, VehiclePipeline, allowed_shapes
 
@@ -102,7 +103,10 @@ class CloudServer:
                 profile, FrameDecoder(limits, hmac_keys=keys), seed=s.seed,
                 cpm_max_bytes=s.cpm_max_bytes,
             )  # fmt: skip
+        device = resolve_device(s.device, "--device")  # one line if it is not there
         model = model if model is not None else build_model(s.model, s.checkpoint)
+        if device.type != "cpu":
+            model = model.to(device)
         decoder = FrameDecoder(allowed_shapes(model), hmac_keys=keys)
         pipeline = CloudPipeline(model, decoder, cpm_max_bytes=s.cpm_max_bytes)
         return TorchCloudEngine(

@@ -10,10 +10,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from common.cli.meta import cli
+from common.perception.device import DEVICE_HELP, parse_device
 from common.wire.auth import load_key_file
 from common.wire.fragments import MAX_FRAME_BYTES
 from common.wire.reply import MAX_CPM_BYTES
@@ -106,6 +107,11 @@ class CloudSettings(BaseSettings):
         description=f"Torch intra-op threads (at most {MAX_THREADS}).",
         json_schema_extra=cli(MODEL),
     )
+    device: str = Field(
+        "cpu",
+        description=DEVICE_HELP + " Checked when the node starts (torch engine).",
+        json_schema_extra=cli(MODEL),
+    )
     hmac_keys: Path | None = Field(
         None,
         description='JSON file {"<vehicle id>": "<hex key>"}: then every frame needs its HMAC.',
@@ -188,6 +194,11 @@ class CloudSettings(BaseSettings):
         description="Also write the exit summary (JSON) to this file.",
         json_schema_extra=cli(RUN),
     )
+
+    @field_validator("device")
+    @classmethod
+    def _device_spelling(cls, v: str) -> str:
+        return parse_device(v, option=None)
 
     @model_validator(mode="after")
     def _check(self) -> CloudSettings:

@@ -93,8 +93,9 @@ def candidates(info) -> list[Any]:
     if t is Path:
         return [Path("some/where"), Path("else/where")]
     if t is str:
-        # endpoints, hex keys, model names
-        return ["udp://127.0.0.1:7", "udp://127.0.0.1:8", "ab" * 16, "cd" * 16, "tiny", "small"]
+        # endpoints, hex keys, model names, devices
+        return ["udp://127.0.0.1:7", "udp://127.0.0.1:8", "ab" * 16, "cd" * 16, "tiny", "small",
+                "cuda", "cuda:1"]  # fmt: skip
     raise AssertionError(f"no sample values for {t!r}: extend the test")
 
 

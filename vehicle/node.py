@@ -37,6 +37,7 @@ from common.compute.torch_engine import TorchVehicleEngine
 from common.net.status import StatusResponder
 from common.net.transport import open_endpoint
 from common.perception.cpm import cpm_spec
+from common.perception.device import resolve_device
 from common.perception.model import BEVHistory, build_model
 from vehicle.checks import check_against_model, check_static_in_profile
 from vehicle.controller import FrameResult
@@ -127,7 +128,10 @@ class VehicleNode:
             return EmulatedVehicleEngine(
                 self.profile, vehicle_id=s.vehicle_id, hmac_key=key, seed=s.seed
             )
+        device = resolve_device(s.device, "--device")  # one line if it is not there
         model = model if model is not None else build_model(s.model, s.checkpoint)
+        if device.type != "cpu":
+            model = model.to(device)
         source = (
             synthetic_frames(model, s.seed, f"synthetic-vehicle-{s.vehicle_id}")
             if s.dataroot is None

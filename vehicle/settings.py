@@ -14,6 +14,7 @@ from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from common.cli.meta import cli
+from common.perception.device import DEVICE_HELP, parse_device
 from vehicle.checks import check_split, model_config
 
 #: The profile used when none is given: the one measured for the nano model on this CPU, when the
@@ -201,6 +202,11 @@ class VehicleSettings(BaseSettings):
         description=f"Torch intra-op threads (at most {MAX_THREADS}).",
         json_schema_extra=cli(MODEL),
     )
+    device: str = Field(
+        "cpu",
+        description=DEVICE_HELP + " Checked when the node starts (torch engine).",
+        json_schema_extra=cli(MODEL),
+    )
     dataroot: Path | None = Field(
         None,
         description="nuScenes dataroot (else synthetic six-camera scenes).",
@@ -261,6 +267,11 @@ class VehicleSettings(BaseSettings):
         if 0 < v < MIN_SEND_RATE_MBPS:
             raise ValueError(f"0 (no pacing) or at least {MIN_SEND_RATE_MBPS:g} Mbit/s")
         return v
+
+    @field_validator("device")
+    @classmethod
+    def _device_spelling(cls, v: str) -> str:
+        return parse_device(v, option=None)
 
     @field_validator("model")
     @classmethod

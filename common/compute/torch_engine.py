@@ -5,6 +5,10 @@ The vehicle engine runs :class:`~common.perception.pipeline.VehiclePipeline` (or
 prepares while the loop is idle; the cloud engine runs
 :class:`~common.perception.pipeline.CloudPipeline` with each vehicle's BEV history. The work is
 done when they return: ``duration_s`` is what it measured.
+
+Both compute where their model is (``model.to(device)``: the nodes' ``--device``); the stage
+timings then come from the device's :class:`~common.perception.device.StageClock`, and
+``describe()`` names the device.
 """
 
 from __future__ import annotations
@@ -90,7 +94,7 @@ class TorchVehicleEngine:
         )
 
     def describe(self) -> dict[str, Any]:
-        return {"name": self.name, "model": self.model.config.name}
+        return {"name": self.name, "model": self.model.config.name, "device": _device(self.model)}
 
     def close(self) -> None:
         self.pipeline.close()
@@ -135,7 +139,12 @@ class TorchCloudEngine:
         self.histories.pop(vehicle_id, None)
 
     def describe(self) -> dict[str, Any]:
-        return {"name": self.name, "model": self.pipeline.model.config.name}
+        model = self.pipeline.model
+        return {"name": self.name, "model": model.config.name, "device": _device(model)}
 
     def close(self) -> None:
         self.pipeline.close()
+
+
+def _device(model: Any) -> str:
+    return str(getattr(model, "device", "cpu"))

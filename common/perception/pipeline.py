@@ -7,10 +7,13 @@
 - :func:`run_onboard` is the whole model on the vehicle plus the CPM (the fallback when the cloud is
   silent, and the onboard-only configuration).
 
-Each returns its stage timings in milliseconds (``time.perf_counter``), named as the profile's
-components are: ``backbone``, ``clip``, ``quantize``, ``compression`` (compress and pack) on the
-vehicle; ``decompression`` (verify, decompress, dequantize), ``head`` (blocks after the split, neck,
-BEV encoder, decoder) and ``cpm`` on the cloud.
+Each returns its stage timings in milliseconds, named as the profile's components are:
+``backbone``, ``clip``, ``quantize``, ``compression`` (compress and pack) on the vehicle;
+``decompression`` (verify, decompress, dequantize), ``head`` (blocks after the split, neck, BEV
+encoder, decoder) and ``cpm`` on the cloud. The model's stages are timed with the
+:class:`~common.perception.device.StageClock` of the model's device (on a GPU each read waits
+for the queued kernels first). On a GPU, ``backbone`` includes the features' copy to the host
+(the codec works on host memory) and ``head`` the received features' copy to the device.
 
 The CPM's originating station state comes from the frame: its position and heading from the ego pose
 (in a local metric map frame, x East, y North, metres, placed on the globe at a configured geodetic
@@ -22,7 +25,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from typing import Any
 
@@ -37,6 +40,7 @@ from common.codec.frame import (
 )
 from common.perception.cpm import StationState, encode_cpm
 from common.perception.detections import Detections
+from common.perception.device import StageClock, stage_clock
 
 #: Default geodetic origin of the map frame: the paper's stationary V2X receiver in Kirchberg,
 #: Luxembourg (latitude 49.626478, longitude 6.161993).
@@ -46,6 +50,17 @@ EARTH_RADIUS_M = 6_378_137.0
 
 def _ms(t0: float, t1: float) -> float:
     return (t1 - t0) * 1e3
+
+
+def _model_clock(model: Any, clock: StageClock | None) -> StageClock:
+    return clock if clock is not None else stage_clock(getattr(model, "device", None))
+
+
+def features_to_host(feats: Any) -> Any:
+    """``SplitFeatures`` with every tensor in host memory (the same object if they are)."""
+    if all(t.device.type == "cpu" for t in feats.tensors.values()):
+        return feats
+    return replace(feats, tensors={n: t.to("cpu") for n, t in feats.tensors.items()})
 
 
 @dataclass(frozen=True)
@@ -89,7 +104,7 @@ def station_from_meta(
 @dataclass(frozen=True)
 class VehicleOutput:
     frame: EncodedFrame
-    features: Any  # common.perception.model.SplitFeatures, as the backbone produced them
+    features: Any  # common.perception.model.SplitFeatures, as the backbone produced them (host)
     timings: dict[str, float]
 
     @property
@@ -108,11 +123,13 @@ class VehiclePipeline:
         vehicle_id: int,
         hmac_key: bytes | None = None,
         clock: Callable[[], float] = time.time,
+        stage_clock: StageClock | None = None,
     ) -> None:
         self.model = model
         self.vehicle_id = vehicle_id
         self.encoder = FrameEncoder(codec, hmac_key=hmac_key)
         self.clock = clock
+        self.stage_clock = _model_clock(model, stage_clock)
 
     def close(self) -> None:
         self.encoder.close()
@@ -120,9 +137,9 @@ class VehiclePipeline:
     def process(
         self, inputs: Any, split: int, precision: str, *, seq: int, capture_time: float
     ) -> VehicleOutput:
-        t0 = time.perf_counter()
-        feats = self.model.run_local(inputs, split=split, precision=precision)
-        t1 = time.perf_counter()
+        t0 = self.stage_clock.now()
+        feats = features_to_host(self.model.run_local(inputs, split=split, precision=precision))
+        t1 = self.stage_clock.now()
         frame = self.encoder.encode(
             feats,
             vehicle_id=self.vehicle_id,
@@ -172,11 +189,13 @@ class CloudPipeline:
         *,
         station: StationConfig | None = None,
         cpm_max_bytes: int | None = None,
+        stage_clock: StageClock | None = None,
     ) -> None:
         self.model = model
         self.decoder = decoder or FrameDecoder(allowed_shapes(model))
         self.station = station or StationConfig()
         self.cpm_max_bytes = cpm_max_bytes
+        self.stage_clock = _model_clock(model, stage_clock)
 
     def close(self) -> None:
         self.decoder.close()
@@ -186,19 +205,20 @@ class CloudPipeline:
     ) -> CloudOutput:
         from common.perception.model import FrameMeta  # lazy: the model package imports torch
 
-        t0 = time.perf_counter()
+        clock = self.stage_clock
+        t0 = clock.now()
         decoded = self.decoder.decode(data)
         header = decoded.header
         meta = FrameMeta.from_wire(header.meta)
-        t1 = time.perf_counter()
+        t1 = clock.now()
         dets = self.model.run_cloud(
             split_features(decoded), meta, split=header.split, history=history
         )
-        t2 = time.perf_counter()
+        t2 = clock.now()
         cpm = encode_detections(
             dets, meta, header.vehicle_id, header.capture_time, self.station, self.cpm_max_bytes
         )
-        t3 = time.perf_counter()
+        t3 = clock.now()
         timings = {"decompression": _ms(t0, t1), "head": _ms(t1, t2), "cpm": _ms(t2, t3)}
         return CloudOutput(header, dets, cpm, timings, decoded if keep_decoded else None)
 
@@ -256,11 +276,13 @@ def run_onboard(
     capture_time: float,
     history: Any = None,
     station: StationConfig | None = None,
+    stage_clock: StageClock | None = None,
 ) -> OnboardOutput:
     """The whole model on the vehicle, then the CPM (``inference`` and ``cpm`` timings)."""
-    t0 = time.perf_counter()
+    clock = _model_clock(model, stage_clock)
+    t0 = clock.now()
     dets = model(inputs, history=history)
-    t1 = time.perf_counter()
+    t1 = clock.now()
     cpm = encode_detections(dets, inputs.meta, station_id, capture_time, station)
-    t2 = time.perf_counter()
+    t2 = clock.now()
     return OnboardOutput(dets, cpm, {"inference": _ms(t0, t1), "cpm": _ms(t1, t2)})

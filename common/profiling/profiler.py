@@ -7,6 +7,13 @@ of the model, CPM encoding). Each component's mean, standard deviation and media
 profile, with the payload bits per frame (the encoded frame's size) and the peak resident memory
 of the process during each side.
 
+Device (``device``: cpu, cuda or cuda:N): the model computes there, timed with the device's
+:class:`~common.perception.device.StageClock` (on a GPU, synchronised wall-clock reads: each
+stage's time includes its kernels); on a GPU the profile also records torch's peak allocation on
+the device per side (``peak_memory_mb``: ``vehicle_device``, ``cloud_device``) and
+``source.description`` states what each precision computed in there (fp8: float16, or float8
+where the GPU and torch run it).
+
 Accuracy: always the fidelity proxy of :mod:`common.datasets.fidelity` against the unsplit fp32 model on the
 same inputs; NDS (nuscenes-devkit) instead when a nuScenes dataroot *and* a checkpoint are given.
 
@@ -53,8 +60,15 @@ from common.datasets.fidelity import (
     box_agreement,
     relative_error,
 )
+from common.perception.device import (
+    DeviceError,
+    StageClock,
+    describe_device,
+    parse_device,
+    resolve_device,
+)
 from common.perception.pipeline import CloudPipeline, VehiclePipeline
-from common.profiling.memory import peak_rss_mb, reset_peak_rss
+from common.profiling.memory import peak_device_mb, peak_rss_mb, reset_peak_device, reset_peak_rss
 from common.wire.fragments import (
     DEFAULT_DATAGRAM_BYTES,
     check_datagram_size,
@@ -126,8 +140,10 @@ class ProfileSettings:
             raise ProfilerError(f"--data must be synthetic or nuscenes, got {self.data!r}")
         if self.data == "nuscenes" and not self.dataroot:
             raise ProfilerError("--data nuscenes needs --dataroot")
-        if self.device not in ("cpu", "cuda"):
-            raise ProfilerError(f"--device must be cpu or cuda, got {self.device!r}")
+        try:
+            parse_device(self.device, "--device")
+        except DeviceError as exc:
+            raise ProfilerError(str(exc)) from None
         bad = [p for p in self.precisions if p not in PRECISIONS]
         if bad or not self.precisions:
             raise ProfilerError(
@@ -169,6 +185,8 @@ class Measurement:
     bev_rel_error: list[float] = field(default_factory=list)
     peak_vehicle_mb: float = 0.0
     peak_cloud_mb: float = 0.0
+    peak_vehicle_device_mb: float | None = None  # torch's allocator on a CUDA device
+    peak_cloud_device_mb: float | None = None
     nds: float | None = None
 
     @property
@@ -199,20 +217,29 @@ def load_frames(settings: ProfileSettings, model: Any) -> list[Frame]:
 
 
 class Profiler:
-    """Runs the pipeline configuration by configuration on a fixed set of frames."""
+    """Runs the pipeline configuration by configuration on a fixed set of frames, on the model's
+    device (``stage_clock``: the pipelines' timer, by default the device's)."""
 
-    def __init__(self, settings: ProfileSettings, model: Any, frames: Sequence[Frame]) -> None:
+    def __init__(
+        self,
+        settings: ProfileSettings,
+        model: Any,
+        frames: Sequence[Frame],
+        *,
+        stage_clock: StageClock | None = None,
+    ) -> None:
         from common.perception.model import BEVHistory  # lazy: torch
 
         self.settings = settings
         self.model = model
+        self.device = getattr(model, "device", None)
         self.frames = list(frames)
         codec = CodecConfig(
             clip=_clip_config(settings.clip),
             compression=CompressionConfig(codec=settings.codec, level=settings.level),
         )
-        self.vehicle = VehiclePipeline(model, codec, vehicle_id=1)
-        self.cloud = CloudPipeline(model)
+        self.vehicle = VehiclePipeline(model, codec, vehicle_id=1, stage_clock=stage_clock)
+        self.cloud = CloudPipeline(model, stage_clock=stage_clock)
         self._history = BEVHistory
         self.references = [self._reference(f) for f in self.frames]
 
@@ -223,7 +250,7 @@ class Profiler:
     def _reference(self, frame: Frame):
         hist = self._history()
         dets = self.model(frame.inputs, history=hist)
-        return dets, hist.prev_bev
+        return dets, _host(hist.prev_bev)
 
     def measure(
         self, split: int, precision: Precision, tick: Callable[[], None] | None = None
@@ -233,14 +260,16 @@ class Profiler:
         for i, frame in enumerate(self.frames):
             warm = i < self.settings.warmup
             reset_peak_rss()
+            reset_peak_device(self.device)
             out = self.vehicle.process(
                 frame.inputs, split, precision, seq=i, capture_time=time.time()
             )
-            peak_v = peak_rss_mb()
+            peak_v, peak_vd = peak_rss_mb(), peak_device_mb(self.device)
             reset_peak_rss()
+            reset_peak_device(self.device)
             hist = self._history()
             res = self.cloud.process(out.frame.data, history=hist)
-            peak_c = peak_rss_mb()
+            peak_c, peak_cd = peak_rss_mb(), peak_device_mb(self.device)
             if not warm:
                 for name, value in {**out.timings, **res.timings}.items():
                     m.ms[name].append(value)
@@ -251,9 +280,11 @@ class Profiler:
                 m.agreement.append(
                     box_agreement(ref_dets, res.detections, AGREEMENT_K, AGREEMENT_RADIUS_M)
                 )
-                m.bev_rel_error.append(relative_error(hist.prev_bev, ref_bev))
+                m.bev_rel_error.append(relative_error(_host(hist.prev_bev), ref_bev))
                 m.peak_vehicle_mb = max(m.peak_vehicle_mb, peak_v)
                 m.peak_cloud_mb = max(m.peak_cloud_mb, peak_c)
+                m.peak_vehicle_device_mb = _max(m.peak_vehicle_device_mb, peak_vd)
+                m.peak_cloud_device_mb = _max(m.peak_cloud_device_mb, peak_cd)
                 if frame.token is not None:
                     dets_by_token[frame.token] = res.detections
             if tick:
@@ -270,6 +301,14 @@ class Profiler:
         root = self.settings.dataroot
         nusc = load_nuscenes(root, detect_version(Path(root)))
         return float(evaluate_nds(nusc, dets_by_token).nds)
+
+
+def _host(t: Any) -> Any:
+    return t.to("cpu") if t is not None and t.device.type != "cpu" else t
+
+
+def _max(a: float | None, b: float | None) -> float | None:
+    return b if a is None else a if b is None else max(a, b)
 
 
 def wire_bits(message_bytes: int, datagram_bytes: int = DEFAULT_DATAGRAM_BYTES) -> float:
@@ -325,14 +364,36 @@ def to_config(m: Measurement) -> ConfigProfile:
         payload_bits_std=statistics.pstdev(m.payload_bits) if len(m.payload_bits) > 1 else None,
         downlink_payload_bits=statistics.fmean(m.cpm_bits),
         components=comps,
-        peak_memory_mb={"vehicle": m.peak_vehicle_mb, "cloud": m.peak_cloud_mb},
+        peak_memory_mb=_peaks(m),
         fidelity=fidelity,
     )
 
 
+def _peaks(m: Measurement) -> dict[str, float]:
+    peaks = {"vehicle": m.peak_vehicle_mb, "cloud": m.peak_cloud_mb}
+    if m.peak_vehicle_device_mb is not None:
+        peaks["vehicle_device"] = m.peak_vehicle_device_mb
+    if m.peak_cloud_device_mb is not None:
+        peaks["cloud_device"] = m.peak_cloud_device_mb
+    return peaks
+
+
+def compute_dtypes(precisions: Sequence[str], device: Any = None) -> dict[str, str]:
+    """What each precision computes in on ``device`` (the model's precision policy)."""
+    from common.perception.model.features import policy  # lazy: torch
+
+    return {p: str(policy(p, device).compute).removeprefix("torch.") for p in precisions}
+
+
 def build_profile(
-    settings: ProfileSettings, measurements: Sequence[Measurement], name: str
+    settings: ProfileSettings,
+    measurements: Sequence[Measurement],
+    name: str,
+    *,
+    device: Any = None,
 ) -> Profile:
+    """The profile of ``measurements``; ``device`` (a ``torch.device``; None: the settings'
+    name, not looked up) is described in the source with what each precision computed in."""
     import torch  # lazy: torch is heavy, and only its version is needed here
 
     if settings.uses_nds:
@@ -345,17 +406,25 @@ def build_profile(
             description=PROXY_DESCRIPTION.format(k=AGREEMENT_K, r=AGREEMENT_RADIUS_M),
         )
     clip = f"percentile clip {settings.clip}" if settings.clip else "no clipping"
+    where = describe_device(device) if device is not None else settings.device
+    dtypes = compute_dtypes(settings.precisions, device)
+    computed = ", ".join(f"{p} in {d}" for p, d in dtypes.items())
+    hardware = (
+        f"{platform.machine()} {platform.processor() or ''}".strip() + f", {_cpu_count()} CPUs"
+    )
+    if where.startswith("cuda"):
+        hardware += f", {where}"
     source = Source(
         kind="measurement",
         description=f"bevsplit profile: {settings.frames} frames per configuration after "
-        f"{settings.warmup} warm-up, {settings.data} inputs",
-        hardware=f"{platform.machine()} {platform.processor() or ''}".strip()
-        + f", {_cpu_count()} CPUs",
+        f"{settings.warmup} warm-up, {settings.data} inputs; computed on {where}: {computed}"
+        + ("; fp8 is sent as float8_e4m3fn with a scale" if "fp8" in dtypes else ""),
+        hardware=hardware,
         model=settings.model
         + ("" if settings.checkpoint else " (random weights)")
         + f", {settings.device}",
         checkpoint=settings.checkpoint,
-        device=settings.device,
+        device=where,
         threads=settings.threads,
         codec=f"{clip} + {settings.codec}" + (f" level {settings.level}" if settings.level else ""),
         datagram_bytes=settings.datagram_bytes,
@@ -368,7 +437,13 @@ def build_profile(
         configs=[to_config(m) for m in measurements],
         notes=[
             f"torch {torch.__version__}, {settings.threads} thread(s); peak memory is the process's "
-            "peak resident set during each side (model weights included)",
+            "peak resident set during each side (model weights included)"
+            + (
+                "; vehicle_device and cloud_device: torch.cuda.max_memory_allocated during each "
+                "side"
+                if where.startswith("cuda")
+                else ""
+            ),
             "stage spreads combine component spreads as if independent",
         ],
     )
@@ -425,12 +500,12 @@ def run_profile(
 
     from common.perception.model import build_model
 
-    if settings.device == "cuda" and not torch.cuda.is_available():
-        raise ProfilerError("--device cuda: no CUDA device is available to this torch build")
-    if settings.device == "cuda":
-        raise ProfilerError("--device cuda: the model code runs on the CPU only so far")
+    try:
+        device = resolve_device(settings.device, "--device")
+    except DeviceError as exc:
+        raise ProfilerError(str(exc)) from None
     torch.set_num_threads(settings.threads)
-    model = build_model(settings.model, checkpoint=settings.checkpoint)
+    model = build_model(settings.model, checkpoint=settings.checkpoint).to(device)
     splits = parse_splits(",".join(map(str, settings.splits)), model.num_blocks)
     settings = ProfileSettings(**{**asdict(settings), "splits": tuple(splits)})
     part = partial_path(out)
@@ -449,7 +524,7 @@ def run_profile(
         profiler.close()
     order = {c: i for i, c in enumerate(configurations(settings))}
     done.sort(key=lambda m: order[(m.split, m.precision)])
-    profile = build_profile(settings, done, name or out.stem)
+    profile = build_profile(settings, done, name or out.stem, device=device)
     save_profile(profile, out)
     part.unlink(missing_ok=True)
     return profile

@@ -4,6 +4,10 @@
 runs blocks k+1..n, the FPN neck, the BEV encoder, the decoder and the NMS-free coder (the cloud);
 ``model(inputs)`` is the unsplit forward. All three take batched or unbatched input and run under
 ``torch.inference_mode()``.
+
+The model computes on the device of its parameters (``model.to(device)``, :attr:`BEVFormer.device`):
+images and received features are moved there once (without blocking where they are in pinned
+memory); the detections come back on the CPU.
 """
 
 from __future__ import annotations
@@ -41,10 +45,18 @@ class BEVFormer(nn.Module):
             [cfg.stage_channels(i) for i in cfg.out_indices], cfg.embed_dims, cfg.num_outs
         )
         self.pts_bbox_head = BEVFormerHead(cfg)
-        self._local_copies: dict[torch.dtype, list[nn.Module]] = {}
+        self._local_copies: dict[tuple[torch.dtype, str], list[nn.Module]] = {}
         self.eval()
 
     # ----------------------------------------------------------------- geometry
+    @property
+    def device(self) -> torch.device:
+        """Where the model computes: the device of its parameters."""
+        return self.pts_bbox_head.code_weights.device
+
+    def _to_device(self, t: torch.Tensor) -> torch.Tensor:
+        return t.to(self.device, non_blocking=t.device.type == "cpu" and t.is_pinned())
+
     @property
     def num_blocks(self) -> int:
         return self.config.num_blocks
@@ -130,9 +142,10 @@ class BEVFormer(nn.Module):
     def _units(self, dtype: torch.dtype) -> list[nn.Module]:
         if dtype == torch.float32:
             return self.img_backbone.units()
-        if dtype not in self._local_copies:
-            self._local_copies[dtype] = copy.deepcopy(self.img_backbone).to(dtype).units()
-        return self._local_copies[dtype]
+        key = (dtype, str(self.device))  # a copy made before model.to(device) is not reused
+        if key not in self._local_copies:
+            self._local_copies[key] = copy.deepcopy(self.img_backbone).to(dtype).units()
+        return self._local_copies[key]
 
     def _run_blocks(self, x, units, start: int, stop: int, outs: dict[int, torch.Tensor]):
         """Run units[start:stop] (unit 0 = stem, unit i = block i); record needed stage outputs."""
@@ -163,8 +176,9 @@ class BEVFormer(nn.Module):
         prev_bev = torch.stack(prevs) if all(with_prev) else None
         feats = [stage_outs[s] for s in cfg.out_indices]
         mlvl = [f.view(b, cfg.num_cams, *f.shape[1:]) for f in self.img_neck(feats)]
-        lidar2img = torch.from_numpy(np.stack([m.lidar2img for m in metas])).to(torch.float32)
-        cb = torch.from_numpy(np.stack(can_bus)).to(torch.float32)
+        dev = self.device
+        lidar2img = torch.from_numpy(np.stack([m.lidar2img for m in metas])).to(dev, torch.float32)
+        cb = torch.from_numpy(np.stack(can_bus)).to(dev, torch.float32)
         bev, cls, boxes = self.pts_bbox_head(mlvl, lidar2img, cfg.image_size, cb, prev_bev)
         for m, hist, bv in zip(metas, histories, bev, strict=True):
             if hist is not None:
@@ -205,20 +219,21 @@ class BEVFormer(nn.Module):
             hs = self._histories(history, b, batched)
             units = self._units(torch.float32)
             outs: dict[int, torch.Tensor] = {}
-            self._run_blocks(xb.flatten(0, 1), units, 0, len(units), outs)
+            self._run_blocks(self._to_device(xb.flatten(0, 1)), units, 0, len(units), outs)
             dets = self._head(outs, metas, hs)
         return dets if batched else dets[0]
 
     def run_local(self, inputs: ModelInputs, split: int, precision: str = "fp32") -> SplitFeatures:
         """Stem + blocks 1..split at ``precision`` (see :mod:`common.perception.model.features`)."""
         self._check_split(split)
-        p = policy(precision)
+        p = policy(precision, self.device)
         with torch.inference_mode():
             xb, _, batched = self._check_images(inputs)
             b, n = xb.shape[:2]
             units = self._units(p.compute)
             outs: dict[int, torch.Tensor] = {}
-            x = self._run_blocks(xb.flatten(0, 1).to(p.compute), units, 0, int(split) + 1, outs)
+            x = self._to_device(xb.flatten(0, 1)).to(p.compute)
+            x = self._run_blocks(x, units, 0, int(split) + 1, outs)
             named = {"x": x}
             for s in self.config.out_indices:
                 if self.config.stage_ends[s] < split:
@@ -230,7 +245,8 @@ class BEVFormer(nn.Module):
         return SplitFeatures(split=int(split), precision=p.name, tensors=tensors, scales=scales)
 
     def run_cloud(self, feats: SplitFeatures, meta, split: int, history=None):
-        """Blocks split+1..n, neck, BEV encoder, decoder and coder, in float32."""
+        """Blocks split+1..n, neck, BEV encoder, decoder and coder, in float32 on the model's
+        device (the features are moved there once)."""
         self._check_split(split)
         if not isinstance(feats, SplitFeatures):
             raise ModelInputError(f"expected SplitFeatures, got {type(feats).__name__}")
@@ -260,7 +276,7 @@ class BEVFormer(nn.Module):
                 scale = float(feats.scales.get(name, 1.0))
                 if not math.isfinite(scale) or scale <= 0:
                     raise ModelInputError(f"feature {name!r} has a bad scale {scale!r}")
-                real = dequantize(t, scale, torch.float32)
+                real = dequantize(self._to_device(t), scale, torch.float32)
                 if not torch.isfinite(real).all():
                     raise ModelInputError(f"feature {name!r} holds non-finite values")
                 flat[name] = real.reshape(-1, *shape)

@@ -19,12 +19,14 @@ from common.perception.detections import Detections
 
 
 def decode(cls_logits: torch.Tensor, boxes: torch.Tensor, cfg, lidar2ego: list[np.ndarray]):
-    """cls_logits (B, Q, K), boxes (B, Q, 10) -> one Detections per sample."""
+    """cls_logits (B, Q, K), boxes (B, Q, 10) -> one Detections per sample (on the CPU: the
+    top-k selection is done where the logits are, then the selected boxes are copied once)."""
     b, q, k = cls_logits.shape
     n = min(cfg.max_num, q * k)
     scores, idx = cls_logits.float().sigmoid().reshape(b, -1).topk(n, dim=-1)
     labels = idx % k
     sel = torch.gather(boxes.float(), 1, (idx // k)[..., None].expand(b, n, boxes.shape[-1]))
+    scores, labels, sel = scores.cpu(), labels.cpu(), sel.cpu()  # to numpy below
     centre = sel[..., [0, 1, 4]]
     size = sel[..., [2, 3, 5]].exp()
     yaw_mm = torch.atan2(sel[..., 6], sel[..., 7])

@@ -11,14 +11,19 @@ Precision on this CPU build (torch 2.13.0+cpu), measured, not assumed:
   ``stored = round(x / scale)`` with ``scale = max|x| / 448`` (448 is e4m3fn's largest finite
   value); the real value is ``stored.float() * scale``.
 
-On a device with native support the same policy table is the place to change.
+On a CUDA device (:func:`policy` with ``device``): ``fp32`` and ``fp16`` compute as above;
+``fp8`` computes in float16, or in ``float8_e4m3fn`` itself where this torch and GPU run the
+backbone's operations in it (:func:`fp8_computes_natively` tries them once per device); either
+way it is sent as e4m3 with its scale.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import torch
+import torch.nn.functional as F
 
 from common.adaptation.keys import PRECISIONS, Precision
 from common.perception.model.errors import ModelInputError
@@ -40,12 +45,30 @@ POLICIES: dict[Precision, PrecisionPolicy] = {
 }
 
 
-def policy(precision: str) -> PrecisionPolicy:
+def policy(precision: str, device: torch.device | str | None = None) -> PrecisionPolicy:
+    """What ``precision`` computes in and sends, on ``device`` (None: the CPU)."""
     if precision not in POLICIES:
         raise ModelInputError(
             f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}"
         )
-    return POLICIES[precision]
+    p = POLICIES[precision]
+    if device is None or torch.device(device).type != "cuda" or p.name != "fp8":
+        return p
+    native = fp8_computes_natively(str(torch.device(device)))
+    return PrecisionPolicy("fp8", torch.float8_e4m3fn if native else torch.float16, p.output)
+
+
+@lru_cache(maxsize=8)
+def fp8_computes_natively(device: str) -> bool:
+    """Whether a convolution, an addition, ReLU and max-pooling run in ``float8_e4m3fn`` on
+    ``device`` (tried once on a tiny tensor; torch 2.13 has no float8 convolution)."""
+    try:
+        x = torch.ones(1, 2, 4, 4, device=device).to(torch.float8_e4m3fn)
+        w = torch.ones(2, 2, 3, 3, device=device).to(torch.float8_e4m3fn)
+        y = F.max_pool2d(F.relu(F.conv2d(x, w, padding=1) + x), 2)
+    except (RuntimeError, NotImplementedError, TypeError):
+        return False
+    return y.dtype == torch.float8_e4m3fn
 
 
 @dataclass

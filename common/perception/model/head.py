@@ -43,8 +43,8 @@ def rotate_bev(bev: torch.Tensor, angle_deg: torch.Tensor, center, h: int, w: in
     cos, sin = theta.cos(), theta.sin()
     cx, cy = float(center[0]), float(center[1])
     v, u = torch.meshgrid(
-        torch.arange(h, dtype=torch.float64) + 0.5,
-        torch.arange(w, dtype=torch.float64) + 0.5,
+        torch.arange(h, dtype=torch.float64, device=bev.device) + 0.5,
+        torch.arange(w, dtype=torch.float64, device=bev.device) + 0.5,
         indexing="ij",
     )
     du, dv = u - cx, v - cy
