@@ -9,6 +9,7 @@ import typer
 from bevsplit.console import make_console
 from common.adaptation.profile import ProfileError, load_profile
 from common.cli.files import check_output, writing
+from common.perception.device import DEVICE_HELP
 
 app = typer.Typer(
     name="profile",
@@ -48,7 +49,7 @@ def profile(
         1, "--warmup", help="Warm-up frames per configuration (not recorded)."
     ),
     threads: int = typer.Option(1, "--threads", help="torch threads."),
-    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    device: str = typer.Option("cpu", "--device", help=DEVICE_HELP),
     data: str = typer.Option("synthetic", "--data", help="synthetic or nuscenes."),
     dataroot: Path | None = typer.Option(
         None, "--dataroot", help="nuScenes dataroot (with --data nuscenes)."

@@ -31,7 +31,7 @@ def decode(cls_logits: torch.Tensor, boxes: torch.Tensor, cfg, lidar2ego: list[n
     size = sel[..., [2, 3, 5]].exp()
     yaw_mm = torch.atan2(sel[..., 6], sel[..., 7])
     vel = sel[..., 8:10]
-    pcr = torch.tensor(cfg.post_center_range, dtype=centre.dtype)
+    pcr = torch.tensor(cfg.post_center_range, dtype=centre.dtype, device=centre.device)
     keep = ((centre >= pcr[:3]) & (centre <= pcr[3:])).all(-1)
     out = []
     for i in range(b):

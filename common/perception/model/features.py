@@ -66,8 +66,8 @@ def fp8_computes_natively(device: str) -> bool:
         x = torch.ones(1, 2, 4, 4, device=device).to(torch.float8_e4m3fn)
         w = torch.ones(2, 2, 3, 3, device=device).to(torch.float8_e4m3fn)
         y = F.max_pool2d(F.relu(F.conv2d(x, w, padding=1) + x), 2)
-    except (RuntimeError, NotImplementedError, TypeError):
-        return False
+    except (RuntimeError, NotImplementedError, TypeError, AssertionError):
+        return False  # AssertionError: a CPU build of torch asked for a CUDA tensor
     return y.dtype == torch.float8_e4m3fn
 
 
