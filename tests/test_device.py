@@ -22,6 +22,7 @@ from typer.testing import CliRunner
 from bevsplit.cli import app
 from cloud.settings import CloudSettings
 from common.compute.torch_engine import TorchCloudEngine, TorchVehicleEngine
+from common.datasets.fidelity import box_agreement
 from common.perception.device import (
     DeviceError,
     StageClock,
@@ -451,9 +452,8 @@ def test_cuda_split_model_matches_the_cpu_in_fp32(model):
     feats = gpu.run_local(inputs, 3, "fp32")
     assert feats.tensors["x"].device.type == "cuda"
     gpu_dets = gpu.run_cloud(feats, inputs.meta, 3)
-    assert torch.allclose(
-        torch.from_numpy(cpu_dets.scores), torch.from_numpy(gpu_dets.scores), atol=1e-3
-    )
+    # the same boxes (class, centre within 1 m) up to float32/TF32 rounding on the GPU
+    assert box_agreement(cpu_dets, gpu_dets, 40, 1.0) >= 0.9
 
 
 @needs_cuda

@@ -409,6 +409,8 @@ def build_profile(
     where = describe_device(device) if device is not None else settings.device
     dtypes = compute_dtypes(settings.precisions, device)
     computed = ", ".join(f"{p} in {d}" for p, d in dtypes.items())
+    if where.startswith("cuda"):  # fp32 convolutions on a GPU may run in TF32 (torch's default)
+        computed += f" (cuDNN TF32 for float32 convolutions: {torch.backends.cudnn.allow_tf32})"
     hardware = (
         f"{platform.machine()} {platform.processor() or ''}".strip() + f", {_cpu_count()} CPUs"
     )

@@ -60,12 +60,13 @@ def policy(precision: str, device: torch.device | str | None = None) -> Precisio
 
 @lru_cache(maxsize=8)
 def fp8_computes_natively(device: str) -> bool:
-    """Whether a convolution, an addition, ReLU and max-pooling run in ``float8_e4m3fn`` on
-    ``device`` (tried once on a tiny tensor; torch 2.13 has no float8 convolution)."""
+    """Whether a convolution, a multiplication, an addition, ReLU and max-pooling run in
+    ``float8_e4m3fn`` on ``device`` (tried once on a tiny tensor; torch 2.13 has no float8
+    convolution)."""
     try:
         x = torch.ones(1, 2, 4, 4, device=device).to(torch.float8_e4m3fn)
         w = torch.ones(2, 2, 3, 3, device=device).to(torch.float8_e4m3fn)
-        y = F.max_pool2d(F.relu(F.conv2d(x, w, padding=1) + x), 2)
+        y = F.max_pool2d(F.relu(F.conv2d(x, w, padding=1) * x + x), 2)
     except (RuntimeError, NotImplementedError, TypeError, AssertionError):
         return False  # AssertionError: a CPU build of torch asked for a CUDA tensor
     return y.dtype == torch.float8_e4m3fn
