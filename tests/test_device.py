@@ -466,6 +466,28 @@ def test_cuda_fp16_computes_in_half_and_fp8_sends_e4m3():
 
 
 @needs_cuda
+def test_cuda_pipelines_synchronise_and_keep_the_history_on_the_device():
+    gpu = build_model("test").to("cuda")
+    vp, cp = VehiclePipeline(gpu, vehicle_id=1), CloudPipeline(gpu)
+    assert vp.stage_clock.synchronized and cp.stage_clock.synchronized
+    hist = BEVHistory()
+    try:
+        for seed, ts in ((6, 0.0), (7, 0.5)):
+            inputs = gpu.example_inputs(seed=seed)
+            inputs = dataclasses.replace(
+                inputs, meta=dataclasses.replace(inputs.meta, scene_token="s", timestamp=ts)
+            )
+            out = vp.process(inputs, 2, "fp8", seq=seed, capture_time=1.2e9)
+            assert all(t.device.type == "cpu" for t in out.features.tensors.values())
+            res = cp.process(out.frame.data, history=hist)
+            assert res.timings["head"] > 0
+    finally:
+        vp.close()
+        cp.close()
+    assert hist.prev_bev.device.type == "cuda" and hist.resets == 0
+
+
+@needs_cuda
 def test_cuda_pipelines_and_device_memory(tmp_path):
     from common.profiling.profiler import run_profile
 
