@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 from pathlib import Path
 from typing import Any
 
@@ -137,6 +136,13 @@ def evaluate(
         help="Fixed downlink bandwidth: configurations with a downlink payload (measured profiles: "
         "the CPM) then take payload / bandwidth instead of their measured C2V time.",
     ),
+    late_fallback: str | None = typer.Option(
+        None,
+        "--late-fallback",
+        help="A configuration of the profile (e.g. onboard,fp16) whose result a late step scores "
+        "in accuracy_in_time when it is itself in time (default: a late step scores 0, as this "
+        "project's vehicle keeps no onboard result for a frame it sent).",
+    ),
     seed: int = typer.Option(0, "--seed", help="Seed of the default synthetic trace."),
     out: Path = typer.Option(Path("out/evaluation"), "--out", help="Output folder."),
     plots: bool = typer.Option(True, "--plots/--no-plots", help="Write the PNG figures."),
@@ -169,6 +175,7 @@ def evaluate(
             estimator=estimator,
             rate_hz=rate_hz,
             down_mbps=down_mbps,
+            late_fallback=late_fallback,
             progress=lambda it: track(
                 it, description="evaluating budgets", console=console, transient=True
             ),
@@ -189,10 +196,11 @@ def evaluate(
 
 
 #: ``summary.csv``'s columns. ``mean_accuracy`` is in the profile's accuracy metric (the summary's
-#: ``accuracy_metric``); ``mean_nds`` is a deprecated alias of it (same value), kept for one release.
+#: ``accuracy_metric``); ``mean_nds`` is a deprecated alias of it (same value), kept for one release;
+#: ``accuracy_in_time`` scores late steps by the summary's ``accuracy_in_time_rule``.
 SUMMARY_COLUMNS = ("lat_max_ms", "budget", "policy", "config", "mean_accuracy", "violations",
                    "violation_rate", "mean_latency_ms", "p95_latency_ms", "selection",
-                   "mean_nds")  # fmt: skip
+                   "mean_nds", "accuracy_in_time")  # fmt: skip
 
 
 def _write_csv(rows: list[dict[str, Any]], path: Path) -> None:
@@ -207,36 +215,44 @@ def _write_csv(rows: list[dict[str, Any]], path: Path) -> None:
 
 
 def _print_summary(result) -> None:
+    """Two tables that fit 100 columns: the paper's measure (its claims are on it), then the
+    accuracy that arrives in time, for dynamic and the two reference static configurations."""
     from common.adaptation.evaluation import DYNAMIC, MIN_VIOLATIONS, static_name
     from common.reports.evaluation_plots import nearest, reference_configs
 
     hi, lo = reference_configs(result)
     metric = result.profile.accuracy_metric.name
-    table = Table(
-        title=f"{result.trace.name}: {result.steps} decisions, profile {result.profile.name} "
-        f"({metric}), estimator {result.estimator}"
-    )
-    for col in ("lat_max", "budget", "dynamic", "viol", hi, "viol", lo, "viol", "gain%"):
-        table.add_column(col, justify="right")
     lms = sorted({nearest(result.lat_max_ms, t) for t in (50, 100, 250)})
     bs = sorted({nearest(result.budgets, t) for t in (0.2, 0.5, 1.0)})
-    baselines: set[str] = set()
-    for lm in lms:
-        for b in bs:
-            d = result.row(lm, b, DYNAMIC)
-            h = result.row(lm, b, static_name(hi))
-            low = result.row(lm, b, static_name(lo))
-            m = result.row(lm, b, MIN_VIOLATIONS)
-            baselines.add(m.config or "")
-            gain = (d.mean_accuracy / m.mean_accuracy - 1) * 100 if m.mean_accuracy else math.nan
-            cells = (d.mean_accuracy, d.violations, h.mean_accuracy, h.violations,
-                     low.mean_accuracy, low.violations)  # fmt: skip
-            table.add_row(f"{lm:g}", f"{b:g}", *(_cell(v) for v in cells), f"{gain:+.1f}")
-    table.caption = (
-        f"mean accuracy and violations per policy; gain%: dynamic over the fewest-violations "
-        f"static configuration ({', '.join(sorted(baselines))})"
+    cells = [(lm, b) for lm in lms for b in bs]
+    names = (DYNAMIC, static_name(hi), static_name(lo))
+    baselines = sorted({result.row(lm, b, MIN_VIOLATIONS).config or "" for lm, b in cells})
+    head = (
+        f"{result.trace.name}: {result.steps} decisions, profile {result.profile.name} ({metric})"
     )
-    console.print(table)
+    for measure, title in (
+        ("mean_accuracy", f"{head}, {result.estimator}: mean accuracy (the paper's measure)"),
+        ("accuracy_in_time", f"{head}: accuracy in time"),
+    ):
+        table = Table(title=title)
+        for col in ("lat_max", "budget", "dynamic", "viol", hi, "viol", lo, "viol", "gain%"):
+            table.add_column(col, justify="right")
+        for lm, b in cells:
+            rows = [result.row(lm, b, p) for p in names]
+            m = result.row(lm, b, MIN_VIOLATIONS)
+            dyn, base = getattr(rows[0], measure), getattr(m, measure)
+            gain = f"{(dyn / base - 1) * 100:+.1f}" if base else "-"
+            values = [v for r in rows for v in (getattr(r, measure), r.violations)]
+            table.add_row(f"{lm:g}", f"{b:g}", *(_cell(v) for v in values), gain)
+        table.caption = (
+            "every step scores its configuration's accuracy, whatever its latency"
+            if measure == "mean_accuracy"
+            else f"within lat_max; {result.in_time_rule.describe()}"
+        ) + (
+            f"; viol: violations of {result.steps}; gain%: dynamic over the fewest-violations "
+            f"static configuration ({', '.join(baselines)})"
+        )
+        console.print(table)
 
 
 def _cell(v: float | int) -> str:

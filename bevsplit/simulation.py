@@ -45,7 +45,14 @@ from common.wire.link_model import LinkConfig, LinkPipe, RateSchedule
 from vehicle.controller import ControllerConfig
 from vehicle.events import ComputeFrame, FrameEnded
 from vehicle.protocol import VehicleProtocol, VehicleProtocolConfig
-from vehicle.summary import estimates_summary, protocol_status, summarize, telemetry_line
+from vehicle.summary import (
+    config_accuracies,
+    estimates_summary,
+    merge_accuracy,
+    protocol_status,
+    summarize,
+    telemetry_line,
+)
 
 #: The virtual clock's start (UNIX seconds, 2027-01-15): the protocols' ``now`` at time 0.
 EPOCH = 1_800_000_000.0
@@ -299,7 +306,10 @@ class Simulation:
             v.telemetry.close()
             with (v.folder / "telemetry.jsonl").open() as f:
                 records = [json.loads(x) for x in f if x.strip()]
-            out = summarize(records, self.s.lat_max_ms)
+            out = summarize(
+                records, self.s.lat_max_ms, config_accuracies(self.profile),
+                self.profile.accuracy_metric.name,
+            )  # fmt: skip
             # Frames that missed the bound or never got their reply (a lost frame is both).
             bad = sum(1 for r in records if r.get("violation") or r.get("lost"))
             out["violated_or_lost"] = bad
@@ -343,6 +353,7 @@ def fleet_summary(per_vehicle: dict[int, dict[str, Any]], s: SimSettings) -> dic
         "violated_or_lost": bad,
         "violation_rate": bad / frames if frames else None,
         "lat_max_ms": s.lat_max_ms,
+        "accuracy": merge_accuracy(x["accuracy"] for x in per_vehicle.values()),
         "by_vehicle": {
             str(k): {
                 k2: v[k2]
@@ -353,6 +364,7 @@ def fleet_summary(per_vehicle: dict[int, dict[str, Any]], s: SimSettings) -> dic
                     "violations",
                     "violation_rate",
                     "selection",
+                    "accuracy",
                 )
             }
             for k, v in per_vehicle.items()

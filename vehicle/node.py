@@ -50,7 +50,13 @@ from vehicle.sources import (
     trace_bandwidth,
     vehicle_key,
 )
-from vehicle.summary import estimates_summary, protocol_status, summarize, telemetry_line
+from vehicle.summary import (
+    config_accuracies,
+    estimates_summary,
+    protocol_status,
+    summarize,
+    telemetry_line,
+)
 
 log = logging.getLogger("bevsplit.vehicle")
 
@@ -315,7 +321,10 @@ class VehicleNode:
         s = self.settings
         # The telemetry file is the record (flushed per frame); nothing grows in memory per frame.
         with (s.out / "telemetry.jsonl").open() as f:
-            out = summarize((json.loads(line) for line in f if line.strip()), s.lat_max_ms)
+            out = summarize(
+                (json.loads(line) for line in f if line.strip()), s.lat_max_ms,
+                config_accuracies(self.profile), self.profile.accuracy_metric.name,
+            )  # fmt: skip
         out["node"] = self.status_report()
         out["estimates"] = estimates_summary(self.protocol.controller.estimates)
         out["settings"] = json.loads(s.model_dump_json())

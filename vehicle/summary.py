@@ -10,7 +10,9 @@ from typing import Any
 
 import numpy as np
 
+from common.adaptation.in_time import ZERO_RULE, mean_in_time
 from common.adaptation.keys import ConfigKey
+from common.adaptation.profile import Profile
 from common.perception.cpm import decode_cpm
 from vehicle.controller import ConfigEstimate, FrameResult
 from vehicle.protocol import VehicleProtocol
@@ -86,12 +88,80 @@ def estimates_summary(estimates: Mapping[ConfigKey, ConfigEstimate]) -> dict[str
     }
 
 
+def config_accuracies(profile: Profile) -> dict[str, float]:
+    """The profile's accuracy of every configuration by its key's string (enabled or not)."""
+    return {str(c.key): float(c.accuracy) for c in profile.configs}
+
+
+def _frame_accuracy(rec: Mapping[str, Any], table: Mapping[str, float]) -> float | None:
+    """A frame's configuration's accuracy; an onboard fallback frame (config ``onboard``) takes
+    its precision's onboard row, else the profile's first onboard row; ``None``: not in the
+    profile."""
+    key = str(rec.get("config"))
+    if key in table:
+        return table[key]
+    if key.startswith("onboard"):
+        if (q := rec.get("precision")) is not None and f"onboard,{q}" in table:
+            return table[f"onboard,{q}"]
+        return next((v for k, v in table.items() if k.startswith("onboard")), None)
+    return None
+
+
+def accuracy_summary(
+    rows: list[Mapping[str, Any]], table: Mapping[str, float] | None, metric: str | None
+) -> dict[str, Any]:
+    """Both accuracy measures over the frames: ``mean`` (the paper's: every frame scores its
+    configuration's accuracy) and ``in_time`` (a frame lost or past lat_max scores 0: this
+    vehicle keeps no onboard result for a frame it sent; see :mod:`common.adaptation.in_time`).
+    Frames whose configuration the profile gives no accuracy are left out of both, and counted."""
+    scored = [
+        (a, not r.get("lost") and not r.get("violation"))
+        for r in rows
+        if table is not None and (a := _frame_accuracy(r, table)) is not None
+    ]
+    acc = [a for a, _ in scored]
+    return {
+        "metric": metric,
+        "mean": float(np.mean(acc)) if acc else None,
+        "in_time": mean_in_time(acc, [ok for _, ok in scored], ZERO_RULE),
+        "in_time_rule": ZERO_RULE.as_dict(),
+        "scored_frames": len(scored),
+        "unscored_frames": len(rows) - len(scored),
+    }
+
+
+def merge_accuracy(parts: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
+    """Several runs' :func:`accuracy_summary` blocks as one (means weighted by scored frames)."""
+    blocks = list(parts)
+    n = sum(b["scored_frames"] for b in blocks)
+
+    def weighted(key: str) -> float | None:
+        got = [(b[key], b["scored_frames"]) for b in blocks if b[key] is not None]
+        return math.fsum(v * w for v, w in got) / n if got and n else None
+
+    return {
+        "metric": next((b["metric"] for b in blocks), None),
+        "mean": weighted("mean"),
+        "in_time": weighted("in_time"),
+        "in_time_rule": ZERO_RULE.as_dict(),
+        "scored_frames": n,
+        "unscored_frames": sum(b["unscored_frames"] for b in blocks),
+    }
+
+
 def _pct(values: list[float], q: float) -> float | None:
     return float(np.percentile(values, q)) if values else None
 
 
-def summarize(records: Iterable[Mapping[str, Any]], lat_max_ms: float) -> dict[str, Any]:
-    """Frames, delivered, lost, violations, latency percentiles, selection shares, estimator error.
+def summarize(
+    records: Iterable[Mapping[str, Any]],
+    lat_max_ms: float,
+    accuracy: Mapping[str, float] | None = None,
+    accuracy_metric: str | None = None,
+) -> dict[str, Any]:
+    """Frames, delivered, lost, violations, latency percentiles, selection shares, estimator error,
+    and the accuracy (mean and in time, :func:`accuracy_summary`) from ``accuracy``, the profile's
+    accuracy by configuration (:func:`config_accuracies`; without it both are ``None``).
 
     ``delivered`` counts frames whose CPM reached the vehicle (hybrid replies, late ones included,
     and onboard runs); ``violations`` frames not done within ``lat_max_ms``; ``lost`` frames whose
@@ -152,4 +222,5 @@ def summarize(records: Iterable[Mapping[str, Any]], lat_max_ms: float) -> dict[s
             "mean_rel": float(np.mean(err_rel)) if err_rel else None,
             "rmse_mbps": math.sqrt(float(np.mean(np.square(err_abs)))) if err_abs else None,
         },
+        "accuracy": accuracy_summary(rows, accuracy, accuracy_metric),
     }

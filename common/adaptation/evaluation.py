@@ -5,8 +5,11 @@ being ``budget x trace``. At each step the ``dynamic`` policy asks an estimator 
 calls optPar; each ``static:KEY`` policy always uses one configuration; ``static-min-violations`` is
 the static configuration with the fewest violations in that cell (ties: lower mean latency, then the
 profile's ranking). A violation is a step whose actual latency (Equation 4 with the true bandwidth)
-exceeds lat_max. Accuracy per step is the profile's accuracy of the configuration chosen, whatever
-the latency.
+exceeds lat_max. Two accuracies per policy: ``mean_accuracy`` (the paper's measure: each step
+scores the profile's accuracy of the configuration chosen, whatever the latency) and
+``accuracy_in_time`` (:mod:`common.adaptation.in_time`: a step that meets lat_max scores its
+configuration's accuracy, a late one its rule's fallback, by default 0, as this project's vehicle
+keeps no onboard result for a frame it sent).
 
 Decisions happen once per trace sample by default, or at ``rate_hz`` with the trace held between its
 samples. The estimator sees, after each step, the bandwidth that was available during it (what the
@@ -22,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from common.adaptation.bandwidth import BandwidthEstimator, make_estimator
+from common.adaptation.in_time import ZERO_RULE, InTimeRule, in_time_scores
 from common.adaptation.keys import ConfigKey
 from common.adaptation.latency import LatencyTable
 from common.adaptation.optimizer import opt_par_many, rank
@@ -45,13 +49,17 @@ class CellResult:
 
     ``mean_accuracy`` is the mean, over the steps, of the profile's accuracy of the configuration
     run, in the profile's metric (``EvaluationResult.profile.accuracy_metric``: NDS, or a named
-    proxy). ``selection`` and ``config`` name configurations by their key's string.
+    proxy): the paper's measure. ``accuracy_in_time`` is the mean of what arrives within lat_max
+    (a late step scores the evaluation's :class:`~common.adaptation.in_time.InTimeRule`: 0, or
+    the fallback's accuracy). ``selection`` and ``config`` name configurations by their key's
+    string.
     """
 
     lat_max_ms: float
     budget: float
     policy: str
     mean_accuracy: float
+    accuracy_in_time: float
     violations: int
     violation_rate: float
     mean_latency_ms: float | None  # None when some step never completes (dead link)
@@ -72,6 +80,7 @@ class CellResult:
             "policy": self.policy,
             "mean_accuracy": self.mean_accuracy,
             "mean_nds": self.mean_accuracy,  # deprecated alias of mean_accuracy, for one release
+            "accuracy_in_time": self.accuracy_in_time,
             "violations": self.violations,
             "violation_rate": self.violation_rate,
             "mean_latency_ms": self.mean_latency_ms,
@@ -94,6 +103,7 @@ class EvaluationResult:
     rate_hz: float | None
     p_array: list[ConfigProfile]
     down_mbps: float | None = None
+    in_time_rule: InTimeRule = ZERO_RULE
     rows: list[CellResult] = field(default_factory=list)
     _index: dict[tuple[float, float, str], CellResult] = field(default_factory=dict, repr=False)
 
@@ -116,6 +126,7 @@ class EvaluationResult:
             "trace": trace_info,
             "profile": self.profile.name,
             "accuracy_metric": self.profile.accuracy_metric.name,
+            "accuracy_in_time_rule": self.in_time_rule.as_dict(),
             "profile_source": self.profile.source.description,
             "estimator": self.estimator,
             "decisions": {"steps": self.steps, "rate_hz": self.rate_hz},
@@ -171,11 +182,15 @@ def evaluate(
     rate_hz: float | None = None,
     progress: Callable[[Iterable[float]], Iterable[float]] | None = None,
     down_mbps: float | None = None,
+    late_fallback: str | None = None,
 ) -> EvaluationResult:
     """Score ``dynamic``, every ``static:KEY`` and ``static-min-violations`` on every cell.
 
     ``down_mbps``: a fixed downlink bandwidth; configurations that declare a downlink payload (the
     CPM size of measured profiles) then take payload / bandwidth instead of their measured C2V time.
+    ``late_fallback``: a configuration of the profile (e.g. ``onboard,fp16``, enabled or not) whose
+    result a late step scores in ``accuracy_in_time`` when the fallback itself meets lat_max at
+    that step; by default a late step scores 0.
     """
     lat_max = tuple(float(v) for v in lat_max_ms)
     budget_list = tuple(float(b) for b in budgets)
@@ -188,6 +203,11 @@ def evaluate(
     if down_mbps is not None and not (down_mbps >= 0 and np.isfinite(down_mbps)):
         raise ValueError(f"the downlink bandwidth must be finite and >= 0, got {down_mbps}")
     factory = estimator_factory(estimator, **(estimator_params or {}))
+    fallback = _fallback_config(profile, late_fallback)
+    rule = (
+        ZERO_RULE if fallback is None else InTimeRule(str(fallback.key), float(fallback.accuracy))
+    )
+    fb_table = None if fallback is None else LatencyTable.from_configs([fallback])
 
     p_array = rank(profile.active())
     table = LatencyTable.from_configs(p_array)
@@ -208,6 +228,7 @@ def evaluate(
         rate_hz=rate_hz,
         p_array=p_array,
         down_mbps=down_mbps,
+        in_time_rule=rule,
     )
     iterator: Iterable[float] = progress(budget_list) if progress else budget_list
     n_steps = len(times)
@@ -223,14 +244,24 @@ def evaluate(
         static_viol = (true_lat[None, :, :] > lm[:, None, None]).sum(axis=1)  # (L, n)
         static_mean = _mean_or_inf(true_lat, axis=0)  # (n,)
         static_p95 = _p95(true_lat, axis=0)
+        fb_lat = None if fb_table is None else fb_table.totals(available, bw_down)[:, 0]
         for li, lmax in enumerate(lat_max):
             counts = np.bincount(choice[li], minlength=len(keys))
+            fb_ok = None if fb_lat is None else fb_lat <= lmax
+            dyn_in_time = in_time_scores(accuracy[choice[li]], chosen_lat[li] <= lmax, rule, fb_ok)
+            static_in_time = [
+                float(in_time_scores(
+                    np.full(n_steps, accuracy[j]), true_lat[:, j] <= lmax, rule, fb_ok
+                ).mean())
+                for j in range(len(keys))
+            ]  # fmt: skip
             result.rows.append(
                 CellResult(
                     lat_max_ms=lmax,
                     budget=budget,
                     policy=DYNAMIC,
                     mean_accuracy=float(accuracy[choice[li]].mean()),
+                    accuracy_in_time=float(dyn_in_time.mean()),
                     violations=int(dyn_viol[li]),
                     violation_rate=float(dyn_viol[li]) / n_steps,
                     mean_latency_ms=_finite(_mean_or_inf(chosen_lat[li], axis=0)),
@@ -240,7 +271,15 @@ def evaluate(
             )
             result.rows.extend(
                 _static_rows(
-                    lmax, budget, keys, accuracy, static_viol[li], static_mean, static_p95, n_steps
+                    lmax,
+                    budget,
+                    keys,
+                    accuracy,
+                    static_in_time,
+                    static_viol[li],
+                    static_mean,
+                    static_p95,
+                    n_steps,
                 )
             )
     return result
@@ -251,6 +290,7 @@ def _static_rows(
     budget: float,
     keys: list[str],
     accuracy: np.ndarray,
+    in_time: list[float],
     viol: np.ndarray,
     mean: np.ndarray,
     p95: np.ndarray,
@@ -263,6 +303,7 @@ def _static_rows(
             budget=budget,
             policy=static_name(key),
             mean_accuracy=float(accuracy[j]),
+            accuracy_in_time=in_time[j],
             violations=int(viol[j]),
             violation_rate=float(viol[j]) / n_steps,
             mean_latency_ms=_finite(mean[j]),
@@ -275,6 +316,18 @@ def _static_rows(
     best = int(np.lexsort((np.arange(len(keys)), mean, viol))[0])
     rows.append(replace(rows[best], policy=MIN_VIOLATIONS, config=keys[best]))
     return rows
+
+
+def _fallback_config(profile: Profile, key: str | None) -> ConfigProfile | None:
+    """The profile's configuration ``key`` (enabled or not), for the late-step fallback."""
+    if key is None:
+        return None
+    want = ConfigKey.parse(key)
+    for c in profile.configs:
+        if c.key == want:
+            return c
+    have = ", ".join(str(c.key) for c in profile.configs)
+    raise ValueError(f"late fallback {key[:40]!r} is not in profile {profile.name} ({have})")
 
 
 def _mean_or_inf(a: np.ndarray, axis: int) -> np.ndarray:

@@ -1,8 +1,9 @@
 """Figures of the trace-based evaluation, like the paper's Figures 9-11 (``fig:dyn-par-sel-results-*``).
 
 - ``selection.png``: share of each configuration chosen by the dynamic policy against the budget;
-- ``accuracy_violations.png``: accuracy and violations against the budget for ``dynamic``,
-  (split=1, fp32) and (split=5, fp8), or the profile's most and least accurate configurations;
+- ``accuracy_violations.png``: accuracy (the paper's mean, solid; the accuracy in time, dashed) and
+  violations against the budget for ``dynamic``, (split=1, fp32) and (split=5, fp8), or the
+  profile's most and least accurate configurations;
 - ``gain.png``: accuracy gain (%) of ``dynamic`` over ``static-min-violations`` over (lat_max, budget).
 """
 
@@ -90,10 +91,16 @@ def plot_accuracy_violations(result: EvaluationResult, path: Path, lat_max_ms: f
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
     for policy, label in policies:
         rows = [result.row(lat_max_ms, b, policy) for b in result.budgets]
-        ax1.plot(budgets, [r.mean_accuracy for r in rows], marker="o", ms=3, label=label)
+        (line,) = ax1.plot(budgets, [r.mean_accuracy for r in rows], marker="o", ms=3, label=label)
+        ax1.plot(
+            budgets, [r.accuracy_in_time for r in rows], ls="--", marker=".", ms=3,
+            color=line.get_color(), label=f"{label}, in time",
+        )  # fmt: skip
         ax2.plot(budgets, [r.violations for r in rows], marker="o", ms=3, label=label)
     ax1.set_xlabel("bandwidth budget (%)")
-    ax1.set_ylabel(f"mean accuracy ({metric})")
+    ax1.set_ylabel(f"accuracy ({metric})")
+    late = "0" if result.in_time_rule.fallback is None else result.in_time_rule.fallback
+    ax1.set_title(f"solid: mean; dashed: in time (late or lost scores {late})", fontsize=9)
     ax2.set_xlabel("bandwidth budget (%)")
     ax2.set_ylabel(f"latency-bound violations (of {result.steps} steps)")
     for ax in (ax1, ax2):
