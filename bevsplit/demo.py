@@ -21,11 +21,17 @@ given the vehicle's ``--profile``), frames and replies have the profile's sizes.
 ``--profile paper`` the trace keeps the paper's Porto statistics (scale 1), so
 ``bevsplit demo --engine emulated --profile paper --period-ms 100 --lat-max-ms 100`` runs the
 paper's regime live.
+
+Progress: while the vehicle runs, the demo tails the ``telemetry.jsonl`` it appends (one flushed
+line per frame; :class:`common.reports.progress.TelemetryTail`) and asks the cloud and the link
+for their status every :data:`NODE_POLL_S` seconds, and shows one status line
+(:mod:`common.reports.progress`): rewritten on a terminal, a plain line every 5 s otherwise.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import socket
@@ -38,6 +44,9 @@ from pathlib import Path
 from typing import Any
 
 from common.compute.base import ENGINES
+from common.net.status import request_status
+from common.net.transport import TransportError
+from common.reports.progress import ProgressPrinter, ProgressTracker, TelemetryTail
 from common.wire.auth import generate_keys, write_key_file
 
 #: Scale of the Porto trace in the demo: mean 25.8 x 4 = 103 Mbit/s, std 48 Mbit/s.
@@ -119,9 +128,13 @@ class Node:
             return ""
 
 
-def _wait_status(url: str, node: Node, timeout_s: float) -> dict[str, Any]:
-    from common.net.status import request_status
+#: How often the demo asks the cloud and the link for their counters while the vehicle runs.
+NODE_POLL_S = 2.0
+#: How often the demo reads the vehicle's new telemetry lines.
+TAIL_POLL_S = 0.25
 
+
+def _wait_status(url: str, node: Node, timeout_s: float) -> dict[str, Any]:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if not node.alive():
@@ -159,8 +172,51 @@ def prepare_keys(s: DemoSettings) -> Path:
     return path
 
 
-def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
-    """Run the three nodes; returns the vehicle's summary with the link's and cloud's attached."""
+def _nodes_note(cloud_url: str, link_url: str) -> str:
+    """``cloud 12 done, link 13 fwd`` from the two nodes' status (``?`` for one not answering)."""
+    parts = []
+    for name, url, get in (
+        ("cloud", cloud_url, lambda st: f"{int(st.get('processed', 0))} done"),
+        ("link", link_url, lambda st: f"{int(st.get('up', {}).get('forwarded', 0))} fwd"),
+    ):
+        try:
+            parts.append(f"{name} {get(request_status(url, timeout_s=0.3))}")
+        except (TimeoutError, TransportError, TypeError, ValueError, AttributeError):
+            parts.append(f"{name} ?")
+    return ", ".join(parts)
+
+
+def _watch_vehicle(
+    s: DemoSettings, vehicle: Node, progress: ProgressPrinter | None, urls: tuple[str, str]
+) -> int | None:
+    """Wait for the vehicle to exit, showing its progress; its exit code (``None``: it ran past
+    the duration by 180 s)."""
+    tail = TelemetryTail(s.out / "telemetry.jsonl")
+    tracker = ProgressTracker(s.lat_max_ms, s.duration_s)
+    deadline = time.monotonic() + s.duration_s + 180
+    note, polled = "vehicle warming up", -math.inf
+    while True:
+        rc = vehicle.proc.poll()
+        for rec in tail.read_new():
+            tracker.add(rec)
+        now = time.monotonic()
+        if progress is not None:
+            if tracker.frames and now - polled >= NODE_POLL_S:
+                note, polled = _nodes_note(*urls), now
+            progress.show(tracker.snapshot(time.time(), note), now, force=rc is not None)
+        if rc is not None:
+            break
+        if now > deadline:
+            break
+        time.sleep(TAIL_POLL_S)
+    if progress is not None:
+        progress.close()
+    return rc
+
+
+def run_demo(s: DemoSettings, say=print, progress: ProgressPrinter | None = None) -> dict[str, Any]:
+    """Run the three nodes; returns the vehicle's summary with the link's and cloud's attached.
+    ``progress`` shows the vehicle's progress while it runs."""
     trace = prepare_trace(s)
     keys = prepare_keys(s)
     p_cloud, p_link = free_port(), free_port()
@@ -202,12 +258,12 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
             vehicle_args += ["--profile", s.profile]
         say(f"running the vehicle for {s.duration_s:g} s (period {s.period_ms:g} ms, "
             f"lat_max {s.lat_max_ms:g} ms) ...")  # fmt: skip
+        (s.out / "telemetry.jsonl").unlink(missing_ok=True)  # a former run's: not this progress
         vehicle = Node("vehicle", vehicle_args, s.out / "vehicle.log")
         stack.callback(vehicle.stop)
-        try:
-            rc = vehicle.proc.wait(timeout=s.duration_s + 180)
-        except subprocess.TimeoutExpired:
-            rc = None
+        rc = _watch_vehicle(
+            s, vehicle, progress, (f"tcp://127.0.0.1:{st_cloud}", f"tcp://127.0.0.1:{st_link}")
+        )
         if rc != 0:
             raise RuntimeError(f"the vehicle node failed (exit {rc}):\n{vehicle.tail()}")
     summary = json.loads((s.out / "summary.json").read_text())

@@ -47,10 +47,15 @@ def demo(
     loss: float = typer.Option(0.0, "--loss", help="Random uplink loss rate."),
     seed: int = typer.Option(0, "--seed", help="Seed of the trace, the scenes and the link."),
     out: Path = typer.Option(Path("runs/demo"), "--out", help="Run folder."),
+    as_json: bool = typer.Option(
+        False, "--json", help="Also print the full summary JSON (it is always in OUT/summary.json)."
+    ),
 ) -> None:
     """Start cloud, link shaper and vehicle on 127.0.0.1, run, stop, report."""
     from bevsplit.demo import ENGINES, DemoSettings, default_trace_scale, run_demo, shaper_accuracy
+    from common.reports.progress import ProgressPrinter, live_output
     from common.reports.run_report import write_report
+    from common.reports.summary_text import summary_lines
 
     if engine not in ENGINES:
         raise _fail(f"--engine {engine[:40]!r}: expected one of {', '.join(ENGINES)}")
@@ -61,8 +66,10 @@ def demo(
         budget=budget, period_ms=period_ms, lat_max_ms=lat_max_ms, model=model, profile=profile,
         estimator=estimator, loss=loss, seed=seed, engine=engine,
     )  # fmt: skip
+    stream = console.file
+    progress = ProgressPrinter(stream, live_output(stream), width=min(console.width, 140) - 1)
     try:
-        summary = run_demo(settings, say=console.print)
+        summary = run_demo(settings, say=console.print, progress=progress)
     except (RuntimeError, ValueError, OSError) as exc:
         raise _fail(str(exc)) from None
     write_report(out, console)
@@ -70,9 +77,26 @@ def demo(
     summary.pop("cloud", None)
     accuracy = shaper_accuracy(link)
     (out / "shaper_accuracy.json").write_text(json.dumps(accuracy, indent=2))
-    console.print_json(json.dumps({k: v for k, v in summary.items() if k != "by_config"}))
-    console.print(f"link shaper, uplink rate vs trace over busy seconds: {accuracy}")
-    console.print(f"wrote {out}/ (telemetry.jsonl, summary.json, report.json, timeline.png, ...)")
+    if as_json:
+        console.print_json(json.dumps(summary))
+    files = ("summary.json", "telemetry.jsonl", "report.json", "timeline.png", "link.json",
+             "cloud.json", "shaper_accuracy.json", "*.log")  # fmt: skip
+    lines = summary_lines(
+        summary, out, files, extra=[("link", _shaper_text(accuracy))], width=min(console.width, 100)
+    )
+    console.print("\n".join(lines), markup=False, highlight=False, soft_wrap=True)
+
+
+def _shaper_text(acc: dict) -> str:
+    """The link shaper's uplink rate against the trace, in one line."""
+    n = acc.get("seconds_compared") or 0
+    if not n:
+        return "shaper: no second busy enough to compare its rate with the trace"
+    return (
+        f"shaper rate vs trace over {n} busy seconds: mean error "
+        f"{acc['mean_rel_error'] * 100:.1f} %, max {acc['max_rel_error'] * 100:.1f} %, "
+        f"{acc['within_3pct'] * 100:.0f} % within 3 %"
+    )
 
 
 def report(

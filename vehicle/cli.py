@@ -5,14 +5,13 @@ The options of ``run`` are generated from :class:`vehicle.settings.VehicleSettin
 
 from __future__ import annotations
 
-import json
-
 import typer
 
 from common.adaptation.profile import ProfileError
 from common.cli.node import add_status_command, start_node
 from common.cli.options import node_command
 from common.net.transport import TransportError
+from common.reports.summary_text import summary_lines
 from vehicle.settings import VehicleSettings
 
 app = typer.Typer(
@@ -32,8 +31,9 @@ def run(settings: VehicleSettings) -> None:
 
     Every option is also an environment variable, named in its help (BEVSPLIT_VEHICLE_ + the
     field name: CLOUD, PERIOD_MS, ...); flags win, and an unknown BEVSPLIT_VEHICLE_* variable is
-    refused. Writes OUT/telemetry.jsonl (one line per frame) and OUT/summary.json, and prints the
-    summary. Ctrl-C or SIGTERM stops it (the summary is still written).
+    refused. Writes OUT/telemetry.jsonl (one line per frame) and OUT/summary.json (the full
+    JSON), shows the progress on stderr while it runs, and prints a short summary. Ctrl-C or
+    SIGTERM stops it (the summary is still written).
     """
     # Lazy: the node imports torch and the model (seconds), which `--help` should not wait for.
     from vehicle.node import VehicleNode
@@ -47,8 +47,7 @@ def run(settings: VehicleSettings) -> None:
     node.install_signal_handlers()
     node.warmup()
     summary = node.run()
-    brief = {k: v for k, v in summary.items() if k not in ("node", "settings", "estimates")}
-    typer.echo(json.dumps(brief, indent=2))
+    typer.echo("\n".join(summary_lines(summary, settings.out, ("summary.json", "telemetry.jsonl"))))
 
 
 add_status_command(app, "vehicle", "tcp://127.0.0.1:7300")

@@ -11,7 +11,9 @@ compute engine (``--engine``: :mod:`common.compute`): ``torch`` runs the model; 
 no model, draws the stage times from the profile, and the driver waits out what is left of them
 (an ``Event`` wait, which does not spin a core) before it hands the frame over. A receiver
 thread stamps each datagram's arrival so that measured latencies do not depend on what the main
-thread was busy with. Each frame ends as one telemetry line; the summary is written at exit.
+thread was busy with. Each frame ends as one telemetry line; the summary is written at exit. The
+node's output stream (stderr) shows the run's progress (:mod:`common.reports.progress`): a
+rewritten status line on a terminal, a plain line every 5 s otherwise or when ``CI`` is set.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from common.net.status import StatusResponder
 from common.net.transport import open_endpoint
 from common.perception.cpm import cpm_spec
 from common.perception.model import BEVHistory, build_model
+from common.reports.progress import ProgressPrinter, ProgressTracker, live_output
 from vehicle.checks import check_against_model, check_static_in_profile
 from vehicle.controller import FrameResult
 from vehicle.events import ComputeFrame, FallbackEntered, FallbackLeft, FrameEnded
@@ -126,6 +129,8 @@ class VehicleNode:
         self._stop = threading.Event()
         s.out.mkdir(parents=True, exist_ok=True)
         self._telemetry = (s.out / "telemetry.jsonl").open("w")
+        self.progress = ProgressTracker(s.lat_max_ms, s.duration_s)
+        self._printer = ProgressPrinter(self.out, live_output(self.out))
 
     def _make_engine(self, model: Any, key: bytes | None) -> VehicleEngine:
         s = self.settings
@@ -192,15 +197,19 @@ class VehicleNode:
             self._trace_t0 = start
         self.engine.prepare()
         p.start(start)
+        self.progress.start = start
         try:
             while not self._stop.is_set() and not p.done:
                 p.handle_timer(self.clock())
                 self._send()
                 self._handle_events()
                 self._wait()
+                self._printer.show(self.progress.snapshot(self.clock()), time.monotonic())
         finally:
             p.close(self.clock())
             self._handle_events(compute=False)
+            self._printer.show(self.progress.snapshot(self.clock()), time.monotonic(), force=True)
+            self._printer.close()
             self._stop.set()
             rx.join(timeout=2.0)
             summary = self._summary()
@@ -301,6 +310,7 @@ class VehicleNode:
         )  # fmt: skip
         self._telemetry.write(json.dumps(rec) + "\n")
         self._telemetry.flush()
+        self.progress.add(rec)
 
     def _engine_text(self) -> str:
         d = self.engine.describe()

@@ -6,7 +6,8 @@ every configuration used it gives the measured mean and spread of each stage (``
 at the cloud; ``network`` = the rest of the round trip: one-way delays, queueing and the reply's
 transfer; ``decompress``, ``head`` and ``cpm`` in the cloud; ``inference`` for onboard frames), the
 end-to-end latency, the latency the profile predicted for those frames, the mean prediction error,
-and the counts (frames, violations, lost).
+and the counts (frames, violations, lost). The terminal tables are
+:mod:`common.reports.breakdown_table`'s (two tables that fit 100 columns).
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from common.reports.breakdown_table import print_breakdown
 
 STAGES: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("backbone", ("backbone_ms",)),
@@ -105,41 +108,6 @@ def breakdown(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
         row["kbytes"] = float(np.mean([r.get("bytes", 0) for r in done])) / 1e3 if done else None
         rows.append(row)
     return rows
-
-
-def print_breakdown(rows: list[dict[str, Any]], title: str, console=None) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
-    console = console or Console()
-    table = Table(title=title)
-    cols = (
-        ["config", "frames", "viol.", "lost"]
-        + [n for n, _ in STAGES]
-        + ["e2e", "predicted", "|err|", "kB"]
-    )
-    for c in cols:
-        table.add_column(c, justify="right", no_wrap=c == "config")
-
-    def f(mean: float | None, std: float | None = None) -> str:
-        if mean is None:
-            return "-"
-        return f"{mean:.1f}" + (f" ±{std:.1f}" if std is not None else "")
-
-    for r in rows:
-        table.add_row(
-            r["config"],
-            str(r["frames"]),
-            str(r["violations"]),
-            str(r["lost"]),
-            *(f(r[f"{n}_ms"], r[f"{n}_std_ms"]) for n, _ in STAGES),
-            f(r["e2e_ms"], r["e2e_std_ms"]),
-            f(r["predicted_ms"]),
-            f(r["mean_abs_prediction_error_ms"]),
-            f(r["kbytes"]),
-        )
-    table.caption = "ms, mean ±std over delivered frames; predicted: the profile's Equation-4 latency at the estimated bandwidth"
-    console.print(table)
 
 
 def plot_timeline(records: list[dict[str, Any]], lat_max_ms: float | None, path: Path) -> Path:
