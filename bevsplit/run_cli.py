@@ -105,10 +105,13 @@ def report(
     ),
 ) -> None:
     """A run as a latency-breakdown table (report.json) and plots over time (timeline.png)."""
-    from common.reports.run_report import RunReportError, write_report
+    from common.reports.run_report import RunReportError, accuracy_text, write_report
 
+    console = make_console()
     try:
-        write_report(run_dir, make_console())
+        report = write_report(run_dir, console)
     except RunReportError as exc:
         raise _fail(str(exc)) from None
+    if acc := accuracy_text(report["summary"]):
+        console.print(acc, markup=False, highlight=False)
     typer.echo(f"wrote {run_dir}/report.json and {run_dir}/timeline.png")

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-
 import typer
 
 from bevsplit.console import make_console
@@ -27,6 +25,7 @@ def simulate(settings: SimSettings) -> None:
     from bevsplit.simulation import run_simulation
     from common.adaptation.profile import ProfileError
     from common.reports.run_report import write_report
+    from common.reports.summary_text import summary_lines
 
     s = settings
     console = make_console()
@@ -39,10 +38,8 @@ def simulate(settings: SimSettings) -> None:
     for folder in folders:
         write_report(folder, console)
     summary.pop("cloud", None)
-    brief = {
-        k: v
-        for k, v in summary.items()
-        if k not in ("by_config", "node", "estimates", "settings", "by_vehicle")
-    }
-    console.print_json(json.dumps(brief))
-    console.print(f"wrote {out}/ (telemetry.jsonl, summary.json, report.json, timeline.png, ...)")
+    files = ("summary.json", "cloud.json", "trace.csv") + (
+        ("telemetry.jsonl", "report.json", "timeline.png") if s.vehicles == 1 else ("vehicle-*/",)
+    )
+    lines = summary_lines(summary, out, files, width=min(console.width, 100))
+    console.print("\n".join(lines), markup=False, highlight=False, soft_wrap=True)

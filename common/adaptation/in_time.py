@@ -37,8 +37,8 @@ class InTimeRule:
         """One line for summaries and captions."""
         if self.fallback is None:
             return (
-                "late or lost frames score 0 (the vehicle keeps no onboard result for a frame "
-                "it sent to the cloud)"
+                "late or lost frames score 0: the vehicle keeps no onboard result for a frame "
+                "it sent to the cloud"
             )
         return (
             f"late or lost frames score {self.fallback}'s accuracy "

@@ -110,7 +110,23 @@ def breakdown(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return rows
 
 
-def plot_timeline(records: list[dict[str, Any]], lat_max_ms: float | None, path: Path) -> Path:
+def accuracy_text(summary: dict[str, Any]) -> str | None:
+    """``accuracy (NDS): mean 0.514, in time 0.229 (late or lost frames score 0 ...)`` from a
+    summary's ``accuracy`` block (``None`` without one)."""
+    acc = summary.get("accuracy") or {}
+    if acc.get("mean") is None:
+        return None
+    rule = (acc.get("in_time_rule") or {}).get("description", "")
+    in_time = "-" if acc.get("in_time") is None else f"{acc['in_time']:.3f}"
+    return (
+        f"accuracy ({acc.get('metric')}): mean {acc['mean']:.3f} (the paper's measure), "
+        f"in time {in_time}" + (f" ({rule})" if rule else "")
+    )
+
+
+def plot_timeline(
+    records: list[dict[str, Any]], lat_max_ms: float | None, path: Path, title: str | None = None
+) -> Path:
     """Bandwidth (true, estimated, measured), chosen configuration and latency against time."""
     import matplotlib
 
@@ -154,6 +170,8 @@ def plot_timeline(records: list[dict[str, Any]], lat_max_ms: float | None, path:
     a3.set_xlabel("time since first capture (s)")
     a3.legend(fontsize=7)
     a3.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title, fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -177,7 +195,8 @@ def write_report(run_dir: Path, console=None) -> dict[str, Any]:
     lat_max = summary.get("lat_max_ms")
     rows = breakdown(records)
     print_breakdown(rows, f"run {run_dir}: {len(records)} frames, lat_max {lat_max} ms", console)
-    plot_timeline(records, lat_max, run_dir / "timeline.png")
+    acc = accuracy_text(summary)
+    plot_timeline(records, lat_max, run_dir / "timeline.png", title=acc)
     report = {"breakdown": rows, "summary": summary}
     (run_dir / "report.json").write_text(json.dumps(report, indent=2, default=_json_default))
     return report
