@@ -173,11 +173,11 @@ def prepare_keys(s: DemoSettings) -> Path:
 
 
 def _nodes_note(cloud_url: str, link_url: str) -> str:
-    """``cloud 12 done, link 13 fwd`` from the two nodes' status (``?`` for one not answering)."""
+    """``cloud 12 done, link 130 datagrams`` from the two nodes' status (``?``: no answer)."""
     parts = []
     for name, url, get in (
         ("cloud", cloud_url, lambda st: f"{int(st.get('processed', 0))} done"),
-        ("link", link_url, lambda st: f"{int(st.get('up', {}).get('forwarded', 0))} fwd"),
+        ("link", link_url, lambda st: f"{int(st.get('up', {}).get('forwarded', 0))} datagrams"),
     ):
         try:
             parts.append(f"{name} {get(request_status(url, timeout_s=0.3))}")

@@ -196,8 +196,8 @@ def evaluate(
 
 
 #: ``summary.csv``'s columns. ``mean_accuracy`` is in the profile's accuracy metric (the summary's
-#: ``accuracy_metric``); ``mean_nds`` is a deprecated alias of it (same value), kept for one release;
-#: ``accuracy_in_time`` scores late steps by the summary's ``accuracy_in_time_rule``.
+#: ``accuracy_metric``); ``mean_nds`` is a deprecated alias of it (same value), kept for one
+#: release; ``accuracy_in_time`` scores late steps by the summary's ``accuracy_in_time_rule``.
 SUMMARY_COLUMNS = ("lat_max_ms", "budget", "policy", "config", "mean_accuracy", "violations",
                    "violation_rate", "mean_latency_ms", "p95_latency_ms", "selection",
                    "mean_nds", "accuracy_in_time")  # fmt: skip

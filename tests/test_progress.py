@@ -20,7 +20,7 @@ from common.reports.progress import (
 FULL = ProgressSnapshot(
     frames=80, delivered=79, violations=44, lost=1, config="split=1,fp16",
     bw_estimate_mbps=39.27, bw_true_mbps=18.71, last_e2e_ms=104.6, lat_max_ms=100.0,
-    elapsed_s=10.2, duration_s=20.0, note="cloud 79 done, link 80 fwd",
+    elapsed_s=10.2, duration_s=20.0, note="cloud 79 done, link 800 datagrams",
 )  # fmt: skip
 
 
@@ -28,7 +28,7 @@ def test_render_shows_every_part_when_there_is_room():
     line = render_status(FULL, 140)
     assert line == (
         "80 frames 79 dlvd 44 viol 1 lost | split=1,fp16 | e2e 105/100 ms | "
-        "bw 39.3/18.7 Mbit/s | 10 s left | cloud 79 done, link 80 fwd"
+        "bw 39.3/18.7 Mbit/s | 10 s left | cloud 79 done, link 800 datagrams"
     )
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import re
 
 import pytest
 from rich.console import Console
@@ -90,3 +91,11 @@ def test_breakdown_fits_100_columns_with_every_digit(big):
 def test_numbers_keep_their_digits():
     assert number(1019.37) == "1019.4" and number(7572.44) == "7572.4"
     assert number(12345.6) == "12346" and number(None) == "-"
+
+
+def test_a_share_or_a_unit_never_wraps_away_from_its_number():
+    lines = summary_lines(SUMMARY, width=60)
+    assert all(len(x) <= 60 for x in lines)
+    for line in lines:
+        assert not re.match(r"^ +(%|ms|Mbit/s)\b", line), line
+        assert not re.search(r"split=\S+$", line), line  # a configuration keeps its share

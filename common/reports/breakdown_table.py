@@ -4,9 +4,10 @@ One table per side of the path, each a row per configuration: the vehicle and th
 (``frames``, ``viol``, ``lost``, ``backbone``, ``compress``, ``inference`` when a frame ran onboard,
 ``upload``, ``network``), then the cloud and the whole (``decomp``, ``head``, ``cpm``, ``e2e`` with
 its spread ``sd``, ``pred``, ``|err|``, ``kB``). Times are means in ms over the delivered frames,
-the unit in the captions and the abbreviations in a legend printed once under both. Numbers are never cut: a value has one decimal below
-10 000 and none above, so a cell stays within 6 characters up to 999 999 ms, and every column folds
-rather than truncates on a terminal narrower than the table.
+the unit in the captions and the abbreviations in a legend printed once under both. Numbers are
+never cut: a value has one decimal below 10 000 and none above, so a cell stays within 6
+characters up to 999 999 ms, and every column folds rather than truncates on a terminal narrower
+than the table.
 """
 
 from __future__ import annotations

@@ -10,6 +10,7 @@ longer than the width (a long path), which is kept whole.
 
 from __future__ import annotations
 
+import re
 import textwrap
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -19,6 +20,9 @@ from typing import Any
 LABEL = 11
 #: Selection shares shown by name before the rest are summed as "others".
 TOP_CONFIGS = 5
+#: A number and its unit (or a configuration and its share) stay on one line.
+_KEEP = re.compile(r"(?<=\d) (?=%|ms\b|Mbit/s)")
+_NBSP = "\u00a0"  # textwrap breaks only at ASCII whitespace
 
 
 def _ms(v: Any) -> str:
@@ -33,13 +37,14 @@ def _acc(v: Any) -> str:
     return "-" if v is None else f"{float(v):.3f}"
 
 
-def selection_text(selection: Mapping[str, float], top: int = TOP_CONFIGS) -> str:
-    """``split=1,fp16 65 %, split=1,fp32 34 %, ...``, largest first, the tail as ``others``."""
+def selection_text(selection: Mapping[str, float], top: int = TOP_CONFIGS, space: str = " ") -> str:
+    """``split=1,fp16 65 %, split=1,fp32 34 %, ...``, largest first, the tail as ``others``;
+    ``space`` joins each configuration to its share."""
     ranked = sorted(selection.items(), key=lambda kv: (-kv[1], kv[0]))
-    parts = [f"{k} {v * 100:.0f} %" for k, v in ranked[:top]]
+    parts = [f"{k}{space}{v * 100:.0f} %" for k, v in ranked[:top]]
     rest = sum(v for _, v in ranked[top:])
     if len(ranked) > top:
-        parts.append(f"{len(ranked) - top} others {rest * 100:.0f} %")
+        parts.append(f"{len(ranked) - top}{space}others{space}{rest * 100:.0f} %")
     return ", ".join(parts) if parts else "-"
 
 
@@ -60,7 +65,7 @@ def _fields(s: Mapping[str, Any]) -> Iterable[tuple[str, str]]:
             "(end to end, delivered frames)",
         )
     if s.get("selection"):
-        yield "selection", selection_text(s["selection"])
+        yield "selection", selection_text(s["selection"], space=_NBSP)
     err = s.get("estimator_error")
     if err and err.get("samples"):
         name = (s.get("settings") or {}).get("estimator")
@@ -104,7 +109,9 @@ def summary_lines(
     out: list[str] = []
     body = max(20, width - LABEL - 1)
     for label, text in rows:
-        wrapped = textwrap.wrap(text, body, break_long_words=False, break_on_hyphens=False)
+        glued = _KEEP.sub(_NBSP, text)
+        wrapped = textwrap.wrap(glued, body, break_long_words=False, break_on_hyphens=False)
         for i, chunk in enumerate(wrapped or [""]):
-            out.append(f"{(label if i == 0 else ''):<{LABEL}} {chunk}".rstrip())
+            line = f"{(label if i == 0 else ''):<{LABEL}} {chunk}".rstrip()
+            out.append(line.replace(_NBSP, " "))
     return out
