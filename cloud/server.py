@@ -41,6 +41,8 @@ from common.net.transport import CpmPublisher, open_endpoint
 from common.perception.model import BEVHistory, build_model
 from common.perception.pipeline import CloudPipeline, VehiclePipeline, allowed_shapes
 
+#: The cloud's foreground run prints a line of its counters this often.
+PROGRESS_INTERVAL_S = 5.0
 log = logging.getLogger("bevsplit.cloud")
 
 #: Said once at start when the node runs without keys.
@@ -153,11 +155,15 @@ class CloudServer:
             + (f", CPMs on {s.pub}" if s.pub else "")
         )
         end = None if s.duration_s is None else self._started + s.duration_s
+        next_line = time.monotonic() + PROGRESS_INTERVAL_S
         try:
             while not self._stop.is_set() and (end is None or self.clock() < end):
                 if self.status is not None:
                     self.status.handle(0.0)
                 self._work_once()
+                if time.monotonic() >= next_line:  # a periodic line: the cloud is alive
+                    next_line += PROGRESS_INTERVAL_S
+                    self._log(self._progress_line())
         finally:
             self._stop.set()
             if self._receiver is not None:
@@ -174,6 +180,14 @@ class CloudServer:
             self.publisher.close()
         if self.status is not None:
             self.status.close()
+
+    def _progress_line(self) -> str:
+        with self._lock:
+            st = self.protocol.status_report(self.clock())
+        return (
+            f"cloud: {st.get('processed', 0)} frames processed, {st.get('queued', 0)} queued, "
+            f"{st.get('computing', 0)} computing, {len(st.get('vehicles', {}))} vehicles"
+        )
 
     def _engine_text(self) -> str:
         d = self.engine.describe()

@@ -103,3 +103,6 @@ def test_demo_under_tmux_fits_the_terminal(tmp_path, width):
     assert len([x for x in lines if x.strip()]) < 60
     for name in ("telemetry.jsonl", "summary.json", "report.json", "timeline.png", "link.json"):
         assert (out / name).is_file(), name
+    # the nodes' own foreground lines (not a terminal: plain lines every few seconds)
+    assert PROGRESS.search((out / "vehicle.log").read_text())
+    assert re.search(r"^cloud: \d+ frames processed", (out / "cloud.log").read_text(), re.M)
