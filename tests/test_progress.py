@@ -48,6 +48,7 @@ def test_render_fits_the_width_dropping_the_least_important_first(width):
 def test_render_before_the_first_frame():
     line = render_status(ProgressSnapshot(lat_max_ms=100.0, duration_s=20.0, note="warming up"))
     assert line == "0 frames 0 dlvd 0 viol 0 lost | 20 s left | warming up"
+    assert render_status(ProgressSnapshot(frames=1, delivered=1)).startswith("1 frame 1 dlvd")
     assert len(LEGEND) <= 100
 
 

@@ -29,7 +29,7 @@ pytestmark = [
 
 ROOT = Path(__file__).resolve().parents[1]
 DONE = "__DEMO_DONE__"
-PROGRESS = re.compile(r"\d+ frames \d+ dlvd \d+ viol \d+ lost \| .* s left")
+PROGRESS = re.compile(r"\d+ frames? \d+ dlvd \d+ viol \d+ lost \| .* s left")
 
 
 class Tmux:

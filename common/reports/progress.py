@@ -69,7 +69,8 @@ def render_status(snap: ProgressSnapshot, width: int = 100) -> str:
     counts first, then the configuration, the last latency against the bound, time left, the
     bandwidth and the note; the parts at the end of that order are dropped first when the line
     would not fit."""
-    counts = f"{snap.frames} frames {snap.delivered} dlvd {snap.violations} viol {snap.lost} lost"
+    frames = f"{snap.frames} frame{'' if snap.frames == 1 else 's'}"
+    counts = f"{frames} {snap.delivered} dlvd {snap.violations} viol {snap.lost} lost"
     parts: list[tuple[int, str]] = [(0, counts)]  # (priority: lower is kept longer, text)
     if snap.config is not None:
         parts.append((1, snap.config))
