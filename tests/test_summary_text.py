@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import json
 import re
 
 import pytest
@@ -99,3 +100,38 @@ def test_a_share_or_a_unit_never_wraps_away_from_its_number():
     for line in lines:
         assert not re.match(r"^ +(%|ms|Mbit/s)\b", line), line
         assert not re.search(r"split=\S+$", line), line  # a configuration keeps its share
+
+
+def _fake_run(out):
+    """A run folder as the demo leaves it, and run_demo's return value."""
+    out.mkdir(parents=True, exist_ok=True)
+    lines = [
+        {"config": "split=1,fp32", "capture_time": 100.0 + i, "e2e_ms": 1019.37 + i,
+         "backbone_ms": 347.1, "lost": False, "violation": False, "bytes": 984_900,
+         "predicted_ms": 1000.0}
+        for i in range(3)
+    ]  # fmt: skip
+    (out / "telemetry.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+    summary = summarize(lines, 2000.0, {"split=1,fp32": 0.962}, "proxy:box-agreement")
+    summary["settings"] = {"estimator": "ewma", "a_setting_of_the_json_only": 1}
+    (out / "summary.json").write_text(json.dumps(summary))
+    link = {"up": {"seconds": {"rows": [[0, 10.0, 10.0, 1.0]]}}}
+    return {**summary, "link": link, "cloud": {}}
+
+
+@pytest.mark.parametrize("as_json", [False, True])
+def test_demo_prints_the_short_summary_and_the_json_only_when_asked(tmp_path, monkeypatch, as_json):
+    from typer.testing import CliRunner
+
+    import bevsplit.demo
+    from bevsplit.cli import app
+
+    out = tmp_path / "run"
+    monkeypatch.setattr(bevsplit.demo, "run_demo", lambda s, say, progress: _fake_run(out))
+    args = ["demo", "--duration", "1", "--out", str(out)] + (["--json"] if as_json else [])
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    assert "frames      3: delivered 3, lost 0" in r.output
+    assert "1020.4" in r.output  # the breakdown's mean e2e, whole
+    assert "proxy:box-agreement mean 0.962" in " ".join(r.output.split())
+    assert ("a_setting_of_the_json_only" in r.output) is as_json
