@@ -118,3 +118,11 @@ def test_tail_reads_complete_lines_and_follows_a_rewrite(tmp_path):
     assert tail.skipped == 2
     path.write_text(json.dumps({"seq": 9}) + "\n")  # rewritten, shorter: read from the start
     assert tail.read_new() == [{"seq": 9}]
+
+
+def test_live_printer_does_not_rewrite_an_unchanged_line():
+    out = io.StringIO()
+    pr = ProgressPrinter(out, live=True, width=100, live_interval_s=0.25, legend=None)
+    assert pr.show(FULL, 0.0)
+    assert not pr.show(FULL, 1.0)  # the same line: nothing written
+    assert out.getvalue().count("\r") == 1

@@ -166,6 +166,7 @@ class ProgressPrinter:
         self.live_interval_s = live_interval_s
         self._last_at: float | None = None
         self._shown = 0  # characters of the live line now on screen
+        self._line = ""  # the live line now on screen
 
     def _width(self) -> int:
         if self.width is not None:
@@ -184,6 +185,9 @@ class ProgressPrinter:
         self._last_at = now
         line = render_status(snap, self._width())
         if self.live:
+            if line == self._line:
+                return False  # the terminal shows it already
+            self._line = line
             pad = " " * max(0, self._shown - len(line))
             self.stream.write("\r" + line + pad)
             self._shown = len(line)
@@ -197,7 +201,7 @@ class ProgressPrinter:
         if self.live and self._shown:
             self.stream.write("\n")
             self.stream.flush()
-            self._shown = 0
+            self._shown, self._line = 0, ""
 
 
 class TelemetryTail:
