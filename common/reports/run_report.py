@@ -6,7 +6,8 @@ every configuration used it gives the measured mean and spread of each stage (``
 at the cloud; ``network`` = the rest of the round trip: one-way delays, queueing and the reply's
 transfer; ``decompress``, ``head`` and ``cpm`` in the cloud; ``inference`` for onboard frames), the
 end-to-end latency, the latency the profile predicted for those frames, the mean prediction error,
-and the counts (frames, violations, lost).
+and the counts (frames, violations, lost). The terminal tables are
+:mod:`common.reports.breakdown_table`'s (two tables that fit 100 columns).
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from common.reports.breakdown_table import print_breakdown
 
 STAGES: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("backbone", ("backbone_ms",)),
@@ -107,42 +110,23 @@ def breakdown(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return rows
 
 
-def print_breakdown(rows: list[dict[str, Any]], title: str, console=None) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
-    console = console or Console()
-    table = Table(title=title)
-    cols = (
-        ["config", "frames", "viol.", "lost"]
-        + [n for n, _ in STAGES]
-        + ["e2e", "predicted", "|err|", "kB"]
+def accuracy_text(summary: dict[str, Any]) -> str | None:
+    """``accuracy (NDS): mean 0.514, in time 0.229 (late or lost frames score 0 ...)`` from a
+    summary's ``accuracy`` block (``None`` without one)."""
+    acc = summary.get("accuracy") or {}
+    if acc.get("mean") is None:
+        return None
+    rule = (acc.get("in_time_rule") or {}).get("description", "")
+    in_time = "-" if acc.get("in_time") is None else f"{acc['in_time']:.3f}"
+    return (
+        f"accuracy ({acc.get('metric')}): mean {acc['mean']:.3f} (the paper's measure), "
+        f"in time {in_time}" + (f" ({rule})" if rule else "")
     )
-    for c in cols:
-        table.add_column(c, justify="right", no_wrap=c == "config")
-
-    def f(mean: float | None, std: float | None = None) -> str:
-        if mean is None:
-            return "-"
-        return f"{mean:.1f}" + (f" ±{std:.1f}" if std is not None else "")
-
-    for r in rows:
-        table.add_row(
-            r["config"],
-            str(r["frames"]),
-            str(r["violations"]),
-            str(r["lost"]),
-            *(f(r[f"{n}_ms"], r[f"{n}_std_ms"]) for n, _ in STAGES),
-            f(r["e2e_ms"], r["e2e_std_ms"]),
-            f(r["predicted_ms"]),
-            f(r["mean_abs_prediction_error_ms"]),
-            f(r["kbytes"]),
-        )
-    table.caption = "ms, mean ±std over delivered frames; predicted: the profile's Equation-4 latency at the estimated bandwidth"
-    console.print(table)
 
 
-def plot_timeline(records: list[dict[str, Any]], lat_max_ms: float | None, path: Path) -> Path:
+def plot_timeline(
+    records: list[dict[str, Any]], lat_max_ms: float | None, path: Path, title: str | None = None
+) -> Path:
     """Bandwidth (true, estimated, measured), chosen configuration and latency against time."""
     import matplotlib
 
@@ -186,6 +170,8 @@ def plot_timeline(records: list[dict[str, Any]], lat_max_ms: float | None, path:
     a3.set_xlabel("time since first capture (s)")
     a3.legend(fontsize=7)
     a3.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title, fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -209,7 +195,8 @@ def write_report(run_dir: Path, console=None) -> dict[str, Any]:
     lat_max = summary.get("lat_max_ms")
     rows = breakdown(records)
     print_breakdown(rows, f"run {run_dir}: {len(records)} frames, lat_max {lat_max} ms", console)
-    plot_timeline(records, lat_max, run_dir / "timeline.png")
+    acc = accuracy_text(summary)
+    plot_timeline(records, lat_max, run_dir / "timeline.png", title=acc)
     report = {"breakdown": rows, "summary": summary}
     (run_dir / "report.json").write_text(json.dumps(report, indent=2, default=_json_default))
     return report
