@@ -14,9 +14,13 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal, Protocol
 
-#: The engine names, as ``--engine`` takes them.
-ENGINES: tuple[str, ...] = ("torch", "emulated")
-EngineName = Literal["torch", "emulated"]
+#: The engine names, as ``--engine`` takes them: ``torch`` (the model in eager torch),
+#: ``onnx`` (its parts on ONNX Runtime), ``torch-compiled`` (BatchNorm folded, channels-last,
+#: ``torch.compile``), ``emulated`` (a profile's times, no model).
+ENGINES: tuple[str, ...] = ("torch", "onnx", "torch-compiled", "emulated")
+EngineName = Literal["torch", "onnx", "torch-compiled", "emulated"]
+#: The engines that compute with the model (all but ``emulated``).
+MODEL_ENGINES: tuple[str, ...] = ("torch", "onnx", "torch-compiled")
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,9 @@ from common.perception.pipeline import CloudPipeline, VehiclePipeline, run_onboa
 class TorchVehicleEngine:
     """The vehicle part of the model on the frames of ``source``.
 
+    ``model``: the BEVFormer, or a :class:`~common.compute.parts.PartsModel` (the ``onnx`` and
+    ``torch-compiled`` engines, ``name`` saying which).
+
     ``stamp_capture``: synthetic scenes take each frame's capture time (dataset samples keep
     their own). ``history`` is the model's BEV history for onboard runs.
     """
@@ -39,7 +42,9 @@ class TorchVehicleEngine:
         stamp_capture: bool = True,
         warmup_seed: int = 10_000,
         clock: Callable[[], float] = time.time,
+        name: str = "torch",
     ) -> None:
+        self.name = name
         self.model = model
         self.source = source
         self.vehicle_id = vehicle_id
@@ -90,7 +95,7 @@ class TorchVehicleEngine:
         )
 
     def describe(self) -> dict[str, Any]:
-        return {"name": self.name, "model": self.model.config.name}
+        return {"name": self.name, "model": self.model.config.name, **_runtime(self.model)}
 
     def close(self) -> None:
         self.pipeline.close()
@@ -108,7 +113,9 @@ class TorchCloudEngine:
         new_history: Callable[[], Any],
         *,
         warmup_frame: Callable[[], bytes] | None = None,
+        name: str = "torch",
     ) -> None:
+        self.name = name
         self.pipeline = pipeline
         self.new_history = new_history
         self.warmup_frame = warmup_frame
@@ -135,7 +142,13 @@ class TorchCloudEngine:
         self.histories.pop(vehicle_id, None)
 
     def describe(self) -> dict[str, Any]:
-        return {"name": self.name, "model": self.pipeline.model.config.name}
+        model = self.pipeline.model
+        return {"name": self.name, "model": model.config.name, **_runtime(model)}
 
     def close(self) -> None:
         self.pipeline.close()
+
+
+def _runtime(model: Any) -> dict[str, Any]:
+    runtime = getattr(model, "runtime", None)
+    return runtime.describe() if runtime is not None else {}

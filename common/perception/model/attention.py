@@ -104,11 +104,16 @@ class TemporalSelfAttention(nn.Module):
         value: torch.Tensor | None,  # (B*2, Q, C): [previous BEV, current query] per sample
         ref_2d: torch.Tensor,  # (B*2, Q, 1, 2)
         bev_hw: tuple[int, int],
+        has_prev: torch.Tensor | None = None,  # (B,) bool: per sample, whether ``value`` holds one
     ) -> torch.Tensor:
         identity = query
         b, nq, c = query.shape
         if value is None:
             value = torch.stack([query, query], 1).reshape(b * 2, nq, c)
+        elif has_prev is not None:  # per sample: the previous BEV, or the query twice (as None)
+            own = query[:, None].expand(b, 2, nq, c)
+            keep = has_prev.view(b, 1, 1, 1)
+            value = torch.where(keep, value.view(b, 2, nq, c), own).reshape(b * 2, nq, c)
         q = query + query_pos
         q = torch.cat([value.view(b, 2, nq, c)[:, 0], q], -1)
         v = self.value_proj(value).view(b * 2, nq, self.heads, c // self.heads)
@@ -156,7 +161,7 @@ class MSDeformableAttention3D(nn.Module):
         off = self.sampling_offsets(query).view(n, nq, m, lv, p, 2)
         off = off / _normalizer(shapes, off)[None, None, None, :, None]
         off = off.view(n, nq, m, lv, p // za, za, 2)
-        locs = (ref[:, :, None, None, None] + off).view(n, nq, m, lv, p, 2)
+        locs = (ref[:, :, None, None, None] + off).reshape(n, nq, m, lv, p, 2)
         aw = self.attention_weights(query).view(n, nq, m, lv * p).softmax(-1).view(n, nq, m, lv, p)
         return ms_deform_attn(v, shapes, locs, aw)
 
@@ -166,8 +171,13 @@ class SpatialCrossAttention(nn.Module):
 
     Like BEVFormer, only the queries that hit a camera are evaluated for it: per (sample, camera)
     the hit queries are gathered to the front (a stable sort, no Python loop), attended, and
-    scattered back.
+    scattered back. With ``dense = True`` (the exported graphs: static shapes, no data-dependent
+    length) every query is evaluated for every camera and the misses are masked out, which is
+    the same sum (each query's attention is independent of the others'; tests pin the equality).
     """
+
+    #: Evaluate every query for every camera and mask (static shapes) instead of gathering the hits.
+    dense: bool = False
 
     def __init__(self, dims: int, heads: int, levels: int, points: int) -> None:
         super().__init__()
@@ -187,6 +197,8 @@ class SpatialCrossAttention(nn.Module):
         b, nq, c = query.shape
         cams, za = value.shape[1], ref_cam.shape[3]
         hit = bev_mask.any(-1)  # (B, cams, Q)
+        if self.dense:
+            return self._dense(query, value, ref_cam, hit, shapes)
         max_len = max(1, int(hit.sum(-1).max()))
         order = torch.argsort((~hit).to(torch.uint8), dim=-1, stable=True)[..., :max_len]
         valid = torch.gather(hit, -1, order).unsqueeze(-1).to(query.dtype)  # (B, cams, L, 1)
@@ -207,6 +219,23 @@ class SpatialCrossAttention(nn.Module):
             order.reshape(b, cams * max_len, 1).expand(b, cams * max_len, c),
             out.reshape(b, -1, c),
         )
+        count = hit.sum(1).clamp(min=1).to(query.dtype)  # (B, Q)
+        slots = slots / count[..., None]
+        return self.dropout(self.output_proj(slots)) + query
+
+    def _dense(self, query, value, ref_cam, hit, shapes):
+        b, nq, c = query.shape
+        cams, za = value.shape[1], ref_cam.shape[3]
+        # A missed query's points may project far outside the image: park them at the centre
+        # (their result is masked out) so no runtime sees extreme sampling coordinates.
+        r = torch.where(hit[..., None, None], ref_cam, torch.full_like(ref_cam, 0.5))
+        out = self.deformable_attention(
+            query[:, None].expand(b, cams, nq, c).reshape(b * cams, nq, c),
+            value.reshape(b * cams, value.shape[2], c),
+            r.reshape(b * cams, nq, za, 2),
+            shapes,
+        ).view(b, cams, nq, c)
+        slots = torch.where(hit[..., None], out, torch.zeros_like(out)).sum(1)
         count = hit.sum(1).clamp(min=1).to(query.dtype)  # (B, Q)
         slots = slots / count[..., None]
         return self.dropout(self.output_proj(slots)) + query

@@ -143,9 +143,10 @@ class BEVFormer(nn.Module):
                 outs[ends[i]] = x
         return x
 
-    def _head(self, stage_outs, metas, histories):
+    def priors(self, metas, histories):
+        """Per sample, the previous BEV (or None) and the CAN bus with deltas (histories reset
+        when stale)."""
         cfg = self.config
-        b = len(metas)
         prevs, can_bus = [], []
         for m, hist in zip(metas, histories, strict=True):
             if hist is None:
@@ -155,6 +156,19 @@ class BEVFormer(nn.Module):
                 prev, cb = hist.prior(m, (cfg.bev_h * cfg.bev_w, cfg.embed_dims))
                 prevs.append(prev)
                 can_bus.append(cb)
+        return prevs, can_bus
+
+    def finish(self, metas, histories, bev, cls, boxes):
+        """Keep each sample's BEV in its history, and decode the detections."""
+        for m, hist, bv in zip(metas, histories, bev, strict=True):
+            if hist is not None:
+                hist.update(m, bv)
+        return decode(cls, boxes, self.config, [m.lidar2ego for m in metas])
+
+    def _head(self, stage_outs, metas, histories):
+        cfg = self.config
+        b = len(metas)
+        prevs, can_bus = self.priors(metas, histories)
         with_prev = [p is not None for p in prevs]
         if any(with_prev) and not all(with_prev):
             # The encoder takes a previous BEV for the whole batch or for none of it: a batch
@@ -166,10 +180,7 @@ class BEVFormer(nn.Module):
         lidar2img = torch.from_numpy(np.stack([m.lidar2img for m in metas])).to(torch.float32)
         cb = torch.from_numpy(np.stack(can_bus)).to(torch.float32)
         bev, cls, boxes = self.pts_bbox_head(mlvl, lidar2img, cfg.image_size, cb, prev_bev)
-        for m, hist, bv in zip(metas, histories, bev, strict=True):
-            if hist is not None:
-                hist.update(m, bv)
-        return decode(cls, boxes, cfg, [m.lidar2ego for m in metas])
+        return self.finish(metas, histories, bev, cls, boxes)
 
     def _head_mixed(self, stage_outs, metas, histories):
         out = []
@@ -231,6 +242,22 @@ class BEVFormer(nn.Module):
 
     def run_cloud(self, feats: SplitFeatures, meta, split: int, history=None):
         """Blocks split+1..n, neck, BEV encoder, decoder and coder, in float32."""
+        with torch.inference_mode():
+            flat, metas, hs, batched = self.cloud_inputs(feats, meta, split, history)
+            outs = {int(name[1:]) - 2: t for name, t in flat.items() if name != "x"}
+            x = flat["x"]
+            units = self._units(torch.float32)
+            k = int(split)
+            s_k = self.block_stage(k)
+            if self.config.stage_ends[s_k] == k and s_k in self.config.out_indices:
+                outs[s_k] = x
+            self._run_blocks(x, units, k + 1, len(units), outs)
+            dets = self._head(outs, metas, hs)
+        return dets if batched else dets[0]
+
+    def cloud_inputs(self, feats: SplitFeatures, meta, split: int, history=None):
+        """``run_cloud``'s checks: the dequantized float32 tensors (name -> (B*6, C, h, w), in the
+        split's layout order), the frame metas, the histories and whether the input is batched."""
         self._check_split(split)
         if not isinstance(feats, SplitFeatures):
             raise ModelInputError(f"expected SplitFeatures, got {type(feats).__name__}")
@@ -266,16 +293,7 @@ class BEVFormer(nn.Module):
                 flat[name] = real.reshape(-1, *shape)
             metas = check_meta(meta, batched, b, cfg.num_cams, cfg.image_size)
             hs = self._histories(history, b, batched)
-            outs = {int(name[1:]) - 2: t for name, t in flat.items() if name != "x"}
-            x = flat["x"]
-            units = self._units(torch.float32)
-            k = int(split)
-            s_k = self.block_stage(k)
-            if cfg.stage_ends[s_k] == k and s_k in cfg.out_indices:
-                outs[s_k] = x
-            self._run_blocks(x, units, k + 1, len(units), outs)
-            dets = self._head(outs, metas, hs)
-        return dets if batched else dets[0]
+        return flat, metas, hs, batched
 
 
 def load_into(model: BEVFormer, checkpoint: str | Path):

@@ -49,8 +49,10 @@ class BEVFormerLayer(nn.Module):
         self.norms = nn.ModuleList(nn.LayerNorm(dims) for _ in range(3))
         self.ffns = nn.ModuleList([FFN(dims, ffn)])
 
-    def forward(self, query, bev_pos, value, ref_2d, feats, ref_cam, bev_mask, shapes, bev_hw):
-        q = self.norms[0](self.attentions[0](query, bev_pos, value, ref_2d, bev_hw))
+    def forward(
+        self, query, bev_pos, value, ref_2d, feats, ref_cam, bev_mask, shapes, bev_hw, has_prev=None
+    ):
+        q = self.norms[0](self.attentions[0](query, bev_pos, value, ref_2d, bev_hw, has_prev))
         q = self.norms[1](self.attentions[1](q, feats, ref_cam, bev_mask, shapes))
         return self.norms[2](self.ffns[0](q))
 
@@ -125,8 +127,14 @@ class BEVFormerEncoder(nn.Module):
             for _ in range(cfg.encoder_layers)
         )
 
-    def forward(self, bev_query, bev_pos, feats, shapes, lidar2img, img_hw, prev_bev, shift):
-        """bev_query/bev_pos/prev_bev (B, Q, C); feats (B, cams, S, C); shift (B, 2)."""
+    def forward(
+        self, bev_query, bev_pos, feats, shapes, lidar2img, img_hw, prev_bev, shift, has_prev=None
+    ):
+        """bev_query/bev_pos/prev_bev (B, Q, C); feats (B, cams, S, C); shift (B, 2).
+
+        ``has_prev`` (B,) bool, with a ``prev_bev`` for the whole batch: per sample, whether its
+        previous BEV is real (True) or a placeholder to ignore (False: as ``prev_bev=None``).
+        """
         cfg = self.cfg
         b, dev, dt = bev_query.shape[0], bev_query.device, bev_query.dtype
         h, w = cfg.bev_h, cfg.bev_w
@@ -139,11 +147,15 @@ class BEVFormerEncoder(nn.Module):
         if prev_bev is not None:
             value = torch.stack([prev_bev, bev_query], 1).reshape(b * 2, nq, -1)
             shifted = ref_2d + shift[:, None, None, :].to(dt)
+            if has_prev is not None:
+                shifted = torch.where(has_prev.view(b, 1, 1, 1), shifted, ref_2d)
             hybrid = torch.stack([shifted, ref_2d], 1).reshape(b * 2, nq, 1, 2)
         else:
             value = None
             hybrid = torch.stack([ref_2d, ref_2d], 1).reshape(b * 2, nq, 1, 2)
         out = bev_query
         for layer in self.layers:
-            out = layer(out, bev_pos, value, hybrid, feats, ref_cam, bev_mask, shapes, (h, w))
+            out = layer(
+                out, bev_pos, value, hybrid, feats, ref_cam, bev_mask, shapes, (h, w), has_prev
+            )
         return out

@@ -90,12 +90,27 @@ class PerceptionTransformer(nn.Module):
         shift_x = length * torch.sin(bev_angle / 180 * math.pi) / grid_x / cfg.bev_w
         return torch.stack([shift_x, shift_y], -1)
 
-    def get_bev_features(self, mlvl_feats, bev_queries, bev_pos, lidar2img, img_hw, can_bus, prev):
+    def align_prev(self, can_bus: torch.Tensor, prev: torch.Tensor | None):
+        """The previous BEV rotated by the ego yaw change (or None) and the (B, 2) shift: the
+        temporal alignment, done before the encoder (outside an exported graph)."""
         cfg = self.cfg
-        b = mlvl_feats[0].shape[0]
         shift = self.bev_shift(can_bus)
         if prev is not None:
             prev = rotate_bev(prev, can_bus[:, -1], cfg.rotate_center, cfg.bev_h, cfg.bev_w)
+        return prev, shift
+
+    def get_bev_features(self, mlvl_feats, bev_queries, bev_pos, lidar2img, img_hw, can_bus, prev):
+        prev, shift = self.align_prev(can_bus, prev)
+        return self.encode_bev(
+            mlvl_feats, bev_queries, bev_pos, lidar2img, img_hw, can_bus, prev, shift
+        )
+
+    def encode_bev(
+        self, mlvl_feats, bev_queries, bev_pos, lidar2img, img_hw, can_bus, prev, shift,
+        has_prev=None,
+    ):  # fmt: skip
+        """The BEV encoder on an aligned previous BEV (see :meth:`align_prev`)."""
+        b = mlvl_feats[0].shape[0]
         q = bev_queries[None].expand(b, -1, -1)
         q = q + self.can_bus_mlp(can_bus.to(q.dtype))[:, None, :]
         flat, shapes = [], []
@@ -111,7 +126,7 @@ class PerceptionTransformer(nn.Module):
             shapes.append((h, w))
         feats = torch.cat(flat, 2)
         pos = bev_pos[None].expand(b, -1, -1)
-        return self.encoder(q, pos, feats, shapes, lidar2img, img_hw, prev, shift)
+        return self.encoder(q, pos, feats, shapes, lidar2img, img_hw, prev, shift, has_prev)
 
 
 class BEVFormerHead(nn.Module):
@@ -145,12 +160,20 @@ class BEVFormerHead(nn.Module):
     def forward(self, mlvl_feats, lidar2img, img_hw, can_bus, prev_bev):
         """Returns the BEV (B, H*W, C), class logits (B, Q, K) and boxes (B, Q, 10) whose
         centre is in metres in the LiDAR frame and the rest as BEVFormer codes them."""
+        prev, shift = self.transformer.align_prev(can_bus, prev_bev)
+        return self.forward_aligned(mlvl_feats, lidar2img, img_hw, can_bus, prev, shift)
+
+    def forward_aligned(self, mlvl_feats, lidar2img, img_hw, can_bus, prev, shift, has_prev=None):
+        """:meth:`forward` after the temporal alignment (``transformer.align_prev``): ``prev``
+        already rotated, ``shift`` (B, 2); ``has_prev`` (B,) bool marks which samples' ``prev``
+        is real when one is given for the whole batch (the exported graphs' form)."""
         cfg = self.cfg
         d = cfg.embed_dims
         bev_pos = self.positional_encoding(cfg.bev_h, cfg.bev_w)
-        bev = self.transformer.get_bev_features(
-            mlvl_feats, self.bev_embedding.weight, bev_pos, lidar2img, img_hw, can_bus, prev_bev
-        )
+        bev = self.transformer.encode_bev(
+            mlvl_feats, self.bev_embedding.weight, bev_pos, lidar2img, img_hw, can_bus, prev,
+            shift, has_prev,
+        )  # fmt: skip
         b = bev.shape[0]
         query_pos, query = torch.split(self.query_embedding.weight, d, dim=1)
         query_pos = query_pos[None].expand(b, -1, -1)
