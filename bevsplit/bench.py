@@ -192,6 +192,40 @@ def bench_model(
         )
 
 
+@app.command("engines")
+def bench_engines(
+    json_out: Path | None = JsonOption,
+    models: str = typer.Option("nano,tiny", help="Comma-separated model names."),
+    splits: str = typer.Option("3,8", help="Comma-separated splits k."),
+    engines: str = typer.Option(
+        "torch,torch-compiled,onnx", help="Comma-separated engines (torch is the reference)."
+    ),
+    repeats: int = typer.Option(5, help="Timed runs per engine, split and part (after a warm-up)."),
+    threads: int = typer.Option(1, help="torch and ONNX Runtime intra-op threads."),
+    cache_dir: Path | None = typer.Option(
+        None, "--cache-dir", help="ONNX cache folder (default ~/.cache/bevsplit/onnx)."
+    ),
+    compile: bool = typer.Option(
+        False, "--compile/--no-compile", help="torch.compile in torch-compiled (off: no gain here)."
+    ),
+) -> None:
+    """Engines side by side: per model, split and part, median and p10/p90 ms, first-call cost
+    (export, compile), speed-up against torch eager, the issue's targets and the load average."""
+    with _bench("engines", json_out, repeats=repeats, threads=threads):
+        from bevsplit.benchmarks import engines as engines_bench
+
+        engines_bench.run(
+            json_out=json_out,
+            models=tuple(m for m in models.split(",") if m),
+            splits=_ints(splits, "--splits"),
+            engines=tuple(e for e in engines.split(",") if e),
+            repeats=repeats,
+            threads=threads,
+            cache_dir=cache_dir,
+            compile=compile,
+        )
+
+
 @app.command("cpm")
 def bench_cpm(
     json_out: Path | None = JsonOption,

@@ -12,6 +12,7 @@ import typer
 
 from bevsplit import bench, offline, run_cli, simulate_cli
 from bevsplit.cpm_cli import app as cpm_app
+from bevsplit.export_cli import export
 from bevsplit.keys_cli import app as keys_app
 from bevsplit.profile_cli import app as profile_app
 from cloud.cli import app as cloud_app
@@ -66,6 +67,7 @@ app.command("evaluate")(offline.evaluate)
 app.command("demo")(run_cli.demo)
 app.command("report")(run_cli.report)
 app.command("simulate")(simulate_cli.simulate)
+app.command("export")(export)
 
 
 def main() -> None:

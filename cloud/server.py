@@ -35,6 +35,7 @@ from common.adaptation.profile import load_profile
 from common.codec.frame import FrameDecodeError, FrameDecoder
 from common.compute.base import CloudEngine
 from common.compute.emulated import EmulatedCloudEngine, emulated_limits
+from common.compute.runtimes import parts_model
 from common.compute.torch_engine import TorchCloudEngine
 from common.net.status import StatusResponder
 from common.net.transport import CpmPublisher, open_endpoint
@@ -104,10 +105,14 @@ class CloudServer:
             )  # fmt: skip
         model = model if model is not None else build_model(s.model, s.checkpoint)
         decoder = FrameDecoder(allowed_shapes(model), hmac_keys=keys)
-        pipeline = CloudPipeline(model, decoder, cpm_max_bytes=s.cpm_max_bytes)
+        compute = model if s.engine == "torch" else parts_model(
+            model, s.engine, provider=s.onnx_provider, threads=s.threads, cache_dir=s.onnx_cache
+        )  # fmt: skip
+        pipeline = CloudPipeline(compute, decoder, cpm_max_bytes=s.cpm_max_bytes)
         return TorchCloudEngine(
-            pipeline, BEVHistory, warmup_frame=lambda: self._warmup_frame(model, keys)
-        )
+            pipeline, BEVHistory, warmup_frame=lambda: self._warmup_frame(model, keys),
+            name=s.engine,
+        )  # fmt: skip
 
     @staticmethod
     def _warmup_frame(model: Any, keys: dict[int, bytes] | None) -> bytes:

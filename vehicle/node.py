@@ -33,6 +33,7 @@ import torch
 from common.adaptation.bandwidth import make_estimator
 from common.compute.base import VehicleEngine
 from common.compute.emulated import EmulatedVehicleEngine
+from common.compute.runtimes import parts_model
 from common.compute.torch_engine import TorchVehicleEngine
 from common.net.status import StatusResponder
 from common.net.transport import open_endpoint
@@ -80,7 +81,7 @@ class VehicleNode:
         self.out = out if out is not None else sys.stderr
         torch.set_num_threads(s.threads)
         self.profile = resolve_profile(s.profile, self._log)
-        if s.engine == "torch":
+        if s.engine != "emulated":
             # The profile is checked against the model before the model is built (one clear
             # line); the emulated engine has no model (the profile is its compute).
             check_against_model(s, self.profile, model.config if model is not None else None)
@@ -133,9 +134,13 @@ class VehicleNode:
             if s.dataroot is None
             else nuscenes_frames(model, s.dataroot, s.nuscenes_version)
         )
+        compute = model if s.engine == "torch" else parts_model(
+            model, s.engine, provider=s.onnx_provider, threads=s.threads, cache_dir=s.onnx_cache
+        )  # fmt: skip
         return TorchVehicleEngine(
-            model, source, vehicle_id=s.vehicle_id, hmac_key=key, history=BEVHistory(),
+            compute, source, vehicle_id=s.vehicle_id, hmac_key=key, history=BEVHistory(),
             stamp_capture=s.dataroot is None, warmup_seed=s.seed + 10_000, clock=self.clock,
+            name=s.engine,
         )  # fmt: skip
 
     def _log(self, msg: str) -> None:

@@ -178,10 +178,23 @@ class VehicleSettings(BaseSettings):
     )
 
     # Model and frames.
-    engine: Literal["torch", "emulated"] = Field(
+    engine: Literal["torch", "onnx", "torch-compiled", "emulated"] = Field(
         "torch",
-        description="Compute engine: torch (the model) or emulated (no model: stage times, frame "
+        description="Compute engine: torch (the model), onnx (its parts on ONNX Runtime), "
+        "torch-compiled (BatchNorm folded, channels-last, torch.compile) or emulated (no model: "
+        "stage times, frame "
         "and reply sizes drawn from --profile, seeded by --seed).",
+        json_schema_extra=cli(MODEL),
+    )
+    onnx_provider: Literal["cpu", "cuda", "tensorrt"] = Field(
+        "cpu",
+        description="onnx engine: ONNX Runtime execution provider.",
+        json_schema_extra=cli(MODEL),
+    )
+    onnx_cache: Path | None = Field(
+        None,
+        description="onnx engine: cache folder of the exported ONNX files "
+        "(default ~/.cache/bevsplit/onnx, or BEVSPLIT_ONNX_CACHE).",
         json_schema_extra=cli(MODEL),
     )
     model: str = Field(

@@ -13,7 +13,10 @@ the same way), the BatchNorms replaced by identities. :class:`CompiledParts` run
   encoder and the decoder in eager torch with the sparse query selection (data-dependent lengths,
   which a static graph would have to compute densely at about 2.4x the work on nano).
 
-``compile=False`` keeps the folding and channels-last without ``torch.compile`` (no compile cost).
+``torch.compile`` is off by default (``compile=True`` turns it on): measured on this project's
+2-core CPU (nano, split 3, 1 thread, one process) the folded channels-last vehicle part took
+180 ms against eager's 251 ms, and compiled 292 ms after a 78 s compile, so compiling did not help
+here; folding and channels-last do.
 Precision: fp32 compute at every precision (see :mod:`common.compute.onnx_engine`).
 """
 
@@ -86,7 +89,7 @@ class CompiledParts:
 
     name = "torch-compiled"
 
-    def __init__(self, model: Any, *, compile: bool = True) -> None:
+    def __init__(self, model: Any, *, compile: bool = False) -> None:
         self.model = fold_batchnorm(model).to(memory_format=torch.channels_last)
         self.compile = compile
         self._vehicle: dict[int, Any] = {}

@@ -26,7 +26,7 @@ def parts_model(
     provider: str = "cpu",
     threads: int = 1,
     cache_dir: Path | None = None,
-    compile: bool = True,
+    compile: bool = False,
 ) -> PartsModel:
     """``model`` with its parts on ``engine``'s runtime (``ValueError`` for another name)."""
     if engine == "onnx":

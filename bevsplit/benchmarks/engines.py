@@ -1,0 +1,193 @@
+"""``bevsplit bench engines``: the compute engines side by side, per model, split and part.
+
+For each model, engine (``torch``: eager, the reference; ``torch-compiled``; ``onnx``) and split
+k, in one process: the vehicle part (``run_local`` at fp32: stem + blocks 1..k) and the cloud part
+(``run_cloud`` without a previous BEV: blocks k+1..n, neck, encoder, decoder, decoding) on one
+frame of the model's example input, ``repeats`` timed runs after one warm-up: the median, p10 and
+p90 (ms), the first call's cost (``first_s``: the export or the compile with its first run,
+``cached`` when the ONNX file came from the cache), the speed-up against torch eager and the
+largest difference from torch's outputs (features; class scores). torch runs ``threads`` intra-op
+threads (``torch.set_num_threads``) and ONNX Runtime as many (``intra_op_num_threads``, one
+inter-op thread). The summary checks the issue's targets on the fastest non-reference engine:
+vehicle part within 1.2x of ONNX Runtime's time and at least 3x faster than torch eager, cloud part
+at least 2x faster; the load average is recorded with the figures (a shared machine).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bevsplit.benchmarks.report import BenchError, emit
+
+ENGINE_NAMES = ("torch", "torch-compiled", "onnx")
+
+
+def _times(fn, repeats: int) -> list[float]:
+    fn()  # warm-up
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        out.append((time.perf_counter() - t0) * 1e3)
+    return out
+
+
+def _stats(ms: list[float]) -> dict[str, float]:
+    a = np.asarray(ms)
+    return {
+        "median_ms": float(np.median(a)),
+        "p10_ms": float(np.percentile(a, 10)),
+        "p90_ms": float(np.percentile(a, 90)),
+    }
+
+
+def _compute(model: Any, engine: str, *, threads: int, cache_dir, compile: bool):
+    if engine == "torch":
+        return model
+    from common.compute.runtimes import parts_model  # lazy: loads onnxruntime
+
+    return parts_model(model, engine, threads=threads, cache_dir=cache_dir, compile=compile)
+
+
+def _diff(a, b) -> float:
+    return float((a - b).abs().max())
+
+
+def measure_model(
+    name: str,
+    splits: tuple[int, ...],
+    engines: tuple[str, ...],
+    *,
+    repeats: int,
+    threads: int,
+    cache_dir: Path | None,
+    compile: bool,
+) -> list[dict[str, Any]]:
+    import torch  # lazy: the CLI's --help must not load torch
+
+    from common.perception.model import build_model
+
+    torch.set_num_threads(threads)
+    model = build_model(name)
+    for k in splits:
+        if not 1 <= k <= model.num_blocks:
+            raise BenchError(f"--splits: {k} is out of range 1..{model.num_blocks} for {name}")
+    inputs = model.example_inputs(seed=0)
+    rows = []
+    ref: dict[tuple[int, str], Any] = {}
+    for engine in engines:
+        compute = _compute(model, engine, threads=threads, cache_dir=cache_dir, compile=compile)
+        runtime = getattr(compute, "runtime", None)
+        for k in splits:
+            for part in ("vehicle", "cloud"):
+                cached = None
+                first_s = 0.0
+                if runtime is not None:
+                    cached = _in_cache(runtime, k, part)
+                    first_s = runtime.prepare(k, part)
+                feats = compute.run_local(inputs, k, "fp32")
+                with torch.inference_mode():
+                    if part == "vehicle":
+                        ms = _times(lambda c=compute, k=k: c.run_local(inputs, k, "fp32"), repeats)
+                        out = feats.tensors["x"]
+                    else:
+                        ms = _times(
+                            lambda c=compute, f=feats, k=k: c.run_cloud(f, inputs.meta, k), repeats
+                        )
+                        out = torch.from_numpy(compute.run_cloud(feats, inputs.meta, k).scores)
+                row = {"model": name, "engine": engine, "split": k, "part": part, **_stats(ms)}
+                row["first_s"] = first_s
+                row["cached"] = cached
+                if engine == "torch":
+                    ref[(k, part)] = (out, row["median_ms"])
+                    row["speedup"] = 1.0
+                    row["max_abs_diff"] = 0.0
+                elif (k, part) in ref:
+                    r, r_ms = ref[(k, part)]
+                    row["speedup"] = r_ms / row["median_ms"]
+                    same = r.shape == out.shape
+                    row["max_abs_diff"] = _diff(r, out) if same else None
+                rows.append(row)
+    return rows
+
+
+def _in_cache(runtime: Any, split: int, part: str) -> bool | None:
+    if getattr(runtime, "name", "") != "onnx":
+        return None
+    from common.compute.export import cache_path  # lazy: torch
+
+    path = cache_path(runtime.cache_dir, runtime.model, split, part, "fp32", runtime.whash)
+    return path.is_file()
+
+
+def targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per model, split and part: the fastest engine and the issue's ratios."""
+    out = []
+    keys = sorted({(r["model"], r["split"], r["part"]) for r in rows})
+    for model, split, part in keys:
+        group = {r["engine"]: r["median_ms"] for r in rows if (r["model"], r["split"], r["part"])
+                 == (model, split, part)}  # fmt: skip
+        fastest = min(group, key=group.__getitem__)
+        row: dict[str, Any] = {"model": model, "split": split, "part": part, "fastest": fastest}
+        if "torch" in group:
+            row["vs_torch"] = group["torch"] / group[fastest]
+            row["target_vs_torch"] = 3.0 if part == "vehicle" else 2.0
+            row["met_vs_torch"] = row["vs_torch"] >= row["target_vs_torch"]
+        if part == "vehicle" and "onnx" in group:
+            row["vs_onnx"] = group[fastest] / group["onnx"]
+            row["met_within_1.2x_onnx"] = row["vs_onnx"] <= 1.2
+        out.append(row)
+    return out
+
+
+def run(
+    *,
+    json_out: Path | None,
+    models: tuple[str, ...],
+    splits: tuple[int, ...],
+    engines: tuple[str, ...],
+    repeats: int,
+    threads: int,
+    cache_dir: Path | None,
+    compile: bool,
+) -> None:
+    bad = [e for e in engines if e not in ENGINE_NAMES]
+    if bad or not engines:
+        raise BenchError(f"--engines: expected some of {', '.join(ENGINE_NAMES)}, got {bad}")
+    if "onnx" in engines:
+        from common.compute.onnx_engine import onnxruntime_available
+
+        if not onnxruntime_available():
+            raise BenchError(
+                "--engines onnx: onnxruntime is not installed (pip install -e '.[onnx]')"
+            )
+    from common.perception.model.configs import MODEL_NAMES
+
+    for m in models:
+        if m not in MODEL_NAMES:
+            raise BenchError(f"--models: unknown model {m!r}; expected some of {MODEL_NAMES}")
+    load_before = os.getloadavg()
+    rows: list[dict[str, Any]] = []
+    for m in models:
+        rows += measure_model(
+            m, splits, engines, repeats=repeats, threads=threads, cache_dir=cache_dir,
+            compile=compile,
+        )  # fmt: skip
+    summary = targets(rows)
+    extra = {
+        "threads": threads,
+        "repeats": repeats,
+        "compile": compile,
+        "loadavg_before": list(load_before),
+        "loadavg_after": list(os.getloadavg()),
+        "targets": summary,
+    }
+    emit("compute engines (ms per frame)", rows, json_out, extra)
+    emit("targets: the fastest engine per part", summary, None)
+    la = extra["loadavg_after"]
+    print(f"load average before {load_before[0]:.2f}, after {la[0]:.2f} (1 min)")

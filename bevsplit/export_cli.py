@@ -1,0 +1,105 @@
+"""``bevsplit export``: the model's vehicle or cloud part as an ONNX file, checked against torch.
+
+``bevsplit export --model nano --split 3 --part vehicle --out nano-v3.onnx`` exports (or takes
+from the cache, :mod:`common.compute.export`) the part, copies it to ``--out``, prints its input
+and output names and shapes, runs it in ONNX Runtime on the example inputs and prints the largest
+difference from torch (the cloud part with a previous BEV). ``--all`` writes every split into the
+folder ``--out`` (``<model>-<part>-s<k>.onnx``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from common.adaptation.keys import PRECISIONS
+
+#: ``common.compute.parts.PARTS``, not imported here: that module loads torch (tests pin them equal).
+PARTS = ("vehicle", "cloud")
+
+#: The difference from torch that fails the check (fp32).
+CHECK_TOL = 1e-4
+
+
+def _fail(message: str) -> typer.Exit:
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(code=2)
+
+
+def export(
+    model: str = typer.Option("nano", "--model", help="Model configuration."),
+    split: int | None = typer.Option(None, "--split", help="Split k (blocks 1..k on the vehicle)."),
+    precision: str = typer.Option(
+        "fp32", "--precision", help="Transmitted precision (the graphs compute in fp32)."
+    ),
+    part: str = typer.Option("vehicle", "--part", help="vehicle or cloud."),
+    out: Path = typer.Option(..., "--out", help="ONNX file (with --all: a folder)."),
+    all_splits: bool = typer.Option(False, "--all", help="Every split, into the folder --out."),
+    cache_dir: Path | None = typer.Option(
+        None, "--cache-dir", help="ONNX cache folder (default ~/.cache/bevsplit/onnx)."
+    ),
+    check: bool = typer.Option(True, "--check/--no-check", help="Compare ONNX Runtime to torch."),
+) -> None:
+    """Export the vehicle or cloud part to ONNX (cached), print its I/O, check it against torch."""
+    from common.perception.model.configs import MODEL_NAMES  # lazy: the package loads torch
+
+    if model not in MODEL_NAMES:
+        raise _fail(f"--model {model[:40]!r}: expected one of {', '.join(MODEL_NAMES)}")
+    if part not in PARTS:
+        raise _fail(f"--part {part[:40]!r}: expected one of {', '.join(PARTS)}")
+    if precision not in PRECISIONS:
+        raise _fail(f"--precision {precision[:40]!r}: expected one of {', '.join(PRECISIONS)}")
+    if all_splits == (split is not None):
+        raise _fail("give exactly one of --split K and --all")
+    if all_splits and out.exists() and not out.is_dir():
+        raise _fail(f"--out {out}: with --all, a folder (a file stands there)")
+    if not all_splits and out.is_dir():
+        raise _fail(f"--out {out}: is a directory (give a .onnx file, or --all)")
+    import torch  # lazy: --help must not load torch
+
+    from common.compute.export import export_part, weights_hash
+    from common.compute.onnx_engine import onnxruntime_available
+    from common.compute.parts import dense_copy
+    from common.perception.model import build_model
+
+    if check and not onnxruntime_available():
+        raise _fail("the check needs onnxruntime (pip install -e '.[onnx]'), or give --no-check")
+    torch.set_num_threads(1)
+    dense = dense_copy(build_model(model))
+    n = dense.num_blocks
+    splits = range(1, n + 1) if all_splits else [split]
+    if any(not 1 <= k <= n for k in splits):
+        raise _fail(f"--split {split}: out of range 1..{n} for {model}")
+    whash = weights_hash(dense)
+    worst = 0.0
+    for k in splits:
+        dest = out / f"{model}-{part}-s{k}.onnx" if all_splits else out
+        res = export_part(dense, k, part, cache_dir=cache_dir, out=dest, whash=whash)
+        how = "from the cache" if res.cached else f"exported in {res.seconds:.1f} s"
+        typer.echo(f"{dest}: {model} {part} part, split {k} ({precision} on the wire), {how}")
+        typer.echo(f"  cache: {res.path}")
+        for kind, shapes in (("input ", res.inputs), ("output", res.outputs)):
+            for name, shape in shapes.items():
+                typer.echo(f"  {kind} {name}: {list(shape)}")
+        if check:
+            diff = _check(dense, k, part, dest)
+            worst = max(worst, diff)
+            typer.echo(f"  onnxruntime vs torch: max abs diff {diff:.3g}")
+    if check and worst > CHECK_TOL:
+        raise _fail(f"onnxruntime differs from torch by {worst:.3g} (> {CHECK_TOL:g})")
+
+
+def _check(dense, split: int, part: str, path: Path) -> float:
+    import torch
+
+    from common.compute.export import example_inputs, part_module
+    from common.compute.onnx_engine import session
+
+    example = example_inputs(dense, split, part)
+    with torch.inference_mode():
+        ref = part_module(dense, split, part)(*example)
+    s = session(path)
+    feed = {i.name: t.numpy() for i, t in zip(s.get_inputs(), example, strict=True)}
+    got = s.run(None, feed)
+    return max(float((torch.from_numpy(g) - r).abs().max()) for g, r in zip(got, ref, strict=True))
