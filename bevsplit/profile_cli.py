@@ -49,6 +49,9 @@ def profile(
     ),
     threads: int = typer.Option(1, "--threads", help="torch threads."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    engine: str = typer.Option(
+        "torch", "--engine", help="Compute engine of both parts: torch, onnx or torch-compiled."
+    ),
     data: str = typer.Option("synthetic", "--data", help="synthetic or nuscenes."),
     dataroot: Path | None = typer.Option(
         None, "--dataroot", help="nuScenes dataroot (with --data nuscenes)."
@@ -116,6 +119,7 @@ def profile(
             dataroot=str(dataroot) if dataroot else None,
             seed=seed,
             datagram_bytes=datagram_bytes,
+            engine=engine,
         )
         with Progress(
             "[progress.description]{task.description}",

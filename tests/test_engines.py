@@ -269,3 +269,29 @@ def test_unknown_provider_and_part_are_refused(model):
         OnnxParts(model, provider="tpu")
     with pytest.raises(ValueError, match="part must be one of"):
         CompiledParts(model, compile=False).prepare(1, "middle")
+
+
+def test_node_engines_on_parts_models(model, request):
+    """The nodes' engine classes on the onnx (vehicle) and torch-compiled (cloud) runtimes: a
+    frame encoded, decoded and answered with a CPM; the settings name both engines."""
+    from common.compute.runtimes import parts_model
+    from common.compute.torch_engine import TorchCloudEngine, TorchVehicleEngine
+    from vehicle.settings import VehicleSettings
+
+    cache = request.config.cache.mkdir("onnx")
+    vmodel = parts_model(model, "onnx", cache_dir=cache)
+    source = iter([model.example_inputs(seed=s) for s in range(3)])
+    vehicle = TorchVehicleEngine(
+        vmodel, source, vehicle_id=4, hmac_key=None, history=BEVHistory(), name="onnx",
+        clock=lambda: 1.7e9,
+    )  # fmt: skip
+    cloud = TorchCloudEngine(
+        CloudPipeline(parts_model(model, "torch-compiled")), BEVHistory, name="torch-compiled"
+    )
+    res = vehicle.encode(seq=7, split=5, precision="fp16", capture_time=1.7e9, send_time=1.7e9)
+    done = cloud.process(res.frame, 4)
+    assert (done.vehicle_id, done.seq) == (4, 7) and done.cpm
+    assert (
+        vehicle.describe()["runtime"] == "onnx" and cloud.describe()["runtime"] == "torch-compiled"
+    )
+    assert VehicleSettings(engine="onnx", onnx_provider="cuda").engine == "onnx"

@@ -35,9 +35,12 @@ from common.compute.parts import (
 OPSET = 18
 #: Bumped when the exported graphs change (their inputs, the dense attention...): old files miss.
 GRAPH_VERSION = 1
-DEFAULT_CACHE_DIR = Path(
-    os.environ.get("BEVSPLIT_ONNX_CACHE", Path.home() / ".cache" / "bevsplit" / "onnx")
-)
+DEFAULT_CACHE_DIR = Path.home() / ".cache" / "bevsplit" / "onnx"
+
+
+def default_cache_dir() -> Path:
+    """``BEVSPLIT_ONNX_CACHE`` if set, else :data:`DEFAULT_CACHE_DIR`."""
+    return Path(os.environ.get("BEVSPLIT_ONNX_CACHE") or DEFAULT_CACHE_DIR)
 
 
 def weights_hash(model: Any) -> str:
@@ -100,7 +103,7 @@ def export_part(
     check_part(part)
     dense_model._check_split(split)
     whash = whash or weights_hash(dense_model)
-    path = cache_path(cache_dir or DEFAULT_CACHE_DIR, dense_model, split, part, precision, whash)
+    path = cache_path(cache_dir or default_cache_dir(), dense_model, split, part, precision, whash)
     example = example_inputs(dense_model, split, part)
     names_in, names_out = io_names(dense_model, split, part)
     module = part_module(dense_model, split, part)

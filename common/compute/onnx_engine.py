@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from common.compute.export import DEFAULT_CACHE_DIR, export_part, weights_hash
+from common.compute.export import default_cache_dir, export_part, weights_hash
 from common.compute.parts import check_part, dense_copy
 
 PROVIDERS: dict[str, list[str]] = {
@@ -102,7 +102,7 @@ class OnnxParts:
         _ort()
         self.model = dense_copy(model)
         self.provider, self.threads = provider, threads
-        self.cache_dir = Path(cache_dir) if cache_dir is not None else DEFAULT_CACHE_DIR
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         self.whash = weights_hash(self.model)
         self._sessions: dict[tuple[int, str], Any] = {}
         self.first_call_s: dict[str, float] = {}

@@ -47,6 +47,7 @@ from common.adaptation.profile import (
 from common.codec.clipping import ClipConfig
 from common.codec.compression import CompressionConfig
 from common.codec.frame import CodecConfig
+from common.compute.base import MODEL_ENGINES
 from common.datasets.fidelity import (
     PROXY_DESCRIPTION,
     PROXY_NAME,
@@ -114,8 +115,13 @@ class ProfileSettings:
     dataroot: str | None = None
     seed: int = 0
     datagram_bytes: int = DEFAULT_DATAGRAM_BYTES  # the payloads' wire bits assume this size
+    engine: str = "torch"  # the compute engine of both parts (common.compute.base.MODEL_ENGINES)
 
     def __post_init__(self) -> None:
+        if self.engine not in MODEL_ENGINES:
+            raise ProfilerError(
+                f"--engine must be one of {', '.join(MODEL_ENGINES)}, got {self.engine[:40]!r}"
+            )
         if self.frames < 1:
             raise ProfilerError(f"--frames must be at least 1, got {self.frames}")
         if self.warmup < 0:
@@ -201,7 +207,11 @@ def load_frames(settings: ProfileSettings, model: Any) -> list[Frame]:
 class Profiler:
     """Runs the pipeline configuration by configuration on a fixed set of frames."""
 
-    def __init__(self, settings: ProfileSettings, model: Any, frames: Sequence[Frame]) -> None:
+    def __init__(
+        self, settings: ProfileSettings, model: Any, frames: Sequence[Frame], compute: Any = None
+    ) -> None:
+        """``compute``: what the pipelines run (the model, or its engine's
+        :class:`~common.compute.parts.PartsModel`); the references are the torch model's."""
         from common.perception.model import BEVHistory  # lazy: torch
 
         self.settings = settings
@@ -211,8 +221,9 @@ class Profiler:
             clip=_clip_config(settings.clip),
             compression=CompressionConfig(codec=settings.codec, level=settings.level),
         )
-        self.vehicle = VehiclePipeline(model, codec, vehicle_id=1)
-        self.cloud = CloudPipeline(model)
+        compute = model if compute is None else compute
+        self.vehicle = VehiclePipeline(compute, codec, vehicle_id=1)
+        self.cloud = CloudPipeline(compute)
         self._history = BEVHistory
         self.references = [self._reference(f) for f in self.frames]
 
@@ -353,7 +364,8 @@ def build_profile(
         + f", {_cpu_count()} CPUs",
         model=settings.model
         + ("" if settings.checkpoint else " (random weights)")
-        + f", {settings.device}",
+        + f", {settings.device}"
+        + ("" if settings.engine == "torch" else f", {settings.engine} engine"),
         checkpoint=settings.checkpoint,
         device=settings.device,
         threads=settings.threads,
@@ -367,6 +379,7 @@ def build_profile(
         accuracy_metric=metric,
         configs=[to_config(m) for m in measurements],
         notes=[
+            f"engine {settings.engine}; "
             f"torch {torch.__version__}, {settings.threads} thread(s); peak memory is the process's "
             "peak resident set during each side (model weights included)",
             "stage spreads combine component spreads as if independent",
@@ -439,7 +452,12 @@ def run_profile(
     todo = [c for c in configurations(settings) if c not in have]
     frames = load_frames(settings, model)
     tick = progress(len(todo) * len(frames)) if progress else None
-    profiler = Profiler(settings, model, frames)
+    compute = None
+    if settings.engine != "torch":
+        from common.compute.runtimes import parts_model  # lazy: onnxruntime, as torch above
+
+        compute = parts_model(model, settings.engine, threads=settings.threads)
+    profiler = Profiler(settings, model, frames, compute)
     try:
         for split, precision in todo:
             done.append(profiler.measure(split, precision, tick))

@@ -1,0 +1,35 @@
+"""``bevsplit profile --engine``: a profile measured on the onnx engine."""
+
+from __future__ import annotations
+
+import pytest
+from typer.testing import CliRunner
+
+from bevsplit.cli import app
+from common.adaptation.profile import load_profile
+from common.profiling.profiler import ProfilerError, ProfileSettings
+
+pytest.importorskip("onnxruntime")
+runner = CliRunner()
+
+
+def test_profile_on_the_onnx_engine(tmp_path, monkeypatch, request):
+    monkeypatch.setenv("BEVSPLIT_ONNX_CACHE", str(request.config.cache.mkdir("onnx")))
+    out = tmp_path / "onnx-test.json"
+    args = ["profile", "--model", "test", "--engine", "onnx", "--splits", "2,8",
+            "--precisions", "fp32,fp8", "--frames", "2", "--warmup", "0", "--out", str(out)]  # fmt: skip
+    r = runner.invoke(app, args)
+    assert r.exit_code == 0, r.output
+    prof = load_profile(out)
+    assert "onnx engine" in prof.source.model
+    keys = {(c.split, c.precision) for c in prof.configs if c.mode == "hybrid"}
+    assert keys == {(2, "fp32"), (8, "fp32"), (2, "fp8"), (8, "fp8")}
+    for c in prof.configs:
+        # The onnx engine's fp32 detections are the torch reference's: full agreement.
+        if c.precision == "fp32":
+            assert c.accuracy == pytest.approx(1.0)
+
+
+def test_profile_refuses_an_unknown_engine():
+    with pytest.raises(ProfilerError, match="--engine must be one of torch, onnx, torch-compiled"):
+        ProfileSettings(engine="tensorflow")
