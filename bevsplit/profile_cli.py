@@ -50,7 +50,10 @@ def profile(
     threads: int = typer.Option(1, "--threads", help="torch threads."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
     engine: str = typer.Option(
-        "torch", "--engine", help="Compute engine of both parts: torch, onnx or torch-compiled."
+        "torch", "--engine", help="Compute engine of the vehicle part: torch, onnx, torch-compiled."
+    ),
+    cloud_engine: str | None = typer.Option(
+        None, "--cloud-engine", help="Compute engine of the cloud part (default: --engine's)."
     ),
     data: str = typer.Option("synthetic", "--data", help="synthetic or nuscenes."),
     dataroot: Path | None = typer.Option(
@@ -120,6 +123,7 @@ def profile(
             seed=seed,
             datagram_bytes=datagram_bytes,
             engine=engine,
+            cloud_engine=cloud_engine,
         )
         with Progress(
             "[progress.description]{task.description}",

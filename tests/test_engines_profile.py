@@ -33,3 +33,16 @@ def test_profile_on_the_onnx_engine(tmp_path, monkeypatch, request):
 def test_profile_refuses_an_unknown_engine():
     with pytest.raises(ProfilerError, match="--engine must be one of torch, onnx, torch-compiled"):
         ProfileSettings(engine="tensorflow")
+
+
+def test_profile_with_a_cloud_engine_of_its_own(tmp_path, monkeypatch, request):
+    monkeypatch.setenv("BEVSPLIT_ONNX_CACHE", str(request.config.cache.mkdir("onnx")))
+    out = tmp_path / "mixed.json"
+    args = ["profile", "--model", "test", "--engine", "onnx", "--cloud-engine", "torch-compiled",
+            "--splits", "3", "--precisions", "fp16", "--frames", "1", "--warmup", "0",
+            "--out", str(out)]  # fmt: skip
+    r = runner.invoke(app, args)
+    assert r.exit_code == 0, r.output
+    prof = load_profile(out)
+    assert "onnx engine on the vehicle, torch-compiled in the cloud" in prof.source.model
+    assert any("engines: vehicle onnx, cloud torch-compiled" in n for n in prof.notes)

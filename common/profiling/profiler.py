@@ -115,13 +115,20 @@ class ProfileSettings:
     dataroot: str | None = None
     seed: int = 0
     datagram_bytes: int = DEFAULT_DATAGRAM_BYTES  # the payloads' wire bits assume this size
-    engine: str = "torch"  # the compute engine of both parts (common.compute.base.MODEL_ENGINES)
+    engine: str = "torch"  # the vehicle part's compute engine (common.compute.base.MODEL_ENGINES)
+    cloud_engine: str | None = None  # the cloud part's (None: the same as ``engine``)
 
     def __post_init__(self) -> None:
-        if self.engine not in MODEL_ENGINES:
-            raise ProfilerError(
-                f"--engine must be one of {', '.join(MODEL_ENGINES)}, got {self.engine[:40]!r}"
-            )
+        for option, value in (("--engine", self.engine), ("--cloud-engine", self.cloud_engine)):
+            if value is not None and value not in MODEL_ENGINES:
+                raise ProfilerError(
+                    f"{option} must be one of {', '.join(MODEL_ENGINES)}, got {value[:40]!r}"
+                )
+
+    @property
+    def engines(self) -> tuple[str, str]:
+        """The (vehicle, cloud) compute engines."""
+        return self.engine, self.cloud_engine or self.engine
         if self.frames < 1:
             raise ProfilerError(f"--frames must be at least 1, got {self.frames}")
         if self.warmup < 0:
@@ -208,9 +215,13 @@ class Profiler:
     """Runs the pipeline configuration by configuration on a fixed set of frames."""
 
     def __init__(
-        self, settings: ProfileSettings, model: Any, frames: Sequence[Frame], compute: Any = None
+        self,
+        settings: ProfileSettings,
+        model: Any,
+        frames: Sequence[Frame],
+        compute: tuple[Any, Any] | None = None,
     ) -> None:
-        """``compute``: what the pipelines run (the model, or its engine's
+        """``compute``: what the (vehicle, cloud) pipelines run (the model, or an engine's
         :class:`~common.compute.parts.PartsModel`); the references are the torch model's."""
         from common.perception.model import BEVHistory  # lazy: torch
 
@@ -221,9 +232,9 @@ class Profiler:
             clip=_clip_config(settings.clip),
             compression=CompressionConfig(codec=settings.codec, level=settings.level),
         )
-        compute = model if compute is None else compute
-        self.vehicle = VehiclePipeline(compute, codec, vehicle_id=1)
-        self.cloud = CloudPipeline(compute)
+        on_vehicle, on_cloud = (model, model) if compute is None else compute
+        self.vehicle = VehiclePipeline(on_vehicle, codec, vehicle_id=1)
+        self.cloud = CloudPipeline(on_cloud)
         self._history = BEVHistory
         self.references = [self._reference(f) for f in self.frames]
 
@@ -365,7 +376,7 @@ def build_profile(
         model=settings.model
         + ("" if settings.checkpoint else " (random weights)")
         + f", {settings.device}"
-        + ("" if settings.engine == "torch" else f", {settings.engine} engine"),
+        + _engines_note(settings),
         checkpoint=settings.checkpoint,
         device=settings.device,
         threads=settings.threads,
@@ -379,7 +390,7 @@ def build_profile(
         accuracy_metric=metric,
         configs=[to_config(m) for m in measurements],
         notes=[
-            f"engine {settings.engine}; "
+            f"engines: vehicle {settings.engines[0]}, cloud {settings.engines[1]}; "
             f"torch {torch.__version__}, {settings.threads} thread(s); peak memory is the process's "
             "peak resident set during each side (model weights included)",
             "stage spreads combine component spreads as if independent",
@@ -417,6 +428,24 @@ def _save_partial(path: Path, settings: ProfileSettings, done: list[Measurement]
     tmp.replace(path)
 
 
+def _engines_note(settings: ProfileSettings) -> str:
+    vehicle, cloud = settings.engines
+    if vehicle == cloud:
+        return "" if vehicle == "torch" else f", {vehicle} engine"
+    return f", {vehicle} engine on the vehicle, {cloud} in the cloud"
+
+
+def _computes(settings: ProfileSettings, model: Any) -> tuple[Any, Any]:
+    """What the vehicle and the cloud pipelines run (one runtime per engine)."""
+    from common.compute.runtimes import parts_model  # lazy: onnxruntime, as torch in run_profile
+
+    made: dict[str, Any] = {"torch": model}
+    for engine in settings.engines:
+        if engine not in made:
+            made[engine] = parts_model(model, engine, threads=settings.threads)
+    return made[settings.engines[0]], made[settings.engines[1]]
+
+
 def configurations(settings: ProfileSettings) -> list[tuple[int, Precision]]:
     return [(k, q) for q in settings.precisions for k in settings.splits]
 
@@ -452,12 +481,7 @@ def run_profile(
     todo = [c for c in configurations(settings) if c not in have]
     frames = load_frames(settings, model)
     tick = progress(len(todo) * len(frames)) if progress else None
-    compute = None
-    if settings.engine != "torch":
-        from common.compute.runtimes import parts_model  # lazy: onnxruntime, as torch above
-
-        compute = parts_model(model, settings.engine, threads=settings.threads)
-    profiler = Profiler(settings, model, frames, compute)
+    profiler = Profiler(settings, model, frames, _computes(settings, model))
     try:
         for split, precision in todo:
             done.append(profiler.measure(split, precision, tick))
