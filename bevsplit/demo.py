@@ -15,7 +15,10 @@ synthetic six-camera scenes, and a synthetic uplink trace with the paper's Porto
 weights compress worse than trained features), so the trace is scaled up until the choice between
 configurations is visible.
 
-``engine``: ``torch`` runs the model in the cloud and the vehicle; ``emulated`` builds no model
+``engine``: ``auto`` (the default) runs the fastest engines available here: the vehicle on
+``onnx`` (ONNX Runtime; ``torch``, with one line saying so, when onnxruntime is absent) and the
+cloud on :data:`~common.compute.base.FASTEST_CLOUD_ENGINE`; ``torch``, ``onnx`` or
+``torch-compiled`` runs that engine on both; ``emulated`` builds no model
 (:mod:`common.compute.emulated`): both nodes draw their stage times from the profile (the cloud is
 given the vehicle's ``--profile``), frames and replies have the profile's sizes. With
 ``--profile paper`` the trace keeps the paper's Porto statistics (scale 1), so
@@ -37,7 +40,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from common.compute.base import ENGINES
+from common.compute.base import ENGINES as NODE_ENGINES
+from common.compute.base import FASTEST_CLOUD_ENGINE, fastest_vehicle_engine
 from common.wire.auth import generate_keys, write_key_file
 
 #: Scale of the Porto trace in the demo: mean 25.8 x 4 = 103 Mbit/s, std 48 Mbit/s.
@@ -69,7 +73,21 @@ class DemoSettings:
     down_delay_ms: float = 5.0
     loss: float = 0.0
     seed: int = 0
-    engine: str = "torch"
+    engine: str = "auto"
+
+
+#: The demo's ``--engine`` choices: ``auto`` (the fastest engines available) and the nodes'.
+ENGINES: tuple[str, ...] = ("auto", *NODE_ENGINES)
+
+
+def node_engines(engine: str, say=print) -> tuple[str, str]:
+    """The (vehicle, cloud) engines of the demo's ``engine`` (``auto``: the fastest here)."""
+    if engine != "auto":
+        return engine, engine
+    vehicle, why = fastest_vehicle_engine()
+    if why:
+        say(why)
+    return vehicle, FASTEST_CLOUD_ENGINE
 
 
 def free_port() -> int:
@@ -163,6 +181,7 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
     """Run the three nodes; returns the vehicle's summary with the link's and cloud's attached."""
     trace = prepare_trace(s)
     keys = prepare_keys(s)
+    vehicle_engine, cloud_engine = node_engines(s.engine, say)
     p_cloud, p_link = free_port(), free_port()
     st_cloud, st_link, pub = free_tcp_port(), free_tcp_port(), free_tcp_port()
     py = ["-m"]
@@ -172,7 +191,7 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
             [*py, "cloud", "serve", "--listen", f"udp://127.0.0.1:{p_cloud}",
              "--status", f"tcp://127.0.0.1:{st_cloud}", "--pub", f"tcp://127.0.0.1:{pub}",
              "--model", s.model, "--threads", "1", "--summary", str(s.out / "cloud.json"),
-             "--hmac-keys", str(keys), "--engine", s.engine,
+             "--hmac-keys", str(keys), "--engine", cloud_engine,
              "--profile", s.profile or DEFAULT_DEMO_PROFILE, "--seed", str(s.seed)],
             s.out / "cloud.log",
         )  # fmt: skip
@@ -184,7 +203,8 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
                      "--up-queue-bytes", str(64 << 20),
                      "--down-mbps", str(s.down_mbps), "--down-delay-ms", str(s.down_delay_ms),
                      "--seed", str(s.seed), "--summary", str(s.out / "link.json")]  # fmt: skip
-        what = s.model if s.engine == "torch" else f"emulated, {s.profile or DEFAULT_DEMO_PROFILE}"
+        what = (f"{s.model}, {cloud_engine} engine" if cloud_engine != "emulated"
+                else f"emulated, {s.profile or DEFAULT_DEMO_PROFILE}")  # fmt: skip
         say(f"starting the cloud ({what}) and the link shaper on 127.0.0.1 ...")
         _wait_status(f"tcp://127.0.0.1:{st_cloud}", cloud, timeout_s=120)
         link = Node("link", link_args, s.out / "link.log")
@@ -197,7 +217,7 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
                         "--estimator", s.estimator, "--threads", "1", "--seed", str(s.seed),
                         "--out", str(s.out), "--trace", str(trace), "--budget", str(s.budget),
                         "--trace-t0", repr(trace_t0), "--hmac-keys", str(keys),
-                        "--vehicle-id", str(DEMO_VEHICLE_ID), "--engine", s.engine]  # fmt: skip
+                        "--vehicle-id", str(DEMO_VEHICLE_ID), "--engine", vehicle_engine]  # fmt: skip
         if s.profile:
             vehicle_args += ["--profile", s.profile]
         say(f"running the vehicle for {s.duration_s:g} s (period {s.period_ms:g} ms, "

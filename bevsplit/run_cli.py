@@ -32,9 +32,10 @@ def demo(
     period_ms: float = typer.Option(2000.0, "--period-ms", help="Camera cycle of the vehicle."),
     lat_max_ms: float = typer.Option(2000.0, "--lat-max-ms", help="Latency bound."),
     engine: str = typer.Option(
-        "torch",
+        "auto",
         "--engine",
-        help="Compute engine of the cloud and the vehicle: torch (the model) or emulated (no "
+        help="Compute engine of the cloud and the vehicle: auto (the fastest here: onnx on the "
+        "vehicle, torch-compiled in the cloud), torch, onnx, torch-compiled, or emulated (no "
         "model: the profile's stage times and sizes).",
     ),
     model: str = typer.Option("nano", "--model", help="Model configuration (torch engine)."),

@@ -246,6 +246,6 @@ def test_demo_refuses_an_unknown_engine():
     result = CliRunner().invoke(app, ["demo", "--engine", "tensorflow", "--duration", "1"])
     assert result.exit_code == 2
     assert (
-        "--engine 'tensorflow': expected one of torch, onnx, torch-compiled, emulated"
+        "--engine 'tensorflow': expected one of auto, torch, onnx, torch-compiled, emulated"
         in result.stderr
     )

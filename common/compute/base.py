@@ -10,6 +10,7 @@ waits out what is left of it, a simulator moves its virtual clock.
 
 from __future__ import annotations
 
+import importlib.util
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal, Protocol
@@ -21,6 +22,21 @@ ENGINES: tuple[str, ...] = ("torch", "onnx", "torch-compiled", "emulated")
 EngineName = Literal["torch", "onnx", "torch-compiled", "emulated"]
 #: The engines that compute with the model (all but ``emulated``).
 MODEL_ENGINES: tuple[str, ...] = ("torch", "onnx", "torch-compiled")
+#: The cloud's engine when the fastest is asked for: measured on this project's CPU (``bevsplit
+#: bench engines``), the dense ONNX cloud graph is slower than eager torch's sparse attention.
+FASTEST_CLOUD_ENGINE = "torch-compiled"
+
+
+def fastest_vehicle_engine() -> tuple[str, str | None]:
+    """The fastest vehicle engine available here and, when it is not the first choice, why
+    (one line): ``onnx`` (ONNX Runtime: about 5x torch eager on the vehicle part, ``bevsplit bench
+    engines``), else ``torch``. Looks for onnxruntime without importing it."""
+    if importlib.util.find_spec("onnxruntime") is not None:
+        return "onnx", None
+    return (
+        "torch",
+        "onnxruntime is not installed: the vehicle uses the torch engine (pip install -e '.[onnx]')",
+    )
 
 
 @dataclass(frozen=True)

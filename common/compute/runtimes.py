@@ -3,7 +3,7 @@
 :func:`parts_model` wraps a BEVFormer for the ``onnx`` engine
 (:class:`~common.compute.onnx_engine.OnnxParts`) or the ``torch-compiled`` engine
 (:class:`~common.compute.compiled.CompiledParts`); the torch engines' classes then run it as they
-run the model (:mod:`common.compute.torch_engine`). :func:`fastest_engine` is the demo's choice.
+run the model (:mod:`common.compute.torch_engine`).
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from common.compute.compiled import CompiledParts
-from common.compute.onnx_engine import OnnxParts, onnxruntime_available
+from common.compute.onnx_engine import OnnxParts
 from common.compute.parts import PartsModel
 
 #: The engines that run on a parts runtime.
@@ -36,15 +36,3 @@ def parts_model(
     if engine == "torch-compiled":
         return PartsModel(model, CompiledParts(model, compile=compile))
     raise ValueError(f"engine must be one of {', '.join(PARTS_ENGINES)}, got {engine!r}")
-
-
-def fastest_engine() -> tuple[str, str | None]:
-    """The fastest engine available here and, when it is not the first choice, why (one line):
-    ``onnx`` (ONNX Runtime, measured fastest on the vehicle part: ``bevsplit bench engines``), else
-    ``torch``."""
-    if onnxruntime_available():
-        return "onnx", None
-    return (
-        "torch",
-        "onnxruntime is not installed: using the torch engine (pip install -e '.[onnx]')",
-    )
