@@ -31,11 +31,11 @@ import torch
 from cloud.events import ComputeFrame, CpmReady, VehicleAdmitted, VehicleForgotten
 from cloud.protocol import CloudProtocol, CloudProtocolConfig, ComputeResult, FailureKind
 from cloud.settings import CloudSettings
-from common.adaptation.profile import load_profile
+from common.adaptation.profile import ProfileError, load_profile
 from common.codec.frame import FrameDecodeError, FrameDecoder
 from common.compute.base import CloudEngine
 from common.compute.emulated import EmulatedCloudEngine, emulated_limits
-from common.compute.runtimes import parts_model
+from common.compute.runtimes import parts_model, profile_splits
 from common.compute.torch_engine import TorchCloudEngine
 from common.net.status import StatusResponder
 from common.net.transport import CpmPublisher, open_endpoint
@@ -111,8 +111,15 @@ class CloudServer:
         pipeline = CloudPipeline(compute, decoder, cpm_max_bytes=s.cpm_max_bytes)
         return TorchCloudEngine(
             pipeline, BEVHistory, warmup_frame=lambda: self._warmup_frame(model, keys),
-            name=s.engine,
+            name=s.engine, warm_splits=self._warm_splits(),
         )  # fmt: skip
+
+    def _warm_splits(self) -> tuple[int, ...]:
+        """The splits of the vehicles' profile (``--profile``), built before the first frame."""
+        try:
+            return profile_splits(load_profile(self.settings.profile))
+        except (ProfileError, OSError, ValueError):
+            return ()
 
     @staticmethod
     def _warmup_frame(model: Any, keys: dict[int, bytes] | None) -> bytes:

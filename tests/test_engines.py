@@ -295,3 +295,23 @@ def test_node_engines_on_parts_models(model, request):
         vehicle.describe()["runtime"] == "onnx" and cloud.describe()["runtime"] == "torch-compiled"
     )
     assert VehicleSettings(engine="onnx", onnx_provider="cuda").engine == "onnx"
+
+
+def test_warmup_builds_the_profile_splits(model, compiled_parts):
+    """The engines build their parts at the profile's splits in warm-up, not at a first frame."""
+    from common.adaptation.profile import load_profile
+    from common.compute.runtimes import profile_splits
+    from common.compute.torch_engine import TorchCloudEngine, TorchVehicleEngine
+
+    parts = CompiledParts(model, compile=False)
+    source = iter([model.example_inputs(seed=0)])
+    vehicle = TorchVehicleEngine(
+        PartsModel(model, parts), source, vehicle_id=1, hmac_key=None, history=None,
+        warm_splits=(2, 6),
+    )  # fmt: skip
+    vehicle.warmup()
+    assert {2, 6} <= set(parts._vehicle) and not parts._cloud
+    cloud = TorchCloudEngine(CloudPipeline(PartsModel(model, parts)), BEVHistory, warm_splits=(4,))
+    cloud.warmup()
+    assert set(parts._cloud) == {4}
+    assert profile_splits(load_profile("nano-cpu")) == (1, 2, 3, 4, 5)

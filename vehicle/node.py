@@ -33,7 +33,7 @@ import torch
 from common.adaptation.bandwidth import make_estimator
 from common.compute.base import VehicleEngine
 from common.compute.emulated import EmulatedVehicleEngine
-from common.compute.runtimes import parts_model
+from common.compute.runtimes import parts_model, profile_splits
 from common.compute.torch_engine import TorchVehicleEngine
 from common.net.status import StatusResponder
 from common.net.transport import open_endpoint
@@ -140,7 +140,7 @@ class VehicleNode:
         return TorchVehicleEngine(
             compute, source, vehicle_id=s.vehicle_id, hmac_key=key, history=BEVHistory(),
             stamp_capture=s.dataroot is None, warmup_seed=s.seed + 10_000, clock=self.clock,
-            name=s.engine,
+            name=s.engine, warm_splits=profile_splits(self.profile),
         )  # fmt: skip
 
     def _log(self, msg: str) -> None:

@@ -172,6 +172,11 @@ class PartsModel:
     def split_layout(self, k: int):
         return self.model.split_layout(k)
 
+    def prepare(self, splits, parts=("vehicle", "cloud")) -> float:
+        """Build (export, compile) the parts at ``splits`` now, not at their first frame; the
+        seconds it took."""
+        return sum(self.runtime.prepare(int(k), p) for k in splits for p in parts)
+
     def example_inputs(self, seed: int = 0, batch: int | None = None):
         return self.model.example_inputs(seed=seed, batch=batch)
 

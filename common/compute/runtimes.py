@@ -36,3 +36,8 @@ def parts_model(
     if engine == "torch-compiled":
         return PartsModel(model, CompiledParts(model, compile=compile))
     raise ValueError(f"engine must be one of {', '.join(PARTS_ENGINES)}, got {engine!r}")
+
+
+def profile_splits(profile: Any) -> tuple[int, ...]:
+    """The splits of a profile's hybrid configurations (the parts an engine builds up front)."""
+    return tuple(sorted({c.split for c in profile.configs if c.split is not None}))

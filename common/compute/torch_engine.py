@@ -43,8 +43,10 @@ class TorchVehicleEngine:
         warmup_seed: int = 10_000,
         clock: Callable[[], float] = time.time,
         name: str = "torch",
+        warm_splits: tuple[int, ...] = (),
     ) -> None:
         self.name = name
+        self.warm_splits = warm_splits
         self.model = model
         self.source = source
         self.vehicle_id = vehicle_id
@@ -63,7 +65,10 @@ class TorchVehicleEngine:
         return True
 
     def warmup(self) -> None:
-        """Run the vehicle part once and load the CPM decoder, so the first cycle is typical."""
+        """Run the vehicle part once and load the CPM decoder, so the first cycle is typical; on
+        a parts runtime, also build the vehicle part at ``warm_splits`` (export or compile)."""
+        if self.warm_splits and hasattr(self.model, "prepare"):
+            self.model.prepare(self.warm_splits, ("vehicle",))
         inputs = self.model.example_inputs(seed=self.warmup_seed)
         self.pipeline.process(inputs, 1, "fp32", seq=0, capture_time=1.2e9)
         cpm_spec()
@@ -114,15 +119,21 @@ class TorchCloudEngine:
         *,
         warmup_frame: Callable[[], bytes] | None = None,
         name: str = "torch",
+        warm_splits: tuple[int, ...] = (),
     ) -> None:
         self.name = name
+        self.warm_splits = warm_splits
         self.pipeline = pipeline
         self.new_history = new_history
         self.warmup_frame = warmup_frame
         self.histories: dict[int, Any] = {}
 
     def warmup(self) -> None:
-        """One frame through the cloud part and the CPM encoder (lazy initialisation)."""
+        """One frame through the cloud part and the CPM encoder (lazy initialisation); on a
+        parts runtime, also build the cloud part at ``warm_splits``."""
+        model = self.pipeline.model
+        if self.warm_splits and hasattr(model, "prepare"):
+            model.prepare(self.warm_splits, ("cloud",))
         if self.warmup_frame is not None:
             self.pipeline.process(self.warmup_frame(), history=self.new_history())
 
