@@ -46,12 +46,14 @@ def _stats(ms: list[float]) -> dict[str, float]:
     }
 
 
-def _compute(model: Any, engine: str, *, threads: int, cache_dir, compile: bool):
+def _compute(model: Any, engine: str, *, threads: int, cache_dir, compile: bool, provider: str):
     if engine == "torch":
         return model
     from common.compute.runtimes import parts_model  # lazy: loads onnxruntime
 
-    return parts_model(model, engine, threads=threads, cache_dir=cache_dir, compile=compile)
+    return parts_model(
+        model, engine, threads=threads, cache_dir=cache_dir, compile=compile, provider=provider
+    )
 
 
 def _diff(a, b) -> float:
@@ -67,6 +69,7 @@ def measure_model(
     threads: int,
     cache_dir: Path | None,
     compile: bool,
+    provider: str = "cpu",
 ) -> list[dict[str, Any]]:
     import torch  # lazy: the CLI's --help must not load torch
 
@@ -81,7 +84,9 @@ def measure_model(
     rows = []
     ref: dict[tuple[int, str], Any] = {}
     for engine in engines:
-        compute = _compute(model, engine, threads=threads, cache_dir=cache_dir, compile=compile)
+        compute = _compute(
+            model, engine, threads=threads, cache_dir=cache_dir, compile=compile, provider=provider
+        )
         runtime = getattr(compute, "runtime", None)
         for k in splits:
             for part in ("vehicle", "cloud"):
@@ -155,7 +160,14 @@ def run(
     threads: int,
     cache_dir: Path | None,
     compile: bool,
+    provider: str = "cpu",
 ) -> None:
+    from common.compute.onnx_engine import PROVIDERS
+
+    if provider not in PROVIDERS:
+        raise BenchError(
+            f"--provider: expected one of {', '.join(PROVIDERS)}, got {provider[:40]!r}"
+        )
     bad = [e for e in engines if e not in ENGINE_NAMES]
     if bad or not engines:
         raise BenchError(f"--engines: expected some of {', '.join(ENGINE_NAMES)}, got {bad}")
@@ -176,13 +188,14 @@ def run(
     for m in models:
         rows += measure_model(
             m, splits, engines, repeats=repeats, threads=threads, cache_dir=cache_dir,
-            compile=compile,
+            compile=compile, provider=provider,
         )  # fmt: skip
     summary = targets(rows)
     extra = {
         "threads": threads,
         "repeats": repeats,
         "compile": compile,
+        "provider": provider,
         "loadavg_before": list(load_before),
         "loadavg_after": list(os.getloadavg()),
         "targets": summary,
