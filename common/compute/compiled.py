@@ -1,5 +1,5 @@
 """The ``torch-compiled`` engine: the model with its frozen BatchNorms folded into the convolutions,
-channels-last, and ``torch.compile`` on the convolutional parts.
+channels-last, and (optionally, see below) ``torch.compile`` on the convolutional parts.
 
 :func:`fold_batchnorm` returns a copy of the model in which every (convolution, frozen BatchNorm)
 pair of the backbone is one convolution with a bias (DCNv2 included: its weight and bias are scaled

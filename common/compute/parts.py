@@ -111,9 +111,9 @@ def cloud_graph_inputs(model: Any, tensors: Sequence[torch.Tensor], meta: Any, p
     its previous BEV ((H*W, C) or None) and CAN bus (from ``model.priors``)."""
     cfg = model.config
     cb = torch.from_numpy(can_bus[None]).to(torch.float32)
-    head = model.pts_bbox_head.transformer
+    transformer = model.pts_bbox_head.transformer
     prev_b = None if prev is None else prev[None].to(torch.float32)
-    aligned, shift = head.align_prev(cb, prev_b)
+    aligned, shift = transformer.align_prev(cb, prev_b)
     if aligned is None:
         aligned = torch.zeros(1, cfg.bev_h * cfg.bev_w, cfg.embed_dims)
     lidar2img = torch.from_numpy(meta.lidar2img[None]).to(torch.float32)
