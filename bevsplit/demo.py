@@ -40,7 +40,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from common.adaptation.profile import builtin_names
 from common.compute.base import ENGINES as NODE_ENGINES
 from common.compute.base import FASTEST_CLOUD_ENGINE, fastest_vehicle_engine
 from common.wire.auth import generate_keys, write_key_file
@@ -49,9 +48,6 @@ from common.wire.auth import generate_keys, write_key_file
 DEFAULT_TRACE_SCALE = 4.0
 #: The profile of the vehicle when the demo names none (the vehicle node's default).
 DEFAULT_DEMO_PROFILE = "nano-cpu"
-#: The shipped profile measured on the fastest engines (``auto``: onnx vehicle, torch-compiled
-#: cloud), which the demo takes when it runs them and no ``--profile`` is given.
-FASTEST_DEMO_PROFILE = "nano-cpu-onnx"
 __all__ = ["ENGINES", "DemoSettings", "default_trace_scale", "run_demo", "shaper_accuracy"]
 
 
@@ -82,15 +78,6 @@ class DemoSettings:
 
 #: The demo's ``--engine`` choices: ``auto`` (the fastest engines available) and the nodes'.
 ENGINES: tuple[str, ...] = ("auto", *NODE_ENGINES)
-
-
-def demo_profile(model: str, vehicle_engine: str, cloud_engine: str) -> str | None:
-    """The shipped profile of the fastest engines for nano when the demo runs them, else None
-    (the nodes' default)."""
-    fastest = (vehicle_engine, cloud_engine) == ("onnx", FASTEST_CLOUD_ENGINE)
-    if fastest and model == "nano" and FASTEST_DEMO_PROFILE in builtin_names():
-        return FASTEST_DEMO_PROFILE
-    return None
 
 
 def node_engines(engine: str, say=print) -> tuple[str, str]:
@@ -195,7 +182,6 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
     trace = prepare_trace(s)
     keys = prepare_keys(s)
     vehicle_engine, cloud_engine = node_engines(s.engine, say)
-    profile = s.profile or demo_profile(s.model, vehicle_engine, cloud_engine)
     p_cloud, p_link = free_port(), free_port()
     st_cloud, st_link, pub = free_tcp_port(), free_tcp_port(), free_tcp_port()
     py = ["-m"]
@@ -206,7 +192,7 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
              "--status", f"tcp://127.0.0.1:{st_cloud}", "--pub", f"tcp://127.0.0.1:{pub}",
              "--model", s.model, "--threads", "1", "--summary", str(s.out / "cloud.json"),
              "--hmac-keys", str(keys), "--engine", cloud_engine,
-             "--profile", profile or DEFAULT_DEMO_PROFILE, "--seed", str(s.seed)],
+             "--profile", s.profile or DEFAULT_DEMO_PROFILE, "--seed", str(s.seed)],
             s.out / "cloud.log",
         )  # fmt: skip
         stack.callback(cloud.stop)
@@ -218,7 +204,7 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
                      "--down-mbps", str(s.down_mbps), "--down-delay-ms", str(s.down_delay_ms),
                      "--seed", str(s.seed), "--summary", str(s.out / "link.json")]  # fmt: skip
         what = (f"{s.model}, {cloud_engine} engine" if cloud_engine != "emulated"
-                else f"emulated, {profile or DEFAULT_DEMO_PROFILE}")  # fmt: skip
+                else f"emulated, {s.profile or DEFAULT_DEMO_PROFILE}")  # fmt: skip
         say(f"starting the cloud ({what}) and the link shaper on 127.0.0.1 ...")
         _wait_status(f"tcp://127.0.0.1:{st_cloud}", cloud, timeout_s=120)
         link = Node("link", link_args, s.out / "link.log")
@@ -232,8 +218,8 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
                         "--out", str(s.out), "--trace", str(trace), "--budget", str(s.budget),
                         "--trace-t0", repr(trace_t0), "--hmac-keys", str(keys),
                         "--vehicle-id", str(DEMO_VEHICLE_ID), "--engine", vehicle_engine]  # fmt: skip
-        if profile:
-            vehicle_args += ["--profile", profile]
+        if s.profile:
+            vehicle_args += ["--profile", s.profile]
         say(f"running the vehicle for {s.duration_s:g} s (period {s.period_ms:g} ms, "
             f"lat_max {s.lat_max_ms:g} ms) ...")  # fmt: skip
         vehicle = Node("vehicle", vehicle_args, s.out / "vehicle.log")

@@ -26,13 +26,3 @@ def test_auto_falls_back_to_torch_with_one_line(monkeypatch):
 def test_a_named_engine_runs_on_both_nodes():
     assert demo.node_engines("torch-compiled", print) == ("torch-compiled", "torch-compiled")
     assert demo.DemoSettings().engine == "auto" and "auto" in demo.ENGINES
-
-
-def test_the_fastest_engines_take_their_shipped_profile(monkeypatch):
-    monkeypatch.setattr(demo, "builtin_names", lambda: ["nano-cpu", demo.FASTEST_DEMO_PROFILE])
-    fastest = ("onnx", base.FASTEST_CLOUD_ENGINE)
-    assert demo.demo_profile("nano", *fastest) == demo.FASTEST_DEMO_PROFILE
-    assert demo.demo_profile("tiny", *fastest) is None
-    assert demo.demo_profile("nano", "torch", "torch") is None
-    monkeypatch.setattr(demo, "builtin_names", lambda: ["nano-cpu"])
-    assert demo.demo_profile("nano", *fastest) is None  # not shipped: the nodes' default
