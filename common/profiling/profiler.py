@@ -124,11 +124,6 @@ class ProfileSettings:
                 raise ProfilerError(
                     f"{option} must be one of {', '.join(MODEL_ENGINES)}, got {value[:40]!r}"
                 )
-
-    @property
-    def engines(self) -> tuple[str, str]:
-        """The (vehicle, cloud) compute engines."""
-        return self.engine, self.cloud_engine or self.engine
         if self.frames < 1:
             raise ProfilerError(f"--frames must be at least 1, got {self.frames}")
         if self.warmup < 0:
@@ -150,6 +145,11 @@ class ProfileSettings:
             check_datagram_size(self.datagram_bytes)
         except ValueError as exc:
             raise ProfilerError(f"--datagram-bytes: {exc}") from None
+
+    @property
+    def engines(self) -> tuple[str, str]:
+        """The (vehicle, cloud) compute engines."""
+        return self.engine, self.cloud_engine or self.engine
 
     @property
     def uses_nds(self) -> bool:
