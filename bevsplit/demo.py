@@ -18,7 +18,10 @@ configurations is visible.
 ``vehicle_device``, ``cloud_device``: where each node's model computes (``--device`` of the node:
 cpu, cuda or cuda:N), independently.
 
-``engine``: ``torch`` runs the model in the cloud and the vehicle; ``emulated`` builds no model
+``engine``: ``auto`` (the default) runs the fastest engines available here: the vehicle on
+``onnx`` (ONNX Runtime; ``torch``, with one line saying so, when onnxruntime is absent) and the
+cloud on :data:`~common.compute.base.FASTEST_CLOUD_ENGINE`; ``torch``, ``onnx`` or
+``torch-compiled`` runs that engine on both; ``emulated`` builds no model
 (:mod:`common.compute.emulated`): both nodes draw their stage times from the profile (the cloud is
 given the vehicle's ``--profile``), frames and replies have the profile's sizes. With
 ``--profile paper`` the trace keeps the paper's Porto statistics (scale 1), so
@@ -46,7 +49,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from common.compute.base import ENGINES
+from common.compute.base import ENGINES as NODE_ENGINES
+from common.compute.base import FASTEST_CLOUD_ENGINE, fastest_vehicle_engine
 from common.net.status import request_status
 from common.net.transport import TransportError
 from common.reports.progress import ProgressPrinter, ProgressTracker, TelemetryTail
@@ -81,9 +85,23 @@ class DemoSettings:
     down_delay_ms: float = 5.0
     loss: float = 0.0
     seed: int = 0
-    engine: str = "torch"
-    vehicle_device: str = "cpu"  # where each node's model computes (torch engine)
+    engine: str = "auto"
+    vehicle_device: str = "cpu"  # where each node's model computes (model engines)
     cloud_device: str = "cpu"
+
+
+#: The demo's ``--engine`` choices: ``auto`` (the fastest engines available) and the nodes'.
+ENGINES: tuple[str, ...] = ("auto", *NODE_ENGINES)
+
+
+def node_engines(engine: str, say=print) -> tuple[str, str]:
+    """The (vehicle, cloud) engines of the demo's ``engine`` (``auto``: the fastest here)."""
+    if engine != "auto":
+        return engine, engine
+    vehicle, why = fastest_vehicle_engine()
+    if why:
+        say(why)
+    return vehicle, FASTEST_CLOUD_ENGINE
 
 
 def free_port() -> int:
@@ -224,6 +242,7 @@ def run_demo(s: DemoSettings, say=print, progress: ProgressPrinter | None = None
     ``progress`` shows the vehicle's progress while it runs."""
     trace = prepare_trace(s)
     keys = prepare_keys(s)
+    vehicle_engine, cloud_engine = node_engines(s.engine, say)
     p_cloud, p_link = free_port(), free_port()
     st_cloud, st_link, pub = free_tcp_port(), free_tcp_port(), free_tcp_port()
     py = ["-m"]
@@ -233,7 +252,7 @@ def run_demo(s: DemoSettings, say=print, progress: ProgressPrinter | None = None
             [*py, "cloud", "serve", "--listen", f"udp://127.0.0.1:{p_cloud}",
              "--status", f"tcp://127.0.0.1:{st_cloud}", "--pub", f"tcp://127.0.0.1:{pub}",
              "--model", s.model, "--threads", "1", "--summary", str(s.out / "cloud.json"),
-             "--hmac-keys", str(keys), "--engine", s.engine, "--device", s.cloud_device,
+             "--hmac-keys", str(keys), "--engine", cloud_engine, "--device", s.cloud_device,
              "--profile", s.profile or DEFAULT_DEMO_PROFILE, "--seed", str(s.seed)],
             s.out / "cloud.log",
         )  # fmt: skip
@@ -245,7 +264,8 @@ def run_demo(s: DemoSettings, say=print, progress: ProgressPrinter | None = None
                      "--up-queue-bytes", str(64 << 20),
                      "--down-mbps", str(s.down_mbps), "--down-delay-ms", str(s.down_delay_ms),
                      "--seed", str(s.seed), "--summary", str(s.out / "link.json")]  # fmt: skip
-        what = s.model if s.engine == "torch" else f"emulated, {s.profile or DEFAULT_DEMO_PROFILE}"
+        what = (f"{s.model}, {cloud_engine} engine" if cloud_engine != "emulated"
+                else f"emulated, {s.profile or DEFAULT_DEMO_PROFILE}")  # fmt: skip
         say(f"starting the cloud ({what}) and the link shaper on 127.0.0.1 ...")
         _wait_status(f"tcp://127.0.0.1:{st_cloud}", cloud, timeout_s=120)
         link = Node("link", link_args, s.out / "link.log")
@@ -258,7 +278,7 @@ def run_demo(s: DemoSettings, say=print, progress: ProgressPrinter | None = None
                         "--estimator", s.estimator, "--threads", "1", "--seed", str(s.seed),
                         "--out", str(s.out), "--trace", str(trace), "--budget", str(s.budget),
                         "--trace-t0", repr(trace_t0), "--hmac-keys", str(keys),
-                        "--vehicle-id", str(DEMO_VEHICLE_ID), "--engine", s.engine,
+                        "--vehicle-id", str(DEMO_VEHICLE_ID), "--engine", vehicle_engine,
                         "--device", s.vehicle_device]  # fmt: skip
         if s.profile:
             vehicle_args += ["--profile", s.profile]

@@ -56,6 +56,12 @@ def profile(
     ),
     threads: int = typer.Option(1, "--threads", help="torch threads."),
     device: str = typer.Option("cpu", "--device", help=DEVICE_HELP),
+    engine: str = typer.Option(
+        "torch", "--engine", help="Compute engine of the vehicle part: torch, onnx, torch-compiled."
+    ),
+    cloud_engine: str | None = typer.Option(
+        None, "--cloud-engine", help="Compute engine of the cloud part (default: --engine's)."
+    ),
     data: str = typer.Option("synthetic", "--data", help="synthetic or nuscenes."),
     dataroot: Path | None = typer.Option(
         None, "--dataroot", help="nuScenes dataroot (with --data nuscenes)."
@@ -124,6 +130,8 @@ def profile(
             dataroot=str(dataroot) if dataroot else None,
             seed=seed,
             datagram_bytes=datagram_bytes,
+            engine=engine,
+            cloud_engine=cloud_engine,
         )
         with Progress(
             "[progress.description]{task.description}",

@@ -31,10 +31,11 @@ import torch
 from cloud.events import ComputeFrame, CpmReady, VehicleAdmitted, VehicleForgotten
 from cloud.protocol import CloudProtocol, CloudProtocolConfig, ComputeResult, FailureKind
 from cloud.settings import CloudSettings
-from common.adaptation.profile import load_profile
+from common.adaptation.profile import ProfileError, load_profile
 from common.codec.frame import FrameDecodeError, FrameDecoder
 from common.compute.base import CloudEngine
 from common.compute.emulated import EmulatedCloudEngine, emulated_limits
+from common.compute.runtimes import parts_model, profile_splits
 from common.compute.torch_engine import TorchCloudEngine
 from common.net.status import StatusResponder
 from common.net.transport import CpmPublisher, open_endpoint
@@ -112,10 +113,21 @@ class CloudServer:
         if device.type != "cpu":
             model = model.to(device)
         decoder = FrameDecoder(allowed_shapes(model), hmac_keys=keys)
-        pipeline = CloudPipeline(model, decoder, cpm_max_bytes=s.cpm_max_bytes)
+        compute = model if s.engine == "torch" else parts_model(
+            model, s.engine, provider=s.onnx_provider, threads=s.threads, cache_dir=s.onnx_cache
+        )  # fmt: skip
+        pipeline = CloudPipeline(compute, decoder, cpm_max_bytes=s.cpm_max_bytes)
         return TorchCloudEngine(
-            pipeline, BEVHistory, warmup_frame=lambda: self._warmup_frame(model, keys)
-        )
+            pipeline, BEVHistory, warmup_frame=lambda: self._warmup_frame(model, keys),
+            name=s.engine, warm_splits=self._warm_splits(),
+        )  # fmt: skip
+
+    def _warm_splits(self) -> tuple[int, ...]:
+        """The splits of the vehicles' profile (``--profile``), built before the first frame."""
+        try:
+            return profile_splits(load_profile(self.settings.profile))
+        except (ProfileError, OSError, ValueError):
+            return ()
 
     @staticmethod
     def _warmup_frame(model: Any, keys: dict[int, bytes] | None) -> bytes:

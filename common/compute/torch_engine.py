@@ -26,6 +26,9 @@ from common.perception.pipeline import CloudPipeline, VehiclePipeline, run_onboa
 class TorchVehicleEngine:
     """The vehicle part of the model on the frames of ``source``.
 
+    ``model``: the BEVFormer, or a :class:`~common.compute.parts.PartsModel` (the ``onnx`` and
+    ``torch-compiled`` engines, ``name`` saying which).
+
     ``stamp_capture``: synthetic scenes take each frame's capture time (dataset samples keep
     their own). ``history`` is the model's BEV history for onboard runs.
     """
@@ -43,7 +46,11 @@ class TorchVehicleEngine:
         stamp_capture: bool = True,
         warmup_seed: int = 10_000,
         clock: Callable[[], float] = time.time,
+        name: str = "torch",
+        warm_splits: tuple[int, ...] = (),
     ) -> None:
+        self.name = name
+        self.warm_splits = warm_splits
         self.model = model
         self.source = source
         self.vehicle_id = vehicle_id
@@ -62,7 +69,10 @@ class TorchVehicleEngine:
         return True
 
     def warmup(self) -> None:
-        """Run the vehicle part once and load the CPM decoder, so the first cycle is typical."""
+        """Run the vehicle part once and load the CPM decoder, so the first cycle is typical; on
+        a parts runtime, also build the vehicle part at ``warm_splits`` (export or compile)."""
+        if self.warm_splits and hasattr(self.model, "prepare"):
+            self.model.prepare(self.warm_splits, ("vehicle",))
         inputs = self.model.example_inputs(seed=self.warmup_seed)
         self.pipeline.process(inputs, 1, "fp32", seq=0, capture_time=1.2e9)
         cpm_spec()
@@ -94,7 +104,12 @@ class TorchVehicleEngine:
         )
 
     def describe(self) -> dict[str, Any]:
-        return {"name": self.name, "model": self.model.config.name, "device": _device(self.model)}
+        return {
+            "name": self.name,
+            "model": self.model.config.name,
+            "device": _device(self.model),
+            **_runtime(self.model),
+        }
 
     def close(self) -> None:
         self.pipeline.close()
@@ -112,14 +127,22 @@ class TorchCloudEngine:
         new_history: Callable[[], Any],
         *,
         warmup_frame: Callable[[], bytes] | None = None,
+        name: str = "torch",
+        warm_splits: tuple[int, ...] = (),
     ) -> None:
+        self.name = name
+        self.warm_splits = warm_splits
         self.pipeline = pipeline
         self.new_history = new_history
         self.warmup_frame = warmup_frame
         self.histories: dict[int, Any] = {}
 
     def warmup(self) -> None:
-        """One frame through the cloud part and the CPM encoder (lazy initialisation)."""
+        """One frame through the cloud part and the CPM encoder (lazy initialisation); on a
+        parts runtime, also build the cloud part at ``warm_splits``."""
+        model = self.pipeline.model
+        if self.warm_splits and hasattr(model, "prepare"):
+            model.prepare(self.warm_splits, ("cloud",))
         if self.warmup_frame is not None:
             self.pipeline.process(self.warmup_frame(), history=self.new_history())
 
@@ -140,7 +163,12 @@ class TorchCloudEngine:
 
     def describe(self) -> dict[str, Any]:
         model = self.pipeline.model
-        return {"name": self.name, "model": model.config.name, "device": _device(model)}
+        return {
+            "name": self.name,
+            "model": model.config.name,
+            "device": _device(model),
+            **_runtime(model),
+        }
 
     def close(self) -> None:
         self.pipeline.close()
@@ -148,3 +176,8 @@ class TorchCloudEngine:
 
 def _device(model: Any) -> str:
     return str(getattr(model, "device", "cpu"))
+
+
+def _runtime(model: Any) -> dict[str, Any]:
+    runtime = getattr(model, "runtime", None)
+    return runtime.describe() if runtime is not None else {}

@@ -54,6 +54,7 @@ from common.adaptation.profile import (
 from common.codec.clipping import ClipConfig
 from common.codec.compression import CompressionConfig
 from common.codec.frame import CodecConfig
+from common.compute.base import MODEL_ENGINES
 from common.datasets.fidelity import (
     PROXY_DESCRIPTION,
     PROXY_NAME,
@@ -129,8 +130,15 @@ class ProfileSettings:
     dataroot: str | None = None
     seed: int = 0
     datagram_bytes: int = DEFAULT_DATAGRAM_BYTES  # the payloads' wire bits assume this size
+    engine: str = "torch"  # the vehicle part's compute engine (common.compute.base.MODEL_ENGINES)
+    cloud_engine: str | None = None  # the cloud part's (None: the same as ``engine``)
 
     def __post_init__(self) -> None:
+        for option, value in (("--engine", self.engine), ("--cloud-engine", self.cloud_engine)):
+            if value is not None and value not in MODEL_ENGINES:
+                raise ProfilerError(
+                    f"{option} must be one of {', '.join(MODEL_ENGINES)}, got {value[:40]!r}"
+                )
         if self.frames < 1:
             raise ProfilerError(f"--frames must be at least 1, got {self.frames}")
         if self.warmup < 0:
@@ -154,6 +162,11 @@ class ProfileSettings:
             check_datagram_size(self.datagram_bytes)
         except ValueError as exc:
             raise ProfilerError(f"--datagram-bytes: {exc}") from None
+
+    @property
+    def engines(self) -> tuple[str, str]:
+        """The (vehicle, cloud) compute engines."""
+        return self.engine, self.cloud_engine or self.engine
 
     @property
     def uses_nds(self) -> bool:
@@ -226,9 +239,12 @@ class Profiler:
         settings: ProfileSettings,
         model: Any,
         frames: Sequence[Frame],
+        compute: tuple[Any, Any] | None = None,
         *,
         stage_clock: StageClock | None = None,
     ) -> None:
+        """``compute``: what the (vehicle, cloud) pipelines run (the model, or an engine's
+        :class:`~common.compute.parts.PartsModel`); the references are the torch model's."""
         from common.perception.model import BEVHistory  # lazy: torch
 
         self.settings = settings
@@ -239,8 +255,9 @@ class Profiler:
             clip=_clip_config(settings.clip),
             compression=CompressionConfig(codec=settings.codec, level=settings.level),
         )
-        self.vehicle = VehiclePipeline(model, codec, vehicle_id=1, stage_clock=stage_clock)
-        self.cloud = CloudPipeline(model, stage_clock=stage_clock)
+        on_vehicle, on_cloud = (model, model) if compute is None else compute
+        self.vehicle = VehiclePipeline(on_vehicle, codec, vehicle_id=1, stage_clock=stage_clock)
+        self.cloud = CloudPipeline(on_cloud, stage_clock=stage_clock)
         self._history = BEVHistory
         self.references = [self._reference(f) for f in self.frames]
 
@@ -425,7 +442,8 @@ def build_profile(
         hardware=hardware,
         model=settings.model
         + ("" if settings.checkpoint else " (random weights)")
-        + f", {settings.device}",
+        + f", {settings.device}"
+        + _engines_note(settings),
         checkpoint=settings.checkpoint,
         device=where,
         threads=settings.threads,
@@ -439,6 +457,7 @@ def build_profile(
         accuracy_metric=metric,
         configs=[to_config(m) for m in measurements],
         notes=[
+            f"engines: vehicle {settings.engines[0]}, cloud {settings.engines[1]}; "
             f"torch {torch.__version__}, {settings.threads} thread(s); peak memory is the process's "
             "peak resident set during each side (model weights included)"
             + (
@@ -482,6 +501,24 @@ def _save_partial(path: Path, settings: ProfileSettings, done: list[Measurement]
     tmp.replace(path)
 
 
+def _engines_note(settings: ProfileSettings) -> str:
+    vehicle, cloud = settings.engines
+    if vehicle == cloud:
+        return "" if vehicle == "torch" else f", {vehicle} engine"
+    return f", {vehicle} engine on the vehicle, {cloud} in the cloud"
+
+
+def _computes(settings: ProfileSettings, model: Any) -> tuple[Any, Any]:
+    """What the vehicle and the cloud pipelines run (one runtime per engine)."""
+    from common.compute.runtimes import parts_model  # lazy: onnxruntime, as torch in run_profile
+
+    made: dict[str, Any] = {"torch": model}
+    for engine in settings.engines:
+        if engine not in made:
+            made[engine] = parts_model(model, engine, threads=settings.threads)
+    return made[settings.engines[0]], made[settings.engines[1]]
+
+
 def configurations(settings: ProfileSettings) -> list[tuple[int, Precision]]:
     return [(k, q) for q in settings.precisions for k in settings.splits]
 
@@ -519,7 +556,7 @@ def run_profile(
     todo = [c for c in configurations(settings) if c not in have]
     frames = load_frames(settings, model)
     tick = progress(len(todo) * len(frames)) if progress else None
-    profiler = Profiler(settings, model, frames)
+    profiler = Profiler(settings, model, frames, _computes(settings, model))
     try:
         for split, precision in todo:
             done.append(profiler.measure(split, precision, tick))
