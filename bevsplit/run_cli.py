@@ -41,10 +41,10 @@ def demo(
     ),
     model: str = typer.Option("nano", "--model", help="Model configuration (torch engine)."),
     vehicle_device: str = typer.Option(
-        "cpu", "--vehicle-device", help="The vehicle's model: cpu, cuda or cuda:N (torch engine)."
+        "cpu", "--vehicle-device", help="The vehicle's model: cpu, cuda or cuda:N (model engines)."
     ),
     cloud_device: str = typer.Option(
-        "cpu", "--cloud-device", help="The cloud's model: cpu, cuda or cuda:N (torch engine)."
+        "cpu", "--cloud-device", help="The cloud's model: cpu, cuda or cuda:N (model engines)."
     ),
     profile: str | None = typer.Option(
         None, "--profile", help="Profile (default: the vehicle's, nano-cpu)."
@@ -67,7 +67,7 @@ def demo(
 
     if engine not in ENGINES:
         raise _fail(f"--engine {engine[:40]!r}: expected one of {', '.join(ENGINES)}")
-    try:  # checked before any node starts (torch engine: that the device is there)
+    try:  # checked before any node starts (model engines: that the device is there)
         devices = [check_device(d, o, engine) for d, o in
                    ((vehicle_device, "--vehicle-device"), (cloud_device, "--cloud-device"))]  # fmt: skip
     except ValueError as exc:
@@ -114,8 +114,9 @@ def _shaper_text(acc: dict) -> str:
 
 
 def check_device(text: str, option: str, engine: str) -> str:
-    """The device's canonical name; with the torch engine, checked against this machine."""
-    if engine == "torch":
+    """The device's canonical name; with a model engine (not ``emulated``), checked against this
+    machine."""
+    if engine != "emulated":
         resolve_device(text, option)
     return parse_device(text, option)
 
