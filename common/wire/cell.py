@@ -1,0 +1,238 @@
+"""Sans-IO model of one direction of a shared cell: several vehicles' links over one capacity.
+
+The sharing model: **per-vehicle drop-tail queues served round-robin, one datagram at a time**, by
+one serialiser at the cell's rate (a :class:`~common.wire.link_model.RateSchedule`, a trace x
+budget). When the serialiser finishes a datagram it takes the head of the next vehicle in the ring
+that has bytes queued; a vehicle whose queue was empty joins the ring at the back. With the
+fragmenter's equal-size datagrams this gives every vehicle with bytes queued an equal share of the
+cell's capacity at that instant (processor sharing, to within one datagram), and an idle vehicle's
+share goes to the busy ones; a single busy vehicle gets the whole cell.
+
+Per vehicle, the semantics are :class:`~common.wire.link_model.LinkModel`'s: a queue limit in bytes
+(the datagrams accepted and not yet serialised, the one on the medium included; a datagram that
+would exceed it is dropped at the queue, one larger than the limit as oversize); random loss on the
+medium (a lost datagram uses its serialisation time and is not delivered); delivery one base delay
+plus a uniform jitter in ``[0, jitter_s]`` after its last bit left, in order per vehicle. Each
+vehicle's random draws come from its own seeded generator, drawn when a datagram is accepted (loss,
+then jitter, as the link model does), so with one vehicle the cell is exactly that vehicle's
+:class:`~common.wire.link_model.LinkPipe` (``tests/test_cell.py`` checks it).
+
+It never touches a socket or a clock: ``push(member, item, size, now)``, ``next_deadline()``,
+``pop_due(now)``, with ``now`` in seconds on the cell's axis (0 at its start, never going back).
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Generic, TypeVar
+
+import numpy as np
+
+from common.wire.link_model import BITS_PER_BYTE, DropReason, LinkCounters, RateSchedule
+
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class CellConfig:
+    """One direction of the cell: its capacity and each member's delay, jitter, loss and queue."""
+
+    schedule: RateSchedule
+    delay_s: float = 0.0
+    jitter_s: float = 0.0
+    loss: float = 0.0
+    queue_limit_bytes: int | None = 1_000_000  # per member
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not (self.delay_s >= 0 and math.isfinite(self.delay_s)):
+            raise ValueError(f"delay_s must be finite and >= 0, got {self.delay_s}")
+        if not (self.jitter_s >= 0 and math.isfinite(self.jitter_s)):
+            raise ValueError(f"jitter_s must be finite and >= 0, got {self.jitter_s}")
+        if not (0.0 <= self.loss <= 1.0):
+            raise ValueError(f"loss must be within [0, 1], got {self.loss}")
+        if self.queue_limit_bytes is not None and self.queue_limit_bytes <= 0:
+            raise ValueError(f"queue_limit_bytes must be > 0, got {self.queue_limit_bytes}")
+
+
+@dataclass(frozen=True)
+class Admission:
+    """What happened to one offered datagram at the queue (delivery is known only later)."""
+
+    member: int
+    arrival_s: float
+    size_bytes: int
+    drop: DropReason | None = None  # QUEUE or OVERSIZE; None: queued
+
+    @property
+    def accepted(self) -> bool:
+        return self.drop is None
+
+
+@dataclass(frozen=True)
+class CellDelivery(Generic[T]):
+    """A datagram due at the far end, with when its serialisation started and ended."""
+
+    member: int
+    item: T
+    size_bytes: int
+    start_s: float
+    departure_s: float
+    delivery_s: float
+
+
+class _Member:
+    """One vehicle's queue in the cell."""
+
+    __slots__ = ("backlog_bytes", "counters", "last_delivery", "popped_bytes", "rng", "waiting")
+
+    def __init__(self, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+        # (item, size, lost, jitter) accepted and not yet on the medium
+        self.waiting: deque[tuple[object, int, bool, float]] = deque()
+        self.backlog_bytes = 0  # waiting plus the one on the medium
+        self.last_delivery = 0.0
+        self.counters = LinkCounters()
+        self.popped_bytes = 0
+
+
+class SharedCell(Generic[T]):
+    """The cell's serialiser, its members' queues and the datagrams in flight (module docstring)."""
+
+    def __init__(self, config: CellConfig) -> None:
+        self.config = config
+        self._members: dict[int, _Member] = {}
+        self._ring: deque[int] = deque()  # members with datagrams waiting, not on the medium
+        # On the medium: (member, item, size, lost, jitter, start, departure), or None when idle.
+        self._serving: tuple[int, object, int, bool, float, float, float] | None = None
+        self._busy_until = 0.0
+        self._last_now = 0.0
+        self._flight: list[tuple[float, int, CellDelivery[T]]] = []
+        self._order = 0
+
+    # -- members ------------------------------------------------------------------------------
+    def add_member(self, member: int, seed: int) -> None:
+        """Register a vehicle with the seed of its loss and jitter draws."""
+        if member in self._members:
+            raise ValueError(f"member {member} is already in the cell")
+        self._members[member] = _Member(seed)
+
+    def counters(self, member: int) -> LinkCounters:
+        return self._members[member].counters
+
+    def backlog_bytes(self, member: int, now: float) -> int:
+        """Bytes of ``member`` accepted and not yet serialised at ``now``."""
+        self._advance(now)
+        return self._members[member].backlog_bytes
+
+    def delivered_bytes(self, member: int) -> int:
+        """Bytes of ``member`` handed out by :meth:`pop_due` so far."""
+        return self._members[member].popped_bytes
+
+    @property
+    def busy_until(self) -> float:
+        """When the serialiser finishes the datagram on the medium (or went idle)."""
+        return self._serving[6] if self._serving is not None else self._busy_until
+
+    # -- the sans-IO interface ----------------------------------------------------------------
+    def push(self, member: int, item: T, size_bytes: int, now: float) -> Admission:
+        """Offer one datagram of ``member`` at ``now`` (``now`` must not go backwards)."""
+        m = self._members.get(member)
+        if m is None:
+            raise ValueError(f"member {member} is not in the cell")
+        if size_bytes < 0:
+            raise ValueError(f"datagram size must be >= 0, got {size_bytes}")
+        self._advance(now)
+        c = m.counters
+        c.offered += 1
+        c.offered_bytes += size_bytes
+        limit = self.config.queue_limit_bytes
+        if limit is not None and size_bytes > limit:
+            return self._dropped(m, member, now, size_bytes, DropReason.OVERSIZE)
+        if limit is not None and m.backlog_bytes + size_bytes > limit:
+            return self._dropped(m, member, now, size_bytes, DropReason.QUEUE)
+        # Both draws every time, as the link model: the stream does not depend on the outcome.
+        lost = bool(m.rng.random() < self.config.loss)
+        jitter = float(m.rng.random()) * self.config.jitter_s
+        if not m.waiting and (self._serving is None or self._serving[0] != member):
+            self._ring.append(member)
+        m.waiting.append((item, size_bytes, lost, jitter))
+        m.backlog_bytes += size_bytes
+        c.serialised += 1
+        c.serialised_bytes += size_bytes
+        if self._serving is None:
+            self._start_next(max(now, self._busy_until))
+        return Admission(member, now, size_bytes)
+
+    def next_deadline(self) -> float | None:
+        """The next time something happens: a datagram leaves the medium or is delivered."""
+        t = self._flight[0][0] if self._flight else None
+        if self._serving is not None and math.isfinite(self._serving[6]):
+            t = self._serving[6] if t is None else min(t, self._serving[6])
+        return t
+
+    def pop_due(self, now: float) -> list[CellDelivery[T]]:
+        """Every delivery due by ``now``, in delivery order (the serialiser advanced to ``now``)."""
+        self._advance(now)
+        out: list[CellDelivery[T]] = []
+        flight = self._flight
+        while flight and flight[0][0] <= now:
+            d = heapq.heappop(flight)[2]
+            self._members[d.member].popped_bytes += d.size_bytes
+            out.append(d)
+        return out
+
+    def in_flight(self) -> int:
+        """Datagrams scheduled for delivery and not yet popped."""
+        return len(self._flight)
+
+    # -- the serialiser -----------------------------------------------------------------------
+    def _dropped(
+        self, m: _Member, member: int, now: float, size: int, reason: DropReason
+    ) -> Admission:
+        m.counters.dropped[reason.value] += 1
+        m.counters.dropped_bytes[reason.value] += size
+        return Admission(member, now, size, reason)
+
+    def _start_next(self, start: float) -> None:
+        """Put the head of the next member in the ring on the medium at ``start``."""
+        if not self._ring:
+            self._serving = None
+            self._busy_until = start
+            return
+        member = self._ring.popleft()
+        m = self._members[member]
+        item, size, lost, jitter = m.waiting.popleft()
+        if math.isinf(start):
+            departure = math.inf
+        else:
+            departure = self.config.schedule.time_to_send_scalar(size * BITS_PER_BYTE, start)
+        self._serving = (member, item, size, lost, jitter, start, departure)
+
+    def _advance(self, now: float) -> None:
+        if now < self._last_now:
+            raise ValueError(f"time went backwards: {now} after {self._last_now}")
+        if now < 0:
+            raise ValueError(f"cell time must be >= 0, got {now}")
+        self._last_now = now
+        while self._serving is not None and self._serving[6] <= now:
+            member, item, size, lost, jitter, start, departure = self._serving
+            m = self._members[member]
+            m.backlog_bytes -= size
+            if lost:
+                m.counters.dropped[DropReason.LOSS.value] += 1
+                m.counters.dropped_bytes[DropReason.LOSS.value] += size
+            else:
+                delivery = max(departure + self.config.delay_s + jitter, m.last_delivery)
+                m.last_delivery = delivery
+                m.counters.delivered += 1
+                m.counters.delivered_bytes += size
+                d = CellDelivery(member, item, size, start, departure, delivery)  # type: ignore[arg-type]
+                heapq.heappush(self._flight, (delivery, self._order, d))
+                self._order += 1
+            if m.waiting:
+                self._ring.append(member)
+            self._start_next(departure)
