@@ -40,15 +40,35 @@ from common.adaptation.bandwidth import make_estimator
 from common.adaptation.profile import Profile, load_profile
 from common.adaptation.traces import load_trace, synth_trace, write_csv
 from common.codec.frame import FrameDecodeError, FrameDecoder
-from common.compute.emulated import EmulatedCloudEngine, EmulatedVehicleEngine, emulated_limits
+from common.compute.emulated import (
+    CPM_TIME_BITS,
+    EmulatedCloudEngine,
+    EmulatedVehicleEngine,
+    cpm_time_offset,
+    emulated_limits,
+)
+from common.wire.cell import CellConfig, SharedCell
 from common.wire.link_model import LinkConfig, LinkPipe, RateSchedule
 from vehicle.controller import ControllerConfig
 from vehicle.events import ComputeFrame, FrameEnded
 from vehicle.protocol import VehicleProtocol, VehicleProtocolConfig
-from vehicle.summary import estimates_summary, protocol_status, summarize, telemetry_line
+from vehicle.summary import (
+    count_cpm_objects,
+    estimates_summary,
+    protocol_status,
+    summarize,
+    telemetry_line,
+)
 
 #: The virtual clock's start (UNIX seconds, 2027-01-15): the protocols' ``now`` at time 0.
 EPOCH = 1_800_000_000.0
+
+
+#: The sharing model of ``--cell shared`` (:mod:`common.wire.cell`), as the run's files state it.
+SHARING_MODEL = (
+    "per-vehicle drop-tail queues served round-robin, one datagram at a time, at the cell's "
+    "rate (equal shares of the busy capacity, to within a datagram), uplink and downlink"
+)
 
 
 def sim_key(seed: int, vehicle_id: int) -> bytes:
@@ -61,8 +81,8 @@ class _Vehicle:
     vid: int
     protocol: VehicleProtocol
     engine: EmulatedVehicleEngine
-    up: LinkPipe[bytes]
-    down: LinkPipe[bytes]
+    up: LinkPipe[bytes] | None  # None: the vehicle is in the shared cell
+    down: LinkPipe[bytes] | None
     telemetry: TextIO
     folder: Path
     timer: float | None = None  # the timer last scheduled
@@ -71,10 +91,27 @@ class _Vehicle:
 class Simulation:
     """One run: build with settings, :meth:`run` to the end, read :attr:`summary`."""
 
-    def __init__(self, s: SimSettings, profile: Profile, uplink: RateSchedule) -> None:
+    def __init__(
+        self,
+        s: SimSettings,
+        profile: Profile,
+        uplink: RateSchedule,
+        downlink: RateSchedule | None = None,
+    ) -> None:
         self.s = s
         self.profile = profile
         self._up_schedule = uplink
+        self._down_schedule = downlink or RateSchedule.fixed(s.down_mbps)
+        #: With ``--cell shared``: the uplink and downlink cells all vehicles share.
+        self.cells: dict[str, SharedCell[bytes]] = {}
+        self._cell_timers: dict[str, float | None] = {"up": None, "down": None}
+        if s.cell == "shared":
+            self.cells = {
+                "up": self._cell(uplink, s.up_delay_ms, s.up_jitter_ms, s.loss),
+                "down": self._cell(
+                    self._down_schedule, s.down_delay_ms, s.down_jitter_ms, s.down_loss
+                ),
+            }
         self._heap: list[tuple[float, int, str, Any]] = []
         self._order = itertools.count()
         self.now = EPOCH
@@ -92,12 +129,26 @@ class Simulation:
             profile,
             FrameDecoder(emulated_limits(profile, authenticated=True), hmac_keys=keys),
             seed=s.seed,
+            decode_tensors=False,  # verified and parsed; the zeros' values are read by no model
         )
         self._cloud_timer: float | None = None
+        self._cpm_counts: dict[tuple[tuple[int, int], ...], tuple[int | None, bool]] = {}
+        self._cpm_time_offset = cpm_time_offset()
         self.vehicles = {vid: self._vehicle(vid, keys[vid]) for vid in self._ids()}
 
     def _ids(self) -> range:
         return range(1, self.s.vehicles + 1)
+
+    def _cell(self, sched: RateSchedule, delay_ms: float, jitter_ms: float, loss: float):
+        return SharedCell[bytes](
+            CellConfig(
+                schedule=sched,
+                delay_s=delay_ms / 1e3,
+                jitter_s=jitter_ms / 1e3,
+                loss=loss,
+                queue_limit_bytes=self.s.queue_bytes,
+            )
+        )
 
     def _link(self, sched: RateSchedule, delay_ms: float, jitter_ms: float, loss: float, seed):
         return LinkPipe(
@@ -131,25 +182,30 @@ class Simulation:
         engine = EmulatedVehicleEngine(self.profile, vehicle_id=vid, hmac_key=key, seed=s.seed)
         engine.warmup()
         seed = (s.seed * 1000 + vid) * 2
+        if self.cells:  # the same seeds, drawn in the cell per member
+            self.cells["up"].add_member(vid, seed)
+            self.cells["down"].add_member(vid, seed + 1)
+            up = down = None
+        else:
+            up = self._link(self._up_schedule, s.up_delay_ms, s.up_jitter_ms, s.loss, seed)
+            down = self._link(
+                self._down_schedule, s.down_delay_ms, s.down_jitter_ms, s.down_loss, seed + 1
+            )
         return _Vehicle(
             vid=vid,
             protocol=VehicleProtocol(cfg, self.profile, estimator),
             engine=engine,
-            up=self._link(self._up_schedule, s.up_delay_ms, s.up_jitter_ms, s.loss, seed),
-            down=self._link(
-                RateSchedule.fixed(s.down_mbps),
-                s.down_delay_ms,
-                s.down_jitter_ms,
-                s.down_loss,
-                seed + 1,
-            ),
+            up=up,
+            down=down,
             telemetry=(folder / "telemetry.jsonl").open("w"),
             folder=folder,
         )
 
     def rate(self, t: float) -> float:
-        """The uplink's true rate, Mbit/s, at link time ``t``."""
-        return float(self._up_schedule.rate_at(max(0.0, t))) / 1e6
+        """A vehicle's true uplink rate, Mbit/s, at link time ``t``: its link's; in a shared cell,
+        its equal share of the cell's (the cell's rate over the vehicles)."""
+        r = float(self._up_schedule.rate_at(max(0.0, t))) / 1e6
+        return r / self.s.vehicles if self.cells else r
 
     # -- the event heap ------------------------------------------------------------------------
     def _at(self, t: float, kind: str, what: Any) -> None:
@@ -197,6 +253,11 @@ class Simulation:
             for d in v.down.pop_due(link_t):
                 v.protocol.receive_datagram(d.item, ("link", v.vid), now)
             self._after_vehicle(v)
+        elif kind == "cell":  # ``what``: the direction and the link time of its deadline (exact)
+            direction, link_t = what
+            if self._cell_timers[direction] == link_t:
+                self._cell_timers[direction] = None
+            self._pop_cell(direction, link_t)
         elif kind == "ctimer":
             if self._cloud_timer is not None and self._cloud_timer <= now:
                 self._cloud_timer = None
@@ -210,14 +271,52 @@ class Simulation:
                 self.cloud.frame_failed(ticket, *result, now)
             self._after_cloud()
 
+    # -- the shared cell ----------------------------------------------------------------------
+    def _cell_now(self, direction: str) -> float:
+        """Link time now, never before the cell's last (float rounding of ``now - EPOCH``)."""
+        return max(self.now - EPOCH, self.cells[direction].now)
+
+    def _pop_cell(self, direction: str, link_t: float) -> None:
+        cell = self.cells[direction]
+        due = cell.pop_due(max(link_t, cell.now))
+        now = self.now
+        if direction == "up":
+            for d in due:
+                self.cloud.receive_datagram(d.item, ("link", d.member), now)
+            if due:
+                self._after_cloud()
+        else:
+            touched: dict[int, _Vehicle] = {}
+            for d in due:
+                v = touched.setdefault(d.member, self.vehicles[d.member])
+                v.protocol.receive_datagram(d.item, ("link", d.member), now)
+            for v in touched.values():
+                self._after_vehicle(v)
+        self._arm_cell(direction)
+
+    def _arm_cell(self, direction: str) -> None:
+        t = self.cells[direction].next_deadline()
+        if t is not None and t != self._cell_timers[direction]:
+            self._cell_timers[direction] = t
+            self._at(EPOCH + t, "cell", (direction, t))
+
     # -- a vehicle's outputs -------------------------------------------------------------------
     def _after_vehicle(self, v: _Vehicle) -> None:
         now = self.now
         self._drain_vehicle(v)
-        for dgram in v.protocol.datagrams_to_send(now):
-            offer = v.up.push(dgram, len(dgram), now - EPOCH)
-            if offer.delivery_s is not None:
-                self._at(EPOCH + offer.delivery_s, "up", (v.vid, offer.delivery_s))
+        if v.up is None:
+            dgrams = v.protocol.datagrams_to_send(now)
+            if dgrams:
+                cell = self.cells["up"]
+                t = self._cell_now("up")
+                for dgram in dgrams:
+                    cell.push(v.vid, dgram, len(dgram), t)
+                self._arm_cell("up")
+        else:
+            for dgram in v.protocol.datagrams_to_send(now):
+                offer = v.up.push(dgram, len(dgram), now - EPOCH)
+                if offer.delivery_s is not None:
+                    self._at(EPOCH + offer.delivery_s, "up", (v.vid, offer.delivery_s))
         timer = v.protocol.get_timer()
         if timer is not None and timer != v.timer:
             v.timer = timer
@@ -251,10 +350,23 @@ class Simulation:
     def _emit(self, v: _Vehicle, ev: FrameEnded) -> None:
         r = ev.result
         rec = telemetry_line(
-            r, vehicle_id=v.vid, lat_max_ms=self.s.lat_max_ms, decode_cpm=True,
+            r, vehicle_id=v.vid, lat_max_ms=self.s.lat_max_ms, decode_cpm=False,
             bw_true_mbps=self.rate(r.capture_time - EPOCH), engine=v.engine.name,
         )  # fmt: skip
+        if r.cpm:
+            rec["cpm_objects"], rec["cpm_decoded"] = self._count_cpm(r.cpm)
         v.telemetry.write(json.dumps(rec) + "\n")
+
+    def _count_cpm(self, segments: tuple[bytes, ...] | list[bytes]) -> tuple[int | None, bool]:
+        """The CPM's objects, as the live vehicle counts them (decoding it), once per content:
+        the emulated engines' CPMs of one station differ only in their reference time, a
+        fixed-width field at a fixed bit offset (:class:`~common.compute.emulated.CpmTemplate`),
+        which the memo's key leaves out."""
+        key = tuple(_without_bits(seg, self._cpm_time_offset, CPM_TIME_BITS) for seg in segments)
+        hit = self._cpm_counts.get(key)
+        if hit is None:
+            hit = self._cpm_counts[key] = count_cpm_objects(segments)
+        return hit
 
     # -- the cloud's outputs -------------------------------------------------------------------
     def _after_cloud(self) -> None:
@@ -264,13 +376,20 @@ class Simulation:
                 self._compute_cloud(ev)
             elif isinstance(ev, (VehicleAdmitted, VehicleForgotten)):
                 self.cloud_engine.forget(ev.vehicle_id)
+        pushed = False
         for data, dest in self.cloud.datagrams_to_send(now):
             v = self.vehicles.get(dest[1]) if isinstance(dest, tuple) else None
             if v is None:
                 continue
+            if v.down is None:
+                self.cells["down"].push(v.vid, data, len(data), self._cell_now("down"))
+                pushed = True
+                continue
             offer = v.down.push(data, len(data), now - EPOCH)
             if offer.delivery_s is not None:
                 self._at(EPOCH + offer.delivery_s, "down", (v.vid, offer.delivery_s))
+        if pushed:
+            self._arm_cell("down")
         timer = self.cloud.get_timer()
         if timer is not None and timer != self._cloud_timer:
             self._cloud_timer = timer
@@ -316,6 +435,22 @@ class Simulation:
             per_vehicle[v.vid] = out
         return per_vehicle
 
+    def cell_report(self) -> dict[str, Any]:
+        """The shared cell's model and each vehicle's counters, up and down."""
+        return {
+            "sharing": SHARING_MODEL,
+            **{
+                direction: {
+                    str(vid): {
+                        **cell.counters(vid).as_dict(),
+                        "popped_bytes": cell.delivered_bytes(vid),
+                    }
+                    for vid in self.vehicles
+                }
+                for direction, cell in self.cells.items()
+            },
+        }
+
     def cloud_report(self) -> dict[str, Any]:
         return {
             "engine": self.cloud_engine.name,
@@ -323,6 +458,16 @@ class Simulation:
             "workers": self.s.workers,
             **self.cloud.status_report(self.now),
         }
+
+
+def _without_bits(data: bytes, offset: int | None, width: int) -> tuple[int, int]:
+    """``data``'s length and value with ``width`` bits from bit ``offset`` (from the first)
+    cleared (all of it where ``offset`` is None or the data is shorter)."""
+    n = 8 * len(data)
+    x = int.from_bytes(data, "big")
+    if offset is None or offset + width > n:
+        return n, x
+    return n, x & ~(((1 << width) - 1) << (n - offset - width))
 
 
 def _settings_json(s: SimSettings) -> dict[str, Any]:
@@ -374,16 +519,25 @@ def prepare_trace(s: SimSettings) -> Path:
     return dst
 
 
+def downlink_schedule(s: SimSettings) -> RateSchedule:
+    """``--down-trace`` x ``--down-budget`` (looping), else the fixed ``--down-mbps``."""
+    if s.down_trace is None:
+        return RateSchedule.fixed(s.down_mbps)
+    return RateSchedule.from_trace(load_trace(s.down_trace), budget=s.down_budget, loop=True)
+
+
 def run_simulation(s: SimSettings) -> dict[str, Any]:
     """Simulate, write the run folder; returns the top-level summary (with the cloud's)."""
     profile = load_profile(s.profile)
     trace = load_trace(prepare_trace(s))
     sched = RateSchedule.from_trace(trace, budget=s.budget, loop=True)
-    sim = Simulation(s, profile, sched)
+    sim = Simulation(s, profile, sched, downlink_schedule(s))
     sim.run()
     per_vehicle = sim.finish()
     cloud = sim.cloud_report()
     (s.out / "cloud.json").write_text(json.dumps(cloud, indent=2, default=str) + "\n")
+    if sim.cells:
+        (s.out / "cell.json").write_text(json.dumps(sim.cell_report(), indent=2) + "\n")
     if s.vehicles == 1:
         return {**per_vehicle[1], "cloud": cloud}
     summary = fleet_summary(per_vehicle, s)

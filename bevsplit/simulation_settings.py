@@ -81,9 +81,15 @@ class SimSettings(BaseSettings):
         "fp16", description="Static mode: the precision.", json_schema_extra=cli(LOOP)
     )
     vehicles: int = Field(
-        1, ge=1, le=MAX_VEHICLES, description="Vehicles, each with its own link.",
+        1, ge=1, le=MAX_VEHICLES, description="Vehicles (each with its own link, or in one cell: --cell).",
         json_schema_extra=cli(RUN),
     )  # fmt: skip
+    cell: Literal["separate", "shared"] = Field(
+        "separate",
+        description="separate: a link per vehicle, each at the trace's rate; shared: one cell whose "
+        "trace the vehicles share (per-vehicle queues served round-robin), up and down.",
+        json_schema_extra=cli(LINK),
+    )
     workers: int = Field(
         1, ge=1, le=4096, description="The cloud's compute slots.", json_schema_extra=cli(RUN)
     )
@@ -97,12 +103,21 @@ class SimSettings(BaseSettings):
         0.0, ge=0, le=1, description="Random uplink loss rate.", json_schema_extra=cli(LINK)
     )
     queue_bytes: int = Field(
-        64 << 20, ge=1, le=1 << 40, description="Drop-tail queue limit of each link direction, bytes.",
+        64 << 20, ge=1, le=1 << 40, description="Drop-tail queue limit of each link direction (per vehicle in a cell), bytes.",
         json_schema_extra=cli(LINK),
     )  # fmt: skip
     down_mbps: float = Field(
-        50.0, gt=0, le=1e6, description="Downlink rate.", json_schema_extra=cli(LINK)
-    )
+        50.0, gt=0, le=1e6, description="Downlink rate, Mbit/s (without --down-trace).",
+        json_schema_extra=cli(LINK),
+    )  # fmt: skip
+    down_trace: Path | None = Field(
+        None, description="Downlink trace (csv, mahimahi, gnettrack) instead of --down-mbps.",
+        json_schema_extra=cli(LINK),
+    )  # fmt: skip
+    down_budget: float = Field(
+        1.0, gt=0, le=1000, description="Fraction of the downlink trace available.",
+        json_schema_extra=cli(LINK),
+    )  # fmt: skip
     down_delay_ms: float = Field(
         5.0, ge=0, le=3_600_000, description="Downlink base delay.", json_schema_extra=cli(LINK)
     )

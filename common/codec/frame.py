@@ -282,6 +282,21 @@ class EncodedFrame:
 
 
 @dataclass(frozen=True)
+class EncodedTensors:
+    """A frame's payload: its tensors clipped, quantized and compressed, with their table
+    (:meth:`FrameEncoder.encode_tensors`); :meth:`FrameEncoder.seal` frames it."""
+
+    split: int
+    precision: str
+    entries: tuple[dict[str, Any], ...]  # the header's tensor table
+    chunks: tuple[bytes, ...]  # the payload, chunk by chunk
+    payload_bytes: int
+    float32_bytes: int
+    raw_bytes: int
+    timings: EncodeTimings  # prepare, clip, quantize and compress of the tensors' encode
+
+
+@dataclass(frozen=True)
 class DecodedFrame:
     """A verified, decoded frame. The model's view of it (``SplitFeatures``) is made in the
     perception layer: :func:`common.perception.pipeline.split_features`."""
@@ -355,31 +370,29 @@ class FrameEncoder:
         meta: Mapping[str, Any],
         precision: str | None = None,
     ) -> EncodedFrame:
+        """One frame: :meth:`encode_tensors` then :meth:`seal`."""
         t_start = time.perf_counter()
+        precision = precision or features.precision
+        if precision not in PRECISIONS:
+            raise FrameEncodeError(f"unknown precision {precision!r}")
+        _check_frame_fields(vehicle_id, seq, capture_time, send_time)
+        tensors = self.encode_tensors(features, precision=precision)
+        return self._seal(tensors, vehicle_id, seq, capture_time, send_time, meta, t_start)
+
+    def encode_tensors(
+        self, features: FeaturesLike, *, precision: str | None = None
+    ) -> EncodedTensors:
+        """Clip, quantize and compress the features: the payload of a frame, not yet framed."""
         cfg = self.config
         limits = cfg.limits
         precision = precision or features.precision
         if precision not in PRECISIONS:
             raise FrameEncodeError(f"unknown precision {precision!r}")
-        if not (0 <= vehicle_id < 1 << 32):
-            raise FrameEncodeError(f"vehicle_id {vehicle_id} is not a uint32")
-        if not (0 <= seq < 1 << 64):
-            raise FrameEncodeError(f"seq {seq} is not a uint64")
         if not (0 <= features.split <= limits.max_split):
             raise FrameEncodeError(f"split {features.split} outside 0..{limits.max_split}")
-        if not (math.isfinite(capture_time) and math.isfinite(send_time)):
-            raise FrameEncodeError("capture_time and send_time must be finite")
         if not 1 <= len(features.tensors) <= limits.max_tensors:
             raise FrameEncodeError(
                 f"{len(features.tensors)} tensors; a frame holds 1..{limits.max_tensors}"
-            )
-        try:
-            meta_bin = msgpack.packb(dict(meta), use_bin_type=True)
-        except (TypeError, ValueError) as exc:
-            raise FrameEncodeError(f"meta is not msgpack-serialisable: {exc}") from None
-        if len(meta_bin) > limits.max_meta_bytes:
-            raise FrameEncodeError(
-                f"meta is {len(meta_bin)} bytes packed; the limit is {limits.max_meta_bytes}"
             )
         wire_dtype = WIRE_DTYPES[precision]
         entries: list[dict[str, Any]] = []
@@ -442,7 +455,6 @@ class FrameEncoder:
             float32_bytes += x.size * 4
             raw_bytes += q.data.nbytes
             tensor_raw_lengths.append(q.data.nbytes)
-        t4 = time.perf_counter()
         if float32_bytes > limits.max_raw_bytes or offset > limits.max_payload_bytes:
             raise FrameEncodeError(
                 f"frame of {float32_bytes} decoded (float32) / {offset} payload bytes exceeds "
@@ -455,19 +467,72 @@ class FrameEncoder:
                 f"chunks of {largest_chunk} raw bytes exceed the limit of "
                 f"{limits.max_chunk_raw_bytes} (a quarter of max_raw_bytes): lower chunk_bytes"
             )
+        return EncodedTensors(
+            split=int(features.split),
+            precision=precision,
+            entries=tuple(entries),
+            chunks=tuple(chunks_all),
+            payload_bytes=offset,
+            float32_bytes=float32_bytes,
+            raw_bytes=raw_bytes,
+            timings=EncodeTimings(
+                prepare_s=t_prep, clip_s=t_clip, quantize_s=t_quant, compress_s=t_comp
+            ),
+        )
+
+    def seal(
+        self,
+        tensors: EncodedTensors,
+        *,
+        vehicle_id: int,
+        seq: int,
+        capture_time: float,
+        send_time: float,
+        meta: Mapping[str, Any],
+    ) -> EncodedFrame:
+        """Frame ``tensors`` (from :meth:`encode_tensors` of this encoder's configuration): the
+        header of this vehicle, seq and times, and the tag (HMAC or CRC) over the whole frame. One
+        set of tensors can be sealed into many frames, each a complete frame of its own."""
+        t_start = time.perf_counter()
+        _check_frame_fields(vehicle_id, seq, capture_time, send_time)
+        return self._seal(tensors, vehicle_id, seq, capture_time, send_time, meta, t_start)
+
+    def _seal(
+        self,
+        tensors: EncodedTensors,
+        vehicle_id: int,
+        seq: int,
+        capture_time: float,
+        send_time: float,
+        meta: Mapping[str, Any],
+        t_start: float,
+    ) -> EncodedFrame:
+        t4 = time.perf_counter()
+        cfg = self.config
+        limits = cfg.limits
+        try:
+            meta_bin = msgpack.packb(dict(meta), use_bin_type=True)
+        except (TypeError, ValueError) as exc:
+            raise FrameEncodeError(f"meta is not msgpack-serialisable: {exc}") from None
+        if len(meta_bin) > limits.max_meta_bytes:
+            raise FrameEncodeError(
+                f"meta is {len(meta_bin)} bytes packed; the limit is {limits.max_meta_bytes}"
+            )
+        comp = cfg.compression
+        offset = tensors.payload_bytes
         header_map = {
             "vehicle": vehicle_id,
             "seq": seq,
             "capture_t": float(capture_time),
             "send_t": float(send_time),
-            "split": int(features.split),
-            "precision": precision,
+            "split": tensors.split,
+            "precision": tensors.precision,
             "codec": comp.codec,
             "level": comp.level,
             "filter": comp.filter,
             "chunk": comp.chunk_bytes,
             "clip_pct": [cfg.clip.low, cfg.clip.high] if cfg.clip is not None else None,
-            "tensors": entries,
+            "tensors": list(tensors.entries),
             "meta": meta_bin,
         }
         header_bin = msgpack.packb(header_map, use_bin_type=True)
@@ -478,7 +543,7 @@ class FrameEncoder:
             )
         kind = KIND_HMAC_SHA256 if self.hmac_key is not None else KIND_CRC32
         prefix = _PREFIX.pack(MAGIC, VERSION, kind, 0, vehicle_id, len(header_bin), offset)
-        parts = [prefix, header_bin, *chunks_all]
+        parts = [prefix, header_bin, *tensors.chunks]
         if self.hmac_key is not None:
             mac = hmac.new(self.hmac_key, digestmod=hashlib.sha256)
             for p in parts:
@@ -493,15 +558,25 @@ class FrameEncoder:
         data = b"".join(parts)
         t5 = time.perf_counter()
         header = parse_header(header_bin, limits, vehicle_id=vehicle_id, payload_len=offset)
+        tt = tensors.timings
         timings = EncodeTimings(
-            prepare_s=t_prep,
-            clip_s=t_clip,
-            quantize_s=t_quant,
-            compress_s=t_comp,
+            prepare_s=tt.prepare_s,
+            clip_s=tt.clip_s,
+            quantize_s=tt.quantize_s,
+            compress_s=tt.compress_s,
             pack_s=t5 - t4,
             total_s=t5 - t_start,
         )
-        return EncodedFrame(data, header, float32_bytes, raw_bytes, timings)
+        return EncodedFrame(data, header, tensors.float32_bytes, tensors.raw_bytes, timings)
+
+
+def _check_frame_fields(vehicle_id: int, seq: int, capture_time: float, send_time: float) -> None:
+    if not (0 <= vehicle_id < 1 << 32):
+        raise FrameEncodeError(f"vehicle_id {vehicle_id} is not a uint32")
+    if not (0 <= seq < 1 << 64):
+        raise FrameEncodeError(f"seq {seq} is not a uint64")
+    if not (math.isfinite(capture_time) and math.isfinite(send_time)):
+        raise FrameEncodeError("capture_time and send_time must be finite")
 
 
 # --------------------------------------------------------------------------------------------------

@@ -32,7 +32,7 @@ objects where the profile states no downlink size, as the paper's does).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any
@@ -42,9 +42,16 @@ import numpy as np
 from common.adaptation.keys import ConfigKey
 from common.adaptation.profile import Component, ConfigProfile, Profile
 from common.codec.compression import CompressionConfig
-from common.codec.frame import CodecConfig, FrameDecoder, FrameEncoder, FrameLimits
+from common.codec.frame import (
+    CodecConfig,
+    EncodedTensors,
+    FrameDecoder,
+    FrameEncoder,
+    FrameLimits,
+)
 from common.compute.base import CloudFailure, CloudResult, LocalResult, OnboardResult
 from common.perception.cpm import StationState, encode_cpm
+from common.perception.cpm.timestamp import TIMESTAMP_ITS_MAX, timestamp_its_from_unix
 from common.perception.detections import Detections
 from common.perception.pipeline import DEFAULT_ORIGIN
 from common.wire.fragments import fragment_count, wire_bytes
@@ -162,6 +169,7 @@ class FrameSizer:
         self.profile = profile
         self.encoder = encoder
         self._elements: dict[ConfigKey, int] = {}
+        self._tensors: dict[tuple[ConfigKey, int], EncodedTensors] = {}
 
     def elements(self, config: ConfigProfile) -> int:
         n = self._elements.get(config.key)
@@ -170,11 +178,15 @@ class FrameSizer:
         return n
 
     def encode(self, config: ConfigProfile, n: int, **frame: Any) -> bytes:
+        """A frame of ``n`` zeros: the tensors are quantized once per (configuration, size) and
+        every frame sealed on its own (its header, seq, times and tag: a complete, signed frame)."""
         assert config.split is not None
-        feats = _Features(
-            config.split, config.precision, {tensor_name(config.precision): np.zeros(n, np.float32)}
-        )
-        return self.encoder.encode(feats, meta=_META, **frame).data
+        tensors = self._tensors.get((config.key, n))
+        if tensors is None:
+            zeros = {tensor_name(config.precision): np.zeros(n, np.float32)}
+            tensors = self.encoder.encode_tensors(_Features(config.split, config.precision, zeros))
+            self._tensors[(config.key, n)] = tensors
+        return self.encoder.seal(tensors, meta=_META, **frame).data
 
     def _calibrate(self, config: ConfigProfile) -> int:
         target = target_frame_bytes(self.profile, config)
@@ -256,12 +268,90 @@ def _station(station_id: int, capture_time: float) -> StationState:
     )
 
 
+#: Two capture times the templates are found from (their reference times differ in many bits).
+_PROBE_TIMES = (1_700_000_000.0, 1_712_345_678.901)
+CPM_TIME_BITS = TIMESTAMP_ITS_MAX.bit_length()
+
+
+class CpmTemplate:
+    """One station's CPM of fixed objects, re-stamped per frame.
+
+    Between two frames of the same objects and station only the management container's
+    ``referenceTime`` differs: a constrained INTEGER, so UPER writes it as a fixed-width field at a
+    fixed bit offset of every segment. The template encodes the CPM at two probe times, finds that
+    field in each segment (where the probes' values sit, with no other bit differing), and writes
+    each frame's TimestampIts there. It checks itself once against a third, fresh encode and falls
+    back to encoding every CPM where the layout is not so (then :meth:`stamp` just encodes).
+    """
+
+    def __init__(self, encode: Callable[[float], list[bytes]]) -> None:
+        self._encode = encode
+        a, b = (encode(t) for t in _PROBE_TIMES)
+        ta, tb = (timestamp_its_from_unix(t) for t in _PROBE_TIMES)
+        self._segments: list[tuple[int, int, int]] | None = []  # (int value, bits, shift)
+        if len(a) != len(b) or any(len(x) != len(y) for x, y in zip(a, b, strict=True)):
+            self._segments = None
+        else:
+            for x, y in zip(a, b, strict=True):
+                shift = _field_shift(x, y, ta, tb)
+                if shift is None:
+                    self._segments = None
+                    break
+                value = int.from_bytes(x, "big") & ~(_MASK << shift)
+                self._segments.append((value, len(x), shift))
+        check = _PROBE_TIMES[0] + 4321.5
+        if self._segments is not None and self.stamp(check) != encode(check):
+            self._segments = None
+
+    def time_offsets(self) -> list[int] | None:
+        """Per segment, the bit offset (from the first bit) of the reference time; None when the
+        template encodes every CPM."""
+        if self._segments is None:
+            return None
+        return [8 * n - shift - CPM_TIME_BITS for _, n, shift in self._segments]
+
+    @property
+    def stamped(self) -> bool:
+        """Whether frames are re-stamped (else each is encoded)."""
+        return self._segments is not None
+
+    def stamp(self, capture_time: float) -> list[bytes]:
+        if self._segments is None:
+            return self._encode(capture_time)
+        ts = timestamp_its_from_unix(capture_time)
+        return [(v | (ts << sh)).to_bytes(n, "big") for v, n, sh in self._segments]
+
+
+_MASK = (1 << CPM_TIME_BITS) - 1
+
+
+def _field_shift(x: bytes, y: bytes, tx: int, ty: int) -> int | None:
+    """The shift of the only field where ``x`` holds ``tx`` and ``y`` holds ``ty`` (and every
+    other bit is equal), or None."""
+    xi, yi = int.from_bytes(x, "big"), int.from_bytes(y, "big")
+    for shift in range(8 * len(x) - CPM_TIME_BITS + 1):
+        if (xi >> shift) & _MASK == tx and (yi >> shift) & _MASK == ty:
+            outside = ~(_MASK << shift)
+            if xi & outside == yi & outside:
+                return shift
+    return None
+
+
+def cpm_time_offset() -> int | None:
+    """The bit offset of the reference time in the emulated engines' CPMs (every segment's: the
+    containers before it are of fixed width), or None where it cannot be found."""
+    sizer = CpmSizer()
+    offsets = CpmTemplate(lambda t: sizer._encode(1, 1, t)).time_offsets()
+    return offsets[0] if offsets else None
+
+
 class CpmSizer:
     """CPMs of a given total size: the object count per size is found once, by bisection."""
 
     def __init__(self, max_bytes: int | None = None) -> None:
         self.max_bytes = max_bytes
         self._counts: dict[int | None, int] = {}
+        self._templates: dict[tuple[int, int], CpmTemplate] = {}
         self._all = _objects(MAX_CPM_OBJECTS)
 
     def _dets(self, n: int) -> Detections:
@@ -271,6 +361,16 @@ class CpmSizer:
         )
 
     def encode(self, n: int, station_id: int, capture_time: float) -> list[bytes]:
+        """The CPM of ``n`` objects of ``station_id`` at ``capture_time``: encoded once per
+        (objects, station) and re-stamped with each frame's reference time (:class:`CpmTemplate`),
+        the bytes :func:`encode_cpm` gives."""
+        template = self._templates.get((n, station_id))
+        if template is None:
+            template = CpmTemplate(lambda t: self._encode(n, station_id, t))
+            self._templates[(n, station_id)] = template
+        return template.stamp(capture_time)
+
+    def _encode(self, n: int, station_id: int, capture_time: float) -> list[bytes]:
         return encode_cpm(
             self._dets(n), _station(station_id, capture_time), max_bytes=self.max_bytes
         )
@@ -288,7 +388,7 @@ class CpmSizer:
         lo, hi = 1, MAX_CPM_OBJECTS  # the answer is in [lo, hi]
         while lo < hi:
             mid = (lo + hi + 1) // 2
-            if sum(map(len, self.encode(mid, 1, 1.7e9))) <= target:
+            if sum(map(len, self._encode(mid, 1, 1.7e9))) <= target:
                 lo = mid
             else:
                 hi = mid - 1
@@ -389,7 +489,12 @@ class EmulatedVehicleEngine:
 class EmulatedCloudEngine:
     """The cloud side: verify and decode the frame with ``decoder`` (built with
     :func:`emulated_limits` and the node's keys), draw the configuration's cloud stage times,
-    answer with a CPM of its downlink size."""
+    answer with a CPM of its downlink size.
+
+    With ``decode_tensors=False`` (the simulation) the frame is verified and its header parsed and
+    checked (:meth:`FrameDecoder.parse`: prefix, HMAC or CRC over the whole frame, header, limits,
+    allowed shapes) but its tensor of zeros is not decompressed and dequantized: no model reads
+    it, and its time is the drawn one."""
 
     name = "emulated"
 
@@ -401,12 +506,14 @@ class EmulatedCloudEngine:
         seed: int,
         cpm_max_bytes: int | None = None,
         default_cv: float = DEFAULT_CV,
+        decode_tensors: bool = True,
     ) -> None:
         self.profile = profile
         self.decoder = decoder
         self.seed = seed
         self.sampler = StageSampler(np.random.default_rng([seed, 1 << 32]), default_cv)
         self.cpms = CpmSizer(cpm_max_bytes)
+        self.decode_tensors = decode_tensors
 
     def warmup(self) -> None:
         """Size the replies of every enabled configuration, and encode one (the ASN.1 compiler
@@ -417,8 +524,9 @@ class EmulatedCloudEngine:
         self.cpms.encode(1, 1, 1.7e9)
 
     def process(self, data: bytes, vehicle_id: int) -> CloudResult:
-        decoded = self.decoder.decode(data)
-        h = decoded.header
+        # Without decode_tensors: prefix, tag (over the whole frame), header and limits.
+        decode = self.decoder.decode
+        h = decode(data).header if self.decode_tensors else self.decoder.parse(data)[0]
         c = _config(self.profile, ConfigKey(h.split, h.precision))
         if c is None or c.mode != "hybrid":
             raise CloudFailure(f"no profile configuration split={h.split},{h.precision}")

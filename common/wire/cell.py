@@ -133,6 +133,11 @@ class SharedCell(Generic[T]):
         return self._members[member].popped_bytes
 
     @property
+    def now(self) -> float:
+        """The latest time the cell was given (its clock never goes back)."""
+        return self._last_now
+
+    @property
     def busy_until(self) -> float:
         """When the serialiser finishes the datagram on the medium (or went idle)."""
         return self._serving[6] if self._serving is not None else self._busy_until
