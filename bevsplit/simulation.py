@@ -134,7 +134,9 @@ class Simulation:
         self._cloud_timer: float | None = None
         self._cpm_counts: dict[tuple[tuple[int, int], ...], tuple[int | None, bool]] = {}
         self._cpm_time_offset = cpm_time_offset()
-        self.vehicles = {vid: self._vehicle(vid, keys[vid]) for vid in self._ids()}
+        self.vehicles: dict[int, _Vehicle] = {}
+        for vid in self._ids():
+            self.vehicles[vid] = self._vehicle(vid, keys[vid])
 
     def _ids(self) -> range:
         return range(1, self.s.vehicles + 1)
@@ -179,7 +181,11 @@ class Simulation:
         )
         folder = s.out if s.vehicles == 1 else s.out / f"vehicle-{vid}"
         folder.mkdir(parents=True, exist_ok=True)
-        engine = EmulatedVehicleEngine(self.profile, vehicle_id=vid, hmac_key=key, seed=s.seed)
+        first = self.vehicles.get(1) if vid > 1 else None  # its frame sizes serve every vehicle
+        engine = EmulatedVehicleEngine(
+            self.profile, vehicle_id=vid, hmac_key=key, seed=s.seed,
+            sizes_from=first.engine if first is not None else None,
+        )  # fmt: skip
         engine.warmup()
         seed = (s.seed * 1000 + vid) * 2
         if self.cells:  # the same seeds, drawn in the cell per member

@@ -171,6 +171,12 @@ class FrameSizer:
         self._elements: dict[ConfigKey, int] = {}
         self._tensors: dict[tuple[ConfigKey, int], EncodedTensors] = {}
 
+    def share(self, other: FrameSizer) -> None:
+        """Use ``other``'s element counts and quantized tensors (neither depends on the vehicle
+        or its key: the frames are sealed per vehicle)."""
+        self._elements = other._elements
+        self._tensors = other._tensors
+
     def elements(self, config: ConfigProfile) -> int:
         n = self._elements.get(config.key)
         if n is None:
@@ -420,6 +426,7 @@ class EmulatedVehicleEngine:
         hmac_key: bytes | None,
         seed: int,
         default_cv: float = DEFAULT_CV,
+        sizes_from: EmulatedVehicleEngine | None = None,
     ) -> None:
         self.profile = profile
         self.vehicle_id = vehicle_id
@@ -427,6 +434,10 @@ class EmulatedVehicleEngine:
         self.sampler = StageSampler(np.random.default_rng([seed, vehicle_id]), default_cv)
         self.encoder = FrameEncoder(_CODEC, hmac_key=hmac_key)
         self.frames = FrameSizer(profile, self.encoder)
+        if sizes_from is not None:  # another vehicle's engine of the same profile: its sizes
+            if sizes_from.profile is not profile:
+                raise ValueError("sizes_from must run the same profile")
+            self.frames.share(sizes_from.frames)
         self.cpms = CpmSizer()
 
     def prepare(self) -> bool:

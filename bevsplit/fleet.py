@@ -1,0 +1,115 @@
+"""``bevsplit fleet``: a fleet study by simulation. Vehicles per cell x cloud workers, each point
+one run of :mod:`bevsplit.simulation` (by default in a shared cell, :mod:`common.wire.cell`).
+
+Per point: the violation rate (frames violated or lost over frames), the mean accuracy of the
+chosen configurations (the profile's accuracy of each frame's configuration), the accuracy within
+the deadline (the same with 0 for a frame violated or lost), the frames, and the simulation's
+speed (simulated seconds per wall second, the whole point: building, running, writing). The study
+writes ``fleet.json`` and the figure ``fleet.png`` (:mod:`common.reports.fleet_plots`).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from bevsplit.fleet_settings import FleetSettings
+from bevsplit.simulation import run_simulation
+from bevsplit.simulation_settings import SimSettings
+from common.adaptation.profile import Profile, load_profile
+
+
+@dataclass(frozen=True)
+class FleetPoint:
+    """One point of the study."""
+
+    vehicles: int
+    workers: int
+    frames: int
+    violation_rate: float | None
+    mean_accuracy: float | None
+    accuracy_within_deadline: float | None
+    simulated_s: float
+    wall_s: float
+
+    @property
+    def speed(self) -> float:
+        """Simulated seconds per wall second."""
+        return self.simulated_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+    def as_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "speed": self.speed}
+
+
+def point_settings(s: FleetSettings, vehicles: int, workers: int) -> SimSettings:
+    """The simulation of one point: the study's settings with these counts, in its own folder."""
+    fields = {k: getattr(s, k) for k in SimSettings.model_fields}
+    fields.update(vehicles=vehicles, workers=workers, out=s.out / f"v{vehicles}-w{workers}")
+    # Validated already (as FleetSettings); constructing skips BEVSPLIT_SIMULATE_* variables.
+    return SimSettings.model_construct(**fields)
+
+
+def _accuracies(folder: Path, profile: Profile) -> tuple[float | None, float | None]:
+    acc = {str(c.key): c.accuracy for c in profile.configs}
+    total = within = 0.0
+    n = 0
+    for path in sorted(folder.glob("**/telemetry.jsonl")):
+        with path.open() as f:
+            for line in f:
+                r = json.loads(line)
+                a = acc.get(r.get("config"), 0.0)
+                total += a
+                within += 0.0 if (r.get("violation") or r.get("lost")) else a
+                n += 1
+    return (total / n, within / n) if n else (None, None)
+
+
+def run_point(s: FleetSettings, vehicles: int, workers: int, profile: Profile) -> FleetPoint:
+    ps = point_settings(s, vehicles, workers)
+    t0 = time.perf_counter()
+    summary = run_simulation(ps)
+    wall = time.perf_counter() - t0
+    mean_acc, within = _accuracies(ps.out, profile)
+    return FleetPoint(
+        vehicles=vehicles,
+        workers=workers,
+        frames=summary["frames"],
+        violation_rate=summary["violation_rate"],
+        mean_accuracy=mean_acc,
+        accuracy_within_deadline=within,
+        simulated_s=s.duration_s,
+        wall_s=wall,
+    )
+
+
+def run_study(
+    s: FleetSettings, progress: Callable[[FleetPoint], None] | None = None
+) -> list[FleetPoint]:
+    """Every point (workers outer, vehicles inner); writes ``fleet.json`` in the study folder."""
+    profile = load_profile(s.profile)
+    s.out.mkdir(parents=True, exist_ok=True)
+    points = []
+    for w in s.worker_counts():
+        for n in s.vehicle_counts():
+            p = run_point(s, n, w, profile)
+            points.append(p)
+            if progress is not None:
+                progress(p)
+    return points
+
+
+def study_json(s: FleetSettings, points: list[FleetPoint]) -> dict[str, Any]:
+    return {
+        "cell": s.cell,
+        "profile": s.profile,
+        "duration_s": s.duration_s,
+        "period_ms": s.period_ms,
+        "lat_max_ms": s.lat_max_ms,
+        "estimator": s.estimator,
+        "seed": s.seed,
+        "points": [p.as_dict() for p in points],
+    }

@@ -1,0 +1,77 @@
+"""``bevsplit fleet``: the fleet study by simulation (:mod:`bevsplit.fleet`)."""
+
+from __future__ import annotations
+
+import json
+
+import typer
+from rich.table import Table
+
+from bevsplit.console import make_console
+from bevsplit.fleet_settings import FleetSettings
+from common.cli.options import node_command
+
+
+def _fail(message: str) -> typer.Exit:
+    typer.echo(f"fleet: {message}", err=True)
+    return typer.Exit(code=2)
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.1f} %"
+
+
+def _num(x: float | None) -> str:
+    return "-" if x is None else f"{x:.3f}"
+
+
+@node_command(FleetSettings, "fleet")
+def fleet(settings: FleetSettings) -> None:
+    """Sweep vehicles per cell x cloud workers by simulation (by default in one shared cell);
+    print per point the violation rate, the mean accuracy and the simulation's speed; write
+    fleet.json and fleet.png (violation rate and accuracy against vehicles, a line per worker
+    count) in --out, and the table as JSON to --json.
+
+    Every option is also an environment variable, named in its help (BEVSPLIT_FLEET_ + the
+    field name); flags win, and an unknown BEVSPLIT_FLEET_* variable is refused."""
+    # Lazy: the simulation imports the CPM and pipeline modules (torch), which --help need not wait for.
+    from bevsplit.fleet import run_study, study_json
+    from common.adaptation.profile import ProfileError
+    from common.reports.fleet_plots import fleet_figure
+
+    s = settings
+    console = make_console()
+
+    def progress(p) -> None:
+        console.print(
+            f"vehicles {p.vehicles:>4}  workers {p.workers:>3}: violations "
+            f"{_pct(p.violation_rate)}, accuracy {_num(p.mean_accuracy)}, "
+            f"{p.speed:.1f}x real time"
+        )
+
+    try:
+        points = run_study(s, progress)
+    except (ProfileError, ValueError, OSError) as exc:
+        raise _fail(str(exc)) from None
+    doc = study_json(s, points)
+    (s.out / "fleet.json").write_text(json.dumps(doc, indent=2) + "\n")
+    title = (
+        f"{s.profile} profile, {s.cell} cell, {1e3 / s.period_ms:g} Hz, lat_max "
+        f"{s.lat_max_ms:g} ms, {s.estimator}, {s.duration_s:g} s simulated"
+    )
+    fleet_figure(doc["points"], s.out / "fleet.png", title)
+    table = Table(title=f"fleet study: {title}")
+    for col in ("vehicles", "workers", "frames", "violation rate", "mean accuracy",
+                "accuracy within deadline", "wall s", "speed (sim s / wall s)"):  # fmt: skip
+        table.add_column(col, justify="right")
+    for p in points:
+        table.add_row(
+            str(p.vehicles), str(p.workers), str(p.frames), _pct(p.violation_rate),
+            _num(p.mean_accuracy), _num(p.accuracy_within_deadline), f"{p.wall_s:.1f}",
+            f"{p.speed:.1f}",
+        )  # fmt: skip
+    console.print(table)
+    if s.json_out is not None:
+        s.json_out.parent.mkdir(parents=True, exist_ok=True)
+        s.json_out.write_text(json.dumps(doc, indent=2) + "\n")
+    console.print(f"wrote {s.out}/fleet.json, {s.out}/fleet.png")

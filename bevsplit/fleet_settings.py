@@ -1,0 +1,78 @@
+"""The settings of ``bevsplit fleet`` (pydantic): the simulation's, a sweep, and its outputs.
+
+Kept apart from :mod:`bevsplit.fleet` so that the command's flags are generated without importing
+the simulation.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, field_validator
+from pydantic_settings import SettingsConfigDict
+
+from bevsplit.simulation_settings import MAX_VEHICLES, SimSettings
+from common.cli.meta import cli
+
+SWEEP = "Sweep"
+
+
+def _counts(text: str, what: str, most: int) -> tuple[int, ...]:
+    try:
+        values = tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise ValueError(f"{what} must be comma-separated integers, got {text[:80]!r}") from None
+    if not values or any(not 1 <= v <= most for v in values):
+        raise ValueError(f"{what} must be one or more integers in 1..{most}, got {text[:80]!r}")
+    return tuple(sorted(set(values)))
+
+
+class FleetSettings(SimSettings):
+    """What ``bevsplit fleet`` takes: every ``simulate`` option (defaults: a shared cell, 10
+    simulated minutes) plus the sweep; flags and ``BEVSPLIT_FLEET_*`` variables are generated."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="BEVSPLIT_FLEET_", extra="forbid", allow_inf_nan=False, frozen=True
+    )
+
+    cell: Literal["separate", "shared"] = Field(
+        "shared", description="shared: the vehicles share one cell; separate: a link each.",
+        json_schema_extra=cli("Links"),
+    )  # fmt: skip
+    duration_s: float = Field(
+        600.0, gt=0, le=7 * 86400.0, description="Simulated seconds of each point.",
+        json_schema_extra=cli("Run", "--duration"),
+    )  # fmt: skip
+    out: Path = Field(
+        Path("runs/fleet"), description="Study folder (a run folder per point, fleet.json, "
+        "fleet.png).", json_schema_extra=cli("Run"),
+    )  # fmt: skip
+    sweep_vehicles: str = Field(
+        "1,5,10,25,50,100", description="Vehicles per cell, comma-separated.",
+        json_schema_extra=cli(SWEEP),
+    )  # fmt: skip
+    sweep_workers: str = Field(
+        "1,4,16", description="Cloud workers, comma-separated.", json_schema_extra=cli(SWEEP)
+    )
+    json_out: Path | None = Field(
+        None, description="Also write the table as JSON here.", json_schema_extra=cli(SWEEP, "--json")
+    )  # fmt: skip
+
+    @field_validator("sweep_vehicles")
+    @classmethod
+    def _vehicles(cls, v: str) -> str:
+        _counts(v, "--sweep-vehicles", MAX_VEHICLES)
+        return v
+
+    @field_validator("sweep_workers")
+    @classmethod
+    def _workers(cls, v: str) -> str:
+        _counts(v, "--sweep-workers", 4096)
+        return v
+
+    def vehicle_counts(self) -> tuple[int, ...]:
+        return _counts(self.sweep_vehicles, "--sweep-vehicles", MAX_VEHICLES)
+
+    def worker_counts(self) -> tuple[int, ...]:
+        return _counts(self.sweep_workers, "--sweep-workers", 4096)
