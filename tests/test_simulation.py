@@ -156,3 +156,87 @@ def test_bad_options_are_one_line_naming_the_option(tmp_path, monkeypatch, args,
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("simulate: ") and needle in lines[0], lines
     assert not (tmp_path / "x").exists()
+
+
+def test_one_vehicle_in_a_shared_cell_runs_exactly_as_on_its_own_link(tmp_path):
+    kw = dict(duration_s=5, seed=2, loss=0.01, up_jitter_ms=2.0, down_loss=0.01)
+    sim(tmp_path, "own", **kw)
+    sim(tmp_path, "cell", cell="shared", **kw)
+    assert rows(tmp_path / "own") == rows(tmp_path / "cell")
+    cell = json.loads((tmp_path / "cell" / "cell.json").read_text())
+    assert "round-robin" in cell["sharing"] and set(cell["up"]) == {"1"}
+    assert not (tmp_path / "own" / "cell.json").exists()
+
+
+def test_vehicles_in_a_shared_cell_each_get_a_share_and_adapt_on_it(tmp_path):
+    trace = write_trace(tmp_path / "t.csv", [(0, 40.0)])
+    kw = dict(trace=trace, duration_s=8, vehicles=4, workers=4, estimator="ewma", seed=1)
+    sim(tmp_path, "own", **kw)
+    sim(tmp_path, "cell", cell="shared", **kw)
+    sim(tmp_path, "again", cell="shared", **kw)
+    for i in range(1, 5):  # deterministic, as ever
+        name = f"vehicle-{i}/telemetry.jsonl"
+        assert (tmp_path / "cell" / name).read_bytes() == (tmp_path / "again" / name).read_bytes()
+
+    def late_samples(name: str, i: int) -> list[float]:
+        r = rows(tmp_path / name / f"vehicle-{i}")
+        return [x["bw_sample_mbps"] for x in r[40:] if x["bw_sample_mbps"] is not None]
+
+    for i in range(1, 5):
+        own, shared = late_samples("own", i), late_samples("cell", i)
+        assert own and shared
+        # Its own 40 Mbit/s link, or about a quarter of the cell (frame trains see the share).
+        assert sum(own) / len(own) > 25.0
+        assert 5.0 < sum(shared) / len(shared) < 20.0, sum(shared) / len(shared)
+        assert {x["bw_true_mbps"] for x in rows(tmp_path / "cell" / f"vehicle-{i}")} == {10.0}
+
+    # Smaller frames on the share than on a link of one's own.
+    def total_bytes(name: str) -> int:
+        return sum(
+            x["bytes"] for i in range(1, 5) for x in rows(tmp_path / name / f"vehicle-{i}")[40:]
+        )
+
+    assert total_bytes("cell") < 0.8 * total_bytes("own")
+    # The cell carried no more than its capacity: 40 Mbit/s over the run and its drain.
+    cell = json.loads((tmp_path / "cell" / "cell.json").read_text())
+    sent = sum(v["delivered_bytes"] for v in cell["up"].values())
+    last = max(
+        x["capture_time"] for i in range(1, 5) for x in rows(tmp_path / "cell" / f"vehicle-{i}")
+    )
+    span = last - rows(tmp_path / "cell" / "vehicle-1")[0]["capture_time"] + 2.0
+    assert 8 * sent <= 40e6 * span
+
+
+def test_the_downlink_trace_delays_the_replies(tmp_path):
+    kw = dict(duration_s=5, mode="static", split=5, precision="fp8", lat_max_ms=1000)
+    fast = write_trace(tmp_path / "fast.csv", [(0, 100.0)])
+    slow = write_trace(tmp_path / "slow.csv", [(0, 0.1)])
+    sim(tmp_path, "fast", down_trace=fast, **kw)
+    sim(tmp_path, "slow", down_trace=slow, **kw)
+    sim(tmp_path, "slow2", down_trace=fast, down_budget=0.001, **kw)  # 0.1 Mbit/s again
+    f, s, s2 = rows(tmp_path / "fast"), rows(tmp_path / "slow"), rows(tmp_path / "slow2")
+    ok = [x for x in s if x["status"] == "ok"]
+    assert ok
+    cpm_bits = 8 * 600  # a 20-object CPM is more than 600 bytes: 48 ms at 0.1 Mbit/s
+    mean = lambda xs: sum(x["e2e_ms"] for x in xs) / len(xs)  # noqa: E731
+    assert mean(ok) > mean(f) + cpm_bits / 0.1e6 * 1e3
+    assert [x["e2e_ms"] for x in s] == [x["e2e_ms"] for x in s2]
+
+
+def test_the_telemetry_counts_each_cpm_as_decoding_it_would(tmp_path):
+    from common.perception.cpm import decode_cpm
+
+    sim(tmp_path, "run", duration_s=3, vehicles=2, workers=2, cell="shared")
+    for i in (1, 2):
+        for x in rows(tmp_path / "run" / f"vehicle-{i}"):
+            if x["status"] == "ok":
+                assert x["cpm_decoded"] is True and x["cpm_objects"] == x["objects"] == 20
+    # And a decode of a stamped CPM gives its own time (the template writes it).
+    from common.compute.emulated import CpmSizer
+
+    sizer = CpmSizer()
+    for t in (1.8e9 + 0.1, 1.8e9 + 777.25):
+        (seg,) = sizer.encode(20, 3, t)
+        cpm = decode_cpm(seg)
+        assert len(cpm.objects) == 20
+        assert abs(cpm.reference_time.timestamp() - t) < 1e-3 + 1e-9
