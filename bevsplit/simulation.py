@@ -132,6 +132,14 @@ class Simulation:
             decode_tensors=False,  # verified and parsed; the zeros' values are read by no model
         )
         self._cloud_timer: float | None = None
+        # The cloud's timer is asked for lazily (get_timer looks at every vehicle): after the
+        # cloud changed ("dirty" since some time), no deadline of it can be sooner than the old
+        # timer or that time plus the shortest of its timeouts, so the timer is asked then.
+        c = self.cloud.config
+        self._cloud_horizon = min(
+            c.reassembly.frame_timeout, c.reassembly.max_frame_age, c.max_wait_s, c.vehicle_idle_s
+        )
+        self._cloud_dirty_since: float | None = None
         self._cpm_counts: dict[tuple[tuple[int, int], ...], tuple[int | None, bool]] = {}
         self._cpm_time_offset = cpm_time_offset()
         self.vehicles: dict[int, _Vehicle] = {}
@@ -265,10 +273,15 @@ class Simulation:
                 self._cell_timers[direction] = None
             self._pop_cell(direction, link_t)
         elif kind == "ctimer":
+            self._refresh_cloud_timer()
             if self._cloud_timer is not None and self._cloud_timer <= now:
                 self._cloud_timer = None
                 self.cloud.handle_timer(now)
                 self._after_cloud()
+                self._refresh_cloud_timer()  # what is left has its deadlines: the timer now
+        elif kind == "crefresh":
+            if self._cloud_dirty_since is not None and self._cloud_dirty_since + what <= now:
+                self._refresh_cloud_timer()
         elif kind == "cdone":
             ticket, result = what
             if isinstance(result, ComputeResult):
@@ -396,10 +409,19 @@ class Simulation:
                 self._at(EPOCH + offer.delivery_s, "down", (v.vid, offer.delivery_s))
         if pushed:
             self._arm_cell("down")
+        if self._cloud_dirty_since is None:
+            self._cloud_dirty_since = now
+            self._at(now + self._cloud_horizon, "crefresh", self._cloud_horizon)
+
+    def _refresh_cloud_timer(self) -> None:
+        """Ask the cloud for its timer if it changed since last asked; (re)schedule it."""
+        if self._cloud_dirty_since is None:
+            return
+        self._cloud_dirty_since = None
         timer = self.cloud.get_timer()
         if timer is not None and timer != self._cloud_timer:
             self._cloud_timer = timer
-            self._at(max(timer, now), "ctimer", None)
+            self._at(max(timer, self.now), "ctimer", None)
 
     def _compute_cloud(self, ev: CloudCompute) -> None:
         try:
