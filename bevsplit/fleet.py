@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -68,7 +69,8 @@ def _accuracies(folder: Path, profile: Profile) -> tuple[float | None, float | N
     return (total / n, within / n) if n else (None, None)
 
 
-def run_point(s: FleetSettings, vehicles: int, workers: int, profile: Profile) -> FleetPoint:
+def run_point(s: FleetSettings, vehicles: int, workers: int) -> FleetPoint:
+    profile = load_profile(s.profile)
     ps = point_settings(s, vehicles, workers)
     t0 = time.perf_counter()
     summary = run_simulation(ps)
@@ -89,17 +91,24 @@ def run_point(s: FleetSettings, vehicles: int, workers: int, profile: Profile) -
 def run_study(
     s: FleetSettings, progress: Callable[[FleetPoint], None] | None = None
 ) -> list[FleetPoint]:
-    """Every point (workers outer, vehicles inner); writes ``fleet.json`` in the study folder."""
-    profile = load_profile(s.profile)
+    """Every point (workers outer, vehicles inner), ``s.jobs`` at a time in their own processes
+    (each point is deterministic on its own: the same results whatever the jobs)."""
+    load_profile(s.profile)  # a bad profile fails here, once
     s.out.mkdir(parents=True, exist_ok=True)
-    points = []
-    for w in s.worker_counts():
-        for n in s.vehicle_counts():
-            p = run_point(s, n, w, profile)
-            points.append(p)
+    grid = [(n, w) for w in s.worker_counts() for n in s.vehicle_counts()]
+    if s.jobs == 1:
+        points = []
+        for n, w in grid:
+            points.append(run_point(s, n, w))
             if progress is not None:
-                progress(p)
-    return points
+                progress(points[-1])
+        return points
+    with ProcessPoolExecutor(max_workers=s.jobs) as pool:
+        futures = [pool.submit(run_point, s, n, w) for n, w in grid]
+        for f in as_completed(futures):
+            if progress is not None:
+                progress(f.result())
+        return [f.result() for f in futures]
 
 
 def study_json(s: FleetSettings, points: list[FleetPoint]) -> dict[str, Any]:

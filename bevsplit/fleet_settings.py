@@ -44,6 +44,11 @@ class FleetSettings(SimSettings):
         600.0, gt=0, le=7 * 86400.0, description="Simulated seconds of each point.",
         json_schema_extra=cli("Run", "--duration"),
     )  # fmt: skip
+    queue_bytes: int = Field(
+        1_000_000, ge=1, le=1 << 40,
+        description="Drop-tail queue limit of each vehicle in the cell (the link shaper's default).",
+        json_schema_extra=cli("Links"),
+    )  # fmt: skip
     out: Path = Field(
         Path("runs/fleet"), description="Study folder (a run folder per point, fleet.json, "
         "fleet.png).", json_schema_extra=cli("Run"),
@@ -55,6 +60,10 @@ class FleetSettings(SimSettings):
     sweep_workers: str = Field(
         "1,4,16", description="Cloud workers, comma-separated.", json_schema_extra=cli(SWEEP)
     )
+    jobs: int = Field(
+        1, ge=1, le=64, description="Points simulated at a time, each in its own process.",
+        json_schema_extra=cli(SWEEP),
+    )  # fmt: skip
     json_out: Path | None = Field(
         None, description="Also write the table as JSON here.", json_schema_extra=cli(SWEEP, "--json")
     )  # fmt: skip

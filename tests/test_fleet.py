@@ -25,7 +25,7 @@ from common.compute.emulated import (
 
 def test_the_fleet_study_at_tiny_size_writes_its_table_json_and_figure(tmp_path):
     out, js = tmp_path / "study", tmp_path / "table.json"
-    args = ["fleet", "--duration", "1.5", "--sweep-vehicles", "1,3", "--sweep-workers", "1,2",
+    args = ["fleet", "--duration", "1.5", "--sweep-vehicles", "1,3", "--sweep-workers", "1,2", "--jobs", "2",
             "--out", str(out), "--json", str(js)]  # fmt: skip
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output

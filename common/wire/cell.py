@@ -34,6 +34,7 @@ import numpy as np
 from common.wire.link_model import BITS_PER_BYTE, DropReason, LinkCounters, RateSchedule
 
 T = TypeVar("T")
+_BLOCK = 256  # uniforms drawn at a time per member
 
 
 @dataclass(frozen=True)
@@ -87,7 +88,9 @@ class CellDelivery(Generic[T]):
 class _Member:
     """One vehicle's queue in the cell."""
 
-    __slots__ = ("backlog_bytes", "counters", "last_delivery", "popped_bytes", "rng", "waiting")
+    __slots__ = (
+        "backlog_bytes", "counters", "draws", "last_delivery", "popped_bytes", "rng", "waiting"
+    )  # fmt: skip
 
     def __init__(self, seed: int) -> None:
         self.rng = np.random.default_rng(seed)
@@ -97,6 +100,14 @@ class _Member:
         self.last_delivery = 0.0
         self.counters = LinkCounters()
         self.popped_bytes = 0
+        self.draws: list[float] = []  # the generator's next uniforms, drawn in blocks, reversed
+
+    def uniform(self) -> float:
+        """The generator's next uniform in [0, 1): the same stream as one ``random()`` a call
+        (numpy draws a block of doubles exactly as it draws them one by one)."""
+        if not self.draws:
+            self.draws = self.rng.random(_BLOCK).tolist()[::-1]
+        return self.draws.pop()
 
 
 class SharedCell(Generic[T]):
@@ -160,8 +171,8 @@ class SharedCell(Generic[T]):
         if limit is not None and m.backlog_bytes + size_bytes > limit:
             return self._dropped(m, member, now, size_bytes, DropReason.QUEUE)
         # Both draws every time, as the link model: the stream does not depend on the outcome.
-        lost = bool(m.rng.random() < self.config.loss)
-        jitter = float(m.rng.random()) * self.config.jitter_s
+        lost = m.uniform() < self.config.loss
+        jitter = m.uniform() * self.config.jitter_s
         if not m.waiting and (self._serving is None or self._serving[0] != member):
             self._ring.append(member)
         m.waiting.append((item, size_bytes, lost, jitter))
