@@ -107,3 +107,20 @@ def test_the_simulated_cloud_still_verifies_each_frame():
     forged = other.encode(seq=9, split=3, precision="fp8", capture_time=1.8e9, send_time=1.8e9)
     with pytest.raises(FrameDecodeError):
         cloud.process(forged.frame, 4)
+
+
+def test_the_fleet_command_is_generated_from_its_settings():
+    import typer
+    import typer.main
+
+    from bevsplit.fleet_settings import FleetSettings
+
+    cmd = typer.main.get_command(app).commands["fleet"]
+    params = {p.name: p for p in cmd.params}
+    ctx = typer.Context(cmd)
+    for field, info in FleetSettings.model_fields.items():
+        assert field in params, f"no flag for {field}"
+        _, text = params[field].get_help_record(ctx)
+        assert f"BEVSPLIT_FLEET_{field.upper()}" in text.replace("\n", "")
+        assert info.description
+    assert FleetSettings().cell == "shared" and FleetSettings().duration_s == 600.0
