@@ -4,7 +4,8 @@ one run of :mod:`bevsplit.simulation` (by default in a shared cell, :mod:`common
 Per point: the violation rate (frames violated or lost over frames), the mean accuracy of the
 chosen configurations (the profile's accuracy of each frame's configuration), the accuracy within
 the deadline (the same with 0 for a frame violated or lost), the frames, and the simulation's
-speed (simulated seconds per wall second, the whole point: building, running, writing). The study
+speed (simulated seconds per wall second, the whole point: building, running, writing; and per CPU
+second of its process, which the machine's other load does not change). The study
 writes ``fleet.json`` and the figure ``fleet.png`` (:mod:`common.reports.fleet_plots`).
 """
 
@@ -36,14 +37,20 @@ class FleetPoint:
     accuracy_within_deadline: float | None
     simulated_s: float
     wall_s: float
+    cpu_s: float  # the point's process time (the machine's other load left out)
 
     @property
     def speed(self) -> float:
         """Simulated seconds per wall second."""
         return self.simulated_s / self.wall_s if self.wall_s > 0 else float("inf")
 
+    @property
+    def cpu_speed(self) -> float:
+        """Simulated seconds per second of the process's CPU time."""
+        return self.simulated_s / self.cpu_s if self.cpu_s > 0 else float("inf")
+
     def as_dict(self) -> dict[str, Any]:
-        return {**asdict(self), "speed": self.speed}
+        return {**asdict(self), "speed": self.speed, "cpu_speed": self.cpu_speed}
 
 
 def point_settings(s: FleetSettings, vehicles: int, workers: int) -> SimSettings:
@@ -72,9 +79,9 @@ def _accuracies(folder: Path, profile: Profile) -> tuple[float | None, float | N
 def run_point(s: FleetSettings, vehicles: int, workers: int) -> FleetPoint:
     profile = load_profile(s.profile)
     ps = point_settings(s, vehicles, workers)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     summary = run_simulation(ps)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     mean_acc, within = _accuracies(ps.out, profile)
     return FleetPoint(
         vehicles=vehicles,
@@ -85,6 +92,7 @@ def run_point(s: FleetSettings, vehicles: int, workers: int) -> FleetPoint:
         accuracy_within_deadline=within,
         simulated_s=s.duration_s,
         wall_s=wall,
+        cpu_s=cpu,
     )
 
 

@@ -46,7 +46,7 @@ def fleet(settings: FleetSettings) -> None:
         console.print(
             f"vehicles {p.vehicles:>4}  workers {p.workers:>3}: violations "
             f"{_pct(p.violation_rate)}, accuracy {_num(p.mean_accuracy)}, "
-            f"{p.speed:.1f}x real time"
+            f"{p.speed:.1f}x real time ({p.cpu_speed:.1f}x per CPU second)"
         )
 
     try:
@@ -62,13 +62,14 @@ def fleet(settings: FleetSettings) -> None:
     fleet_figure(doc["points"], s.out / "fleet.png", title)
     table = Table(title=f"fleet study: {title}")
     for col in ("vehicles", "workers", "frames", "violation rate", "mean accuracy",
-                "accuracy within deadline", "wall s", "speed (sim s / wall s)"):  # fmt: skip
+                "accuracy within deadline", "wall s", "speed (sim s / wall s)", "CPU s",
+                "sim s / CPU s"):  # fmt: skip
         table.add_column(col, justify="right")
     for p in points:
         table.add_row(
             str(p.vehicles), str(p.workers), str(p.frames), _pct(p.violation_rate),
             _num(p.mean_accuracy), _num(p.accuracy_within_deadline), f"{p.wall_s:.1f}",
-            f"{p.speed:.1f}",
+            f"{p.speed:.1f}", f"{p.cpu_s:.1f}", f"{p.cpu_speed:.1f}",
         )  # fmt: skip
     console.print(table)
     if s.json_out is not None:

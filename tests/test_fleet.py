@@ -41,6 +41,7 @@ def test_the_fleet_study_at_tiny_size_writes_its_table_json_and_figure(tmp_path)
         assert 0.4 < p["mean_accuracy"] <= 0.52  # the paper profile's accuracies
         assert p["accuracy_within_deadline"] <= p["mean_accuracy"]
         assert p["speed"] == pytest.approx(p["simulated_s"] / p["wall_s"])
+        assert p["cpu_speed"] == pytest.approx(p["simulated_s"] / p["cpu_s"]) and p["cpu_s"] > 0
         assert (out / f"v{p['vehicles']}-w{p['workers']}" / "cell.json").is_file()
     assert (out / "fleet.png").read_bytes()[:4] == b"\x89PNG"
 
