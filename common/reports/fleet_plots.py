@@ -32,8 +32,11 @@ def fleet_figure(points: Sequence[Mapping[str, Any]], path: Path, title: str = "
             xs, [p["accuracy_within_deadline"] for p in mine], marker="x", linestyle="--",
             color=line.get_color(), label=f"{label}, within deadline",
         )  # fmt: skip
+    ticks = sorted({p["vehicles"] for p in points})
     for ax in (ax_v, ax_a):
         ax.set_xscale("log")
+        ax.set_xticks(ticks, [str(t) for t in ticks])
+        ax.minorticks_off()
         ax.set_xlabel("vehicles per cell")
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=7)
