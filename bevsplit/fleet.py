@@ -61,6 +61,19 @@ def point_settings(s: FleetSettings, vehicles: int, workers: int) -> SimSettings
     return SimSettings.model_construct(**fields)
 
 
+def frame_accuracy(record: dict[str, Any], profile: Profile) -> float:
+    """The profile's accuracy of a frame's configuration; a fallback frame (``onboard`` with no
+    precision) runs the profile's first onboard row, as the emulated engine does."""
+    for c in profile.configs:
+        if str(c.key) == record.get("config"):
+            return c.accuracy
+    if record.get("fallback"):
+        row = next((c for c in profile.configs if c.mode == "onboard"), None)
+        if row is not None:
+            return row.accuracy
+    return 0.0
+
+
 def _accuracies(folder: Path, profile: Profile) -> tuple[float | None, float | None]:
     acc = {str(c.key): c.accuracy for c in profile.configs}
     total = within = 0.0
@@ -69,7 +82,9 @@ def _accuracies(folder: Path, profile: Profile) -> tuple[float | None, float | N
         with path.open() as f:
             for line in f:
                 r = json.loads(line)
-                a = acc.get(r.get("config"), 0.0)
+                a = acc.get(r.get("config"))
+                if a is None:
+                    a = frame_accuracy(r, profile)
                 total += a
                 within += 0.0 if (r.get("violation") or r.get("lost")) else a
                 n += 1

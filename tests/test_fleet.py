@@ -125,3 +125,15 @@ def test_the_fleet_command_is_generated_from_its_settings():
         assert f"BEVSPLIT_FLEET_{field.upper()}" in text.replace("\n", "")
         assert info.description
     assert FleetSettings().cell == "shared" and FleetSettings().duration_s == 600.0
+
+
+def test_a_fallback_frame_counts_the_accuracy_of_the_onboard_row_it_runs():
+    from bevsplit.fleet import frame_accuracy
+
+    profile = load_profile("paper")
+    first_onboard = next(c for c in profile.configs if c.mode == "onboard")
+    assert (
+        frame_accuracy({"config": "onboard", "fallback": True}, profile) == first_onboard.accuracy
+    )
+    assert frame_accuracy({"config": "split=1,fp32", "fallback": False}, profile) == 0.52
+    assert frame_accuracy({"config": "split=9,fp32", "fallback": False}, profile) == 0.0
