@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 from common.net.status import request_status
-from common.net.transport import BUILD_SCRIPT, has_zmq_draft, open_endpoint
+from common.net.transport import BUILD_SCRIPT, free_port, has_zmq_draft, open_endpoint
 from link import shaper as shaper_module
 from link.settings import LinkSettings
 from link.shaper import Shaper
@@ -30,12 +30,6 @@ pytestmark = pytest.mark.live
 ROOT = Path(__file__).resolve().parents[1]
 UP_MBPS, DOWN_MBPS = 8.0, 4.0
 UP_DELAY_MS, DOWN_DELAY_MS = 20.0, 10.0
-
-
-def free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def udp_socket(port: int = 0) -> socket.socket:
@@ -313,7 +307,6 @@ def test_shaper_over_zmq_udp_both_ways(tmp_path):
                 break
             except TimeoutError:
                 assert proc.poll() is None and time.monotonic() < deadline, "shaper did not start"
-        time.sleep(0.2)  # RADIO sockets attach asynchronously
         sent = [bytes([i]) * 1000 for i in range(20)]
         for d in sent:
             assert vehicle.send(d)

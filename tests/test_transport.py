@@ -8,16 +8,20 @@ import time
 
 import pytest
 
+from common.net import transport
 from common.net.status import StatusResponder, request_status
 from common.net.transport import (
     BUILD_SCRIPT,
+    FREE_PORT_RANGE,
     MAX_DATAGRAM_BYTES,
+    PROBE_MAGIC,
     CpmPublisher,
     CpmSubscriber,
     DatagramTooLarge,
     DraftUnavailable,
     TransportError,
     UdpEndpoint,
+    free_port,
     has_zmq_draft,
     open_endpoint,
     parse_url,
@@ -29,9 +33,7 @@ pytestmark = pytest.mark.live
 
 
 def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_port(socket.SOCK_DGRAM)
 
 
 @pytest.fixture
@@ -150,8 +152,7 @@ def test_zmq_udp_round_trip_both_ways():
     pa, pb = free_udp_port(), free_udp_port()
     a = open_endpoint(local=f"zmq+udp://127.0.0.1:{pa}", peer=f"zmq+udp://127.0.0.1:{pb}")
     b = open_endpoint(local=f"zmq+udp://127.0.0.1:{pb}", peer=f"zmq+udp://127.0.0.1:{pa}")
-    try:
-        time.sleep(0.1)  # let the RADIO's UDP engine attach
+    try:  # no wait: the DISHes are bound when opened, the RADIOs queue until their socket opens
         big = bytes(range(256)) * 31 + b"\x01" * (MAX_DATAGRAM_BYTES - 256 * 31)
         assert a.send(b"hello") and a.send(big)
         got = [b.recv(timeout=2.0), b.recv(timeout=2.0)]
@@ -168,6 +169,131 @@ def test_zmq_udp_round_trip_both_ways():
     finally:
         a.close()
         b.close()
+
+
+def test_free_port_is_outside_the_ephemeral_range_and_bindable():
+    for kind in (socket.SOCK_DGRAM, socket.SOCK_STREAM):
+        port = free_port(kind)
+        assert FREE_PORT_RANGE[0] <= port <= FREE_PORT_RANGE[1]
+        with socket.socket(socket.AF_INET, kind) as s:
+            s.bind(("127.0.0.1", port))
+
+
+@needs_draft
+def test_zmq_udp_refuses_a_port_another_socket_holds():
+    """libzmq would bind in its I/O thread, fail out of sight and leave a DISH that never receives;
+    the endpoint says so when it opens instead."""
+    squatter = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    squatter.bind(("127.0.0.1", 0))
+    port = squatter.getsockname()[1]
+    try:
+        with pytest.raises(TransportError, match=f"cannot bind zmq\\+udp endpoint .*:{port}"):
+            open_endpoint(local=f"zmq+udp://127.0.0.1:{port}")
+    finally:
+        squatter.close()
+
+
+@needs_draft
+def test_zmq_udp_second_dish_on_one_port_is_refused():
+    """With SO_REUSEADDR (set by libzmq) a second DISH could share the port and take datagrams."""
+    url = f"zmq+udp://127.0.0.1:{free_udp_port()}"
+    first = open_endpoint(local=url)
+    try:
+        with pytest.raises(TransportError, match="cannot bind"):
+            open_endpoint(local=url)
+        tx = open_endpoint(peer=url)
+        try:
+            assert tx.send(b"still-mine")
+            got = first.recv(timeout=2.0)
+            assert got is not None and got[0] == b"still-mine"
+        finally:
+            tx.close()
+    finally:
+        first.close()
+
+
+@needs_draft
+def test_zmq_udp_dish_that_gets_no_probe_raises(monkeypatch):
+    """The port taken between the check and libzmq's bind: the probes reach the other socket, and
+    the endpoint raises rather than open a DISH that receives nothing."""
+    squatter = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    squatter.bind(("127.0.0.1", 0))
+    squatter.settimeout(1.0)
+    port = squatter.getsockname()[1]
+    monkeypatch.setattr(transport, "_check_port_free", lambda addr, url: None)
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(TransportError, match=r"received none of its own probes within 0\.3 s"):
+            transport.ZmqUdpEndpoint(local=parse_url(f"zmq+udp://127.0.0.1:{port}"),
+                                     ready_timeout_s=0.3)  # fmt: skip
+        assert time.monotonic() - t0 < 2.0
+        data, _ = squatter.recvfrom(65536)
+        assert data.startswith(b"\x01b" + PROBE_MAGIC)
+    finally:
+        squatter.close()
+
+
+@needs_draft
+def test_zmq_udp_datagrams_during_opening_are_kept_in_order_and_probes_never_surface():
+    """A peer already sending when a DISH opens (a restarted cloud, say): what arrives while the
+    DISH waits for its probe is returned first, in order, and no probe reaches the node."""
+    port = free_udp_port()
+    stop = threading.Event()
+    sent = []
+
+    def keep_sending():
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+            i = 0
+            while not stop.is_set():
+                tx.sendto(b"\x01b" + f"early-{i:05d}".encode(), ("127.0.0.1", port))
+                sent.append(i)
+                i += 1
+                time.sleep(0.001)
+
+    sender = threading.Thread(target=keep_sending)
+    sender.start()
+    ep = None
+    try:
+        time.sleep(0.05)
+        ep = open_endpoint(local=f"zmq+udp://127.0.0.1:{port}")
+        time.sleep(0.05)
+        stop.set()
+        sender.join()
+        got = []
+        while wait_readable([ep], 0.5) == [0]:
+            item = ep.recv(0)
+            if item is None:
+                break
+            got.append(item[0])
+        assert got, "nothing arrived after the DISH opened"
+        assert all(g.startswith(b"early-") for g in got)  # no probe among them
+        seqs = [int(g[6:]) for g in got]
+        assert seqs == sorted(set(seqs))  # kept in order, none twice
+        assert ep.counters.received == len(got)
+    finally:
+        stop.set()
+        sender.join()
+        if ep is not None:
+            ep.close()
+
+
+@needs_draft
+def test_zmq_udp_radio_sending_at_once_loses_nothing():
+    """A RADIO that sends right after it connects, before libzmq's I/O thread opened its socket."""
+    url = f"zmq+udp://127.0.0.1:{free_udp_port()}"
+    rx = open_endpoint(local=url)
+    try:
+        for round_ in range(5):
+            tx = open_endpoint(peer=url)
+            try:
+                sent = [f"{round_}-{i}".encode() for i in range(50)]
+                assert all(tx.send(d) for d in sent)
+                got = [rx.recv(timeout=2.0) for _ in sent]
+                assert [g[0] for g in got if g] == sent
+            finally:
+                tx.close()
+    finally:
+        rx.close()
 
 
 # -- status REQ/REP and CPM PUB/SUB ------------------------------------------------------------------

@@ -10,6 +10,16 @@ One wire format whatever the backend: a datagram is opaque bytes, at most
   pyzmq against it. The DISH binds the local address, the RADIO connects to the peer; there are no
   source addresses, so a reply needs a configured peer.
 
+libzmq binds a DISH's UDP socket later, in its I/O thread, and if that bind fails (another socket
+took the port since it was chosen) the DISH stays open and silently receives nothing; with
+``SO_REUSEADDR``, which libzmq sets, a second DISH may even share the port and take its datagrams.
+So a :class:`ZmqUdpEndpoint` checks that no socket holds its port before the bind, and returns only
+once its DISH has received a probe datagram sent to its own address (:data:`READY_TIMEOUT_S`;
+else :class:`TransportError`): a node's endpoint is attached when it is opened, and no early
+datagram is lost to a DISH not yet bound. Datagrams from peers that arrive during that wait are
+kept (at most :data:`PENDING_MAX`) and returned first. A RADIO needs no such wait: its pipe is
+attached when it connects, and what it sends before the I/O thread opens its socket waits there.
+
 ZeroMQ's UDP engine packs the group name and its length byte into one UDP datagram of at most 8192
 bytes and silently truncates anything longer. With the one-byte group used here that leaves 8190
 bytes, which is the limit both backends enforce, so a datagram that fits one fits the other.
@@ -20,9 +30,14 @@ Endpoints never block unless asked to wait: ``recv(timeout)`` returns ``None`` w
 
 from __future__ import annotations
 
+import contextlib
 import errno
+import os
+import random
 import select
 import socket
+import time
+from collections import deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
@@ -36,6 +51,13 @@ from common.wire.reply import MAX_CPM_BYTES
 ZMQ_GROUP = "b"  # one byte: see the module docstring
 BUILD_SCRIPT = "scripts/build-zmq-draft.sh"
 SCHEMES = ("udp", "zmq+udp")
+#: How long a zmq+udp endpoint waits for its DISH to receive its own probe when it opens.
+READY_TIMEOUT_S = 5.0
+PROBE_INTERVAL_S = 0.01  # a probe is sent again this often until one arrives
+PROBE_MAGIC = b"bevsplit-dish-probe:"
+#: Datagrams from peers kept while a DISH waits for its probe (more are counted and dropped).
+PENDING_MAX = 1024
+_ABANDONED_CONTEXTS: list[zmq.Context] = []  # see ZmqUdpEndpoint.__init__
 
 Address = tuple[str, int]
 
@@ -268,10 +290,15 @@ class ZmqUdpEndpoint:
         local: EndpointUrl | None = None,
         peer: EndpointUrl | None = None,
         context: zmq.Context | None = None,
+        ready_timeout_s: float = READY_TIMEOUT_S,
+        sndbuf_bytes: int = 4 << 20,
     ) -> None:
         require_zmq_draft()
         if local is None and peer is None:
             raise TransportError("a zmq+udp endpoint needs a local address, a peer, or both")
+        local_addr = _resolve(local) if local is not None else None
+        if local_addr is not None:
+            _check_port_free(local_addr, local)  # type: ignore[arg-type]
         self._own_ctx = context is None
         self._ctx = context if context is not None else zmq.Context()
         self._dish: zmq.Socket | None = None
@@ -288,11 +315,26 @@ class ZmqUdpEndpoint:
                 self._radio = self._ctx.socket(zmq.RADIO)
                 self._radio.setsockopt(zmq.LINGER, 0)
                 self._radio.setsockopt(zmq.SNDHWM, 10_000)
+                self._radio.setsockopt(zmq.SNDBUF, sndbuf_bytes)
                 self._radio.connect(f"udp://{peer.host}:{peer.port}")
         except zmq.ZMQError as exc:
             self.close()
             raise TransportError(f"cannot open zmq+udp endpoint ({local}, {peer}): {exc}") from exc
         self.counters = EndpointCounters()
+        self._pending: deque[bytes] = deque()
+        self._probe: bytes | None = None
+        if self._dish is not None:
+            try:
+                self._await_dish(local_addr, ready_timeout_s)  # type: ignore[arg-type]
+            except BaseException:
+                # After a DISH's failed bind, libzmq's zmq_ctx_term never returns (libzmq 4.3):
+                # the sockets are closed and the context is kept (a collected context would
+                # terminate itself) until the process exits.
+                if self._own_ctx:
+                    _ABANDONED_CONTEXTS.append(self._ctx)
+                    self._own_ctx = False
+                self.close()
+                raise
 
     @property
     def local_url(self) -> str | None:
@@ -320,21 +362,78 @@ class ZmqUdpEndpoint:
         self.counters.sent_bytes += n
         return True
 
+    def _await_dish(self, addr: Address, timeout: float) -> None:
+        """Send probes to the DISH's own address until one arrives (see the module docstring)."""
+        assert self._dish is not None
+        host, port = addr
+        wildcard = {"0.0.0.0": "127.0.0.1", "::": "::1"}
+        target = (wildcard.get(host, host), port)
+        self._probe = PROBE_MAGIC + os.urandom(8).hex().encode()
+        group = ZMQ_GROUP.encode()
+        wire = bytes([len(group)]) + group + self._probe
+        family = socket.AF_INET6 if ":" in target[0] else socket.AF_INET
+        deadline = time.monotonic() + timeout
+        with socket.socket(family, socket.SOCK_DGRAM) as tx:
+            while True:
+                with contextlib.suppress(OSError):  # a kernel refusal: the next probe may pass
+                    tx.sendto(wire, target)
+                if self._dish.poll(max(1, round(PROBE_INTERVAL_S * 1000))):
+                    while True:
+                        try:
+                            data = self._dish.recv(flags=zmq.NOBLOCK)
+                        except zmq.Again:
+                            break
+                        if data == self._probe:
+                            return
+                        self._keep_pending(data)
+                if time.monotonic() >= deadline:
+                    raise TransportError(
+                        f"zmq+udp endpoint {self._local} received none of its own probes within "
+                        f"{timeout:g} s: another socket holds udp port {port}, or it is not "
+                        "reachable here"
+                    )
+
+    def _keep_pending(self, data: bytes) -> None:
+        if len(self._pending) < PENDING_MAX:
+            self._pending.append(data)
+        else:
+            self.counters.errors["pending_overflow"] = (
+                self.counters.errors.get("pending_overflow", 0) + 1
+            )
+
+    @property
+    def has_pending(self) -> bool:
+        """Datagrams kept while the DISH waited for its probe, not yet returned by ``recv``."""
+        return bool(self._pending)
+
     def recv(self, timeout: float | None = 0.0) -> tuple[bytes, None] | None:
-        if self._dish is None:
-            return None
-        if (timeout is None or timeout > 0) and not self._dish.poll(
-            None if timeout is None else max(1, int(timeout * 1000))
-        ):
-            return None
-        try:
-            frame = self._dish.recv(flags=zmq.NOBLOCK, copy=False)
-        except zmq.Again:
-            return None
-        data = frame.bytes
+        if self._pending:
+            data = self._pending.popleft()
+        else:
+            data = self._recv_dish(timeout)
+            if data is None:
+                return None
         self.counters.received += 1
         self.counters.received_bytes += len(data)
         return data, None
+
+    def _recv_dish(self, timeout: float | None) -> bytes | None:
+        if self._dish is None:
+            return None
+        deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
+        while True:
+            try:
+                data = self._dish.recv(flags=zmq.NOBLOCK)
+            except zmq.Again:
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    return None
+                if not self._dish.poll(None if left is None else max(1, round(left * 1000))):
+                    return None
+                continue
+            if data == self._probe:  # a late duplicate of the probe sent at opening
+                continue
+            return data
 
     def poll_handle(self) -> Any:
         return self._dish
@@ -347,6 +446,44 @@ class ZmqUdpEndpoint:
         if self._own_ctx:
             self._ctx.term()
             self._own_ctx = False
+
+
+def _check_port_free(addr: Address, url: EndpointUrl) -> None:
+    """Raise unless a socket without ``SO_REUSEADDR`` can bind ``addr`` now: no socket holds it
+    (libzmq's own bind, with ``SO_REUSEADDR``, would share the port with another DISH, or fail out
+    of sight)."""
+    family = socket.AF_INET6 if ":" in addr[0] else socket.AF_INET
+    with socket.socket(family, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind(addr)
+        except OSError as exc:
+            raise TransportError(
+                f"cannot bind zmq+udp endpoint {url}: {exc.strerror or exc}"
+            ) from exc
+
+
+#: Ports :func:`free_port` picks from: below Linux's default ephemeral range (32768-60999), so no
+#: socket bound to port 0 anywhere on the machine takes one between the pick and the bind.
+FREE_PORT_RANGE = (20000, 32767)
+_port_rng = random.SystemRandom()  # not seeded: parallel processes must pick different ports
+
+
+def free_port(kind: int = socket.SOCK_DGRAM, host: str = "127.0.0.1") -> int:
+    """A port that a socket of ``kind`` can bind on ``host`` now, for a node started later.
+
+    Ports come from :data:`FREE_PORT_RANGE`, outside the kernel's ephemeral range: a port the kernel
+    hands out for port 0 may be handed to another process's socket before the node binds it, and
+    a zmq+udp DISH would then fail its bind (see the module docstring)."""
+    low, high = FREE_PORT_RANGE
+    for _ in range(200):
+        port = _port_rng.randint(low, high)
+        with socket.socket(socket.AF_INET, kind) as s:
+            try:
+                s.bind((host, port))
+            except OSError:
+                continue
+        return port
+    raise TransportError(f"no free port in {low}-{high} on {host}")
 
 
 def open_endpoint(local: str | None = None, peer: str | None = None) -> DatagramEndpoint:
@@ -368,14 +505,16 @@ def wait_readable(handles: Sequence[Any], timeout: float | None) -> list[int]:
     is readable, at most ``timeout`` seconds (None: for ever). Returns the indices that are."""
     poller = zmq.Poller()
     resolved: list[Any] = []
+    pending = [i for i, h in enumerate(handles) if getattr(h, "has_pending", False)]
     for h in handles:
         r = h.poll_handle() if hasattr(h, "poll_handle") else h
         resolved.append(r)
         if r is not None:
             poller.register(r, zmq.POLLIN)
-    ms = None if timeout is None else max(0, round(timeout * 1000))
+    ms = 0 if pending else None if timeout is None else max(0, round(timeout * 1000))
     events = dict(poller.poll(ms))
-    return [i for i, r in enumerate(resolved) if r is not None and events.get(r, 0) & zmq.POLLIN]
+    ready = {i for i, r in enumerate(resolved) if r is not None and events.get(r, 0) & zmq.POLLIN}
+    return sorted(ready.union(pending))
 
 
 # -- CPM publish/subscribe (ZeroMQ PUB/SUB over TCP or IPC) ----------------------------------------
