@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from common.compute.base import ENGINES
+from common.net.transport import free_port as free_port_outside_ephemeral
 from common.wire.auth import generate_keys, write_key_file
 
 #: Scale of the Porto trace in the demo: mean 25.8 x 4 = 103 Mbit/s, std 48 Mbit/s.
@@ -72,10 +73,13 @@ class DemoSettings:
     engine: str = "torch"
 
 
+#: The data plane between the nodes: ZeroMQ's UDP transport (plain udp:// where the draft API is
+#: missing: the nodes fall back and say so).
+DATA_PLANE = "zmq+udp"
+
+
 def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_port_outside_ephemeral(socket.SOCK_DGRAM)  # see common.net.transport.free_port
 
 
 def free_tcp_port() -> int:
@@ -163,13 +167,15 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
     """Run the three nodes; returns the vehicle's summary with the link's and cloud's attached."""
     trace = prepare_trace(s)
     keys = prepare_keys(s)
-    p_cloud, p_link = free_port(), free_port()
+    p_cloud, p_link, p_vehicle, p_reply = (free_port() for _ in range(4))
+    dp = DATA_PLANE
     st_cloud, st_link, pub = free_tcp_port(), free_tcp_port(), free_tcp_port()
     py = ["-m"]
     with ExitStack() as stack:
         cloud = Node(
             "cloud",
-            [*py, "cloud", "serve", "--listen", f"udp://127.0.0.1:{p_cloud}",
+            [*py, "cloud", "serve", "--listen", f"{dp}://127.0.0.1:{p_cloud}",
+             "--reply-to", f"{dp}://127.0.0.1:{p_reply}",
              "--status", f"tcp://127.0.0.1:{st_cloud}", "--pub", f"tcp://127.0.0.1:{pub}",
              "--model", s.model, "--threads", "1", "--summary", str(s.out / "cloud.json"),
              "--hmac-keys", str(keys), "--engine", s.engine,
@@ -177,8 +183,10 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
             s.out / "cloud.log",
         )  # fmt: skip
         stack.callback(cloud.stop)
-        link_args = [*py, "link", "run", "--vehicle-listen", f"udp://127.0.0.1:{p_link}",
-                     "--cloud", f"udp://127.0.0.1:{p_cloud}", "--status", f"tcp://127.0.0.1:{st_link}",
+        link_args = [*py, "link", "run", "--vehicle-listen", f"{dp}://127.0.0.1:{p_link}",
+                     "--vehicle-peer", f"{dp}://127.0.0.1:{p_vehicle}",
+                     "--cloud", f"{dp}://127.0.0.1:{p_cloud}",
+                     "--cloud-listen", f"{dp}://127.0.0.1:{p_reply}", "--status", f"tcp://127.0.0.1:{st_link}",
                      "--up-trace", str(trace), "--up-budget", str(s.budget),
                      "--up-delay-ms", str(s.up_delay_ms), "--up-loss", str(s.loss),
                      "--up-queue-bytes", str(64 << 20),
@@ -191,7 +199,8 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
         stack.callback(link.stop)
         status = _wait_status(f"tcp://127.0.0.1:{st_link}", link, timeout_s=30)
         trace_t0 = time.time() - float(status.get("uptime_s", 0.0))
-        vehicle_args = [*py, "vehicle", "run", "--cloud", f"udp://127.0.0.1:{p_link}",
+        vehicle_args = [*py, "vehicle", "run", "--cloud", f"{dp}://127.0.0.1:{p_link}",
+                        "--listen", f"{dp}://127.0.0.1:{p_vehicle}",
                         "--duration", str(s.duration_s), "--period-ms", str(s.period_ms),
                         "--lat-max-ms", str(s.lat_max_ms), "--model", s.model,
                         "--estimator", s.estimator, "--threads", "1", "--seed", str(s.seed),

@@ -20,6 +20,8 @@ from common.wire.reply import MAX_CPM_BYTES
 
 # Help panels of ``bevsplit cloud serve``.
 EP = "Endpoints"
+#: Where replies go by default over zmq+udp:// (the link's default --cloud-listen).
+ZMQ_DEFAULT_REPLY_TO = "zmq+udp://127.0.0.1:6001"
 MODEL = "Model"
 LIM = "Limits"
 RUN = "Run"
@@ -50,14 +52,15 @@ class CloudSettings(BaseSettings):
 
     # Endpoints.
     listen: str = Field(
-        "udp://0.0.0.0:6000",
-        description="Data plane: where frames arrive.",
+        "zmq+udp://0.0.0.0:6000",
+        description="Data plane: where frames arrive (zmq+udp:// or udp://).",
         json_schema_extra=cli(EP),
     )
     reply_to: str | None = Field(
         None,
-        description="Where replies go (udp://: by default the address each frame came from, the "
-        "link shaper's NAT port; zmq+udp://: required).",
+        description="Where replies go (zmq+udp://: zmq+udp://127.0.0.1:6001, the link shaper's "
+        "--cloud-listen, by default; udp://: by default the address each frame came from, the "
+        "link shaper's NAT port).",
         json_schema_extra=cli(EP),
     )
     pub: str | None = Field(
@@ -192,9 +195,7 @@ class CloudSettings(BaseSettings):
     @model_validator(mode="after")
     def _check(self) -> CloudSettings:
         if self.listen.startswith("zmq+udp:") and self.reply_to is None:
-            raise ValueError(
-                "a zmq+udp:// --listen needs --reply-to (ZeroMQ carries no source address)"
-            )
+            self.reply_to = ZMQ_DEFAULT_REPLY_TO  # ZeroMQ carries no source address to reply to
         if self.max_frame_mb > self.vehicle_buffer_mb:
             raise ValueError("--max-frame-mb must not exceed --vehicle-buffer-mb")
         return self

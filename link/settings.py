@@ -36,6 +36,11 @@ MIN_REPORT_INTERVAL_S = 0.1  # each report is a line: a shorter interval floods 
 #: udp:// opens one socket toward the cloud per vehicle: within the ephemeral port range.
 MAX_PEERS = 16_384
 
+#: The downlink and the cloud-facing address by default over zmq+udp:// (the vehicle's default
+#: --listen and the cloud's default --reply-to).
+ZMQ_DEFAULT_VEHICLE_PEER = "zmq+udp://127.0.0.1:5001"
+ZMQ_DEFAULT_CLOUD_LISTEN = "zmq+udp://0.0.0.0:6001"
+
 
 class LinkSettings(BaseSettings):
     # allow_inf_nan=False: every float setting must be finite (an infinite delay holds every
@@ -46,23 +51,25 @@ class LinkSettings(BaseSettings):
 
     # Endpoints (URL scheme picks the transport: udp:// or zmq+udp://).
     vehicle_listen: str = Field(
-        "udp://0.0.0.0:5000", description="Where vehicles send to.", json_schema_extra=cli(EP)
+        "zmq+udp://0.0.0.0:5000",
+        description="Where vehicles send to (zmq+udp:// or udp://).",
+        json_schema_extra=cli(EP),
     )
     vehicle_peer: str | None = Field(
         None,
-        description="Downlink destination (udp://: by default the address each vehicle sent "
-        "from; zmq+udp://: required).",
+        description="Downlink destination (zmq+udp://: zmq+udp://127.0.0.1:5001, the vehicle's "
+        "--listen, by default; udp://: by default the address each vehicle sent from).",
         json_schema_extra=cli(EP),
     )
     cloud: str = Field(
-        "udp://127.0.0.1:6000",
+        "zmq+udp://127.0.0.1:6000",
         description="The cloud node's uplink address.",
         json_schema_extra=cli(EP),
     )
     cloud_listen: str | None = Field(
         None,
-        description="Local address the cloud replies to (udp://: by default one ephemeral port "
-        "per vehicle; zmq+udp://: required).",
+        description="Local address the cloud replies to (zmq+udp://: zmq+udp://0.0.0.0:6001, "
+        "the cloud's --reply-to, by default; udp://: by default one ephemeral port per vehicle).",
         json_schema_extra=cli(EP),
     )
     status: str | None = Field(
@@ -230,13 +237,12 @@ class LinkSettings(BaseSettings):
         for d in ("up", "down"):
             if getattr(self, f"{d}_trace") is not None and getattr(self, f"{d}_mbps") is not None:
                 raise ValueError(f"give --{d}-trace or --{d}-mbps, not both")
-        # ZeroMQ RADIO/DISH carries no source address, so replies need a configured address.
+        # ZeroMQ RADIO/DISH carries no source address, so replies need a configured address:
+        # by default the vehicle's and the cloud's defaults.
         if self.vehicle_listen.startswith("zmq+udp:") and self.vehicle_peer is None:
-            raise ValueError(
-                "a zmq+udp:// --vehicle-listen needs --vehicle-peer (downlink address)"
-            )
+            self.vehicle_peer = ZMQ_DEFAULT_VEHICLE_PEER
         if self.cloud.startswith("zmq+udp:") and self.cloud_listen is None:
-            raise ValueError("a zmq+udp:// --cloud needs --cloud-listen (where the cloud replies)")
+            self.cloud_listen = ZMQ_DEFAULT_CLOUD_LISTEN
         return self
 
     def schedule(self, direction: Literal["up", "down"]) -> tuple[RateSchedule, str]:

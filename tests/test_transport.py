@@ -141,10 +141,30 @@ needs_draft = pytest.mark.skipif(
 )
 
 
-@pytest.mark.skipif(has_zmq_draft(), reason="this pyzmq has the draft API")
-def test_zmq_udp_without_draft_names_the_build_script():
+def test_zmq_udp_without_draft_falls_back_to_udp_and_says_so_once(monkeypatch, capsys):
+    """No draft API: ZmqUdpEndpoint names the build script; open_endpoint (what the nodes use)
+    opens plain UDP on the same addresses and says so in one line, once per process."""
+    monkeypatch.setattr(transport, "has_zmq_draft", lambda: False)
+    monkeypatch.setattr(transport, "_fallback_said", False)
     with pytest.raises(DraftUnavailable, match=r"build-zmq-draft\.sh"):
-        open_endpoint(local="zmq+udp://127.0.0.1:5000")
+        transport.ZmqUdpEndpoint(local=parse_url("zmq+udp://127.0.0.1:5000"))
+    pa, pb = free_udp_port(), free_udp_port()
+    a = open_endpoint(local=f"zmq+udp://127.0.0.1:{pa}", peer=f"zmq+udp://127.0.0.1:{pb}")
+    b = open_endpoint(local=f"zmq+udp://127.0.0.1:{pb}", peer=f"zmq+udp://127.0.0.1:{pa}")
+    try:
+        assert isinstance(a, UdpEndpoint) and a.local_url == f"udp://127.0.0.1:{pa}"
+        assert a.send(b"ping")
+        got = b.recv(timeout=2.0)
+        assert got is not None and got[0] == b"ping"
+        assert b.send(b"pong")  # to its configured peer, as over zmq+udp
+        back = a.recv(timeout=2.0)
+        assert back is not None and back[0] == b"pong"
+    finally:
+        a.close()
+        b.close()
+    err = capsys.readouterr().err
+    assert err.count("falling back") + err.count("using plain udp://") == 1
+    assert err.strip().count("\n") == 0
 
 
 @needs_draft

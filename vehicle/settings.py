@@ -35,6 +35,8 @@ MAX_BUDGET = 1000.0  # as the link's: a larger factor is not the trace any more
 
 # Help panels of ``bevsplit vehicle run``.
 EP = "Endpoints"
+#: Where replies come by default over zmq+udp:// (the link's default --vehicle-peer).
+ZMQ_DEFAULT_LISTEN = "zmq+udp://0.0.0.0:5001"
 LOOP = "Perception loop"
 MODEL = "Model and frames"
 OUT = "Output and ground truth"
@@ -49,14 +51,14 @@ class VehicleSettings(BaseSettings):
 
     # Endpoints.
     cloud: str = Field(
-        "udp://127.0.0.1:5000",
-        description="Where frames go: the link shaper (or the cloud).",
+        "zmq+udp://127.0.0.1:5000",
+        description="Where frames go: the link shaper (or the cloud); zmq+udp:// or udp://.",
         json_schema_extra=cli(EP),
     )
     listen: str | None = Field(
         None,
-        description="Local address for replies (udp://: an ephemeral port by default; "
-        "zmq+udp://: required).",
+        description="Local address for replies (zmq+udp://: zmq+udp://0.0.0.0:5001 by default; "
+        "udp://: an ephemeral port by default).",
         json_schema_extra=cli(EP),
     )
     status: str | None = Field(
@@ -277,9 +279,7 @@ class VehicleSettings(BaseSettings):
         if self.estimator == "oracle" and self.trace is None:
             raise ValueError("the oracle estimator needs --trace (the true bandwidth)")
         if self.cloud.startswith("zmq+udp:") and self.listen is None:
-            raise ValueError(
-                "a zmq+udp:// --cloud needs --listen (ZeroMQ carries no source address)"
-            )
+            self.listen = ZMQ_DEFAULT_LISTEN  # ZeroMQ carries no source address to reply to
         if self.hmac_key is not None:
             try:
                 key = bytes.fromhex(self.hmac_key)

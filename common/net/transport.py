@@ -3,12 +3,15 @@
 One wire format whatever the backend: a datagram is opaque bytes, at most
 :data:`MAX_DATAGRAM_BYTES`.
 
-* ``udp://HOST:PORT`` (the default): plain UDP sockets. An endpoint binds a local address (or an
+* ``udp://HOST:PORT``: plain UDP sockets. An endpoint binds a local address (or an
   ephemeral port) and sends to a default peer or to the address a datagram came from.
-* ``zmq+udp://HOST:PORT``: ZeroMQ RADIO/DISH over ZeroMQ's own UDP transport. It needs a libzmq
-  built with the draft API (``zmq.has('draft')``); ``scripts/build-zmq-draft.sh`` builds one and
-  pyzmq against it. The DISH binds the local address, the RADIO connects to the peer; there are no
-  source addresses, so a reply needs a configured peer.
+* ``zmq+udp://HOST:PORT`` (every node's default): ZeroMQ RADIO/DISH over ZeroMQ's own UDP
+  transport. It needs a libzmq built with the draft API (``zmq.has('draft')``);
+  ``scripts/build-zmq-draft.sh`` (run by ``scripts/setup.sh``) builds one and pyzmq against it.
+  The DISH binds the local address, the RADIO connects to the peer; there are no source
+  addresses, so a reply needs a configured peer. Where the draft API is missing,
+  :func:`open_endpoint` falls back to plain UDP on the same addresses and says so once
+  (:data:`FALLBACK_NOTICE`); :class:`ZmqUdpEndpoint` itself raises :class:`DraftUnavailable`.
 
 libzmq binds a DISH's UDP socket later, in its I/O thread, and if that bind fails (another socket
 took the port since it was chosen) the DISH stays open and silently receives nothing; with
@@ -36,6 +39,7 @@ import os
 import random
 import select
 import socket
+import sys
 import time
 from collections import deque
 from collections.abc import Iterable, Sequence
@@ -57,7 +61,16 @@ PROBE_INTERVAL_S = 0.01  # a probe is sent again this often until one arrives
 PROBE_MAGIC = b"bevsplit-dish-probe:"
 #: Datagrams from peers kept while a DISH waits for its probe (more are counted and dropped).
 PENDING_MAX = 1024
-_ABANDONED_CONTEXTS: list[zmq.Context] = []  # see ZmqUdpEndpoint.__init__
+#: How long a peer's name may take to resolve when an endpoint opens (compose services start at
+#: about the same time, and every zmq+udp node sends to another by name), and the retry interval.
+RESOLVE_WAIT_S = 60.0
+RESOLVE_RETRY_S = 0.5
+_ABANDONED_CONTEXTS: list[zmq.Context] = []
+FALLBACK_NOTICE = (
+    "transport: zmq+udp:// needs pyzmq with ZeroMQ's draft API (zmq.has('draft') is False here; "
+    f"bash {BUILD_SCRIPT} builds it): using plain udp:// on the same addresses"
+)
+_fallback_said = False  # see ZmqUdpEndpoint.__init__
 
 Address = tuple[str, int]
 
@@ -174,11 +187,18 @@ def _check_payload(data: bytes) -> int:
     return n
 
 
-def _resolve(url: EndpointUrl) -> Address:
-    try:
-        infos = socket.getaddrinfo(url.host, url.port, type=socket.SOCK_DGRAM)
-    except socket.gaierror as exc:
-        raise TransportError(f"cannot resolve {url}: {exc}") from exc
+def _resolve(url: EndpointUrl, wait_s: float = 0.0) -> Address:
+    """``url``'s address; a name that does not resolve is tried again for ``wait_s`` seconds
+    (docker compose registers a service's name only once its container runs)."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            infos = socket.getaddrinfo(url.host, url.port, type=socket.SOCK_DGRAM)
+            break
+        except socket.gaierror as exc:
+            if time.monotonic() >= deadline:
+                raise TransportError(f"cannot resolve {url}: {exc}") from exc
+            time.sleep(RESOLVE_RETRY_S)
     infos.sort(key=lambda i: i[0] != socket.AF_INET)  # prefer IPv4 where a name has both
     host, port = infos[0][4][:2]
     return (host, port)
@@ -196,7 +216,7 @@ class UdpEndpoint:
         rcvbuf_bytes: int = 4 << 20,
     ) -> None:
         # Names (docker compose service names) are resolved once here, not on every send.
-        self._peer = _resolve(peer) if peer is not None else None
+        self._peer = _resolve(peer, RESOLVE_WAIT_S) if peer is not None else None
         local_addr = _resolve(local) if local is not None else None
         ref = local_addr or self._peer
         family = socket.AF_INET6 if ref is not None and ":" in ref[0] else socket.AF_INET
@@ -316,7 +336,9 @@ class ZmqUdpEndpoint:
                 self._radio.setsockopt(zmq.LINGER, 0)
                 self._radio.setsockopt(zmq.SNDHWM, 10_000)
                 self._radio.setsockopt(zmq.SNDBUF, sndbuf_bytes)
-                self._radio.connect(f"udp://{peer.host}:{peer.port}")
+                host, port = _resolve(peer, RESOLVE_WAIT_S)  # libzmq resolves once, at once
+                host = f"[{host}]" if ":" in host else host
+                self._radio.connect(f"udp://{host}:{port}")
         except zmq.ZMQError as exc:
             self.close()
             raise TransportError(f"cannot open zmq+udp endpoint ({local}, {peer}): {exc}") from exc
@@ -496,8 +518,20 @@ def open_endpoint(local: str | None = None, peer: str | None = None) -> Datagram
         raise TransportError(f"local {local!r} and peer {peer!r} use different transports")
     scheme = schemes.pop() if schemes else "udp"
     if scheme == "zmq+udp":
-        return ZmqUdpEndpoint(lu, pu)
+        if has_zmq_draft():
+            return ZmqUdpEndpoint(lu, pu)
+        _say_fallback()
+        lu = EndpointUrl("udp", lu.host, lu.port) if lu is not None else None
+        pu = EndpointUrl("udp", pu.host, pu.port) if pu is not None else None
     return UdpEndpoint(lu, pu)
+
+
+def _say_fallback() -> None:
+    """One line, once per process: zmq+udp:// asked for, plain UDP used (no draft ZeroMQ)."""
+    global _fallback_said
+    if not _fallback_said:
+        _fallback_said = True
+        print(FALLBACK_NOTICE, file=sys.stderr, flush=True)
 
 
 def wait_readable(handles: Sequence[Any], timeout: float | None) -> list[int]:
