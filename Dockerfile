@@ -1,5 +1,8 @@
 # bevsplit: one image for the three nodes (cloud, link, vehicle); docker-compose.yml runs them.
-FROM python:3.11-slim-bookworm
+# BASE_IMAGE: any Debian/Ubuntu image with python3.11 (and its venv module) as `python`; the
+# default is the official Python image. scripts/compose-e2e.sh passes one made by debootstrap.
+ARG BASE_IMAGE=python:3.11-slim-bookworm
+FROM ${BASE_IMAGE}
 
 # Build tools for the draft-API libzmq (ZeroMQ's udp:// transport, RADIO/DISH) and pyzmq against it.
 RUN apt-get update \

@@ -5,24 +5,32 @@
 # authenticate every datagram with it; without the file the cloud stops at start and says so.
 # Every node is configured by its BEVSPLIT_<NODE>_* environment variables (pydantic settings; the
 # names are the CLI flags'). tests/test_compose.py runs these services' commands as local processes
-# with the service names mapped to 127.0.0.1, so this file cannot drift from the code.
+# with the service names mapped to 127.0.0.1, so this file cannot drift from the code;
+# scripts/compose-e2e.sh runs it on a real engine (podman). The data plane is ZeroMQ's UDP
+# transport (zmq+udp://; each node replies to a configured address, since ZeroMQ carries no source
+# address). stop_grace_period: `docker compose stop` sends SIGTERM and waits this long before
+# SIGKILL, so every node writes its exit summary. GPU: docker-compose.gpu.yml (see the README).
 
 x-node: &node
   build: .
   image: bevsplit:latest
+  stop_grace_period: 60s
 
 services:
   cloud:
     <<: *node
     command: ["bevsplit", "cloud", "serve"]
     environment:
-      BEVSPLIT_CLOUD_LISTEN: udp://0.0.0.0:47001
+      BEVSPLIT_CLOUD_LISTEN: zmq+udp://0.0.0.0:47001
+      BEVSPLIT_CLOUD_REPLY_TO: zmq+udp://link:47003
       BEVSPLIT_CLOUD_STATUS: tcp://0.0.0.0:47101
       BEVSPLIT_CLOUD_PUB: tcp://0.0.0.0:47201
       BEVSPLIT_CLOUD_MODEL: nano
       BEVSPLIT_CLOUD_THREADS: "1"
       BEVSPLIT_CLOUD_HMAC_KEYS: /keys/keys.json
+      BEVSPLIT_CLOUD_SUMMARY: /runs/cloud.json
     volumes:
+      - ./runs:/runs
       - ./keys:/keys:ro
 
   link:
@@ -30,8 +38,10 @@ services:
     command: ["bevsplit", "link", "run"]
     depends_on: [cloud]
     environment:
-      BEVSPLIT_LINK_VEHICLE_LISTEN: udp://0.0.0.0:47000
-      BEVSPLIT_LINK_CLOUD: udp://cloud:47001
+      BEVSPLIT_LINK_VEHICLE_LISTEN: zmq+udp://0.0.0.0:47000
+      BEVSPLIT_LINK_VEHICLE_PEER: zmq+udp://vehicle:47002
+      BEVSPLIT_LINK_CLOUD: zmq+udp://cloud:47001
+      BEVSPLIT_LINK_CLOUD_LISTEN: zmq+udp://0.0.0.0:47003
       BEVSPLIT_LINK_STATUS: tcp://0.0.0.0:47100
       BEVSPLIT_LINK_UP_TRACE: /opt/bevsplit/traces/porto-x4.csv
       BEVSPLIT_LINK_UP_BUDGET: "1.0"
@@ -39,13 +49,17 @@ services:
       BEVSPLIT_LINK_UP_QUEUE_BYTES: "67108864"
       BEVSPLIT_LINK_DOWN_MBPS: "50"
       BEVSPLIT_LINK_DOWN_DELAY_MS: "5"
+      BEVSPLIT_LINK_SUMMARY: /runs/link.json
+    volumes:
+      - ./runs:/runs
 
   vehicle:
     <<: *node
     command: ["bevsplit", "vehicle", "run"]
     depends_on: [cloud, link]
     environment:
-      BEVSPLIT_VEHICLE_CLOUD: udp://link:47000
+      BEVSPLIT_VEHICLE_CLOUD: zmq+udp://link:47000
+      BEVSPLIT_VEHICLE_LISTEN: zmq+udp://0.0.0.0:47002
       BEVSPLIT_VEHICLE_STATUS: tcp://0.0.0.0:47102
       BEVSPLIT_VEHICLE_MODEL: nano
       BEVSPLIT_VEHICLE_THREADS: "1"

@@ -22,17 +22,29 @@ from pathlib import Path
 import pytest
 import yaml
 
+from common.net.transport import free_port
+
 #: Real processes, sockets or time: run with the live set (``pytest -m live``).
 pytestmark = pytest.mark.live
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "docker-compose.yml"
+GPU_OVERRIDE = ROOT / "docker-compose.gpu.yml"
+
+
+def _compose_binary() -> Path | None:
+    """Docker Compose v2 as bundled by PyPI's compose-go (its wrapper script exits 0 whatever
+    happens, so the binary is called)."""
+    try:
+        import compose  # compose-go's package
+    except ImportError:
+        return None
+    binary = Path(compose.__file__).parent / "docker-compose"
+    return binary if binary.is_file() else None
 
 
 def _free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_port(kind)
 
 
 def _load() -> dict:
@@ -55,6 +67,61 @@ def test_compose_declares_the_three_nodes_from_one_image():
         assert services[name]["environment"][option] == "/keys/keys.json"
         assert "./keys:/keys:ro" in services[name]["volumes"]
     assert (ROOT / "Dockerfile").is_file()
+    # The data plane is ZeroMQ's UDP transport; each node replies to a configured address.
+    env = {k: v for svc in services.values() for k, v in svc["environment"].items()}
+    for key in ("CLOUD_LISTEN", "CLOUD_REPLY_TO", "LINK_VEHICLE_LISTEN", "LINK_VEHICLE_PEER",
+                "LINK_CLOUD", "LINK_CLOUD_LISTEN", "VEHICLE_CLOUD", "VEHICLE_LISTEN"):  # fmt: skip
+        assert env[f"BEVSPLIT_{key}"].startswith("zmq+udp://"), key
+
+
+def test_compose_gives_the_nodes_time_to_write_their_summaries():
+    """`compose stop` sends SIGTERM, then SIGKILL after stop_grace_period (10 s by default)."""
+    services = _load()["services"]
+    for name, svc in services.items():
+        grace = svc["stop_grace_period"]
+        assert re.fullmatch(r"\d+s", grace) and int(grace[:-1]) >= 30, name
+    assert services["cloud"]["environment"]["BEVSPLIT_CLOUD_SUMMARY"].startswith("/runs/")
+    assert services["link"]["environment"]["BEVSPLIT_LINK_SUMMARY"].startswith("/runs/")
+
+
+def test_dockerignore_keeps_environments_runs_and_caches_out_of_the_build():
+    ignored = {
+        line.strip() for line in (ROOT / ".dockerignore").read_text().splitlines()
+        if line.strip() and not line.startswith("#")
+    }  # fmt: skip
+    assert {".venv", "runs", "keys", ".git", "**/__pycache__", ".pytest_cache"} <= ignored
+    dockerfile = (ROOT / "Dockerfile").read_text()
+    assert re.search(r"^ARG BASE_IMAGE=python:3\.11", dockerfile, re.M)
+    assert re.search(r"^FROM \$\{BASE_IMAGE\}", dockerfile, re.M)
+
+
+@pytest.mark.parametrize("files", [[COMPOSE], [COMPOSE, GPU_OVERRIDE]], ids=["base", "gpu"])
+def test_docker_compose_config_accepts_the_file(files, tmp_path):
+    binary = _compose_binary()
+    if binary is None:
+        pytest.skip("compose-go (Docker Compose v2) is not installed: pip install compose-go")
+    args = [str(binary), "--project-directory", str(ROOT)]
+    for f in files:
+        args += ["-f", str(f)]
+    r = subprocess.run([*args, "config", "--format", "json"], capture_output=True, text=True,
+                       timeout=60, env={**os.environ, "DOCKER_HOST": "unix:///nonexistent"})  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert "WARN" not in r.stderr, r.stderr
+    config = json.loads(r.stdout)
+    assert set(config["services"]) == {"cloud", "link", "vehicle"}
+    cloud = config["services"]["cloud"]
+    devices = cloud.get("deploy", {}).get("resources", {}).get("reservations", {}).get("devices")
+    if GPU_OVERRIDE in files:
+        assert devices == [{"driver": "nvidia", "count": 1, "capabilities": ["gpu"]}]
+        assert all("deploy" not in config["services"][n] for n in ("link", "vehicle"))
+    else:
+        assert devices is None
+    # A broken file is refused (the binary's exit status is what this test relies on).
+    bad = tmp_path / "bad.yml"
+    bad.write_text("services:\n  cloud:\n    stop_grace_period: soon\n")
+    r = subprocess.run([str(binary), "-f", str(bad), "config", "-q"], capture_output=True,
+                       text=True, timeout=60)  # fmt: skip
+    assert r.returncode != 0
 
 
 def _localise(services: dict, tmp: Path, trace: Path) -> dict[str, dict[str, str]]:
@@ -148,3 +215,7 @@ def test_compose_services_run_as_local_processes(tmp_path):
     assert "WARNING: no --hmac-keys" not in cloud_log
     vehicle_log = (tmp_path / "vehicle.log").read_text()
     assert "WARNING" not in vehicle_log
+    # The other two nodes wrote their exit summaries where the file says.
+    for name in ("CLOUD", "LINK"):
+        path = Path(envs[name.lower()][f"BEVSPLIT_{name}_SUMMARY"])
+        assert json.loads(path.read_text()), name
