@@ -24,6 +24,12 @@ PREFIX=${ZMQ_DRAFT_PREFIX:-/opt/zmq-draft}
 SRC_PKG=${ZMQ_SRC_PACKAGE:-zeromq3}
 JOBS=${JOBS:-$(nproc)}
 STAMP="$PREFIX/.bevsplit-draft-built"
+# The patch level of the build: a cached build without it is rebuilt.
+#   udp-group-unsigned: libzmq 4.3.4's UDP engine reads a datagram's group length as a signed char,
+#   so one datagram whose first byte is 0x80 or more makes it allocate (size_t)-1 bytes and abort
+#   the whole process ("Cannot allocate memory", udp_engine.cpp). Fixed upstream after 4.3.4; the
+#   same one-line fix is applied to the source here.
+PATCH_LEVEL="patches=udp-group-unsigned"
 
 SUDO=""
 if [ "$(id -u)" -ne 0 ]; then
@@ -61,7 +67,7 @@ add_deb_src() {
   echo "added deb-src entries ($out)"
 }
 
-if [ -f "$STAMP" ] && [ -e "$PREFIX/lib/libzmq.so" ]; then
+if [ -f "$STAMP" ] && [ -e "$PREFIX/lib/libzmq.so" ] && grep -q "$PATCH_LEVEL" "$STAMP"; then
   echo "== libzmq with drafts already built in $PREFIX ($(cat "$STAMP")); skipping"
 else
   step_start "apt-get update (with deb-src)"
@@ -84,6 +90,14 @@ else
     exit 1
   fi
   echo "source: $SRC_DIR"
+  UDP_ENGINE="$SRC_DIR/src/udp_engine.cpp"
+  if grep -q 'const int group_size = _in_buffer\[0\];' "$UDP_ENGINE"; then
+    sed -i 's/const int group_size = _in_buffer\[0\];/const int group_size = static_cast<unsigned char> (_in_buffer[0]);/' "$UDP_ENGINE"
+    echo "patched $UDP_ENGINE (udp-group-unsigned)"
+  elif ! grep -q 'static_cast<unsigned char> (_in_buffer\[0\])' "$UDP_ENGINE"; then
+    echo "build-zmq-draft: cannot find the group-length read in $UDP_ENGINE to patch" >&2
+    exit 1
+  fi
   step_end
 
   step_start "configure + build libzmq (drafts on, $JOBS jobs)"
@@ -100,8 +114,12 @@ else
   step_end
 
   step_start "install libzmq into $PREFIX"
-  $SUDO cmake --install "$WORK/build" >/dev/null
-  echo "$SRC_PKG $(basename "$SRC_DIR") drafts=on $(date -u +%Y-%m-%dT%H:%M:%SZ)" | $SUDO tee "$STAMP" >/dev/null
+  # Staged, then copied over with --remove-destination: a process that has the old library
+  # mapped keeps its (unlinked) file instead of seeing it rewritten under it.
+  DESTDIR="$WORK/stage" cmake --install "$WORK/build" >/dev/null
+  $SUDO mkdir -p "$PREFIX"
+  $SUDO cp -a --remove-destination "$WORK/stage$PREFIX/." "$PREFIX/"
+  echo "$SRC_PKG $(basename "$SRC_DIR") drafts=on $PATCH_LEVEL $(date -u +%Y-%m-%dT%H:%M:%SZ)" | $SUDO tee "$STAMP" >/dev/null
   step_end
 fi
 

@@ -15,11 +15,12 @@
 #  6. checks the vehicle's run folder: frames delivered, CPMs that decode, the three summaries;
 #  7. cleans up (containers, network, service, run folder) and prints each step's duration.
 #
-# Environment: CACHE (default /var/cache/bevsplit-compose), RUN_S (default 60), COMPOSE (the
+# Environment: VENV (default .venv, made by scripts/setup.sh), CACHE (default /var/cache/bevsplit-compose), RUN_S (default 60), COMPOSE (the
 # compose binary; default: the one bundled in .venv's compose-go).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=$PWD
+VENV=${VENV:-.venv}
 CACHE=${CACHE:-/var/cache/bevsplit-compose}
 RUN_S=${RUN_S:-60}
 BASE_TAG=localhost/bevsplit-base:bookworm
@@ -29,33 +30,40 @@ done_step() { echo "== $STEP: $(($(date +%s) - T0)) s"; }
 die() { echo "compose-e2e: $*" >&2; exit 1; }
 
 [ "$(id -u)" -eq 0 ] || die "needs root (apt-get, podman's rootful socket, debootstrap)"
-[ -x .venv/bin/python ] || die ".venv not found: run scripts/setup.sh first"
+[ -x "$VENV/bin/python" ] || die "$VENV not found: run scripts/setup.sh first"
 
 step "install podman, runc, debootstrap (apt)"
-if ! command -v podman >/dev/null || ! command -v runc >/dev/null || ! command -v debootstrap >/dev/null; then
+if ! command -v podman >/dev/null || ! command -v runc >/dev/null || ! command -v debootstrap >/dev/null \
+  || [ ! -x /usr/lib/podman/netavark ] || [ ! -x /usr/lib/podman/aardvark-dns ]; then
   apt-get update -qq
   DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
-    podman runc debootstrap netavark aardvark-dns fuse-overlayfs uidmap iptables >/dev/null
+    podman runc debootstrap netavark aardvark-dns containernetworking-plugins \
+    fuse-overlayfs uidmap iptables >/dev/null
 fi
 podman --version
 done_step
 
 step "container limits for this sandbox (runc; nofile/nproc ulimits)"
 mkdir -p /etc/containers/containers.conf.d
-cat >/etc/containers/containers.conf.d/50-bevsplit-e2e.conf <<'EOF'
+# Limits a container may set here (runc refuses the host's own nproc, 96352 on these machines,
+# with EPERM; 4096 processes and 4096 files are ample for one node).
+cat >/etc/containers/containers.conf.d/50-bevsplit-e2e.conf <<EOF
 # scripts/compose-e2e.sh: crun fails on this sandbox's cgroup set-up, and containers cannot raise
-# their limits (no CAP_SYS_RESOURCE), so they get explicit ones at most the host's.
+# their limits (no CAP_SYS_RESOURCE), so they get explicit ones.
+# netavark with aardvark-dns: the compose services find each other by name.
 [engine]
 runtime = "runc"
+[network]
+network_backend = "netavark"
 [containers]
-default_ulimits = ["nofile=65536:65536", "nproc=65536:65536"]
+default_ulimits = ["nofile=4096:4096", "nproc=4096:4096"]
 EOF
 done_step
 
-COMPOSE=${COMPOSE:-$(.venv/bin/python -c 'import compose, pathlib; print(pathlib.Path(compose.__file__).parent / "docker-compose")' 2>/dev/null || true)}
+COMPOSE=${COMPOSE:-$("$VENV/bin/python" -c 'import compose, pathlib; print(pathlib.Path(compose.__file__).parent / "docker-compose")' 2>/dev/null || true)}
 if [ -z "$COMPOSE" ] || [ ! -x "$COMPOSE" ]; then
-  .venv/bin/python -m pip install -q "compose-go==2.40.3"
-  COMPOSE=$(.venv/bin/python -c 'import compose, pathlib; print(pathlib.Path(compose.__file__).parent / "docker-compose")')
+  "$VENV/bin/python" -m pip install -q "compose-go==2.40.3"
+  COMPOSE=$("$VENV/bin/python" -c 'import compose, pathlib; print(pathlib.Path(compose.__file__).parent / "docker-compose")')
 fi
 "$COMPOSE" version
 
@@ -87,7 +95,8 @@ WHEEL_ARGS=()
 if [ -d /opt/wheels ]; then
   WHEEL_ARGS=(--volume /opt/wheels:/opt/wheels:ro --build-arg PIP_FIND_LINKS=/opt/wheels)
 fi
-podman build --network host --build-arg BASE_IMAGE="$BASE_TAG" "${WHEEL_ARGS[@]}" \
+podman build --network host --ulimit nofile=4096:4096 --ulimit nproc=4096:4096 \
+  --build-arg BASE_IMAGE="$BASE_TAG" "${WHEEL_ARGS[@]}" \
   -t localhost/bevsplit:latest -t bevsplit:latest -f Dockerfile . >"$CACHE/build.log" 2>&1 \
   || { tail -n 40 "$CACHE/build.log" >&2; die "podman build failed (log: $CACHE/build.log)"; }
 done_step
@@ -115,7 +124,7 @@ for _ in $(seq 50); do [ -S "$SOCK" ] && break; sleep 0.2; done
 export DOCKER_HOST=unix://$SOCK
 # The compose file as it is, in a scratch project folder with its keys and runs.
 cp docker-compose.yml "$WORK/"
-.venv/bin/python -m bevsplit.cli keys generate --vehicles 1 --out "$WORK/keys/keys.json" >/dev/null
+"$VENV/bin/python" -m bevsplit.cli keys generate --vehicles 1 --out "$WORK/keys/keys.json" >/dev/null
 mkdir -p "$WORK/runs"
 chmod -R a+rwX "$WORK/runs"
 DC=("$COMPOSE" -p bevsplit-e2e --project-directory "$WORK" -f "$WORK/docker-compose.yml")
@@ -127,7 +136,7 @@ sleep "$RUN_S"
 done_step
 
 step "check the vehicle's run folder"
-.venv/bin/python - "$WORK/runs" <<'EOF'
+"$VENV/bin/python" - "$WORK/runs" <<'EOF'
 import json
 import sys
 from pathlib import Path

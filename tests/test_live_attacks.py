@@ -26,6 +26,7 @@ from pathlib import Path
 import pytest
 
 from common.net.status import request_status
+from common.net.transport import free_port as transport_free_port
 from common.wire.auth import KeyPair, generate_keys, write_key_file
 from common.wire.fragments import Fragmenter
 from common.wire.reply import REPLY_MAGIC, Reply, encode_reply
@@ -39,9 +40,7 @@ VID = 1
 
 
 def free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return transport_free_port(kind)  # outside the ephemeral range: see common.net.transport
 
 
 class Relay(threading.Thread):

@@ -20,6 +20,7 @@ from pathlib import Path
 import pytest
 
 from common.net.status import request_status
+from common.net.transport import BUILD_SCRIPT, free_port, has_zmq_draft, open_endpoint
 from common.wire.fragments import Fragmenter, Reassembler
 from common.wire.reply import Reply, ReplyStatus, decode_reply
 
@@ -30,10 +31,12 @@ ROOT = Path(__file__).resolve().parents[1]
 A, B = "split=3,fp32", "split=5,fp8"
 
 
-def free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+NO_DRAFT = f"pyzmq here has no draft API (zmq.has('draft') is False); build it with {BUILD_SCRIPT}"
+#: The two data planes the three-node tests run on (zmq+udp://, the default, and udp://).
+BACKENDS = [
+    pytest.param("zmq+udp", marks=pytest.mark.skipif(not has_zmq_draft(), reason=NO_DRAFT)),
+    "udp",
+]
 
 
 class Procs:
@@ -116,46 +119,71 @@ def telemetry(folder: Path) -> list[dict]:
     return [json.loads(x) for x in lines if x.endswith("}")]
 
 
-class System:
-    """Ports and command lines of one cloud + link + vehicle set-up."""
+@pytest.fixture(params=BACKENDS)
+def backend(request) -> str:
+    return request.param
 
-    def __init__(self, procs: Procs, tmp: Path) -> None:
+
+class System:
+    """Ports and command lines of one cloud + link + vehicle set-up over ``scheme``.
+
+    Over zmq+udp:// every reply goes to a configured address (ZeroMQ carries no source address):
+    the cloud replies to the link's ``--cloud-listen`` (or, with ``direct``, to the vehicle's
+    ``--listen``) and the link's downlink goes to the vehicle's ``--listen``."""
+
+    def __init__(self, procs: Procs, tmp: Path, scheme: str = "udp", direct: bool = False) -> None:
         self.procs = procs
         self.tmp = tmp
+        self.scheme = scheme
+        self.zmq = scheme == "zmq+udp"
+        self.direct = direct
         self.cloud_port = free_port()
         self.link_port = free_port()
+        self.vehicle_port = free_port()  # the vehicle's --listen (zmq+udp)
+        self.reply_port = free_port()  # the link's --cloud-listen (zmq+udp)
         self.cloud_status = f"tcp://127.0.0.1:{free_port(socket.SOCK_STREAM)}"
         self.link_status = f"tcp://127.0.0.1:{free_port(socket.SOCK_STREAM)}"
         self.cloud_pub = f"tcp://127.0.0.1:{free_port(socket.SOCK_STREAM)}"
         self.out = tmp / "run"
 
+    def url(self, port: int) -> str:
+        return f"{self.scheme}://127.0.0.1:{port}"
+
     def start_cloud(self, *extra: str) -> None:
+        reply = []
+        if self.zmq:
+            reply = ["--reply-to", self.url(self.vehicle_port if self.direct else self.reply_port)]
         self.procs.start(
-            "cloud", "cloud", "serve", "--listen", f"udp://127.0.0.1:{self.cloud_port}",
+            "cloud", "cloud", "serve", "--listen", self.url(self.cloud_port), *reply,
             "--model", "test", "--status", self.cloud_status, "--pub", self.cloud_pub, *extra,
         )  # fmt: skip
         wait_for(lambda: status_of(self.cloud_status), 60, "the cloud to serve", self.procs)
 
     def start_link(self, *extra: str) -> dict:
+        peers = []
+        if self.zmq:
+            peers = ["--vehicle-peer", self.url(self.vehicle_port),
+                     "--cloud-listen", self.url(self.reply_port)]  # fmt: skip
         self.procs.start(
-            "link", "link", "run", "--vehicle-listen", f"udp://127.0.0.1:{self.link_port}",
-            "--cloud", f"udp://127.0.0.1:{self.cloud_port}", "--status", self.link_status, *extra,
+            "link", "link", "run", "--vehicle-listen", self.url(self.link_port),
+            "--cloud", self.url(self.cloud_port), "--status", self.link_status, *peers, *extra,
         )  # fmt: skip
         return wait_for(lambda: status_of(self.link_status), 30, "the link to run", self.procs)
 
     def start_vehicle(self, *extra: str, via_link: bool = True, name: str = "vehicle", out=None):
         port = self.link_port if via_link else self.cloud_port
+        listen = ["--listen", self.url(self.vehicle_port)] if self.zmq else []
         return self.procs.start(
-            name, "vehicle", "run", "--cloud", f"udp://127.0.0.1:{port}", "--model", "test",
+            name, "vehicle", "run", "--cloud", self.url(port), *listen, "--model", "test",
             "--out", str(out or self.out), *extra,
         )  # fmt: skip
 
 
-def test_thirty_frames_delivered_with_cpms_that_decode(procs, tmp_path):
+def test_thirty_frames_delivered_with_cpms_that_decode(procs, tmp_path, backend):
     from common.net.transport import CpmSubscriber
     from common.perception.cpm import decode_cpm
 
-    sysm = System(procs, tmp_path)
+    sysm = System(procs, tmp_path, backend)
     sysm.start_cloud()
     sysm.start_link("--up-mbps", "200", "--up-delay-ms", "2", "--down-delay-ms", "2")
     sub = CpmSubscriber(sysm.cloud_pub, vehicles=[7])
@@ -222,7 +250,7 @@ def _write_profile(path: Path) -> None:
     )
 
 
-def test_adaptive_vehicle_follows_a_step_down_and_back_up(procs, tmp_path):
+def test_adaptive_vehicle_follows_a_step_down_and_back_up(procs, tmp_path, backend):
     trace = tmp_path / "step.csv"
     # 3 Mbit/s: A does not fit (it needs about 5), B does and its 1.9 Mbit/s at 10 Hz drains the
     # queue the step down left (Equation 4 is per frame; it does not check the sustained rate).
@@ -235,7 +263,7 @@ def test_adaptive_vehicle_follows_a_step_down_and_back_up(procs, tmp_path):
     )
     profile = tmp_path / "profile.json"
     _write_profile(profile)
-    sysm = System(procs, tmp_path)
+    sysm = System(procs, tmp_path, backend)
     # Frames the cloud gives up incomplete (the drop-tail queue is smaller than an A frame) are
     # reported 0.2 s after their last fragment, with the arrival times of the fragments that came.
     sysm.start_cloud("--frame-timeout", "0.2")
@@ -277,8 +305,8 @@ def test_adaptive_vehicle_follows_a_step_down_and_back_up(procs, tmp_path):
     assert settled and sum(not r["violation"] for r in settled) / len(settled) >= 0.5, settled
 
 
-def test_random_loss_drops_counted_frames_while_the_loop_keeps_its_period(procs, tmp_path):
-    sysm = System(procs, tmp_path)
+def test_random_loss_drops_counted_frames_while_the_loop_keeps_its_period(procs, tmp_path, backend):
+    sysm = System(procs, tmp_path, backend)
     sysm.start_cloud("--frame-timeout", "0.3")
     sysm.start_link("--up-mbps", "100", "--up-loss", "0.05", "--seed", "3")
     period = 0.1
@@ -304,8 +332,8 @@ def test_random_loss_drops_counted_frames_while_the_loop_keeps_its_period(procs,
     assert sum(cloud["vehicles"]["1"]["reassembly"]["lost"].values()) >= 1
 
 
-def test_vehicle_falls_back_onboard_when_the_cloud_dies_and_returns(procs, tmp_path):
-    sysm = System(procs, tmp_path)
+def test_vehicle_falls_back_onboard_when_the_cloud_dies_and_returns(procs, tmp_path, backend):
+    sysm = System(procs, tmp_path, backend)
     sysm.start_cloud()
     sysm.start_link()
     sysm.start_vehicle(
@@ -344,12 +372,35 @@ def test_vehicle_falls_back_onboard_when_the_cloud_dies_and_returns(procs, tmp_p
     assert "hybrid" in modes[:first_fb] and "hybrid" in modes[first_fb:]
 
 
-def test_malformed_and_oversized_datagrams_are_counted_and_others_still_served(procs, tmp_path):
-    sysm = System(procs, tmp_path)
+def _wait_port_free(port: int, timeout: float = 5.0) -> None:
+    """A closed ZeroMQ socket frees its UDP port in libzmq's I/O thread, a moment later."""
+    end = time.monotonic() + timeout
+    while True:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+                return
+            except OSError:
+                if time.monotonic() > end:
+                    raise
+        time.sleep(0.05)
+
+
+def test_malformed_and_oversized_datagrams_are_counted_and_others_still_served(
+    procs, tmp_path, backend
+):
+    """Forged datagrams from a plain UDP socket, on either data plane (over zmq+udp:// with
+    ZeroMQ's group header, which anyone can write): the cloud counts each and serves a real
+    vehicle after them."""
+    sysm = System(procs, tmp_path, backend, direct=True)
     sysm.start_cloud()
     cloud = ("127.0.0.1", sysm.cloud_port)
     bad = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     bad.settimeout(5.0)
+    # Over zmq+udp:// the cloud replies to its --reply-to, where this test listens until the
+    # vehicle starts; over udp:// to the address a datagram came from.
+    replies = open_endpoint(local=sysm.url(sysm.vehicle_port)) if sysm.zmq else None
+    group = b"\x01b" if sysm.zmq else b""  # ZeroMQ's UDP header: the group's length, the group
     try:
         junk = [
             b"",  # empty
@@ -361,11 +412,22 @@ def test_malformed_and_oversized_datagrams_are_counted_and_others_still_served(p
         junk.append(frag[0][:-10])  # a fragment whose payload is not what its header says
         junk += Fragmenter(66, 1400).fragment(b"NOPE" + bytes(100), 6)  # unknown message
         junk += Fragmenter(66, 1400).fragment(b"BSFR" + bytes(200), 7)  # a frame that is garbage
+        # ZeroMQ drops these itself: no header, a header longer than the datagram, another group.
+        broken = [b"", b"\xff" + bytes(20), b"\x01c" + b"XX" + bytes(40)] if sysm.zmq else []
         for _ in range(3):
             for d in junk:
+                bad.sendto(group + d, cloud)
+            for d in broken:
                 bad.sendto(d, cloud)
-        # The garbage frame gets a reply saying so, sent to where it came from.
-        data, _ = bad.recvfrom(9000)
+        # The garbage frame gets a reply saying so.
+        if replies is not None:
+            got = replies.recv(timeout=5.0)
+            assert got is not None, "no reply to the garbage frame"
+            data = got[0]
+            replies.close()
+            _wait_port_free(sysm.vehicle_port)
+        else:
+            data, _ = bad.recvfrom(9000)
         sysm.start_vehicle(
             "--vehicle-id", "2", "--mode", "static", "--split", "5", "--precision", "fp8",
             "--period-ms", "100", "--lat-max-ms", "600", "--frames", "15", via_link=False,
@@ -373,16 +435,20 @@ def test_malformed_and_oversized_datagrams_are_counted_and_others_still_served(p
         assert procs.wait("vehicle", 90) == 0, procs.log("vehicle")
     finally:
         bad.close()
+        if replies is not None:
+            replies.close()
     summary = json.loads((sysm.out / "summary.json").read_text())
     assert summary["delivered"] >= 12, summary
     st = request_status(sysm.cloud_status)
     drops = st["drops"]
     assert drops["datagram:too_short"] >= 6  # the empty and the 3-byte datagrams
-    assert drops["datagram:bad_magic"] == 3
+    # libzmq reads at most 8192 bytes of a datagram: over zmq+udp:// the oversized one arrives
+    # cut to 8190 bytes and fails on its magic instead.
+    assert drops["datagram:bad_magic"] == (6 if sysm.zmq else 3), drops
+    assert st["endpoint"]["received_oversize"] == (0 if sysm.zmq else 3)
     assert drops["datagram:length_mismatch"] == 3
     assert drops["message:unknown"] == 1  # later copies are duplicates of a closed message
     assert sum(n for k, n in drops.items() if k.startswith("frame:")) == 1, drops
-    assert st["endpoint"]["received_oversize"] == 3
     assert st["vehicles"]["66"]["processed"] == 0 and st["vehicles"]["2"]["processed"] >= 12
     assert st["reassembly_drops"].get("late", 0) >= 2  # the repeated complete messages
     (ev,) = Reassembler().receive(data, 0.0)

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import socket
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 
@@ -30,6 +33,8 @@ from common.net.transport import (
 
 #: Real processes, sockets or time: run with the live set (``pytest -m live``).
 pytestmark = pytest.mark.live
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def free_udp_port() -> int:
@@ -314,6 +319,38 @@ def test_zmq_udp_radio_sending_at_once_loses_nothing():
                 tx.close()
     finally:
         rx.close()
+
+
+@needs_draft
+def test_zmq_udp_forged_headers_do_not_kill_the_process():
+    """Datagrams with a broken ZeroMQ header: libzmq 4.3.4 unpatched aborts the whole process on a
+    group length of 0x80 or more (scripts/build-zmq-draft.sh patches it). In a child process, so
+    that an abort fails this test instead of ending the run."""
+    port = free_udp_port()
+    code = (
+        "import sys\n"
+        "from common.net.transport import open_endpoint\n"
+        f"ep = open_endpoint(local='zmq+udp://127.0.0.1:{port}')\n"
+        "print('ready', flush=True)\n"
+        "got = ep.recv(timeout=10.0)\n"
+        "print('got', got[0].decode() if got else None, flush=True)\n"
+    )
+    child = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        assert child.stdout.readline().strip() == "ready"
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+            for forged in (b"", b"\xff" + bytes(20), b"\x80", b"\x05b", b"\x01cother-group"):
+                tx.sendto(forged, ("127.0.0.1", port))
+            time.sleep(0.2)
+            tx.sendto(b"\x01bstill-alive", ("127.0.0.1", port))
+        out, err = child.communicate(timeout=15)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.communicate()
+    assert child.returncode == 0, err[-500:]
+    assert out.strip() == "got still-alive"
 
 
 # -- status REQ/REP and CPM PUB/SUB ------------------------------------------------------------------
