@@ -13,8 +13,10 @@ WORKDIR /opt/bevsplit
 # torch is pinned to 2.13.0. PyPI's default build of it is the CUDA one (several GB); pass
 # --build-arg TORCH_INDEX_URL=<PyTorch's CPU wheel index> for the CPU-only build.
 ARG TORCH_INDEX_URL=
-# PIP_FIND_LINKS: a folder of wheels mounted into the build (scripts/compose-e2e.sh: /opt/wheels).
+# PIP_FIND_LINKS: a folder of wheels mounted into the build (scripts/compose-e2e.sh: /opt/wheels);
+# PIP_CERT: a CA bundle mounted into the build, where the registry is reached through a TLS proxy.
 ARG PIP_FIND_LINKS
+ARG PIP_CERT
 RUN python -m venv /opt/venv \
     && /opt/venv/bin/pip install --no-cache-dir ${TORCH_INDEX_URL:+--index-url "$TORCH_INDEX_URL"} torch==2.13.0
 

@@ -29,7 +29,10 @@ STAMP="$PREFIX/.bevsplit-draft-built"
 #   so one datagram whose first byte is 0x80 or more makes it allocate (size_t)-1 bytes and abort
 #   the whole process ("Cannot allocate memory", udp_engine.cpp). Fixed upstream after 4.3.4; the
 #   same one-line fix is applied to the source here.
-PATCH_LEVEL="patches=udp-group-unsigned"
+#   udp-socket-buffers: libzmq's UDP engine ignores ZMQ_SNDBUF/ZMQ_RCVBUF, so a DISH keeps the
+#   kernel's default receive buffer (about 208 KiB) and drops most of a burst of fragments larger
+#   than that (one feature frame); the engine applies the two options to its socket here.
+PATCH_LEVEL="patches=udp-group-unsigned,udp-socket-buffers"
 
 SUDO=""
 if [ "$(id -u)" -ne 0 ]; then
@@ -97,6 +100,15 @@ else
   elif ! grep -q 'static_cast<unsigned char> (_in_buffer\[0\])' "$UDP_ENGINE"; then
     echo "build-zmq-draft: cannot find the group-length read in $UDP_ENGINE to patch" >&2
     exit 1
+  fi
+  if ! grep -q 'set_tcp_receive_buffer (_fd, _options.rcvbuf)' "$UDP_ENGINE"; then
+    [ "$(grep -c '^    unblock_socket (_fd);$' "$UDP_ENGINE")" = 1 ] || {
+      echo "build-zmq-draft: cannot find udp_engine_t::init in $UDP_ENGINE to patch" >&2
+      exit 1
+    }
+    sed -i 's/^#include "udp_engine.hpp"$/#include "udp_engine.hpp"\n#include "tcp.hpp"/' "$UDP_ENGINE"
+    sed -i '/^    unblock_socket (_fd);$/a\    if (_options.sndbuf >= 0)\n        set_tcp_send_buffer (_fd, _options.sndbuf);\n    if (_options.rcvbuf >= 0)\n        set_tcp_receive_buffer (_fd, _options.rcvbuf);' "$UDP_ENGINE"
+    echo "patched $UDP_ENGINE (udp-socket-buffers)"
   fi
   step_end
 

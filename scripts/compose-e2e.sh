@@ -91,9 +91,11 @@ done_step
 
 step "build the project's Dockerfile on it (podman build)"
 # Host networking for apt and pip in the build; torch's CPU wheel from /opt/wheels when present.
-WHEEL_ARGS=()
+# The host's CA bundle, for pip where the registry is reached through a TLS-inspecting proxy.
+WHEEL_ARGS=(--volume /etc/ssl/certs/ca-certificates.crt:/etc/ssl/certs/host-ca.crt:ro
+            --build-arg PIP_CERT=/etc/ssl/certs/host-ca.crt)
 if [ -d /opt/wheels ]; then
-  WHEEL_ARGS=(--volume /opt/wheels:/opt/wheels:ro --build-arg PIP_FIND_LINKS=/opt/wheels)
+  WHEEL_ARGS+=(--volume /opt/wheels:/opt/wheels:ro --build-arg PIP_FIND_LINKS=/opt/wheels)
 fi
 podman build --network host --ulimit nofile=4096:4096 --ulimit nproc=4096:4096 \
   --build-arg BASE_IMAGE="$BASE_TAG" "${WHEEL_ARGS[@]}" \

@@ -353,6 +353,26 @@ def test_zmq_udp_forged_headers_do_not_kill_the_process():
     assert out.strip() == "got still-alive"
 
 
+@needs_draft
+def test_zmq_udp_dish_takes_a_burst_larger_than_the_default_socket_buffer():
+    """A frame's fragments arrive as one burst; libzmq's UDP engine, unpatched, ignores ZMQ_RCVBUF
+    and leaves the kernel's default (about 208 KiB) that drops most of 2.4 MB."""
+    port = free_udp_port()
+    rx = open_endpoint(local=f"zmq+udp://127.0.0.1:{port}")
+    n, size = 300, 8000
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+            tx.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
+            for i in range(n):
+                tx.sendto(b"\x01b" + i.to_bytes(4, "big") * (size // 4), ("127.0.0.1", port))
+        got = []
+        while (item := rx.recv(timeout=1.0)) is not None:
+            got.append(int.from_bytes(item[0][:4], "big"))
+        assert got == list(range(n)), f"{len(got)} of {n} arrived"
+    finally:
+        rx.close()
+
+
 # -- status REQ/REP and CPM PUB/SUB ------------------------------------------------------------------
 
 

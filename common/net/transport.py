@@ -311,6 +311,7 @@ class ZmqUdpEndpoint:
         peer: EndpointUrl | None = None,
         context: zmq.Context | None = None,
         ready_timeout_s: float = READY_TIMEOUT_S,
+        rcvbuf_bytes: int = 4 << 20,
         sndbuf_bytes: int = 4 << 20,
     ) -> None:
         require_zmq_draft()
@@ -329,6 +330,8 @@ class ZmqUdpEndpoint:
                 self._dish = self._ctx.socket(zmq.DISH)
                 self._dish.setsockopt(zmq.LINGER, 0)
                 self._dish.setsockopt(zmq.RCVHWM, 10_000)
+                # Applied to the UDP socket by the patched libzmq (scripts/build-zmq-draft.sh).
+                self._dish.setsockopt(zmq.RCVBUF, rcvbuf_bytes)
                 self._dish.bind(f"udp://{local.host}:{local.port}")
                 self._dish.join(ZMQ_GROUP)
             if peer is not None:
