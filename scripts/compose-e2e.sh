@@ -23,7 +23,8 @@ ROOT=$PWD
 VENV=${VENV:-.venv}
 CACHE=${CACHE:-/var/cache/bevsplit-compose}
 RUN_S=${RUN_S:-60}
-BASE_TAG=localhost/bevsplit-base:bookworm
+BASE_TAG=localhost/bevsplit-base:bookworm-py311
+BASE_TAR=base-bookworm-py311.tar  # python3.11 with venv and headers (pyzmq is built in the image)
 T_ALL=$(date +%s)
 step() { STEP=$1; T0=$(date +%s); echo "== $STEP"; }
 done_step() { echo "== $STEP: $(($(date +%s) - T0)) s"; }
@@ -70,10 +71,10 @@ fi
 step "base image (debootstrap bookworm + python3.11, cached in $CACHE)"
 mkdir -p "$CACHE"
 if ! podman image exists "$BASE_TAG"; then
-  if [ ! -f "$CACHE/base.tar" ]; then
+  if [ ! -f "$CACHE/$BASE_TAR" ]; then
     ROOTFS=$(mktemp -d /tmp/bevsplit-rootfs.XXXXXX)
     debootstrap --variant=minbase \
-      --include=python3.11,python3.11-venv,python3-venv,python-is-python3,ca-certificates \
+      --include=python3.11,python3.11-venv,python3.11-dev,python3-venv,python-is-python3,ca-certificates \
       bookworm "$ROOTFS" http://deb.debian.org/debian >"$CACHE/debootstrap.log" 2>&1 \
       || { tail -n 20 "$CACHE/debootstrap.log" >&2; rm -rf "$ROOTFS"; die "debootstrap failed"; }
     cat >"$ROOTFS/etc/apt/sources.list" <<'EOF'
@@ -82,10 +83,10 @@ deb http://deb.debian.org/debian bookworm-updates main
 deb http://deb.debian.org/debian-security bookworm-security main
 EOF
     rm -rf "$ROOTFS/var/cache/apt/archives/"*.deb "$ROOTFS/var/lib/apt/lists/"*
-    tar -C "$ROOTFS" -cf "$CACHE/base.tar" .
+    tar -C "$ROOTFS" -cf "$CACHE/$BASE_TAR" .
     rm -rf "$ROOTFS"
   fi
-  podman import --change 'CMD ["/bin/bash"]' "$CACHE/base.tar" "$BASE_TAG" >/dev/null
+  podman import --change 'CMD ["/bin/bash"]' "$CACHE/$BASE_TAR" "$BASE_TAG" >/dev/null
 fi
 done_step
 
