@@ -417,7 +417,10 @@ def test_the_config_follows_the_node_settings():
     assert (cfg.vehicle_idle_s, cfg.datagram_size, cfg.fixed_peer) == (9, 512, True)
     assert cfg.reassembly.frame_timeout == 0.2 and cfg.reassembly.max_frame_bytes == 1 << 20
     assert cfg.reassembly.max_total_bytes == 2 << 20 and cfg.key_ids == {1}
-    assert not CloudProtocolConfig.from_settings(CloudSettings()).fixed_peer
+    assert not CloudProtocolConfig.from_settings(
+        CloudSettings(listen="udp://0.0.0.0:6000")
+    ).fixed_peer
+    assert CloudProtocolConfig.from_settings(CloudSettings()).fixed_peer  # zmq+udp:// by default
     with pytest.raises(ValueError):
         CloudProtocolConfig(compute_slots=0)
 

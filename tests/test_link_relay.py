@@ -392,7 +392,13 @@ def test_bytes_held_are_bounded_even_for_empty_datagrams():
     ],
 )
 def test_config_from_settings_picks_nat_from_the_cloud_endpoint(cloud, cloud_listen, nat):
-    s = LinkSettings(cloud=cloud, cloud_listen=cloud_listen, up_mbps=8, max_peers=3)
+    s = LinkSettings(
+        vehicle_listen="udp://0.0.0.0:5000",
+        cloud=cloud,
+        cloud_listen=cloud_listen,
+        up_mbps=8,
+        max_peers=3,
+    )  # a udp:// vehicle side: no --vehicle-peer unless given
     cfg = RelayConfig.from_settings(s)
     assert cfg.nat is nat and cfg.max_vehicles == 3 and cfg.vehicle_peer is False
     assert cfg.up_description == "fixed 8 Mbit/s"
