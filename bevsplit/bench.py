@@ -240,3 +240,35 @@ def bench_system(
             vehicle_counts=_ints(vehicles, "--vehicles"),
             send_rates_mbps=rates,
         )
+
+
+@app.command("compare")
+def bench_compare(
+    json_out: Path | None = JsonOption,
+    engine: str = typer.Option(
+        "emulated", help="emulated (the paper's regime) or torch (the README demo, nano)."
+    ),
+    seeds: str = typer.Option("0,1,2", help="Seeds of the live runs."),
+    duration: float = typer.Option(120.0, help="Seconds of each live run."),
+    sim_seeds: int = typer.Option(3, help="Simulated seeds per live run (their mean)."),
+    out: Path = typer.Option(Path("runs/bench-compare"), help="Folder of the live runs."),
+    runs: list[Path] = typer.Option(
+        [], "--run", help="Compare this existing run folder instead (repeatable; no live run)."
+    ),
+) -> None:
+    """Live runs against their simulation: violation rate, selection shares, prediction error."""
+    with _bench("compare", json_out, sim_seeds=sim_seeds):
+        if engine not in ("emulated", "torch"):
+            raise BenchError(f"--engine {engine[:40]!r}: expected emulated or torch")
+        if not duration > 0:
+            raise BenchError(f"--duration must be positive, got {duration}")
+        from bevsplit import compare_bench
+        from bevsplit.compare import CompareError
+
+        try:
+            compare_bench.run(
+                engine=engine, live_seeds=_ints(seeds, "--seeds"), duration_s=duration,
+                sim_seeds=sim_seeds, out=out, runs=runs, json_out=json_out,
+            )  # fmt: skip
+        except (CompareError, RuntimeError) as exc:
+            raise BenchError(str(exc)) from None

@@ -10,7 +10,7 @@ from importlib.metadata import PackageNotFoundError, version
 
 import typer
 
-from bevsplit import bench, offline, run_cli, simulate_cli
+from bevsplit import bench, compare_cli, offline, run_cli, simulate_cli
 from bevsplit.cpm_cli import app as cpm_app
 from bevsplit.keys_cli import app as keys_app
 from bevsplit.profile_cli import app as profile_app
@@ -66,6 +66,7 @@ app.command("evaluate")(offline.evaluate)
 app.command("demo")(run_cli.demo)
 app.command("report")(run_cli.report)
 app.command("simulate")(simulate_cli.simulate)
+app.command("compare")(compare_cli.compare)
 
 
 def main() -> None:

@@ -18,9 +18,11 @@ configurations is visible.
 ``engine``: ``torch`` runs the model in the cloud and the vehicle; ``emulated`` builds no model
 (:mod:`common.compute.emulated`): both nodes draw their stage times from the profile (the cloud is
 given the vehicle's ``--profile``), frames and replies have the profile's sizes. With
-``--profile paper`` the trace keeps the paper's Porto statistics (scale 1), so
-``bevsplit demo --engine emulated --profile paper --period-ms 100 --lat-max-ms 100`` runs the
-paper's regime live.
+``--profile paper`` the demo runs the paper's regime by default (:func:`loop_defaults`: 10 Hz,
+lat_max 100 ms, the ``last`` estimator) over a trace with the paper's Porto statistics as they are
+(scale 1: mean 25.8, std 12.1 Mbit/s), so ``bevsplit demo --engine emulated --profile paper`` is
+the paper's setting live. ``demo.json`` records the demo's and the link's settings and the trace's
+start for ``bevsplit compare``.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ import socket
 import subprocess
 import sys
 import time
-from contextlib import ExitStack
+from contextlib import ExitStack, suppress
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -44,7 +46,26 @@ from common.wire.auth import generate_keys, write_key_file
 DEFAULT_TRACE_SCALE = 4.0
 #: The profile of the vehicle when the demo names none (the vehicle node's default).
 DEFAULT_DEMO_PROFILE = "nano-cpu"
-__all__ = ["ENGINES", "DemoSettings", "default_trace_scale", "run_demo", "shaper_accuracy"]
+__all__ = [
+    "ENGINES",
+    "DemoSettings",
+    "default_trace_scale",
+    "demo_settings",
+    "loop_defaults",
+    "run_demo",
+    "shaper_accuracy",
+]
+#: The file of the demo's own settings in the run folder (``bevsplit compare`` reads it).
+RUN_SETTINGS = "demo.json"
+
+#: The loop's defaults per profile: the paper's regime (10 Hz, lat_max 100 ms) for its profile;
+#: the nano model on this CPU needs seconds per frame (a 2 s period and bound).
+#: The estimator at 10 Hz is ``last``: each frame train's goodput is within a few percent of the
+#: trace, while EWMA's 2 s half-life lags the trace's second-by-second changes (simulated, paper
+#: profile, 120 s: per-frame e2e prediction error 3.7 % with ``last``, 9.9 % with ``ewma``;
+#: violations 6 % against 25 %).
+PAPER_LOOP = {"period_ms": 100.0, "lat_max_ms": 100.0, "estimator": "last"}
+NANO_LOOP = {"period_ms": 2000.0, "lat_max_ms": 2000.0, "estimator": "ewma"}
 
 
 def default_trace_scale(profile: str | None) -> float:
@@ -52,12 +73,17 @@ def default_trace_scale(profile: str | None) -> float:
     return 1.0 if profile == "paper" else DEFAULT_TRACE_SCALE
 
 
+def loop_defaults(profile: str | None) -> dict[str, Any]:
+    """``period_ms``, ``lat_max_ms`` and ``estimator`` when the demo is given none."""
+    return dict(PAPER_LOOP if profile == "paper" else NANO_LOOP)
+
+
 @dataclass(frozen=True)
 class DemoSettings:
     duration_s: float = 60.0
     out: Path = Path("runs/demo")
     trace: Path | None = None
-    trace_scale: float = DEFAULT_TRACE_SCALE
+    trace_scale: float | None = None  # default_trace_scale(profile)
     budget: float = 1.0
     period_ms: float = 2000.0
     lat_max_ms: float = 2000.0
@@ -70,6 +96,44 @@ class DemoSettings:
     loss: float = 0.0
     seed: int = 0
     engine: str = "torch"
+    #: Niceness of the three nodes (None: :func:`node_niceness` of the engine).
+    nice: int | None = None
+
+
+#: Niceness of the emulated engine's nodes: they mostly wait (their compute is a timed wait), so
+#: a higher priority costs the machine little, and it keeps their timing (what a live run
+#: measures) from the other jobs' load: on this shared 2-core machine at load average 7, nodes at
+#: the default priority woke tens of ms late (fragment trains bunched, goodput samples off by
+#: 100 %+). The torch engine's nodes compute flat out: they keep the default priority.
+EMULATED_NICE = -10
+
+
+def node_niceness(s: DemoSettings) -> int:
+    if s.nice is not None:
+        return s.nice
+    return EMULATED_NICE if s.engine == "emulated" else 0
+
+
+def demo_settings(
+    *,
+    profile: str | None = None,
+    period_ms: float | None = None,
+    lat_max_ms: float | None = None,
+    estimator: str | None = None,
+    trace_scale: float | None = None,
+    **rest: Any,
+) -> DemoSettings:
+    """The demo's settings with the profile's defaults (:func:`loop_defaults`,
+    :func:`default_trace_scale`) for what is not given."""
+    loop = loop_defaults(profile)
+    return DemoSettings(
+        profile=profile,
+        period_ms=loop["period_ms"] if period_ms is None else period_ms,
+        lat_max_ms=loop["lat_max_ms"] if lat_max_ms is None else lat_max_ms,
+        estimator=loop["estimator"] if estimator is None else estimator,
+        trace_scale=default_trace_scale(profile) if trace_scale is None else trace_scale,
+        **rest,
+    )
 
 
 def free_port() -> int:
@@ -87,7 +151,14 @@ def free_tcp_port() -> int:
 class Node:
     """A child process with its output in a log file; stopped with SIGTERM, then SIGKILL."""
 
-    def __init__(self, name: str, args: list[str], log: Path, env: dict[str, str] | None = None):
+    def __init__(
+        self,
+        name: str,
+        args: list[str],
+        log: Path,
+        env: dict[str, str] | None = None,
+        nice: int = 0,
+    ):
         self.name = name
         self.log_path = log
         self._log = log.open("w")
@@ -96,6 +167,7 @@ class Node:
             stdout=self._log,
             stderr=subprocess.STDOUT,
             env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})},
+            preexec_fn=(lambda: _renice(nice)) if nice else None,
         )
 
     def alive(self) -> bool:
@@ -117,6 +189,13 @@ class Node:
             return "\n".join(self.log_path.read_text().splitlines()[-n:])
         except OSError:
             return ""
+
+
+def _renice(nice: int) -> None:
+    """In the child before exec: change its niceness; without the right to raise priority the
+    node runs at the default one (``demo.json`` records the niceness the nodes got)."""
+    with suppress(OSError):
+        os.nice(nice)
 
 
 def _wait_status(url: str, node: Node, timeout_s: float) -> dict[str, Any]:
@@ -142,7 +221,8 @@ def prepare_trace(s: DemoSettings) -> Path:
         trace = load_trace(s.trace)
     else:
         base = synth_trace(seed=s.seed)
-        trace = base.scaled(s.trace_scale)
+        scale = default_trace_scale(s.profile) if s.trace_scale is None else s.trace_scale
+        trace = base.scaled(scale)
     write_csv(trace, dst)
     return dst
 
@@ -159,13 +239,48 @@ def prepare_keys(s: DemoSettings) -> Path:
     return path
 
 
+def link_settings(s: DemoSettings) -> dict[str, Any]:
+    """The link shaper's settings as the demo starts it (the simulation's names)."""
+    return {
+        "up_delay_ms": s.up_delay_ms,
+        "loss": s.loss,
+        "queue_bytes": 64 << 20,
+        "down_mbps": s.down_mbps,
+        "down_delay_ms": s.down_delay_ms,
+    }
+
+
+def write_run_settings(
+    s: DemoSettings, trace: Path, trace_t0: float | None, niceness: int | None = None
+) -> Path:
+    """``demo.json``: the demo's settings, the link's, the trace (file and statistics) and when
+    the link started it: what ``bevsplit compare`` needs beside the vehicle's summary."""
+    from common.adaptation.traces import load_trace
+
+    doc = {
+        "demo": {k: str(v) if isinstance(v, Path) else v for k, v in s.__dict__.items()},
+        **link_settings(s),
+        "profile": s.profile or DEFAULT_DEMO_PROFILE,
+        "engine": s.engine,
+        "trace": {"file": trace.name, "stats": load_trace(trace).stats()},
+        "trace_t0": trace_t0,
+        "node_niceness": {"asked": node_niceness(s), "got": niceness},
+        "load_average": list(os.getloadavg()),
+    }
+    path = s.out / RUN_SETTINGS
+    path.write_text(json.dumps(doc, indent=2) + "\n")
+    return path
+
+
 def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
     """Run the three nodes; returns the vehicle's summary with the link's and cloud's attached."""
     trace = prepare_trace(s)
     keys = prepare_keys(s)
+    write_run_settings(s, trace, None)
     p_cloud, p_link = free_port(), free_port()
     st_cloud, st_link, pub = free_tcp_port(), free_tcp_port(), free_tcp_port()
     py = ["-m"]
+    nice = node_niceness(s)
     with ExitStack() as stack:
         cloud = Node(
             "cloud",
@@ -174,23 +289,24 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
              "--model", s.model, "--threads", "1", "--summary", str(s.out / "cloud.json"),
              "--hmac-keys", str(keys), "--engine", s.engine,
              "--profile", s.profile or DEFAULT_DEMO_PROFILE, "--seed", str(s.seed)],
-            s.out / "cloud.log",
+            s.out / "cloud.log", nice=nice,
         )  # fmt: skip
         stack.callback(cloud.stop)
         link_args = [*py, "link", "run", "--vehicle-listen", f"udp://127.0.0.1:{p_link}",
                      "--cloud", f"udp://127.0.0.1:{p_cloud}", "--status", f"tcp://127.0.0.1:{st_link}",
                      "--up-trace", str(trace), "--up-budget", str(s.budget),
                      "--up-delay-ms", str(s.up_delay_ms), "--up-loss", str(s.loss),
-                     "--up-queue-bytes", str(64 << 20),
+                     "--up-queue-bytes", str(link_settings(s)["queue_bytes"]),
                      "--down-mbps", str(s.down_mbps), "--down-delay-ms", str(s.down_delay_ms),
                      "--seed", str(s.seed), "--summary", str(s.out / "link.json")]  # fmt: skip
         what = s.model if s.engine == "torch" else f"emulated, {s.profile or DEFAULT_DEMO_PROFILE}"
         say(f"starting the cloud ({what}) and the link shaper on 127.0.0.1 ...")
         _wait_status(f"tcp://127.0.0.1:{st_cloud}", cloud, timeout_s=120)
-        link = Node("link", link_args, s.out / "link.log")
+        link = Node("link", link_args, s.out / "link.log", nice=nice)
         stack.callback(link.stop)
         status = _wait_status(f"tcp://127.0.0.1:{st_link}", link, timeout_s=30)
         trace_t0 = time.time() - float(status.get("uptime_s", 0.0))
+        write_run_settings(s, trace, trace_t0)
         vehicle_args = [*py, "vehicle", "run", "--cloud", f"udp://127.0.0.1:{p_link}",
                         "--duration", str(s.duration_s), "--period-ms", str(s.period_ms),
                         "--lat-max-ms", str(s.lat_max_ms), "--model", s.model,
@@ -202,7 +318,11 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
             vehicle_args += ["--profile", s.profile]
         say(f"running the vehicle for {s.duration_s:g} s (period {s.period_ms:g} ms, "
             f"lat_max {s.lat_max_ms:g} ms) ...")  # fmt: skip
-        vehicle = Node("vehicle", vehicle_args, s.out / "vehicle.log")
+        vehicle = Node("vehicle", vehicle_args, s.out / "vehicle.log", nice=nice)
+        try:
+            got: int | None = os.getpriority(os.PRIO_PROCESS, vehicle.proc.pid)
+        except OSError:  # exited already (its failure is reported below)
+            got = None
         stack.callback(vehicle.stop)
         try:
             rc = vehicle.proc.wait(timeout=s.duration_s + 180)
@@ -210,6 +330,7 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
             rc = None
         if rc != 0:
             raise RuntimeError(f"the vehicle node failed (exit {rc}):\n{vehicle.tail()}")
+    write_run_settings(s, trace, trace_t0, got)  # with the load average at the end
     summary = json.loads((s.out / "summary.json").read_text())
     for name in ("link", "cloud"):
         path = s.out / f"{name}.json"

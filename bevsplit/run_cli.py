@@ -29,8 +29,15 @@ def demo(
         "payloads are the paper's; else 4, for the nano model's megabyte frames).",
     ),
     budget: float = typer.Option(1.0, "--budget", help="Bandwidth budget fraction of the trace."),
-    period_ms: float = typer.Option(2000.0, "--period-ms", help="Camera cycle of the vehicle."),
-    lat_max_ms: float = typer.Option(2000.0, "--lat-max-ms", help="Latency bound."),
+    period_ms: float | None = typer.Option(
+        None,
+        "--period-ms",
+        help="Camera cycle of the vehicle (default: 100 with --profile "
+        "paper, the paper's 10 Hz; else 2000).",
+    ),
+    lat_max_ms: float | None = typer.Option(
+        None, "--lat-max-ms", help="Latency bound (default: 100 with --profile paper; else 2000)."
+    ),
     engine: str = typer.Option(
         "torch",
         "--engine",
@@ -41,24 +48,31 @@ def demo(
     profile: str | None = typer.Option(
         None, "--profile", help="Profile (default: the vehicle's, nano-cpu)."
     ),
-    estimator: str = typer.Option(
-        "ewma", "--estimator", help="Bandwidth estimator of the vehicle."
+    estimator: str | None = typer.Option(
+        None,
+        "--estimator",
+        help="Bandwidth estimator of the vehicle (default: last with "
+        "--profile paper, at 10 Hz; else ewma).",
     ),
     loss: float = typer.Option(0.0, "--loss", help="Random uplink loss rate."),
     seed: int = typer.Option(0, "--seed", help="Seed of the trace, the scenes and the link."),
     out: Path = typer.Option(Path("runs/demo"), "--out", help="Run folder."),
 ) -> None:
     """Start cloud, link shaper and vehicle on 127.0.0.1, run, stop, report."""
-    from bevsplit.demo import ENGINES, DemoSettings, default_trace_scale, run_demo, shaper_accuracy
+    from bevsplit.demo import (
+        ENGINES,
+        demo_settings,
+        run_demo,
+        shaper_accuracy,
+    )
     from common.reports.run_report import write_report
 
     if engine not in ENGINES:
         raise _fail(f"--engine {engine[:40]!r}: expected one of {', '.join(ENGINES)}")
     console = make_console()
-    settings = DemoSettings(
-        duration_s=duration, out=out, trace=trace,
-        trace_scale=default_trace_scale(profile) if trace_scale is None else trace_scale,
-        budget=budget, period_ms=period_ms, lat_max_ms=lat_max_ms, model=model, profile=profile,
+    settings = demo_settings(
+        duration_s=duration, out=out, trace=trace, trace_scale=trace_scale, budget=budget,
+        period_ms=period_ms, lat_max_ms=lat_max_ms, model=model, profile=profile,
         estimator=estimator, loss=loss, seed=seed, engine=engine,
     )  # fmt: skip
     try:

@@ -71,9 +71,19 @@ class _Vehicle:
 class Simulation:
     """One run: build with settings, :meth:`run` to the end, read :attr:`summary`."""
 
-    def __init__(self, s: SimSettings, profile: Profile, uplink: RateSchedule) -> None:
+    def __init__(
+        self,
+        s: SimSettings,
+        profile: Profile,
+        uplink: RateSchedule,
+        *,
+        engine_profile: Profile | None = None,
+    ) -> None:
         self.s = s
         self.profile = profile
+        # What the emulated engines draw from (default: the controllers' profile); ``bevsplit
+        # compare`` gives a torch run's measured stage times here.
+        self.engine_profile = engine_profile if engine_profile is not None else profile
         self._up_schedule = uplink
         self._heap: list[tuple[float, int, str, Any]] = []
         self._order = itertools.count()
@@ -89,8 +99,8 @@ class Simulation:
             )
         )
         self.cloud_engine = EmulatedCloudEngine(
-            profile,
-            FrameDecoder(emulated_limits(profile, authenticated=True), hmac_keys=keys),
+            self.engine_profile,
+            FrameDecoder(emulated_limits(self.engine_profile, authenticated=True), hmac_keys=keys),
             seed=s.seed,
         )
         self._cloud_timer: float | None = None
@@ -128,7 +138,9 @@ class Simulation:
         )
         folder = s.out if s.vehicles == 1 else s.out / f"vehicle-{vid}"
         folder.mkdir(parents=True, exist_ok=True)
-        engine = EmulatedVehicleEngine(self.profile, vehicle_id=vid, hmac_key=key, seed=s.seed)
+        engine = EmulatedVehicleEngine(
+            self.engine_profile, vehicle_id=vid, hmac_key=key, seed=s.seed
+        )
         engine.warmup()
         seed = (s.seed * 1000 + vid) * 2
         return _Vehicle(

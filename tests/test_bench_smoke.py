@@ -20,7 +20,7 @@ from bevsplit.benchmarks.report import BenchError, write_json
 from bevsplit.cli import app
 
 ROOT = Path(__file__).resolve().parents[1]
-COVERED = ("core", "codec", "decoder", "fragments", "link", "model", "cpm", "system")
+COVERED = ("core", "codec", "decoder", "fragments", "link", "model", "cpm", "system", "compare")
 runner = CliRunner()
 
 

@@ -292,6 +292,28 @@ def _parse_gnettrack(text: str, source: str, name: str, column: str, interval_s:
 # ---------------------------------------------------------------------------------------- writing
 
 
+def rotated(trace: Trace, offset_s: float) -> Trace:
+    """The looping trace as seen from ``offset_s`` seconds into it: what a link that started
+    ``trace`` ``offset_s`` seconds ago replays from now on (its time 0 is ``offset_s``, modulo the
+    trace's duration; the sample the offset falls in is split in two)."""
+    if not math.isfinite(offset_s):
+        raise TraceError(f"offset must be finite, got {offset_s}")
+    rel = trace.times_s - trace.times_s[0]
+    ends = np.append(rel[1:], trace.duration_s)
+    off = float(np.mod(offset_s, trace.duration_s))
+    i = int(np.searchsorted(rel, off, side="right") - 1)
+    if off == rel[i]:
+        starts = np.concatenate([rel[i:], rel[:i] + trace.duration_s]) - off
+        rates = np.concatenate([trace.mbps[i:], trace.mbps[:i]])
+        last = ends[i - 1] - rel[i - 1] if i > 0 else trace.interval_s
+    else:  # [off, end_i), samples after i, the wrapped ones, then [start_i, off)
+        starts = np.concatenate([[off], rel[i + 1 :], rel[: i + 1] + trace.duration_s]) - off
+        rates = np.concatenate([trace.mbps[i:], trace.mbps[: i + 1]])
+        last = off - rel[i]
+    meta = {**trace.meta, "rotated_by_s": off}
+    return Trace(starts, rates, float(last), f"{trace.name}@{off:g}s", meta)
+
+
 def to_csv(trace: Trace) -> str:
     lines = ["time_s,bandwidth_mbps"]
     lines += [f"{t:.6g},{r:.6g}" for t, r in zip(trace.times_s, trace.mbps, strict=True)]

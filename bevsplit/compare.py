@@ -1,0 +1,472 @@
+"""``bevsplit compare RUN_DIR``: a live run against its twin in the simulator.
+
+The run folder of a live run (``bevsplit demo``, or ``bevsplit vehicle run`` with ``--trace``)
+records what a simulation of it needs: the vehicle's settings in ``summary.json`` (period, bound,
+estimator, prior, mode, duration, budget, seed, profile, engine, the trace's path and the UNIX time
+``trace_t0`` at which the link started it), the trace itself (``trace.csv``), and, from the demo,
+the link's settings (``demo.json``: delays, loss, queue, downlink). The simulation replays the same
+trace from the same **start offset** (the vehicle's first capture minus ``trace_t0``: the live link
+had been running that long when the vehicle began) with the same settings and seed
+(:func:`simulate_run`). With ``seeds`` > 1 it runs seeds ``seed, seed + 1, ...`` (the engine's
+stage times and the links' randomness change; the trace and its offset do not), and the simulated
+side is the **mean over the seeds** of each figure (each selection share, each per-configuration
+mean; a figure a seed does not have, e.g. a configuration it never chose, is averaged over the seeds
+that have it).
+
+Which profile the simulated engine runs (``engine_profile``):
+
+- an emulated live run: the run's own profile (the same tables the live engine drew from);
+- a torch live run: ``measured`` (default), a profile made from the run's telemetry
+  (:func:`measured_profile`): per configuration the mean and spread of every stage the live nodes
+  timed, so the live machine's contention between the two nodes (the cloud's head slower while the
+  vehicle computes) is in the simulated times; configurations the run never chose keep the
+  profile's values. ``profile`` uses the run's profile as it is (the shipped one). Either way the
+  simulated vehicle's controller starts from the run's profile, as the live one did.
+
+Figures, for each side (:func:`metrics`): frames, ``violation_rate`` (frames violated or lost, over
+frames; a lost frame is a violation too), lost frames, ``selection`` (configuration to share of
+frames), mean accuracy (the profile's accuracy of each frame's configuration, averaged over frames),
+latency p50/p95 (delivered frames), the estimator's error against the trace, the per-frame
+prediction error of the end-to-end latency (``|e2e - predicted| / e2e``, mean over delivered
+frames), and per configuration the mean e2e and its mean absolute prediction error.
+``difference`` is simulated minus live, figure by figure.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bevsplit.demo import RUN_SETTINGS, DemoSettings, link_settings
+from bevsplit.simulation import Simulation
+from bevsplit.simulation_settings import SimSettings
+from common.adaptation.profile import Component, Profile, load_profile
+from common.adaptation.traces import Trace, load_trace, rotated, write_csv
+from common.wire.link_model import RateSchedule
+
+#: The simulated runs go into ``RUN_DIR/compare/seed-<n>/``.
+COMPARE_DIR = "compare"
+ENGINE_PROFILES = ("measured", "profile")
+#: The link's settings a run folder without ``demo.json`` is simulated with (the demo's defaults).
+DEFAULT_LINK = link_settings(DemoSettings())
+#: Telemetry fields of the stages, per profile stage (the profiler's component names).
+_STAGE_OF = {
+    "backbone": "local",
+    "clip": "local",
+    "quantize": "local",
+    "compression": "local",
+    "decompression": "cloud",
+    "head": "cloud",
+    "cpm": "cloud",
+}
+
+
+class CompareError(ValueError):
+    """A folder that is not a comparable run (names the folder and what is missing)."""
+
+
+@dataclass(frozen=True)
+class LiveRun:
+    folder: Path
+    summary: dict[str, Any]
+    records: list[dict[str, Any]]
+    settings: dict[str, Any]
+    link: dict[str, Any]
+    trace: Trace
+    offset_s: float
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise CompareError(f"{path}: not JSON ({exc.msg}, line {exc.lineno})") from None
+    if not isinstance(data, dict):
+        raise CompareError(f"{path}: expected a JSON object")
+    return data
+
+
+def load_run(folder: Path) -> LiveRun:
+    """A live run folder, checked: one clear error for what is missing."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise CompareError(f"{folder}: no such folder")
+    summary_path, telemetry_path = folder / "summary.json", folder / "telemetry.jsonl"
+    for p in (summary_path, telemetry_path):
+        if not p.is_file():
+            raise CompareError(f"{folder}: not a run folder (no {p.name})")
+    summary = _read_json(summary_path)
+    if summary.get("level") == "simulated":
+        raise CompareError(f"{folder}: a simulated run (compare takes a live run)")
+    settings = summary.get("settings")
+    if not isinstance(settings, dict) or "period_ms" not in settings:
+        raise CompareError(f"{folder}/summary.json: no vehicle settings (not a vehicle's run)")
+    records = []
+    for lineno, line in enumerate(telemetry_path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            raise CompareError(f"{telemetry_path}:{lineno}: not JSON") from None
+        if not isinstance(rec, dict) or "config" not in rec or "capture_time" not in rec:
+            raise CompareError(f"{telemetry_path}:{lineno}: not a telemetry line")
+        records.append(rec)
+    if not records:
+        raise CompareError(f"{telemetry_path}: the run has no frames")
+    trace_path = folder / "trace.csv"
+    if not trace_path.is_file():
+        named = settings.get("trace")
+        if not named or not Path(named).is_file():
+            raise CompareError(f"{folder}: no trace.csv and no readable --trace in its settings")
+        trace_path = Path(named)
+    trace = load_trace(trace_path)
+    demo_path = folder / RUN_SETTINGS
+    demo = _read_json(demo_path) if demo_path.is_file() else {}
+    link = {**DEFAULT_LINK, **{k: demo[k] for k in DEFAULT_LINK if k in demo}}
+    t0 = settings.get("trace_t0")
+    start = min(float(r["capture_time"]) for r in records)
+    offset = max(0.0, start - float(t0)) if t0 is not None else 0.0
+    return LiveRun(folder, summary, records, settings, link, trace, offset)
+
+
+# ------------------------------------------------------------------------------------ simulation
+
+
+def _stat(values: Sequence[float]) -> tuple[float, float | None]:
+    return float(np.mean(values)), float(np.std(values)) if len(values) > 1 else None
+
+
+def measured_profile(base: Profile, records: Iterable[Mapping[str, Any]]) -> Profile:
+    """``base`` with every stage the run timed replaced by its measured mean and spread.
+
+    Per configuration the run delivered: each component named in the telemetry (``<name>_ms``,
+    the engines' stage names) gets the mean and standard deviation of its values, and the payload
+    the mean frame size on the wire (``bytes``); other components and configurations keep ``base``'s.
+    """
+    rows: dict[str, list[Mapping[str, Any]]] = {}
+    for r in records:
+        if not r.get("lost") and not r.get("fallback"):
+            rows.setdefault(str(r["config"]), []).append(r)
+    configs = []
+    for c in base.configs:
+        sel = rows.get(str(c.key), [])
+        if not sel:
+            configs.append(c)
+            continue
+        comps = []
+        for m in c.components:
+            vals = [float(r[f"{m.name}_ms"]) for r in sel if r.get(f"{m.name}_ms") is not None]
+            if vals and _STAGE_OF.get(m.name, m.stage) == m.stage:
+                mean, std = _stat(vals)
+                comps.append(
+                    Component(name=m.name, stage=m.stage, mean_ms=mean, std_ms=std,
+                              samples=len(vals), note="measured in the live run")
+                )  # fmt: skip
+            else:
+                comps.append(m)
+        sizes = [float(r["bytes"]) * 8 for r in sel if r.get("bytes")]
+        update: dict[str, Any] = {"components": comps}
+        if sizes:
+            update["payload_bits"] = float(np.mean(sizes))
+        configs.append(c.model_copy(update=update))
+    return base.model_copy(update={"name": f"{base.name}+measured", "configs": configs})
+
+
+def fixed_overhead_ms(records: Iterable[Mapping[str, Any]]) -> float | None:
+    """Mean over delivered hybrid frames of ``e2e - local - upload - cloud``: what a frame's
+    latency holds besides its stages and its train (one-way delays, the reply's transfer, and
+    live the nodes' own I/O, waits and loops)."""
+    vals = [
+        float(r["e2e_ms"]) - float(r["local_ms"]) - float(r["upload_ms"]) - float(r["cloud_ms"])
+        for r in records
+        if not r.get("lost") and not r.get("fallback")
+        and all(r.get(k) is not None for k in ("e2e_ms", "local_ms", "upload_ms", "cloud_ms"))
+    ]  # fmt: skip
+    return _mean(vals)
+
+
+def sim_settings(run: LiveRun, *, seed: int, out: Path, extra_delay_ms: float = 0.0) -> SimSettings:
+    """The simulation's settings of a live run (one vehicle, one worker, as the demo runs);
+    ``extra_delay_ms`` is added to the downlink's delay (the live nodes' measured overhead)."""
+    s, link = run.settings, run.link
+    return SimSettings(
+        duration_s=float(s.get("duration_s") or _span(run.records)),
+        profile=str(run.summary.get("profile") or s.get("profile") or "paper"),
+        trace=None,
+        budget=float(s.get("budget", 1.0)),
+        period_ms=float(s["period_ms"]),
+        lat_max_ms=float(s["lat_max_ms"]),
+        estimator=s.get("estimator", "ewma"),
+        prior_mbps=float(s.get("prior_mbps", 10.0)),
+        mode=s.get("mode", "adaptive"),
+        split=s.get("split"),
+        precision=s.get("precision", "fp16"),
+        up_delay_ms=float(link["up_delay_ms"]),
+        loss=float(link["loss"]),
+        queue_bytes=int(link["queue_bytes"]),
+        down_mbps=float(link["down_mbps"]),
+        down_delay_ms=float(link["down_delay_ms"]) + max(0.0, extra_delay_ms),
+        seed=seed,
+        out=out,
+    )
+
+
+def _span(records: Sequence[Mapping[str, Any]]) -> float:
+    t = [float(r["capture_time"]) for r in records]
+    return max(t) - min(t) + 1e-3
+
+
+def simulate_run(
+    run: LiveRun,
+    *,
+    seed: int,
+    out: Path,
+    engine_profile: str = "measured",
+    extra_delay_ms: float = 0.0,
+) -> list[dict[str, Any]]:
+    """Simulate the live run with ``seed`` into ``out``; the simulated telemetry lines."""
+    if engine_profile not in ENGINE_PROFILES:
+        raise CompareError(f"engine profile {engine_profile!r}: expected one of {ENGINE_PROFILES}")
+    s = sim_settings(run, seed=seed, out=out, extra_delay_ms=extra_delay_ms)
+    profile = load_profile(s.profile)
+    engine = profile
+    if run.summary.get("engine", "torch") == "torch" and engine_profile == "measured":
+        engine = measured_profile(profile, run.records)
+    trace = rotated(run.trace, run.offset_s)
+    out.mkdir(parents=True, exist_ok=True)
+    write_csv(trace, out / "trace.csv")
+    sched = RateSchedule.from_trace(trace, budget=s.budget, loop=True)
+    sim = Simulation(s, profile, sched, engine_profile=engine)
+    sim.run()
+    sim.finish()
+    with (out / "telemetry.jsonl").open() as f:
+        return [json.loads(x) for x in f if x.strip()]
+
+
+# --------------------------------------------------------------------------------------- figures
+
+
+def _pct(values: Sequence[float], q: float) -> float | None:
+    return float(np.percentile(values, q)) if values else None
+
+
+def _mean(values: Sequence[float]) -> float | None:
+    return float(np.mean(values)) if values else None
+
+
+def metrics(records: Sequence[Mapping[str, Any]], profile: Profile) -> dict[str, Any]:
+    """The compared figures of one run's telemetry (see the module docstring)."""
+    n = len(records)
+    acc = {str(c.key): c.accuracy for c in profile.configs}
+    done = [r for r in records if not r.get("lost") and r.get("e2e_ms") is not None]
+    lat = [float(r["e2e_ms"]) for r in done]
+    pairs = [(float(r["e2e_ms"]), float(r["predicted_ms"])) for r in done
+             if r.get("predicted_ms") is not None and float(r["e2e_ms"]) > 0]  # fmt: skip
+    est = [
+        (float(r["bw_estimate_mbps"]), float(r["bw_true_mbps"]))
+        for r in records
+        if r.get("bw_estimate_mbps") is not None and r.get("bw_true_mbps") and not r.get("fallback")
+    ]
+    keys = sorted({str(r["config"]) for r in records})
+    by_config = {}
+    for k in keys:
+        sel = [r for r in done if str(r["config"]) == k]
+        ok = [(float(r["e2e_ms"]), float(r["predicted_ms"])) for r in sel
+              if r.get("predicted_ms") is not None]  # fmt: skip
+        by_config[k] = {
+            "frames": sum(1 for r in records if str(r["config"]) == k),
+            "mean_e2e_ms": _mean([float(r["e2e_ms"]) for r in sel]),
+            "mean_abs_prediction_error_ms": _mean([abs(a - b) for a, b in ok]),
+            "mean_rel_prediction_error": _mean([abs(a - b) / a for a, b in ok if a > 0]),
+        }
+    bad = sum(1 for r in records if r.get("violation") or r.get("lost"))
+    accs = [acc[str(r["config"])] for r in records if str(r["config"]) in acc]
+    return {
+        "frames": n,
+        "violation_rate": bad / n if n else None,
+        "violations": sum(1 for r in records if r.get("violation")),
+        "lost": sum(1 for r in records if r.get("lost")),
+        "lost_rate": sum(1 for r in records if r.get("lost")) / n if n else None,
+        "selection": {k: by_config[k]["frames"] / n for k in keys},
+        "mean_accuracy": _mean(accs),
+        "latency_p50_ms": _pct(lat, 50),
+        "latency_p95_ms": _pct(lat, 95),
+        "estimator_mean_abs_mbps": _mean([abs(e - t) for e, t in est]),
+        "estimator_mean_rel": _mean([abs(e - t) / t for e, t in est]),
+        "prediction_error_rel": _mean([abs(a - p) / a for a, p in pairs]),
+        "prediction_error_ms": _mean([abs(a - p) for a, p in pairs]),
+        "by_config": by_config,
+    }
+
+
+def mean_metrics(runs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """The mean over runs of every figure (nested maps key by key; a key's mean over the runs
+    that have it; ``None`` values left out)."""
+    out: dict[str, Any] = {}
+    keys: list[str] = []
+    for r in runs:
+        keys += [k for k in r if k not in keys]
+    for k in keys:
+        vals = [r[k] for r in runs if r.get(k) is not None]
+        if not vals:
+            out[k] = None
+        elif isinstance(vals[0], Mapping):
+            if k == "selection":  # a configuration a run never chose has share 0 there
+                vals = [r.get(k) or {} for r in runs]
+                names = sorted({n for v in vals for n in v})
+                out[k] = {n: float(np.mean([v.get(n, 0.0) for v in vals])) for n in names}
+            else:
+                out[k] = mean_metrics(vals)
+        else:
+            out[k] = float(np.mean(vals))
+    return out
+
+
+def difference(live: Mapping[str, Any], sim: Mapping[str, Any]) -> dict[str, Any]:
+    """Simulated minus live, figure by figure (a selection share missing on one side is 0)."""
+    out: dict[str, Any] = {}
+    for k in sorted(set(live) | set(sim), key=lambda x: (list(live) + list(sim)).index(x)):
+        a, b = live.get(k), sim.get(k)
+        if k == "selection":
+            a, b = a or {}, b or {}
+            out[k] = {n: b.get(n, 0.0) - a.get(n, 0.0) for n in sorted(set(a) | set(b))}
+        elif isinstance(a, Mapping) or isinstance(b, Mapping):
+            out[k] = difference(a or {}, b or {})
+        elif isinstance(a, (int, float)) and isinstance(b, (int, float)):
+            out[k] = b - a
+        else:
+            out[k] = None
+    return out
+
+
+def compare_run(
+    folder: Path,
+    *,
+    seeds: int = 1,
+    engine_profile: str = "measured",
+    overhead: bool = True,
+    say=None,
+) -> dict[str, Any]:
+    """Simulate the live run in ``folder`` with ``seeds`` seeds; the comparison.
+
+    With ``overhead`` the simulated links carry the live nodes' measured overhead: a first
+    simulation (the run's seed) gives the simulated :func:`fixed_overhead_ms`; what the live run's
+    exceeds it by is added to the downlink's delay of every simulated run. It sits where the
+    vehicle's latency model puts it too (the bandwidth-independent rest of the round trip), so
+    the simulated controller's predictions carry it as the live one's do."""
+    if seeds < 1:
+        raise CompareError(f"--seeds must be at least 1, got {seeds}")
+    run = load_run(folder)
+    profile = load_profile(str(run.summary.get("profile") or "paper"))
+    live = metrics(run.records, profile)
+    first = int(run.settings.get("seed", 0))
+    base = run.folder / COMPARE_DIR
+    live_over = fixed_overhead_ms(run.records)
+    sim_over = extra = None
+    if overhead and live_over is not None:
+        if say:
+            say(f"measuring the simulated overhead of {folder} (seed {first}) ...")
+        recs = simulate_run(
+            run, seed=first, out=base / "uncalibrated", engine_profile=engine_profile
+        )
+        sim_over = fixed_overhead_ms(recs)
+        extra = max(0.0, live_over - sim_over) if sim_over is not None else None
+    per_seed = []
+    for i in range(seeds):
+        seed = first + i
+        if say:
+            say(f"simulating {folder} with seed {seed} ...")
+        recs = simulate_run(
+            run, seed=seed, out=base / f"seed-{seed}", engine_profile=engine_profile,
+            extra_delay_ms=extra or 0.0,
+        )  # fmt: skip
+        per_seed.append(metrics(recs, profile))
+    sim = mean_metrics(per_seed)
+    engine = run.summary.get("engine", "torch")
+    return {
+        "run": str(run.folder),
+        "engine": engine,
+        "profile": profile.name,
+        "simulated_engine_profile": (
+            profile.name
+            if engine == "emulated" or engine_profile == "profile"
+            else f"{profile.name} with the run's measured stage times"
+        ),
+        "trace_offset_s": run.offset_s,
+        "overhead_ms": {
+            "live": live_over,
+            "simulated_without": sim_over,
+            "added_to_downlink_delay": extra,
+        },
+        "seeds": [first + i for i in range(seeds)],
+        "seed_mean": "each simulated figure is the mean over the seeds",
+        "live": live,
+        "simulated": sim,
+        "difference": difference(live, sim),
+        "simulated_by_seed": per_seed,
+    }
+
+
+# ------------------------------------------------------------------------------------------ table
+
+_ROWS = (
+    ("frames", "frames", "{:.0f}"),
+    ("violation_rate", "violation rate (violated or lost)", "{:.1%}"),
+    ("lost", "lost frames", "{:.1f}"),
+    ("mean_accuracy", "mean accuracy", "{:.4f}"),
+    ("latency_p50_ms", "latency p50, ms", "{:.1f}"),
+    ("latency_p95_ms", "latency p95, ms", "{:.1f}"),
+    ("estimator_mean_rel", "estimator error (mean relative)", "{:.1%}"),
+    ("estimator_mean_abs_mbps", "estimator error, Mbit/s", "{:.2f}"),
+    ("prediction_error_rel", "e2e prediction error (per frame)", "{:.1%}"),
+)
+
+
+def _fmt(fmt: str, v: Any) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return fmt.format(v)
+
+
+def print_comparison(result: Mapping[str, Any], console) -> None:
+    from rich.table import Table
+
+    live, sim, diff = result["live"], result["simulated"], result["difference"]
+    n = len(result["seeds"])
+    t = Table(title=f"live vs simulated: {result['run']} ({result['engine']} engine)")
+    for c in ("figure", "live", f"simulated (mean of {n} seed{'s' * (n > 1)})", "sim - live"):
+        t.add_column(c, justify="left" if c == "figure" else "right")
+    for key, label, fmt in _ROWS:
+        d = diff.get(key)
+        dfmt = "{:+" + fmt[2:]
+        t.add_row(label, _fmt(fmt, live.get(key)), _fmt(fmt, sim.get(key)), _fmt(dfmt, d))
+    for k, d in diff["selection"].items():
+        t.add_row(
+            f"share {k}",
+            _fmt("{:.1%}", live["selection"].get(k, 0.0)),
+            _fmt("{:.1%}", sim["selection"].get(k, 0.0)),
+            _fmt("{:+.1%}", d),
+        )
+    for k in sorted(set(live["by_config"]) | set(sim.get("by_config") or {})):
+        a = live["by_config"].get(k, {})
+        b = (sim.get("by_config") or {}).get(k, {})
+        t.add_row(
+            f"{k}: mean e2e, ms (|pred. err.|)",
+            f"{_fmt('{:.1f}', a.get('mean_e2e_ms'))} ({_fmt('{:.1f}', a.get('mean_abs_prediction_error_ms'))})",
+            f"{_fmt('{:.1f}', b.get('mean_e2e_ms'))} ({_fmt('{:.1f}', b.get('mean_abs_prediction_error_ms'))})",
+            _fmt("{:+.1f}", (diff["by_config"].get(k) or {}).get("mean_e2e_ms")),
+        )  # fmt: skip
+    t.caption = (
+        f"simulated engine profile: {result['simulated_engine_profile']}; trace offset "
+        f"{result['trace_offset_s']:.2f} s; seeds {result['seeds']}; live overhead "
+        f"{_fmt('{:.2f}', result['overhead_ms']['live'])} ms, added to the simulated downlink "
+        f"delay {_fmt('{:.2f}', result['overhead_ms']['added_to_downlink_delay'])} ms"
+    )
+    console.print(t)

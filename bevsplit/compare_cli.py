@@ -1,0 +1,64 @@
+"""``bevsplit compare RUN_DIR``: a live run beside its simulation (:mod:`bevsplit.compare`)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from bevsplit.console import make_console
+
+
+def _fail(message: str) -> typer.Exit:
+    typer.echo(f"compare: {message}", err=True)
+    return typer.Exit(code=2)
+
+
+def compare(
+    run_dir: Path = typer.Argument(..., help="A live run folder (bevsplit demo's --out)."),
+    seeds: int = typer.Option(
+        1,
+        "--seeds",
+        help="Simulate with this many seeds (the run's, then the next ones); the "
+        "simulated side is the mean over them.",
+    ),
+    json_out: Path | None = typer.Option(None, "--json", help="Also write the comparison here."),
+    engine_profile: str = typer.Option(
+        "measured",
+        "--engine-profile",
+        help="Torch runs: what the simulated engine draws from: measured (the run's own stage "
+        "times, contention included) or profile (the run's profile as it is).",
+    ),
+    overhead: bool = typer.Option(
+        True,
+        "--overhead/--no-overhead",
+        help="Give the simulated links the live nodes' measured fixed overhead (see the docs).",
+    ),
+) -> None:
+    """Re-run a live run in the simulator (same trace, start offset, settings, profile,
+    estimator, seed) and print both side by side; simulated runs go to RUN_DIR/compare/."""
+    # Lazy: the simulation imports the CPM and pipeline modules (torch), which --help need not wait for.
+    from bevsplit.compare import ENGINE_PROFILES, CompareError, compare_run, print_comparison
+    from common.adaptation.profile import ProfileError
+    from common.adaptation.traces import TraceError
+
+    if seeds < 1 or seeds > 1000:
+        raise _fail(f"--seeds must be 1 to 1000, got {seeds}")
+    if engine_profile not in ENGINE_PROFILES:
+        raise _fail(f"--engine-profile {engine_profile[:40]!r}: expected one of "
+                    f"{', '.join(ENGINE_PROFILES)}")  # fmt: skip
+    if json_out is not None and not json_out.parent.is_dir():
+        raise _fail(f"--json {json_out}: no folder {json_out.parent}")
+    console = make_console()
+    try:
+        result = compare_run(
+            run_dir, seeds=seeds, engine_profile=engine_profile, overhead=overhead,
+            say=console.print,
+        )  # fmt: skip
+    except (CompareError, ProfileError, TraceError, ValueError, OSError) as exc:
+        raise _fail(str(exc)) from None
+    print_comparison(result, console)
+    if json_out is not None:
+        json_out.write_text(json.dumps(result, indent=2) + "\n")
+        console.print(f"wrote {json_out}")
