@@ -96,22 +96,54 @@ class DemoSettings:
     loss: float = 0.0
     seed: int = 0
     engine: str = "torch"
-    #: Niceness of the three nodes (None: :func:`node_niceness` of the engine).
-    nice: int | None = None
+    #: Scheduling of the three nodes: ``auto`` (:func:`node_priority`), ``realtime``,
+    #: ``nice`` or ``normal``.
+    priority: str = "auto"
 
 
-#: Niceness of the emulated engine's nodes: they mostly wait (their compute is a timed wait), so
-#: a higher priority costs the machine little, and it keeps their timing (what a live run
-#: measures) from the other jobs' load: on this shared 2-core machine at load average 7, nodes at
-#: the default priority woke tens of ms late (fragment trains bunched, goodput samples off by
-#: 100 %+). The torch engine's nodes compute flat out: they keep the default priority.
-EMULATED_NICE = -10
+PRIORITIES = ("auto", "realtime", "nice", "normal")
+#: The round-robin real-time priority (the lowest) and the niceness of raised nodes.
+REALTIME_PRIORITY = 1
+RAISED_NICE = -10
 
 
-def node_niceness(s: DemoSettings) -> int:
-    if s.nice is not None:
-        return s.nice
-    return EMULATED_NICE if s.engine == "emulated" else 0
+def node_priority(s: DemoSettings) -> str:
+    """What ``auto`` means: ``realtime`` for the emulated engine, ``normal`` for torch.
+
+    The emulated nodes mostly wait (their compute is a timed wait), so a real-time priority costs
+    the machine little, and it keeps their timing, which is what a live run measures, from the
+    other jobs' load: on this shared 2-core machine at load average 7 to 11, nodes at the default
+    priority woke tens of ms late (fragment trains arrived bunched: goodput samples off by 100 %
+    and more; twice the simulated violation rate), and at niceness -10 still up to 20 ms late. The
+    kernel's real-time throttling (95 % of each second by default) bounds what they can take. The
+    torch engine's nodes compute flat out: they keep the default priority."""
+    if s.priority != "auto":
+        return s.priority
+    return "realtime" if s.engine == "emulated" else "normal"
+
+
+def _raise_priority(priority: str) -> None:
+    """In the child before exec: real-time round robin, else a lower niceness, else nothing
+    (``demo.json`` records what the vehicle got)."""
+    if priority == "realtime":
+        try:
+            os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(REALTIME_PRIORITY))
+            return
+        except (OSError, AttributeError):
+            pass  # not allowed here: try the niceness
+    with suppress(OSError):
+        os.nice(RAISED_NICE)
+
+
+def scheduling_of(pid: int) -> dict[str, Any]:
+    """The scheduling policy and niceness process ``pid`` runs with."""
+    try:
+        policy = os.sched_getscheduler(pid)
+        nice = os.getpriority(os.PRIO_PROCESS, pid)
+    except OSError:  # exited already (its failure is reported elsewhere)
+        return {"policy": None, "nice": None}
+    names = {os.SCHED_OTHER: "other", os.SCHED_RR: "rr", os.SCHED_FIFO: "fifo"}
+    return {"policy": names.get(policy, str(policy)), "nice": nice}
 
 
 def demo_settings(
@@ -125,6 +157,10 @@ def demo_settings(
 ) -> DemoSettings:
     """The demo's settings with the profile's defaults (:func:`loop_defaults`,
     :func:`default_trace_scale`) for what is not given."""
+    if rest.get("priority", "auto") not in PRIORITIES:
+        raise ValueError(
+            f"--priority {str(rest['priority'])[:40]!r}: expected one of {', '.join(PRIORITIES)}"
+        )
     loop = loop_defaults(profile)
     return DemoSettings(
         profile=profile,
@@ -157,7 +193,7 @@ class Node:
         args: list[str],
         log: Path,
         env: dict[str, str] | None = None,
-        nice: int = 0,
+        priority: str = "normal",
     ):
         self.name = name
         self.log_path = log
@@ -167,7 +203,7 @@ class Node:
             stdout=self._log,
             stderr=subprocess.STDOUT,
             env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})},
-            preexec_fn=(lambda: _renice(nice)) if nice else None,
+            preexec_fn=(lambda: _raise_priority(priority)) if priority != "normal" else None,
         )
 
     def alive(self) -> bool:
@@ -189,13 +225,6 @@ class Node:
             return "\n".join(self.log_path.read_text().splitlines()[-n:])
         except OSError:
             return ""
-
-
-def _renice(nice: int) -> None:
-    """In the child before exec: change its niceness; without the right to raise priority the
-    node runs at the default one (``demo.json`` records the niceness the nodes got)."""
-    with suppress(OSError):
-        os.nice(nice)
 
 
 def _wait_status(url: str, node: Node, timeout_s: float) -> dict[str, Any]:
@@ -251,7 +280,7 @@ def link_settings(s: DemoSettings) -> dict[str, Any]:
 
 
 def write_run_settings(
-    s: DemoSettings, trace: Path, trace_t0: float | None, niceness: int | None = None
+    s: DemoSettings, trace: Path, trace_t0: float | None, scheduling: dict | None = None
 ) -> Path:
     """``demo.json``: the demo's settings, the link's, the trace (file and statistics) and when
     the link started it: what ``bevsplit compare`` needs beside the vehicle's summary."""
@@ -264,7 +293,7 @@ def write_run_settings(
         "engine": s.engine,
         "trace": {"file": trace.name, "stats": load_trace(trace).stats()},
         "trace_t0": trace_t0,
-        "node_niceness": {"asked": node_niceness(s), "got": niceness},
+        "node_priority": {"asked": node_priority(s), "vehicle_got": scheduling},
         "load_average": list(os.getloadavg()),
     }
     path = s.out / RUN_SETTINGS
@@ -280,7 +309,7 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
     p_cloud, p_link = free_port(), free_port()
     st_cloud, st_link, pub = free_tcp_port(), free_tcp_port(), free_tcp_port()
     py = ["-m"]
-    nice = node_niceness(s)
+    priority = node_priority(s)
     with ExitStack() as stack:
         cloud = Node(
             "cloud",
@@ -289,7 +318,7 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
              "--model", s.model, "--threads", "1", "--summary", str(s.out / "cloud.json"),
              "--hmac-keys", str(keys), "--engine", s.engine,
              "--profile", s.profile or DEFAULT_DEMO_PROFILE, "--seed", str(s.seed)],
-            s.out / "cloud.log", nice=nice,
+            s.out / "cloud.log", priority=priority,
         )  # fmt: skip
         stack.callback(cloud.stop)
         link_args = [*py, "link", "run", "--vehicle-listen", f"udp://127.0.0.1:{p_link}",
@@ -302,7 +331,7 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
         what = s.model if s.engine == "torch" else f"emulated, {s.profile or DEFAULT_DEMO_PROFILE}"
         say(f"starting the cloud ({what}) and the link shaper on 127.0.0.1 ...")
         _wait_status(f"tcp://127.0.0.1:{st_cloud}", cloud, timeout_s=120)
-        link = Node("link", link_args, s.out / "link.log", nice=nice)
+        link = Node("link", link_args, s.out / "link.log", priority=priority)
         stack.callback(link.stop)
         status = _wait_status(f"tcp://127.0.0.1:{st_link}", link, timeout_s=30)
         trace_t0 = time.time() - float(status.get("uptime_s", 0.0))
@@ -318,11 +347,8 @@ def run_demo(s: DemoSettings, say=print) -> dict[str, Any]:
             vehicle_args += ["--profile", s.profile]
         say(f"running the vehicle for {s.duration_s:g} s (period {s.period_ms:g} ms, "
             f"lat_max {s.lat_max_ms:g} ms) ...")  # fmt: skip
-        vehicle = Node("vehicle", vehicle_args, s.out / "vehicle.log", nice=nice)
-        try:
-            got: int | None = os.getpriority(os.PRIO_PROCESS, vehicle.proc.pid)
-        except OSError:  # exited already (its failure is reported below)
-            got = None
+        vehicle = Node("vehicle", vehicle_args, s.out / "vehicle.log", priority=priority)
+        got = scheduling_of(vehicle.proc.pid)
         stack.callback(vehicle.stop)
         try:
             rc = vehicle.proc.wait(timeout=s.duration_s + 180)

@@ -57,6 +57,12 @@ def demo(
     loss: float = typer.Option(0.0, "--loss", help="Random uplink loss rate."),
     seed: int = typer.Option(0, "--seed", help="Seed of the trace, the scenes and the link."),
     out: Path = typer.Option(Path("runs/demo"), "--out", help="Run folder."),
+    priority: str = typer.Option(
+        "auto",
+        "--priority",
+        help="Scheduling of the nodes: auto (realtime for the emulated engine, normal for "
+        "torch), realtime (round robin, else niceness -10), nice (-10) or normal.",
+    ),
 ) -> None:
     """Start cloud, link shaper and vehicle on 127.0.0.1, run, stop, report."""
     from bevsplit.demo import (
@@ -69,12 +75,15 @@ def demo(
 
     if engine not in ENGINES:
         raise _fail(f"--engine {engine[:40]!r}: expected one of {', '.join(ENGINES)}")
+    try:
+        settings = demo_settings(
+            duration_s=duration, out=out, trace=trace, trace_scale=trace_scale, budget=budget,
+            period_ms=period_ms, lat_max_ms=lat_max_ms, model=model, profile=profile,
+            estimator=estimator, loss=loss, seed=seed, engine=engine, priority=priority,
+        )  # fmt: skip
+    except ValueError as exc:
+        raise _fail(str(exc)) from None
     console = make_console()
-    settings = demo_settings(
-        duration_s=duration, out=out, trace=trace, trace_scale=trace_scale, budget=budget,
-        period_ms=period_ms, lat_max_ms=lat_max_ms, model=model, profile=profile,
-        estimator=estimator, loss=loss, seed=seed, engine=engine,
-    )  # fmt: skip
     try:
         summary = run_demo(settings, say=console.print)
     except (RuntimeError, ValueError, OSError) as exc:
