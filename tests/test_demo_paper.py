@@ -65,3 +65,22 @@ def test_run_settings_record_the_link_the_trace_and_its_start(tmp_path):
     assert doc["trace"]["file"] == "trace.csv"
     assert doc["trace"]["stats"]["mean_mbps"] == pytest.approx(25.8, rel=0.01)
     assert doc["demo"]["period_ms"] == 100.0 and doc["demo"]["seed"] == 2
+
+
+def test_the_reports_windows_show_the_adaptation_over_time():
+    from common.reports.run_report import windows
+
+    recs = [
+        {"capture_time": 100.0 + 0.1 * i, "config": "split=1,fp16" if i < 100 else "split=5,fp8",
+         "violation": i % 10 == 0, "lost": i == 155}
+        for i in range(200)
+    ]  # fmt: skip
+    rows = windows(recs, window_s=10.0)
+    assert [w["start_s"] for w in rows] == [0.0, 10.0]
+    assert [w["frames"] for w in rows] == [100, 100]
+    assert rows[0]["selection"] == {"split=1,fp16": pytest.approx(1.0)}
+    assert rows[1]["selection"] == {"split=5,fp8": pytest.approx(1.0)}
+    assert rows[0]["violation_rate"] == pytest.approx(0.10)
+    assert rows[1]["violation_rate"] == pytest.approx(0.11)  # the lost frame counts too
+    with pytest.raises(ValueError, match="window"):
+        windows(recs, window_s=0)

@@ -142,8 +142,69 @@ def print_breakdown(rows: list[dict[str, Any]], title: str, console=None) -> Non
     console.print(table)
 
 
+#: Width of the windows of the adaptation's figures over time (selection shares, violation rate).
+WINDOW_S = 10.0
+#: Configurations named in the shares panel (the most used); the rest are summed as ``other``.
+SHARES_SHOWN = 6
+
+
+def windows(records: list[dict[str, Any]], window_s: float = WINDOW_S) -> list[dict[str, Any]]:
+    """The adaptation over time, like the paper's Figures 9-10 over budgets: per window of
+    ``window_s`` seconds from the first capture, its frames, the share of them violated or lost,
+    and each configuration's share."""
+    if not window_s > 0:
+        raise ValueError(f"window must be positive, got {window_s}")
+    t0 = min(float(r["capture_time"]) for r in records)
+    out: dict[int, list[dict[str, Any]]] = {}
+    for r in records:
+        out.setdefault(int((float(r["capture_time"]) - t0) // window_s), []).append(r)
+    rows = []
+    for i in sorted(out):
+        sel = out[i]
+        n = len(sel)
+        shares: dict[str, float] = {}
+        for r in sel:
+            shares[str(r["config"])] = shares.get(str(r["config"]), 0.0) + 1.0 / n
+        rows.append(
+            {
+                "start_s": i * window_s,
+                "frames": n,
+                "violation_rate": sum(1 for r in sel if r.get("violation") or r.get("lost")) / n,
+                "selection": dict(sorted(shares.items())),
+            }
+        )
+    return rows
+
+
+def _plot_windows(ax, rows: list[dict[str, Any]], window_s: float) -> None:
+    totals: dict[str, float] = {}
+    for w in rows:
+        for k, v in w["selection"].items():
+            totals[k] = totals.get(k, 0.0) + v * w["frames"]
+    shown = sorted(totals, key=lambda k: -totals[k])[:SHARES_SHOWN]
+    shown.sort(key=_config_order)
+    # Each window's values hold to its end: the last one is repeated at the last window's end.
+    ext = [*rows, rows[-1]]
+    x = np.array([w["start_s"] for w in rows] + [rows[-1]["start_s"] + window_s])
+    layers = [np.array([w["selection"].get(k, 0.0) for w in ext]) for k in shown]
+    other = np.clip(1.0 - np.sum(layers, axis=0), 0.0, 1.0) if layers else np.ones(len(ext))
+    labels = [*shown, "other"] if np.any(other > 1e-9) else shown
+    if np.any(other > 1e-9):
+        layers.append(other)
+    ax.stackplot(x, *layers, labels=labels, step="post", alpha=0.8)
+    ax.plot(
+        x, [w["violation_rate"] for w in ext], "k.-", drawstyle="steps-post", lw=1.2,
+        label="violated or lost",
+    )  # fmt: skip
+    ax.set_ylim(0, 1)
+    ax.set_ylabel(f"share per {window_s:g} s")
+    ax.legend(fontsize=6, ncol=4, loc="upper left", framealpha=0.6)
+    ax.grid(alpha=0.3)
+
+
 def plot_timeline(records: list[dict[str, Any]], lat_max_ms: float | None, path: Path) -> Path:
-    """Bandwidth (true, estimated, measured), chosen configuration and latency against time."""
+    """Bandwidth (true, estimated, measured), chosen configuration, selection shares and
+    violations per window, and latency against time."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -155,7 +216,9 @@ def plot_timeline(records: list[dict[str, Any]], lat_max_ms: float | None, path:
     def col(key: str) -> np.ndarray:
         return np.array([np.nan if r.get(key) is None else float(r[key]) for r in records])
 
-    fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    fig, (a1, a2, a4, a3) = plt.subplots(
+        4, 1, figsize=(9, 10.5), sharex=True, gridspec_kw={"height_ratios": [1, 1, 0.8, 1]}
+    )
     if np.isfinite(col("bw_true_mbps")).any():
         a1.step(
             t, col("bw_true_mbps"), where="post", label="true (trace x budget)", color="k", lw=1
@@ -171,6 +234,7 @@ def plot_timeline(records: list[dict[str, Any]], lat_max_ms: float | None, path:
     a2.set_yticks(range(len(keys)), keys, fontsize=7)
     a2.set_ylabel("configuration")
     a2.grid(alpha=0.3)
+    _plot_windows(a4, windows(records), WINDOW_S)
     e2e = col("e2e_ms")
     lost = np.array([bool(r.get("lost")) for r in records])
     viol = np.array([bool(r.get("violation")) for r in records])
@@ -210,7 +274,7 @@ def write_report(run_dir: Path, console=None) -> dict[str, Any]:
     rows = breakdown(records)
     print_breakdown(rows, f"run {run_dir}: {len(records)} frames, lat_max {lat_max} ms", console)
     plot_timeline(records, lat_max, run_dir / "timeline.png")
-    report = {"breakdown": rows, "summary": summary}
+    report = {"breakdown": rows, "windows": windows(records), "summary": summary}
     (run_dir / "report.json").write_text(json.dumps(report, indent=2, default=_json_default))
     return report
 
