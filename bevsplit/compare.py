@@ -179,22 +179,40 @@ def measured_profile(base: Profile, records: Iterable[Mapping[str, Any]]) -> Pro
     return base.model_copy(update={"name": f"{base.name}+measured", "configs": configs})
 
 
-def fixed_overhead_ms(records: Iterable[Mapping[str, Any]]) -> float | None:
-    """Mean over delivered hybrid frames of ``e2e - local - upload - cloud``: what a frame's
-    latency holds besides its stages and its train (one-way delays, the reply's transfer, and
-    live the nodes' own I/O, waits and loops)."""
-    vals = [
+def overhead_samples(records: Iterable[Mapping[str, Any]]) -> list[float]:
+    """Per delivered hybrid frame ``e2e - local - upload - cloud``: what its latency holds besides
+    its stages and its train (one-way delays, the reply's transfer, and live the nodes' own I/O,
+    waits and loops)."""
+    return [
         float(r["e2e_ms"]) - float(r["local_ms"]) - float(r["upload_ms"]) - float(r["cloud_ms"])
         for r in records
         if not r.get("lost") and not r.get("fallback")
         and all(r.get(k) is not None for k in ("e2e_ms", "local_ms", "upload_ms", "cloud_ms"))
     ]  # fmt: skip
-    return _mean(vals)
 
 
-def sim_settings(run: LiveRun, *, seed: int, out: Path, extra_delay_ms: float = 0.0) -> SimSettings:
+def fixed_overhead_ms(records: Iterable[Mapping[str, Any]]) -> float | None:
+    """The mean of :func:`overhead_samples`."""
+    return _mean(overhead_samples(records))
+
+
+def overhead_model(live: Sequence[float], sim: Sequence[float]) -> dict[str, float]:
+    """The downlink delay and uniform jitter that give the simulated overhead the live one's mean
+    and variance: jitter ``J`` in ``[0, J]`` adds ``J / 2`` to the mean and ``J**2 / 12`` to the
+    variance, so ``J = sqrt(12 * (var_live - var_sim))`` (0 if the live one varies less) and the
+    delay the rest of the mean's excess (``J`` shrunk to keep that at or above 0)."""
+    excess = float(np.mean(live) - np.mean(sim))
+    spread = max(0.0, float(np.var(live) - np.var(sim)))
+    jitter = min(math.sqrt(12.0 * spread), 2.0 * max(0.0, excess))
+    return {"delay_ms": max(0.0, excess - jitter / 2.0), "jitter_ms": jitter}
+
+
+def sim_settings(
+    run: LiveRun, *, seed: int, out: Path, extra_delay_ms: float = 0.0, jitter_ms: float = 0.0
+) -> SimSettings:
     """The simulation's settings of a live run (one vehicle, one worker, as the demo runs);
-    ``extra_delay_ms`` is added to the downlink's delay (the live nodes' measured overhead)."""
+    ``extra_delay_ms`` is added to the downlink's delay and ``jitter_ms`` is its jitter (the live
+    nodes' measured overhead, :func:`overhead_model`)."""
     s, link = run.settings, run.link
     return SimSettings(
         duration_s=float(s.get("duration_s") or _span(run.records)),
@@ -213,6 +231,7 @@ def sim_settings(run: LiveRun, *, seed: int, out: Path, extra_delay_ms: float = 
         queue_bytes=int(link["queue_bytes"]),
         down_mbps=float(link["down_mbps"]),
         down_delay_ms=float(link["down_delay_ms"]) + max(0.0, extra_delay_ms),
+        down_jitter_ms=max(0.0, jitter_ms),
         seed=seed,
         out=out,
     )
@@ -230,11 +249,12 @@ def simulate_run(
     out: Path,
     engine_profile: str = "measured",
     extra_delay_ms: float = 0.0,
+    jitter_ms: float = 0.0,
 ) -> list[dict[str, Any]]:
     """Simulate the live run with ``seed`` into ``out``; the simulated telemetry lines."""
     if engine_profile not in ENGINE_PROFILES:
         raise CompareError(f"engine profile {engine_profile!r}: expected one of {ENGINE_PROFILES}")
-    s = sim_settings(run, seed=seed, out=out, extra_delay_ms=extra_delay_ms)
+    s = sim_settings(run, seed=seed, out=out, extra_delay_ms=extra_delay_ms, jitter_ms=jitter_ms)
     profile = load_profile(s.profile)
     engine = profile
     if run.summary.get("engine", "torch") == "torch" and engine_profile == "measured":
@@ -358,9 +378,10 @@ def compare_run(
 
     With ``overhead`` the simulated links carry the live nodes' measured overhead: a first
     simulation (the run's seed) gives the simulated :func:`fixed_overhead_ms`; what the live run's
-    exceeds it by is added to the downlink's delay of every simulated run. It sits where the
-    vehicle's latency model puts it too (the bandwidth-independent rest of the round trip), so
-    the simulated controller's predictions carry it as the live one's do."""
+    exceeds it by is added to the downlink's delay of every simulated run, and what it varies more
+    as the downlink's jitter (:func:`overhead_model`). It sits where the vehicle's latency model
+    puts it too (the bandwidth-independent rest of the round trip), so the simulated controller's
+    predictions carry it as the live one's do."""
     if seeds < 1:
         raise CompareError(f"--seeds must be at least 1, got {seeds}")
     run = load_run(folder)
@@ -368,16 +389,20 @@ def compare_run(
     live = metrics(run.records, profile)
     first = int(run.settings.get("seed", 0))
     base = run.folder / COMPARE_DIR
-    live_over = fixed_overhead_ms(run.records)
-    sim_over = extra = None
-    if overhead and live_over is not None:
+    live_samples = overhead_samples(run.records)
+    live_over = _mean(live_samples)
+    sim_over = None
+    model = {"delay_ms": 0.0, "jitter_ms": 0.0}
+    if overhead and live_samples:
         if say:
             say(f"measuring the simulated overhead of {folder} (seed {first}) ...")
         recs = simulate_run(
             run, seed=first, out=base / "uncalibrated", engine_profile=engine_profile
         )
-        sim_over = fixed_overhead_ms(recs)
-        extra = max(0.0, live_over - sim_over) if sim_over is not None else None
+        sim_samples = overhead_samples(recs)
+        if sim_samples:
+            sim_over = _mean(sim_samples)
+            model = overhead_model(live_samples, sim_samples)
     per_seed = []
     for i in range(seeds):
         seed = first + i
@@ -385,7 +410,7 @@ def compare_run(
             say(f"simulating {folder} with seed {seed} ...")
         recs = simulate_run(
             run, seed=seed, out=base / f"seed-{seed}", engine_profile=engine_profile,
-            extra_delay_ms=extra or 0.0,
+            extra_delay_ms=model["delay_ms"], jitter_ms=model["jitter_ms"],
         )  # fmt: skip
         per_seed.append(metrics(recs, profile))
     sim = mean_metrics(per_seed)
@@ -403,7 +428,9 @@ def compare_run(
         "overhead_ms": {
             "live": live_over,
             "simulated_without": sim_over,
-            "added_to_downlink_delay": extra,
+            "live_std": float(np.std(live_samples)) if live_samples else None,
+            "added_to_downlink_delay": model["delay_ms"],
+            "downlink_jitter": model["jitter_ms"],
         },
         "seeds": [first + i for i in range(seeds)],
         "seed_mean": "each simulated figure is the mean over the seeds",
@@ -466,7 +493,8 @@ def print_comparison(result: Mapping[str, Any], console) -> None:
     t.caption = (
         f"simulated engine profile: {result['simulated_engine_profile']}; trace offset "
         f"{result['trace_offset_s']:.2f} s; seeds {result['seeds']}; live overhead "
-        f"{_fmt('{:.2f}', result['overhead_ms']['live'])} ms, added to the simulated downlink "
-        f"delay {_fmt('{:.2f}', result['overhead_ms']['added_to_downlink_delay'])} ms"
+        f"{_fmt('{:.2f}', result['overhead_ms']['live'])} ms, added to the simulated downlink: "
+        f"delay {_fmt('{:.2f}', result['overhead_ms']['added_to_downlink_delay'])} ms, jitter "
+        f"{_fmt('{:.2f}', result['overhead_ms']['downlink_jitter'])} ms"
     )
     console.print(t)

@@ -26,6 +26,7 @@ from bevsplit.compare import (
     mean_metrics,
     measured_profile,
     metrics,
+    overhead_model,
 )
 from bevsplit.simulation import run_simulation
 from bevsplit.simulation_settings import SimSettings
@@ -138,6 +139,22 @@ def test_mean_metrics_and_difference_treat_a_missing_share_as_zero():
     assert d["selection"] == {"x": -0.5, "y": 0.5}
     assert d["violation_rate"] == pytest.approx(0.1)
     assert d["by_config"]["x"]["mean_e2e_ms"] == 0.0 and d["by_config"]["y"]["mean_e2e_ms"] is None
+
+
+def test_overhead_model_matches_the_live_mean_and_variance():
+    rng = np.random.default_rng(0)
+    sim = list(10.0 + rng.normal(0, 0.2, 5000))
+    live = list(14.0 + rng.normal(0, 1.5, 5000))
+    m = overhead_model(live, sim)
+    # A uniform jitter [0, J] adds J/2 to the mean and J^2/12 to the variance.
+    mean = np.mean(sim) + m["delay_ms"] + m["jitter_ms"] / 2
+    var = np.var(sim) + m["jitter_ms"] ** 2 / 12
+    assert mean == pytest.approx(np.mean(live))
+    assert var == pytest.approx(np.var(live))
+    # A live run faster than the model adds nothing; the delay never goes negative.
+    assert overhead_model(sim, live) == {"delay_ms": 0.0, "jitter_ms": 0.0}
+    wide = overhead_model(list(10.5 + rng.normal(0, 5, 5000)), sim)
+    assert wide["delay_ms"] == 0.0 and wide["jitter_ms"] == pytest.approx(2 * (0.5), abs=0.3)
 
 
 def test_measured_profile_takes_the_runs_stage_times():
