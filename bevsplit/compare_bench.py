@@ -47,7 +47,7 @@ def row(result: dict[str, Any]) -> dict[str, Any]:
         pe = live.get("prediction_error_rel")
         ok = ok and pe is not None and pe < target["prediction_error"]
     return {
-        "run": result["run"],
+        "run": Path(result["run"]).name,
         "engine": result["engine"],
         "frames": live["frames"],
         "live_violation_rate": live["violation_rate"],
