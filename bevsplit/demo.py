@@ -24,9 +24,11 @@ cloud on :data:`~common.compute.base.FASTEST_CLOUD_ENGINE`; ``torch``, ``onnx`` 
 ``torch-compiled`` runs that engine on both; ``emulated`` builds no model
 (:mod:`common.compute.emulated`): both nodes draw their stage times from the profile (the cloud is
 given the vehicle's ``--profile``), frames and replies have the profile's sizes. With
-``--profile paper`` the trace keeps the paper's Porto statistics (scale 1), so
-``bevsplit demo --engine emulated --profile paper --period-ms 100 --lat-max-ms 100`` runs the
-paper's regime live.
+``--profile paper`` the demo runs the paper's regime by default (:func:`loop_defaults`: 10 Hz,
+lat_max 100 ms, the ``last`` estimator) over a trace with the paper's Porto statistics as they are
+(scale 1: mean 25.8, std 12.1 Mbit/s), so ``bevsplit demo --engine emulated --profile paper`` is
+the paper's setting live. ``demo.json`` records the demo's and the link's settings and the trace's
+start for ``bevsplit compare``.
 
 Progress: while the vehicle runs, the demo tails the ``telemetry.jsonl`` it appends (one flushed
 line per frame; :class:`common.reports.progress.TelemetryTail`) and asks the cloud and the link
@@ -44,7 +46,7 @@ import socket
 import subprocess
 import sys
 import time
-from contextlib import ExitStack
+from contextlib import ExitStack, suppress
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -61,7 +63,26 @@ from common.wire.auth import generate_keys, write_key_file
 DEFAULT_TRACE_SCALE = 4.0
 #: The profile of the vehicle when the demo names none (the vehicle node's default).
 DEFAULT_DEMO_PROFILE = "nano-cpu"
-__all__ = ["ENGINES", "DemoSettings", "default_trace_scale", "run_demo", "shaper_accuracy"]
+__all__ = [
+    "ENGINES",
+    "DemoSettings",
+    "default_trace_scale",
+    "demo_settings",
+    "loop_defaults",
+    "run_demo",
+    "shaper_accuracy",
+]
+#: The file of the demo's own settings in the run folder (``bevsplit compare`` reads it).
+RUN_SETTINGS = "demo.json"
+
+#: The loop's defaults per profile: the paper's regime (10 Hz, lat_max 100 ms) for its profile;
+#: the nano model on this CPU needs seconds per frame (a 2 s period and bound).
+#: The estimator at 10 Hz is ``last``: each frame train's goodput is within a few percent of the
+#: trace, while EWMA's 2 s half-life lags the trace's second-by-second changes (simulated, paper
+#: profile, 120 s: per-frame e2e prediction error 3.7 % with ``last``, 9.9 % with ``ewma``;
+#: violations 6 % against 25 %).
+PAPER_LOOP = {"period_ms": 100.0, "lat_max_ms": 100.0, "estimator": "last"}
+NANO_LOOP = {"period_ms": 2000.0, "lat_max_ms": 2000.0, "estimator": "ewma"}
 
 
 def default_trace_scale(profile: str | None) -> float:
@@ -69,12 +90,17 @@ def default_trace_scale(profile: str | None) -> float:
     return 1.0 if profile == "paper" else DEFAULT_TRACE_SCALE
 
 
+def loop_defaults(profile: str | None) -> dict[str, Any]:
+    """``period_ms``, ``lat_max_ms`` and ``estimator`` when the demo is given none."""
+    return dict(PAPER_LOOP if profile == "paper" else NANO_LOOP)
+
+
 @dataclass(frozen=True)
 class DemoSettings:
     duration_s: float = 60.0
     out: Path = Path("runs/demo")
     trace: Path | None = None
-    trace_scale: float = DEFAULT_TRACE_SCALE
+    trace_scale: float | None = None  # default_trace_scale(profile)
     budget: float = 1.0
     period_ms: float = 2000.0
     lat_max_ms: float = 2000.0
@@ -89,6 +115,9 @@ class DemoSettings:
     engine: str = "auto"
     vehicle_device: str = "cpu"  # where each node's model computes (model engines)
     cloud_device: str = "cpu"
+    #: Scheduling of the three nodes: ``auto`` (:func:`node_priority`), ``realtime``,
+    #: ``nice`` or ``normal``.
+    priority: str = "auto"
 
 
 #: The demo's ``--engine`` choices: ``auto`` (the fastest engines available) and the nodes'.
@@ -110,6 +139,77 @@ def node_engines(engine: str, say=print) -> tuple[str, str]:
 DATA_PLANE = "zmq+udp"
 
 
+PRIORITIES = ("auto", "realtime", "nice", "normal")
+#: The round-robin real-time priority (the lowest) and the niceness of raised nodes.
+REALTIME_PRIORITY = 1
+RAISED_NICE = -10
+
+
+def node_priority(s: DemoSettings) -> str:
+    """What ``auto`` means: ``realtime`` for the emulated engine, ``normal`` for torch.
+
+    The emulated nodes mostly wait (their compute is a timed wait), so a real-time priority costs
+    the machine little, and it keeps their timing, which is what a live run measures, from the
+    other jobs' load: on this shared 2-core machine at load average 7 to 11, nodes at the default
+    priority woke tens of ms late (fragment trains arrived bunched: goodput samples off by 100 %
+    and more; twice the simulated violation rate), and at niceness -10 still up to 20 ms late. The
+    kernel's real-time throttling (95 % of each second by default) bounds what they can take. The
+    torch engine's nodes compute flat out: they keep the default priority."""
+    if s.priority != "auto":
+        return s.priority
+    return "realtime" if s.engine == "emulated" else "normal"
+
+
+def _raise_priority(priority: str) -> None:
+    """In the child before exec: real-time round robin, else a lower niceness, else nothing
+    (``demo.json`` records what the vehicle got)."""
+    if priority == "realtime":
+        try:
+            os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(REALTIME_PRIORITY))
+            return
+        except (OSError, AttributeError):
+            pass  # not allowed here: try the niceness
+    with suppress(OSError):
+        os.nice(RAISED_NICE)
+
+
+def scheduling_of(pid: int) -> dict[str, Any]:
+    """The scheduling policy and niceness process ``pid`` runs with."""
+    try:
+        policy = os.sched_getscheduler(pid)
+        nice = os.getpriority(os.PRIO_PROCESS, pid)
+    except OSError:  # exited already (its failure is reported elsewhere)
+        return {"policy": None, "nice": None}
+    names = {os.SCHED_OTHER: "other", os.SCHED_RR: "rr", os.SCHED_FIFO: "fifo"}
+    return {"policy": names.get(policy, str(policy)), "nice": nice}
+
+
+def demo_settings(
+    *,
+    profile: str | None = None,
+    period_ms: float | None = None,
+    lat_max_ms: float | None = None,
+    estimator: str | None = None,
+    trace_scale: float | None = None,
+    **rest: Any,
+) -> DemoSettings:
+    """The demo's settings with the profile's defaults (:func:`loop_defaults`,
+    :func:`default_trace_scale`) for what is not given."""
+    if rest.get("priority", "auto") not in PRIORITIES:
+        raise ValueError(
+            f"--priority {str(rest['priority'])[:40]!r}: expected one of {', '.join(PRIORITIES)}"
+        )
+    loop = loop_defaults(profile)
+    return DemoSettings(
+        profile=profile,
+        period_ms=loop["period_ms"] if period_ms is None else period_ms,
+        lat_max_ms=loop["lat_max_ms"] if lat_max_ms is None else lat_max_ms,
+        estimator=loop["estimator"] if estimator is None else estimator,
+        trace_scale=default_trace_scale(profile) if trace_scale is None else trace_scale,
+        **rest,
+    )
+
+
 def free_port() -> int:
     return free_port_outside_ephemeral(socket.SOCK_DGRAM)  # see common.net.transport.free_port
 
@@ -123,7 +223,14 @@ def free_tcp_port() -> int:
 class Node:
     """A child process with its output in a log file; stopped with SIGTERM, then SIGKILL."""
 
-    def __init__(self, name: str, args: list[str], log: Path, env: dict[str, str] | None = None):
+    def __init__(
+        self,
+        name: str,
+        args: list[str],
+        log: Path,
+        env: dict[str, str] | None = None,
+        priority: str = "normal",
+    ):
         self.name = name
         self.log_path = log
         self._log = log.open("w")
@@ -132,6 +239,7 @@ class Node:
             stdout=self._log,
             stderr=subprocess.STDOUT,
             env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})},
+            preexec_fn=(lambda: _raise_priority(priority)) if priority != "normal" else None,
         )
 
     def alive(self) -> bool:
@@ -182,7 +290,8 @@ def prepare_trace(s: DemoSettings) -> Path:
         trace = load_trace(s.trace)
     else:
         base = synth_trace(seed=s.seed)
-        trace = base.scaled(s.trace_scale)
+        scale = default_trace_scale(s.profile) if s.trace_scale is None else s.trace_scale
+        trace = base.scaled(scale)
     write_csv(trace, dst)
     return dst
 
@@ -241,16 +350,51 @@ def _watch_vehicle(
     return rc
 
 
+def link_settings(s: DemoSettings) -> dict[str, Any]:
+    """The link shaper's settings as the demo starts it (the simulation's names)."""
+    return {
+        "up_delay_ms": s.up_delay_ms,
+        "loss": s.loss,
+        "queue_bytes": 64 << 20,
+        "down_mbps": s.down_mbps,
+        "down_delay_ms": s.down_delay_ms,
+    }
+
+
+def write_run_settings(
+    s: DemoSettings, trace: Path, trace_t0: float | None, scheduling: dict | None = None
+) -> Path:
+    """``demo.json``: the demo's settings, the link's, the trace (file and statistics) and when
+    the link started it: what ``bevsplit compare`` needs beside the vehicle's summary."""
+    from common.adaptation.traces import load_trace
+
+    doc = {
+        "demo": {k: str(v) if isinstance(v, Path) else v for k, v in s.__dict__.items()},
+        **link_settings(s),
+        "profile": s.profile or DEFAULT_DEMO_PROFILE,
+        "engine": s.engine,
+        "trace": {"file": trace.name, "stats": load_trace(trace).stats()},
+        "trace_t0": trace_t0,
+        "node_priority": {"asked": node_priority(s), "vehicle_got": scheduling},
+        "load_average": list(os.getloadavg()),
+    }
+    path = s.out / RUN_SETTINGS
+    path.write_text(json.dumps(doc, indent=2) + "\n")
+    return path
+
+
 def run_demo(s: DemoSettings, say=print, progress: ProgressPrinter | None = None) -> dict[str, Any]:
     """Run the three nodes; returns the vehicle's summary with the link's and cloud's attached.
     ``progress`` shows the vehicle's progress while it runs."""
     trace = prepare_trace(s)
     keys = prepare_keys(s)
+    write_run_settings(s, trace, None)
     vehicle_engine, cloud_engine = node_engines(s.engine, say)
     p_cloud, p_link, p_vehicle, p_reply = (free_port() for _ in range(4))
     dp = DATA_PLANE
     st_cloud, st_link, pub = free_tcp_port(), free_tcp_port(), free_tcp_port()
     py = ["-m"]
+    priority = node_priority(s)
     with ExitStack() as stack:
         cloud = Node(
             "cloud",
@@ -260,7 +404,7 @@ def run_demo(s: DemoSettings, say=print, progress: ProgressPrinter | None = None
              "--model", s.model, "--threads", "1", "--summary", str(s.out / "cloud.json"),
              "--hmac-keys", str(keys), "--engine", cloud_engine, "--device", s.cloud_device,
              "--profile", s.profile or DEFAULT_DEMO_PROFILE, "--seed", str(s.seed)],
-            s.out / "cloud.log",
+            s.out / "cloud.log", priority=priority,
         )  # fmt: skip
         stack.callback(cloud.stop)
         link_args = [*py, "link", "run", "--vehicle-listen", f"{dp}://127.0.0.1:{p_link}",
@@ -269,17 +413,18 @@ def run_demo(s: DemoSettings, say=print, progress: ProgressPrinter | None = None
                      "--cloud-listen", f"{dp}://127.0.0.1:{p_reply}", "--status", f"tcp://127.0.0.1:{st_link}",
                      "--up-trace", str(trace), "--up-budget", str(s.budget),
                      "--up-delay-ms", str(s.up_delay_ms), "--up-loss", str(s.loss),
-                     "--up-queue-bytes", str(64 << 20),
+                     "--up-queue-bytes", str(link_settings(s)["queue_bytes"]),
                      "--down-mbps", str(s.down_mbps), "--down-delay-ms", str(s.down_delay_ms),
                      "--seed", str(s.seed), "--summary", str(s.out / "link.json")]  # fmt: skip
         what = (f"{s.model}, {cloud_engine} engine" if cloud_engine != "emulated"
                 else f"emulated, {s.profile or DEFAULT_DEMO_PROFILE}")  # fmt: skip
         say(f"starting the cloud ({what}) and the link shaper on 127.0.0.1 ...")
         _wait_status(f"tcp://127.0.0.1:{st_cloud}", cloud, timeout_s=120)
-        link = Node("link", link_args, s.out / "link.log")
+        link = Node("link", link_args, s.out / "link.log", priority=priority)
         stack.callback(link.stop)
         status = _wait_status(f"tcp://127.0.0.1:{st_link}", link, timeout_s=30)
         trace_t0 = time.time() - float(status.get("uptime_s", 0.0))
+        write_run_settings(s, trace, trace_t0)
         vehicle_args = [*py, "vehicle", "run", "--cloud", f"{dp}://127.0.0.1:{p_link}",
                         "--listen", f"{dp}://127.0.0.1:{p_vehicle}",
                         "--duration", str(s.duration_s), "--period-ms", str(s.period_ms),
@@ -294,13 +439,15 @@ def run_demo(s: DemoSettings, say=print, progress: ProgressPrinter | None = None
         say(f"running the vehicle for {s.duration_s:g} s (period {s.period_ms:g} ms, "
             f"lat_max {s.lat_max_ms:g} ms) ...")  # fmt: skip
         (s.out / "telemetry.jsonl").unlink(missing_ok=True)  # a former run's: not this progress
-        vehicle = Node("vehicle", vehicle_args, s.out / "vehicle.log")
+        vehicle = Node("vehicle", vehicle_args, s.out / "vehicle.log", priority=priority)
+        got = scheduling_of(vehicle.proc.pid)
         stack.callback(vehicle.stop)
         rc = _watch_vehicle(
             s, vehicle, progress, (f"tcp://127.0.0.1:{st_cloud}", f"tcp://127.0.0.1:{st_link}")
         )
         if rc != 0:
             raise RuntimeError(f"the vehicle node failed (exit {rc}):\n{vehicle.tail()}")
+    write_run_settings(s, trace, trace_t0, got)  # with the load average at the end
     summary = json.loads((s.out / "summary.json").read_text())
     for name in ("link", "cloud"):
         path = s.out / f"{name}.json"

@@ -30,8 +30,15 @@ def demo(
         "payloads are the paper's; else 4, for the nano model's megabyte frames).",
     ),
     budget: float = typer.Option(1.0, "--budget", help="Bandwidth budget fraction of the trace."),
-    period_ms: float = typer.Option(2000.0, "--period-ms", help="Camera cycle of the vehicle."),
-    lat_max_ms: float = typer.Option(2000.0, "--lat-max-ms", help="Latency bound."),
+    period_ms: float | None = typer.Option(
+        None,
+        "--period-ms",
+        help="Camera cycle of the vehicle (default: 100 with --profile "
+        "paper, the paper's 10 Hz; else 2000).",
+    ),
+    lat_max_ms: float | None = typer.Option(
+        None, "--lat-max-ms", help="Latency bound (default: 100 with --profile paper; else 2000)."
+    ),
     engine: str = typer.Option(
         "auto",
         "--engine",
@@ -49,8 +56,11 @@ def demo(
     profile: str | None = typer.Option(
         None, "--profile", help="Profile (default: the vehicle's, nano-cpu)."
     ),
-    estimator: str = typer.Option(
-        "ewma", "--estimator", help="Bandwidth estimator of the vehicle."
+    estimator: str | None = typer.Option(
+        None,
+        "--estimator",
+        help="Bandwidth estimator of the vehicle (default: last with "
+        "--profile paper, at 10 Hz; else ewma).",
     ),
     loss: float = typer.Option(0.0, "--loss", help="Random uplink loss rate."),
     seed: int = typer.Option(0, "--seed", help="Seed of the trace, the scenes and the link."),
@@ -58,9 +68,15 @@ def demo(
     as_json: bool = typer.Option(
         False, "--json", help="Also print the full summary JSON (it is always in OUT/summary.json)."
     ),
+    priority: str = typer.Option(
+        "auto",
+        "--priority",
+        help="Scheduling of the nodes: auto (realtime for the emulated engine, normal for "
+        "model engines), realtime (round robin, else niceness -10), nice (-10) or normal.",
+    ),
 ) -> None:
     """Start cloud, link shaper and vehicle on 127.0.0.1, run, stop, report."""
-    from bevsplit.demo import ENGINES, DemoSettings, default_trace_scale, run_demo, shaper_accuracy
+    from bevsplit.demo import ENGINES, demo_settings, run_demo, shaper_accuracy
     from common.reports.progress import ProgressPrinter, live_output
     from common.reports.run_report import write_report
     from common.reports.summary_text import summary_lines
@@ -70,16 +86,15 @@ def demo(
     try:  # checked before any node starts (model engines: that the device is there)
         devices = [check_device(d, o, engine) for d, o in
                    ((vehicle_device, "--vehicle-device"), (cloud_device, "--cloud-device"))]  # fmt: skip
+        settings = demo_settings(
+            duration_s=duration, out=out, trace=trace, trace_scale=trace_scale, budget=budget,
+            period_ms=period_ms, lat_max_ms=lat_max_ms, model=model, profile=profile,
+            estimator=estimator, loss=loss, seed=seed, engine=engine, priority=priority,
+            vehicle_device=devices[0], cloud_device=devices[1],
+        )  # fmt: skip
     except ValueError as exc:
         raise _fail(str(exc)) from None
     console = make_console()
-    settings = DemoSettings(
-        duration_s=duration, out=out, trace=trace,
-        trace_scale=default_trace_scale(profile) if trace_scale is None else trace_scale,
-        budget=budget, period_ms=period_ms, lat_max_ms=lat_max_ms, model=model, profile=profile,
-        estimator=estimator, loss=loss, seed=seed, engine=engine,
-        vehicle_device=devices[0], cloud_device=devices[1],
-    )  # fmt: skip
     stream = console.file
     progress = ProgressPrinter(stream, live_output(stream), width=min(console.width, 140) - 1)
     try:

@@ -99,9 +99,14 @@ class Simulation:
         profile: Profile,
         uplink: RateSchedule,
         downlink: RateSchedule | None = None,
+        *,
+        engine_profile: Profile | None = None,
     ) -> None:
         self.s = s
         self.profile = profile
+        # What the emulated engines draw from (default: the controllers' profile); ``bevsplit
+        # compare`` gives a torch run's measured stage times here.
+        self.engine_profile = engine_profile if engine_profile is not None else profile
         self._up_schedule = uplink
         self._down_schedule = downlink or RateSchedule.fixed(s.down_mbps)
         #: With ``--cell shared``: the uplink and downlink cells all vehicles share.
@@ -128,8 +133,8 @@ class Simulation:
             )
         )
         self.cloud_engine = EmulatedCloudEngine(
-            profile,
-            FrameDecoder(emulated_limits(profile, authenticated=True), hmac_keys=keys),
+            self.engine_profile,
+            FrameDecoder(emulated_limits(self.engine_profile, authenticated=True), hmac_keys=keys),
             seed=s.seed,
             decode_tensors=False,  # verified and parsed; the zeros' values are read by no model
         )
@@ -193,7 +198,7 @@ class Simulation:
         folder.mkdir(parents=True, exist_ok=True)
         first = self.vehicles.get(1) if vid > 1 else None  # its frame sizes serve every vehicle
         engine = EmulatedVehicleEngine(
-            self.profile, vehicle_id=vid, hmac_key=key, seed=s.seed,
+            self.engine_profile, vehicle_id=vid, hmac_key=key, seed=s.seed,
             sizes_from=first.engine if first is not None else None,
         )  # fmt: skip
         engine.warmup()
