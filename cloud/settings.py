@@ -8,13 +8,12 @@ generated from these fields (``common.cli.options``): a field's description is i
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from common.cli.compute_settings import COMPUTE, ComputeFields
 from common.cli.meta import cli
-from common.perception.device import DEVICE_HELP, parse_device
 from common.wire.auth import load_key_file
 from common.wire.fragments import MAX_FRAME_BYTES
 from common.wire.reply import MAX_CPM_BYTES
@@ -23,7 +22,7 @@ from common.wire.reply import MAX_CPM_BYTES
 EP = "Endpoints"
 #: Where replies go by default over zmq+udp:// (the link's default --cloud-listen).
 ZMQ_DEFAULT_REPLY_TO = "zmq+udp://127.0.0.1:6001"
-MODEL = "Model"
+MODEL = COMPUTE  # the emulated engine's profile and seed beside the compute fields
 LIM = "Limits"
 RUN = "Run"
 
@@ -41,10 +40,9 @@ MIN_CPM_BYTES = 256
 MAX_WAIT_MS = 3_600_000.0  # an hour
 MAX_TIMEOUT_S = 3600.0  # an hour
 MAX_IDLE_S = 86_400.0  # a day
-MAX_THREADS = 1024  # torch crashes spawning a million threads
 
 
-class CloudSettings(BaseSettings):
+class CloudSettings(ComputeFields, BaseSettings):
     # allow_inf_nan=False: every float setting must be finite (inf overflows the byte limits,
     # nan compares false with every bound).
     model_config = SettingsConfigDict(
@@ -75,26 +73,7 @@ class CloudSettings(BaseSettings):
         json_schema_extra=cli(EP),
     )
 
-    # Model.
-    engine: Literal["torch", "onnx", "torch-compiled", "emulated"] = Field(
-        "torch",
-        description="Compute engine: torch (the model), onnx (its parts on ONNX Runtime), "
-        "torch-compiled (BatchNorm folded, channels-last, torch.compile) or emulated (no model: "
-        "stage times and "
-        "reply sizes drawn from --profile, seeded by --seed).",
-        json_schema_extra=cli(MODEL),
-    )
-    onnx_provider: Literal["cpu", "cuda", "tensorrt"] = Field(
-        "cpu",
-        description="onnx engine: ONNX Runtime execution provider.",
-        json_schema_extra=cli(MODEL),
-    )
-    onnx_cache: Path | None = Field(
-        None,
-        description="onnx engine: cache folder of the exported ONNX files "
-        "(default ~/.cache/bevsplit/onnx, or BEVSPLIT_ONNX_CACHE).",
-        json_schema_extra=cli(MODEL),
-    )
+    # Emulated engine (the compute fields: ComputeFields).
     profile: str = Field(
         "nano-cpu",
         description="Emulated engine: profile name or JSON file (the vehicles' profile).",
@@ -104,40 +83,6 @@ class CloudSettings(BaseSettings):
         0,
         ge=0,
         description="Emulated engine: seed of the stage times (>= 0).",
-        json_schema_extra=cli(MODEL),
-    )
-    model: str = Field(
-        "nano",
-        description="Model configuration: test, nano, tiny, small, base.",
-        json_schema_extra=cli(MODEL),
-    )
-    checkpoint: Path | None = Field(
-        None,
-        description="Official BEVFormer checkpoint (else random weights).",
-        json_schema_extra=cli(MODEL),
-    )
-    trust_checkpoint: bool = Field(
-        False,
-        description="Unpickle --checkpoint fully when it holds objects safe (weights-only) "
-        "loading refuses, such as mmcv metadata: only for files you trust.",
-        json_schema_extra=cli(MODEL),
-    )
-    temporal_shift: Literal["2022", "2023"] | None = Field(
-        None,
-        description="Temporal self-attention shift: 2022 (in place, both halves; the released "
-        "tiny/small/base checkpoints) or 2023 (clone, upstream V2); default: the model's.",
-        json_schema_extra=cli(MODEL),
-    )
-    threads: int = Field(
-        1,
-        ge=1,
-        le=MAX_THREADS,
-        description=f"Torch intra-op threads (at most {MAX_THREADS}).",
-        json_schema_extra=cli(MODEL),
-    )
-    device: str = Field(
-        "cpu",
-        description=DEVICE_HELP + " Checked when the node starts (torch engine).",
         json_schema_extra=cli(MODEL),
     )
     hmac_keys: Path | None = Field(
@@ -222,11 +167,6 @@ class CloudSettings(BaseSettings):
         description="Also write the exit summary (JSON) to this file.",
         json_schema_extra=cli(RUN),
     )
-
-    @field_validator("device")
-    @classmethod
-    def _device_spelling(cls, v: str) -> str:
-        return parse_device(v, option=None)
 
     @model_validator(mode="after")
     def _check(self) -> CloudSettings:

@@ -13,8 +13,8 @@ from typing import Literal
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from common.cli.compute_settings import ComputeFields
 from common.cli.meta import cli
-from common.perception.device import DEVICE_HELP, parse_device
 from vehicle.checks import check_split, model_config
 
 #: The profile used when none is given: the one measured for the nano model on this CPU, when the
@@ -31,7 +31,6 @@ MIN_PERIOD_MS = 1.0  # no camera cycles faster; a shorter period only spins the 
 MAX_PERIOD_MS = 86_400_000.0  # a day
 MAX_LAT_MAX_MS = 3_600_000.0  # an hour (a lost frame is given up one more bound later)
 MAX_BACKOFF_PERIODS = 1 << 20  # periods; period * min(max_backoff, 2**n) must stay a float
-MAX_THREADS = 1024  # torch crashes spawning a million threads
 MAX_BUDGET = 1000.0  # as the link's: a larger factor is not the trace any more
 
 # Help panels of ``bevsplit vehicle run``.
@@ -39,11 +38,11 @@ EP = "Endpoints"
 #: Where replies come by default over zmq+udp:// (the link's default --vehicle-peer).
 ZMQ_DEFAULT_LISTEN = "zmq+udp://0.0.0.0:5001"
 LOOP = "Perception loop"
-MODEL = "Model and frames"
+MODEL = "Frames"
 OUT = "Output and ground truth"
 
 
-class VehicleSettings(BaseSettings):
+class VehicleSettings(ComputeFields, BaseSettings):
     # allow_inf_nan=False: every float setting must be finite (inf hangs the loop, nan compares
     # false with every bound).
     model_config = SettingsConfigDict(
@@ -180,60 +179,7 @@ class VehicleSettings(BaseSettings):
         json_schema_extra=cli(LOOP, "--duration"),
     )
 
-    # Model and frames.
-    engine: Literal["torch", "onnx", "torch-compiled", "emulated"] = Field(
-        "torch",
-        description="Compute engine: torch (the model), onnx (its parts on ONNX Runtime), "
-        "torch-compiled (BatchNorm folded, channels-last, torch.compile) or emulated (no model: "
-        "stage times, frame "
-        "and reply sizes drawn from --profile, seeded by --seed).",
-        json_schema_extra=cli(MODEL),
-    )
-    onnx_provider: Literal["cpu", "cuda", "tensorrt"] = Field(
-        "cpu",
-        description="onnx engine: ONNX Runtime execution provider.",
-        json_schema_extra=cli(MODEL),
-    )
-    onnx_cache: Path | None = Field(
-        None,
-        description="onnx engine: cache folder of the exported ONNX files "
-        "(default ~/.cache/bevsplit/onnx, or BEVSPLIT_ONNX_CACHE).",
-        json_schema_extra=cli(MODEL),
-    )
-    model: str = Field(
-        "nano",
-        description="Model configuration: test, nano, tiny, small, base.",
-        json_schema_extra=cli(MODEL),
-    )
-    checkpoint: Path | None = Field(
-        None,
-        description="Official BEVFormer checkpoint (else random weights).",
-        json_schema_extra=cli(MODEL),
-    )
-    trust_checkpoint: bool = Field(
-        False,
-        description="Unpickle --checkpoint fully when it holds objects safe (weights-only) "
-        "loading refuses, such as mmcv metadata: only for files you trust.",
-        json_schema_extra=cli(MODEL),
-    )
-    temporal_shift: Literal["2022", "2023"] | None = Field(
-        None,
-        description="Temporal self-attention shift: 2022 (in place, both halves; the released "
-        "tiny/small/base checkpoints) or 2023 (clone, upstream V2); default: the model's.",
-        json_schema_extra=cli(MODEL),
-    )
-    threads: int = Field(
-        1,
-        ge=1,
-        le=MAX_THREADS,
-        description=f"Torch intra-op threads (at most {MAX_THREADS}).",
-        json_schema_extra=cli(MODEL),
-    )
-    device: str = Field(
-        "cpu",
-        description=DEVICE_HELP + " Checked when the node starts (torch engine).",
-        json_schema_extra=cli(MODEL),
-    )
+    # Frames.
     dataroot: Path | None = Field(
         None,
         description="nuScenes dataroot (else synthetic six-camera scenes).",
@@ -294,11 +240,6 @@ class VehicleSettings(BaseSettings):
         if 0 < v < MIN_SEND_RATE_MBPS:
             raise ValueError(f"0 (no pacing) or at least {MIN_SEND_RATE_MBPS:g} Mbit/s")
         return v
-
-    @field_validator("device")
-    @classmethod
-    def _device_spelling(cls, v: str) -> str:
-        return parse_device(v, option=None)
 
     @field_validator("model")
     @classmethod
