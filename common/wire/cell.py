@@ -31,7 +31,13 @@ from typing import Generic, TypeVar
 
 import numpy as np
 
-from common.wire.link_model import BITS_PER_BYTE, DropReason, LinkCounters, RateSchedule
+from common.wire.link_model import (
+    BITS_PER_BYTE,
+    DropReason,
+    LinkCounters,
+    RateSchedule,
+    check_link_terms,
+)
 
 T = TypeVar("T")
 _BLOCK = 256  # uniforms drawn at a time per member
@@ -49,14 +55,7 @@ class CellConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if not (self.delay_s >= 0 and math.isfinite(self.delay_s)):
-            raise ValueError(f"delay_s must be finite and >= 0, got {self.delay_s}")
-        if not (self.jitter_s >= 0 and math.isfinite(self.jitter_s)):
-            raise ValueError(f"jitter_s must be finite and >= 0, got {self.jitter_s}")
-        if not (0.0 <= self.loss <= 1.0):
-            raise ValueError(f"loss must be within [0, 1], got {self.loss}")
-        if self.queue_limit_bytes is not None and self.queue_limit_bytes <= 0:
-            raise ValueError(f"queue_limit_bytes must be > 0, got {self.queue_limit_bytes}")
+        check_link_terms(self)
 
 
 @dataclass(frozen=True)

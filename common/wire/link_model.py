@@ -272,6 +272,19 @@ class Offer:
         return self.drop is None
 
 
+def check_link_terms(c) -> None:
+    """The checks of a link's (or a cell member's) delay, jitter, loss and queue limit: ``c`` has
+    ``delay_s``, ``jitter_s``, ``loss`` and ``queue_limit_bytes``."""
+    if not (c.delay_s >= 0 and math.isfinite(c.delay_s)):
+        raise ValueError(f"delay_s must be finite and >= 0, got {c.delay_s}")
+    if not (c.jitter_s >= 0 and math.isfinite(c.jitter_s)):
+        raise ValueError(f"jitter_s must be finite and >= 0, got {c.jitter_s}")
+    if not (0.0 <= c.loss <= 1.0):
+        raise ValueError(f"loss must be within [0, 1], got {c.loss}")
+    if c.queue_limit_bytes is not None and c.queue_limit_bytes <= 0:
+        raise ValueError(f"queue_limit_bytes must be > 0, got {c.queue_limit_bytes}")
+
+
 @dataclass(frozen=True)
 class LinkConfig:
     """One direction of the link."""
@@ -285,14 +298,7 @@ class LinkConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if not (self.delay_s >= 0 and math.isfinite(self.delay_s)):
-            raise ValueError(f"delay_s must be finite and >= 0, got {self.delay_s}")
-        if not (self.jitter_s >= 0 and math.isfinite(self.jitter_s)):
-            raise ValueError(f"jitter_s must be finite and >= 0, got {self.jitter_s}")
-        if not (0.0 <= self.loss <= 1.0):
-            raise ValueError(f"loss must be within [0, 1], got {self.loss}")
-        if self.queue_limit_bytes is not None and self.queue_limit_bytes <= 0:
-            raise ValueError(f"queue_limit_bytes must be > 0, got {self.queue_limit_bytes}")
+        check_link_terms(self)
 
 
 @dataclass
