@@ -43,6 +43,14 @@ from typing import Any
 
 import numpy as np
 
+from bevsplit.compare_model import (
+    OVERHEAD_MODELS,
+    apply_overhead,
+    extra_delays,
+    round_trip_rests,
+    send_gaps,
+    uniform_model,
+)
 from bevsplit.demo import RUN_SETTINGS, DemoSettings, link_settings
 from bevsplit.simulation import Simulation
 from bevsplit.simulation_settings import SimSettings
@@ -80,6 +88,7 @@ class LiveRun:
     link: dict[str, Any]
     trace: Trace
     offset_s: float
+    load_average: list[float] | None = None  # demo.json's, at the run's end
 
 
 def _read_json(path: Path) -> dict[str, Any]:
@@ -133,7 +142,9 @@ def load_run(folder: Path) -> LiveRun:
     t0 = settings.get("trace_t0")
     start = min(float(r["capture_time"]) for r in records)
     offset = max(0.0, start - float(t0)) if t0 is not None else 0.0
-    return LiveRun(folder, summary, records, settings, link, trace, offset)
+    load = demo.get("load_average")
+    load = [float(x) for x in load] if isinstance(load, list) and load else None
+    return LiveRun(folder, summary, records, settings, link, trace, offset, load)
 
 
 # ------------------------------------------------------------------------------------ simulation
@@ -196,15 +207,8 @@ def fixed_overhead_ms(records: Iterable[Mapping[str, Any]]) -> float | None:
     return _mean(overhead_samples(records))
 
 
-def overhead_model(live: Sequence[float], sim: Sequence[float]) -> dict[str, float]:
-    """The downlink delay and uniform jitter that give the simulated overhead the live one's mean
-    and variance: jitter ``J`` in ``[0, J]`` adds ``J / 2`` to the mean and ``J**2 / 12`` to the
-    variance, so ``J = sqrt(12 * (var_live - var_sim))`` (0 if the live one varies less) and the
-    delay the rest of the mean's excess (``J`` shrunk to keep that at or above 0)."""
-    excess = float(np.mean(live) - np.mean(sim))
-    spread = max(0.0, float(np.var(live) - np.var(sim)))
-    jitter = min(math.sqrt(12.0 * spread), 2.0 * max(0.0, excess))
-    return {"delay_ms": max(0.0, excess - jitter / 2.0), "jitter_ms": jitter}
+#: The older overhead model (delay plus uniform jitter), :func:`bevsplit.compare_model.uniform_model`.
+overhead_model = uniform_model
 
 
 def sim_settings(
@@ -250,8 +254,15 @@ def simulate_run(
     engine_profile: str = "measured",
     extra_delay_ms: float = 0.0,
     jitter_ms: float = 0.0,
+    extra_draws_ms: np.ndarray | None = None,
+    send_gaps_ms: Sequence[float] | None = None,
 ) -> list[dict[str, Any]]:
-    """Simulate the live run with ``seed`` into ``out``; the simulated telemetry lines."""
+    """Simulate the live run with ``seed`` into ``out``; the simulated telemetry lines.
+
+    ``extra_delay_ms`` and ``jitter_ms`` (the uniform overhead model) change the downlink's delay
+    and jitter; ``extra_draws_ms`` and ``send_gaps_ms`` (the empirical one) are the values each
+    reply's extra delay and each frame's send gap are drawn from
+    (:func:`bevsplit.compare_model.apply_overhead`)."""
     if engine_profile not in ENGINE_PROFILES:
         raise CompareError(f"engine profile {engine_profile!r}: expected one of {ENGINE_PROFILES}")
     s = sim_settings(run, seed=seed, out=out, extra_delay_ms=extra_delay_ms, jitter_ms=jitter_ms)
@@ -264,6 +275,8 @@ def simulate_run(
     write_csv(trace, out / "trace.csv")
     sched = RateSchedule.from_trace(trace, budget=s.budget, loop=True)
     sim = Simulation(s, profile, sched, engine_profile=engine)
+    if extra_draws_ms is not None or send_gaps_ms is not None:
+        apply_overhead(sim, seed=seed, extra_ms=extra_draws_ms, gaps_ms=send_gaps_ms)
     sim.run()
     sim.finish()
     with (out / "telemetry.jsonl").open() as f:
@@ -366,52 +379,92 @@ def difference(live: Mapping[str, Any], sim: Mapping[str, Any]) -> dict[str, Any
     return out
 
 
+def _stats(values: Sequence[float]) -> dict[str, float | None]:
+    if not values:
+        return {"mean": None, "std": None, "p50": None, "p95": None, "p99": None}
+    a = np.asarray(values, float)
+    p50, p95, p99 = (float(x) for x in np.percentile(a, [50, 95, 99]))
+    return {"mean": float(a.mean()), "std": float(a.std()), "p50": p50, "p95": p95, "p99": p99}
+
+
+def _fit_overhead(
+    run: LiveRun, model: str, engine_profile: str, out: Path, say=None
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The overhead model of ``run`` (``empirical`` or ``uniform``, :mod:`bevsplit.compare_model`):
+    the keyword arguments of :func:`simulate_run` that apply it, and what it states. A first
+    simulation with the run's seed (into ``out``) gives the simulation's own share."""
+    first = int(run.settings.get("seed", 0))
+    live_total = overhead_samples(run.records)
+    gaps = send_gaps(run.records) if model == "empirical" else None
+    if say:
+        say(f"measuring the simulated overhead of {run.folder} (seed {first}) ...")
+    recs = simulate_run(
+        run, seed=first, out=out, engine_profile=engine_profile, send_gaps_ms=gaps or None
+    )
+    info: dict[str, Any] = {"model": model, "simulated_without": _mean(overhead_samples(recs))}
+    if model == "uniform":
+        sim_total = overhead_samples(recs)
+        fit = uniform_model(live_total, sim_total) if sim_total else {"delay_ms": 0.0,
+                                                                      "jitter_ms": 0.0}  # fmt: skip
+        info |= {"added_to_downlink_delay": fit["delay_ms"], "downlink_jitter": fit["jitter_ms"]}
+        return {"extra_delay_ms": fit["delay_ms"], "jitter_ms": fit["jitter_ms"]}, info
+    live_rest, sim_rest = round_trip_rests(run.records), round_trip_rests(recs)
+    extra = extra_delays(run.records, recs) if live_rest and sim_rest else None
+    extra = extra if extra is not None and len(extra) else None
+    info |= {
+        "added_to_downlink_delay": float(np.mean(extra)) if extra is not None else 0.0,
+        "downlink_jitter": None,
+        "extra_delay": _stats(list(extra) if extra is not None else []),
+        "send_gap": _stats(gaps or []),
+        "round_trip_rest_live": _stats(live_rest),
+        "round_trip_rest_simulated": _mean(sim_rest),
+    }
+    return {"extra_draws_ms": extra, "send_gaps_ms": gaps or None}, info
+
+
 def compare_run(
     folder: Path,
     *,
     seeds: int = 1,
     engine_profile: str = "measured",
     overhead: bool = True,
+    overhead_model: str = "empirical",
     say=None,
 ) -> dict[str, Any]:
     """Simulate the live run in ``folder`` with ``seeds`` seeds; the comparison.
 
-    With ``overhead`` the simulated links carry the live nodes' measured overhead: a first
-    simulation (the run's seed) gives the simulated :func:`fixed_overhead_ms`; what the live run's
-    exceeds it by is added to the downlink's delay of every simulated run, and what it varies more
-    as the downlink's jitter (:func:`overhead_model`). It sits where the vehicle's latency model
-    puts it too (the bandwidth-independent rest of the round trip), so the simulated controller's
-    predictions carry it as the live one's do."""
+    With ``overhead`` the simulated runs carry the live nodes' measured overhead
+    (:mod:`bevsplit.compare_model`): ``empirical`` (default) draws each frame's send gap and each
+    reply's extra downlink delay from the live run's own values; ``uniform`` adds one downlink delay
+    and a uniform jitter with the live overhead's mean and variance. Either sits where the live
+    vehicle's latency model sees it, so the simulated controller's predictions carry it as the
+    live one's do. A first simulation (the run's seed, ``compare/uncalibrated``) gives the
+    simulation's own share of it."""
     if seeds < 1:
         raise CompareError(f"--seeds must be at least 1, got {seeds}")
+    if overhead_model not in OVERHEAD_MODELS:
+        raise CompareError(
+            f"overhead model {overhead_model!r}: expected one of {', '.join(OVERHEAD_MODELS)}"
+        )
     run = load_run(folder)
     profile = load_profile(str(run.summary.get("profile") or "paper"))
     live = metrics(run.records, profile)
     first = int(run.settings.get("seed", 0))
     base = run.folder / COMPARE_DIR
     live_samples = overhead_samples(run.records)
-    live_over = _mean(live_samples)
-    sim_over = None
-    model = {"delay_ms": 0.0, "jitter_ms": 0.0}
+    apply: dict[str, Any] = {}
+    info: dict[str, Any] = {"model": "none", "simulated_without": None,
+                            "added_to_downlink_delay": 0.0, "downlink_jitter": 0.0}  # fmt: skip
     if overhead and live_samples:
-        if say:
-            say(f"measuring the simulated overhead of {folder} (seed {first}) ...")
-        recs = simulate_run(
-            run, seed=first, out=base / "uncalibrated", engine_profile=engine_profile
-        )
-        sim_samples = overhead_samples(recs)
-        if sim_samples:
-            sim_over = _mean(sim_samples)
-            model = overhead_model(live_samples, sim_samples)
+        apply, info = _fit_overhead(run, overhead_model, engine_profile, base / "uncalibrated", say)
     per_seed = []
     for i in range(seeds):
         seed = first + i
         if say:
             say(f"simulating {folder} with seed {seed} ...")
         recs = simulate_run(
-            run, seed=seed, out=base / f"seed-{seed}", engine_profile=engine_profile,
-            extra_delay_ms=model["delay_ms"], jitter_ms=model["jitter_ms"],
-        )  # fmt: skip
+            run, seed=seed, out=base / f"seed-{seed}", engine_profile=engine_profile, **apply
+        )
         per_seed.append(metrics(recs, profile))
     sim = mean_metrics(per_seed)
     engine = run.summary.get("engine", "torch")
@@ -425,12 +478,12 @@ def compare_run(
             else f"{profile.name} with the run's measured stage times"
         ),
         "trace_offset_s": run.offset_s,
+        "load_average": run.load_average,
         "overhead_ms": {
-            "live": live_over,
-            "simulated_without": sim_over,
+            "live": _mean(live_samples),
             "live_std": float(np.std(live_samples)) if live_samples else None,
-            "added_to_downlink_delay": model["delay_ms"],
-            "downlink_jitter": model["jitter_ms"],
+            "live_p99": _pct(live_samples, 99),
+            **info,
         },
         "seeds": [first + i for i in range(seeds)],
         "seed_mean": "each simulated figure is the mean over the seeds",
@@ -490,11 +543,19 @@ def print_comparison(result: Mapping[str, Any], console) -> None:
             f"{_fmt('{:.1f}', b.get('mean_e2e_ms'))} ({_fmt('{:.1f}', b.get('mean_abs_prediction_error_ms'))})",
             _fmt("{:+.1f}", (diff["by_config"].get(k) or {}).get("mean_e2e_ms")),
         )  # fmt: skip
+    over = result["overhead_ms"]
+    added = (
+        f"drawn from the live values: send gap mean {_fmt('{:.2f}', (over.get('send_gap') or {}).get('mean'))} ms, "
+        f"extra downlink delay mean {_fmt('{:.2f}', over.get('added_to_downlink_delay'))} ms"
+        if over.get("model") == "empirical"
+        else f"added to the simulated downlink: delay "
+        f"{_fmt('{:.2f}', over.get('added_to_downlink_delay'))} ms, jitter "
+        f"{_fmt('{:.2f}', over.get('downlink_jitter'))} ms"
+    )  # fmt: skip
     t.caption = (
         f"simulated engine profile: {result['simulated_engine_profile']}; trace offset "
         f"{result['trace_offset_s']:.2f} s; seeds {result['seeds']}; live overhead "
-        f"{_fmt('{:.2f}', result['overhead_ms']['live'])} ms, added to the simulated downlink: "
-        f"delay {_fmt('{:.2f}', result['overhead_ms']['added_to_downlink_delay'])} ms, jitter "
-        f"{_fmt('{:.2f}', result['overhead_ms']['downlink_jitter'])} ms"
+        f"{_fmt('{:.2f}', over['live'])} ms (p99 {_fmt('{:.2f}', over.get('live_p99'))}), "
+        f"model {over.get('model')}: {added}"
     )
     console.print(t)

@@ -56,7 +56,9 @@ def row(result: dict[str, Any]) -> dict[str, Any]:
         "max_share_diff_pp": share_pp,
         "live_prediction_error": live.get("prediction_error_rel"),
         "sim_prediction_error": sim.get("prediction_error_rel"),
+        "overhead_live_ms": result["overhead_ms"].get("live"),
         "overhead_added_ms": result["overhead_ms"]["added_to_downlink_delay"],
+        "load_average_1m": (result.get("load_average") or [None])[0],
         "meets_targets": ok,
     }
 

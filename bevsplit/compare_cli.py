@@ -33,13 +33,21 @@ def compare(
     overhead: bool = typer.Option(
         True,
         "--overhead/--no-overhead",
-        help="Give the simulated links the live nodes' measured fixed overhead (see the docs).",
+        help="Give the simulation the live nodes' measured overhead (see the docs).",
+    ),
+    overhead_model: str = typer.Option(
+        "empirical",
+        "--overhead-model",
+        help="How: empirical (each frame's send gap and each reply's extra delay drawn from the "
+        "live run's values) or uniform (one downlink delay plus a uniform jitter with the live "
+        "mean and variance).",
     ),
 ) -> None:
     """Re-run a live run in the simulator (same trace, start offset, settings, profile,
     estimator, seed) and print both side by side; simulated runs go to RUN_DIR/compare/."""
     # Lazy: the simulation imports the CPM and pipeline modules (torch), which --help need not wait for.
     from bevsplit.compare import ENGINE_PROFILES, CompareError, compare_run, print_comparison
+    from bevsplit.compare_model import OVERHEAD_MODELS
     from common.adaptation.profile import ProfileError
     from common.adaptation.traces import TraceError
 
@@ -48,13 +56,16 @@ def compare(
     if engine_profile not in ENGINE_PROFILES:
         raise _fail(f"--engine-profile {engine_profile[:40]!r}: expected one of "
                     f"{', '.join(ENGINE_PROFILES)}")  # fmt: skip
+    if overhead_model not in OVERHEAD_MODELS:
+        raise _fail(f"--overhead-model {overhead_model[:40]!r}: expected one of "
+                    f"{', '.join(OVERHEAD_MODELS)}")  # fmt: skip
     if json_out is not None and not json_out.parent.is_dir():
         raise _fail(f"--json {json_out}: no folder {json_out.parent}")
     console = make_console()
     try:
         result = compare_run(
             run_dir, seeds=seeds, engine_profile=engine_profile, overhead=overhead,
-            say=console.print,
+            overhead_model=overhead_model, say=console.print,
         )  # fmt: skip
     except (CompareError, ProfileError, TraceError, ValueError, OSError) as exc:
         raise _fail(str(exc)) from None

@@ -38,6 +38,7 @@ opens and closes cloud sides as ``next_event()`` says, and calls ``handle_timer(
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict, deque
 from collections.abc import Hashable
 from dataclasses import dataclass, field
@@ -153,30 +154,65 @@ class RelayConfig:
         )
 
 
+#: The latency statistics' histogram (:class:`LatencyStats`): bins LATENCY_BIN_RATIO wide from
+#: LATENCY_FLOOR_S up, enough of them to reach beyond a day.
+LATENCY_BIN_RATIO = 1.01
+LATENCY_FLOOR_S = 1e-6
+_LOG_BIN_RATIO = math.log(LATENCY_BIN_RATIO)
+LATENCY_BINS = 2 + math.ceil(math.log(1e5 / LATENCY_FLOOR_S) / _LOG_BIN_RATIO)
+
+
 class LatencyStats:
-    """Mean, max and percentiles over a bounded window of recent samples (seconds in, ms out)."""
+    """Mean, max and percentiles over a bounded window of recent samples (seconds in, ms out).
+
+    The percentiles come from a histogram of the window with log-spaced bins
+    (:data:`LATENCY_BIN_RATIO` wide: within 1 % of the exact value; samples at or below
+    :data:`LATENCY_FLOOR_S` share the first bin): adding a sample and reading the statistics cost
+    the same whatever the window holds. The shaper answers status requests and prints its report
+    in its relay loop, so a read that sorted a window of 100,000 samples (about 6 ms each, four per
+    status) held up the datagrams due meanwhile, more as the run went on."""
 
     def __init__(self, keep: int = 100_000) -> None:
-        self._recent: deque[float] = deque(maxlen=keep)
+        self._recent: deque[int] = deque(maxlen=keep)  # bin indices, oldest first
+        self._counts = np.zeros(LATENCY_BINS, dtype=np.int64)
         self.count = 0
         self.total = 0.0
         self.max = 0.0
 
+    @staticmethod
+    def _bin(seconds: float) -> int:
+        if not seconds > LATENCY_FLOOR_S:  # also NaN
+            return 0
+        b = 1 + int(math.log(seconds / LATENCY_FLOOR_S) / _LOG_BIN_RATIO)
+        return min(b, LATENCY_BINS - 1)
+
     def add(self, seconds: float) -> None:
-        self._recent.append(seconds)
+        if len(self._recent) == self._recent.maxlen:
+            self._counts[self._recent[0]] -= 1  # the oldest leaves the window
+        b = self._bin(seconds)
+        self._recent.append(b)
+        self._counts[b] += 1
         self.count += 1
         self.total += seconds
         self.max = max(self.max, seconds)
 
+    def percentile_ms(self, q: float) -> float:
+        """The ``q``-th percentile (0-100) of the window, ms (the centre of its bin)."""
+        n = len(self._recent)
+        rank = min(n - 1, max(0, math.ceil(q / 100.0 * n) - 1))
+        b = int(np.searchsorted(np.cumsum(self._counts), rank + 1))
+        if b == 0:
+            return LATENCY_FLOOR_S * 1e3
+        return LATENCY_FLOOR_S * LATENCY_BIN_RATIO ** (b - 0.5) * 1e3
+
     def as_dict(self) -> dict[str, float | int]:
         if not self.count:
             return {"count": 0}
-        a = np.asarray(self._recent) * 1e3
         return {
             "count": self.count,
             "mean_ms": self.total / self.count * 1e3,
-            "p50_ms": float(np.percentile(a, 50)),
-            "p95_ms": float(np.percentile(a, 95)),
+            "p50_ms": self.percentile_ms(50),
+            "p95_ms": self.percentile_ms(95),
             "max_ms": self.max * 1e3,
         }
 
