@@ -88,9 +88,7 @@ def uniform_model(live: Sequence[float], sim: Sequence[float]) -> dict[str, floa
     return {"delay_ms": max(0.0, excess - jitter / 2.0), "jitter_ms": jitter}
 
 
-def extra_delays(
-    live: Sequence[Mapping[str, Any]], sim: Sequence[Mapping[str, Any]]
-) -> np.ndarray:
+def extra_delays(live: Sequence[Mapping[str, Any]], sim: Sequence[Mapping[str, Any]]) -> np.ndarray:
     """What each live frame's rest of the round trip exceeds the simulated frame's of the same
     cycle by, ms (at least 0; cycles with both delivered): the values the simulated downlink's
     extra delay is drawn from. Cycle by cycle, because the simulation's own rest moves with the
