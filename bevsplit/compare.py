@@ -16,9 +16,9 @@ that have it).
 Which profile the simulated engine runs (``engine_profile``):
 
 - an emulated live run: the run's own profile (the same tables the live engine drew from);
-- a torch live run: ``measured`` (default), a profile made from the run's telemetry
-  (:func:`measured_profile`): per configuration the mean and spread of every stage the live nodes
-  timed, so the live machine's contention between the two nodes (the cloud's head slower while the
+- a run on a model engine (torch, onnx, torch-compiled: the demo's ``auto`` runs the last two):
+  ``measured`` (default), a profile made from the run's telemetry (:func:`measured_profile`): per
+  configuration the mean and spread of every stage the live nodes timed, so the live machine's contention between the two nodes (the cloud's head slower while the
   vehicle computes) is in the simulated times; configurations the run never chose keep the
   profile's values. ``profile`` uses the run's profile as it is (the shipped one). Either way the
   simulated vehicle's controller starts from the run's profile, as the live one did.
@@ -268,7 +268,7 @@ def simulate_run(
     s = sim_settings(run, seed=seed, out=out, extra_delay_ms=extra_delay_ms, jitter_ms=jitter_ms)
     profile = load_profile(s.profile)
     engine = profile
-    if run.summary.get("engine", "torch") == "torch" and engine_profile == "measured":
+    if run.summary.get("engine", "torch") != "emulated" and engine_profile == "measured":
         engine = measured_profile(profile, run.records)
     trace = rotated(run.trace, run.offset_s)
     out.mkdir(parents=True, exist_ok=True)

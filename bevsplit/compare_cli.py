@@ -27,7 +27,7 @@ def compare(
     engine_profile: str = typer.Option(
         "measured",
         "--engine-profile",
-        help="Torch runs: what the simulated engine draws from: measured (the run's own stage "
+        help="Runs on a model engine (torch, onnx, torch-compiled): what the simulated engine draws from: measured (the run's own stage "
         "times, contention included) or profile (the run's profile as it is).",
     ),
     overhead: bool = typer.Option(
