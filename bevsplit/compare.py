@@ -47,6 +47,7 @@ from bevsplit.compare_model import (
     OVERHEAD_MODELS,
     apply_overhead,
     extra_delays,
+    first_datagram_delays,
     round_trip_rests,
     send_gaps,
     uniform_model,
@@ -256,12 +257,13 @@ def simulate_run(
     jitter_ms: float = 0.0,
     extra_draws_ms: np.ndarray | None = None,
     send_gaps_ms: Sequence[float] | None = None,
+    first_delays_ms: Sequence[float] | None = None,
 ) -> list[dict[str, Any]]:
     """Simulate the live run with ``seed`` into ``out``; the simulated telemetry lines.
 
     ``extra_delay_ms`` and ``jitter_ms`` (the uniform overhead model) change the downlink's delay
     and jitter; ``extra_draws_ms`` and ``send_gaps_ms`` (the empirical one) are the values each
-    reply's extra delay and each frame's send gap are drawn from
+    reply's extra delay, each frame's send gap and each train's first datagram's delay are drawn from
     (:func:`bevsplit.compare_model.apply_overhead`)."""
     if engine_profile not in ENGINE_PROFILES:
         raise CompareError(f"engine profile {engine_profile!r}: expected one of {ENGINE_PROFILES}")
@@ -275,8 +277,10 @@ def simulate_run(
     write_csv(trace, out / "trace.csv")
     sched = RateSchedule.from_trace(trace, budget=s.budget, loop=True)
     sim = Simulation(s, profile, sched, engine_profile=engine)
-    if extra_draws_ms is not None or send_gaps_ms is not None:
-        apply_overhead(sim, seed=seed, extra_ms=extra_draws_ms, gaps_ms=send_gaps_ms)
+    if any(x is not None for x in (extra_draws_ms, send_gaps_ms, first_delays_ms)):
+        apply_overhead(
+            sim, seed=seed, extra_ms=extra_draws_ms, gaps_ms=send_gaps_ms, first_ms=first_delays_ms
+        )
     sim.run()
     sim.finish()
     with (out / "telemetry.jsonl").open() as f:
@@ -395,12 +399,17 @@ def _fit_overhead(
     simulation with the run's seed (into ``out``) gives the simulation's own share."""
     first = int(run.settings.get("seed", 0))
     live_total = overhead_samples(run.records)
-    gaps = send_gaps(run.records) if model == "empirical" else None
+    gaps = firsts = None
+    if model == "empirical":
+        gaps = send_gaps(run.records)
+        t0 = min(float(r["capture_time"]) for r in run.records) - run.offset_s
+        firsts = first_datagram_delays(run.records, lambda t: t - t0)
     if say:
         say(f"measuring the simulated overhead of {run.folder} (seed {first}) ...")
     recs = simulate_run(
-        run, seed=first, out=out, engine_profile=engine_profile, send_gaps_ms=gaps or None
-    )
+        run, seed=first, out=out, engine_profile=engine_profile, send_gaps_ms=gaps or None,
+        first_delays_ms=firsts or None,
+    )  # fmt: skip
     info: dict[str, Any] = {"model": model, "simulated_without": _mean(overhead_samples(recs))}
     if model == "uniform":
         sim_total = overhead_samples(recs)
@@ -416,10 +425,13 @@ def _fit_overhead(
         "downlink_jitter": None,
         "extra_delay": _stats(list(extra) if extra is not None else []),
         "send_gap": _stats(gaps or []),
+        "first_datagram_delay": _stats(firsts or []),
         "round_trip_rest_live": _stats(live_rest),
         "round_trip_rest_simulated": _mean(sim_rest),
     }
-    return {"extra_draws_ms": extra, "send_gaps_ms": gaps or None}, info
+    apply = {"extra_draws_ms": extra, "send_gaps_ms": gaps or None,
+             "first_delays_ms": firsts or None}  # fmt: skip
+    return apply, info
 
 
 def compare_run(

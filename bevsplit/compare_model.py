@@ -17,7 +17,14 @@ model sees them:
   (the link model's delays and transfers); what the live run's exceeds that by is added to the
   simulated downlink's delay, reply by reply (:class:`ExtraDelayModel`).
 
-Both are drawn, per frame and per reply, from the live run's own values (their **empirical
+- the **first datagram's delay** (:func:`first_datagram_delays`): the first datagram of a train
+  reaches the cloud's stamp later than the rest (the receiving threads wake from idle for it and
+  are awake for the rest), so the train's span is short by that much and its goodput sample
+  high (about 1 % on this machine). From the telemetry: ``upload * (sample / trace - 1)`` of a
+  train within one second of the trace. The simulation delays the first datagram of every train
+  on its uplink by it (:class:`ExtraDelayModel` with ``after_idle``).
+
+All are drawn, per frame, reply and train, from the live run's own values (their **empirical
 distribution**; :data:`OVERHEAD_MODELS` ``empirical``): on this machine the live overhead is not
 uniform but a narrow body with a tail (status requests, the other jobs' load), and the share of
 frames near the bound that miss it depends on that tail. ``uniform`` is the older model (one delay
@@ -29,7 +36,7 @@ simulation.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import replace
 from typing import Any
 
@@ -39,6 +46,9 @@ from common.wire.link_model import LinkConfig, LinkModel, LinkPipe, Offer
 
 #: ``--overhead-model`` choices (see the module docstring).
 OVERHEAD_MODELS = ("empirical", "uniform")
+#: Slack after a train's upload before the next second of the trace may start (the one-way
+#: delay and the stamps), ms: :func:`first_datagram_delays`.
+TRAIN_MARGIN_MS = 10.0
 #: Mixed into the simulation's seed for the overhead's draws (they do not disturb the link's).
 DRAW_SEED = 0x0C0FFEE
 
@@ -77,6 +87,27 @@ def round_trip_rests(records: Iterable[Mapping[str, Any]]) -> list[float]:
     return [x for x in map(_rest, records) if x is not None]
 
 
+def first_datagram_delays(
+    records: Iterable[Mapping[str, Any]], link_time: Callable[[float], float]
+) -> list[float]:
+    """Per delivered train of two or more datagrams that lies within one second of the trace
+    (``link_time``: a capture time on the link's axis, where the trace's seconds start), ms:
+    ``upload * (sample / trace - 1)``, how much later than the train's rate says its first
+    datagram was stamped. Trains across a second's edge are left out (the rate changes there)."""
+    out = []
+    for r in records:
+        if not _usable(r) or int(r.get("fragments") or 0) < 2:
+            continue
+        sample, true, up = r.get("bw_sample_mbps"), r.get("bw_true_mbps"), float(r["upload_ms"])
+        if not sample or not true or up <= 0:
+            continue
+        start = link_time(float(r["capture_time"])) + float(r["local_ms"]) / 1e3
+        end = start + (up + TRAIN_MARGIN_MS) / 1e3
+        if math.floor(start) == math.floor(end):
+            out.append(up * (float(sample) / float(true) - 1.0))
+    return out
+
+
 def uniform_model(live: Sequence[float], sim: Sequence[float]) -> dict[str, float]:
     """The downlink delay and uniform jitter that give the simulated overhead the live one's mean
     and variance: jitter ``J`` in ``[0, J]`` adds ``J / 2`` to the mean and ``J**2 / 12`` to the
@@ -100,9 +131,16 @@ def extra_delays(live: Sequence[Mapping[str, Any]], sim: Sequence[Mapping[str, A
 
 class ExtraDelayModel(LinkModel):
     """A :class:`LinkModel` whose every delivery comes a drawn extra delay later (seconds, drawn
-    from ``draws_s`` with ``rng``), still in order."""
+    from ``draws_s`` with ``rng``), still in order; with ``after_idle`` only a datagram offered to
+    an idle serialiser (the first of a train) gets one."""
 
-    def __init__(self, config: LinkConfig, draws_s: np.ndarray, rng: np.random.Generator) -> None:
+    def __init__(
+        self,
+        config: LinkConfig,
+        draws_s: np.ndarray,
+        rng: np.random.Generator,
+        after_idle: bool = False,
+    ) -> None:
         draws = np.asarray(draws_s, float)
         if len(draws) == 0 or not np.all(np.isfinite(draws)) or np.any(draws < 0):
             raise ValueError("extra delays: need at least one finite value >= 0")
@@ -110,21 +148,27 @@ class ExtraDelayModel(LinkModel):
         self._draws = draws
         self._draw_rng = rng
         self._extra_last = -math.inf
+        self.after_idle = after_idle
 
     def offer(self, size_bytes: int, now: float) -> Offer:
+        idle = now >= self.busy_until
         offer = super().offer(size_bytes, now)
         if offer.delivery_s is None or not math.isfinite(offer.delivery_s):
             return offer
-        extra = float(self._draws[self._draw_rng.integers(len(self._draws))])
+        extra = 0.0
+        if idle or not self.after_idle:
+            extra = float(self._draws[self._draw_rng.integers(len(self._draws))])
         due = max(offer.delivery_s + extra, self._extra_last)
         self._extra_last = due
         return replace(offer, delivery_s=due)
 
 
-def extra_delay_pipe(config: LinkConfig, draws_s: np.ndarray, rng: np.random.Generator) -> LinkPipe:
+def extra_delay_pipe(
+    config: LinkConfig, draws_s: np.ndarray, rng: np.random.Generator, after_idle: bool = False
+) -> LinkPipe:
     """A :class:`LinkPipe` over an :class:`ExtraDelayModel`."""
     pipe: LinkPipe = LinkPipe(config)
-    pipe.model = ExtraDelayModel(config, draws_s, rng)
+    pipe.model = ExtraDelayModel(config, draws_s, rng, after_idle)
     return pipe
 
 
@@ -151,16 +195,25 @@ class DelayedVehicleEngine:
 
 
 def apply_overhead(
-    sim: Any, *, seed: int, extra_ms: np.ndarray | None, gaps_ms: Sequence[float] | None
+    sim: Any,
+    *,
+    seed: int,
+    extra_ms: np.ndarray | None,
+    gaps_ms: Sequence[float] | None,
+    first_ms: Sequence[float] | None = None,
 ) -> None:
     """Give a built :class:`bevsplit.simulation.Simulation` (one link per vehicle) the live
     overhead: each vehicle's downlink an :func:`extra_delay_pipe` drawing from ``extra_ms``, its
-    engine a :class:`DelayedVehicleEngine` drawing from ``gaps_ms`` (either None: left as it is)."""
+    engine a :class:`DelayedVehicleEngine` drawing from ``gaps_ms``, its uplink's first datagram of
+    every train a delay drawn from ``first_ms`` (at least 0; each None or empty: left as it is)."""
     for v in sim.vehicles.values():
-        if v.down is None:
+        if v.down is None or v.up is None:
             raise ValueError("the overhead model needs a link per vehicle (not a shared cell)")
-        rng = np.random.default_rng([seed, DRAW_SEED, v.vid])
+        rngs = [np.random.default_rng([seed, DRAW_SEED, v.vid, k]) for k in range(3)]
         if extra_ms is not None and len(extra_ms):
-            v.down = extra_delay_pipe(v.down.model.config, np.asarray(extra_ms) / 1e3, rng)
+            v.down = extra_delay_pipe(v.down.model.config, np.asarray(extra_ms) / 1e3, rngs[0])
         if gaps_ms is not None and len(gaps_ms):
-            v.engine = DelayedVehicleEngine(v.engine, gaps_ms, rng)
+            v.engine = DelayedVehicleEngine(v.engine, gaps_ms, rngs[1])
+        if first_ms is not None and len(first_ms):
+            first = np.maximum(0.0, np.asarray(first_ms, float)) / 1e3
+            v.up = extra_delay_pipe(v.up.model.config, first, rngs[2], after_idle=True)

@@ -118,6 +118,8 @@ class DemoSettings:
     #: Scheduling of the three nodes: ``auto`` (:func:`node_priority`), ``realtime``,
     #: ``nice`` or ``normal``.
     priority: str = "auto"
+    #: The nodes' data plane (:data:`DATA_PLANES`).
+    data_plane: str = "zmq+udp"
 
 
 #: The demo's ``--engine`` choices: ``auto`` (the fastest engines available) and the nodes'.
@@ -135,8 +137,9 @@ def node_engines(engine: str, say=print) -> tuple[str, str]:
 
 
 #: The data plane between the nodes: ZeroMQ's UDP transport (plain udp:// where the draft API is
-#: missing: the nodes fall back and say so).
+#: missing: the nodes fall back and say so), or plain UDP (``--data-plane udp``).
 DATA_PLANE = "zmq+udp"
+DATA_PLANES = ("zmq+udp", "udp")
 
 
 PRIORITIES = ("auto", "realtime", "nice", "normal")
@@ -198,6 +201,11 @@ def demo_settings(
     if rest.get("priority", "auto") not in PRIORITIES:
         raise ValueError(
             f"--priority {str(rest['priority'])[:40]!r}: expected one of {', '.join(PRIORITIES)}"
+        )
+    if rest.get("data_plane", DATA_PLANE) not in DATA_PLANES:
+        raise ValueError(
+            f"--data-plane {str(rest['data_plane'])[:40]!r}: expected one of "
+            f"{', '.join(DATA_PLANES)}"
         )
     loop = loop_defaults(profile)
     return DemoSettings(
@@ -391,7 +399,7 @@ def run_demo(s: DemoSettings, say=print, progress: ProgressPrinter | None = None
     write_run_settings(s, trace, None)
     vehicle_engine, cloud_engine = node_engines(s.engine, say)
     p_cloud, p_link, p_vehicle, p_reply = (free_port() for _ in range(4))
-    dp = DATA_PLANE
+    dp = s.data_plane
     st_cloud, st_link, pub = free_tcp_port(), free_tcp_port(), free_tcp_port()
     py = ["-m"]
     priority = node_priority(s)

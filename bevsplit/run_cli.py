@@ -74,6 +74,9 @@ def demo(
         help="Scheduling of the nodes: auto (realtime for the emulated engine, normal for "
         "model engines), realtime (round robin, else niceness -10), nice (-10) or normal.",
     ),
+    data_plane: str = typer.Option(
+        "zmq+udp", "--data-plane", help="The nodes' data plane: zmq+udp (ZeroMQ RADIO/DISH) or udp."
+    ),
 ) -> None:
     """Start cloud, link shaper and vehicle on 127.0.0.1, run, stop, report."""
     from bevsplit.demo import ENGINES, demo_settings, run_demo, shaper_accuracy
@@ -90,6 +93,7 @@ def demo(
             duration_s=duration, out=out, trace=trace, trace_scale=trace_scale, budget=budget,
             period_ms=period_ms, lat_max_ms=lat_max_ms, model=model, profile=profile,
             estimator=estimator, loss=loss, seed=seed, engine=engine, priority=priority,
+            data_plane=data_plane,
             vehicle_device=devices[0], cloud_device=devices[1],
         )  # fmt: skip
     except ValueError as exc:

@@ -19,6 +19,7 @@ from bevsplit.compare_model import (
     ExtraDelayModel,
     apply_overhead,
     extra_delays,
+    first_datagram_delays,
     round_trip_rests,
     send_gaps,
 )
@@ -86,6 +87,27 @@ def test_extra_delay_model_adds_a_draw_to_every_delivery_in_order():
             ExtraDelayModel(cfg, bad, np.random.default_rng(0))
 
 
+def test_extra_delay_after_idle_delays_only_the_first_datagram_of_a_train():
+    cfg = LinkConfig(schedule=_schedule(), delay_s=0.005, queue_limit_bytes=None)
+    m = ExtraDelayModel(cfg, np.array([0.001]), np.random.default_rng(0), after_idle=True)
+    base = LinkModel(cfg)
+    for start in (0.0, 1.0):  # two trains of 10 back-to-back datagrams (0.8 ms each at 10 Mbit/s)
+        got = [m.offer(1000, start).delivery_s for _ in range(10)]
+        plain = [base.offer(1000, start).delivery_s for _ in range(10)]
+        assert got[0] == pytest.approx(plain[0] + 0.001)
+        assert got[1] == pytest.approx(plain[0] + 0.001)  # in order behind it (0.8 ms later)
+        assert got[2:] == pytest.approx(plain[2:])  # the rest as the link has them
+        assert (got[-1] - got[0]) == pytest.approx(plain[-1] - plain[0] - 0.001)
+
+
+def test_first_datagram_delay_is_the_trains_shortfall_against_the_trace():
+    # sample 2 % above the trace over a 40 ms train: stamped 0.8 ms late
+    ok = _frame(fragments=30, bw_sample_mbps=20.4, bw_true_mbps=20.0, capture_time=100.2)
+    edge = {**ok, "capture_time": 100.95}  # the train runs into the next second of the trace
+    one = {**ok, "fragments": 1}
+    assert first_datagram_delays([ok, edge, one], lambda t: t - 90.0) == pytest.approx([0.8])
+
+
 @dataclass(frozen=True)
 class _Res:
     frame: bytes
@@ -123,18 +145,24 @@ def test_apply_overhead_reaches_the_simulated_vehicle_and_downlink(tmp_path):
     plain.run()
     plain.finish()
     sim = _sim(tmp_path, "loaded")
-    apply_overhead(sim, seed=3, extra_ms=np.array([3.0]), gaps_ms=[2.0])
+    apply_overhead(sim, seed=3, extra_ms=np.array([3.0]), gaps_ms=[2.0], first_ms=[0.5])
     sim.run()
     sim.finish()
     a, b = _telemetry(tmp_path / "plain"), _telemetry(tmp_path / "loaded")
     assert len(a) == len(b) == 40
     assert send_gaps(a) == pytest.approx([0.0] * len(send_gaps(a)), abs=1e-3)  # UNIX-time floats
     assert send_gaps(b) == pytest.approx([2.0] * len(send_gaps(b)), abs=1e-3)
-    # the downlink's extra 3 ms shows in the learned rest of every reply
+    # the downlink's extra 3 ms and the first datagram's 0.5 ms show in the rest of the round
+    # trip of every reply; the train's span is short by the latter, its sample high
     assert np.mean(round_trip_rests(b)) - np.mean(round_trip_rests(a)) == pytest.approx(
-        3.0, abs=0.1
+        3.5, abs=0.1
     )
+    t0 = a[0]["capture_time"]
+    firsts = first_datagram_delays(b, lambda t: t - t0)
+    assert np.median(firsts) == pytest.approx(0.5, abs=0.01)
+    assert np.median(first_datagram_delays(a, lambda t: t - t0)) == pytest.approx(0, abs=0.01)
     # the first frame (the same configuration and stage times in both) is exactly 2 + 3 ms later
+    # (the first datagram's delay shortens its train as much as it delays it)
     assert a[0]["config"] == b[0]["config"]
     assert b[0]["e2e_ms"] - a[0]["e2e_ms"] == pytest.approx(5.0, abs=1e-3)
 
@@ -144,7 +172,10 @@ def _recorded_with_overhead(tmp_path: Path, extra_ms: np.ndarray, gap_ms: float)
     out = tmp_path / "run"
     run_simulation(SimSettings(duration_s=4.0, out=out, seed=3))  # the folder's files
     run = load_run_as_live(out)
-    simulate_run(run, seed=3, out=out, extra_draws_ms=extra_ms, send_gaps_ms=[gap_ms])
+    simulate_run(
+        run, seed=3, out=out, extra_draws_ms=extra_ms, send_gaps_ms=[gap_ms],
+        first_delays_ms=[0.4],
+    )  # fmt: skip
     load_run_as_live(out)
     return out
 
@@ -163,6 +194,7 @@ def test_compare_recovers_an_injected_overhead(tmp_path):
     over = result["overhead_ms"]
     assert over["model"] == "empirical"
     assert over["send_gap"]["p50"] == pytest.approx(1.5, abs=1e-3)
+    assert over["first_datagram_delay"]["p50"] == pytest.approx(0.4, abs=0.01)
     assert over["added_to_downlink_delay"] == pytest.approx(np.mean(extra), abs=0.5)
     sim = _telemetry(run / "compare" / "seed-3")
     assert np.median(send_gaps(sim)) == pytest.approx(1.5, abs=1e-3)

@@ -10,6 +10,7 @@ import pytest
 
 from bevsplit.demo import (
     DEFAULT_TRACE_SCALE,
+    RUN_SETTINGS,
     demo_settings,
     link_settings,
     prepare_trace,
@@ -84,3 +85,13 @@ def test_the_reports_windows_show_the_adaptation_over_time():
     assert rows[1]["violation_rate"] == pytest.approx(0.11)  # the lost frame counts too
     with pytest.raises(ValueError, match="window"):
         windows(recs, window_s=0)
+
+
+def test_the_data_plane_is_a_setting_recorded_with_the_run(tmp_path):
+    assert demo_settings(profile="paper").data_plane == "zmq+udp"  # the nodes' default
+    s = demo_settings(profile="paper", engine="emulated", out=tmp_path, data_plane="udp")
+    path = write_run_settings(s, prepare_trace(s), trace_t0=None)
+    assert path.name == RUN_SETTINGS
+    assert json.loads(path.read_text())["demo"]["data_plane"] == "udp"
+    with pytest.raises(ValueError, match=r"--data-plane 'tcp'.*zmq\+udp, udp"):
+        demo_settings(profile="paper", data_plane="tcp")
