@@ -148,6 +148,59 @@ def load_run(folder: Path) -> LiveRun:
     return LiveRun(folder, summary, records, settings, link, trace, offset, load)
 
 
+def _get(doc: Mapping[str, Any] | None, *path: str) -> int | None:
+    for k in path:
+        if not isinstance(doc, Mapping):
+            return None
+        doc = doc.get(k)
+    return int(doc) if isinstance(doc, int | float) and not isinstance(doc, bool) else None
+
+
+def _less(a: int | None, b: int | None) -> int | None:
+    return a - b if a is not None and b is not None else None
+
+
+def datagram_accounting(run: LiveRun) -> dict[str, Any]:
+    """Where the live run's datagrams went, hop by hop, from the three nodes' exit counters
+    (``summary.json``'s node, ``link.json``, ``cloud.json``; a missing file gives ``None``s):
+    ``lost_in_host`` counts those sent by one node and never received by the next (the link's own
+    drops, its queue, loss and driver, are counted apart). Counted at each node's exit: the vehicle
+    stops first, so a reply or two in flight then shows as lost downstream. The simulation loses
+    none inside the host (its link loses only what ``--loss`` and the queue say)."""
+    link = _read_json(run.folder / "link.json") if (run.folder / "link.json").is_file() else None
+    cloud = _read_json(run.folder / "cloud.json") if (run.folder / "cloud.json").is_file() else None
+    node = run.summary.get("node")
+    up = {
+        "vehicle_sent": _get(node, "endpoint", "sent"),
+        "link_received": _get(link, "vehicle_endpoint", "received"),
+        "link_dropped": None,
+        "link_forwarded": _get(link, "up", "forwarded"),
+        "cloud_received": _get(cloud, "endpoint", "received"),
+    }
+    down = {
+        "cloud_sent": _get(cloud, "endpoint", "sent"),
+        "link_received": _get(link, "down", "model", "offered"),
+        "link_forwarded": _get(link, "down", "forwarded"),
+        "vehicle_received": _get(node, "endpoint", "received"),
+    }
+    if isinstance(link, Mapping):
+        drops = link.get("up", {}).get("model", {}).get("dropped", {})
+        driver = link.get("up", {}).get("driver_dropped", {})
+        up["link_dropped"] = int(sum(drops.values()) + sum(driver.values()))
+    hops_up = [_less(up["vehicle_sent"], up["link_received"]),
+               _less(up["link_forwarded"], up["cloud_received"])]  # fmt: skip
+    hops_down = [_less(down["cloud_sent"], down["link_received"]),
+                 _less(down["link_forwarded"], down["vehicle_received"])]  # fmt: skip
+    incomplete = sum(1 for r in run.records if r.get("status") == "incomplete")
+    return {
+        "up": up,
+        "down": down,
+        "lost_in_host_up": sum(hops_up) if None not in hops_up else None,  # type: ignore[arg-type]
+        "lost_in_host_down": sum(hops_down) if None not in hops_down else None,  # type: ignore[arg-type]
+        "incomplete_frames": incomplete,
+    }
+
+
 # ------------------------------------------------------------------------------------ simulation
 
 
@@ -491,6 +544,7 @@ def compare_run(
         ),
         "trace_offset_s": run.offset_s,
         "load_average": run.load_average,
+        "live_datagrams": datagram_accounting(run),
         "overhead_ms": {
             "live": _mean(live_samples),
             "live_std": float(np.std(live_samples)) if live_samples else None,
@@ -570,4 +624,12 @@ def print_comparison(result: Mapping[str, Any], console) -> None:
         f"{_fmt('{:.2f}', over['live'])} ms (p99 {_fmt('{:.2f}', over.get('live_p99'))}), "
         f"model {over.get('model')}: {added}"
     )
+    acct = result.get("live_datagrams") or {}
+    if acct:
+        t.caption += (
+            f"; live datagrams lost inside the host: up {_fmt('{:d}', acct.get('lost_in_host_up'))}"
+            f" of {_fmt('{:d}', (acct.get('up') or {}).get('vehicle_sent'))}, down "
+            f"{_fmt('{:d}', acct.get('lost_in_host_down'))}; frames incomplete "
+            f"{acct.get('incomplete_frames', 0)}"
+        )
     console.print(t)

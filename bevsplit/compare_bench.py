@@ -59,6 +59,7 @@ def row(result: dict[str, Any]) -> dict[str, Any]:
         "overhead_live_ms": result["overhead_ms"].get("live"),
         "overhead_added_ms": result["overhead_ms"]["added_to_downlink_delay"],
         "load_average_1m": (result.get("load_average") or [None])[0],
+        "lost_in_host_up": (result.get("live_datagrams") or {}).get("lost_in_host_up"),
         "meets_targets": ok,
     }
 

@@ -13,7 +13,7 @@ import pytest
 from typer.testing import CliRunner
 
 from bevsplit.cli import app
-from bevsplit.compare import compare_run, load_run, simulate_run
+from bevsplit.compare import compare_run, datagram_accounting, load_run, simulate_run
 from bevsplit.compare_model import (
     DelayedVehicleEngine,
     ExtraDelayModel,
@@ -231,3 +231,24 @@ def test_a_model_engine_run_draws_from_its_measured_stage_times(tmp_path, engine
     assert heads and all(h == pytest.approx(30.0) for h in heads)
     as_profile = simulate_run(load_run(run), seed=3, out=tmp_path / "p", engine_profile="profile")
     assert all(r["head_ms"] != pytest.approx(30.0) for r in as_profile if r.get("head_ms"))
+
+
+def test_datagram_accounting_finds_the_hop_that_lost_them(tmp_path):
+    run = tmp_path / "run"
+    run_simulation(SimSettings(duration_s=2.0, out=run, seed=3))
+    summary = json.loads((run / "summary.json").read_text())
+    summary |= {"level": "live", "node": {"endpoint": {"sent": 1000, "received": 20}}}
+    (run / "summary.json").write_text(json.dumps(summary))
+    link = {
+        "vehicle_endpoint": {"received": 990},  # 10 lost on the way to the link
+        "up": {"forwarded": 985, "model": {"dropped": {"queue": 5}}, "driver_dropped": {}},
+        "down": {"forwarded": 20, "model": {"offered": 20}},
+    }
+    (run / "link.json").write_text(json.dumps(link))
+    (run / "cloud.json").write_text(json.dumps({"endpoint": {"received": 980, "sent": 21}}))
+    acct = datagram_accounting(load_run(run))
+    assert acct["lost_in_host_up"] == 10 + 5  # vehicle -> link, link -> cloud (not the queue's 5)
+    assert acct["up"]["link_dropped"] == 5
+    assert acct["lost_in_host_down"] == 1 and acct["incomplete_frames"] == 0
+    (run / "cloud.json").unlink()
+    assert datagram_accounting(load_run(run))["lost_in_host_up"] is None  # not counted: unknown
