@@ -16,9 +16,9 @@ that have it).
 Which profile the simulated engine runs (``engine_profile``):
 
 - an emulated live run: the run's own profile (the same tables the live engine drew from);
-- a torch live run: ``measured`` (default), a profile made from the run's telemetry
-  (:func:`measured_profile`): per configuration the mean and spread of every stage the live nodes
-  timed, so the live machine's contention between the two nodes (the cloud's head slower while the
+- a run on a model engine (torch, onnx, torch-compiled: the demo's ``auto`` runs the last two):
+  ``measured`` (default), a profile made from the run's telemetry (:func:`measured_profile`): per
+  configuration the mean and spread of every stage the live nodes timed, so the live machine's contention between the two nodes (the cloud's head slower while the
   vehicle computes) is in the simulated times; configurations the run never chose keep the
   profile's values. ``profile`` uses the run's profile as it is (the shipped one). Either way the
   simulated vehicle's controller starts from the run's profile, as the live one did.
@@ -43,6 +43,15 @@ from typing import Any
 
 import numpy as np
 
+from bevsplit.compare_model import (
+    OVERHEAD_MODELS,
+    apply_overhead,
+    extra_delays,
+    first_datagram_delays,
+    round_trip_rests,
+    send_gaps,
+    uniform_model,
+)
 from bevsplit.demo import RUN_SETTINGS, DemoSettings, link_settings
 from bevsplit.simulation import Simulation
 from bevsplit.simulation_settings import SimSettings
@@ -80,6 +89,7 @@ class LiveRun:
     link: dict[str, Any]
     trace: Trace
     offset_s: float
+    load_average: list[float] | None = None  # demo.json's, at the run's end
 
 
 def _read_json(path: Path) -> dict[str, Any]:
@@ -133,7 +143,62 @@ def load_run(folder: Path) -> LiveRun:
     t0 = settings.get("trace_t0")
     start = min(float(r["capture_time"]) for r in records)
     offset = max(0.0, start - float(t0)) if t0 is not None else 0.0
-    return LiveRun(folder, summary, records, settings, link, trace, offset)
+    load = demo.get("load_average")
+    load = [float(x) for x in load] if isinstance(load, list) and load else None
+    return LiveRun(folder, summary, records, settings, link, trace, offset, load)
+
+
+def _get(doc: Mapping[str, Any] | None, *path: str) -> int | None:
+    for k in path:
+        if not isinstance(doc, Mapping):
+            return None
+        doc = doc.get(k)
+    return int(doc) if isinstance(doc, int | float) and not isinstance(doc, bool) else None
+
+
+def _less(a: int | None, b: int | None) -> int | None:
+    return a - b if a is not None and b is not None else None
+
+
+def datagram_accounting(run: LiveRun) -> dict[str, Any]:
+    """Where the live run's datagrams went, hop by hop, from the three nodes' exit counters
+    (``summary.json``'s node, ``link.json``, ``cloud.json``; a missing file gives ``None``s):
+    ``lost_in_host`` counts those sent by one node and never received by the next (the link's own
+    drops, its queue, loss and driver, are counted apart). Counted at each node's exit: the vehicle
+    stops first, so a reply or two in flight then shows as lost downstream. The simulation loses
+    none inside the host (its link loses only what ``--loss`` and the queue say)."""
+    link = _read_json(run.folder / "link.json") if (run.folder / "link.json").is_file() else None
+    cloud = _read_json(run.folder / "cloud.json") if (run.folder / "cloud.json").is_file() else None
+    node = run.summary.get("node")
+    up = {
+        "vehicle_sent": _get(node, "endpoint", "sent"),
+        "link_received": _get(link, "vehicle_endpoint", "received"),
+        "link_dropped": None,
+        "link_forwarded": _get(link, "up", "forwarded"),
+        "cloud_received": _get(cloud, "endpoint", "received"),
+    }
+    down = {
+        "cloud_sent": _get(cloud, "endpoint", "sent"),
+        "link_received": _get(link, "down", "model", "offered"),
+        "link_forwarded": _get(link, "down", "forwarded"),
+        "vehicle_received": _get(node, "endpoint", "received"),
+    }
+    if isinstance(link, Mapping):
+        drops = link.get("up", {}).get("model", {}).get("dropped", {})
+        driver = link.get("up", {}).get("driver_dropped", {})
+        up["link_dropped"] = int(sum(drops.values()) + sum(driver.values()))
+    hops_up = [_less(up["vehicle_sent"], up["link_received"]),
+               _less(up["link_forwarded"], up["cloud_received"])]  # fmt: skip
+    hops_down = [_less(down["cloud_sent"], down["link_received"]),
+                 _less(down["link_forwarded"], down["vehicle_received"])]  # fmt: skip
+    incomplete = sum(1 for r in run.records if r.get("status") == "incomplete")
+    return {
+        "up": up,
+        "down": down,
+        "lost_in_host_up": sum(hops_up) if None not in hops_up else None,  # type: ignore[arg-type]
+        "lost_in_host_down": sum(hops_down) if None not in hops_down else None,  # type: ignore[arg-type]
+        "incomplete_frames": incomplete,
+    }
 
 
 # ------------------------------------------------------------------------------------ simulation
@@ -196,15 +261,8 @@ def fixed_overhead_ms(records: Iterable[Mapping[str, Any]]) -> float | None:
     return _mean(overhead_samples(records))
 
 
-def overhead_model(live: Sequence[float], sim: Sequence[float]) -> dict[str, float]:
-    """The downlink delay and uniform jitter that give the simulated overhead the live one's mean
-    and variance: jitter ``J`` in ``[0, J]`` adds ``J / 2`` to the mean and ``J**2 / 12`` to the
-    variance, so ``J = sqrt(12 * (var_live - var_sim))`` (0 if the live one varies less) and the
-    delay the rest of the mean's excess (``J`` shrunk to keep that at or above 0)."""
-    excess = float(np.mean(live) - np.mean(sim))
-    spread = max(0.0, float(np.var(live) - np.var(sim)))
-    jitter = min(math.sqrt(12.0 * spread), 2.0 * max(0.0, excess))
-    return {"delay_ms": max(0.0, excess - jitter / 2.0), "jitter_ms": jitter}
+#: The older overhead model (delay plus uniform jitter), :func:`bevsplit.compare_model.uniform_model`.
+overhead_model = uniform_model
 
 
 def sim_settings(
@@ -250,20 +308,32 @@ def simulate_run(
     engine_profile: str = "measured",
     extra_delay_ms: float = 0.0,
     jitter_ms: float = 0.0,
+    extra_draws_ms: np.ndarray | None = None,
+    send_gaps_ms: Sequence[float] | None = None,
+    first_delays_ms: Sequence[float] | None = None,
 ) -> list[dict[str, Any]]:
-    """Simulate the live run with ``seed`` into ``out``; the simulated telemetry lines."""
+    """Simulate the live run with ``seed`` into ``out``; the simulated telemetry lines.
+
+    ``extra_delay_ms`` and ``jitter_ms`` (the uniform overhead model) change the downlink's delay
+    and jitter; ``extra_draws_ms`` and ``send_gaps_ms`` (the empirical one) are the values each
+    reply's extra delay, each frame's send gap and each train's first datagram's delay are drawn from
+    (:func:`bevsplit.compare_model.apply_overhead`)."""
     if engine_profile not in ENGINE_PROFILES:
         raise CompareError(f"engine profile {engine_profile!r}: expected one of {ENGINE_PROFILES}")
     s = sim_settings(run, seed=seed, out=out, extra_delay_ms=extra_delay_ms, jitter_ms=jitter_ms)
     profile = load_profile(s.profile)
     engine = profile
-    if run.summary.get("engine", "torch") == "torch" and engine_profile == "measured":
+    if run.summary.get("engine", "torch") != "emulated" and engine_profile == "measured":
         engine = measured_profile(profile, run.records)
     trace = rotated(run.trace, run.offset_s)
     out.mkdir(parents=True, exist_ok=True)
     write_csv(trace, out / "trace.csv")
     sched = RateSchedule.from_trace(trace, budget=s.budget, loop=True)
     sim = Simulation(s, profile, sched, engine_profile=engine)
+    if any(x is not None for x in (extra_draws_ms, send_gaps_ms, first_delays_ms)):
+        apply_overhead(
+            sim, seed=seed, extra_ms=extra_draws_ms, gaps_ms=send_gaps_ms, first_ms=first_delays_ms
+        )
     sim.run()
     sim.finish()
     with (out / "telemetry.jsonl").open() as f:
@@ -366,52 +436,100 @@ def difference(live: Mapping[str, Any], sim: Mapping[str, Any]) -> dict[str, Any
     return out
 
 
+def _stats(values: Sequence[float]) -> dict[str, float | None]:
+    if not values:
+        return {"mean": None, "std": None, "p50": None, "p95": None, "p99": None}
+    a = np.asarray(values, float)
+    p50, p95, p99 = (float(x) for x in np.percentile(a, [50, 95, 99]))
+    return {"mean": float(a.mean()), "std": float(a.std()), "p50": p50, "p95": p95, "p99": p99}
+
+
+def _fit_overhead(
+    run: LiveRun, model: str, engine_profile: str, out: Path, say=None
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The overhead model of ``run`` (``empirical`` or ``uniform``, :mod:`bevsplit.compare_model`):
+    the keyword arguments of :func:`simulate_run` that apply it, and what it states. A first
+    simulation with the run's seed (into ``out``) gives the simulation's own share."""
+    first = int(run.settings.get("seed", 0))
+    live_total = overhead_samples(run.records)
+    gaps = firsts = None
+    if model == "empirical":
+        gaps = send_gaps(run.records)
+        t0 = min(float(r["capture_time"]) for r in run.records) - run.offset_s
+        firsts = first_datagram_delays(run.records, lambda t: t - t0)
+    if say:
+        say(f"measuring the simulated overhead of {run.folder} (seed {first}) ...")
+    recs = simulate_run(
+        run, seed=first, out=out, engine_profile=engine_profile, send_gaps_ms=gaps or None,
+        first_delays_ms=firsts or None,
+    )  # fmt: skip
+    info: dict[str, Any] = {"model": model, "simulated_without": _mean(overhead_samples(recs))}
+    if model == "uniform":
+        sim_total = overhead_samples(recs)
+        fit = uniform_model(live_total, sim_total) if sim_total else {"delay_ms": 0.0,
+                                                                      "jitter_ms": 0.0}  # fmt: skip
+        info |= {"added_to_downlink_delay": fit["delay_ms"], "downlink_jitter": fit["jitter_ms"]}
+        return {"extra_delay_ms": fit["delay_ms"], "jitter_ms": fit["jitter_ms"]}, info
+    live_rest, sim_rest = round_trip_rests(run.records), round_trip_rests(recs)
+    extra = extra_delays(run.records, recs) if live_rest and sim_rest else None
+    extra = extra if extra is not None and len(extra) else None
+    info |= {
+        "added_to_downlink_delay": float(np.mean(extra)) if extra is not None else 0.0,
+        "downlink_jitter": None,
+        "extra_delay": _stats(list(extra) if extra is not None else []),
+        "send_gap": _stats(gaps or []),
+        "first_datagram_delay": _stats(firsts or []),
+        "round_trip_rest_live": _stats(live_rest),
+        "round_trip_rest_simulated": _mean(sim_rest),
+    }
+    apply = {"extra_draws_ms": extra, "send_gaps_ms": gaps or None,
+             "first_delays_ms": firsts or None}  # fmt: skip
+    return apply, info
+
+
 def compare_run(
     folder: Path,
     *,
     seeds: int = 1,
     engine_profile: str = "measured",
     overhead: bool = True,
+    overhead_model: str = "empirical",
     say=None,
 ) -> dict[str, Any]:
     """Simulate the live run in ``folder`` with ``seeds`` seeds; the comparison.
 
-    With ``overhead`` the simulated links carry the live nodes' measured overhead: a first
-    simulation (the run's seed) gives the simulated :func:`fixed_overhead_ms`; what the live run's
-    exceeds it by is added to the downlink's delay of every simulated run, and what it varies more
-    as the downlink's jitter (:func:`overhead_model`). It sits where the vehicle's latency model
-    puts it too (the bandwidth-independent rest of the round trip), so the simulated controller's
-    predictions carry it as the live one's do."""
+    With ``overhead`` the simulated runs carry the live nodes' measured overhead
+    (:mod:`bevsplit.compare_model`): ``empirical`` (default) draws each frame's send gap and each
+    reply's extra downlink delay from the live run's own values; ``uniform`` adds one downlink delay
+    and a uniform jitter with the live overhead's mean and variance. Either sits where the live
+    vehicle's latency model sees it, so the simulated controller's predictions carry it as the
+    live one's do. A first simulation (the run's seed, ``compare/uncalibrated``) gives the
+    simulation's own share of it."""
     if seeds < 1:
         raise CompareError(f"--seeds must be at least 1, got {seeds}")
+    if overhead_model not in OVERHEAD_MODELS:
+        raise CompareError(
+            f"overhead model {overhead_model!r}: expected one of {', '.join(OVERHEAD_MODELS)}"
+        )
     run = load_run(folder)
     profile = load_profile(str(run.summary.get("profile") or "paper"))
     live = metrics(run.records, profile)
     first = int(run.settings.get("seed", 0))
     base = run.folder / COMPARE_DIR
     live_samples = overhead_samples(run.records)
-    live_over = _mean(live_samples)
-    sim_over = None
-    model = {"delay_ms": 0.0, "jitter_ms": 0.0}
+    apply: dict[str, Any] = {}
+    info: dict[str, Any] = {"model": "none", "simulated_without": None,
+                            "added_to_downlink_delay": 0.0, "downlink_jitter": 0.0}  # fmt: skip
     if overhead and live_samples:
-        if say:
-            say(f"measuring the simulated overhead of {folder} (seed {first}) ...")
-        recs = simulate_run(
-            run, seed=first, out=base / "uncalibrated", engine_profile=engine_profile
-        )
-        sim_samples = overhead_samples(recs)
-        if sim_samples:
-            sim_over = _mean(sim_samples)
-            model = overhead_model(live_samples, sim_samples)
+        apply, info = _fit_overhead(run, overhead_model, engine_profile, base / "uncalibrated", say)
     per_seed = []
     for i in range(seeds):
         seed = first + i
         if say:
             say(f"simulating {folder} with seed {seed} ...")
         recs = simulate_run(
-            run, seed=seed, out=base / f"seed-{seed}", engine_profile=engine_profile,
-            extra_delay_ms=model["delay_ms"], jitter_ms=model["jitter_ms"],
-        )  # fmt: skip
+            run, seed=seed, out=base / f"seed-{seed}", engine_profile=engine_profile, **apply
+        )
         per_seed.append(metrics(recs, profile))
     sim = mean_metrics(per_seed)
     engine = run.summary.get("engine", "torch")
@@ -425,12 +543,13 @@ def compare_run(
             else f"{profile.name} with the run's measured stage times"
         ),
         "trace_offset_s": run.offset_s,
+        "load_average": run.load_average,
+        "live_datagrams": datagram_accounting(run),
         "overhead_ms": {
-            "live": live_over,
-            "simulated_without": sim_over,
+            "live": _mean(live_samples),
             "live_std": float(np.std(live_samples)) if live_samples else None,
-            "added_to_downlink_delay": model["delay_ms"],
-            "downlink_jitter": model["jitter_ms"],
+            "live_p99": _pct(live_samples, 99),
+            **info,
         },
         "seeds": [first + i for i in range(seeds)],
         "seed_mean": "each simulated figure is the mean over the seeds",
@@ -490,11 +609,27 @@ def print_comparison(result: Mapping[str, Any], console) -> None:
             f"{_fmt('{:.1f}', b.get('mean_e2e_ms'))} ({_fmt('{:.1f}', b.get('mean_abs_prediction_error_ms'))})",
             _fmt("{:+.1f}", (diff["by_config"].get(k) or {}).get("mean_e2e_ms")),
         )  # fmt: skip
+    over = result["overhead_ms"]
+    added = (
+        f"drawn from the live values: send gap mean {_fmt('{:.2f}', (over.get('send_gap') or {}).get('mean'))} ms, "
+        f"extra downlink delay mean {_fmt('{:.2f}', over.get('added_to_downlink_delay'))} ms"
+        if over.get("model") == "empirical"
+        else f"added to the simulated downlink: delay "
+        f"{_fmt('{:.2f}', over.get('added_to_downlink_delay'))} ms, jitter "
+        f"{_fmt('{:.2f}', over.get('downlink_jitter'))} ms"
+    )  # fmt: skip
     t.caption = (
         f"simulated engine profile: {result['simulated_engine_profile']}; trace offset "
         f"{result['trace_offset_s']:.2f} s; seeds {result['seeds']}; live overhead "
-        f"{_fmt('{:.2f}', result['overhead_ms']['live'])} ms, added to the simulated downlink: "
-        f"delay {_fmt('{:.2f}', result['overhead_ms']['added_to_downlink_delay'])} ms, jitter "
-        f"{_fmt('{:.2f}', result['overhead_ms']['downlink_jitter'])} ms"
+        f"{_fmt('{:.2f}', over['live'])} ms (p99 {_fmt('{:.2f}', over.get('live_p99'))}), "
+        f"model {over.get('model')}: {added}"
     )
+    acct = result.get("live_datagrams") or {}
+    if acct:
+        t.caption += (
+            f"; live datagrams lost inside the host: up {_fmt('{:d}', acct.get('lost_in_host_up'))}"
+            f" of {_fmt('{:d}', (acct.get('up') or {}).get('vehicle_sent'))}, down "
+            f"{_fmt('{:d}', acct.get('lost_in_host_down'))}; frames incomplete "
+            f"{acct.get('incomplete_frames', 0)}"
+        )
     console.print(t)
