@@ -16,7 +16,7 @@ import typer
 from common.adaptation.keys import PRECISIONS
 
 #: ``common.compute.parts.PARTS``, not imported here: that module loads torch (tests pin them equal).
-PARTS = ("vehicle", "cloud")
+PARTS = ("vehicle", "cloud", "backbone")
 
 #: The difference from torch that fails the check (fp32).
 CHECK_TOL = 1e-4
@@ -33,7 +33,9 @@ def export(
     precision: str = typer.Option(
         "fp32", "--precision", help="Transmitted precision (the graphs compute in fp32)."
     ),
-    part: str = typer.Option("vehicle", "--part", help="vehicle or cloud."),
+    part: str = typer.Option(
+        "vehicle", "--part", help="vehicle, cloud, or backbone (the cloud part's blocks and neck)."
+    ),
     out: Path = typer.Option(..., "--out", help="ONNX file (with --all: a folder)."),
     all_splits: bool = typer.Option(False, "--all", help="Every split, into the folder --out."),
     cache_dir: Path | None = typer.Option(

@@ -43,7 +43,14 @@ def model():
 
 @pytest.fixture(scope="module")
 def onnx_parts(model, request):
+    """The CPU default: the cloud's backbone graph in ONNX Runtime, the BEV head in torch."""
     return OnnxParts(model, cache_dir=request.config.cache.mkdir("onnx"))
+
+
+@pytest.fixture(scope="module")
+def onnx_whole(model, request):
+    """The whole cloud graph (dense encoder) in ONNX Runtime, as the GPU providers run it."""
+    return OnnxParts(model, cache_dir=request.config.cache.mkdir("onnx"), cloud_graph="whole")
 
 
 @pytest.fixture(scope="module")
@@ -147,12 +154,23 @@ def _assert_detections_match(ref, got, max_num):
     assert torch.equal(top_r.indices, top_g.indices)
 
 
+@pytest.mark.parametrize("graph", ["whole", "split"])
 @pytest.mark.parametrize("split", CLOUD_SPLITS)
-def test_onnx_cloud_part_matches_torch(model, onnx_parts, split):
-    """Exported cloud parts in ONNX Runtime, with and without a previous BEV: boxes and scores
-    before top-k within 1e-4 of torch eager, the same top-k."""
-    for ref, got in _cloud_pairs(model, onnx_parts, split):
+def test_onnx_cloud_part_matches_torch(model, onnx_parts, onnx_whole, split, graph):
+    """Exported cloud parts in ONNX Runtime (the whole graph; the backbone graph with the head in
+    torch), with and without a previous BEV: boxes and scores before top-k within 1e-4 of torch
+    eager, the same top-k."""
+    parts = onnx_whole if graph == "whole" else onnx_parts
+    assert parts.describe()["cloud_graph"] == graph
+    for ref, got in _cloud_pairs(model, parts, split):
         _assert_detections_match(ref, got, model.config.max_num)
+
+
+def test_cloud_graph_defaults_and_refusal(model, onnx_parts):
+    assert onnx_parts.cloud_graph == "split" and onnx_parts.describe()["fused_attention"] == "on"
+    assert OnnxParts(model, provider="cuda").cloud_graph == "whole"  # no session opened yet
+    with pytest.raises(ValueError, match="cloud_graph must be one of"):
+        OnnxParts(model, cloud_graph="half")
 
 
 @pytest.mark.parametrize("split", CLOUD_SPLITS)
@@ -165,6 +183,10 @@ def test_compiled_parts_match_torch(model, compiled_parts, split):
         assert _max_diff(got.tensors[name], ref.tensors[name]) <= FP32_TOL
     for ref_c, got_c in _cloud_pairs(model, compiled_parts, split):
         _assert_detections_match(ref_c, got_c, model.config.max_num)
+
+
+def test_compiled_parts_use_the_fused_attention(compiled_parts):
+    assert compiled_parts.describe()["fused_attention"] == "on"
 
 
 def test_fold_batchnorm_removes_every_batchnorm(model):

@@ -11,7 +11,10 @@ the same way), the BatchNorms replaced by identities. :class:`CompiledParts` run
   ``/tmp/torchinductor_<user>``, makes a later process's compile of the same graph cheaper);
 - the cloud part: the rest of the backbone and the neck the same way (compiled per split), the BEV
   encoder and the decoder in eager torch with the sparse query selection (data-dependent lengths,
-  which a static graph would have to compute densely at about 2.4x the work on nano).
+  which a static graph would have to compute densely at about 2.4x the work on nano), their
+  deformable attention through the fused kernel of :mod:`common.compute.fused_attention` (one pass
+  over the sampling points instead of grid_sample's sampled tensor; ``fused=False``, or a machine
+  where it cannot be built, keeps the reference).
 
 ``torch.compile`` is off by default (``compile=True`` turns it on): measured on this project's
 2-core CPU (nano, split 3, 1 thread, one process) the folded channels-last vehicle part took
@@ -23,6 +26,7 @@ Precision: fp32 compute at every precision (see :mod:`common.compute.onnx_engine
 from __future__ import annotations
 
 import copy
+import sys
 import time
 from typing import Any
 
@@ -30,7 +34,14 @@ import torch
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
-from common.compute.parts import VehiclePart, check_part, cloud_example
+from common.compute.fused_attention import KernelUnavailable, fused_sampler, install
+from common.compute.parts import (
+    BackbonePart,
+    SparseCloud,
+    VehiclePart,
+    check_part,
+    cloud_example,
+)
 from common.perception.model.dcn import ModulatedDeformConv2d
 from common.perception.model.resnet import Bottleneck, Stem
 
@@ -89,19 +100,24 @@ class CompiledParts:
 
     name = "torch-compiled"
 
-    def __init__(self, model: Any, *, compile: bool = False) -> None:
+    def __init__(self, model: Any, *, compile: bool = False, fused: bool = True) -> None:
         self.model = fold_batchnorm(model).to(memory_format=torch.channels_last)
         self.compile = compile
+        self.fused = "off"
+        if fused:
+            try:
+                install(self.model, fused_sampler())
+                self.fused = "on"
+            except KernelUnavailable as e:
+                print(f"torch-compiled: the fused attention kernel is unavailable ({e}); "
+                      "using the reference attention", file=sys.stderr)  # fmt: skip
+                self.fused = "unavailable"
         self._vehicle: dict[int, Any] = {}
         self._cloud: dict[int, Any] = {}
         self.first_call_s: dict[str, float] = {}
 
     def _wrap(self, module: nn.Module):
         return torch.compile(module, dynamic=False) if self.compile else module
-
-    def _backbone_rest(self, split: int):
-        """Blocks split+1..n and the neck: (split tensors) -> the neck's levels."""
-        return _BackboneRest(self.model, split)
 
     def prepare(self, split: int, part: str) -> float:
         """Build (and compile, by running once on example inputs) the part; the seconds taken."""
@@ -116,8 +132,8 @@ class CompiledParts:
             with torch.inference_mode():
                 table[split](self.model.example_inputs().images)
         else:
-            rest = self._wrap(self._backbone_rest(split).eval())
-            table[split] = _CloudSparse(self.model, split, rest)
+            rest = self._wrap(BackbonePart(self.model, split, channels_last=True).eval())
+            table[split] = SparseCloud(self.model, split, rest)
             with torch.inference_mode():
                 table[split](*cloud_example(self.model, split))
         took = time.perf_counter() - t0
@@ -135,46 +151,7 @@ class CompiledParts:
             return tuple(self._cloud[int(split)](*inputs))
 
     def describe(self) -> dict[str, Any]:
-        return {"runtime": self.name, "compile": self.compile, "channels_last": True}
-
-
-class _BackboneRest(nn.Module):
-    def __init__(self, model: Any, split: int) -> None:
-        super().__init__()
-        self.model, self.split = model, split
-        self.names = list(model.split_layout(split))
-        self.units = nn.ModuleList(model.img_backbone.units())
-        self.neck = model.img_neck
-
-    def forward(self, *tensors: torch.Tensor):
-        cfg = self.model.config
-        feats = {n: t.contiguous(memory_format=torch.channels_last) for n, t in
-                 zip(self.names, tensors, strict=True)}  # fmt: skip
-        outs = {int(name[1:]) - 2: t for name, t in feats.items() if name != "x"}
-        x, k = feats["x"], self.split
-        s_k = self.model.block_stage(k)
-        if cfg.stage_ends[s_k] == k and s_k in cfg.out_indices:
-            outs[s_k] = x
-        self.model._run_blocks(x, list(self.units), k + 1, len(self.units), outs)
-        return tuple(f.contiguous() for f in self.neck([outs[s] for s in cfg.out_indices]))
-
-
-class _CloudSparse:
-    """The cloud graph's inputs -> (bev, cls, boxes): compiled backbone rest and neck, then the
-    head in eager torch (sparse query selection)."""
-
-    def __init__(self, model: Any, split: int, rest) -> None:
-        self.model, self.rest = model, rest
-        self.n = len(model.split_layout(split))
-
-    def __call__(self, *inputs: torch.Tensor):
-        cfg = self.model.config
-        levels = self.rest(*inputs[: self.n])
-        lidar2img, can_bus, prev_bev, shift, has_prev = inputs[self.n :]
-        mlvl = [f.view(1, cfg.num_cams, *f.shape[1:]) for f in levels]
-        head = self.model.pts_bbox_head
-        if not bool(has_prev.all()):  # as the eager model: no previous BEV at all
-            prev_bev, has_prev = None, None
-        return head.forward_aligned(
-            mlvl, lidar2img, cfg.image_size, can_bus, prev_bev, shift, has_prev
-        )
+        return {
+            "runtime": self.name, "compile": self.compile, "channels_last": True,
+            "fused_attention": self.fused,
+        }  # fmt: skip

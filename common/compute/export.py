@@ -25,8 +25,10 @@ import torch
 from common.compute.parts import (
     CLOUD_EXTRA_INPUTS,
     CLOUD_OUTPUTS,
+    BackbonePart,
     CloudPart,
     VehiclePart,
+    backbone_outputs,
     check_part,
     cloud_example,
     vehicle_example,
@@ -34,7 +36,7 @@ from common.compute.parts import (
 
 OPSET = 18
 #: Bumped when the exported graphs change (their inputs, the dense attention...): old files miss.
-GRAPH_VERSION = 1
+GRAPH_VERSION = 2
 DEFAULT_CACHE_DIR = Path.home() / ".cache" / "bevsplit" / "onnx"
 
 
@@ -58,6 +60,8 @@ def io_names(model: Any, split: int, part: str) -> tuple[list[str], list[str]]:
     layout = list(model.split_layout(split))
     if part == "vehicle":
         return ["images"], layout
+    if part == "backbone":
+        return layout, backbone_outputs(model)
     return [*layout, *CLOUD_EXTRA_INPUTS], list(CLOUD_OUTPUTS)
 
 
@@ -70,13 +74,16 @@ def cache_path(
 
 
 def example_inputs(model: Any, split: int, part: str) -> tuple[torch.Tensor, ...]:
-    return vehicle_example(model) if part == "vehicle" else cloud_example(model, split)
+    if part == "vehicle":
+        return vehicle_example(model)
+    example = cloud_example(model, split)
+    return example[: len(model.split_layout(split))] if part == "backbone" else example
 
 
 def part_module(model: Any, split: int, part: str) -> torch.nn.Module:
     """The part as a module of ``model`` (a :func:`~common.compute.parts.dense_copy`)."""
-    check_part(part)
-    return (VehiclePart if part == "vehicle" else CloudPart)(model, split).eval()
+    cls = {"vehicle": VehiclePart, "cloud": CloudPart, "backbone": BackbonePart}[check_part(part)]
+    return cls(model, split).eval()
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,18 @@ falling back to the CPU for the operators it lacks; the session runs ``threads``
 (1 by default, as the nodes' torch). The engines are the torch engines' classes on a
 :class:`~common.compute.parts.PartsModel`.
 
+The cloud part runs one of two ways (``cloud_graph``):
+
+- ``whole``: the exported cloud graph (blocks, neck, a dense BEV encoder, decoder) in one session:
+  static shapes throughout, what a GPU deployment runs (the default with the cuda and tensorrt
+  providers);
+- ``split`` (the default with the cpu provider): the exported backbone graph (blocks k+1..n and the
+  neck, where ONNX Runtime's convolutions are several times faster than torch's) in the session,
+  then the BEV head in torch on the sparse query selection with the fused deformable attention
+  kernel (:mod:`common.compute.fused_attention`): on this CPU the dense encoder costs about 2.4x
+  the sparse one's sampling and ONNX Runtime's GridSample is no faster than torch's, so the
+  whole graph is slower than torch eager there.
+
 Precision, per engine (the transmitted formats are the same for every engine: the codec clips,
 quantizes and compresses what the vehicle part outputs, so a vehicle on one engine talks to a
 cloud on another):
@@ -33,6 +45,8 @@ layer; the cloud cannot tell which, and the tests bound the difference.
 
 from __future__ import annotations
 
+import copy
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -41,7 +55,11 @@ import numpy as np
 import torch
 
 from common.compute.export import default_cache_dir, export_part, weights_hash
-from common.compute.parts import check_part, dense_copy
+from common.compute.fused_attention import KernelUnavailable, fused_sampler, install
+from common.compute.parts import SparseCloud, check_part, dense_copy
+
+#: The ways to run the cloud part (see the module docstring).
+CLOUD_GRAPHS = ("split", "whole")
 
 PROVIDERS: dict[str, list[str]] = {
     "cpu": ["CPUExecutionProvider"],
@@ -96,11 +114,31 @@ class OnnxParts:
         provider: str = "cpu",
         threads: int = 1,
         cache_dir: Path | None = None,
+        cloud_graph: str | None = None,
     ) -> None:
         if provider not in PROVIDERS:
             raise ValueError(f"provider must be one of {', '.join(PROVIDERS)}, got {provider!r}")
+        cloud_graph = cloud_graph or ("split" if provider == "cpu" else "whole")
+        if cloud_graph not in CLOUD_GRAPHS:
+            raise ValueError(
+                f"cloud_graph must be one of {', '.join(CLOUD_GRAPHS)}, got {cloud_graph!r}"
+            )
         _ort()
+        self.cloud_graph = cloud_graph
         self.model = dense_copy(model)
+        self._head_model = None
+        self.fused = "off"
+        if cloud_graph == "split":  # the head runs in torch: a sparse copy, fused attention
+            self._head_model = copy.deepcopy(model).eval()
+            self._head_model._local_copies.clear()
+            try:
+                install(self._head_model, fused_sampler())
+                self.fused = "on"
+            except KernelUnavailable as e:
+                print(f"onnx: the fused attention kernel is unavailable ({e}); the BEV head "
+                      "uses the reference attention", file=sys.stderr)  # fmt: skip
+                self.fused = "unavailable"
+        self._split_clouds: dict[int, SparseCloud] = {}
         self.provider, self.threads = provider, threads
         self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         self.whash = weights_hash(self.model)
@@ -116,11 +154,15 @@ class OnnxParts:
     def prepare(self, split: int, part: str) -> float:
         """Export (or find in the cache) and open the part's session; the seconds it took."""
         key = (int(split), check_part(part))
+        graph = "backbone" if part == "cloud" and self.cloud_graph == "split" else part
         if key in self._sessions:
             return 0.0
         t0 = time.perf_counter()
-        res = export_part(self.model, split, part, cache_dir=self.cache_dir, whash=self.whash)
+        res = export_part(self.model, split, graph, cache_dir=self.cache_dir, whash=self.whash)
         self._sessions[key] = session(res.path, self.provider, self.threads)
+        if graph == "backbone":
+            run = self._runner(self._sessions[key])
+            self._split_clouds[int(split)] = SparseCloud(self._head_model, split, run)
         took = time.perf_counter() - t0
         self.first_call_s[f"{part}-{int(split)}"] = took
         return took
@@ -130,16 +172,26 @@ class OnnxParts:
         feed = {"images": np.ascontiguousarray(images.numpy(), dtype=np.float32)}
         return [torch.from_numpy(o) for o in s.run(None, feed)]
 
+    @staticmethod
+    def _runner(s):
+        names = [i.name for i in s.get_inputs()]
+
+        def run(*inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
+            feed = {n: np.ascontiguousarray(t.numpy()) for n, t in zip(names, inputs, strict=True)}
+            return tuple(torch.from_numpy(o) for o in s.run(None, feed))
+
+        return run
+
     def cloud(self, split: int, inputs: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
         s = self._session(split, "cloud")
-        feed = {
-            i.name: np.ascontiguousarray(t.numpy())
-            for i, t in zip(s.get_inputs(), inputs, strict=True)
-        }
-        return tuple(torch.from_numpy(o) for o in s.run(None, feed))
+        if self.cloud_graph == "split":
+            with torch.inference_mode():
+                return tuple(self._split_clouds[int(split)](*inputs))
+        return self._runner(s)(*inputs)
 
     def describe(self) -> dict[str, Any]:
         return {
             "runtime": self.name, "provider": self.provider, "threads": self.threads,
             "cache_dir": str(self.cache_dir), "weights": self.whash,
+            "cloud_graph": self.cloud_graph, "fused_attention": self.fused,
         }  # fmt: skip

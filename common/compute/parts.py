@@ -2,6 +2,9 @@
 
 :class:`VehiclePart` is the stem and blocks 1..k on one frame's six images (fp32), returning the
 split's tensors in the layout order (``x`` first, then ``c3``/``c4`` where the neck needs them).
+:class:`BackbonePart` is the cloud part's convolutional half (blocks k+1..n and the neck: the
+split's tensors in, the neck's levels out); :class:`SparseCloud` runs a backbone (any runtime's)
+and then the BEV head in torch with the sparse query selection of the eager model.
 :class:`CloudPart` is the rest at split k on one frame: blocks k+1..n, the neck, the BEV encoder
 (spatial cross-attention computed densely with masks: static shapes) and the decoder, returning the
 BEV, the class logits and the boxes. Its inputs are the split's tensors, ``lidar2img``, the CAN bus,
@@ -35,8 +38,8 @@ from common.perception.model.history import relative_can_bus
 CLOUD_EXTRA_INPUTS = ("lidar2img", "can_bus", "prev_bev", "shift", "has_prev")
 #: The cloud graph's outputs.
 CLOUD_OUTPUTS = ("bev", "cls_logits", "boxes")
-#: The two parts.
-PARTS = ("vehicle", "cloud")
+#: The two parts, and the cloud part's convolutional half (blocks k+1..n and the neck).
+PARTS = ("vehicle", "cloud", "backbone")
 
 
 def check_part(part: str) -> str:
@@ -61,6 +64,59 @@ class VehiclePart(nn.Module):
         cfg = self.model.config
         extra = [outs[s] for s in cfg.out_indices if cfg.stage_ends[s] < self.split]
         return (x, *extra)
+
+
+def backbone_outputs(model: Any) -> list[str]:
+    """The backbone part's output names: the neck's levels, finest first."""
+    return [f"level{i}" for i in range(model.config.num_outs)]
+
+
+class BackbonePart(nn.Module):
+    """Blocks split+1..n and the neck on one frame: the split's tensors -> the neck's levels
+    (6, C, h_l, w_l). ``channels_last`` runs it in that memory format (outputs contiguous)."""
+
+    def __init__(self, model: Any, split: int, *, channels_last: bool = False) -> None:
+        super().__init__()
+        model._check_split(split)
+        self.model, self.split, self.channels_last = model, int(split), channels_last
+        self.names = list(model.split_layout(self.split))
+        self.units = nn.ModuleList(model.img_backbone.units())
+        self.neck = model.img_neck
+
+    def forward(self, *tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        cfg = self.model.config
+        if self.channels_last:
+            tensors = tuple(t.contiguous(memory_format=torch.channels_last) for t in tensors)
+        feats = dict(zip(self.names, tensors, strict=True))
+        outs = {int(name[1:]) - 2: t for name, t in feats.items() if name != "x"}
+        x, k = feats["x"], self.split
+        s_k = self.model.block_stage(k)
+        if cfg.stage_ends[s_k] == k and s_k in cfg.out_indices:
+            outs[s_k] = x
+        self.model._run_blocks(x, list(self.units), k + 1, len(self.units), outs)
+        return tuple(f.contiguous() for f in self.neck([outs[s] for s in cfg.out_indices]))
+
+
+class SparseCloud:
+    """The cloud graph's inputs -> (bev, cls, boxes): ``backbone`` (split tensors -> the neck's
+    levels, on any runtime), then ``model``'s BEV head in torch with the sparse query selection
+    (data-dependent lengths: the eager model's arithmetic, not the dense graph's)."""
+
+    def __init__(self, model: Any, split: int, backbone) -> None:
+        self.model, self.backbone = model, backbone
+        self.n = len(model.split_layout(split))
+
+    def __call__(self, *inputs: torch.Tensor):
+        cfg = self.model.config
+        levels = self.backbone(*inputs[: self.n])
+        lidar2img, can_bus, prev_bev, shift, has_prev = inputs[self.n :]
+        mlvl = [f.view(1, cfg.num_cams, *f.shape[1:]) for f in levels]
+        head = self.model.pts_bbox_head
+        if not bool(has_prev.all()):  # as the eager model: no previous BEV at all
+            prev_bev, has_prev = None, None
+        return head.forward_aligned(
+            mlvl, lidar2img, cfg.image_size, can_bus, prev_bev, shift, has_prev
+        )
 
 
 class CloudPart(nn.Module):

@@ -11,10 +11,16 @@ need several GB). Parameter names follow BEVFormer's modules so checkpoints map 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+#: value (N, S, M, D), level shapes, locations, weights -> (N, Q, M * D): :func:`ms_deform_attn`'s
+#: signature. The modules below call it through their ``sampler`` attribute, which an engine may set
+#: on its own copy of the model to a faster implementation of the same function.
+Sampler = Callable[[torch.Tensor, list[tuple[int, int]], torch.Tensor, torch.Tensor], torch.Tensor]
 
 # Largest sampled tensor (elements) materialised at once: 32 M floats = 128 MB in float32.
 MAX_SAMPLE_ELEMENTS = 32 * 1024 * 1024
@@ -82,6 +88,8 @@ def _normalizer(shapes: list[tuple[int, int]], like: torch.Tensor) -> torch.Tens
 class TemporalSelfAttention(nn.Module):
     """BEV queries attend to the previous BEV (aligned with the ego motion) and to themselves."""
 
+    sampler: Sampler = staticmethod(ms_deform_attn)
+
     def __init__(self, dims: int, heads: int, levels: int = 1, points: int = 4) -> None:
         super().__init__()
         self.dims, self.heads, self.levels, self.points, self.queue = dims, heads, levels, points, 2
@@ -127,12 +135,14 @@ class TemporalSelfAttention(nn.Module):
             ref_2d[:, :, None, :, None, :]
             + off / _normalizer(shapes, off)[None, None, None, :, None]
         )
-        out = ms_deform_attn(v, shapes, locs, aw).view(b, 2, nq, c).mean(1)
+        out = self.sampler(v, shapes, locs, aw).view(b, 2, nq, c).mean(1)
         return self.dropout(self.output_proj(out)) + identity
 
 
 class MSDeformableAttention3D(nn.Module):
     """Deformable attention from the pillar's projected points (D anchors share the P points)."""
+
+    sampler: Sampler = staticmethod(ms_deform_attn)
 
     def __init__(self, dims: int, heads: int, levels: int, points: int) -> None:
         super().__init__()
@@ -163,7 +173,7 @@ class MSDeformableAttention3D(nn.Module):
         off = off.view(n, nq, m, lv, p // za, za, 2)
         locs = (ref[:, :, None, None, None] + off).reshape(n, nq, m, lv, p, 2)
         aw = self.attention_weights(query).view(n, nq, m, lv * p).softmax(-1).view(n, nq, m, lv, p)
-        return ms_deform_attn(v, shapes, locs, aw)
+        return self.sampler(v, shapes, locs, aw)
 
 
 class SpatialCrossAttention(nn.Module):
@@ -244,6 +254,8 @@ class SpatialCrossAttention(nn.Module):
 class CustomMSDeformableAttention(nn.Module):
     """Decoder cross-attention: object queries sample the BEV around their reference points."""
 
+    sampler: Sampler = staticmethod(ms_deform_attn)
+
     def __init__(self, dims: int, heads: int, levels: int = 1, points: int = 4) -> None:
         super().__init__()
         self.dims, self.heads, self.levels, self.points = dims, heads, levels, points
@@ -276,5 +288,5 @@ class CustomMSDeformableAttention(nn.Module):
         locs = (
             ref[:, :, None, :, None, :] + off / _normalizer(shapes, off)[None, None, None, :, None]
         )
-        out = ms_deform_attn(v, shapes, locs, aw)
+        out = self.sampler(v, shapes, locs, aw)
         return self.dropout(self.output_proj(out)) + identity

@@ -4,8 +4,8 @@ Same parameters as mmcv's ``ModulatedDeformConv2dPack`` (``weight``, optional ``
 ``conv_offset`` convolution that predicts 3 * 9 channels per deform group: the first two thirds are
 the (dy, dx) offset pairs of the nine kernel taps, the last third the modulation mask before its
 sigmoid). The input is sampled bilinearly at every tap's displaced position (zero outside the image,
-as mmcv does), scaled by the mask, and the result is contracted with the weight in one matrix
-product. Only ``groups == deform_groups == 1`` is supported, which is what BEVFormer uses.
+as mmcv does), scaled by the mask, and the result is contracted with the weight in one 1x1
+convolution. Only ``groups == deform_groups == 1`` is supported, which is what BEVFormer uses.
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ class ModulatedDeformConv2d(nn.Module):
         ).view(b, c, k2, ho, wo)
         cols = cols.to(x.dtype)
         cols = cols * mask.unsqueeze(1)
-        out = torch.einsum("bckhw,ock->bohw", cols, self.weight.view(self.out_channels, c, k2))
-        if self.bias is not None:
-            out = out + self.bias.view(1, -1, 1, 1)
-        return out
+        # The contraction over (channel, tap) as a 1x1 convolution: the columns' channel-major,
+        # tap-minor order is the weight's (out, in, kh, kw) order flattened.
+        weight = self.weight.reshape(self.out_channels, c * k2, 1, 1)
+        return F.conv2d(cols.reshape(b, c * k2, ho, wo), weight, self.bias)
