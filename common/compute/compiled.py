@@ -34,7 +34,7 @@ import torch
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
-from common.compute.fused_attention import KernelUnavailable, fused_sampler, install
+from common.compute.fused_attention import KernelUnavailable, fused_attend, install
 from common.compute.parts import (
     BackbonePart,
     SparseCloud,
@@ -106,7 +106,7 @@ class CompiledParts:
         self.fused = "off"
         if fused:
             try:
-                install(self.model, fused_sampler())
+                install(self.model, fused_attend())
                 self.fused = "on"
             except KernelUnavailable as e:
                 print(f"torch-compiled: the fused attention kernel is unavailable ({e}); "

@@ -2,27 +2,31 @@
 ``torch.utils.cpp_extension`` on first use and cached by torch (``TORCH_EXTENSIONS_DIR``, default
 ``~/.cache/torch_extensions``; rebuilt when the source or torch changes).
 
-The pure-torch reference (:func:`common.perception.model.attention.ms_deform_attn`) samples each
-level with ``grid_sample`` into a tensor of every (head, channel, query, point) sample, then weights
-and sums it: on nano's cloud part that tensor and the two passes over it were about 40 % of the
-time. The kernel computes the same sum in one pass over the sampling points, gathering the four
+The pure-torch reference (:func:`common.perception.model.attention.deform_attend`) places the
+points, takes the softmax of the logits, samples each level with ``grid_sample`` into a tensor of
+every (head, channel, query, point) sample, then weights and sums it: on nano's cloud part that
+tensor and the passes over it were about 40 % of the time. The kernel computes the same sum in one
+pass over the sampling points (the softmax and the point placement included), gathering the four
 bilinear corners of each point from the value in its own layout; it is the same function
 (bilinear, zeros outside, ``align_corners=False``), equal to the reference within float32
 rounding (the order of the sum differs). It runs float32 on the CPU, in parallel over queries with
 torch's intra-op threads; other dtypes and devices use the reference.
 
 Building needs a C++ compiler and ninja (``torch.utils.cpp_extension``'s requirements); where the
-build fails, :func:`fused_sampler` says why and the engine keeps the reference.
+build fails, :func:`fused_attend` says why and the engine keeps the reference.
 """
 
 from __future__ import annotations
 
+import os
+import shutil
+import sys
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from common.perception.model.attention import Sampler, ms_deform_attn
+from common.perception.model.attention import Attend, deform_attend
 
 SOURCE = Path(__file__).with_name("kernels") / "ms_deform_attn.cpp"
 _EXTENSION = "bevsplit_ms_deform_attn"
@@ -33,6 +37,20 @@ class KernelUnavailable(RuntimeError):
     """The fused kernel could not be built here (the message says why)."""
 
 
+def missing_toolchain() -> str | None:
+    """What building the kernel lacks here (None: a C++ compiler and ninja are found). The ninja
+    of the ``ninja`` package beside this interpreter counts (its folder goes on ``PATH``, where
+    torch looks for it)."""
+    here = Path(sys.executable).parent
+    if shutil.which("ninja") is None and (here / "ninja").is_file():
+        os.environ["PATH"] = f"{here}{os.pathsep}{os.environ.get('PATH', '')}"
+    if shutil.which("ninja") is None:
+        return "ninja is not installed (pip install ninja)"
+    if not any(shutil.which(c) for c in (os.environ.get("CXX", "c++"), "c++", "g++")):
+        return "no C++ compiler (c++, g++ or $CXX)"
+    return None
+
+
 def _extension():
     if "ext" in _built:
         return _built["ext"]
@@ -40,6 +58,10 @@ def _extension():
         raise KernelUnavailable(_built["error"])
     from torch.utils import cpp_extension  # lazy: imports setuptools, only needed to build
 
+    missing = missing_toolchain()
+    if missing:
+        _built["error"] = f"cannot build {SOURCE.name}: {missing}"
+        raise KernelUnavailable(_built["error"])
     try:
         ext = cpp_extension.load(_EXTENSION, [str(SOURCE)], extra_cflags=["-O3"], verbose=False)
     except (RuntimeError, OSError, ImportError) as e:  # torch wraps a failed build in these
@@ -50,29 +72,28 @@ def _extension():
     return ext
 
 
-def fused_sampler() -> Sampler:
-    """The fused kernel as a :data:`Sampler` (``KernelUnavailable`` if it cannot be built)."""
+def fused_attend() -> Attend:
+    """The fused kernel as an :data:`Attend` (``KernelUnavailable`` if it cannot be built)."""
     ext = _extension()
     shapes_cache: dict[tuple[tuple[int, int], ...], torch.Tensor] = {}
 
-    def sample(value, shapes, locations, weights):
-        if not (value.dtype == locations.dtype == weights.dtype == torch.float32) or (
-            value.device.type != "cpu"
-        ):
-            return ms_deform_attn(value, shapes, locations, weights)
+    def attend(value, shapes, ref, offsets, logits):
+        terms = (value, ref, offsets, logits)
+        if any(t.dtype != torch.float32 or t.device.type != "cpu" for t in terms):
+            return deform_attend(value, shapes, ref, offsets, logits)
         key = tuple((int(h), int(w)) for h, w in shapes)
         if key not in shapes_cache:
             shapes_cache[key] = torch.tensor(key, dtype=torch.int64).view(len(key), 2)
-        return ext.forward(value, shapes_cache[key], locations, weights)
+        return ext.forward(value, shapes_cache[key], ref, offsets, logits)
 
-    return sample
+    return attend
 
 
-def install(model: torch.nn.Module, sampler: Sampler) -> int:
-    """Set ``sampler`` on every deformable attention module of ``model``; how many."""
+def install(model: torch.nn.Module, attend: Attend) -> int:
+    """Set ``attend`` on every deformable attention module of ``model``; how many."""
     n = 0
     for module in model.modules():
-        if hasattr(type(module), "sampler"):
-            module.sampler = sampler
+        if hasattr(type(module), "attend"):
+            module.attend = attend
             n += 1
     return n

@@ -55,7 +55,7 @@ import numpy as np
 import torch
 
 from common.compute.export import default_cache_dir, export_part, weights_hash
-from common.compute.fused_attention import KernelUnavailable, fused_sampler, install
+from common.compute.fused_attention import KernelUnavailable, fused_attend, install
 from common.compute.parts import SparseCloud, check_part, dense_copy
 
 #: The ways to run the cloud part (see the module docstring).
@@ -132,7 +132,7 @@ class OnnxParts:
             self._head_model = copy.deepcopy(model).eval()
             self._head_model._local_copies.clear()
             try:
-                install(self._head_model, fused_sampler())
+                install(self._head_model, fused_attend())
                 self.fused = "on"
             except KernelUnavailable as e:
                 print(f"onnx: the fused attention kernel is unavailable ({e}); the BEV head "

@@ -1,7 +1,8 @@
 """Multi-scale deformable attention (Zhu et al., Deformable DETR) in pure torch, and the three
 BEVFormer attention modules built on it.
 
-:func:`ms_deform_attn` samples every level with ``grid_sample`` (bilinear, zeros outside,
+:func:`deform_attend` places the sampling points (reference points plus offsets) and weighs them
+(a softmax of the logits); :func:`ms_deform_attn` samples every level with ``grid_sample`` (bilinear, zeros outside,
 ``align_corners=False``: the semantics of mmcv's ``multi_scale_deformable_attn_pytorch``) and sums
 the samples weighted by the attention weights, level by level and in query chunks so that the
 sampled tensor stays bounded (the base configuration's spatial cross-attention would otherwise
@@ -17,10 +18,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-#: value (N, S, M, D), level shapes, locations, weights -> (N, Q, M * D): :func:`ms_deform_attn`'s
-#: signature. The modules below call it through their ``sampler`` attribute, which an engine may set
-#: on its own copy of the model to a faster implementation of the same function.
-Sampler = Callable[[torch.Tensor, list[tuple[int, int]], torch.Tensor, torch.Tensor], torch.Tensor]
+#: value (N, S, M, D), level shapes, reference points, offsets, logits -> (N, Q, M * D):
+#: :func:`deform_attend`'s signature. The modules below call it through their ``attend``
+#: attribute, which an engine may set on its own copy of the model to a faster implementation of
+#: the same function.
+Attend = Callable[
+    [torch.Tensor, list[tuple[int, int]], torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor
+]
 
 # Largest sampled tensor (elements) materialised at once: 32 M floats = 128 MB in float32.
 MAX_SAMPLE_ELEMENTS = 32 * 1024 * 1024
@@ -62,6 +66,29 @@ def ms_deform_attn(
     return out.view(n, m * d, q).transpose(1, 2)
 
 
+def deform_attend(
+    value: torch.Tensor,
+    shapes: list[tuple[int, int]],
+    ref: torch.Tensor,
+    offsets: torch.Tensor,
+    logits: torch.Tensor,
+) -> torch.Tensor:
+    """Deformable attention from its raw terms: :func:`ms_deform_attn` at the points
+    ``ref + offsets / (w, h)`` weighted by ``softmax(logits)`` over each head's levels and points.
+
+    value (N, S, M, D); ref (N, Q, R, Z, 2) in [0, 1] (x, y), with R = 1 (one reference for every
+    level) or L (one per level), and Z anchors that the P points of a level take in turn (point i
+    uses anchor i mod Z); offsets (N, Q, M, L, P, 2) in pixels of their level; logits
+    (N, Q, M, L * P). Returns (N, Q, M * D).
+    """
+    n, q, m, nl, p, _ = offsets.shape
+    z = ref.shape[3]
+    off = offsets / _normalizer(shapes, offsets)[None, None, None, :, None]
+    locs = ref[:, :, None, :, None] + off.view(n, q, m, nl, p // z, z, 2)
+    weights = logits.softmax(-1).view(n, q, m, nl, p)
+    return ms_deform_attn(value, shapes, locs.reshape(n, q, m, nl, p, 2), weights)
+
+
 def _grid_init(offsets: nn.Linear, heads: int, levels: int, points: int) -> None:
     """Deformable DETR's initialisation: zero weights, biases fanning out per head."""
     nn.init.zeros_(offsets.weight)
@@ -88,7 +115,7 @@ def _normalizer(shapes: list[tuple[int, int]], like: torch.Tensor) -> torch.Tens
 class TemporalSelfAttention(nn.Module):
     """BEV queries attend to the previous BEV (aligned with the ego motion) and to themselves."""
 
-    sampler: Sampler = staticmethod(ms_deform_attn)
+    attend: Attend = staticmethod(deform_attend)
 
     def __init__(self, dims: int, heads: int, levels: int = 1, points: int = 4) -> None:
         super().__init__()
@@ -128,21 +155,17 @@ class TemporalSelfAttention(nn.Module):
         m, lv, p = self.heads, self.levels, self.points
         off = self.sampling_offsets(q).view(b, nq, m, 2, lv, p, 2)
         off = off.permute(0, 3, 1, 2, 4, 5, 6).reshape(b * 2, nq, m, lv, p, 2)
-        aw = self.attention_weights(q).view(b, nq, m, 2, lv * p).softmax(-1)
-        aw = aw.view(b, nq, m, 2, lv, p).permute(0, 3, 1, 2, 4, 5).reshape(b * 2, nq, m, lv, p)
-        shapes = [bev_hw]
-        locs = (
-            ref_2d[:, :, None, :, None, :]
-            + off / _normalizer(shapes, off)[None, None, None, :, None]
-        )
-        out = self.sampler(v, shapes, locs, aw).view(b, 2, nq, c).mean(1)
+        logits = self.attention_weights(q).view(b, nq, m, 2, lv * p)
+        logits = logits.permute(0, 3, 1, 2, 4).reshape(b * 2, nq, m, lv * p)
+        ref = ref_2d.view(b * 2, nq, 1, 1, 2)
+        out = self.attend(v, [bev_hw], ref, off, logits).view(b, 2, nq, c).mean(1)
         return self.dropout(self.output_proj(out)) + identity
 
 
 class MSDeformableAttention3D(nn.Module):
     """Deformable attention from the pillar's projected points (D anchors share the P points)."""
 
-    sampler: Sampler = staticmethod(ms_deform_attn)
+    attend: Attend = staticmethod(deform_attend)
 
     def __init__(self, dims: int, heads: int, levels: int, points: int) -> None:
         super().__init__()
@@ -169,11 +192,8 @@ class MSDeformableAttention3D(nn.Module):
             raise ValueError(f"{p} sampling points do not split over {za} pillar anchors")
         v = self.value_proj(value).view(n, value.shape[1], m, c // m)
         off = self.sampling_offsets(query).view(n, nq, m, lv, p, 2)
-        off = off / _normalizer(shapes, off)[None, None, None, :, None]
-        off = off.view(n, nq, m, lv, p // za, za, 2)
-        locs = (ref[:, :, None, None, None] + off).reshape(n, nq, m, lv, p, 2)
-        aw = self.attention_weights(query).view(n, nq, m, lv * p).softmax(-1).view(n, nq, m, lv, p)
-        return self.sampler(v, shapes, locs, aw)
+        logits = self.attention_weights(query).view(n, nq, m, lv * p)
+        return self.attend(v, shapes, ref.view(n, nq, 1, za, 2), off, logits)
 
 
 class SpatialCrossAttention(nn.Module):
@@ -254,7 +274,7 @@ class SpatialCrossAttention(nn.Module):
 class CustomMSDeformableAttention(nn.Module):
     """Decoder cross-attention: object queries sample the BEV around their reference points."""
 
-    sampler: Sampler = staticmethod(ms_deform_attn)
+    attend: Attend = staticmethod(deform_attend)
 
     def __init__(self, dims: int, heads: int, levels: int = 1, points: int = 4) -> None:
         super().__init__()
@@ -284,9 +304,6 @@ class CustomMSDeformableAttention(nn.Module):
         q = query + query_pos
         v = self.value_proj(value).view(b, value.shape[1], m, c // m)
         off = self.sampling_offsets(q).view(b, nq, m, lv, p, 2)
-        aw = self.attention_weights(q).view(b, nq, m, lv * p).softmax(-1).view(b, nq, m, lv, p)
-        locs = (
-            ref[:, :, None, :, None, :] + off / _normalizer(shapes, off)[None, None, None, :, None]
-        )
-        out = self.sampler(v, shapes, locs, aw)
+        logits = self.attention_weights(q).view(b, nq, m, lv * p)
+        out = self.attend(v, shapes, ref.view(b, nq, lv, 1, 2), off, logits)
         return self.dropout(self.output_proj(out)) + identity
