@@ -203,6 +203,9 @@ def bench_engines(
     repeats: int = typer.Option(5, help="Timed runs per engine, split and part (after a warm-up)."),
     threads: int = typer.Option(1, help="torch and ONNX Runtime intra-op threads."),
     provider: str = typer.Option("cpu", help="ONNX Runtime provider: cpu, cuda or tensorrt."),
+    device: str = typer.Option(
+        "cpu", "--device", help="Where the torch engines compute (cpu, cuda, cuda:N)."
+    ),
     cache_dir: Path | None = typer.Option(
         None, "--cache-dir", help="ONNX cache folder (default ~/.cache/bevsplit/onnx)."
     ),
@@ -225,6 +228,7 @@ def bench_engines(
             cache_dir=cache_dir,
             compile=compile,
             provider=provider,
+            device=device,
         )
 
 

@@ -8,7 +8,8 @@
 # stops here, exit 3, when the device is not there; exit 4 when a module is missing, checked
 # first, so a machine without torch gets one line, not a traceback); the
 # profiler on base at fp32 and fp16, splits 1-5; tiny and small once (splits 1-5, one frame per
-# configuration); then the table: DIR/gpu-check.md and DIR/gpu-check.json, the measured stage
+# configuration); `bevsplit bench engines` on tiny with the CUDA and TensorRT providers (JSON
+# beside the profiles, DIR/engines-*.json); then the table: DIR/gpu-check.md and DIR/gpu-check.json, the measured stage
 # means beside the paper's latency-breakdown figures (labelled as the paper's), with the steps'
 # log. DIR is $OUT when set, else runs/gpu-check. A step cut short by its box still contributes
 # the configurations it finished (the profiler's .partial.json). Installs nothing.
@@ -40,9 +41,12 @@ if [ "$DRY" = 1 ]; then
   DEVICE=${BEVSPLIT_GPU_CHECK_DEVICE:-cpu}
   # model:splits:precisions:frames:warmup:seconds
   RUNS=("test:1-2:fp32,fp16:1:0:120")
+  # model:providers:seconds (bench engines: torch on DEVICE beside ONNX Runtime per provider)
+  ENGINE_RUNS=("test:cpu:60")
 else
   DEVICE=${BEVSPLIT_GPU_CHECK_DEVICE:-cuda}
-  RUNS=("base:1-5:fp32,fp16:2:1:200" "tiny:1-5:fp32,fp16:1:1:45" "small:1-5:fp32,fp16:1:1:75")
+  RUNS=("base:1-5:fp32,fp16:2:1:170" "tiny:1-5:fp32,fp16:1:1:40" "small:1-5:fp32,fp16:1:1:60")
+  ENGINE_RUNS=("tiny:cuda:45" "tiny:tensorrt:60")
 fi
 FAILED=0
 
@@ -105,6 +109,16 @@ for run in "${RUNS[@]}"; do
   step "profile $model (splits $splits, $precs, $frames frame(s) after $warmup warm-up)" "$box" \
     "$PY" -m bevsplit.cli profile --model "$model" --splits "$splits" --precisions "$precs" \
     --frames "$frames" --warmup "$warmup" --threads 4 --device "$DEVICE" --out "$out" \
+    || FAILED=1
+done
+
+# The compute engines on the GPU (issue 15): torch eager and torch-compiled on DEVICE, ONNX Runtime
+# through the CUDA and the TensorRT providers (the whole cloud graph: the GPU default), splits 3, 8.
+for run in "${ENGINE_RUNS[@]}"; do
+  IFS=: read -r model provider box <<< "$run"
+  step "bench engines $model ($provider provider)" "$box" \
+    "$PY" -m bevsplit.cli bench engines --models "$model" --splits 3,8 --repeats 3 --threads 4 \
+    --device "$DEVICE" --provider "$provider" --json "$DIR/engines-$model-$provider.json" \
     || FAILED=1
 done
 

@@ -131,6 +131,9 @@ def test_the_dry_run_measures_the_test_model_and_writes_the_table(tmp_path):
         assert row["cloud_ms"] == pytest.approx(cfg.cloud_ms)
     steps = (tmp_path / "steps.txt").read_text()
     assert "diagnose: ok" in steps and "profile test" in steps
+    assert "bench engines test (cpu provider): ok" in steps
+    engines = json.loads((tmp_path / "engines-test-cpu.json").read_text())
+    assert {r["engine"] for r in engines["rows"]} == {"torch", "torch-compiled", "onnx"}
     assert "| test | 1 | fp32 | measured, cpu |" in (tmp_path / "gpu-check.md").read_text()
 
 

@@ -27,12 +27,14 @@ from bevsplit.benchmarks.report import BenchError, emit
 ENGINE_NAMES = ("torch", "torch-compiled", "onnx")
 
 
-def _times(fn, repeats: int) -> list[float]:
+def _times(fn, repeats: int, sync=lambda: None) -> list[float]:
     fn()  # warm-up
     out = []
     for _ in range(repeats):
+        sync()
         t0 = time.perf_counter()
         fn()
+        sync()
         out.append((time.perf_counter() - t0) * 1e3)
     return out
 
@@ -70,13 +72,17 @@ def measure_model(
     cache_dir: Path | None,
     compile: bool,
     provider: str = "cpu",
+    device: str = "cpu",
 ) -> list[dict[str, Any]]:
     import torch  # lazy: the CLI's --help must not load torch
 
+    from common.perception.device import resolve_device
     from common.perception.model import build_model
 
     torch.set_num_threads(threads)
-    model = build_model(name)
+    dev = resolve_device(device)
+    model = build_model(name).to(dev)
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     for k in splits:
         if not 1 <= k <= model.num_blocks:
             raise BenchError(f"--splits: {k} is out of range 1..{model.num_blocks} for {name}")
@@ -98,11 +104,15 @@ def measure_model(
                 feats = compute.run_local(inputs, k, "fp32")
                 with torch.inference_mode():
                     if part == "vehicle":
-                        ms = _times(lambda c=compute, k=k: c.run_local(inputs, k, "fp32"), repeats)
-                        out = feats.tensors["x"]
+                        ms = _times(
+                            lambda c=compute, k=k: c.run_local(inputs, k, "fp32"), repeats, sync
+                        )
+                        out = feats.tensors["x"].cpu()
                     else:
                         ms = _times(
-                            lambda c=compute, f=feats, k=k: c.run_cloud(f, inputs.meta, k), repeats
+                            lambda c=compute, f=feats, k=k: c.run_cloud(f, inputs.meta, k),
+                            repeats,
+                            sync,
                         )
                         out = torch.from_numpy(compute.run_cloud(feats, inputs.meta, k).scores)
                 row = {"model": name, "engine": engine, "split": k, "part": part, **_stats(ms)}
@@ -161,8 +171,15 @@ def run(
     cache_dir: Path | None,
     compile: bool,
     provider: str = "cpu",
+    device: str = "cpu",
 ) -> None:
     from common.compute.onnx_engine import PROVIDERS
+    from common.perception.device import DeviceError, resolve_device
+
+    try:
+        resolve_device(device)
+    except DeviceError as e:
+        raise BenchError(str(e)) from e
 
     if provider not in PROVIDERS:
         raise BenchError(
@@ -188,7 +205,7 @@ def run(
     for m in models:
         rows += measure_model(
             m, splits, engines, repeats=repeats, threads=threads, cache_dir=cache_dir,
-            compile=compile, provider=provider,
+            compile=compile, provider=provider, device=device,
         )  # fmt: skip
     summary = targets(rows)
     extra = {
@@ -196,6 +213,7 @@ def run(
         "repeats": repeats,
         "compile": compile,
         "provider": provider,
+        "device": device,
         "loadavg_before": list(load_before),
         "loadavg_after": list(os.getloadavg()),
         "targets": summary,

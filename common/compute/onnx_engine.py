@@ -169,7 +169,7 @@ class OnnxParts:
 
     def vehicle(self, split: int, images: torch.Tensor) -> list[torch.Tensor]:
         s = self._session(split, "vehicle")
-        feed = {"images": np.ascontiguousarray(images.numpy(), dtype=np.float32)}
+        feed = {"images": np.ascontiguousarray(images.detach().cpu().numpy(), dtype=np.float32)}
         return [torch.from_numpy(o) for o in s.run(None, feed)]
 
     @staticmethod
@@ -177,7 +177,10 @@ class OnnxParts:
         names = [i.name for i in s.get_inputs()]
 
         def run(*inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
-            feed = {n: np.ascontiguousarray(t.numpy()) for n, t in zip(names, inputs, strict=True)}
+            feed = {
+                n: np.ascontiguousarray(t.detach().cpu().numpy())
+                for n, t in zip(names, inputs, strict=True)
+            }
             return tuple(torch.from_numpy(o) for o in s.run(None, feed))
 
         return run
