@@ -21,7 +21,8 @@ cpu, cuda or cuda:N), independently.
 ``engine``: ``auto`` (the default) runs the fastest engines available here: the vehicle on
 ``onnx`` (ONNX Runtime; ``torch``, with one line saying so, when onnxruntime is absent) and the
 cloud on :data:`~common.compute.base.FASTEST_CLOUD_ENGINE`; ``torch``, ``onnx`` or
-``torch-compiled`` runs that engine on both; ``emulated`` builds no model
+``torch-compiled`` runs that engine on both (without ``--profile``, the vehicle takes the shipped
+profile measured with its engines, :data:`SHIPPED_PROFILES`); ``emulated`` builds no model
 (:mod:`common.compute.emulated`): both nodes draw their stage times from the profile (the cloud is
 given the vehicle's ``--profile``), frames and replies have the profile's sizes. With
 ``--profile paper`` the demo runs the paper's regime by default (:func:`loop_defaults`: 10 Hz,
@@ -47,7 +48,7 @@ import subprocess
 import sys
 import time
 from contextlib import ExitStack, suppress
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +64,12 @@ from common.wire.auth import generate_keys, write_key_file
 DEFAULT_TRACE_SCALE = 4.0
 #: The profile of the vehicle when the demo names none (the vehicle node's default).
 DEFAULT_DEMO_PROFILE = "nano-cpu"
+#: The shipped profiles measured on this project's CPU, per (model, vehicle engine, cloud
+#: engine): without ``--profile`` the demo takes the one of the engines it runs.
+SHIPPED_PROFILES = {
+    ("nano", "torch", "torch"): "nano-cpu",
+    ("nano", "onnx", FASTEST_CLOUD_ENGINE): "nano-cpu-onnx",
+}
 __all__ = [
     "ENGINES",
     "DemoSettings",
@@ -122,6 +129,12 @@ class DemoSettings:
 
 #: The demo's ``--engine`` choices: ``auto`` (the fastest engines available) and the nodes'.
 ENGINES: tuple[str, ...] = ("auto", *NODE_ENGINES)
+
+
+def default_profile(model: str, vehicle_engine: str, cloud_engine: str) -> str:
+    """The shipped profile measured with these engines (:data:`SHIPPED_PROFILES`), else
+    :data:`DEFAULT_DEMO_PROFILE`."""
+    return SHIPPED_PROFILES.get((model, vehicle_engine, cloud_engine), DEFAULT_DEMO_PROFILE)
 
 
 def node_engines(engine: str, say=print) -> tuple[str, str]:
@@ -386,10 +399,12 @@ def write_run_settings(
 def run_demo(s: DemoSettings, say=print, progress: ProgressPrinter | None = None) -> dict[str, Any]:
     """Run the three nodes; returns the vehicle's summary with the link's and cloud's attached.
     ``progress`` shows the vehicle's progress while it runs."""
+    vehicle_engine, cloud_engine = node_engines(s.engine, say)
+    if s.profile is None:
+        s = replace(s, profile=default_profile(s.model, vehicle_engine, cloud_engine))
     trace = prepare_trace(s)
     keys = prepare_keys(s)
     write_run_settings(s, trace, None)
-    vehicle_engine, cloud_engine = node_engines(s.engine, say)
     p_cloud, p_link, p_vehicle, p_reply = (free_port() for _ in range(4))
     dp = DATA_PLANE
     st_cloud, st_link, pub = free_tcp_port(), free_tcp_port(), free_tcp_port()

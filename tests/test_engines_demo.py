@@ -26,3 +26,16 @@ def test_auto_falls_back_to_torch_with_one_line(monkeypatch):
 def test_a_named_engine_runs_on_both_nodes():
     assert demo.node_engines("torch-compiled", print) == ("torch-compiled", "torch-compiled")
     assert demo.DemoSettings().engine == "auto" and "auto" in demo.ENGINES
+
+
+def test_without_a_profile_the_demo_takes_the_one_measured_with_its_engines():
+    from common.adaptation.profile import load_profile
+
+    auto = demo.default_profile("nano", "onnx", base.FASTEST_CLOUD_ENGINE)
+    assert auto == "nano-cpu-onnx"
+    assert demo.default_profile("nano", "torch", "torch") == "nano-cpu"
+    assert demo.default_profile("tiny", "onnx", "onnx") == demo.DEFAULT_DEMO_PROFILE
+    for name in demo.SHIPPED_PROFILES.values():  # every one is shipped, for its model
+        assert load_profile(name).source.model.startswith("nano")
+    cloud = base.FASTEST_CLOUD_ENGINE
+    assert f"{cloud} in the cloud" in load_profile(auto).source.model  # measured with them
