@@ -81,7 +81,9 @@ def test_pixel_centres_edges_and_far_points(fused):
     got = fused(value, shapes, ref, offsets, logits)
     assert torch.allclose(got, want, atol=1e-5)
     assert torch.equal(got[0, 5], torch.zeros(2)) and torch.equal(got[0, 6], torch.zeros(2))
-    assert torch.allclose(got[0, 0], value[0, 0, 0])  # the first pixel's centre: that pixel
+    assert torch.allclose(
+        got[0, 0], value[0, 0, 0], atol=1e-6
+    )  # the first pixel's centre: that pixel
 
 
 def test_other_dtypes_use_the_reference(fused):

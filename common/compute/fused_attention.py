@@ -1,6 +1,7 @@
 """The fused multi-scale deformable attention kernel: ``kernels/ms_deform_attn.cpp``, built with
-``torch.utils.cpp_extension`` on first use and cached by torch (``TORCH_EXTENSIONS_DIR``, default
-``~/.cache/torch_extensions``; rebuilt when the source or torch changes).
+``torch.utils.cpp_extension`` on first use (for this CPU: see :func:`_build_flags`) and cached by
+torch (``TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``; rebuilt when the source or
+torch changes).
 
 The pure-torch reference (:func:`common.perception.model.attention.deform_attend`) places the
 points, takes the softmax of the logits, samples each level with ``grid_sample`` into a tensor of
@@ -18,6 +19,7 @@ build fails, :func:`fused_attend` says why and the engine keeps the reference.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import sys
@@ -35,6 +37,22 @@ _built: dict[str, Any] = {}
 
 class KernelUnavailable(RuntimeError):
     """The fused kernel could not be built here (the message says why)."""
+
+
+def _build_flags() -> tuple[str, list[str]]:
+    """The extension's name and compiler flags: built for this CPU (``-march=native``: about a
+    quarter faster here than the baseline x86-64 instructions) under a name that carries a hash
+    of the CPU's feature flags, so a cache shared between different machines never loads a build
+    for another CPU; the baseline build where the flags are unknown."""
+    try:
+        text = Path("/proc/cpuinfo").read_text(errors="replace")
+    except OSError:
+        text = ""
+    features = next((line for line in text.splitlines() if line.startswith("flags")), "")
+    if not features:
+        return _EXTENSION, ["-O3"]
+    tag = hashlib.sha256(features.encode()).hexdigest()[:10]
+    return f"{_EXTENSION}_{tag}", ["-O3", "-march=native", "-fno-math-errno"]
 
 
 def missing_toolchain() -> str | None:
@@ -63,7 +81,8 @@ def _extension():
         _built["error"] = f"cannot build {SOURCE.name}: {missing}"
         raise KernelUnavailable(_built["error"])
     try:
-        ext = cpp_extension.load(_EXTENSION, [str(SOURCE)], extra_cflags=["-O3"], verbose=False)
+        name, flags = _build_flags()
+        ext = cpp_extension.load(name, [str(SOURCE)], extra_cflags=flags, verbose=False)
     except (RuntimeError, OSError, ImportError) as e:  # torch wraps a failed build in these
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         _built["error"] = f"building {SOURCE.name} failed: {first[:200]}"
