@@ -18,9 +18,9 @@ configurations is visible.
 ``vehicle_device``, ``cloud_device``: where each node's model computes (``--device`` of the node:
 cpu, cuda or cuda:N), independently.
 
-``engine``: ``auto`` (the default) runs the fastest engines available here: the vehicle on
-``onnx`` (ONNX Runtime; ``torch``, with one line saying so, when onnxruntime is absent) and the
-cloud on :data:`~common.compute.base.FASTEST_CLOUD_ENGINE`; ``torch``, ``onnx`` or
+``engine``: ``auto`` (the default) runs the fastest engines available here,
+:func:`~common.compute.base.fastest_engines`: ``onnx`` on both nodes (``torch-compiled``, with one
+line saying so, when onnxruntime is absent); ``torch``, ``onnx`` or
 ``torch-compiled`` runs that engine on both (without ``--profile``, the vehicle takes the shipped
 profile measured with its engines, :data:`SHIPPED_PROFILES`); ``emulated`` builds no model
 (:mod:`common.compute.emulated`): both nodes draw their stage times from the profile (the cloud is
@@ -53,7 +53,7 @@ from pathlib import Path
 from typing import Any
 
 from common.compute.base import ENGINES as NODE_ENGINES
-from common.compute.base import FASTEST_CLOUD_ENGINE, fastest_vehicle_engine
+from common.compute.base import FASTEST_ENGINES, fastest_engines
 from common.net.status import request_status
 from common.net.transport import TransportError
 from common.net.transport import free_port as free_port_outside_ephemeral
@@ -68,7 +68,7 @@ DEFAULT_DEMO_PROFILE = "nano-cpu"
 #: engine): without ``--profile`` the demo takes the one of the engines it runs.
 SHIPPED_PROFILES = {
     ("nano", "torch", "torch"): "nano-cpu",
-    ("nano", "onnx", FASTEST_CLOUD_ENGINE): "nano-cpu-onnx",
+    ("nano", *FASTEST_ENGINES): "nano-cpu-onnx",
 }
 __all__ = [
     "ENGINES",
@@ -141,10 +141,10 @@ def node_engines(engine: str, say=print) -> tuple[str, str]:
     """The (vehicle, cloud) engines of the demo's ``engine`` (``auto``: the fastest here)."""
     if engine != "auto":
         return engine, engine
-    vehicle, why = fastest_vehicle_engine()
+    vehicle, cloud, why = fastest_engines()
     if why:
         say(why)
-    return vehicle, FASTEST_CLOUD_ENGINE
+    return vehicle, cloud
 
 
 #: The data plane between the nodes: ZeroMQ's UDP transport (plain udp:// where the draft API is

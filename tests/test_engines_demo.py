@@ -1,4 +1,5 @@
-"""The demo's engine choice: the fastest engines available, torch with one line without onnxruntime."""
+"""The demo's engine choice: the fastest engines available, torch-compiled with one line without
+onnxruntime; the shipped profile measured with them."""
 
 from __future__ import annotations
 
@@ -8,18 +9,18 @@ from bevsplit import demo
 from common.compute import base
 
 
-def test_auto_runs_onnx_on_the_vehicle_when_onnxruntime_is_there(monkeypatch):
+def test_auto_runs_onnx_on_both_when_onnxruntime_is_there(monkeypatch):
     real = importlib.util.find_spec
     monkeypatch.setattr(base.importlib.util, "find_spec", lambda name: real("json"))
     said: list[str] = []
-    assert demo.node_engines("auto", said.append) == ("onnx", base.FASTEST_CLOUD_ENGINE)
+    assert demo.node_engines("auto", said.append) == ("onnx", "onnx") == base.FASTEST_ENGINES
     assert said == []
 
 
-def test_auto_falls_back_to_torch_with_one_line(monkeypatch):
+def test_auto_falls_back_to_torch_compiled_with_one_line(monkeypatch):
     monkeypatch.setattr(base.importlib.util, "find_spec", lambda name: None)
     said: list[str] = []
-    assert demo.node_engines("auto", said.append) == ("torch", base.FASTEST_CLOUD_ENGINE)
+    assert demo.node_engines("auto", said.append) == ("torch-compiled", "torch-compiled")
     assert len(said) == 1 and "onnxruntime is not installed" in said[0]
 
 
@@ -31,11 +32,12 @@ def test_a_named_engine_runs_on_both_nodes():
 def test_without_a_profile_the_demo_takes_the_one_measured_with_its_engines():
     from common.adaptation.profile import load_profile
 
-    auto = demo.default_profile("nano", "onnx", base.FASTEST_CLOUD_ENGINE)
+    auto = demo.default_profile("nano", *base.FASTEST_ENGINES)
     assert auto == "nano-cpu-onnx"
     assert demo.default_profile("nano", "torch", "torch") == "nano-cpu"
     assert demo.default_profile("tiny", "onnx", "onnx") == demo.DEFAULT_DEMO_PROFILE
     for name in demo.SHIPPED_PROFILES.values():  # every one is shipped, for its model
         assert load_profile(name).source.model.startswith("nano")
-    cloud = base.FASTEST_CLOUD_ENGINE
-    assert f"{cloud} in the cloud" in load_profile(auto).source.model  # measured with them
+    vehicle, cloud = base.FASTEST_ENGINES
+    measured = load_profile(auto).source.model  # measured with them
+    assert f"{vehicle} engine on the vehicle, {cloud} in the cloud" in measured

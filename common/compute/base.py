@@ -22,20 +22,23 @@ ENGINES: tuple[str, ...] = ("torch", "onnx", "torch-compiled", "emulated")
 EngineName = Literal["torch", "onnx", "torch-compiled", "emulated"]
 #: The engines that compute with the model (all but ``emulated``).
 MODEL_ENGINES: tuple[str, ...] = ("torch", "onnx", "torch-compiled")
-#: The cloud's engine when the fastest is asked for: measured on this project's CPU (``bevsplit
-#: bench engines``), the dense ONNX cloud graph is slower than eager torch's sparse attention.
-FASTEST_CLOUD_ENGINE = "torch-compiled"
+#: The (vehicle, cloud) engines when the fastest are asked for, measured on this project's CPU
+#: (``bevsplit bench engines``): ONNX Runtime on the vehicle part; in the cloud ONNX Runtime's
+#: backbone graph with the BEV head in torch on the fused attention kernel.
+FASTEST_ENGINES: tuple[str, str] = ("onnx", "onnx")
+#: Without onnxruntime: the folded, channels-last torch parts on both (faster than eager).
+FALLBACK_ENGINES: tuple[str, str] = ("torch-compiled", "torch-compiled")
 
 
-def fastest_vehicle_engine() -> tuple[str, str | None]:
-    """The fastest vehicle engine available here and, when it is not the first choice, why
-    (one line): ``onnx`` (ONNX Runtime: about 5x torch eager on the vehicle part, ``bevsplit bench
-    engines``), else ``torch``. Looks for onnxruntime without importing it."""
+def fastest_engines() -> tuple[str, str, str | None]:
+    """The fastest (vehicle, cloud) engines available here and, when they are not the first
+    choice, why (one line). Looks for onnxruntime without importing it."""
     if importlib.util.find_spec("onnxruntime") is not None:
-        return "onnx", None
+        return (*FASTEST_ENGINES, None)
     return (
-        "torch",
-        "onnxruntime is not installed: the vehicle uses the torch engine (pip install -e '.[onnx]')",
+        *FALLBACK_ENGINES,
+        "onnxruntime is not installed: both nodes use the torch-compiled engine "
+        "(pip install -e '.[onnx]')",
     )
 
 
