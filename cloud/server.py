@@ -35,12 +35,11 @@ from common.adaptation.profile import ProfileError, load_profile
 from common.codec.frame import FrameDecodeError, FrameDecoder
 from common.compute.base import CloudEngine
 from common.compute.emulated import EmulatedCloudEngine, emulated_limits
-from common.compute.runtimes import parts_model, profile_splits
+from common.compute.runtimes import model_and_compute, profile_splits
 from common.compute.torch_engine import TorchCloudEngine
 from common.net.status import StatusResponder
 from common.net.transport import CpmPublisher, open_endpoint
-from common.perception.device import resolve_device
-from common.perception.model import BEVHistory, build_model
+from common.perception.model import BEVHistory
 from common.perception.pipeline import CloudPipeline, VehiclePipeline, allowed_shapes
 
 #: The cloud's foreground run prints a line of its counters this often.
@@ -106,16 +105,8 @@ class CloudServer:
                 profile, FrameDecoder(limits, hmac_keys=keys), seed=s.seed,
                 cpm_max_bytes=s.cpm_max_bytes,
             )  # fmt: skip
-        device = resolve_device(s.device, "--device")  # one line if it is not there
-        if model is None:
-            shift, trust = s.temporal_shift, s.trust_checkpoint
-            model = build_model(s.model, s.checkpoint, trust_checkpoint=trust, temporal_shift=shift)
-        if device.type != "cpu":
-            model = model.to(device)
+        model, compute = model_and_compute(s, model)  # DeviceError: one line
         decoder = FrameDecoder(allowed_shapes(model), hmac_keys=keys)
-        compute = model if s.engine == "torch" else parts_model(
-            model, s.engine, provider=s.onnx_provider, threads=s.threads, cache_dir=s.onnx_cache
-        )  # fmt: skip
         pipeline = CloudPipeline(compute, decoder, cpm_max_bytes=s.cpm_max_bytes)
         return TorchCloudEngine(
             pipeline, BEVHistory, warmup_frame=lambda: self._warmup_frame(model, keys),

@@ -35,13 +35,12 @@ import torch
 from common.adaptation.bandwidth import make_estimator
 from common.compute.base import VehicleEngine
 from common.compute.emulated import EmulatedVehicleEngine
-from common.compute.runtimes import parts_model, profile_splits
+from common.compute.runtimes import model_and_compute, profile_splits
 from common.compute.torch_engine import TorchVehicleEngine
 from common.net.status import StatusResponder
 from common.net.transport import open_endpoint
 from common.perception.cpm import cpm_spec
-from common.perception.device import resolve_device
-from common.perception.model import BEVHistory, build_model
+from common.perception.model import BEVHistory
 from common.reports.progress import ProgressPrinter, ProgressTracker, live_output
 from vehicle.checks import check_against_model, check_static_in_profile
 from vehicle.controller import FrameResult
@@ -140,20 +139,12 @@ class VehicleNode:
             return EmulatedVehicleEngine(
                 self.profile, vehicle_id=s.vehicle_id, hmac_key=key, seed=s.seed
             )
-        device = resolve_device(s.device, "--device")  # one line if it is not there
-        if model is None:
-            shift, trust = s.temporal_shift, s.trust_checkpoint
-            model = build_model(s.model, s.checkpoint, trust_checkpoint=trust, temporal_shift=shift)
-        if device.type != "cpu":
-            model = model.to(device)
+        model, compute = model_and_compute(s, model)  # DeviceError: one line
         source = (
             synthetic_frames(model, s.seed, f"synthetic-vehicle-{s.vehicle_id}")
             if s.dataroot is None
             else nuscenes_frames(model, s.dataroot, s.nuscenes_version)
         )
-        compute = model if s.engine == "torch" else parts_model(
-            model, s.engine, provider=s.onnx_provider, threads=s.threads, cache_dir=s.onnx_cache
-        )  # fmt: skip
         return TorchVehicleEngine(
             compute, source, vehicle_id=s.vehicle_id, hmac_key=key, history=BEVHistory(),
             stamp_capture=s.dataroot is None, warmup_seed=s.seed + 10_000, clock=self.clock,
