@@ -118,6 +118,12 @@ def measure_model(
                 row = {"model": name, "engine": engine, "split": k, "part": part, **_stats(ms)}
                 row["first_s"] = first_s
                 row["cached"] = cached
+                if runtime is not None:  # how it ran: the cloud graph, the fused attention
+                    desc = runtime.describe()
+                    row["how"] = ", ".join(
+                        f"{key} {desc[key]}" for key in ("cloud_graph", "fused_attention")
+                        if key in desc and part == "cloud"
+                    )  # fmt: skip
                 if engine == "torch":
                     ref[(k, part)] = (out, row["median_ms"])
                     row["speedup"] = 1.0
