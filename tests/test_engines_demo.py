@@ -39,5 +39,5 @@ def test_without_a_profile_the_demo_takes_the_one_measured_with_its_engines():
     for name in demo.SHIPPED_PROFILES.values():  # every one is shipped, for its model
         assert load_profile(name).source.model.startswith("nano")
     vehicle, cloud = base.FASTEST_ENGINES
-    measured = load_profile(auto).source.model  # measured with them
-    assert f"{vehicle} engine on the vehicle, {cloud} in the cloud" in measured
+    notes = load_profile(auto).notes  # measured with them
+    assert any(n.startswith(f"engines: vehicle {vehicle}, cloud {cloud};") for n in notes)
