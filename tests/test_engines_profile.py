@@ -51,7 +51,8 @@ def test_profile_with_a_cloud_engine_of_its_own(tmp_path, monkeypatch, request):
 def test_shipped_profile_of_the_fastest_engines():
     prof = load_profile("nano-cpu-onnx")
     assert prof.source.kind == "measurement" and prof.source.threads == 1
-    assert "onnx engine on the vehicle, torch-compiled in the cloud" in prof.source.model
+    assert "onnx engine" in prof.source.model
+    assert any(n.startswith("engines: vehicle onnx, cloud onnx;") for n in prof.notes)
     keys = {(c.split, c.precision) for c in prof.configs if c.mode == "hybrid"}
     assert keys == {(k, q) for k in range(1, 6) for q in ("fp32", "fp16", "fp8")}
     assert any(n.startswith("measured with: bevsplit profile") for n in prof.notes)
