@@ -139,3 +139,17 @@ def test_a_missing_toolchain_is_named(monkeypatch):
     assert missing_toolchain() == "ninja is not installed (pip install ninja)"
     with pytest.raises(KernelUnavailable, match="ninja is not installed"):
         fused_attend()
+
+
+def test_non_finite_points_contribute_nothing(fused):
+    """Offsets that overflowed to inf or became NaN read nothing (no index is formed from them):
+    the other points' sum, as if those points were outside the maps."""
+    value, ref, offsets, logits = _case(3, 1, 6, 2, 16, [(5, 7)], 4, False, 1)
+    bad = offsets.clone()
+    bad[0, :3, :, 0, 0, 0] = float("inf")
+    bad[0, 3:, :, 0, 0, 1] = float("nan")
+    far = offsets.clone()
+    far[0, :, :, 0, 0, :] = 1e6  # the same points, far outside
+    got = fused(value, [(5, 7)], ref, bad, logits)
+    assert torch.isfinite(got).all()
+    assert torch.allclose(got, fused(value, [(5, 7)], ref, far, logits), atol=1e-6)
