@@ -32,6 +32,17 @@ def test_export_cloud_part_prints_io_and_checks(tmp_path, request):
     assert diff <= export_cli.CHECK_TOL
 
 
+def test_export_backbone_part_outputs_the_necks_levels(tmp_path, request):
+    out = tmp_path / "backbone.onnx"
+    result = _export(request, "--split", "8", "--part", "backbone", "--out", str(out))
+    assert result.exit_code == 0, result.output
+    graph = onnx.load(str(out)).graph
+    assert [i.name for i in graph.input] == ["x", "c3"]
+    assert [o.name for o in graph.output] == ["level0", "level1", "level2", "level3"]
+    diff = float(result.output.split("max abs diff ")[1].split()[0])
+    assert diff <= export_cli.CHECK_TOL
+
+
 def test_export_all_writes_every_split(tmp_path, request):
     result = _export(request, "--all", "--part", "vehicle", "--out", str(tmp_path), "--no-check")
     assert result.exit_code == 0, result.output
