@@ -200,6 +200,7 @@ class Simulation:
         engine = EmulatedVehicleEngine(
             self.engine_profile, vehicle_id=vid, hmac_key=key, seed=s.seed,
             sizes_from=first.engine if first is not None else None,
+            stamped_frames=True,  # re-stamped; tagged only if a slice reaches the tag
         )  # fmt: skip
         engine.warmup()
         seed = (s.seed * 1000 + vid) * 2
@@ -225,7 +226,7 @@ class Simulation:
     def rate(self, t: float) -> float:
         """A vehicle's true uplink rate, Mbit/s, at link time ``t``: its link's; in a shared cell,
         its equal share of the cell's (the cell's rate over the vehicles)."""
-        r = float(self._up_schedule.rate_at(max(0.0, t))) / 1e6
+        r = self._up_schedule.rate_at_scalar(max(0.0, t)) / 1e6
         return r / self.s.vehicles if self.cells else r
 
     # -- the event heap ------------------------------------------------------------------------
@@ -331,12 +332,13 @@ class Simulation:
         now = self.now
         self._drain_vehicle(v)
         if v.up is None:
-            dgrams = v.protocol.datagrams_to_send(now)
-            if dgrams:
+            # Released in runs; the cell makes the datagrams it accepts (most are dropped).
+            runs = v.protocol.runs_to_send(now)
+            if runs:
                 cell = self.cells["up"]
                 t = self._cell_now("up")
-                for dgram in dgrams:
-                    cell.push(v.vid, dgram, len(dgram), t)
+                for run in runs:
+                    cell.push_train(v.vid, run, run.size_groups(), t)
                 self._arm_cell("up")
         else:
             for dgram in v.protocol.datagrams_to_send(now):

@@ -524,6 +524,11 @@ class CloudProtocol:
             raise ValueError(f"no frame is being computed under ticket {ticket!r}") from None
 
     def _expire_reassembly(self, reassembler: Reassembler, now: float) -> list[FrameLost]:
+        first = reassembler.next_deadline()
+        if first is None or first > now:
+            # Nothing can expire: a frame's deadline above ``now`` (rounded up or exact) means
+            # ``now - first`` and ``now - last`` are within the bounds (poll would find nothing).
+            return []
         lost = reassembler.poll(now)
         at = now
         for _ in range(_DEADLINE_ULPS):  # a frame due exactly now goes now

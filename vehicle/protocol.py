@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
@@ -59,6 +59,7 @@ from common.wire.fragments import (
     Datagram,
     DatagramError,
     Fragmenter,
+    FragmentRun,
     FrameComplete,
     Reassembler,
     ReassemblerConfig,
@@ -159,24 +160,37 @@ class VehicleProtocolStats:
 
 
 class _Train:
-    """The datagrams of one message, made as they are released."""
+    """The datagrams of one message, released in runs (:class:`FragmentRun`), made as they go."""
 
-    __slots__ = ("datagrams", "decision", "fragments", "frame_bytes", "local", "remaining")
+    __slots__ = ("decision", "fragments", "frame_bytes", "local", "message", "sent")
 
     def __init__(
         self,
-        datagrams: Iterator[bytes],
-        fragments: int,
+        message: FragmentRun,
         decision: Decision | None = None,
         frame_bytes: int = 0,
         local: Mapping[str, float] | None = None,
     ) -> None:
-        self.datagrams = datagrams
-        self.fragments = fragments
-        self.remaining = fragments
+        self.message = message  # all its datagrams
+        self.fragments = message.count
+        self.sent = 0  # datagrams released
         self.decision = decision  # None: a probe
         self.frame_bytes = frame_bytes
         self.local = dict(local or {})
+
+    def take(self, room: float) -> tuple[int, int]:
+        """How many of the next datagrams are released until ``room`` bytes (> 0) are reached or
+        passed (all that are left if they are not), and their bytes."""
+        m = self.message
+        left = self.fragments - self.sent
+        full = left - 1  # full-size datagrams before the last one
+        k = left if math.isinf(room) else min(full, -(-int(room) // m.full_size))
+        nbytes = min(k, full) * m.full_size
+        if k == full and nbytes < room:
+            k, nbytes = left, nbytes + m.last_size
+        elif k == left:
+            nbytes += m.last_size
+        return k, nbytes
 
 
 class VehicleProtocol:
@@ -242,7 +256,7 @@ class VehicleProtocol:
             self._ended(ctl.send_failed(d, now, "closed"))
         self._computing.clear()
         for t in self._trains:
-            if t.decision is not None and t.remaining == t.fragments:  # not a datagram left yet
+            if t.decision is not None and t.sent == 0:  # not a datagram left yet
                 self._ended(ctl.send_failed(t.decision, now, "closed"))
         self._trains.clear()
         for r in ctl.drain(now):
@@ -328,23 +342,33 @@ class VehicleProtocol:
     def datagrams_to_send(self, now: float) -> list[bytes]:
         """The datagrams to send now: everything queued when unpaced, else up to one chunk if its
         time has come (:meth:`get_timer` says when the next may leave)."""
+        return [d for run in self.runs_to_send(now) for d in run]
+
+    def runs_to_send(self, now: float) -> list[FragmentRun]:
+        """:meth:`datagrams_to_send` in runs of one message's consecutive datagrams, not yet
+        made (iterate a run, or index it, to make them): the same datagrams, released and
+        counted the same way. For a driver that queues datagrams by size before it needs their
+        bytes (the simulator's shared cell, which drops most of them)."""
         if not self._trains or (self._rate > 0 and now < self._pace_at):
             return []
         chunk = self.config.pacing_chunk_bytes if self._rate > 0 else math.inf
-        out: list[bytes] = []
-        burst = 0
+        out: list[FragmentRun] = []
+        burst = sent = 0
         while self._trains and burst < chunk:
             t = self._trains[0]
-            if t.remaining == t.fragments and t.decision is not None:
+            if t.sent == 0 and t.decision is not None:
                 self.controller.sent(
                     t.decision, now, frame_bytes=t.frame_bytes, fragments=t.fragments,
                     local=t.local,
                 )  # fmt: skip
-            dgram = next(t.datagrams)
-            t.remaining -= 1
-            out.append(dgram)
-            burst += len(dgram)
-            if t.remaining == 0:
+            # One datagram at a time until the chunk is reached (or the message ends).
+            k, nbytes = t.take(chunk - burst)
+            m = t.message
+            out.append(FragmentRun(m.fragmenter, m.view, m.seq, t.sent, t.sent + k))
+            t.sent += k
+            sent += k
+            burst += nbytes
+            if t.sent == t.fragments:
                 self._trains.popleft()
                 if t.decision is not None:
                     self._cycle_done(now)  # the frame has left: its cycle is over
@@ -352,7 +376,7 @@ class VehicleProtocol:
             # At most one chunk of catch-up when the driver comes late; no credit when idle.
             base = max(self._pace_at, now - chunk / self._rate)
             self._pace_at = base + burst / self._rate
-        self.stats.datagrams_sent += len(out)
+        self.stats.datagrams_sent += sent
         self.stats.bytes_sent += burst
         return out
 
@@ -379,9 +403,7 @@ class VehicleProtocol:
             self._ended(self.controller.send_failed(d, now, "encode_error:frame_size"))
             self._cycle_done(now)
             return
-        count = self.fragmenter.count(n)
-        frags = self.fragmenter.iter_fragments(frame, seq)
-        self._queue(_Train(frags, count, d, n, timings), now)
+        self._queue(_Train(self.fragmenter.run(frame, seq), d, n, timings), now)
 
     def onboard_done(
         self,
@@ -441,7 +463,7 @@ class VehicleProtocol:
         probe = d.probe_seq is not None
         if d.probe_seq is not None:
             msg = encode_probe(Probe(self.config.vehicle_id, d.probe_seq, now))
-            self._queue(_Train(self.fragmenter.iter_fragments(msg, d.probe_seq), 1), now)
+            self._queue(_Train(self.fragmenter.run(msg, d.probe_seq)), now)
         self._computing[d.seq] = d
         self._events.append(
             ComputeFrame(

@@ -50,6 +50,7 @@ from common.codec.frame import (
     FrameLimits,
 )
 from common.compute.base import CloudFailure, CloudResult, LocalResult, OnboardResult
+from common.compute.stamped_frames import FrameTemplate
 from common.perception.cpm import StationState, encode_cpm
 from common.perception.cpm.timestamp import TIMESTAMP_ITS_MAX, timestamp_its_from_unix
 from common.perception.detections import Detections
@@ -183,16 +184,20 @@ class FrameSizer:
             n = self._elements[config.key] = self._calibrate(config)
         return n
 
-    def encode(self, config: ConfigProfile, n: int, **frame: Any) -> bytes:
-        """A frame of ``n`` zeros: the tensors are quantized once per (configuration, size) and
-        every frame sealed on its own (its header, seq, times and tag: a complete, signed frame)."""
+    def tensors(self, config: ConfigProfile, n: int) -> EncodedTensors:
+        """The payload of ``n`` zeros, quantized once per (configuration, size)."""
         assert config.split is not None
         tensors = self._tensors.get((config.key, n))
         if tensors is None:
             zeros = {tensor_name(config.precision): np.zeros(n, np.float32)}
             tensors = self.encoder.encode_tensors(_Features(config.split, config.precision, zeros))
             self._tensors[(config.key, n)] = tensors
-        return self.encoder.seal(tensors, meta=_META, **frame).data
+        return tensors
+
+    def encode(self, config: ConfigProfile, n: int, **frame: Any) -> bytes:
+        """A frame of ``n`` zeros: the tensors are quantized once per (configuration, size) and
+        every frame sealed on its own (its header, seq, times and tag: a complete, signed frame)."""
+        return self.encoder.seal(self.tensors(config, n), meta=_META, **frame).data
 
     def _calibrate(self, config: ConfigProfile) -> int:
         target = target_frame_bytes(self.profile, config)
@@ -427,6 +432,7 @@ class EmulatedVehicleEngine:
         seed: int,
         default_cv: float = DEFAULT_CV,
         sizes_from: EmulatedVehicleEngine | None = None,
+        stamped_frames: bool = False,
     ) -> None:
         self.profile = profile
         self.vehicle_id = vehicle_id
@@ -439,6 +445,10 @@ class EmulatedVehicleEngine:
                 raise ValueError("sizes_from must run the same profile")
             self.frames.share(sizes_from.frames)
         self.cpms = CpmSizer()
+        # With stamped_frames (the simulator): frames re-stamped from a template per
+        # (configuration, size), their tag computed when a slice first reaches it.
+        self.stamped_frames = stamped_frames
+        self._templates: dict[tuple[ConfigKey, int], FrameTemplate] = {}
 
     def prepare(self) -> bool:
         return False  # nothing to capture
@@ -476,11 +486,26 @@ class EmulatedVehicleEngine:
     ) -> LocalResult:
         c = self._find(split, precision)
         timings = self.sampler.draw_all([m for m in c.components if m.stage == "local"])
-        data = self.frames.encode(
-            c, self.frames.elements(c), vehicle_id=self.vehicle_id, seq=seq,
-            capture_time=capture_time, send_time=send_time,
-        )  # fmt: skip
+        n = self.frames.elements(c)
+        data: Any = None
+        if self.stamped_frames:
+            data = self._template(c, n).stamp(
+                seq=seq, capture_time=capture_time, send_time=send_time
+            )
+        if data is None:
+            data = self.frames.encode(
+                c, n, vehicle_id=self.vehicle_id, seq=seq, capture_time=capture_time,
+                send_time=send_time,
+            )  # fmt: skip
         return LocalResult(data, timings, _seconds(timings))
+
+    def _template(self, c: ConfigProfile, n: int) -> FrameTemplate:
+        t = self._templates.get((c.key, n))
+        if t is None:
+            t = self._templates[(c.key, n)] = FrameTemplate(
+                self.encoder, self.frames.tensors(c, n), vehicle_id=self.vehicle_id, meta=_META
+            )
+        return t
 
     def onboard(self, *, seq: int, precision: str | None, capture_time: float) -> OnboardResult:
         c = self._onboard_row(precision)

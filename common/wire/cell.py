@@ -26,8 +26,9 @@ from __future__ import annotations
 import heapq
 import math
 from collections import deque
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Generic, TypeVar
+from typing import Generic, NamedTuple, TypeVar
 
 import numpy as np
 
@@ -73,8 +74,20 @@ class Admission:
 
 
 @dataclass(frozen=True)
-class CellDelivery(Generic[T]):
-    """A datagram due at the far end, with when its serialisation started and ended."""
+class TrainAdmission:
+    """What happened to a train of datagrams offered at one instant (:meth:`SharedCell.push_train`)."""
+
+    member: int
+    arrival_s: float
+    offered: int
+    accepted: int
+    dropped_queue: int = 0
+    dropped_oversize: int = 0
+
+
+class CellDelivery(NamedTuple, Generic[T]):
+    """A datagram due at the far end, with when its serialisation started and ended (a named
+    tuple, not a frozen dataclass: one is made per datagram delivered, at half the cost)."""
 
     member: int
     item: T
@@ -169,24 +182,62 @@ class SharedCell(Generic[T]):
             return self._dropped(m, member, now, size_bytes, DropReason.OVERSIZE)
         if limit is not None and m.backlog_bytes + size_bytes > limit:
             return self._dropped(m, member, now, size_bytes, DropReason.QUEUE)
-        # Both draws every time, as the link model: the stream does not depend on the outcome.
-        lost = m.uniform() < self.config.loss
-        jitter = m.uniform() * self.config.jitter_s
-        if not m.waiting and (self._serving is None or self._serving[0] != member):
-            self._ring.append(member)
-        m.waiting.append((item, size_bytes, lost, jitter))
-        m.backlog_bytes += size_bytes
-        c.serialised += 1
-        c.serialised_bytes += size_bytes
-        if self._serving is None:
-            self._start_next(max(now, self._busy_until))
+        self._accept(member, m, item, size_bytes, now)
         return Admission(member, now, size_bytes)
 
+    def push_train(
+        self, member: int, items: Sequence[T], groups: Iterable[tuple[int, int]], now: float
+    ) -> TrainAdmission:
+        """Offer ``len(items)`` datagrams of ``member`` at ``now``, in order: exactly what a
+        :meth:`push` of each in turn does (the same queue decisions, draws, service and
+        counters), but ``items[j]`` is asked for only when datagram ``j`` is accepted, and the
+        dropped ones cost nothing each. ``groups`` are the datagrams' sizes, run-length encoded
+        (``(size, how many)``, in order, as many in all as ``items``): with the queue's state
+        unchanged between two datagrams of a group (nothing accepted), a datagram dropped at the
+        queue drops the rest of its group too."""
+        m = self._members.get(member)
+        if m is None:
+            raise ValueError(f"member {member} is not in the cell")
+        self._advance(now)
+        c = m.counters
+        limit = self.config.queue_limit_bytes
+        j = accepted = queue_drops = oversize_drops = 0
+        for size, n in groups:
+            if size < 0 or n < 0:
+                raise ValueError(f"a group needs a size and a count >= 0, got {(size, n)}")
+            end = j + n
+            while j < end:
+                if limit is not None and (size > limit or m.backlog_bytes + size > limit):
+                    rest = end - j  # the same outcome for the rest of the group: state unchanged
+                    c.offered += rest
+                    c.offered_bytes += rest * size
+                    reason = DropReason.OVERSIZE if size > limit else DropReason.QUEUE
+                    c.dropped[reason.value] += rest
+                    c.dropped_bytes[reason.value] += rest * size
+                    if reason is DropReason.OVERSIZE:
+                        oversize_drops += rest
+                    else:
+                        queue_drops += rest
+                    j = end
+                    break
+                c.offered += 1
+                c.offered_bytes += size
+                self._accept(member, m, items[j], size, now)
+                accepted += 1
+                j += 1
+                self._advance(now)  # a datagram of no duration leaves at once, as push's would
+        if j != len(items):
+            raise ValueError(f"the groups count {j} datagrams, the train has {len(items)}")
+        return TrainAdmission(member, now, j, accepted, queue_drops, oversize_drops)
+
     def next_deadline(self) -> float | None:
-        """The next time something happens: a datagram leaves the medium or is delivered."""
+        """The next time a datagram can be due: the first in flight, or the one on the medium
+        ``delay_s`` after it leaves (its delivery is no sooner; a push or :meth:`pop_due` before
+        then serialises up to its own time, so no wake-up is needed when it leaves)."""
         t = self._flight[0][0] if self._flight else None
         if self._serving is not None and math.isfinite(self._serving[6]):
-            t = self._serving[6] if t is None else min(t, self._serving[6])
+            leaves = self._serving[6] + self.config.delay_s
+            t = leaves if t is None else min(t, leaves)
         return t
 
     def pop_due(self, now: float) -> list[CellDelivery[T]]:
@@ -205,6 +256,21 @@ class SharedCell(Generic[T]):
         return len(self._flight)
 
     # -- the serialiser -----------------------------------------------------------------------
+    def _accept(self, member: int, m: _Member, item: object, size: int, now: float) -> None:
+        """Queue an accepted datagram (its loss and jitter drawn now)."""
+        # Both draws every time, as the link model: the stream does not depend on the outcome.
+        lost = m.uniform() < self.config.loss
+        jitter = m.uniform() * self.config.jitter_s
+        if not m.waiting and (self._serving is None or self._serving[0] != member):
+            self._ring.append(member)
+        m.waiting.append((item, size, lost, jitter))
+        m.backlog_bytes += size
+        c = m.counters
+        c.serialised += 1
+        c.serialised_bytes += size
+        if self._serving is None:
+            self._start_next(max(now, self._busy_until))
+
     def _dropped(
         self, m: _Member, member: int, now: float, size: int, reason: DropReason
     ) -> Admission:

@@ -60,7 +60,7 @@ import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import NamedTuple
+from typing import NamedTuple, Protocol
 
 from common.wire.auth import TAG_BYTES, DatagramKey
 
@@ -201,6 +201,15 @@ def parse_datagram(data: bytes | bytearray | memoryview) -> Datagram:
     return Datagram(vid, seq, flen, index, count, view[HEADER_BYTES : HEADER_BYTES + n], tagged)
 
 
+class FrameSlices(Protocol):
+    """A frame that is not a buffer but makes its bytes as it is sliced (the simulator's
+    :class:`~common.compute.stamped_frames.StampedFrame`): a length, and ``frame[a:b]`` bytes."""
+
+    def __len__(self) -> int: ...
+
+    def __getitem__(self, s: slice, /) -> bytes: ...
+
+
 class Fragmenter:
     """Cuts frames into datagrams of at most ``datagram_size`` bytes; with ``key``, each one
     flagged ``FLAG_MAC`` and signed (the key of this vehicle and direction)."""
@@ -234,27 +243,125 @@ class Fragmenter:
     def iter_fragments(self, frame: bytes | bytearray | memoryview, seq: int) -> Iterator[bytes]:
         """The datagrams of one frame, made one at a time (for pacing a large frame)."""
         view = memoryview(frame).cast("B")
-        flen = len(view)
         if not 0 <= seq < 1 << 64:
             raise ValueError(f"seq {seq} is not a uint64")
-        count = self.count(flen)  # checks 1 <= flen <= MAX_FRAME_BYTES
+        count = self.count(len(view))  # checks 1 <= flen <= MAX_FRAME_BYTES
+        return self._datagrams(view, seq, count, 0, count)
+
+    def run(
+        self,
+        frame: bytes | bytearray | memoryview | FrameSlices,
+        seq: int,
+        start: int = 0,
+        stop: int | None = None,
+    ) -> FragmentRun:
+        """Datagrams ``start .. stop - 1`` of one frame (default: all), not yet made."""
+        return FragmentRun(self, frame, seq, start, stop)
+
+    def _datagrams(
+        self, view: memoryview | FrameSlices, seq: int, count: int, start: int, stop: int
+    ) -> Iterator[bytes]:
+        """Datagrams ``start .. stop - 1`` of the frame in ``view`` (checked: a byte view, a
+        uint64 seq, ``count`` its fragment count), made as they are taken."""
+        flen = len(view)
         p = fragment_size(flen, count)
         pack = _HEADER.pack
         vid = self.vehicle_id
         last = count - 1
         if self.key is None:
-            for i in range(count):
-                start = i * p
-                n = p if i < last else flen - start
-                yield pack(MAGIC, VERSION, 0, vid, seq, flen, i, count, n) + view[start : start + n]
+            for i in range(start, stop):
+                at = i * p
+                n = p if i < last else flen - at
+                yield pack(MAGIC, VERSION, 0, vid, seq, flen, i, count, n) + view[at : at + n]
             return
         sign = self.key.sign
-        for i in range(count):
-            start = i * p
-            n = p if i < last else flen - start
+        for i in range(start, stop):
+            at = i * p
+            n = p if i < last else flen - at
             yield sign(
-                pack(MAGIC, VERSION, FLAG_MAC, vid, seq, flen, i, count, n), view[start : start + n]
+                pack(MAGIC, VERSION, FLAG_MAC, vid, seq, flen, i, count, n), view[at : at + n]
             )
+
+
+class FragmentRun:
+    """Datagrams ``start .. stop - 1`` of one frame, made only when asked for: their sizes follow
+    from the frame's length alone (equal fragments, the last one shorter), so a sender can count,
+    pace and queue them first (a simulator makes only those its queue accepts). Made, they are
+    the bytes :meth:`Fragmenter.iter_fragments` gives, byte for byte. ``run[j]`` is datagram
+    ``start + j``; iterating makes them all, in order."""
+
+    __slots__ = ("_full", "_last", "count", "fragmenter", "seq", "start", "stop", "view")
+
+    def __init__(
+        self,
+        fragmenter: Fragmenter,
+        frame: bytes | bytearray | memoryview | FrameSlices,
+        seq: int,
+        start: int = 0,
+        stop: int | None = None,
+    ) -> None:
+        view: memoryview | FrameSlices
+        try:
+            view = memoryview(frame).cast("B")  # type: ignore[arg-type]
+        except TypeError:  # a frame made as it is sliced
+            view = frame  # type: ignore[assignment]
+        if not 0 <= seq < 1 << 64:
+            raise ValueError(f"seq {seq} is not a uint64")
+        flen = len(view)
+        count = fragmenter.count(flen)  # checks 1 <= flen <= MAX_FRAME_BYTES
+        stop = count if stop is None else stop
+        if not 0 <= start <= stop <= count:
+            raise ValueError(f"run {start}..{stop} outside the frame's {count} datagrams")
+        self.fragmenter = fragmenter
+        self.view = view
+        self.seq = seq
+        self.count = count
+        self.start = start
+        self.stop = stop
+        p = fragment_size(flen, count)
+        h = fragmenter.overhead
+        self._full = h + p  # every datagram but the last
+        self._last = h + flen - p * (count - 1)
+
+    def __len__(self) -> int:
+        return self.stop - self.start
+
+    @property
+    def full_size(self) -> int:
+        """Bytes of each datagram but the frame's last."""
+        return self._full
+
+    @property
+    def last_size(self) -> int:
+        """Bytes of the frame's last datagram."""
+        return self._last
+
+    def size(self, index: int) -> int:
+        """Bytes of the frame's datagram ``index``."""
+        return self._last if index == self.count - 1 else self._full
+
+    def size_groups(self) -> list[tuple[int, int]]:
+        """The run's datagram sizes, run-length encoded: ``[(size, how many), ...]`` in order."""
+        full = min(self.stop, self.count - 1) - self.start
+        groups = [(self._full, full)] if full > 0 else []
+        if self.stop == self.count and self.start < self.stop:
+            groups.append((self._last, 1))
+        return groups
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the run's datagrams together."""
+        return sum(size * n for size, n in self.size_groups())
+
+    def __getitem__(self, j: int) -> bytes:
+        """Datagram ``start + j``, made now."""
+        if not 0 <= j < self.stop - self.start:
+            raise IndexError(f"datagram {j} of a run of {self.stop - self.start}")
+        i = self.start + j
+        return next(self.fragmenter._datagrams(self.view, self.seq, self.count, i, i + 1))
+
+    def __iter__(self) -> Iterator[bytes]:
+        return self.fragmenter._datagrams(self.view, self.seq, self.count, self.start, self.stop)
 
 
 @dataclass(frozen=True)
@@ -335,6 +442,8 @@ class Reassembler:
         self._frames: dict[tuple[int, int], _Partial] = {}
         self._closed: dict[tuple[int, int], None] = {}
         self._bytes = 0
+        # next_deadline's answer, kept until the frames change (False: to be computed again).
+        self._deadline: float | bool | None = None
 
     # -- introspection -------------------------------------------------------------------------
     @property
@@ -347,12 +456,15 @@ class Reassembler:
 
     def next_deadline(self) -> float | None:
         """When :meth:`poll` next has something to expire (None: nothing in flight)."""
-        cfg = self.config
+        if self._deadline is not False:
+            return self._deadline  # type: ignore[return-value]
+        timeout, age = self.config.frame_timeout, self.config.max_frame_age
         best = None
         for f in self._frames.values():
-            d = min(f.last + cfg.frame_timeout, f.first + cfg.max_frame_age)
+            d = min(f.last + timeout, f.first + age)
             if best is None or d < best:
                 best = d
+        self._deadline = best
         return best
 
     # -- internals -----------------------------------------------------------------------------
@@ -363,6 +475,7 @@ class Reassembler:
     def _close(self, key: tuple[int, int]) -> _Partial:
         f = self._frames.pop(key)
         self._bytes -= f.nbytes
+        self._deadline = False
         closed = self._closed
         if self.config.remember_closed:
             closed[key] = None
@@ -443,6 +556,7 @@ class Reassembler:
         f.parts[d.index] = bytes(d.payload)  # a copy: the driver may reuse its buffer
         f.nbytes += n
         f.last = now
+        self._deadline = False
         self._bytes += n
         if self._bytes > stats.peak_bytes_in_flight:
             stats.peak_bytes_in_flight = self._bytes

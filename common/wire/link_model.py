@@ -149,6 +149,16 @@ class RateSchedule:
         out = self.rates_bps[np.clip(idx, 0, self.rates_bps.size - 1)]
         return float(out) if np.ndim(out) == 0 else out
 
+    def rate_at_scalar(self, t: float) -> float:
+        """:meth:`rate_at` of one time, without numpy (the same value)."""
+        starts, rates, _, _ = self._lists
+        if self.period_s is not None:
+            n = math.floor(t / self.period_s)
+            t = t - n * self.period_s
+            if t >= self.period_s:
+                t = 0.0
+        return rates[min(max(bisect.bisect_right(starts, t) - 1, 0), len(rates) - 1)]
+
     def cumulative_bits(self, t: float | np.ndarray) -> float | np.ndarray:
         """Bits the schedule carries over ``[0, t]``."""
         tt = np.asarray(t, dtype=np.float64)
