@@ -51,6 +51,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from bevsplit.loop_defaults import NANO_LOOP, PAPER_LOOP  # the loop's defaults per profile
 from common.compute.base import ENGINES as NODE_ENGINES
 from common.compute.base import FASTEST_CLOUD_ENGINE, fastest_vehicle_engine
 from common.net.status import request_status
@@ -74,15 +75,6 @@ __all__ = [
 ]
 #: The file of the demo's own settings in the run folder (``bevsplit compare`` reads it).
 RUN_SETTINGS = "demo.json"
-
-#: The loop's defaults per profile: the paper's regime (10 Hz, lat_max 100 ms) for its profile;
-#: the nano model on this CPU needs seconds per frame (a 2 s period and bound).
-#: The estimator at 10 Hz is ``last``: each frame train's goodput is within a few percent of the
-#: trace, while EWMA's 2 s half-life lags the trace's second-by-second changes (simulated, paper
-#: profile, 120 s: per-frame e2e prediction error 3.7 % with ``last``, 9.9 % with ``ewma``;
-#: violations 6 % against 25 %).
-PAPER_LOOP = {"period_ms": 100.0, "lat_max_ms": 100.0, "estimator": "last"}
-NANO_LOOP = {"period_ms": 2000.0, "lat_max_ms": 2000.0, "estimator": "ewma"}
 
 
 def default_trace_scale(profile: str | None) -> float:

@@ -101,8 +101,13 @@ class Simulation:
         downlink: RateSchedule | None = None,
         *,
         engine_profile: Profile | None = None,
+        lazy: bool = True,
     ) -> None:
         self.s = s
+        # lazy: datagrams made only when the shared cell accepts them, frames tagged only when a
+        # datagram reaches the tag; eager: every datagram and tag made (the reference the lazy
+        # path is tested against: the same files, byte for byte).
+        self.lazy = lazy
         self.profile = profile
         # What the emulated engines draw from (default: the controllers' profile); ``bevsplit
         # compare`` gives a torch run's measured stage times here.
@@ -200,7 +205,7 @@ class Simulation:
         engine = EmulatedVehicleEngine(
             self.engine_profile, vehicle_id=vid, hmac_key=key, seed=s.seed,
             sizes_from=first.engine if first is not None else None,
-            stamped_frames=True,  # re-stamped; tagged only if a slice reaches the tag
+            stamped_frames=self.lazy,  # re-stamped; tagged only if a slice reaches the tag
         )  # fmt: skip
         engine.warmup()
         seed = (s.seed * 1000 + vid) * 2
@@ -338,7 +343,11 @@ class Simulation:
                 cell = self.cells["up"]
                 t = self._cell_now("up")
                 for run in runs:
-                    cell.push_train(v.vid, run, run.size_groups(), t)
+                    if self.lazy:
+                        cell.push_train(v.vid, run, run.size_groups(), t)
+                    else:
+                        for dgram in run:
+                            cell.push(v.vid, dgram, len(dgram), t)
                 self._arm_cell("up")
         else:
             for dgram in v.protocol.datagrams_to_send(now):
@@ -568,12 +577,13 @@ def downlink_schedule(s: SimSettings) -> RateSchedule:
     return RateSchedule.from_trace(load_trace(s.down_trace), budget=s.down_budget, loop=True)
 
 
-def run_simulation(s: SimSettings) -> dict[str, Any]:
-    """Simulate, write the run folder; returns the top-level summary (with the cloud's)."""
+def run_simulation(s: SimSettings, *, lazy: bool = True) -> dict[str, Any]:
+    """Simulate, write the run folder; returns the top-level summary (with the cloud's).
+    ``lazy=False`` makes every datagram and frame tag (:class:`Simulation`): the same files."""
     profile = load_profile(s.profile)
     trace = load_trace(prepare_trace(s))
     sched = RateSchedule.from_trace(trace, budget=s.budget, loop=True)
-    sim = Simulation(s, profile, sched, downlink_schedule(s))
+    sim = Simulation(s, profile, sched, downlink_schedule(s), lazy=lazy)
     sim.run()
     per_vehicle = sim.finish()
     cloud = sim.cloud_report()

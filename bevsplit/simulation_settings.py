@@ -12,6 +12,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from bevsplit.loop_defaults import PAPER_LOOP
 from common.adaptation.keys import Precision
 from common.cli.meta import cli
 
@@ -53,15 +54,17 @@ class SimSettings(BaseSettings):
         json_schema_extra=cli(LINK),
     )  # fmt: skip
     period_ms: float = Field(
-        100.0, ge=1, le=86_400_000, description="Camera cycle of the vehicles (1 ms to a day).",
+        PAPER_LOOP["period_ms"], ge=1, le=86_400_000, description="Camera cycle of the vehicles (1 ms to a day).",
         json_schema_extra=cli(LOOP),
     )  # fmt: skip
     lat_max_ms: float = Field(
-        100.0, gt=0, le=3_600_000, description="Latency bound (deadline per frame; at most an hour).",
+        PAPER_LOOP["lat_max_ms"], gt=0, le=3_600_000, description="Latency bound (deadline per frame; at most an hour).",
         json_schema_extra=cli(LOOP),
     )  # fmt: skip
     estimator: Literal["oracle", "last", "ewma", "harmonic", "conservative"] = Field(
-        "ewma", description="Bandwidth estimator.", json_schema_extra=cli(LOOP)
+        PAPER_LOOP["estimator"],
+        description="Bandwidth estimator (default: the paper-scale demo's).",
+        json_schema_extra=cli(LOOP),
     )
     prior_mbps: float = Field(
         10.0, ge=0, le=1e6, description="Bandwidth assumed before the first sample.",

@@ -215,3 +215,87 @@ def test_a_dead_cell_never_delivers_and_bad_input_is_refused():
         cell.add_member(1, seed=3)
     with pytest.raises(ValueError, match="loss"):
         CellConfig(RateSchedule.fixed(1.0), loss=2.0)
+
+
+class _Items:
+    """A train's items, made on demand; records which ones the cell asked for."""
+
+    def __init__(self, base: int, n: int) -> None:
+        self.base, self.n, self.asked = base, n, []
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, j: int) -> int:
+        self.asked.append(j)
+        return self.base + j
+
+
+# A train: (member, [(size, how many), ...], gap before it in seconds)
+trains = st.lists(
+    st.tuples(
+        st.integers(0, 2),
+        st.lists(st.tuples(st.integers(0, 2500), st.integers(0, 12)), min_size=1, max_size=3),
+        st.floats(0, 0.02),
+    ),
+    max_size=40,
+)
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    trains=trains,
+    rates=rates,
+    loss=st.sampled_from([0.0, 0.15]),
+    jitter=st.sampled_from([0.0, 0.002]),
+    delay=st.sampled_from([0.0, 0.004]),
+    limit=st.sampled_from([None, 1500, 6000, 25_000]),
+)
+def test_a_train_is_exactly_its_datagrams_pushed_one_by_one(
+    trains, rates, loss, jitter, delay, limit
+):
+    def cell() -> SharedCell[int]:
+        c: SharedCell[int] = SharedCell(
+            CellConfig(stepped(rates), delay_s=delay, jitter_s=jitter, loss=loss,
+                       queue_limit_bytes=limit)
+        )  # fmt: skip
+        for m in range(3):
+            c.add_member(m, seed=20 + m)
+        return c
+
+    one, batch = cell(), cell()
+    now, base = 0.0, 0
+    got_one: list = []
+    got_batch: list = []
+    for m, groups, gap in trains:
+        now += gap
+        got_one.extend(one.pop_due(now))
+        got_batch.extend(batch.pop_due(now))
+        sizes = [size for size, n in groups for _ in range(n)]
+        accepted = [j for j, size in enumerate(sizes) if one.push(m, base + j, size, now).accepted]
+        items = _Items(base, len(sizes))
+        a = batch.push_train(m, items, groups, now)
+        # Only the accepted datagrams were made, in order; the counts add up.
+        assert items.asked == accepted
+        assert (a.offered, a.accepted) == (len(sizes), len(accepted))
+        assert a.accepted + a.dropped_queue + a.dropped_oversize == a.offered
+        base += len(sizes)
+    got_one.extend(drain(one))
+    got_batch.extend(drain(batch))
+    assert got_batch == got_one  # the same deliveries, times and order
+    for m in range(3):
+        assert batch.counters(m).as_dict() == one.counters(m).as_dict()
+        assert batch.backlog_bytes(m, 1e6) == one.backlog_bytes(m, 1e6)
+
+
+def test_a_train_drops_the_rest_of_its_group_at_a_full_queue():
+    c: SharedCell[int] = SharedCell(CellConfig(stepped([1.0]), queue_limit_bytes=5000))
+    c.add_member(1, seed=0)
+    items = _Items(0, 12)
+    a = c.push_train(1, items, [(1000, 10), (400, 2)], 0.0)
+    # Five full-size datagrams fill the queue; the other five and both short ones are dropped
+    # (made never), and a train whose groups do not count its items is refused before anything.
+    assert (a.accepted, a.dropped_queue, items.asked) == (5, 7, [0, 1, 2, 3, 4])
+    with pytest.raises(ValueError, match="groups count"):
+        c.push_train(1, _Items(0, 3), [(10, 2)], 0.0)
+    assert c.counters(1).offered == 12

@@ -240,3 +240,37 @@ def test_the_telemetry_counts_each_cpm_as_decoding_it_would(tmp_path):
         cpm = decode_cpm(seg)
         assert len(cpm.objects) == 20
         assert abs(cpm.reference_time.timestamp() - t) < 1e-3 + 1e-9
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    """Every file of a run folder by relative path; JSON with the run folder's own path left out."""
+    out = {}
+    for p in sorted(folder.rglob("*")):
+        if p.is_file():
+            data = p.read_bytes()
+            if p.suffix == ".json":
+                data = data.replace(str(folder).encode(), b"RUN")
+            out[str(p.relative_to(folder))] = data
+    return out
+
+
+@pytest.mark.parametrize("seed", [3, 8])
+def test_lazy_and_eager_datagrams_give_the_same_files(tmp_path, seed):
+    # A small cell whose queues drop most datagrams (the fleet's regime), with loss and jitter
+    # on both directions: datagrams made only when accepted and frames tagged only when reached
+    # must give what making every datagram and tag gives, file for file, byte for byte.
+    kw = dict(
+        duration_s=6, vehicles=6, workers=2, cell="shared", queue_bytes=40_000, seed=seed,
+        loss=0.02, up_jitter_ms=1.0, down_loss=0.01, down_jitter_ms=0.5, trace_scale=0.5,
+    )  # fmt: skip
+    run_simulation(SimSettings(out=tmp_path / "lazy", **kw))
+    run_simulation(SimSettings(out=tmp_path / "eager", **kw), lazy=False)
+    lazy, eager = _files(tmp_path / "lazy"), _files(tmp_path / "eager")
+    assert sorted(lazy) == sorted(eager)
+    for name in lazy:
+        assert lazy[name] == eager[name], name
+    # The regime the test is about: queue drops, lost frames and answered frames.
+    cell = json.loads((tmp_path / "lazy" / "cell.json").read_text())
+    assert sum(v["dropped"]["queue"] for v in cell["up"].values()) > 100
+    summary = json.loads((tmp_path / "lazy" / "summary.json").read_text())
+    assert summary["lost"] > 0 and summary["delivered"] > 0

@@ -198,13 +198,18 @@ class SharedCell(Generic[T]):
         m = self._members.get(member)
         if m is None:
             raise ValueError(f"member {member} is not in the cell")
+        groups = list(groups)
+        if any(size < 0 or n < 0 for size, n in groups):
+            raise ValueError(f"every group needs a size and a count >= 0, got {groups[:8]}")
+        if sum(n for _, n in groups) != len(items):
+            raise ValueError(
+                f"the groups count {sum(n for _, n in groups)} datagrams, the train has {len(items)}"
+            )
         self._advance(now)
         c = m.counters
         limit = self.config.queue_limit_bytes
         j = accepted = queue_drops = oversize_drops = 0
         for size, n in groups:
-            if size < 0 or n < 0:
-                raise ValueError(f"a group needs a size and a count >= 0, got {(size, n)}")
             end = j + n
             while j < end:
                 if limit is not None and (size > limit or m.backlog_bytes + size > limit):
@@ -226,8 +231,6 @@ class SharedCell(Generic[T]):
                 accepted += 1
                 j += 1
                 self._advance(now)  # a datagram of no duration leaves at once, as push's would
-        if j != len(items):
-            raise ValueError(f"the groups count {j} datagrams, the train has {len(items)}")
         return TrainAdmission(member, now, j, accepted, queue_drops, oversize_drops)
 
     def next_deadline(self) -> float | None:

@@ -263,24 +263,24 @@ class Fragmenter:
     ) -> Iterator[bytes]:
         """Datagrams ``start .. stop - 1`` of the frame in ``view`` (checked: a byte view, a
         uint64 seq, ``count`` its fragment count), made as they are taken."""
-        flen = len(view)
-        p = fragment_size(flen, count)
-        pack = _HEADER.pack
-        vid = self.vehicle_id
-        last = count - 1
-        if self.key is None:
-            for i in range(start, stop):
-                at = i * p
-                n = p if i < last else flen - at
-                yield pack(MAGIC, VERSION, 0, vid, seq, flen, i, count, n) + view[at : at + n]
-            return
-        sign = self.key.sign
+        p = fragment_size(len(view), count)
         for i in range(start, stop):
-            at = i * p
-            n = p if i < last else flen - at
-            yield sign(
-                pack(MAGIC, VERSION, FLAG_MAC, vid, seq, flen, i, count, n), view[at : at + n]
+            yield self._datagram(view, seq, count, p, i)
+
+    def _datagram(
+        self, view: memoryview | FrameSlices, seq: int, count: int, p: int, i: int
+    ) -> bytes:
+        """Datagram ``i`` of the frame in ``view`` (fragments of ``p`` bytes, the last shorter)."""
+        flen = len(view)
+        at = i * p
+        n = p if i < count - 1 else flen - at
+        if self.key is None:
+            return (
+                _HEADER.pack(MAGIC, VERSION, 0, self.vehicle_id, seq, flen, i, count, n)
+                + view[at : at + n]
             )
+        header = _HEADER.pack(MAGIC, VERSION, FLAG_MAC, self.vehicle_id, seq, flen, i, count, n)
+        return self.key.sign(header, view[at : at + n])
 
 
 class FragmentRun:
@@ -357,8 +357,8 @@ class FragmentRun:
         """Datagram ``start + j``, made now."""
         if not 0 <= j < self.stop - self.start:
             raise IndexError(f"datagram {j} of a run of {self.stop - self.start}")
-        i = self.start + j
-        return next(self.fragmenter._datagrams(self.view, self.seq, self.count, i, i + 1))
+        p = self._full - self.fragmenter.overhead
+        return self.fragmenter._datagram(self.view, self.seq, self.count, p, self.start + j)
 
     def __iter__(self) -> Iterator[bytes]:
         return self.fragmenter._datagrams(self.view, self.seq, self.count, self.start, self.stop)

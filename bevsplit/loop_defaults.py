@@ -1,0 +1,16 @@
+"""The perception loop's defaults per profile, shared by ``bevsplit demo`` and ``bevsplit simulate``
+(one source: the simulation's defaults are the paper-scale demo's).
+
+The paper's regime (10 Hz, lat_max 100 ms) for its profile; the nano model on this CPU needs
+seconds per frame (a 2 s period and bound). The estimator at 10 Hz is ``last``: each frame train's
+goodput is within a few percent of the trace, while EWMA's 2 s half-life lags the trace's
+second-by-second changes (simulated, paper profile, 120 s: per-frame e2e prediction error 3.7 %
+with ``last``, 9.9 % with ``ewma``; violations 6 % against 25 %).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+PAPER_LOOP: dict[str, Any] = {"period_ms": 100.0, "lat_max_ms": 100.0, "estimator": "last"}
+NANO_LOOP: dict[str, Any] = {"period_ms": 2000.0, "lat_max_ms": 2000.0, "estimator": "ewma"}
