@@ -333,12 +333,19 @@ class CloudProtocol:
 
     def get_timer(self) -> float | None:
         """When :meth:`handle_timer` next has something to do (None: nothing is pending)."""
-        deadlines = [v.reassembler.next_deadline() for v in self._vehicles.values()]
-        deadlines.append(self._queue.next_deadline())
+        best = self._queue.next_deadline()
+        idle = math.inf
+        for v in self._vehicles.values():  # one pass: the reassemblers' and the idlest vehicle's
+            d = v.reassembler.next_deadline()
+            if d is not None and (best is None or d < best):
+                best = d
+            if v.last_seen < idle:
+                idle = v.last_seen
         if self._vehicles:
-            idle = min(v.last_seen for v in self._vehicles.values())
-            deadlines.append(idle + self.config.vehicle_idle_s)
-        return min((d for d in deadlines if d is not None), default=None)
+            d = idle + self.config.vehicle_idle_s
+            if best is None or d < best:
+                best = d
+        return best
 
     # -- introspection -------------------------------------------------------------------------
     @property
