@@ -101,8 +101,13 @@ class Simulation:
         downlink: RateSchedule | None = None,
         *,
         engine_profile: Profile | None = None,
+        lazy: bool = True,
     ) -> None:
         self.s = s
+        # lazy: datagrams made only when the shared cell accepts them, frames tagged only when a
+        # datagram reaches the tag; eager: every datagram and tag made (the reference the lazy
+        # path is tested against: the same files, byte for byte).
+        self.lazy = lazy
         self.profile = profile
         # What the emulated engines draw from (default: the controllers' profile); ``bevsplit
         # compare`` gives a torch run's measured stage times here.
@@ -200,6 +205,7 @@ class Simulation:
         engine = EmulatedVehicleEngine(
             self.engine_profile, vehicle_id=vid, hmac_key=key, seed=s.seed,
             sizes_from=first.engine if first is not None else None,
+            stamped_frames=self.lazy,  # re-stamped; tagged only if a slice reaches the tag
         )  # fmt: skip
         engine.warmup()
         seed = (s.seed * 1000 + vid) * 2
@@ -225,7 +231,7 @@ class Simulation:
     def rate(self, t: float) -> float:
         """A vehicle's true uplink rate, Mbit/s, at link time ``t``: its link's; in a shared cell,
         its equal share of the cell's (the cell's rate over the vehicles)."""
-        r = float(self._up_schedule.rate_at(max(0.0, t))) / 1e6
+        r = self._up_schedule.rate_at_scalar(max(0.0, t)) / 1e6
         return r / self.s.vehicles if self.cells else r
 
     # -- the event heap ------------------------------------------------------------------------
@@ -331,12 +337,17 @@ class Simulation:
         now = self.now
         self._drain_vehicle(v)
         if v.up is None:
-            dgrams = v.protocol.datagrams_to_send(now)
-            if dgrams:
+            # Released in runs; the cell makes the datagrams it accepts (most are dropped).
+            runs = v.protocol.runs_to_send(now)
+            if runs:
                 cell = self.cells["up"]
                 t = self._cell_now("up")
-                for dgram in dgrams:
-                    cell.push(v.vid, dgram, len(dgram), t)
+                for run in runs:
+                    if self.lazy:
+                        cell.push_train(v.vid, run, run.size_groups(), t)
+                    else:
+                        for dgram in run:
+                            cell.push(v.vid, dgram, len(dgram), t)
                 self._arm_cell("up")
         else:
             for dgram in v.protocol.datagrams_to_send(now):
@@ -566,12 +577,13 @@ def downlink_schedule(s: SimSettings) -> RateSchedule:
     return RateSchedule.from_trace(load_trace(s.down_trace), budget=s.down_budget, loop=True)
 
 
-def run_simulation(s: SimSettings) -> dict[str, Any]:
-    """Simulate, write the run folder; returns the top-level summary (with the cloud's)."""
+def run_simulation(s: SimSettings, *, lazy: bool = True) -> dict[str, Any]:
+    """Simulate, write the run folder; returns the top-level summary (with the cloud's).
+    ``lazy=False`` makes every datagram and frame tag (:class:`Simulation`): the same files."""
     profile = load_profile(s.profile)
     trace = load_trace(prepare_trace(s))
     sched = RateSchedule.from_trace(trace, budget=s.budget, loop=True)
-    sim = Simulation(s, profile, sched, downlink_schedule(s))
+    sim = Simulation(s, profile, sched, downlink_schedule(s), lazy=lazy)
     sim.run()
     per_vehicle = sim.finish()
     cloud = sim.cloud_report()
