@@ -26,7 +26,6 @@ Precision: fp32 compute at every precision (see :mod:`common.compute.onnx_engine
 from __future__ import annotations
 
 import copy
-import sys
 import time
 from typing import Any
 
@@ -34,7 +33,7 @@ import torch
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
-from common.compute.fused_attention import KernelUnavailable, fused_attend, install
+from common.compute.fused_attention import install_fused
 from common.compute.parts import (
     BackbonePart,
     SparseCloud,
@@ -103,15 +102,7 @@ class CompiledParts:
     def __init__(self, model: Any, *, compile: bool = False, fused: bool = True) -> None:
         self.model = fold_batchnorm(model).to(memory_format=torch.channels_last)
         self.compile = compile
-        self.fused = "off"
-        if fused:
-            try:
-                install(self.model, fused_attend())
-                self.fused = "on"
-            except KernelUnavailable as e:
-                print(f"torch-compiled: the fused attention kernel is unavailable ({e}); "
-                      "using the reference attention", file=sys.stderr)  # fmt: skip
-                self.fused = "unavailable"
+        self.fused = install_fused(self.model, self.name) if fused else "off"
         self._vehicle: dict[int, Any] = {}
         self._cloud: dict[int, Any] = {}
         self.first_call_s: dict[str, float] = {}

@@ -36,7 +36,7 @@ from common.compute.parts import (
 
 OPSET = 18
 #: Bumped when the exported graphs change (their inputs, the dense attention...): old files miss.
-GRAPH_VERSION = 2
+GRAPH_VERSION = 3
 DEFAULT_CACHE_DIR = Path.home() / ".cache" / "bevsplit" / "onnx"
 
 

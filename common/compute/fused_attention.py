@@ -116,3 +116,15 @@ def install(model: torch.nn.Module, attend: Attend) -> int:
             module.attend = attend
             n += 1
     return n
+
+
+def install_fused(model: torch.nn.Module, who: str) -> str:
+    """Install the fused kernel on ``model``'s attention modules: ``"on"``, or ``"unavailable"``
+    after one line on stderr naming ``who`` (the engine) and why (the reference stays)."""
+    try:
+        install(model, fused_attend())
+    except KernelUnavailable as e:
+        print(f"{who}: the fused attention kernel is unavailable ({e}); the BEV head uses the "
+              "reference attention", file=sys.stderr)  # fmt: skip
+        return "unavailable"
+    return "on"

@@ -46,7 +46,6 @@ layer; the cloud cannot tell which, and the tests bound the difference.
 from __future__ import annotations
 
 import copy
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -55,7 +54,7 @@ import numpy as np
 import torch
 
 from common.compute.export import default_cache_dir, export_part, weights_hash
-from common.compute.fused_attention import KernelUnavailable, fused_attend, install
+from common.compute.fused_attention import install_fused
 from common.compute.parts import SparseCloud, check_part, dense_copy
 
 #: The ways to run the cloud part (see the module docstring).
@@ -131,13 +130,7 @@ class OnnxParts:
         if cloud_graph == "split":  # the head runs in torch: a sparse copy, fused attention
             self._head_model = copy.deepcopy(model).eval()
             self._head_model._local_copies.clear()
-            try:
-                install(self._head_model, fused_attend())
-                self.fused = "on"
-            except KernelUnavailable as e:
-                print(f"onnx: the fused attention kernel is unavailable ({e}); the BEV head "
-                      "uses the reference attention", file=sys.stderr)  # fmt: skip
-                self.fused = "unavailable"
+            self.fused = install_fused(self._head_model, self.name)
         self._split_clouds: dict[int, SparseCloud] = {}
         self.provider, self.threads = provider, threads
         self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()

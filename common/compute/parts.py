@@ -124,24 +124,15 @@ class CloudPart(nn.Module):
 
     def __init__(self, model: Any, split: int) -> None:
         super().__init__()
-        model._check_split(split)
         self.model, self.split = model, int(split)
-        self.names = list(model.split_layout(self.split))
-        self.units = nn.ModuleList(model.img_backbone.units())
-        self.neck = model.img_neck
+        self.backbone = BackbonePart(model, split)
+        self.n = len(self.backbone.names)
         self.head = model.pts_bbox_head
 
     def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         cfg = self.model.config
-        feats = dict(zip(self.names, inputs[: len(self.names)], strict=True))
-        lidar2img, can_bus, prev_bev, shift, has_prev = inputs[len(self.names) :]
-        outs = {int(name[1:]) - 2: t for name, t in feats.items() if name != "x"}
-        x, k = feats["x"], self.split
-        s_k = self.model.block_stage(k)
-        if cfg.stage_ends[s_k] == k and s_k in cfg.out_indices:
-            outs[s_k] = x
-        self.model._run_blocks(x, list(self.units), k + 1, len(self.units), outs)
-        levels = self.neck([outs[s] for s in cfg.out_indices])
+        levels = self.backbone(*inputs[: self.n])
+        lidar2img, can_bus, prev_bev, shift, has_prev = inputs[self.n :]
         mlvl = [f.view(1, cfg.num_cams, *f.shape[1:]) for f in levels]
         return self.head.forward_aligned(
             mlvl, lidar2img, cfg.image_size, can_bus, prev_bev, shift, has_prev
