@@ -14,7 +14,7 @@ The cloud part runs one of two ways (``cloud_graph``):
   static shapes throughout, what a GPU deployment runs (the default with the cuda and tensorrt
   providers);
 - ``split`` (the default with the cpu provider): the exported backbone graph (blocks k+1..n and the
-  neck, where ONNX Runtime's convolutions are several times faster than torch's) in the session,
+  neck; in ONNX Runtime about 1.3x faster than torch eager on nano at split 3) in the session,
   then the BEV head in torch on the sparse query selection with the fused deformable attention
   kernel (:mod:`common.compute.fused_attention`): on this CPU the dense encoder costs about 2.4x
   the sparse one's sampling and ONNX Runtime's GridSample is no faster than torch's, so the
@@ -131,7 +131,7 @@ class OnnxParts:
             self._head_model = copy.deepcopy(model).eval()
             self._head_model._local_copies.clear()
             self.fused = install_fused(self._head_model, self.name)
-        self._split_clouds: dict[int, SparseCloud] = {}
+        self._clouds: dict[int, Any] = {}  # split -> the cloud graph's inputs -> its outputs
         self.provider, self.threads = provider, threads
         self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         self.whash = weights_hash(self.model)
@@ -153,9 +153,10 @@ class OnnxParts:
         t0 = time.perf_counter()
         res = export_part(self.model, split, graph, cache_dir=self.cache_dir, whash=self.whash)
         self._sessions[key] = session(res.path, self.provider, self.threads)
-        if graph == "backbone":
+        if part == "cloud":  # the whole graph's session, or the backbone's then the torch head
             run = self._runner(self._sessions[key])
-            self._split_clouds[int(split)] = SparseCloud(self._head_model, split, run)
+            whole = graph == "cloud"
+            self._clouds[int(split)] = run if whole else SparseCloud(self._head_model, split, run)
         took = time.perf_counter() - t0
         self.first_call_s[f"{part}-{int(split)}"] = took
         return took
@@ -179,11 +180,9 @@ class OnnxParts:
         return run
 
     def cloud(self, split: int, inputs: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
-        s = self._session(split, "cloud")
-        if self.cloud_graph == "split":
-            with torch.inference_mode():
-                return tuple(self._split_clouds[int(split)](*inputs))
-        return self._runner(s)(*inputs)
+        self.prepare(split, "cloud")
+        with torch.inference_mode():
+            return tuple(self._clouds[int(split)](*inputs))
 
     def describe(self) -> dict[str, Any]:
         return {
