@@ -31,7 +31,9 @@ struct Geometry {
 };
 
 // One (sample, query, head). D: the head's channel count as a compile-time constant for the
-// common widths (the channel loop vectorises), or 0 for any width (d_rt).
+// common widths (the channel loop vectorises), or 0 for any width (d_rt). First the softmax and
+// every point's pixel coordinates (loops without branches, which the compiler vectorises), then
+// per point its four corners: without bounds checks where all four are inside the level.
 template <int D>
 void attend(const Geometry& g, int64_t d_rt, int64_t h, const float* __restrict__ vb,
             const float* __restrict__ ref, const float* __restrict__ off,
@@ -39,7 +41,9 @@ void attend(const Geometry& g, int64_t d_rt, int64_t h, const float* __restrict_
   const int64_t d = D > 0 ? D : d_rt;
   const int64_t row_stride = g.m * d;
   const int64_t lp = g.nl * g.p;
-  float w[kMaxPoints];
+  alignas(32) float w[kMaxPoints];
+  alignas(32) float px[kMaxPoints];
+  alignas(32) float py[kMaxPoints];
   float top = logits[0];
   for (int64_t i = 1; i < lp; ++i) top = std::max(top, logits[i]);
   float sum = 0.0f;
@@ -47,18 +51,30 @@ void attend(const Geometry& g, int64_t d_rt, int64_t h, const float* __restrict_
     w[i] = std::exp(logits[i] - top);
     sum += w[i];
   }
+  // The points' pixel coordinates, level by level (a loop the compiler vectorises).
+  for (int64_t l = 0; l < g.nl; ++l) {
+    const float fw = static_cast<float>(g.hw[2 * l + 1]), fh = static_cast<float>(g.hw[2 * l]);
+    const float* __restrict__ rl = ref + (g.lr == 1 ? 0 : l) * g.z * 2;
+    const float* __restrict__ ol = off + 2 * l * g.p;
+    float* __restrict__ xl = px + l * g.p;
+    float* __restrict__ yl = py + l * g.p;
+    for (int64_t k0 = 0; k0 < g.p; k0 += g.z) {  // point k uses anchor k % Z (Z divides P)
+      for (int64_t zi = 0; zi < g.z; ++zi) {
+        const int64_t k = k0 + zi;
+        xl[k] = (rl[2 * zi] + ol[2 * k] / fw) * fw - 0.5f;
+        yl[k] = (rl[2 * zi + 1] + ol[2 * k + 1] / fh) * fh - 0.5f;
+      }
+    }
+  }
   float acc[D > 0 ? D : kMaxChannels];
   for (int64_t j = 0; j < d; ++j) acc[j] = 0.0f;
   for (int64_t l = 0; l < g.nl; ++l) {
     const int64_t hh = g.hw[2 * l], ww = g.hw[2 * l + 1];
     const float fw = static_cast<float>(ww), fh = static_cast<float>(hh);
     const float* __restrict__ vl = vb + g.start[l] * row_stride + h * d;
-    const float* __restrict__ rl = ref + (g.lr == 1 ? 0 : l) * g.z * 2;
     for (int64_t k = 0; k < g.p; ++k) {
       const int64_t pt = l * g.p + k;
-      const float* r = rl + (k % g.z) * 2;
-      const float x = (r[0] + off[2 * pt] / fw) * fw - 0.5f;
-      const float y = (r[1] + off[2 * pt + 1] / fh) * fh - 0.5f;
+      const float x = px[pt], y = py[pt];
       const float xf = std::floor(x), yf = std::floor(y);
       if (!(xf >= -1.0f && xf < fw && yf >= -1.0f && yf < fh)) {
         continue;  // all four corners outside (or a NaN coordinate): contributes zero
@@ -66,8 +82,17 @@ void attend(const Geometry& g, int64_t d_rt, int64_t h, const float* __restrict_
       const float a = w[pt] / sum;
       const float fx = x - xf, fy = y - yf;
       const int64_t x0 = static_cast<int64_t>(xf), y0 = static_cast<int64_t>(yf);
-      const float cw[4] = {(1.0f - fx) * (1.0f - fy) * a, fx * (1.0f - fy) * a,
-                           (1.0f - fx) * fy * a, fx * fy * a};
+      const float c00 = (1.0f - fx) * (1.0f - fy) * a, c01 = fx * (1.0f - fy) * a;
+      const float c10 = (1.0f - fx) * fy * a, c11 = fx * fy * a;
+      if (x0 >= 0 && x0 + 1 < ww && y0 >= 0 && y0 + 1 < hh) {  // all four inside: no checks
+        const float* __restrict__ r0 = vl + (y0 * ww + x0) * row_stride;
+        const float* __restrict__ r1 = r0 + ww * row_stride;
+        for (int64_t j = 0; j < d; ++j) {
+          acc[j] += c00 * r0[j] + c01 * r0[row_stride + j] + c10 * r1[j] + c11 * r1[row_stride + j];
+        }
+        continue;
+      }
+      const float cw[4] = {c00, c01, c10, c11};
       for (int c = 0; c < 4; ++c) {
         const int64_t xi = x0 + (c & 1), yi = y0 + (c >> 1);
         if (xi < 0 || xi >= ww || yi < 0 || yi >= hh) continue;
