@@ -1,8 +1,9 @@
 """``bevsplit bench engines``: the compute engines side by side, per model, split and part.
 
 For each model, engine (``torch``: eager, the reference; ``torch-compiled``; ``onnx``) and split
-k, in one process: the vehicle part (``run_local`` at fp32: stem + blocks 1..k) and the cloud part
-(``run_cloud`` without a previous BEV: blocks k+1..n, neck, encoder, decoder, decoding) on one
+k, in one process: the vehicle part (``run_local`` at fp32: stem + blocks 1..k), the cloud part
+(``run_cloud`` without a previous BEV: blocks k+1..n, neck, encoder, decoder, decoding) and the
+cloud part's convolutional half alone (``backbone``: blocks k+1..n and the neck) on one
 frame of the model's example input, ``repeats`` timed runs after one warm-up: the median, p10 and
 p90 (ms), the first call's cost (``first_s``: the export or the compile with its first run,
 ``cached`` when the ONNX file came from the cache), the speed-up against torch eager and the
@@ -10,7 +11,9 @@ largest difference from torch's outputs (features; class scores). torch runs ``t
 threads (``torch.set_num_threads``) and ONNX Runtime as many (``intra_op_num_threads``, one
 inter-op thread). The summary checks the issue's targets on the fastest non-reference engine:
 vehicle part within 1.2x of ONNX Runtime's time and at least 3x faster than torch eager, cloud part
-at least 2x faster; the load average is recorded with the figures (a shared machine).
+at least 2x faster, with the bound on the cloud's ratio (``bound_vs_torch``: torch's cloud over the
+fastest backbone; no float32 engine with convolutions no faster than those gets above it); the
+load average is recorded with the figures (a shared machine).
 """
 
 from __future__ import annotations
@@ -95,7 +98,7 @@ def measure_model(
         )
         runtime = getattr(compute, "runtime", None)
         for k in splits:
-            for part in ("vehicle", "cloud"):
+            for part in ("vehicle", "cloud", "backbone"):
                 cached = None
                 first_s = 0.0
                 if runtime is not None:
@@ -108,13 +111,17 @@ def measure_model(
                             lambda c=compute, k=k: c.run_local(inputs, k, "fp32"), repeats, sync
                         )
                         out = feats.tensors["x"].cpu()
-                    else:
+                    elif part == "cloud":
                         ms = _times(
                             lambda c=compute, f=feats, k=k: c.run_cloud(f, inputs.meta, k),
                             repeats,
                             sync,
                         )
                         out = torch.from_numpy(compute.run_cloud(feats, inputs.meta, k).scores)
+                    else:
+                        run = _backbone(model, compute, k, feats, inputs)
+                        ms = _times(run, repeats, sync)
+                        out = torch.cat([t.reshape(-1).cpu() for t in run()])
                 row = {"model": name, "engine": engine, "split": k, "part": part, **_stats(ms)}
                 row["first_s"] = first_s
                 row["cached"] = cached
@@ -137,6 +144,21 @@ def measure_model(
     return rows
 
 
+def _backbone(model: Any, compute: Any, k: int, feats: Any, inputs: Any):
+    """The cloud part's convolutional half alone on ``compute`` (blocks k+1..n and the neck, the
+    split's tensors of one frame in, the neck's levels out): what every engine that computes it
+    in float32 pays, whatever its BEV head (the bound in :func:`targets`)."""
+    from common.compute.parts import BackbonePart
+
+    cams = model.config.num_cams
+    flat = model.cloud_inputs(feats, inputs.meta, k, None)[0]
+    tensors = tuple(t[:cams] for t in flat.values())
+    if compute is model:  # torch eager
+        part = BackbonePart(model, k).eval()
+        return lambda: part(*tensors)
+    return lambda: compute.runtime.backbone(k, tensors)
+
+
 def _in_cache(runtime: Any, split: int, part: str) -> bool | None:
     if getattr(runtime, "name", "") != "onnx":
         return None
@@ -149,7 +171,7 @@ def _in_cache(runtime: Any, split: int, part: str) -> bool | None:
 def targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per model, split and part: the fastest engine and the issue's ratios."""
     out = []
-    keys = sorted({(r["model"], r["split"], r["part"]) for r in rows})
+    keys = sorted({(r["model"], r["split"], r["part"]) for r in rows if r["part"] != "backbone"})
     for model, split, part in keys:
         group = {r["engine"]: r["median_ms"] for r in rows if (r["model"], r["split"], r["part"])
                  == (model, split, part)}  # fmt: skip
@@ -159,6 +181,13 @@ def targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             row["vs_torch"] = group["torch"] / group[fastest]
             row["target_vs_torch"] = 3.0 if part == "vehicle" else 2.0
             row["met_vs_torch"] = row["vs_torch"] >= row["target_vs_torch"]
+        if part == "cloud" and "torch" in group:
+            # An engine whose convolutions run as fast as the fastest engine's here cannot beat
+            # the torch cloud over that backbone alone (a BEV head that cost nothing).
+            bb = [r["median_ms"] for r in rows if r["part"] == "backbone"
+                  and (r["model"], r["split"]) == (model, split)]  # fmt: skip
+            if bb:
+                row["bound_vs_torch"] = group["torch"] / min(bb)
         if part == "vehicle" and "onnx" in group:
             row["vs_onnx"] = group[fastest] / group["onnx"]
             row["met_within_1.2x_onnx"] = row["vs_onnx"] <= 1.2

@@ -141,6 +141,13 @@ class CompiledParts:
         with torch.inference_mode():
             return tuple(self._cloud[int(split)](*inputs))
 
+    def backbone(self, split: int, tensors: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
+        """The cloud part's convolutional half alone (blocks split+1..n and the neck: the split's
+        tensors of one frame in, the neck's levels out), as :meth:`cloud` runs it."""
+        self.prepare(split, "cloud")
+        with torch.inference_mode():
+            return tuple(self._cloud[int(split)].backbone(*tensors))
+
     def describe(self) -> dict[str, Any]:
         return {
             "runtime": self.name, "compile": self.compile, "channels_last": True,

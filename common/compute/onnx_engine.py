@@ -184,6 +184,18 @@ class OnnxParts:
         with torch.inference_mode():
             return tuple(self._clouds[int(split)](*inputs))
 
+    def backbone(self, split: int, tensors: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
+        """The ``backbone`` graph alone (blocks split+1..n and the neck: the split's tensors of
+        one frame in, the neck's levels out): the session :meth:`cloud` runs with ``split``, its
+        own session with ``whole``."""
+        if self.cloud_graph == "split":
+            self.prepare(split, "cloud")
+            run = self._clouds[int(split)].backbone
+        else:
+            run = self._runner(self._session(split, "backbone"))
+        with torch.inference_mode():
+            return tuple(run(*tensors))
+
     def describe(self) -> dict[str, Any]:
         return {
             "runtime": self.name, "provider": self.provider, "threads": self.threads,
