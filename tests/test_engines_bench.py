@@ -24,7 +24,9 @@ def test_bench_engines_smoke(tmp_path, request):
     doc = json.loads(out.read_text())
     rows = doc["rows"]
     assert {(r["engine"], r["part"]) for r in rows} == {
-        (e, p) for e in ("torch", "torch-compiled", "onnx") for p in ("vehicle", "cloud", "backbone")
+        (e, p)
+        for e in ("torch", "torch-compiled", "onnx")
+        for p in ("vehicle", "cloud", "backbone")
     }
     for r in rows:
         assert r["p10_ms"] <= r["median_ms"] <= r["p90_ms"]
@@ -36,7 +38,9 @@ def test_bench_engines_smoke(tmp_path, request):
     # that computes the backbone no faster).
     (cloud,) = [t for t in doc["targets"] if t["part"] == "cloud"]
     fastest_bb = min(r["median_ms"] for r in rows if r["part"] == "backbone")
-    torch_cloud = next(r["median_ms"] for r in rows if (r["engine"], r["part"]) == ("torch", "cloud"))
+    torch_cloud = next(
+        r["median_ms"] for r in rows if (r["engine"], r["part"]) == ("torch", "cloud")
+    )
     assert cloud["bound_vs_torch"] == pytest.approx(torch_cloud / fastest_bb)
     assert len(doc["loadavg_before"]) == 3 and doc["threads"] == 1
 

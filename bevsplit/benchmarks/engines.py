@@ -3,17 +3,19 @@
 For each model, engine (``torch``: eager, the reference; ``torch-compiled``; ``onnx``) and split
 k, in one process: the vehicle part (``run_local`` at fp32: stem + blocks 1..k), the cloud part
 (``run_cloud`` without a previous BEV: blocks k+1..n, neck, encoder, decoder, decoding) and the
-cloud part's convolutional half alone (``backbone``: blocks k+1..n and the neck) on one
-frame of the model's example input, ``repeats`` timed runs after one warm-up: the median, p10 and
-p90 (ms), the first call's cost (``first_s``: the export or the compile with its first run,
+cloud part's convolutional half alone (``backbone``: blocks k+1..n and the neck) on one frame of
+the model's example input, ``repeats`` timed runs after one warm-up, the engines' runs
+interleaved (one of each in turn, so they share the machine's drifts): the median, p10 and p90
+(ms), the first call's cost (``first_s``: the export or the compile with its first run,
 ``cached`` when the ONNX file came from the cache), the speed-up against torch eager and the
-largest difference from torch's outputs (features; class scores). torch runs ``threads`` intra-op
-threads (``torch.set_num_threads``) and ONNX Runtime as many (``intra_op_num_threads``, one
-inter-op thread). The summary checks the issue's targets on the fastest non-reference engine:
-vehicle part within 1.2x of ONNX Runtime's time and at least 3x faster than torch eager, cloud part
-at least 2x faster, with the bound on the cloud's ratio (``bound_vs_torch``: torch's cloud over the
-fastest backbone; no float32 engine with convolutions no faster than those gets above it); the
-load average is recorded with the figures (a shared machine).
+largest difference from torch's outputs (features; class scores; the neck's levels). torch runs
+``threads`` intra-op threads (``torch.set_num_threads``) and ONNX Runtime as many
+(``intra_op_num_threads``, one inter-op thread). The summary checks the issue's targets on the
+fastest non-reference engine: vehicle part within 1.2x of ONNX Runtime's time and at least 3x
+faster than torch eager, cloud part at least 2x faster, with the bound on the cloud's ratio
+(``bound_vs_torch``: torch's cloud over the fastest backbone; no float32 engine whose
+convolutions are no faster than those gets above it); the load average is recorded with the
+figures (a shared machine).
 """
 
 from __future__ import annotations
@@ -30,15 +32,20 @@ from bevsplit.benchmarks.report import BenchError, emit
 ENGINE_NAMES = ("torch", "torch-compiled", "onnx")
 
 
-def _times(fn, repeats: int, sync=lambda: None) -> list[float]:
-    fn()  # warm-up
-    out = []
-    for _ in range(repeats):
-        sync()
-        t0 = time.perf_counter()
+def _interleaved(fns: dict[str, Any], repeats: int, sync=lambda: None) -> dict[str, list[float]]:
+    """Each function once (warm-up), then ``repeats`` rounds of each in turn: the engines share
+    whatever the machine does meanwhile (a shared machine's load drifts over minutes), so their
+    ratios hold better than with one engine's runs after the other's."""
+    for fn in fns.values():
         fn()
-        sync()
-        out.append((time.perf_counter() - t0) * 1e3)
+    out: dict[str, list[float]] = {key: [] for key in fns}
+    for _ in range(repeats):
+        for key, fn in fns.items():
+            sync()
+            t0 = time.perf_counter()
+            fn()
+            sync()
+            out[key].append((time.perf_counter() - t0) * 1e3)
     return out
 
 
@@ -90,57 +97,65 @@ def measure_model(
         if not 1 <= k <= model.num_blocks:
             raise BenchError(f"--splits: {k} is out of range 1..{model.num_blocks} for {name}")
     inputs = model.example_inputs(seed=0)
+    computes = {
+        e: _compute(model, e, threads=threads, cache_dir=cache_dir, compile=compile,
+                    provider=provider)
+        for e in engines
+    }  # fmt: skip
     rows = []
-    ref: dict[tuple[int, str], Any] = {}
-    for engine in engines:
-        compute = _compute(
-            model, engine, threads=threads, cache_dir=cache_dir, compile=compile, provider=provider
-        )
+    for k in splits:
+        for part in ("vehicle", "cloud", "backbone"):
+            rows += _measure_part(model, computes, k, part, inputs, repeats, sync)
+    return rows
+
+
+def _measure_part(model, computes: dict[str, Any], k: int, part: str, inputs, repeats: int, sync):
+    """One part at split ``k`` on every engine, their timed runs interleaved."""
+    import torch
+
+    fns, outs, info = {}, {}, {}
+    for engine, compute in computes.items():
         runtime = getattr(compute, "runtime", None)
-        for k in splits:
-            for part in ("vehicle", "cloud", "backbone"):
-                cached = None
-                first_s = 0.0
-                if runtime is not None:
-                    cached = _in_cache(runtime, k, part)
-                    first_s = runtime.prepare(k, part)
-                feats = compute.run_local(inputs, k, "fp32")
-                with torch.inference_mode():
-                    if part == "vehicle":
-                        ms = _times(
-                            lambda c=compute, k=k: c.run_local(inputs, k, "fp32"), repeats, sync
-                        )
-                        out = feats.tensors["x"].cpu()
-                    elif part == "cloud":
-                        ms = _times(
-                            lambda c=compute, f=feats, k=k: c.run_cloud(f, inputs.meta, k),
-                            repeats,
-                            sync,
-                        )
-                        out = torch.from_numpy(compute.run_cloud(feats, inputs.meta, k).scores)
-                    else:
-                        run = _backbone(model, compute, k, feats, inputs)
-                        ms = _times(run, repeats, sync)
-                        out = torch.cat([t.reshape(-1).cpu() for t in run()])
-                row = {"model": name, "engine": engine, "split": k, "part": part, **_stats(ms)}
-                row["first_s"] = first_s
-                row["cached"] = cached
-                if runtime is not None:  # how it ran: the cloud graph, the fused attention
-                    desc = runtime.describe()
-                    row["how"] = ", ".join(
-                        f"{key} {desc[key]}" for key in ("cloud_graph", "fused_attention")
-                        if key in desc and part == "cloud"
-                    )  # fmt: skip
-                if engine == "torch":
-                    ref[(k, part)] = (out, row["median_ms"])
-                    row["speedup"] = 1.0
-                    row["max_abs_diff"] = 0.0
-                elif (k, part) in ref:
-                    r, r_ms = ref[(k, part)]
-                    row["speedup"] = r_ms / row["median_ms"]
-                    same = r.shape == out.shape
-                    row["max_abs_diff"] = _diff(r, out) if same else None
-                rows.append(row)
+        cached, first_s = None, 0.0
+        if runtime is not None:
+            cached = _in_cache(runtime, k, part)
+            first_s = runtime.prepare(k, part)
+        feats = compute.run_local(inputs, k, "fp32")
+        with torch.inference_mode():
+            if part == "vehicle":
+                fn = lambda c=compute: c.run_local(inputs, k, "fp32")  # noqa: E731
+                outs[engine] = feats.tensors["x"].cpu()
+            elif part == "cloud":
+                fn = lambda c=compute, f=feats: c.run_cloud(f, inputs.meta, k)  # noqa: E731
+                outs[engine] = torch.from_numpy(fn().scores)
+            else:
+                fn = _backbone(model, compute, k, feats, inputs)
+                outs[engine] = torch.cat([t.reshape(-1).cpu() for t in fn()])
+        fns[engine] = fn
+        how = ""
+        if runtime is not None and part == "cloud":  # how it ran: cloud graph, fused attention
+            desc = runtime.describe()
+            how = ", ".join(f"{key} {desc[key]}" for key in ("cloud_graph", "fused_attention")
+                            if key in desc)  # fmt: skip
+        info[engine] = (first_s, cached, runtime is not None, how)
+    with torch.inference_mode():
+        times = _interleaved(fns, repeats, sync)
+    rows = []
+    ref = outs.get("torch")
+    ref_ms = float(np.median(times["torch"])) if "torch" in times else None
+    for engine in computes:
+        first_s, cached, has_runtime, how = info[engine]
+        row = {"model": model.config.name, "engine": engine, "split": k, "part": part,
+               **_stats(times[engine]), "first_s": first_s, "cached": cached}  # fmt: skip
+        if has_runtime:
+            row["how"] = how
+        if engine == "torch":
+            row["speedup"], row["max_abs_diff"] = 1.0, 0.0
+        elif ref is not None:
+            row["speedup"] = ref_ms / row["median_ms"]
+            same = ref.shape == outs[engine].shape
+            row["max_abs_diff"] = _diff(ref, outs[engine]) if same else None
+        rows.append(row)
     return rows
 
 
