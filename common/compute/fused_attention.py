@@ -6,9 +6,10 @@ torch changes).
 The pure-torch reference (:func:`common.perception.model.attention.deform_attend`) places the
 points, takes the softmax of the logits, samples each level with ``grid_sample`` into a tensor of
 every (head, channel, query, point) sample, then weights and sums it: on nano's cloud part that
-tensor and the passes over it were about 40 % of the time. The kernel computes the same sum in one
-pass over the sampling points (the softmax and the point placement included), gathering the four
-bilinear corners of each point from the value in its own layout; it is the same function
+tensor and the passes over it were about 40 % of the time. The kernel computes the same sum without
+that tensor (the softmax and the point placement included: per query and head, first the weights
+and every point's coordinates in vectorised loops, then the four bilinear corners of each point,
+gathered from the value in its own layout); it is the same function
 (bilinear, zeros outside, ``align_corners=False``), equal to the reference within float32
 rounding (the order of the sum differs). It runs float32 on the CPU, in parallel over queries with
 torch's intra-op threads; other dtypes and devices use the reference.
