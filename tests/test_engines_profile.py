@@ -22,6 +22,9 @@ def test_profile_on_the_onnx_engine(tmp_path, monkeypatch, request):
     assert r.exit_code == 0, r.output
     prof = load_profile(out)
     assert "onnx engine" in prof.source.model
+    # What it computed in is the engine's (float32, rounded for the wire), not eager torch's.
+    assert "fp32, fp8 in float32 on the onnx engine" in prof.source.description
+    assert "float8_e4m3fn" in prof.source.description
     keys = {(c.split, c.precision) for c in prof.configs if c.mode == "hybrid"}
     assert keys == {(2, "fp32"), (8, "fp32"), (2, "fp8"), (8, "fp8")}
     for c in prof.configs:
@@ -52,6 +55,9 @@ def test_shipped_profile_of_the_fastest_engines():
     prof = load_profile("nano-cpu-onnx")
     assert prof.source.kind == "measurement" and prof.source.threads == 1
     assert "onnx engine" in prof.source.model
+    # What it computed in is the engine's (float32, rounded for the wire), not eager torch's.
+    assert "fp32, fp8 in float32 on the onnx engine" in prof.source.description
+    assert "float8_e4m3fn" in prof.source.description
     assert any(n.startswith("engines: vehicle onnx, cloud onnx;") for n in prof.notes)
     keys = {(c.split, c.precision) for c in prof.configs if c.mode == "hybrid"}
     assert keys == {(k, q) for k in range(1, 6) for q in ("fp32", "fp16", "fp8")}

@@ -425,20 +425,22 @@ def build_profile(
         )
     clip = f"percentile clip {settings.clip}" if settings.clip else "no clipping"
     where = describe_device(device) if device is not None else settings.device
-    dtypes = compute_dtypes(settings.precisions, device)
-    computed = ", ".join(f"{p} in {d}" for p, d in dtypes.items())
+    if settings.engines[0] == "torch":
+        dtypes = compute_dtypes(settings.precisions, device)
+        computed = ", ".join(f"{p} in {d}" for p, d in dtypes.items())
+    else:  # onnx and torch-compiled run the vehicle part in float32, rounded once for the wire
+        computed = (f"{', '.join(settings.precisions)} in float32 on the {settings.engines[0]} "
+                    "engine, rounded once to the transmitted format")  # fmt: skip
     if where.startswith("cuda"):  # fp32 convolutions on a GPU may run in TF32 (torch's default)
         computed += f" (cuDNN TF32 for float32 convolutions: {torch.backends.cudnn.allow_tf32})"
-    hardware = (
-        f"{platform.machine()} {platform.processor() or ''}".strip() + f", {_cpu_count()} CPUs"
-    )
+    hardware = f"{platform.machine()} {_cpu_name()}".strip() + f", {_cpu_count()} CPUs"
     if where.startswith("cuda"):
         hardware += f", {where}"
     source = Source(
         kind="measurement",
         description=f"bevsplit profile: {settings.frames} frames per configuration after "
         f"{settings.warmup} warm-up, {settings.data} inputs; computed on {where}: {computed}"
-        + ("; fp8 is sent as float8_e4m3fn with a scale" if "fp8" in dtypes else ""),
+        + ("; fp8 is sent as float8_e4m3fn with a scale" if "fp8" in settings.precisions else ""),
         hardware=hardware,
         model=settings.model
         + ("" if settings.checkpoint else " (random weights)")
@@ -469,6 +471,21 @@ def build_profile(
             "stage spreads combine component spreads as if independent",
         ],
     )
+
+
+def _cpu_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo`` on Linux, where ``platform.processor()`` is often
+    empty); "" where neither says."""
+    if platform.processor():
+        return platform.processor()
+    try:
+        text = Path("/proc/cpuinfo").read_text(errors="replace")
+    except OSError:
+        return ""
+    for line in text.splitlines():
+        if line.startswith("model name") and ":" in line:
+            return line.split(":", 1)[1].strip()
+    return ""
 
 
 def _cpu_count() -> int:
