@@ -56,7 +56,7 @@ def test_shipped_profile_of_the_fastest_engines():
     assert prof.source.kind == "measurement" and prof.source.threads == 1
     assert "onnx engine" in prof.source.model
     # What it computed in is the engine's (float32, rounded for the wire), not eager torch's.
-    assert "fp32, fp8 in float32 on the onnx engine" in prof.source.description
+    assert "fp32, fp16, fp8 in float32 on the onnx engine" in prof.source.description
     assert "float8_e4m3fn" in prof.source.description
     assert any(n.startswith("engines: vehicle onnx, cloud onnx;") for n in prof.notes)
     keys = {(c.split, c.precision) for c in prof.configs if c.mode == "hybrid"}
