@@ -1,7 +1,7 @@
 """ONNX export of the model's parts (:mod:`common.compute.parts`), cached on disk.
 
 :func:`export_part` writes the vehicle or the cloud part at a split as an ONNX file with
-``torch.onnx.export(..., dynamo=True)`` (opset 18), named inputs and outputs and static shapes (one
+``torch.onnx.export(..., dynamo=True)`` (opset 19), named inputs and outputs and static shapes (one
 frame: six cameras). Files are cached under ``cache_dir`` (default :data:`DEFAULT_CACHE_DIR`,
 ``~/.cache/bevsplit/onnx``; ``BEVSPLIT_ONNX_CACHE`` overrides it) by model, part, split, compute
 precision, weights hash and exporter version (:func:`cache_path`), written to a temporary name and
@@ -34,9 +34,10 @@ from common.compute.parts import (
     vehicle_example,
 )
 
-OPSET = 18
+#: 19: the first opset with ``DeformConv`` (DCNv2 as one operator; ONNX Runtime has a CPU kernel).
+OPSET = 19
 #: Bumped when the exported graphs change (their inputs, the dense attention...): old files miss.
-GRAPH_VERSION = 3
+GRAPH_VERSION = 4
 DEFAULT_CACHE_DIR = Path.home() / ".cache" / "bevsplit" / "onnx"
 
 
@@ -95,6 +96,23 @@ class ExportResult:
     outputs: dict[str, tuple[int, ...]]
 
 
+def _translations() -> dict[Any, Any]:
+    """The project's operators in ONNX: ``bevsplit::modulated_deform_conv2d`` (what
+    :func:`~common.compute.parts.dense_copy`'s deformable convolutions run) as ``DeformConv``:
+    bilinear sampling with zeros outside at each tap's displaced position, the mask applied,
+    one group and one offset group, the (dy, dx) offsets of each tap in turn: the same layout
+    and sampling as :func:`common.perception.model.dcn.deform_conv` (tests pin the equality)."""
+    from onnxscript import opset19 as op  # lazy: part of the [onnx] extra
+
+    def deform_conv(x, offset, mask, weight, bias, stride: int, padding: int, dilation: int):
+        return op.DeformConv(  # the kernel's shape: the weight's
+            x, weight, offset, bias, mask, strides=[stride, stride],
+            pads=[padding] * 4, dilations=[dilation, dilation], group=1, offset_group=1,
+        )  # fmt: skip
+
+    return {torch.ops.bevsplit.modulated_deform_conv2d.default: deform_conv}
+
+
 def export_part(
     dense_model: Any,
     split: int,
@@ -129,7 +147,7 @@ def export_part(
             torch.onnx.export(
                 module, example, str(tmp), dynamo=True, opset_version=OPSET,
                 input_names=names_in, output_names=names_out, external_data=False,
-                verbose=False,
+                verbose=False, custom_translation_table=_translations(),
             )  # fmt: skip
         os.replace(tmp, path)
         seconds = time.perf_counter() - t0

@@ -31,6 +31,7 @@ import torch
 from torch import nn
 
 from common.perception.model.attention import SpatialCrossAttention
+from common.perception.model.dcn import ModulatedDeformConv2d
 from common.perception.model.features import SplitFeatures, policy, quantize
 from common.perception.model.history import relative_can_bus
 
@@ -140,12 +141,15 @@ class CloudPart(nn.Module):
 
 
 def dense_copy(model: Any) -> Any:
-    """A deep copy of ``model`` whose spatial cross-attentions run densely (static shapes)."""
+    """A deep copy of ``model`` whose spatial cross-attentions run densely (static shapes) and
+    whose deformable convolutions run as one operator each (ONNX's ``DeformConv`` when exported)."""
     out = copy.deepcopy(model)
     out._local_copies.clear()
     for m in out.modules():
         if isinstance(m, SpatialCrossAttention):
             m.dense = True
+        elif isinstance(m, ModulatedDeformConv2d):
+            m.as_op = True
     return out.eval()
 
 
