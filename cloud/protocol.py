@@ -42,6 +42,7 @@ what is not used is counted by reason (:meth:`CloudProtocol.status_report`).
 
 from __future__ import annotations
 
+import heapq
 import itertools
 import logging
 import math
@@ -203,7 +204,9 @@ class VehicleStats:
 class _Vehicle:
     """What the protocol keeps per admitted vehicle."""
 
-    __slots__ = ("addr", "fragmenter", "last_seen", "reassembler", "stats", "vehicle_id")
+    __slots__ = (
+        "addr", "fragmenter", "last_seen", "order", "reassembler", "stats", "vehicle_id"
+    )  # fmt: skip
 
     def __init__(
         self,
@@ -212,8 +215,10 @@ class _Vehicle:
         addr: Any,
         now: float,
         keys: KeyPair | None = None,
+        order: int = 0,
     ):
         self.vehicle_id = vehicle_id
+        self.order = order  # admission order: the table's iteration order
         self.reassembler = Reassembler(config.reassembly)
         down = keys.down if keys is not None else None
         self.fragmenter = Fragmenter(vehicle_id, config.datagram_size, down)  # replies, signed
@@ -248,6 +253,14 @@ class CloudProtocol:
         self._keys = None if keys is None else {v: KeyPair.from_psk(k) for v, k in keys.items()}
         self._windows: dict[int, ReplayWindow] = {}  # per vehicle with a key, for the node's life
         self._vehicles: dict[int, _Vehicle] = {}
+        self._admissions = itertools.count()
+        # The timer's index: each admitted vehicle's own deadline (its reassembler's next, or
+        # when it goes idle, whichever is first) in a heap with lazy invalidation. ``_deadlines``
+        # holds the deadline each vehicle was last filed under (an entry of the heap that does
+        # not match it is stale); ``_dirty`` the vehicles changed since they were last filed.
+        self._deadline_heap: list[tuple[float, int]] = []
+        self._deadlines: dict[int, float] = {}
+        self._dirty: set[int] = set()
         self._queue = FairQueue(self.config.queue_depth, self.config.max_wait_s)
         self._computing: dict[int, _Computing] = {}
         self._tickets = itertools.count(1)
@@ -276,14 +289,16 @@ class CloudProtocol:
 
     def handle_timer(self, now: float) -> None:
         """Give up incomplete frames, hand stale ones back, forget idle vehicles (all due at
-        ``now``, deadlines included)."""
-        for vehicle in list(self._vehicles.values()):
+        ``now``, deadlines included). Only vehicles whose own deadline has come are visited
+        (in the table's order), from the timer's index."""
+        due = self._due_vehicles(now)
+        for vehicle in due:
             for lost in self._expire_reassembly(vehicle.reassembler, now):
                 self._close_message(vehicle.vehicle_id, lost.seq)
                 self._lost(vehicle, lost, vehicle.addr, now)
         for job in self._queue.expire(now):
             self._stale(job, now)
-        for vehicle in list(self._vehicles.values()):
+        for vehicle in due:
             if now >= vehicle.last_seen + self.config.vehicle_idle_s:
                 self._forget(vehicle.vehicle_id, "idle", now)
         self._schedule(now)
@@ -334,18 +349,52 @@ class CloudProtocol:
     def get_timer(self) -> float | None:
         """When :meth:`handle_timer` next has something to do (None: nothing is pending)."""
         best = self._queue.next_deadline()
-        idle = math.inf
-        for v in self._vehicles.values():  # one pass: the reassemblers' and the idlest vehicle's
-            d = v.reassembler.next_deadline()
-            if d is not None and (best is None or d < best):
-                best = d
-            if v.last_seen < idle:
-                idle = v.last_seen
-        if self._vehicles:
-            d = idle + self.config.vehicle_idle_s
-            if best is None or d < best:
-                best = d
+        self._file_dirty()
+        heap, filed = self._deadline_heap, self._deadlines
+        while heap and filed.get(heap[0][1]) != heap[0][0]:
+            heapq.heappop(heap)  # stale: the vehicle was filed again, or forgotten
+        if heap and (best is None or heap[0][0] < best):
+            best = heap[0][0]
         return best
+
+    # -- the timer's index -----------------------------------------------------------------------
+    def _vehicle_deadline(self, v: _Vehicle) -> float:
+        """When ``v`` next has something due: its reassembler's deadline or its going idle."""
+        idle = v.last_seen + self.config.vehicle_idle_s
+        d = v.reassembler.next_deadline()
+        return d if d is not None and d < idle else idle
+
+    def _file_dirty(self) -> None:
+        """File every vehicle changed since it was last filed under its deadline now."""
+        if not self._dirty:
+            return
+        heap, filed, vehicles = self._deadline_heap, self._deadlines, self._vehicles
+        for vid in self._dirty:
+            v = vehicles.get(vid)
+            if v is None:
+                continue
+            d = self._vehicle_deadline(v)
+            if filed.get(vid) != d:
+                filed[vid] = d
+                heapq.heappush(heap, (d, vid))
+        self._dirty.clear()
+        if len(heap) > 4 * len(filed) + 64:  # mostly stale entries: rebuild (bounded memory)
+            self._deadline_heap = [(d, vid) for vid, d in filed.items()]
+            heapq.heapify(self._deadline_heap)
+
+    def _due_vehicles(self, now: float) -> list[_Vehicle]:
+        """The vehicles whose deadline is at or before ``now``, in the table's order, taken out
+        of the index (they are filed again when next asked: handling them changes them)."""
+        self._file_dirty()
+        heap, filed = self._deadline_heap, self._deadlines
+        due: dict[int, _Vehicle] = {}
+        while heap and heap[0][0] <= now:
+            d, vid = heapq.heappop(heap)
+            if filed.get(vid) == d:
+                del filed[vid]
+                self._dirty.add(vid)
+                due[vid] = self._vehicles[vid]
+        return sorted(due.values(), key=lambda v: v.order)
 
     # -- introspection -------------------------------------------------------------------------
     @property
@@ -454,11 +503,12 @@ class CloudProtocol:
                     self._drop("too_many_vehicles")
                     return None
             pair = self._keys.get(vid) if self._keys is not None else None
-            vehicle = _Vehicle(vid, self.config, addr, now, pair)
+            vehicle = _Vehicle(vid, self.config, addr, now, pair, next(self._admissions))
             self._vehicles[vid] = vehicle
             self._events.append(VehicleAdmitted(vid, addr))
         vehicle.last_seen = now
         vehicle.addr = addr
+        self._dirty.add(vid)  # its idle time moves, and its reassembler takes the datagram
         return vehicle
 
     def _reassemble(self, vehicle: _Vehicle, d: Datagram, addr: Any, now: float) -> None:
@@ -548,6 +598,8 @@ class CloudProtocol:
 
     def _forget(self, vid: int, reason: str, now: float) -> None:
         vehicle = self._vehicles.pop(vid)
+        self._deadlines.pop(vid, None)  # its entries in the index are stale from now on
+        self._dirty.discard(vid)
         for lost in vehicle.reassembler.poll(math.inf):  # its frames in flight end unanswered
             self._close_message(vid, lost.seq)
         for job in self._queue.remove(vid):  # rare: only when idle_s is below max_wait_s
