@@ -131,9 +131,9 @@ class ConfigProfile(_Strict):
             raise ValueError(f"duplicate component names in {names}")
         return self
 
-    @property
+    @cached_property
     def key(self) -> ConfigKey:
-        """The configuration's identity; ``str(key)`` is ``split=S,fpQ`` or ``onboard,fpQ``, the
+        """The configuration's identity (made once: the model is frozen); ``str(key)`` is ``split=S,fpQ`` or ``onboard,fpQ``, the
         name used in reports and policies."""
         return ConfigKey(self.split, self.precision)
 

@@ -92,12 +92,25 @@ class StageSampler:
             raise ValueError(f"default_cv {default_cv} outside [0, 10)")
         self.rng = rng
         self.default_cv = default_cv
+        # Per component (by identity, the component kept): its constant time, or (mu, sigma).
+        self._params: dict[int, tuple[Component, float | None, float, float]] = {}
 
-    def draw(self, c: Component) -> float:
+    def _terms(self, c: Component) -> tuple[Component, float | None, float, float]:
         std = spread_ms(c, self.default_cv)
         if c.mean_ms == 0 or std == 0:
-            return float(c.mean_ms)
+            return c, float(c.mean_ms), 0.0, 0.0
         mu, sigma = lognormal_params(c.mean_ms, std)
+        return c, None, mu, sigma
+
+    def draw(self, c: Component) -> float:
+        terms = self._params.get(id(c))
+        if terms is None or terms[0] is not c:
+            terms = self._terms(c)
+            if len(self._params) < 4096:
+                self._params[id(c)] = terms
+        _, const, mu, sigma = terms
+        if const is not None:
+            return const
         return float(self.rng.lognormal(mu, sigma))
 
     def draw_all(self, components: list[Component]) -> dict[str, float]:
@@ -418,6 +431,34 @@ def _config(profile: Profile, key: ConfigKey) -> ConfigProfile | None:
     return next((c for c in profile.configs if c.key == key), None)
 
 
+class _Rows:
+    """A profile's rows by (split, precision), and their components of a stage, looked up once
+    (the profile is frozen): the engines ask for them per frame."""
+
+    def __init__(self, profile: Profile) -> None:
+        self.profile = profile
+        self._rows: dict[tuple[int | None, str | None], ConfigProfile] = {}
+        self._stages: dict[tuple[ConfigKey, tuple[str, ...]], list[Component]] = {}
+
+    def find(self, split: int | None, precision: str | None) -> ConfigProfile | None:
+        c = self._rows.get((split, precision))
+        if c is None:
+            c = _config(self.profile, ConfigKey(split, precision))  # type: ignore[arg-type]
+            if c is not None:  # only the profile's rows are kept (a bounded memory)
+                self._rows[(split, precision)] = c
+        return c
+
+    def components(self, c: ConfigProfile, *names: str) -> list[Component]:
+        """``c``'s components of stage ``names[0]`` or named one of ``names[1:]``, in order."""
+        key = (c.key, names)
+        comps = self._stages.get(key)
+        if comps is None:
+            stage, rest = names[0], names[1:]
+            comps = [m for m in c.components if m.stage == stage or m.name in rest]
+            self._stages[key] = comps
+        return comps
+
+
 class EmulatedVehicleEngine:
     """The vehicle side (see the module docstring); ``seed`` seeds its stage times."""
 
@@ -449,6 +490,7 @@ class EmulatedVehicleEngine:
         # (configuration, size), their tag computed when a slice first reaches it.
         self.stamped_frames = stamped_frames
         self._templates: dict[tuple[ConfigKey, int], FrameTemplate] = {}
+        self._rows = _Rows(profile)
 
     def prepare(self) -> bool:
         return False  # nothing to capture
@@ -464,7 +506,7 @@ class EmulatedVehicleEngine:
         self.cpms.encode(1, self.vehicle_id, 1.7e9)  # loads the ASN.1 compiler
 
     def _find(self, split: int | None, precision: str) -> ConfigProfile:
-        c = _config(self.profile, ConfigKey(split, precision))  # type: ignore[arg-type]
+        c = self._rows.find(split, precision)
         if c is None:
             raise ValueError(
                 f"profile {self.profile.name} has no configuration {split},{precision}"
@@ -485,7 +527,7 @@ class EmulatedVehicleEngine:
         self, *, seq: int, split: int, precision: str, capture_time: float, send_time: float
     ) -> LocalResult:
         c = self._find(split, precision)
-        timings = self.sampler.draw_all([m for m in c.components if m.stage == "local"])
+        timings = self.sampler.draw_all(self._rows.components(c, "local"))
         n = self.frames.elements(c)
         data: Any = None
         if self.stamped_frames:
@@ -509,8 +551,7 @@ class EmulatedVehicleEngine:
 
     def onboard(self, *, seq: int, precision: str | None, capture_time: float) -> OnboardResult:
         c = self._onboard_row(precision)
-        comps = [m for m in c.components if m.stage == "local" or m.name == "cpm"]
-        timings = self.sampler.draw_all(comps)
+        timings = self.sampler.draw_all(self._rows.components(c, "local", "cpm"))
         n = self.cpms.objects_for(downlink_bytes(c))
         cpm = self.cpms.encode(n, self.vehicle_id, capture_time)
         return OnboardResult(tuple(cpm), n, timings, _seconds(timings))
@@ -550,6 +591,7 @@ class EmulatedCloudEngine:
         self.sampler = StageSampler(np.random.default_rng([seed, 1 << 32]), default_cv)
         self.cpms = CpmSizer(cpm_max_bytes)
         self.decode_tensors = decode_tensors
+        self._rows = _Rows(profile)
 
     def warmup(self) -> None:
         """Size the replies of every enabled configuration, and encode one (the ASN.1 compiler
@@ -563,10 +605,10 @@ class EmulatedCloudEngine:
         # Without decode_tensors: prefix, tag (over the whole frame), header and limits.
         decode = self.decoder.decode
         h = decode(data).header if self.decode_tensors else self.decoder.parse(data)[0]
-        c = _config(self.profile, ConfigKey(h.split, h.precision))
+        c = self._rows.find(h.split, h.precision)
         if c is None or c.mode != "hybrid":
             raise CloudFailure(f"no profile configuration split={h.split},{h.precision}")
-        timings = self.sampler.draw_all([m for m in c.components if m.stage == "cloud"])
+        timings = self.sampler.draw_all(self._rows.components(c, "cloud"))
         n = self.cpms.objects_for(downlink_bytes(c))
         cpm = self.cpms.encode(n, h.vehicle_id, h.capture_time)
         return CloudResult(h.vehicle_id, h.seq, tuple(cpm), n, timings, _seconds(timings))
