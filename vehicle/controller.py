@@ -300,7 +300,11 @@ class VehicleController:
         if cfg.mode == "static":
             return self.estimates[config_key(cfg.split, cfg.precision)]
         known = [c for c in self.estimates.values() if not math.isnan(c.accuracy)]
-        usable = [c for c in known if now is None or not self.backing_off(c.key, now)]
+        until = self._backoff_until
+        if now is None or not until:
+            usable = known
+        else:
+            usable = [c for c in known if not until.get(c.key, -math.inf) > now]
         return opt_par(rank(usable or known), bw_mbps, None, cfg.lat_max_ms)
 
     def backing_off(self, key: ConfigKey, now: float) -> bool:
@@ -513,11 +517,13 @@ class VehicleController:
 
     # -- time ----------------------------------------------------------------------------------
     def next_deadline(self) -> float | None:
-        times = [
-            e.deadline + (self.config.linger if e.abandoned else 0.0)
-            for e in self._inflight.values()
-        ]
-        return min(times) if times else None
+        best = None
+        linger = self.config.linger
+        for e in self._inflight.values():
+            t = e.deadline + (linger if e.abandoned else 0.0)
+            if best is None or t < best:
+                best = t
+        return best
 
     def poll(self, now: float) -> list[FrameResult]:
         """Abandon frames past their deadline; end those past the linger as lost."""

@@ -431,19 +431,25 @@ class VehicleProtocol:
 
     def _busy(self) -> bool:
         """A cycle lasts: its frame is being computed or still leaving."""
-        return bool(self._computing) or any(t.decision is not None for t in self._trains)
+        if self._computing:
+            return True
+        for t in self._trains:  # noqa: SIM110 (a loop: no generator per call, a hot path)
+            if t.decision is not None:
+                return True
+        return False
 
     def get_timer(self) -> float | None:
         """When :meth:`handle_timer` (or :meth:`datagrams_to_send`) next has work; None: never."""
-        times = []
-        if self._cycling and not self._busy():
-            times.append(self._due())
-        for t in (self.controller.next_deadline(), self.reassembler.next_deadline()):
-            if t is not None:
-                times.append(t)
-        if self._trains:
-            times.append(self._pace_at)
-        return min(times) if times else None
+        best = self._due() if self._cycling and not self._busy() else None
+        t = self.controller.next_deadline()
+        if t is not None and (best is None or t < best):
+            best = t
+        t = self.reassembler.next_deadline()
+        if t is not None and (best is None or t < best):
+            best = t
+        if self._trains and (best is None or self._pace_at < best):
+            best = self._pace_at
+        return best
 
     def handle_timer(self, now: float) -> None:
         """Do what is due at ``now``: expire replies and deadlines, start the cycle."""

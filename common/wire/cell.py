@@ -230,7 +230,9 @@ class SharedCell(Generic[T]):
                 self._accept(member, m, items[j], size, now)
                 accepted += 1
                 j += 1
-                self._advance(now)  # a datagram of no duration leaves at once, as push's would
+                serving = self._serving
+                if serving is not None and serving[6] <= now:
+                    self._advance(now)  # a datagram of no duration leaves at once, as push's would
         return TrainAdmission(member, now, j, accepted, queue_drops, oversize_drops)
 
     def next_deadline(self) -> float | None:
@@ -248,9 +250,10 @@ class SharedCell(Generic[T]):
         self._advance(now)
         out: list[CellDelivery[T]] = []
         flight = self._flight
+        members = self._members
         while flight and flight[0][0] <= now:
             d = heapq.heappop(flight)[2]
-            self._members[d.member].popped_bytes += d.size_bytes
+            members[d.member].popped_bytes += d.size_bytes
             out.append(d)
         return out
 
@@ -302,9 +305,10 @@ class SharedCell(Generic[T]):
         if now < 0:
             raise ValueError(f"cell time must be >= 0, got {now}")
         self._last_now = now
+        members = self._members
         while self._serving is not None and self._serving[6] <= now:
             member, item, size, lost, jitter, start, departure = self._serving
-            m = self._members[member]
+            m = members[member]
             m.backlog_bytes -= size
             if lost:
                 m.counters.dropped[DropReason.LOSS.value] += 1
