@@ -137,12 +137,6 @@ class Simulation:
                 keys=keys,
             )
         )
-        self.cloud_engine = EmulatedCloudEngine(
-            self.engine_profile,
-            FrameDecoder(emulated_limits(self.engine_profile, authenticated=True), hmac_keys=keys),
-            seed=s.seed,
-            decode_tensors=False,  # verified and parsed; the zeros' values are read by no model
-        )
         self._cloud_timer: float | None = None
         # The cloud's timer is asked for lazily (get_timer looks at every vehicle): after the
         # cloud changed ("dirty" since some time), no deadline of it can be sooner than the old
@@ -157,6 +151,16 @@ class Simulation:
         self.vehicles: dict[int, _Vehicle] = {}
         for vid in self._ids():
             self.vehicles[vid] = self._vehicle(vid, keys[vid])
+        # The allowed shapes from the vehicles' frame sizes (the first engine's, shared by all).
+        limits = emulated_limits(
+            self.engine_profile, authenticated=True, sizer=self.vehicles[1].engine.frames
+        )
+        self.cloud_engine = EmulatedCloudEngine(
+            self.engine_profile,
+            FrameDecoder(limits, hmac_keys=keys),
+            seed=s.seed,
+            decode_tensors=False,  # verified and parsed; the zeros' values are read by no model
+        )
 
     def _ids(self) -> range:
         return range(1, self.s.vehicles + 1)

@@ -249,3 +249,30 @@ def test_demo_refuses_an_unknown_engine():
         "--engine 'tensorflow': expected one of auto, torch, onnx, torch-compiled, emulated"
         in result.stderr
     )
+
+
+def test_limits_from_a_vehicles_sizes_are_the_limits_sized_afresh():
+    p = paper()
+    v = vehicle(p)
+    assert emulated_limits(p, authenticated=True, sizer=v.frames) == emulated_limits(
+        p, authenticated=True
+    )
+    with pytest.raises(ValueError):
+        emulated_limits(p, authenticated=False, sizer=v.frames)  # a signing engine's sizes
+
+
+def test_engines_sharing_sizes_make_the_same_frames_and_cpms():
+    p = paper()
+    first = EmulatedVehicleEngine(p, vehicle_id=3, hmac_key=KEY, seed=0)
+    first.warmup()
+    alone = EmulatedVehicleEngine(p, vehicle_id=VID, hmac_key=KEY, seed=0)
+    alone.warmup()
+    shared = EmulatedVehicleEngine(p, vehicle_id=VID, hmac_key=KEY, seed=0, sizes_from=first)
+    shared.warmup()
+    assert shared.cpms.shared and not alone.cpms.shared
+    for key in (ConfigKey(2, "fp8"), ConfigKey(4, "fp16")):
+        assert encode(shared, key).frame == encode(alone, key).frame
+    for q in ("fp32", None):
+        a = alone.onboard(seq=SEQ, precision=q, capture_time=T)
+        b = shared.onboard(seq=SEQ, precision=q, capture_time=T)
+        assert a.cpm == b.cpm and a.objects == b.objects

@@ -235,15 +235,25 @@ _CALIBRATION_FRAME = {
 
 
 def emulated_limits(
-    profile: Profile, *, authenticated: bool, base: FrameLimits | None = None
+    profile: Profile,
+    *,
+    authenticated: bool,
+    base: FrameLimits | None = None,
+    sizer: FrameSizer | None = None,
 ) -> FrameLimits:
     """``base`` (default limits) with the allowed shapes of the emulated frames of ``profile``.
 
     The shapes come from the profile's payloads, as the vehicle's engine sizes them: with an HMAC
-    tag when ``authenticated`` (a cloud with keys), else with a CRC."""
-    sizer = FrameSizer(
-        profile, FrameEncoder(_CODEC, hmac_key=_SIZING_KEY if authenticated else None)
-    )
+    tag when ``authenticated`` (a cloud with keys), else with a CRC. ``sizer``: a vehicle engine's
+    sizes to read them from (``engine.frames``, of this profile and as ``authenticated``: a
+    signing engine for a cloud with keys), instead of sizing every frame again."""
+    own = sizer is None
+    if sizer is None:
+        sizer = FrameSizer(
+            profile, FrameEncoder(_CODEC, hmac_key=_SIZING_KEY if authenticated else None)
+        )
+    elif sizer.profile is not profile or (sizer.encoder.hmac_key is not None) != authenticated:
+        raise ValueError("the sizer must size this profile's frames, signed as authenticated")
     try:
         shapes = {
             (c.split, tensor_name(c.precision)): (sizer.elements(c),)
@@ -251,7 +261,8 @@ def emulated_limits(
             if c.split is not None
         }
     finally:
-        sizer.encoder.close()
+        if own:
+            sizer.encoder.close()
     b = base or FrameLimits()
     return FrameLimits(
         max_header_bytes=b.max_header_bytes, max_meta_bytes=b.max_meta_bytes,
@@ -377,6 +388,17 @@ class CpmSizer:
         self._counts: dict[int | None, int] = {}
         self._templates: dict[tuple[int, int], CpmTemplate] = {}
         self._all = _objects(MAX_CPM_OBJECTS)
+        self.shared = False  # sizes and templates taken from another sizer (share)
+
+    def share(self, other: CpmSizer) -> None:
+        """Use ``other``'s object counts per size and its templates (per objects and station):
+        neither depends on anything but the sizer's bound."""
+        if other.max_bytes != self.max_bytes:
+            raise ValueError("a sizer shares only with one of the same max_bytes")
+        self._counts = other._counts
+        self._templates = other._templates
+        self._all = other._all
+        self.shared = True
 
     def _dets(self, n: int) -> Detections:
         a = self._all
@@ -486,6 +508,8 @@ class EmulatedVehicleEngine:
                 raise ValueError("sizes_from must run the same profile")
             self.frames.share(sizes_from.frames)
         self.cpms = CpmSizer()
+        if sizes_from is not None:
+            self.cpms.share(sizes_from.cpms)
         # With stamped_frames (the simulator): frames re-stamped from a template per
         # (configuration, size), their tag computed when a slice first reaches it.
         self.stamped_frames = stamped_frames
@@ -503,7 +527,8 @@ class EmulatedVehicleEngine:
         for c in self.profile.configs:
             if c.mode == "onboard":
                 self.cpms.objects_for(downlink_bytes(c))
-        self.cpms.encode(1, self.vehicle_id, 1.7e9)  # loads the ASN.1 compiler
+        if not self.cpms.shared:  # else the engine shared with has done it
+            self.cpms.encode(1, self.vehicle_id, 1.7e9)  # loads the ASN.1 compiler
 
     def _find(self, split: int | None, precision: str) -> ConfigProfile:
         c = self._rows.find(split, precision)
