@@ -127,6 +127,8 @@ class Simulation:
         self._heap: list[tuple[float, int, str, Any]] = []
         self._order = itertools.count()
         self.now = EPOCH
+        self._last_cycle = EPOCH + s.duration_s  # no vehicle is done before
+        self._end = self._last_cycle + 10 * s.lat_max_ms / 1e3 + 5.0
         keys = {vid: sim_key(s.seed, vid) for vid in self._ids()}
         self.cloud = CloudProtocol(
             CloudProtocolConfig(
@@ -246,17 +248,22 @@ class Simulation:
         for v in self.vehicles.values():
             v.protocol.start(EPOCH)
             self._after_vehicle(v)
-        last_cycle = EPOCH + self.s.duration_s  # no vehicle is done before
-        end = last_cycle + 10 * self.s.lat_max_ms / 1e3 + 5.0
         while self._heap:
             t, _, kind, what = heapq.heappop(self._heap)
-            if t > end or (t > last_cycle and all(v.protocol.done for v in self.vehicles.values())):
+            if self._over(t):
                 break
             self.now = max(self.now, t)
             self._handle(kind, what)
         for v in self.vehicles.values():
             v.protocol.close(self.now)
             self._drain_vehicle(v, compute=False)
+
+    def _over(self, t: float) -> bool:
+        """Whether the run ends before an event at ``t``: past the end, or past the last cycle
+        with every vehicle done."""
+        return t > self._end or (
+            t > self._last_cycle and all(v.protocol.done for v in self.vehicles.values())
+        )
 
     def _handle(self, kind: str, what: Any) -> None:
         now = self.now
@@ -285,10 +292,7 @@ class Simulation:
                 v.protocol.receive_datagram(d.item, ("link", v.vid), now)
             self._after_vehicle(v)
         elif kind == "cell":  # ``what``: the direction and the link time of its deadline (exact)
-            direction, link_t = what
-            if self._cell_timers[direction] == link_t:
-                self._cell_timers[direction] = None
-            self._pop_cell(direction, link_t)
+            self._cell_event(*what)
         elif kind == "ctimer":
             self._refresh_cloud_timer()
             if self._cloud_timer is not None and self._cloud_timer <= now:
@@ -312,7 +316,31 @@ class Simulation:
         """Link time now, never before the cell's last (float rounding of ``now - EPOCH``)."""
         return max(self.now - EPOCH, self.cells[direction].now)
 
+    def _cell_event(self, direction: str, link_t: float) -> None:
+        """The cell's wake-up at link time ``link_t``, and every next one of this direction that
+        would be the heap's next event (strictly before its head: an event pushed now comes after
+        those of its time already there): handled here, as popped from the heap, in order."""
+        cell = self.cells[direction]
+        timers = self._cell_timers
+        while True:
+            if timers[direction] == link_t:
+                timers[direction] = None
+            self._pop_cell(direction, link_t)
+            t = cell.next_deadline()
+            if t is None or t == timers[direction]:
+                return  # nothing to arm (_arm_cell's test)
+            timers[direction] = t
+            at = EPOCH + t
+            heap = self._heap
+            if (heap and at >= heap[0][0]) or self._over(at):
+                self._at(at, "cell", (direction, t))
+                return
+            self.now = max(self.now, at)
+            link_t = t
+
     def _pop_cell(self, direction: str, link_t: float) -> None:
+        """The cell's deliveries due by ``link_t``, handed to their receivers (the caller arms
+        the cell again)."""
         cell = self.cells[direction]
         due = cell.pop_due(max(link_t, cell.now))
         now = self.now
@@ -328,7 +356,6 @@ class Simulation:
                 v.protocol.receive_datagram(d.item, ("link", d.member), now)
             for v in touched.values():
                 self._after_vehicle(v)
-        self._arm_cell(direction)
 
     def _arm_cell(self, direction: str) -> None:
         t = self.cells[direction].next_deadline()
