@@ -305,22 +305,36 @@ class SharedCell(Generic[T]):
         if now < 0:
             raise ValueError(f"cell time must be >= 0, got {now}")
         self._last_now = now
-        members = self._members
-        while self._serving is not None and self._serving[6] <= now:
-            member, item, size, lost, jitter, start, departure = self._serving
+        serving = self._serving
+        if serving is None or serving[6] > now:
+            return
+        # The serialiser's loop, with _start_next inlined (one datagram after the other).
+        members, ring, flight = self._members, self._ring, self._flight
+        delay = self.config.delay_s
+        send = self.config.schedule.time_to_send_scalar
+        while serving is not None and serving[6] <= now:
+            member, item, size, lost, jitter, start, departure = serving
             m = members[member]
             m.backlog_bytes -= size
+            c = m.counters
             if lost:
-                m.counters.dropped[DropReason.LOSS.value] += 1
-                m.counters.dropped_bytes[DropReason.LOSS.value] += size
+                c.dropped[DropReason.LOSS.value] += 1
+                c.dropped_bytes[DropReason.LOSS.value] += size
             else:
-                delivery = max(departure + self.config.delay_s + jitter, m.last_delivery)
+                delivery = max(departure + delay + jitter, m.last_delivery)
                 m.last_delivery = delivery
-                m.counters.delivered += 1
-                m.counters.delivered_bytes += size
+                c.delivered += 1
+                c.delivered_bytes += size
                 d = CellDelivery(member, item, size, start, departure, delivery)  # type: ignore[arg-type]
-                heapq.heappush(self._flight, (delivery, self._order, d))
+                heapq.heappush(flight, (delivery, self._order, d))
                 self._order += 1
             if m.waiting:
-                self._ring.append(member)
-            self._start_next(departure)
+                ring.append(member)
+            if not ring:  # _start_next at ``departure``: idle
+                self._serving = serving = None
+                self._busy_until = departure
+                break
+            member = ring.popleft()
+            item, size, lost, jitter = members[member].waiting.popleft()
+            end = math.inf if math.isinf(departure) else send(size * BITS_PER_BYTE, departure)
+            self._serving = serving = (member, item, size, lost, jitter, departure, end)
