@@ -23,6 +23,7 @@ same bytes.
 
 from __future__ import annotations
 
+import gc
 import hashlib
 import heapq
 import itertools
@@ -61,6 +62,9 @@ from vehicle.summary import (
     summarize,
     telemetry_line,
 )
+
+#: The collector's first threshold during a run (allocations between two young collections).
+_GC_THRESHOLD = 50_000
 
 #: The virtual clock's start (UNIX seconds, 2027-01-15): the protocols' ``now`` at time 0.
 EPOCH = 1_800_000_000.0
@@ -245,6 +249,18 @@ class Simulation:
         heapq.heappush(self._heap, (t, next(self._order), kind, what))
 
     def run(self) -> None:
+        # The loop allocates many short-lived objects and few cycles: the collector runs less
+        # often, and not over what was built before the run (settings restored after).
+        thresholds = gc.get_threshold()
+        gc.freeze()
+        gc.set_threshold(max(thresholds[0], _GC_THRESHOLD), *thresholds[1:])
+        try:
+            self._run()
+        finally:
+            gc.set_threshold(*thresholds)
+            gc.unfreeze()
+
+    def _run(self) -> None:
         for v in self.vehicles.values():
             v.protocol.start(EPOCH)
             self._after_vehicle(v)
