@@ -44,14 +44,16 @@ class StampedFrame:
     """A sealed frame made as it is sliced: ``head`` (prefix and header), ``body`` (the tensors'
     bytes), then the tag, computed on first use from ``mac`` (a keyed HMAC, copied)."""
 
-    __slots__ = ("_body", "_head", "_mac", "_n", "_tag")
+    __slots__ = ("_body", "_h", "_hb", "_head", "_mac", "_n", "_tag")
 
     def __init__(self, head: bytes, body: bytes, mac: hmac.HMAC) -> None:
         self._head = head
         self._body = body
         self._mac = mac
         self._tag: bytes | None = None
-        self._n = len(head) + len(body) + mac.digest_size
+        self._h = len(head)  # where the body starts
+        self._hb = self._h + len(body)  # where the tag starts
+        self._n = self._hb + mac.digest_size
 
     def __len__(self) -> int:
         return self._n
@@ -76,8 +78,9 @@ class StampedFrame:
         if step != 1:
             raise ValueError("a stamped frame is sliced with step 1")
         head, body = self._head, self._body
-        h = len(head)
-        hb = h + len(body)
+        h, hb = self._h, self._hb
+        if h <= a and b <= hb:  # within the body (most slices)
+            return body[a - h : b - h]
         parts = []
         if a < h:
             parts.append(head[a : min(b, h)])
