@@ -199,12 +199,13 @@ class SharedCell(Generic[T]):
         if m is None:
             raise ValueError(f"member {member} is not in the cell")
         groups = list(groups)
-        if any(size < 0 or n < 0 for size, n in groups):
-            raise ValueError(f"every group needs a size and a count >= 0, got {groups[:8]}")
-        if sum(n for _, n in groups) != len(items):
-            raise ValueError(
-                f"the groups count {sum(n for _, n in groups)} datagrams, the train has {len(items)}"
-            )
+        total = 0
+        for size, n in groups:  # one pass: both checks (a train per call of a busy sender)
+            if size < 0 or n < 0:
+                raise ValueError(f"every group needs a size and a count >= 0, got {groups[:8]}")
+            total += n
+        if total != len(items):
+            raise ValueError(f"the groups count {total} datagrams, the train has {len(items)}")
         self._advance(now)
         c = m.counters
         limit = self.config.queue_limit_bytes
