@@ -115,3 +115,25 @@ def test_releases_follow_the_one_datagram_at_a_time_rule(frame_len, chunk, rate,
     q = make()
     assert release_all(q, frame_len, runs=True)[:2] == (released, times)
     assert q.stats == p.stats
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    n=st.integers(1, 20_000),
+    size=st.integers(100, 2000),
+    signed=st.booleans(),
+    cut=st.tuples(st.integers(0, 200), st.integers(0, 200)),
+)
+def test_a_part_of_a_run_is_the_run_made_afresh(n, size, signed, cut):
+    f = fragmenter(signed, size)
+    frame = bytes((i * 7) % 251 for i in range(n))
+    whole = f.run(frame, 1 << 40)
+    start, stop = sorted(min(c, whole.count) for c in cut)
+    part, fresh = whole.part(start, stop), f.run(frame, 1 << 40, start, stop)
+    assert (part.start, part.stop, len(part)) == (fresh.start, fresh.stop, len(fresh))
+    assert part.size_groups() == fresh.size_groups() and part.nbytes == fresh.nbytes
+    assert list(part) == list(fresh) and [part[j] for j in range(len(part))] == list(fresh)
+    with pytest.raises(ValueError):
+        whole.part(0, whole.count + 1)
+    with pytest.raises(ValueError):
+        whole.part(2, 1)

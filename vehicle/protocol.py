@@ -364,7 +364,7 @@ class VehicleProtocol:
             # One datagram at a time until the chunk is reached (or the message ends).
             k, nbytes = t.take(chunk - burst)
             m = t.message
-            out.append(FragmentRun(m.fragmenter, m.view, m.seq, t.sent, t.sent + k))
+            out.append(m.part(t.sent, t.sent + k))
             t.sent += k
             sent += k
             burst += nbytes

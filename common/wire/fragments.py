@@ -326,6 +326,22 @@ class FragmentRun:
     def __len__(self) -> int:
         return self.stop - self.start
 
+    def part(self, start: int, stop: int) -> FragmentRun:
+        """Datagrams ``start .. stop - 1`` of the same frame (any of its datagrams, not only
+        this run's): ``Fragmenter.run(frame, seq, start, stop)`` without checking the frame again."""
+        if not 0 <= start <= stop <= self.count:
+            raise ValueError(f"run {start}..{stop} outside the frame's {self.count} datagrams")
+        run = FragmentRun.__new__(FragmentRun)
+        run.fragmenter, run.view, run.seq, run.count = (
+            self.fragmenter,
+            self.view,
+            self.seq,
+            self.count,
+        )
+        run.start, run.stop = start, stop
+        run._full, run._last = self._full, self._last
+        return run
+
     @property
     def full_size(self) -> int:
         """Bytes of each datagram but the frame's last."""
