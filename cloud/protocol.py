@@ -560,7 +560,7 @@ class CloudProtocol:
     # -- scheduling and endings ----------------------------------------------------------------
     def _schedule(self, now: float) -> None:
         """Hand frames out for compute while a slot is free."""
-        while len(self._computing) < self.config.compute_slots:
+        while self._queue and len(self._computing) < self.config.compute_slots:
             job, stale = self._queue.pop(now)
             for old in stale:
                 self._stale(old, now)

@@ -40,6 +40,9 @@ class FairQueue:
     def __len__(self) -> int:
         return sum(len(q) for q in self._queues.values())
 
+    def __bool__(self) -> bool:
+        return bool(self._queues)  # a vehicle's queue is dropped when it empties
+
     def waiting(self, vehicle_id: int) -> int:
         q = self._queues.get(vehicle_id)
         return len(q) if q else 0

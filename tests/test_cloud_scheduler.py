@@ -57,3 +57,15 @@ def test_frames_are_stale_from_their_deadline_and_the_next_deadline_is_known():
     nxt, stale = q.pop(0.8)
     assert nxt is None and [(j.vehicle_id, j.seq) for j in stale] == [(1, 0), (2, 0)]
     assert len(q) == 0 and q.next_deadline() is None
+
+
+def test_the_queue_is_true_exactly_while_a_frame_waits():
+    q = FairQueue(depth=2, max_wait_s=1.0)
+    assert not q and len(q) == 0
+    q.push(job(1, 1, 0.0))
+    q.push(job(2, 1, 0.5))
+    assert q and len(q) == 2
+    assert q.pop(0.6)[0] is not None and q and len(q) == 1
+    assert q.expire(1.5) and not q and len(q) == 0  # vehicle 2's frame went stale
+    q.push(job(3, 1, 2.0))
+    assert q.remove(3) and not q
