@@ -199,12 +199,13 @@ class SharedCell(Generic[T]):
         if m is None:
             raise ValueError(f"member {member} is not in the cell")
         groups = list(groups)
-        if any(size < 0 or n < 0 for size, n in groups):
-            raise ValueError(f"every group needs a size and a count >= 0, got {groups[:8]}")
-        if sum(n for _, n in groups) != len(items):
-            raise ValueError(
-                f"the groups count {sum(n for _, n in groups)} datagrams, the train has {len(items)}"
-            )
+        total = 0
+        for size, n in groups:  # one pass: both checks (a train per call of a busy sender)
+            if size < 0 or n < 0:
+                raise ValueError(f"every group needs a size and a count >= 0, got {groups[:8]}")
+            total += n
+        if total != len(items):
+            raise ValueError(f"the groups count {total} datagrams, the train has {len(items)}")
         self._advance(now)
         c = m.counters
         limit = self.config.queue_limit_bytes
@@ -230,7 +231,9 @@ class SharedCell(Generic[T]):
                 self._accept(member, m, items[j], size, now)
                 accepted += 1
                 j += 1
-                self._advance(now)  # a datagram of no duration leaves at once, as push's would
+                serving = self._serving
+                if serving is not None and serving[6] <= now:
+                    self._advance(now)  # a datagram of no duration leaves at once, as push's would
         return TrainAdmission(member, now, j, accepted, queue_drops, oversize_drops)
 
     def next_deadline(self) -> float | None:
@@ -248,9 +251,10 @@ class SharedCell(Generic[T]):
         self._advance(now)
         out: list[CellDelivery[T]] = []
         flight = self._flight
+        members = self._members
         while flight and flight[0][0] <= now:
             d = heapq.heappop(flight)[2]
-            self._members[d.member].popped_bytes += d.size_bytes
+            members[d.member].popped_bytes += d.size_bytes
             out.append(d)
         return out
 
@@ -302,21 +306,36 @@ class SharedCell(Generic[T]):
         if now < 0:
             raise ValueError(f"cell time must be >= 0, got {now}")
         self._last_now = now
-        while self._serving is not None and self._serving[6] <= now:
-            member, item, size, lost, jitter, start, departure = self._serving
-            m = self._members[member]
+        serving = self._serving
+        if serving is None or serving[6] > now:
+            return
+        # The serialiser's loop, with _start_next inlined (one datagram after the other).
+        members, ring, flight = self._members, self._ring, self._flight
+        delay = self.config.delay_s
+        send = self.config.schedule.time_to_send_scalar
+        while serving is not None and serving[6] <= now:
+            member, item, size, lost, jitter, start, departure = serving
+            m = members[member]
             m.backlog_bytes -= size
+            c = m.counters
             if lost:
-                m.counters.dropped[DropReason.LOSS.value] += 1
-                m.counters.dropped_bytes[DropReason.LOSS.value] += size
+                c.dropped[DropReason.LOSS.value] += 1
+                c.dropped_bytes[DropReason.LOSS.value] += size
             else:
-                delivery = max(departure + self.config.delay_s + jitter, m.last_delivery)
+                delivery = max(departure + delay + jitter, m.last_delivery)
                 m.last_delivery = delivery
-                m.counters.delivered += 1
-                m.counters.delivered_bytes += size
+                c.delivered += 1
+                c.delivered_bytes += size
                 d = CellDelivery(member, item, size, start, departure, delivery)  # type: ignore[arg-type]
-                heapq.heappush(self._flight, (delivery, self._order, d))
+                heapq.heappush(flight, (delivery, self._order, d))
                 self._order += 1
             if m.waiting:
-                self._ring.append(member)
-            self._start_next(departure)
+                ring.append(member)
+            if not ring:  # _start_next at ``departure``: idle
+                self._serving = serving = None
+                self._busy_until = departure
+                break
+            member = ring.popleft()
+            item, size, lost, jitter = members[member].waiting.popleft()
+            end = math.inf if math.isinf(departure) else send(size * BITS_PER_BYTE, departure)
+            self._serving = serving = (member, item, size, lost, jitter, departure, end)
