@@ -21,17 +21,21 @@ KEY = bytes(range(32))
 FRAME = bytes((i * 13) % 253 for i in range(300_000))
 
 
-def fragmenter(signed: bool, size: int) -> Fragmenter:
-    return Fragmenter(9, size, KeyPair.from_psk(KEY).up if signed else None)
-
-
-@settings(max_examples=80, deadline=None)
-@given(
+#: A frame's length, the datagram size, signed or not, and two cut points into its datagrams.
+FRAME_CUTS = dict(
     n=st.integers(1, 20_000),
     size=st.integers(100, 2000),
     signed=st.booleans(),
     cut=st.tuples(st.integers(0, 200), st.integers(0, 200)),
 )
+
+
+def fragmenter(signed: bool, size: int) -> Fragmenter:
+    return Fragmenter(9, size, KeyPair.from_psk(KEY).up if signed else None)
+
+
+@settings(max_examples=80, deadline=None)
+@given(**FRAME_CUTS)
 def test_a_run_makes_the_datagrams_iter_fragments_makes(n, size, signed, cut):
     f = fragmenter(signed, size)
     frame = bytes((i * 7) % 251 for i in range(n))
@@ -118,12 +122,7 @@ def test_releases_follow_the_one_datagram_at_a_time_rule(frame_len, chunk, rate,
 
 
 @settings(max_examples=60, deadline=None)
-@given(
-    n=st.integers(1, 20_000),
-    size=st.integers(100, 2000),
-    signed=st.booleans(),
-    cut=st.tuples(st.integers(0, 200), st.integers(0, 200)),
-)
+@given(**FRAME_CUTS)
 def test_a_part_of_a_run_is_the_run_made_afresh(n, size, signed, cut):
     f = fragmenter(signed, size)
     frame = bytes((i * 7) % 251 for i in range(n))
