@@ -133,8 +133,8 @@ class ConfigProfile(_Strict):
 
     @cached_property
     def key(self) -> ConfigKey:
-        """The configuration's identity (made once: the model is frozen); ``str(key)`` is ``split=S,fpQ`` or ``onboard,fpQ``, the
-        name used in reports and policies."""
+        """The configuration's identity (made once: the model is frozen); ``str(key)`` is
+        ``split=S,fpQ`` or ``onboard,fpQ``, the name used in reports and policies."""
         return ConfigKey(self.split, self.precision)
 
     def _stage_sum(self, stage: str) -> tuple[float, float | None]:

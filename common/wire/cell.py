@@ -309,10 +309,8 @@ class SharedCell(Generic[T]):
         serving = self._serving
         if serving is None or serving[6] > now:
             return
-        # The serialiser's loop, with _start_next inlined (one datagram after the other).
         members, ring, flight = self._members, self._ring, self._flight
         delay = self.config.delay_s
-        send = self.config.schedule.time_to_send_scalar
         while serving is not None and serving[6] <= now:
             member, item, size, lost, jitter, start, departure = serving
             m = members[member]
@@ -331,11 +329,5 @@ class SharedCell(Generic[T]):
                 self._order += 1
             if m.waiting:
                 ring.append(member)
-            if not ring:  # _start_next at ``departure``: idle
-                self._serving = serving = None
-                self._busy_until = departure
-                break
-            member = ring.popleft()
-            item, size, lost, jitter = members[member].waiting.popleft()
-            end = math.inf if math.isinf(departure) else send(size * BITS_PER_BYTE, departure)
-            self._serving = serving = (member, item, size, lost, jitter, departure, end)
+            self._start_next(departure)
+            serving = self._serving

@@ -538,13 +538,7 @@ class Reassembler:
         events: list[Event] = []
         f = self._frames.get(key)
         if f is not None:
-            # _expired, inlined (the per-datagram path)
-            if now - f.first > cfg.max_frame_age:
-                why: LossReason | None = LossReason.MAX_AGE
-            elif now - f.last > cfg.frame_timeout:
-                why = LossReason.TIMEOUT
-            else:
-                why = None
+            why = self._expired(f, now)
             if why is not None:
                 events.append(self._lose(key, why))
                 self._drop(DropReason.LATE)

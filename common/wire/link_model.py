@@ -244,17 +244,7 @@ class RateSchedule:
             return start
         starts, rates, cum, ends = self._lists
         per_period = cum[-1]
-        # _cumulative_scalar(start), inlined (the per-datagram path)
-        t, n = start, 0.0
-        period = self.period_s
-        if period is not None:
-            n = math.floor(t / period)
-            t = t - n * period
-            if t >= period:
-                n, t = n + 1, 0.0
-        k = max(bisect.bisect_right(starts, t) - 1, 0)
-        inner = cum[k] + rates[k] * (t - starts[k])
-        target = (inner if period is None else n * per_period + inner) + bits
+        target = self._cumulative_scalar(start) + bits
         if self.period_s is None:
             if target > per_period:
                 return math.inf
