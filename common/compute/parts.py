@@ -204,6 +204,12 @@ class PartsRuntime(Protocol):
     def describe(self) -> dict[str, Any]: ...
 
 
+def _stacked(frames: list[torch.Tensor]) -> torch.Tensor:
+    """The frames' tensors along a new batch dimension; one frame's as a view (a split tensor is
+    up to hundreds of MB, and ``stack`` would copy it)."""
+    return frames[0].unsqueeze(0) if len(frames) == 1 else torch.stack(frames)
+
+
 class PartsModel:
     """``model`` with its vehicle and cloud parts run by ``runtime`` (see the module docstring).
 
@@ -235,7 +241,7 @@ class PartsModel:
         xb, metas, batched = self.model._check_images(inputs)
         names = list(self.model.split_layout(split))
         per_frame = [self.runtime.vehicle(int(split), frame) for frame in xb]
-        named = {n: torch.stack([f[i] for f in per_frame]) for i, n in enumerate(names)}
+        named = {n: _stacked([f[i] for f in per_frame]) for i, n in enumerate(names)}
         return named, metas, batched
 
     def run_local(self, inputs: Any, split: int, precision: str = "fp32") -> SplitFeatures:

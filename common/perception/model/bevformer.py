@@ -24,7 +24,13 @@ from common.perception.detections import Detections
 from common.perception.model.coder import decode
 from common.perception.model.configs import ModelConfig
 from common.perception.model.errors import ModelInputError
-from common.perception.model.features import SplitFeatures, dequantize, policy, quantize
+from common.perception.model.features import (
+    SplitFeatures,
+    all_finite,
+    dequantize,
+    policy,
+    quantize,
+)
 from common.perception.model.fpn import FPN
 from common.perception.model.head import BEVFormerHead
 from common.perception.model.history import BEVHistory, relative_can_bus
@@ -305,7 +311,7 @@ class BEVFormer(nn.Module):
                 if not math.isfinite(scale) or scale <= 0:
                     raise ModelInputError(f"feature {name!r} has a bad scale {scale!r}")
                 real = dequantize(self._to_device(t), scale, torch.float32)
-                if not torch.isfinite(real).all():
+                if not all_finite(real):
                     raise ModelInputError(f"feature {name!r} holds non-finite values")
                 flat[name] = real.reshape(-1, *shape)
             metas = check_meta(meta, batched, b, cfg.num_cams, cfg.image_size)

@@ -97,6 +97,16 @@ def quantize(x: torch.Tensor, p: PrecisionPolicy) -> tuple[torch.Tensor, float]:
     return x.to(p.output), 1.0
 
 
+def all_finite(t: torch.Tensor) -> bool:
+    """Whether every element of ``t`` is finite. The minimum and maximum propagate NaN and show
+    +-inf, so both finite <=> all finite: one reduction and no temporary as large as ``t`` (which
+    ``isfinite(t).all()`` allocates, at about 25x the time on a split tensor)."""
+    if t.numel() == 0:
+        return True
+    lo, hi = torch.aminmax(t)
+    return bool(torch.isfinite(lo) and torch.isfinite(hi))
+
+
 def dequantize(t: torch.Tensor, scale: float, dtype: torch.dtype) -> torch.Tensor:
     if not t.is_floating_point():
         raise ModelInputError(f"split feature has dtype {t.dtype}, expected a float dtype")
