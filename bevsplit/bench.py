@@ -232,6 +232,31 @@ def bench_engines(
         )
 
 
+@app.command("convs")
+def bench_convs(
+    json_out: Path | None = JsonOption,
+    models: str = typer.Option("nano,tiny", help="Comma-separated model names."),
+    algorithms: str = typer.Option(
+        "onnx,torch,winograd,gemm", help="Comma-separated algorithms (see the command's help)."
+    ),
+    repeats: int = typer.Option(5, help="Timed runs per convolution and algorithm (median)."),
+    threads: int = typer.Option(1, help="torch and ONNX Runtime intra-op threads."),
+) -> None:
+    """The backbone's convolutions one at a time on ONNX Runtime, torch (oneDNN), NNPACK's
+    Winograd (3x3 stride 1) and as one GEMM: ms, GFLOP/s, error, and the backbone's total on each
+    convolution's fastest algorithm against ONNX Runtime's (what a faster algorithm could gain)."""
+    with _bench("convs", json_out, repeats=repeats, threads=threads):
+        from bevsplit.benchmarks import convs
+
+        convs.run(
+            json_out=json_out,
+            models=tuple(m for m in models.split(",") if m),
+            algorithms=tuple(a for a in algorithms.split(",") if a),
+            repeats=repeats,
+            threads=threads,
+        )
+
+
 @app.command("cpm")
 def bench_cpm(
     json_out: Path | None = JsonOption,

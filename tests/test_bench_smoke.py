@@ -21,7 +21,8 @@ from bevsplit.cli import app
 
 ROOT = Path(__file__).resolve().parents[1]
 COVERED = (
-    "core", "codec", "decoder", "fragments", "link", "model", "engines", "cpm", "system", "compare",
+    "core", "codec", "decoder", "fragments", "link", "model", "engines", "convs", "cpm", "system",
+    "compare",
 )  # fmt: skip
 runner = CliRunner()
 

@@ -1,0 +1,284 @@
+"""``bevsplit bench convs``: a model's backbone convolutions one at a time, per algorithm.
+
+What float32 convolution costs on this machine, and how much a faster convolution algorithm could
+take off the backbone: the convolutional half of the cloud part that ``bench engines`` measures
+its bound against (``bound_vs_torch``) is these convolutions.
+
+Each distinct convolution of the backbone (``nn.Conv2d`` modules, found by running the model's
+backbone once on its example images; deformable convolutions are counted, not timed: they sample
+off the grid, so no fast-convolution algorithm applies) is timed on the model's camera batch by:
+
+- ``onnx``: ONNX Runtime's CPU kernels (MLAS), in a one-node graph with the session settings of the
+  onnx engine: what the fastest engine runs the backbone with here.
+- ``torch``: ``torch.nn.functional.conv2d`` (oneDNN on the CPU): what eager torch runs.
+- ``winograd``: NNPACK's Winograd convolution as shipped in torch
+  (``torch._nnpack_spatial_convolution``), for 3x3 stride-1 ungrouped undilated convolutions, where
+  it applies; absent from a torch built without NNPACK.
+- ``gemm``: one matrix product with the convolution's multiplications (the im2col shape: output
+  pixels x (input channels x kernel) x output channels), the machine's float32 GEMM rate.
+
+Every rate is in the direct convolution's GFLOP/s (2 x its multiply-adds over the time), so an
+algorithm that does fewer multiplications shows as a rate above the GEMM's. The error is each
+output's largest absolute difference from a float64 convolution, over the largest output value.
+The totals weigh each convolution by how often the backbone runs it: ``best`` is every convolution
+on its fastest algorithm, and ``gain_vs_onnx`` what that would take off ONNX Runtime's.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bevsplit.benchmarks.report import BenchError, emit
+
+ALGORITHMS = ("onnx", "torch", "winograd", "gemm")
+
+
+@dataclass(frozen=True)
+class ConvShape:
+    """One convolution of the backbone as it runs: its module's terms and its input's size."""
+
+    stage: str  # the backbone's child it is in: conv1 (the stem), layer1..layer4
+    cin: int
+    cout: int
+    kernel: int
+    stride: int
+    padding: int
+    dilation: int
+    groups: int
+    batch: int
+    height: int
+    width: int
+
+    def out_size(self) -> tuple[int, int]:
+        span = self.dilation * (self.kernel - 1) + 1
+        return tuple(  # type: ignore[return-value]
+            (n + 2 * self.padding - span) // self.stride + 1 for n in (self.height, self.width)
+        )
+
+    def gflop(self) -> float:
+        ho, wo = self.out_size()
+        macs = self.cout * (self.cin // self.groups) * self.kernel**2 * ho * wo * self.batch
+        return 2.0 * macs / 1e9
+
+    def winograd_applies(self) -> bool:
+        return self.kernel == 3 and self.stride == 1 and self.dilation == 1 and self.groups == 1
+
+
+def _shape(stage: str, mod: Any, x: Any) -> ConvShape:
+    if mod.padding_mode != "zeros" or isinstance(mod.padding, str):
+        raise BenchError(f"convolution {mod} has a padding this bench does not time")
+    terms = (mod.kernel_size[0], mod.stride[0], mod.padding[0], mod.dilation[0], mod.groups)
+    return ConvShape(stage, mod.in_channels, mod.out_channels, *terms, *x.shape[:1], *x.shape[2:])
+
+
+def backbone_convs(model: Any) -> tuple[Counter[ConvShape], int]:
+    """The backbone's convolutions as the model's example images run them (the vehicle part at
+    the last block: the stem and every block; shape -> how many times), and how many deformable
+    convolutions it ran."""
+    import torch
+    from torch import nn
+
+    from common.perception.model.dcn import ModulatedDeformConv2d
+
+    seen: Counter[ConvShape] = Counter()
+    deform = Counter[str]()
+    hooks = []
+    for name, m in model.img_backbone.named_modules():
+        stage = name.split(".")[0]
+        if isinstance(m, ModulatedDeformConv2d):
+            hooks.append(m.register_forward_hook(lambda *_: deform.update(["runs"])))
+        elif isinstance(m, nn.Conv2d) and ".conv_offset" not in name:
+            hooks.append(
+                m.register_forward_hook(
+                    lambda mod, args, _out, stage=stage: seen.update([_shape(stage, mod, args[0])])
+                )
+            )
+    try:
+        with torch.inference_mode():
+            model.run_local(model.example_inputs(seed=0), model.num_blocks)
+    finally:
+        for h in hooks:
+            h.remove()
+    return seen, deform["runs"]
+
+
+def _median_ms(fn, repeats: int) -> float:
+    fn()  # warm-up (allocations, kernel selection)
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(ts))
+
+
+def _onnx_conv(c: ConvShape, w: np.ndarray, b: np.ndarray, threads: int):
+    """A one-Conv ONNX Runtime session, run on numpy input."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    from common.compute.onnx_engine import session
+
+    node = helper.make_node(
+        "Conv", ["x", "w", "b"], ["y"], pads=[c.padding] * 4, strides=[c.stride] * 2,
+        dilations=[c.dilation] * 2, group=c.groups,
+    )  # fmt: skip
+    x_info = helper.make_tensor_value_info(
+        "x", TensorProto.FLOAT, [c.batch, c.cin, c.height, c.width]
+    )
+    y_info = helper.make_tensor_value_info("y", TensorProto.FLOAT, None)
+    graph = helper.make_graph(
+        [node], "conv", [x_info], [y_info],
+        [numpy_helper.from_array(w, "w"), numpy_helper.from_array(b, "b")],
+    )  # fmt: skip
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = min(model.ir_version, 10)
+    path = _scratch_path(c)
+    onnx.save(model, path)
+    try:
+        s = session(path, "cpu", threads)
+    finally:
+        path.unlink(missing_ok=True)
+    return lambda x: s.run(None, {"x": x})[0]
+
+
+def _scratch_path(c: ConvShape) -> Path:
+    import tempfile
+
+    fd, name = tempfile.mkstemp(prefix=f"bevsplit-conv-{c.cin}x{c.cout}-", suffix=".onnx")
+    os.close(fd)
+    return Path(name)
+
+
+def measure(
+    c: ConvShape, *, repeats: int, threads: int, algorithms: tuple[str, ...], seed: int = 0
+):
+    """One convolution on each algorithm that applies: ms, GFLOP/s and relative error."""
+    import torch
+    import torch.nn.functional as F
+
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(c.batch, c.cin, c.height, c.width, generator=g)
+    fan_in = c.cin // c.groups * c.kernel**2
+    w = torch.randn(c.cout, c.cin // c.groups, c.kernel, c.kernel, generator=g) / fan_in**0.5
+    b = torch.randn(c.cout, generator=g)
+    terms = dict(stride=c.stride, padding=c.padding, dilation=c.dilation, groups=c.groups)
+    with torch.inference_mode():
+        ref = F.conv2d(x.double(), w.double(), b.double(), **terms)
+        scale = float(ref.abs().max()) or 1.0
+        runs: dict[str, Any] = {"torch": lambda: F.conv2d(x, w, b, **terms)}
+        if c.winograd_applies() and torch.backends.nnpack.is_available():
+            pad = [c.padding] * 4
+            runs["winograd"] = lambda: torch._nnpack_spatial_convolution(x, w, b, pad, [1, 1])
+        if "onnx" in algorithms:
+            xn = x.numpy()
+            run = _onnx_conv(c, w.numpy(), b.numpy(), threads)
+            runs["onnx"] = lambda: torch.from_numpy(run(xn))
+        ho, wo = c.out_size()
+        a = torch.randn(c.batch * ho * wo, fan_in, generator=g)
+        bm = torch.randn(fan_in, c.cout // c.groups, generator=g)
+        gemm = lambda: a @ bm  # noqa: E731 (the grouped case: one group's product, rated as all)
+        out: dict[str, dict[str, float]] = {}
+        for name in algorithms:
+            if name == "gemm":
+                ms = _median_ms(gemm, repeats) * c.groups
+                out[name] = {"ms": ms, "gflops": c.gflop() / ms * 1e3}
+            elif name in runs:
+                err = float((runs[name]().double() - ref).abs().max()) / scale
+                ms = _median_ms(runs[name], repeats)
+                out[name] = {"ms": ms, "gflops": c.gflop() / ms * 1e3, "rel_err": err}
+    return out
+
+
+def run(
+    *,
+    json_out: Path | None,
+    models: tuple[str, ...],
+    repeats: int,
+    threads: int,
+    algorithms: tuple[str, ...] = ALGORITHMS,
+) -> None:
+    import torch
+
+    from common.perception.model import build_model
+    from common.perception.model.configs import MODEL_NAMES
+
+    bad = [a for a in algorithms if a not in ALGORITHMS]
+    if bad or not algorithms:
+        raise BenchError(f"--algorithms: expected some of {', '.join(ALGORITHMS)}, got {bad}")
+    for m in models:
+        if m not in MODEL_NAMES:
+            raise BenchError(f"--models: unknown model {m!r}; expected some of {MODEL_NAMES}")
+    if "onnx" in algorithms:
+        from common.compute.onnx_engine import onnxruntime_available
+
+        if not onnxruntime_available():
+            raise BenchError(
+                "--algorithms onnx: onnxruntime is not installed (pip install -e '.[onnx]', or "
+                "leave onnx out)"
+            )
+    torch.set_num_threads(threads)
+    load_before = os.getloadavg()
+    rows: list[dict[str, Any]] = []
+    detail: list[dict[str, Any]] = []
+    totals: list[dict[str, Any]] = []
+    for name in models:
+        model = build_model(name).eval()
+        shapes, deform = backbone_convs(model)
+        total = Counter[str]()
+        for c, count in shapes.items():
+            res = measure(c, repeats=repeats, threads=threads, algorithms=algorithms)
+            row: dict[str, Any] = {
+                "model": name, "stage": c.stage, "count": count,
+                "conv": f"{c.cin}->{c.cout} {c.kernel}x{c.kernel}/{c.stride}",
+                "input": f"{c.batch}x{c.height}x{c.width}", "gflop": c.gflop(),
+            }  # fmt: skip
+            row.update({f"{a}_ms": r["ms"] for a, r in res.items()})
+            convs = {a: r["ms"] for a, r in res.items() if a != "gemm"}
+            row["fastest"] = min(convs, key=convs.__getitem__)
+            row["fastest_gflops"] = res[row["fastest"]]["gflops"]
+            if "gemm" in res:
+                row["gemm_gflops"] = res["gemm"]["gflops"]
+            if "winograd" in res:
+                row["winograd_rel_err"] = res["winograd"]["rel_err"]
+            rows.append(row)
+            detail.append({**row, "algorithms": res})
+            for algo, ms in convs.items():
+                if algo != "winograd":
+                    total[algo] += count * ms
+            total["best"] += count * convs[row["fastest"]]
+            if "onnx" in res and c.winograd_applies():
+                total["winograd_applies_onnx"] += count * res["onnx"]["ms"]
+        summary: dict[str, Any] = {"model": name, "convs": sum(shapes.values()),
+                                   "deformable_untimed": deform}  # fmt: skip
+        summary.update({f"{a}_total_ms": total[a] for a in ("onnx", "torch", "best") if a in total})
+        if total.get("onnx"):
+            summary["winograd_share_of_onnx"] = total["winograd_applies_onnx"] / total["onnx"]
+            summary["gain_vs_onnx"] = total["onnx"] / total["best"]
+        totals.append(summary)
+    extra = {
+        "threads": threads,
+        "repeats": repeats,
+        "nnpack": bool(torch.backends.nnpack.is_available()),
+        "loadavg_before": list(load_before),
+        "loadavg_after": list(os.getloadavg()),
+        "totals": totals,
+        "detail": detail,  # each convolution's every algorithm: ms, GFLOP/s, error
+    }
+    emit(
+        "backbone convolutions per algorithm (ms, direct-convolution GFLOP/s)",
+        rows,
+        json_out,
+        extra,
+    )
+    emit("the backbone's convolutions in total (each weighed by its count)", totals, None)
+    print(
+        f"load average before {load_before[0]:.2f}, after {extra['loadavg_after'][0]:.2f} (1 min)"
+    )
