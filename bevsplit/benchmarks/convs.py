@@ -9,7 +9,8 @@ backbone once on its example images; deformable convolutions are counted, not ti
 off the grid, so no fast-convolution algorithm applies) is timed on the model's camera batch by:
 
 - ``onnx``: ONNX Runtime's CPU kernels (MLAS), in a one-node graph with the session settings of the
-  onnx engine: what the fastest engine runs the backbone with here.
+  onnx engine, timed by its profiler (the ``Conv`` kernel alone, without the layout reorders a
+  one-node graph adds): what the fastest engine runs the backbone with here.
 - ``torch``: ``torch.nn.functional.conv2d`` (oneDNN on the CPU): what eager torch runs.
 - ``winograd``: NNPACK's Winograd convolution as shipped in torch
   (``torch._nnpack_spatial_convolution``), for 3x3 stride-1 ungrouped undilated convolutions, where
@@ -26,7 +27,9 @@ on its fastest algorithm, and ``gain_vs_onnx`` what that would take off ONNX Run
 
 from __future__ import annotations
 
+import json
 import os
+import tempfile
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -119,42 +122,46 @@ def _median_ms(fn, repeats: int) -> float:
     return 1e3 * float(np.median(ts))
 
 
-def _onnx_conv(c: ConvShape, w: np.ndarray, b: np.ndarray, threads: int):
-    """A one-Conv ONNX Runtime session, run on numpy input."""
-    import onnx
+def _onnx_kernel_ms(c: ConvShape, w, b, x, *, threads: int, repeats: int):
+    """ONNX Runtime's time for the convolution: the median of its ``Conv`` node's kernel time
+    under the profiler (a one-node graph also reorders its input and output to and from the
+    blocked layout; inside a model's graph those reorders are paid once, not per convolution),
+    and its output (numpy in and out)."""
     from onnx import TensorProto, helper, numpy_helper
 
-    from common.compute.onnx_engine import session
+    from common.compute.onnx_engine import _ort
 
+    ort = _ort()
     node = helper.make_node(
         "Conv", ["x", "w", "b"], ["y"], pads=[c.padding] * 4, strides=[c.stride] * 2,
         dilations=[c.dilation] * 2, group=c.groups,
     )  # fmt: skip
-    x_info = helper.make_tensor_value_info(
-        "x", TensorProto.FLOAT, [c.batch, c.cin, c.height, c.width]
-    )
-    y_info = helper.make_tensor_value_info("y", TensorProto.FLOAT, None)
+    shape = [c.batch, c.cin, c.height, c.width]
     graph = helper.make_graph(
-        [node], "conv", [x_info], [y_info],
+        [node], "conv", [helper.make_tensor_value_info("x", TensorProto.FLOAT, shape)],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)],
         [numpy_helper.from_array(w, "w"), numpy_helper.from_array(b, "b")],
     )  # fmt: skip
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = min(model.ir_version, 10)
-    path = _scratch_path(c)
-    onnx.save(model, path)
-    try:
-        s = session(path, "cpu", threads)
-    finally:
-        path.unlink(missing_ok=True)
-    return lambda x: s.run(None, {"x": x})[0]
-
-
-def _scratch_path(c: ConvShape) -> Path:
-    import tempfile
-
-    fd, name = tempfile.mkstemp(prefix=f"bevsplit-conv-{c.cin}x{c.cout}-", suffix=".onnx")
-    os.close(fd)
-    return Path(name)
+    with tempfile.TemporaryDirectory(prefix="bevsplit-convs-") as tmp:
+        so = ort.SessionOptions()  # the onnx engine's settings (onnx_engine.session), profiled
+        so.intra_op_num_threads, so.inter_op_num_threads = threads, 1
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.enable_profiling, so.profile_file_prefix = True, str(Path(tmp) / "conv")
+        s = ort.InferenceSession(model.SerializeToString(), so, providers=["CPUExecutionProvider"])
+        y = s.run(None, {"x": x})[0]  # warm-up; the output for the error
+        for _ in range(repeats):
+            s.run(None, {"x": x})
+        events = json.loads(Path(s.end_profiling()).read_text())
+    kernel_us = [
+        e["dur"] for e in events if e.get("cat") == "Node"
+        and e.get("name", "").endswith("_kernel_time")
+        and e["args"].get("op_name") in ("Conv", "FusedConv")
+    ]  # fmt: skip
+    if len(kernel_us) < repeats:
+        raise BenchError(f"ONNX Runtime's profile of {c} holds no Conv kernel per run")
+    return float(np.median(kernel_us[-repeats:])) / 1e3, y
 
 
 def measure(
@@ -177,17 +184,19 @@ def measure(
         if c.winograd_applies() and torch.backends.nnpack.is_available():
             pad = [c.padding] * 4
             runs["winograd"] = lambda: torch._nnpack_spatial_convolution(x, w, b, pad, [1, 1])
-        if "onnx" in algorithms:
-            xn = x.numpy()
-            run = _onnx_conv(c, w.numpy(), b.numpy(), threads)
-            runs["onnx"] = lambda: torch.from_numpy(run(xn))
         ho, wo = c.out_size()
         a = torch.randn(c.batch * ho * wo, fan_in, generator=g)
         bm = torch.randn(fan_in, c.cout // c.groups, generator=g)
         gemm = lambda: a @ bm  # noqa: E731 (the grouped case: one group's product, rated as all)
         out: dict[str, dict[str, float]] = {}
         for name in algorithms:
-            if name == "gemm":
+            if name == "onnx":
+                ms, y = _onnx_kernel_ms(
+                    c, w.numpy(), b.numpy(), x.numpy(), threads=threads, repeats=repeats
+                )
+                err = float((torch.from_numpy(y).double() - ref).abs().max()) / scale
+                out[name] = {"ms": ms, "gflops": c.gflop() / ms * 1e3, "rel_err": err}
+            elif name == "gemm":
                 ms = _median_ms(gemm, repeats) * c.groups
                 out[name] = {"ms": ms, "gflops": c.gflop() / ms * 1e3}
             elif name in runs:
