@@ -68,3 +68,18 @@ def test_bench_convs_refuses_an_unknown_algorithm():
     result = runner.invoke(app, ["bench", "convs", "--algorithms", "fft"])
     assert result.exit_code == 2
     assert "--algorithms: expected some of onnx, torch, winograd, gemm" in result.output
+
+
+def test_bench_convs_with_an_algorithm_that_applies_to_some_convolutions_only(tmp_path):
+    out = tmp_path / "convs.json"
+    args = ["bench", "convs", "--models", "test", "--algorithms", "winograd,gemm",
+            "--repeats", "1", "--json", str(out)]  # fmt: skip
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    doc = json.loads(out.read_text())
+    if not doc["nnpack"]:
+        pytest.skip("this torch has no NNPACK")
+    by_kind = {r["conv"].endswith("3x3/1"): r for r in doc["rows"]}
+    assert by_kind[True]["fastest"] == "winograd"
+    assert by_kind[False]["fastest"] is None  # a 1x1: only the GEMM reference, no convolution
+    assert "gain_vs_onnx" not in doc["totals"][0]

@@ -15,11 +15,13 @@ off the grid, so no fast-convolution algorithm applies) is timed on the model's 
 - ``winograd``: NNPACK's Winograd convolution as shipped in torch
   (``torch._nnpack_spatial_convolution``), for 3x3 stride-1 ungrouped undilated convolutions, where
   it applies; absent from a torch built without NNPACK.
-- ``gemm``: one matrix product with the convolution's multiplications (the im2col shape: output
-  pixels x (input channels x kernel) x output channels), the machine's float32 GEMM rate.
+- ``gemm``: the convolution's multiplications as one matrix product in torch (the im2col shape:
+  output pixels x (input channels x kernel) x output channels): a reference rate for that shape,
+  not a convolution (its time counts in no total).
 
 Every rate is in the direct convolution's GFLOP/s (2 x its multiply-adds over the time), so an
-algorithm that does fewer multiplications shows as a rate above the GEMM's. The error is each
+algorithm that does fewer multiplications can show a rate above what the core's arithmetic
+reaches. The error is each
 output's largest absolute difference from a float64 convolution, over the largest output value.
 The totals weigh each convolution by how often the backbone runs it: ``best`` is every convolution
 on its fastest algorithm, and ``gain_vs_onnx`` what that would take off ONNX Runtime's.
@@ -251,8 +253,11 @@ def run(
             }  # fmt: skip
             row.update({f"{a}_ms": r["ms"] for a, r in res.items()})
             convs = {a: r["ms"] for a, r in res.items() if a != "gemm"}
-            row["fastest"] = min(convs, key=convs.__getitem__)
-            row["fastest_gflops"] = res[row["fastest"]]["gflops"]
+            fastest = min(convs, key=convs.__getitem__) if convs else None
+            row["fastest"] = fastest  # None: no asked-for algorithm computes this convolution
+            if fastest is not None:
+                row["fastest_gflops"] = res[fastest]["gflops"]
+                total["best"] += count * convs[fastest]
             if "gemm" in res:
                 row["gemm_gflops"] = res["gemm"]["gflops"]
             if "winograd" in res:
@@ -262,13 +267,12 @@ def run(
             for algo, ms in convs.items():
                 if algo != "winograd":
                     total[algo] += count * ms
-            total["best"] += count * convs[row["fastest"]]
             if "onnx" in res and c.winograd_applies():
                 total["winograd_applies_onnx"] += count * res["onnx"]["ms"]
         summary: dict[str, Any] = {"model": name, "convs": sum(shapes.values()),
                                    "deformable_untimed": deform}  # fmt: skip
         summary.update({f"{a}_total_ms": total[a] for a in ("onnx", "torch", "best") if a in total})
-        if total.get("onnx"):
+        if total.get("onnx") and total["best"] > 0:
             summary["winograd_share_of_onnx"] = total["winograd_applies_onnx"] / total["onnx"]
             summary["gain_vs_onnx"] = total["onnx"] / total["best"]
         totals.append(summary)
