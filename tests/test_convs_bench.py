@@ -83,3 +83,9 @@ def test_bench_convs_with_an_algorithm_that_applies_to_some_convolutions_only(tm
     assert by_kind[True]["fastest"] == "winograd"
     assert by_kind[False]["fastest"] is None  # a 1x1: only the GEMM reference, no convolution
     assert "gain_vs_onnx" not in doc["totals"][0]
+
+
+def test_bench_convs_refuses_an_unknown_model():
+    result = runner.invoke(app, ["bench", "convs", "--models", "nano,huge"])
+    assert result.exit_code == 2
+    assert "--models: unknown model 'huge'" in result.output

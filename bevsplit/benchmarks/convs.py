@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from bevsplit.benchmarks.report import BenchError, emit
+from bevsplit.benchmarks.report import BenchError, check_models, emit
 
 ALGORITHMS = ("onnx", "torch", "winograd", "gemm")
 
@@ -219,14 +219,11 @@ def run(
     import torch
 
     from common.perception.model import build_model
-    from common.perception.model.configs import MODEL_NAMES
 
     bad = [a for a in algorithms if a not in ALGORITHMS]
     if bad or not algorithms:
         raise BenchError(f"--algorithms: expected some of {', '.join(ALGORITHMS)}, got {bad}")
-    for m in models:
-        if m not in MODEL_NAMES:
-            raise BenchError(f"--models: unknown model {m!r}; expected some of {MODEL_NAMES}")
+    check_models(models)
     if "onnx" in algorithms:
         from common.compute.onnx_engine import onnxruntime_available
 

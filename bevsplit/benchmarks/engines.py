@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from bevsplit.benchmarks.report import BenchError, emit
+from bevsplit.benchmarks.report import BenchError, check_models, emit
 
 ENGINE_NAMES = ("torch", "torch-compiled", "onnx")
 
@@ -245,11 +245,7 @@ def run(
             raise BenchError(
                 "--engines onnx: onnxruntime is not installed (pip install -e '.[onnx]')"
             )
-    from common.perception.model.configs import MODEL_NAMES
-
-    for m in models:
-        if m not in MODEL_NAMES:
-            raise BenchError(f"--models: unknown model {m!r}; expected some of {MODEL_NAMES}")
+    check_models(models)
     load_before = os.getloadavg()
     rows: list[dict[str, Any]] = []
     for m in models:

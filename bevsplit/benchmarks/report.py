@@ -52,6 +52,15 @@ def check_json_path(path: Path | None) -> None:
             return
 
 
+def check_models(models: Sequence[str]) -> None:
+    """``--models``: every name a model configuration's."""
+    from common.perception.model.configs import MODEL_NAMES
+
+    for m in models:
+        if m not in MODEL_NAMES:
+            raise BenchError(f"--models: unknown model {m!r}; expected some of {MODEL_NAMES}")
+
+
 def write_json(path: Path, payload: dict[str, Any]) -> None:
     """Write a benchmark's results; any failure is a :class:`BenchError` naming the path."""
     check_json_path(path)
