@@ -38,3 +38,19 @@ def test_all_finite_on_a_shaped_tensor_with_one_nan():
     assert not all_finite(t)
     t[5, 3, 4, 6] = float("-inf")
     assert not all_finite(t)
+
+
+def test_all_finite_finds_one_bad_value_anywhere_in_a_split_sized_tensor():
+    # Large enough for every vectorised and threaded reduction path, and its tails.
+    g = torch.Generator().manual_seed(0)
+    t = torch.randn(6, 64, 32, 57, generator=g)
+    positions = [0, 1, t.numel() - 1, t.numel() // 2 + 7]
+    positions += torch.randint(0, t.numel(), (6,), generator=g).tolist()
+    flat = t.view(-1)
+    for pos in positions:
+        for bad in (float("nan"), float("inf"), float("-inf")):
+            old = float(flat[pos])
+            flat[pos] = bad
+            assert not all_finite(t), (pos, bad)
+            flat[pos] = old
+    assert all_finite(t)
