@@ -239,12 +239,14 @@ def bench_convs(
     algorithms: str = typer.Option(
         "onnx,torch,winograd,gemm", help="Comma-separated algorithms (see the command's help)."
     ),
+    splits: str = typer.Option("3,8", help="Comma-separated splits k: per-part totals."),
     repeats: int = typer.Option(5, help="Timed runs per convolution and algorithm (median)."),
     threads: int = typer.Option(1, help="torch and ONNX Runtime intra-op threads."),
 ) -> None:
     """The backbone's convolutions one at a time on ONNX Runtime, torch (oneDNN), NNPACK's
-    Winograd (3x3 stride 1) and as one GEMM: ms, GFLOP/s, error, and the backbone's total on each
-    convolution's fastest algorithm against ONNX Runtime's (what a faster algorithm could gain)."""
+    Winograd (3x3 stride 1) and as one GEMM: ms, GFLOP/s, error, and the backbone's total (and
+    each split's vehicle and cloud part) on each convolution's fastest algorithm against ONNX
+    Runtime's (what a faster algorithm could gain)."""
     with _bench("convs", json_out, repeats=repeats, threads=threads):
         from bevsplit.benchmarks import convs
 
@@ -252,6 +254,7 @@ def bench_convs(
             json_out=json_out,
             models=tuple(m for m in models.split(",") if m),
             algorithms=tuple(a for a in algorithms.split(",") if a),
+            splits=_ints(splits, "--splits"),
             repeats=repeats,
             threads=threads,
         )

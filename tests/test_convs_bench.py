@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections import Counter
 
 import pytest
 import torch
@@ -29,14 +30,18 @@ def test_conv_shape_sizes_match_a_real_convolution():
 
 def test_backbone_convs_counts_every_convolution_the_backbone_runs():
     model = build_model("test")
-    shapes, deform = backbone_convs(model)
+    runs, deform = backbone_convs(model)
     plain = [m for n, m in model.img_backbone.named_modules()
-             if isinstance(m, torch.nn.Conv2d) and ".conv_offset" not in n]  # fmt: skip
-    assert sum(shapes.values()) == len(plain)  # each runs once a frame
+             if isinstance(m, torch.nn.Conv2d) and not n.endswith("conv_offset")]  # fmt: skip
+    assert len(runs) == len(plain)  # each runs once a frame
     assert deform == sum(model.config.stage_blocks[i] for i in range(4)
                          if model.config.stage_with_dcn[i])  # fmt: skip
-    assert {c.batch for c in shapes} == {model.config.num_cams}
-    assert {c.stage for c in shapes} == {"conv1", "layer1", "layer2", "layer3", "layer4"}
+    assert {c.batch for _, c in runs} == {model.config.num_cams}
+    assert {c.stage for _, c in runs} == {"conv1", "layer1", "layer2", "layer3", "layer4"}
+    # unit 0 is the stem (one convolution), then every block has its convolutions
+    units = Counter(u for u, _ in runs)
+    assert units[0] == 1 and set(units) == set(range(model.num_blocks + 1))
+    assert [c.stage for u, c in runs if u == 0] == ["conv1"]
 
 
 def test_bench_convs_smoke(tmp_path):
@@ -60,6 +65,16 @@ def test_bench_convs_smoke(tmp_path):
                 assert a["rel_err"] <= 1e-4, (name, r["conv"], a["rel_err"])
         assert r["fastest"] in algos and r["fastest"] != "gemm"
     assert 0 < total["best_total_ms"] <= total["onnx_total_ms"]
+    # per split: the vehicle's and the cloud's convolutions are the backbone's, split in two
+    parts = {(p["split"], p["part"]): p for p in doc["splits"]}
+    assert set(parts) == {(k, part) for k in (3, 8) for part in ("vehicle", "cloud")}
+    for k in (3, 8):
+        v, c = parts[(k, "vehicle")], parts[(k, "cloud")]
+        assert v["convs"] + c["convs"] == total["convs"]
+        assert v["onnx_ms"] + c["onnx_ms"] == pytest.approx(total["onnx_total_ms"])
+        assert v["best_ms"] + c["best_ms"] == pytest.approx(total["best_total_ms"])
+        assert v["gain_vs_onnx"] >= 1.0 and c["gain_vs_onnx"] >= 1.0
+    assert parts[(3, "vehicle")]["convs"] < parts[(8, "vehicle")]["convs"]
     assert total["gain_vs_onnx"] >= 1.0
     assert 0 <= total["winograd_share_of_onnx"] < 1
 
@@ -89,3 +104,9 @@ def test_bench_convs_refuses_an_unknown_model():
     result = runner.invoke(app, ["bench", "convs", "--models", "nano,huge"])
     assert result.exit_code == 2
     assert "--models: unknown model 'huge'" in result.output
+
+
+def test_bench_convs_refuses_a_split_with_no_cloud_convolutions():
+    result = runner.invoke(app, ["bench", "convs", "--models", "test", "--splits", "3,16"])
+    assert result.exit_code == 2
+    assert "--splits: [16] outside 1..15 for test" in result.output

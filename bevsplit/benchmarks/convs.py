@@ -24,7 +24,9 @@ algorithm that does fewer multiplications can show a rate above what the core's 
 reaches. The error is each
 output's largest absolute difference from a float64 convolution, over the largest output value.
 The totals weigh each convolution by how often the backbone runs it: ``best`` is every convolution
-on its fastest algorithm, and ``gain_vs_onnx`` what that would take off ONNX Runtime's.
+on its fastest algorithm, and ``gain_vs_onnx`` what that would take off ONNX Runtime's, for the
+whole backbone and per split for the vehicle part (the stem and blocks 1..k) and the cloud part's
+backbone (blocks k+1..n).
 """
 
 from __future__ import annotations
@@ -83,35 +85,59 @@ def _shape(stage: str, mod: Any, x: Any) -> ConvShape:
     return ConvShape(stage, mod.in_channels, mod.out_channels, *terms, *x.shape[:1], *x.shape[2:])
 
 
-def backbone_convs(model: Any) -> tuple[Counter[ConvShape], int]:
-    """The backbone's convolutions as the model's example images run them (the vehicle part at
-    the last block: the stem and every block; shape -> how many times), and how many deformable
+def backbone_convs(model: Any) -> tuple[list[tuple[int, ConvShape]], int]:
+    """Every convolution the backbone runs on the model's example images (the vehicle part at the
+    last block: the stem and every block), as (unit, shape) in the order run (unit 0 is the stem,
+    unit i block i: a split k leaves units 0..k on the vehicle), and how many deformable
     convolutions it ran."""
     import torch
     from torch import nn
 
     from common.perception.model.dcn import ModulatedDeformConv2d
 
-    seen: Counter[ConvShape] = Counter()
+    runs: list[tuple[int, ConvShape]] = []
     deform = Counter[str]()
-    hooks = []
+    current = [0]  # the unit running now (set as each starts)
+    hooks = [
+        unit.register_forward_pre_hook(lambda *_, i=i: current.__setitem__(0, i))
+        for i, unit in enumerate(model.img_backbone.units())
+    ]
     for name, m in model.img_backbone.named_modules():
-        stage = name.split(".")[0]
         if isinstance(m, ModulatedDeformConv2d):
             hooks.append(m.register_forward_hook(lambda *_: deform.update(["runs"])))
-        elif isinstance(m, nn.Conv2d) and ".conv_offset" not in name:
-            hooks.append(
-                m.register_forward_hook(
-                    lambda mod, args, _out, stage=stage: seen.update([_shape(stage, mod, args[0])])
-                )
-            )
+        elif isinstance(m, nn.Conv2d) and not name.endswith("conv_offset"):
+
+            def hook(mod, args, _out, stage=name.split(".")[0]):
+                runs.append((current[0], _shape(stage, mod, args[0])))
+
+            hooks.append(m.register_forward_hook(hook))
     try:
         with torch.inference_mode():
             model.run_local(model.example_inputs(seed=0), model.num_blocks)
     finally:
         for h in hooks:
             h.remove()
-    return seen, deform["runs"]
+    return runs, deform["runs"]
+
+
+def split_totals(
+    name: str, runs: list[tuple[int, ConvShape]], ms: dict[ConvShape, dict[str, float]],
+    splits: tuple[int, ...],
+) -> list[dict[str, Any]]:  # fmt: skip
+    """Per split k and part (vehicle: units 0..k, cloud: the rest), ONNX Runtime's convolution
+    time and the time with each convolution on its fastest algorithm."""
+    rows = []
+    for k in splits:
+        for part, keep in (("vehicle", lambda u, k=k: u <= k), ("cloud", lambda u, k=k: u > k)):
+            mine = [c for u, c in runs if keep(u)]
+            if not mine or not all("onnx" in ms[c] for c in mine):
+                continue
+            onnx_ms = sum(ms[c]["onnx"] for c in mine)
+            best_ms = sum(min(ms[c].values()) for c in mine)
+            rows.append({"model": name, "split": k, "part": part, "convs": len(mine),
+                         "onnx_ms": onnx_ms, "best_ms": best_ms,
+                         "gain_vs_onnx": onnx_ms / best_ms})  # fmt: skip
+    return rows
 
 
 def _median_ms(fn, repeats: int) -> float:
@@ -215,6 +241,7 @@ def run(
     repeats: int,
     threads: int,
     algorithms: tuple[str, ...] = ALGORITHMS,
+    splits: tuple[int, ...] = (3, 8),
 ) -> None:
     import torch
 
@@ -237,10 +264,16 @@ def run(
     rows: list[dict[str, Any]] = []
     detail: list[dict[str, Any]] = []
     totals: list[dict[str, Any]] = []
+    parts: list[dict[str, Any]] = []
     for name in models:
         model = build_model(name).eval()
-        shapes, deform = backbone_convs(model)
+        bad_k = [k for k in splits if not 1 <= k < model.num_blocks]
+        if bad_k:
+            raise BenchError(f"--splits: {bad_k} outside 1..{model.num_blocks - 1} for {name}")
+        runs, deform = backbone_convs(model)
+        shapes = Counter(c for _, c in runs)
         total = Counter[str]()
+        conv_ms: dict[ConvShape, dict[str, float]] = {}
         for c, count in shapes.items():
             res = measure(c, repeats=repeats, threads=threads, algorithms=algorithms)
             row: dict[str, Any] = {
@@ -249,7 +282,7 @@ def run(
                 "input": f"{c.batch}x{c.height}x{c.width}", "gflop": c.gflop(),
             }  # fmt: skip
             row.update({f"{a}_ms": r["ms"] for a, r in res.items()})
-            convs = {a: r["ms"] for a, r in res.items() if a != "gemm"}
+            convs = conv_ms[c] = {a: r["ms"] for a, r in res.items() if a != "gemm"}
             fastest = min(convs, key=convs.__getitem__) if convs else None
             row["fastest"] = fastest  # None: no asked-for algorithm computes this convolution
             if fastest is not None:
@@ -273,6 +306,7 @@ def run(
             summary["winograd_share_of_onnx"] = total["winograd_applies_onnx"] / total["onnx"]
             summary["gain_vs_onnx"] = total["onnx"] / total["best"]
         totals.append(summary)
+        parts += split_totals(name, runs, conv_ms, splits)
     extra = {
         "threads": threads,
         "repeats": repeats,
@@ -280,6 +314,7 @@ def run(
         "loadavg_before": list(load_before),
         "loadavg_after": list(os.getloadavg()),
         "totals": totals,
+        "splits": parts,
         "detail": detail,  # each convolution's every algorithm: ms, GFLOP/s, error
     }
     emit(
@@ -289,6 +324,8 @@ def run(
         extra,
     )
     emit("the backbone's convolutions in total (each weighed by its count)", totals, None)
+    if parts:
+        emit("per split and part: ONNX Runtime's convolutions against the fastest", parts, None)
     print(
         f"load average before {load_before[0]:.2f}, after {extra['loadavg_after'][0]:.2f} (1 min)"
     )
