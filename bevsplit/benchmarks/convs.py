@@ -120,6 +120,15 @@ def backbone_convs(model: Any) -> tuple[list[tuple[int, ConvShape]], int]:
     return runs, deform["runs"]
 
 
+def _sums(convs: list[ConvShape], ms: dict[ConvShape, dict[str, float]]) -> dict[str, float]:
+    """The time of ``convs`` (one entry per run) on each algorithm that computes every one of
+    them, and ``best``: each on its fastest algorithm (those that some algorithm computes)."""
+    common = set.intersection(*(set(ms[c]) for c in convs)) if convs else set()
+    out = {a: sum(ms[c][a] for c in convs) for a in sorted(common)}
+    out["best"] = sum(min(ms[c].values()) for c in convs if ms[c])
+    return out
+
+
 def split_totals(
     name: str, runs: list[tuple[int, ConvShape]], ms: dict[ConvShape, dict[str, float]],
     splits: tuple[int, ...],
@@ -130,13 +139,12 @@ def split_totals(
     for k in splits:
         for part, keep in (("vehicle", lambda u, k=k: u <= k), ("cloud", lambda u, k=k: u > k)):
             mine = [c for u, c in runs if keep(u)]
-            if not mine or not all("onnx" in ms[c] for c in mine):
+            sums = _sums(mine, ms)
+            if not mine or "onnx" not in sums:
                 continue
-            onnx_ms = sum(ms[c]["onnx"] for c in mine)
-            best_ms = sum(min(ms[c].values()) for c in mine)
             rows.append({"model": name, "split": k, "part": part, "convs": len(mine),
-                         "onnx_ms": onnx_ms, "best_ms": best_ms,
-                         "gain_vs_onnx": onnx_ms / best_ms})  # fmt: skip
+                         "onnx_ms": sums["onnx"], "best_ms": sums["best"],
+                         "gain_vs_onnx": sums["onnx"] / sums["best"]})  # fmt: skip
     return rows
 
 
@@ -272,7 +280,6 @@ def run(
             raise BenchError(f"--splits: {bad_k} outside 1..{model.num_blocks - 1} for {name}")
         runs, deform = backbone_convs(model)
         shapes = Counter(c for _, c in runs)
-        total = Counter[str]()
         conv_ms: dict[ConvShape, dict[str, float]] = {}
         for c, count in shapes.items():
             res = measure(c, repeats=repeats, threads=threads, algorithms=algorithms)
@@ -287,23 +294,20 @@ def run(
             row["fastest"] = fastest  # None: no asked-for algorithm computes this convolution
             if fastest is not None:
                 row["fastest_gflops"] = res[fastest]["gflops"]
-                total["best"] += count * convs[fastest]
             if "gemm" in res:
                 row["gemm_gflops"] = res["gemm"]["gflops"]
             if "winograd" in res:
                 row["winograd_rel_err"] = res["winograd"]["rel_err"]
             rows.append(row)
             detail.append({**row, "algorithms": res})
-            for algo, ms in convs.items():
-                if algo != "winograd":
-                    total[algo] += count * ms
-            if "onnx" in res and c.winograd_applies():
-                total["winograd_applies_onnx"] += count * res["onnx"]["ms"]
-        summary: dict[str, Any] = {"model": name, "convs": sum(shapes.values()),
+        every = [c for _, c in runs]
+        total = _sums(every, conv_ms)
+        summary: dict[str, Any] = {"model": name, "convs": len(every),
                                    "deformable_untimed": deform}  # fmt: skip
         summary.update({f"{a}_total_ms": total[a] for a in ("onnx", "torch", "best") if a in total})
         if total.get("onnx") and total["best"] > 0:
-            summary["winograd_share_of_onnx"] = total["winograd_applies_onnx"] / total["onnx"]
+            fast = _sums([c for c in every if c.winograd_applies()], conv_ms).get("onnx", 0.0)
+            summary["winograd_share_of_onnx"] = fast / total["onnx"]
             summary["gain_vs_onnx"] = total["onnx"] / total["best"]
         totals.append(summary)
         parts += split_totals(name, runs, conv_ms, splits)
