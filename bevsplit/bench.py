@@ -310,6 +310,24 @@ def bench_system(
         )
 
 
+@app.command("sim")
+def bench_sim(
+    json_out: Path | None = JsonOption,
+    vehicles: int = typer.Option(100, help="Vehicles in the shared cell."),
+    workers: int = typer.Option(1, help="The cloud's compute slots."),
+    duration: float = typer.Option(60.0, help="Simulated seconds."),
+    seed: int = typer.Option(0, help="The simulation's seed."),
+) -> None:
+    """A fleet point's time by the cores' entry points (datagram, frame, timer paths) and the
+    speed the per-datagram path alone allows, against the 10x target."""
+    with _bench("sim", json_out):
+        from bevsplit.benchmarks import sim
+
+        sim.run(
+            vehicles=vehicles, workers=workers, duration_s=duration, seed=seed, json_out=json_out
+        )
+
+
 @app.command("compare")
 def bench_compare(
     json_out: Path | None = JsonOption,

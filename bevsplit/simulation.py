@@ -624,13 +624,17 @@ def downlink_schedule(s: SimSettings) -> RateSchedule:
     return RateSchedule.from_trace(load_trace(s.down_trace), budget=s.down_budget, loop=True)
 
 
-def run_simulation(s: SimSettings, *, lazy: bool = True) -> dict[str, Any]:
-    """Simulate, write the run folder; returns the top-level summary (with the cloud's).
+def build_simulation(s: SimSettings, *, lazy: bool = True) -> Simulation:
+    """The simulation of ``s``: its profile, its uplink trace (x budget, looping), its downlink.
     ``lazy=False`` makes every datagram and frame tag (:class:`Simulation`): the same files."""
-    profile = load_profile(s.profile)
     trace = load_trace(prepare_trace(s))
     sched = RateSchedule.from_trace(trace, budget=s.budget, loop=True)
-    sim = Simulation(s, profile, sched, downlink_schedule(s), lazy=lazy)
+    return Simulation(s, load_profile(s.profile), sched, downlink_schedule(s), lazy=lazy)
+
+
+def run_simulation(s: SimSettings, *, lazy: bool = True) -> dict[str, Any]:
+    """Simulate, write the run folder; returns the top-level summary (with the cloud's)."""
+    sim = build_simulation(s, lazy=lazy)
     sim.run()
     per_vehicle = sim.finish()
     cloud = sim.cloud_report()

@@ -22,7 +22,7 @@ from bevsplit.cli import app
 ROOT = Path(__file__).resolve().parents[1]
 COVERED = (
     "core", "codec", "decoder", "fragments", "link", "model", "engines", "convs", "cpm", "system",
-    "compare",
+    "compare", "sim",
 )  # fmt: skip
 runner = CliRunner()
 
