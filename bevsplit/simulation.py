@@ -627,9 +627,10 @@ def downlink_schedule(s: SimSettings) -> RateSchedule:
 def build_simulation(s: SimSettings, *, lazy: bool = True) -> Simulation:
     """The simulation of ``s``: its profile, its uplink trace (x budget, looping), its downlink.
     ``lazy=False`` makes every datagram and frame tag (:class:`Simulation`): the same files."""
+    profile = load_profile(s.profile)  # a bad profile fails before the trace is made
     trace = load_trace(prepare_trace(s))
     sched = RateSchedule.from_trace(trace, budget=s.budget, loop=True)
-    return Simulation(s, load_profile(s.profile), sched, downlink_schedule(s), lazy=lazy)
+    return Simulation(s, profile, sched, downlink_schedule(s), lazy=lazy)
 
 
 def run_simulation(s: SimSettings, *, lazy: bool = True) -> dict[str, Any]:
