@@ -213,7 +213,7 @@ def test_bench_cpm_json_under_a_file_fails_before_measuring(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "command", ["core", "codec", "decoder", "fragments", "link", "model", "system"]
+    "command", ["core", "codec", "decoder", "fragments", "link", "model", "system", "sim"]
 )
 def test_every_bench_checks_its_json_path_first(tmp_path, command):
     line = one_error_line(runner.invoke(app, ["bench", command, "--json", str(tmp_path)]))
