@@ -41,8 +41,10 @@ if [ "$DRY" = 1 ]; then
   DEVICE=${BEVSPLIT_GPU_CHECK_DEVICE:-cpu}
   # model:splits:precisions:frames:warmup:seconds
   RUNS=("test:1-2:fp32,fp16:1:0:120")
-  # model:providers:seconds (bench engines: torch on DEVICE beside ONNX Runtime per provider)
-  ENGINE_RUNS=("test:cpu:60")
+  # model:providers:seconds (bench engines: torch on DEVICE beside ONNX Runtime per provider).
+  # 240 s: on a machine whose caches are empty the step exports the ONNX graphs, compiles the
+  # torch-compiled parts and builds the attention kernel first (68 s here, 8 s once cached).
+  ENGINE_RUNS=("test:cpu:240")
 else
   DEVICE=${BEVSPLIT_GPU_CHECK_DEVICE:-cuda}
   RUNS=("base:1-5:fp32,fp16:2:1:170" "tiny:1-5:fp32,fp16:1:1:40" "small:1-5:fp32,fp16:1:1:60")

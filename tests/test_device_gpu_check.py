@@ -112,7 +112,7 @@ def test_diagnose_on_the_cpu_states_what_each_precision_computes_in():
 def _script(tmp_path: Path, *args: str, **env: str) -> subprocess.CompletedProcess:
     environ = {**os.environ, "OUT": str(tmp_path), "BEVSPLIT_PYTHON": sys.executable, **env}
     return subprocess.run(
-        ["bash", str(SCRIPT), *args], capture_output=True, text=True, env=environ, timeout=300
+        ["bash", str(SCRIPT), *args], capture_output=True, text=True, env=environ, timeout=480
     )
 
 
