@@ -142,17 +142,25 @@ def check_device(text: str, option: str, engine: str) -> str:
 
 def report(
     run_dir: Path = typer.Argument(
-        ..., help="A vehicle run folder (telemetry.jsonl, summary.json)."
+        ...,
+        help="A vehicle run folder (telemetry.jsonl, summary.json), or a folder of them "
+        "(a simulation's vehicle-<id>/ folders: each is reported).",
     ),
 ) -> None:
     """A run as a latency-breakdown table (report.json) and plots over time (timeline.png)."""
-    from common.reports.run_report import RunReportError, accuracy_text, write_report
+    from common.reports.run_report import (
+        RunReportError,
+        accuracy_text,
+        run_folders,
+        write_report,
+    )
 
     console = make_console()
     try:
-        report = write_report(run_dir, console)
+        for folder in run_folders(run_dir):
+            report = write_report(folder, console)
+            if acc := accuracy_text(report["summary"]):
+                console.print(acc, markup=False, highlight=False)
+            typer.echo(f"wrote {folder}/report.json and {folder}/timeline.png")
     except RunReportError as exc:
         raise _fail(str(exc)) from None
-    if acc := accuracy_text(report["summary"]):
-        console.print(acc, markup=False, highlight=False)
-    typer.echo(f"wrote {run_dir}/report.json and {run_dir}/timeline.png")

@@ -62,6 +62,43 @@ def test_same_seed_same_files_byte_for_byte_and_the_report_opens(tmp_path):
     assert other["latency_ms"] != summary["latency_ms"]
 
 
+def test_the_report_of_several_vehicles_reports_each_vehicle_folder_in_order(tmp_path):
+    out = tmp_path / "fleet"
+    runner = CliRunner()
+    args = ["simulate", "--duration", "2", "--vehicles", "2", "--seed", "3", "--out", str(out)]
+    assert runner.invoke(app, args).exit_code == 0
+    assert not (out / "telemetry.jsonl").exists()
+    for i in (1, 2):
+        (out / f"vehicle-{i}" / "report.json").unlink()
+    res = runner.invoke(app, ["report", str(out)])
+    assert res.exit_code == 0, res.output
+    wrote = [line for line in res.output.splitlines() if line.startswith("wrote ")]
+    assert wrote == [
+        f"wrote {out / f'vehicle-{i}'}/report.json and {out / f'vehicle-{i}'}/timeline.png"
+        for i in (1, 2)
+    ]
+    for i in (1, 2):
+        report = json.loads((out / f"vehicle-{i}" / "report.json").read_text())
+        assert sum(r["frames"] for r in report["breakdown"]) == 20
+
+
+def test_run_folders_orders_vehicles_by_number_and_says_when_there_is_none(tmp_path):
+    from common.reports.run_report import RunReportError, run_folders
+
+    for name in ("vehicle-10", "vehicle-2", "vehicle-1", "notes"):
+        (tmp_path / name).mkdir()
+        if name != "notes":
+            (tmp_path / name / "telemetry.jsonl").write_text("")
+    assert [p.name for p in run_folders(tmp_path)] == ["vehicle-1", "vehicle-2", "vehicle-10"]
+    assert run_folders(tmp_path / "vehicle-2") == [tmp_path / "vehicle-2"]
+    with pytest.raises(RunReportError, match="nor in a vehicle folder under it"):
+        run_folders(tmp_path / "notes")
+    with pytest.raises(RunReportError, match="no such run folder"):
+        run_folders(tmp_path / "missing")
+    res = CliRunner().invoke(app, ["report", str(tmp_path / "notes")])
+    assert res.exit_code == 2 and "no telemetry in this run folder" in res.output
+
+
 def test_the_loop_meets_its_period_and_deadlines_on_a_generous_link(tmp_path):
     trace = write_trace(tmp_path / "fast.csv", [(0, 400.0)])
     s = sim(tmp_path, "run", trace=trace, duration_s=10, period_ms=100, lat_max_ms=100)

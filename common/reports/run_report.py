@@ -1,6 +1,7 @@
 """A live run as a latency-breakdown table (like the paper's Table 4) and plots over time.
 
-Input: a vehicle run folder (``telemetry.jsonl``, one line per frame, and ``summary.json``). For
+Input: a vehicle run folder (``telemetry.jsonl``, one line per frame, and ``summary.json``), or a
+folder of them (:func:`run_folders`: a simulation's ``vehicle-<id>/``). For
 every configuration used it gives the measured mean and spread of each stage (``backbone``;
 ``compress`` = clip + quantize + compress on the vehicle; ``upload`` = the fragment train's duration
 at the cloud; ``network`` = the rest of the round trip: one-way delays, queueing and the reply's
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -36,6 +38,27 @@ STAGES: tuple[tuple[str, tuple[str, ...]], ...] = (
 
 class RunReportError(ValueError):
     """A run folder is missing or malformed (names the file and line)."""
+
+
+def run_folders(path: Path) -> list[Path]:
+    """The vehicle run folders at ``path``: itself when it holds ``telemetry.jsonl``, else its
+    subfolders that do (a simulation of several vehicles writes one per vehicle, ``vehicle-<id>/``),
+    in the order of the numbers in their names."""
+    path = Path(path)
+    if (path / "telemetry.jsonl").is_file():
+        return [path]
+    if not path.is_dir():
+        raise RunReportError(f"{path}: no such run folder")
+    found = [d for d in path.iterdir() if (d / "telemetry.jsonl").is_file()]
+    if not found:
+        raise RunReportError(
+            f"{path}: no telemetry in this run folder, nor in a vehicle folder under it"
+        )
+    return sorted(found, key=_natural_key)
+
+
+def _natural_key(folder: Path) -> list[Any]:
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", folder.name)]
 
 
 def load_telemetry(run_dir: Path) -> list[dict[str, Any]]:
