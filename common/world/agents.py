@@ -161,8 +161,8 @@ def draw_size(spec: ClassSpec, rng: np.random.Generator) -> tuple[float, float, 
     f = np.exp(z * spec.size_spread)
     # one shared factor for w and l keeps the proportions of a vehicle plausible
     f[0] = np.sqrt(f[0] * f[1]) if spec.name not in ("barrier",) else f[0]
-    w, l, h = (np.asarray(spec.mean_wlh) * f).tolist()
-    return (round(w, 3), round(l, 3), round(h, 3))
+    w, ln, h = (np.asarray(spec.mean_wlh) * f).tolist()
+    return (round(w, 3), round(ln, 3), round(h, 3))
 
 
 def attribute(name: str, speed: float, *, parked: bool = False, rider: bool = True) -> str:

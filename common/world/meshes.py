@@ -49,9 +49,9 @@ class Mesh:
 
     def box(self, centre, size, colour: Colour, yaw: float = 0.0, uv_scale=None) -> None:
         """An axis box (length x, width y, height z) centred at ``centre``, turned by ``yaw``."""
-        l, w, h = (s / 2 for s in size)
+        ln, w, h = (s / 2 for s in size)
         c = np.array([[1, 1, -1], [-1, 1, -1], [-1, -1, -1], [1, -1, -1]], np.float64)
-        lo = c * [l, w, h]
+        lo = c * [ln, w, h]
         hi = lo * [1, 1, -1]
         r = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
         lo = lo @ r.T + centre

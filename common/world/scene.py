@@ -155,10 +155,10 @@ def _lighting(rng: np.random.Generator) -> Lighting:
     )
 
 
-def _corners(xy: np.ndarray, yaw: np.ndarray, w: float, l: float) -> np.ndarray:
+def _corners(xy: np.ndarray, yaw: np.ndarray, w: float, ln: float) -> np.ndarray:
     """(T, 4, 2) footprint corners of a box track."""
     c, s = np.cos(yaw), np.sin(yaw)
-    fwd = np.stack([c, s], -1) * (l / 2)
+    fwd = np.stack([c, s], -1) * (ln / 2)
     left = np.stack([-s, c], -1) * (w / 2)
     return np.stack([xy + fwd + left, xy - fwd + left, xy - fwd - left, xy + fwd - left], 1)
 
@@ -341,9 +341,9 @@ class _SceneMaker:
         radii = [0.5 * np.hypot(EGO_SIZE[0] + 1.0, EGO_SIZE[1] + 2.0)]
         out = []
         for tr in tracks:
-            w, l = tr.size[0] + 0.3, tr.size[1] + 0.3
-            corners = _corners(tr.xy, tr.yaw, w, l)
-            r = 0.5 * np.hypot(w, l)
+            w, ln = tr.size[0] + 0.3, tr.size[1] + 0.3
+            corners = _corners(tr.xy, tr.yaw, w, ln)
+            r = 0.5 * np.hypot(w, ln)
             clash = False
             for c, ce, rr in zip(kept, centres, radii, strict=True):
                 near = np.linalg.norm(tr.xy - ce, axis=-1) < r + rr

@@ -22,7 +22,7 @@ SKIN = (0.85, 0.66, 0.5)
 WHITE = (0.93, 0.93, 0.93)
 
 
-def _wheels(m: Mesh, l: float, w: float, r: float, xs, width: float = 0.25) -> None:
+def _wheels(m: Mesh, ln: float, w: float, r: float, xs, width: float = 0.25) -> None:
     for x in xs:
         for side in (-1, 1):
             y0 = side * (w / 2 - width) if side > 0 else -w / 2
@@ -31,80 +31,82 @@ def _wheels(m: Mesh, l: float, w: float, r: float, xs, width: float = 0.25) -> N
             )
 
 
-def car(w, l, h, colour) -> Mesh:
+def car(w, ln, h, colour) -> Mesh:
     m = Mesh()
     c = rgb(colour)
     r = min(0.34, 0.2 * h)
     body_h = 0.55 * h
-    m.box((0, 0, r * 0.6 + (body_h - r * 0.6) / 2), (l, w - 0.02, body_h - r * 0.6), c)
-    m.box((-0.05 * l, 0, body_h + (h - body_h) / 2), (0.52 * l, 0.86 * w, h - body_h), GLASS)
-    m.box((-0.05 * l, 0, h - 0.03), (0.5 * l, 0.84 * w, 0.06), c)  # roof
-    _wheels(m, l, w, r, (0.32 * l, -0.32 * l))
+    m.box((0, 0, r * 0.6 + (body_h - r * 0.6) / 2), (ln, w - 0.02, body_h - r * 0.6), c)
+    m.box((-0.05 * ln, 0, body_h + (h - body_h) / 2), (0.52 * ln, 0.86 * w, h - body_h), GLASS)
+    m.box((-0.05 * ln, 0, h - 0.03), (0.5 * ln, 0.84 * w, 0.06), c)  # roof
+    _wheels(m, ln, w, r, (0.32 * ln, -0.32 * ln))
     for side in (-1, 1):  # lights
         m.box(
-            (l / 2 - 0.02, side * 0.33 * w, 0.42 * h), (0.04, 0.18 * w, 0.08 * h), (1.0, 0.95, 0.8)
+            (ln / 2 - 0.02, side * 0.33 * w, 0.42 * h), (0.04, 0.18 * w, 0.08 * h), (1.0, 0.95, 0.8)
         )
         m.box(
-            (-l / 2 + 0.02, side * 0.33 * w, 0.42 * h),
+            (-ln / 2 + 0.02, side * 0.33 * w, 0.42 * h),
             (0.04, 0.18 * w, 0.08 * h),
             (0.7, 0.05, 0.05),
         )
     return m
 
 
-def truck(w, l, h, colour) -> Mesh:
+def truck(w, ln, h, colour) -> Mesh:
     m = Mesh()
     r = 0.45
-    cab_l = min(2.2, 0.3 * l)
-    m.box((l / 2 - cab_l / 2, 0, r + (0.75 * h - r) / 2), (cab_l, w, 0.75 * h - r), rgb(colour))
-    m.box((l / 2 - 0.02, 0, 0.6 * h), (0.04, 0.8 * w, 0.2 * h), GLASS)
+    cab_l = min(2.2, 0.3 * ln)
+    m.box((ln / 2 - cab_l / 2, 0, r + (0.75 * h - r) / 2), (cab_l, w, 0.75 * h - r), rgb(colour))
+    m.box((ln / 2 - 0.02, 0, 0.6 * h), (0.04, 0.8 * w, 0.2 * h), GLASS)
     cargo = (0.92, 0.92, 0.9) if colour[0] < 200 else (0.55, 0.58, 0.62)
     m.box(
-        (-cab_l / 2 - 0.1, 0, r + 0.2 + (h - r - 0.2) / 2), (l - cab_l - 0.2, w, h - r - 0.2), cargo
+        (-cab_l / 2 - 0.1, 0, r + 0.2 + (h - r - 0.2) / 2),
+        (ln - cab_l - 0.2, w, h - r - 0.2),
+        cargo,
     )
-    _wheels(m, l, w, r, (l / 2 - 0.6 * cab_l, -0.15 * l, -0.38 * l), width=0.35)
+    _wheels(m, ln, w, r, (ln / 2 - 0.6 * cab_l, -0.15 * ln, -0.38 * ln), width=0.35)
     return m
 
 
-def bus(w, l, h, colour) -> Mesh:
+def bus(w, ln, h, colour) -> Mesh:
     m = Mesh()
     c = rgb(colour)
     r = 0.5
-    m.box((0, 0, 0.3 + (h - 0.3) / 2), (l, w - 0.04, h - 0.3), c)
-    m.box((0, 0, 0.63 * h), (l * 0.96, w, 0.28 * h), GLASS)  # window band
-    m.box((l / 2, 0, 0.55 * h), (0.02, 0.9 * w, 0.5 * h), GLASS)  # windscreen
-    m.box((0, 0, h - 0.05), (l * 0.9, w * 0.7, 0.1), WHITE)
-    _wheels(m, l, w, r, (0.32 * l, -0.3 * l), width=0.35)
+    m.box((0, 0, 0.3 + (h - 0.3) / 2), (ln, w - 0.04, h - 0.3), c)
+    m.box((0, 0, 0.63 * h), (ln * 0.96, w, 0.28 * h), GLASS)  # window band
+    m.box((ln / 2, 0, 0.55 * h), (0.02, 0.9 * w, 0.5 * h), GLASS)  # windscreen
+    m.box((0, 0, h - 0.05), (ln * 0.9, w * 0.7, 0.1), WHITE)
+    _wheels(m, ln, w, r, (0.32 * ln, -0.3 * ln), width=0.35)
     return m
 
 
-def trailer(w, l, h, colour) -> Mesh:
+def trailer(w, ln, h, colour) -> Mesh:
     m = Mesh()
     r = 0.45
-    m.box((0.06 * l, 0, 1.2 + (h - 1.2) / 2), (0.88 * l, w, h - 1.2), rgb(colour))
+    m.box((0.06 * ln, 0, 1.2 + (h - 1.2) / 2), (0.88 * ln, w, h - 1.2), rgb(colour))
     for k in np.linspace(-0.4, 0.48, 8):  # container ribs
         m.box(
-            (k * l, 0, 1.2 + (h - 1.2) / 2),
+            (k * ln, 0, 1.2 + (h - 1.2) / 2),
             (0.08, w + 0.02, h - 1.22),
             tuple(0.8 * v for v in rgb(colour)),
         )
-    m.box((0.06 * l, 0, 1.05), (0.88 * l, 0.5 * w, 0.3), GREY)  # chassis
-    m.box((-0.44 * l, 0, 0.9), (0.12 * l, 0.2, 0.12), GREY)  # hitch to the box's back face
-    _wheels(m, l, w, r, (0.3 * l, 0.38 * l), width=0.35)
-    m.box((-0.36 * l, 0, 0.5), (0.06, 0.2, 1.0), GREY)  # landing legs
+    m.box((0.06 * ln, 0, 1.05), (0.88 * ln, 0.5 * w, 0.3), GREY)  # chassis
+    m.box((-0.44 * ln, 0, 0.9), (0.12 * ln, 0.2, 0.12), GREY)  # hitch to the box's back face
+    _wheels(m, ln, w, r, (0.3 * ln, 0.38 * ln), width=0.35)
+    m.box((-0.36 * ln, 0, 0.5), (0.06, 0.2, 1.0), GREY)  # landing legs
     return m
 
 
-def construction(w, l, h, colour) -> Mesh:
+def construction(w, ln, h, colour) -> Mesh:
     m = Mesh()
     c = rgb(colour)
-    m.box((-0.1 * l, 0, 0.45), (0.8 * l, w, 0.9), BLACK)  # tracks
-    m.box((-0.125 * l, 0, 0.9 + 0.35), (0.75 * l, 0.9 * w, 0.7), c)  # body
-    m.box((-0.15 * l, 0.15 * w, 1.6 + (h - 1.6) / 2), (0.3 * l, 0.45 * w, h - 1.6), GLASS)
-    m.box((-0.15 * l, 0.15 * w, h - 0.05), (0.32 * l, 0.47 * w, 0.1), c)
+    m.box((-0.1 * ln, 0, 0.45), (0.8 * ln, w, 0.9), BLACK)  # tracks
+    m.box((-0.125 * ln, 0, 0.9 + 0.35), (0.75 * ln, 0.9 * w, 0.7), c)  # body
+    m.box((-0.15 * ln, 0.15 * w, 1.6 + (h - 1.6) / 2), (0.3 * ln, 0.45 * w, h - 1.6), GLASS)
+    m.box((-0.15 * ln, 0.15 * w, h - 0.05), (0.32 * ln, 0.47 * w, 0.1), c)
     # boom to the front face of the box, and its bucket
-    m.box((0.25 * l, -0.2 * w, 0.55 * h), (0.5 * l, 0.25 * w, 0.22), c)
-    m.box((0.47 * l, -0.2 * w, 0.3 * h), (0.06 * l, 0.35 * w, 0.6 * h), GREY)
+    m.box((0.25 * ln, -0.2 * w, 0.55 * h), (0.5 * ln, 0.25 * w, 0.22), c)
+    m.box((0.47 * ln, -0.2 * w, 0.3 * h), (0.06 * ln, 0.35 * w, 0.6 * h), GREY)
     return m
 
 
@@ -114,59 +116,59 @@ def _rider(m: Mesh, x: float, seat: float, h: float, colour) -> None:
     m.sphere((x + 0.05, 0, seat + torso + 0.13), 0.13, SKIN)
 
 
-def cycle(w, l, h, colour, *, motor: bool, rider: bool, rider_colour=(40, 40, 120)) -> Mesh:
+def cycle(w, ln, h, colour, *, motor: bool, rider: bool, rider_colour=(40, 40, 120)) -> Mesh:
     m = Mesh()
     c = rgb(colour)
-    r = (0.32 if motor else 0.34) * min(1.0, l / 2)
+    r = (0.32 if motor else 0.34) * min(1.0, ln / 2)
     tyre = min(0.12 if motor else 0.06, w / 3)
-    for x in (l / 2 - r, -l / 2 + r):
+    for x in (ln / 2 - r, -ln / 2 + r):
         m.cylinder((x, -tyre / 2, r), (0, 1, 0), r, tyre, BLACK, sides=12)
     seat = 0.75 * r * 2 if motor else 0.85 * r * 2
-    m.box((0, 0, r + (seat - r) / 2), (l - 2 * r, 0.1 if not motor else 0.35, seat - r), c)
-    m.box((l / 2 - r, 0, seat + 0.1), (0.08, w, 0.06), GREY)  # handlebar across the box
+    m.box((0, 0, r + (seat - r) / 2), (ln - 2 * r, 0.1 if not motor else 0.35, seat - r), c)
+    m.box((ln / 2 - r, 0, seat + 0.1), (0.08, w, 0.06), GREY)  # handlebar across the box
     if rider:
-        _rider(m, -0.1 * l, seat, h, rider_colour)
+        _rider(m, -0.1 * ln, seat, h, rider_colour)
     else:
         m.box(
-            (l / 2 - r, 0, (seat + 0.2 + h) / 2 if h > seat + 0.2 else seat),
+            (ln / 2 - r, 0, (seat + 0.2 + h) / 2 if h > seat + 0.2 else seat),
             (0.06, 0.06, max(h - seat - 0.1, 0.05)),
             GREY,
         )
     return m
 
 
-def pedestrian(w, l, h, colour) -> Mesh:
+def pedestrian(w, ln, h, colour) -> Mesh:
     m = Mesh()
     c = rgb(colour)
     legs = 0.48 * h
     head = 0.12 * h
     for side in (-1, 1):
-        m.box((0, side * 0.12 * w, legs / 2), (0.5 * l, 0.25 * w, legs), (0.15, 0.15, 0.25))
-        m.box((0, side * 0.42 * w, legs + 0.18 * h), (0.4 * l, 0.16 * w, 0.34 * h), c)  # arms
-    m.box((0, 0, legs + (h - legs - head) / 2), (0.7 * l, 0.66 * w, h - legs - head), c)
+        m.box((0, side * 0.12 * w, legs / 2), (0.5 * ln, 0.25 * w, legs), (0.15, 0.15, 0.25))
+        m.box((0, side * 0.42 * w, legs + 0.18 * h), (0.4 * ln, 0.16 * w, 0.34 * h), c)  # arms
+    m.box((0, 0, legs + (h - legs - head) / 2), (0.7 * ln, 0.66 * w, h - legs - head), c)
     m.sphere((0, 0, h - head / 2), head / 2, SKIN)
     return m
 
 
-def cone(w, l, h, colour) -> Mesh:
+def cone(w, ln, h, colour) -> Mesh:
     m = Mesh()
-    m.box((0, 0, 0.02), (l, w, 0.04), BLACK)
+    m.box((0, 0, 0.02), (ln, w, 0.04), BLACK)
     m.cylinder(
-        (0, 0, 0.04), (0, 0, 1), 0.42 * min(w, l), h - 0.04, rgb(colour), sides=12, top_radius=0.03
+        (0, 0, 0.04), (0, 0, 1), 0.42 * min(w, ln), h - 0.04, rgb(colour), sides=12, top_radius=0.03
     )
     m.cylinder(
         (0, 0, 0.45 * h),
         (0, 0, 1),
-        0.25 * min(w, l) + 0.005,
+        0.25 * min(w, ln) + 0.005,
         0.15 * h,
         WHITE,
         sides=12,
-        top_radius=0.19 * min(w, l) + 0.005,
+        top_radius=0.19 * min(w, ln) + 0.005,
     )
     return m
 
 
-def barrier(w, l, h, colour) -> Mesh:
+def barrier(w, ln, h, colour) -> Mesh:
     # a barrier's long side is its width (nuScenes' barrier boxes: w about 2.5 m, l about 0.5 m)
     m = Mesh()
     c = rgb(colour)
@@ -174,33 +176,33 @@ def barrier(w, l, h, colour) -> Mesh:
         n = 5
         for i in range(n):
             y = -w / 2 + (i + 0.5) * w / n
-            m.box((0, y, 0.6 * h), (0.35 * l, w / n, 0.5 * h), c if i % 2 == 0 else WHITE)
+            m.box((0, y, 0.6 * h), (0.35 * ln, w / n, 0.5 * h), c if i % 2 == 0 else WHITE)
         for y in (-0.42 * w, 0.42 * w):
-            m.box((0, y, 0.35 * h / 2), (l, 0.1, 0.35 * h), GREY)
+            m.box((0, y, 0.35 * h / 2), (ln, 0.1, 0.35 * h), GREY)
     else:  # a concrete jersey barrier
-        m.box((0, 0, 0.2 * h), (l, w, 0.4 * h), c)
-        m.box((0, 0, 0.4 * h + 0.3 * h), (0.5 * l, w, 0.6 * h), c)
+        m.box((0, 0, 0.2 * h), (ln, w, 0.4 * h), c)
+        m.box((0, 0, 0.4 * h + 0.3 * h), (0.5 * ln, w, 0.6 * h), c)
     return m
 
 
 def agent_mesh(name: str, size, colour, *, rider: bool = True, seed: int = 0) -> Mesh:
     """The mesh of an agent of class ``name`` whose box is ``size`` = (w, l, h)."""
-    w, l, h = size
+    w, ln, h = size
     if name == "car":
-        return car(w, l, h, colour)
+        return car(w, ln, h, colour)
     if name == "truck":
-        return truck(w, l, h, colour)
+        return truck(w, ln, h, colour)
     if name == "bus":
-        return bus(w, l, h, colour)
+        return bus(w, ln, h, colour)
     if name == "trailer":
-        return trailer(w, l, h, colour)
+        return trailer(w, ln, h, colour)
     if name == "construction_vehicle":
-        return construction(w, l, h, colour)
+        return construction(w, ln, h, colour)
     if name in ("motorcycle", "bicycle"):
         palette = ((40, 40, 120), (120, 30, 30), (30, 100, 60), (200, 150, 100))
         return cycle(
             w,
-            l,
+            ln,
             h,
             colour,
             motor=name == "motorcycle",
@@ -208,9 +210,9 @@ def agent_mesh(name: str, size, colour, *, rider: bool = True, seed: int = 0) ->
             rider_colour=palette[seed % len(palette)],
         )
     if name == "pedestrian":
-        return pedestrian(w, l, h, colour)
+        return pedestrian(w, ln, h, colour)
     if name == "traffic_cone":
-        return cone(w, l, h, colour)
+        return cone(w, ln, h, colour)
     if name == "barrier":
-        return barrier(w, l, h, colour)
+        return barrier(w, ln, h, colour)
     raise ValueError(f"no shape for class {name!r}")

@@ -7,6 +7,8 @@ not see. Everything is drawn from the :class:`~common.world.city.City` and a see
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
 from common.world.city import JUNCTION, KERB, LANE, SIDEWALK, City, Path
@@ -166,7 +168,7 @@ def _block_lots(lo, hi, rng):
     n = max(1, int(size[axis] / rng.uniform(14, 26)))
     cuts = np.sort(rng.uniform(0.15, 0.85, n - 1)) if n > 1 else np.array([])
     edges = np.r_[0.0, cuts, 1.0] * size[axis] + lo[axis]
-    for a, b in zip(edges[:-1], edges[1:], strict=True):
+    for a, b in itertools.pairwise(edges):
         for half in (0, 1):  # two rows of lots, back to back
             l0, l1 = lo.copy(), hi.copy()
             l0[axis], l1[axis] = a + 0.8, b - 0.8
