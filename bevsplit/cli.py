@@ -15,6 +15,7 @@ from bevsplit.cpm_cli import app as cpm_app
 from bevsplit.export_cli import export
 from bevsplit.keys_cli import app as keys_app
 from bevsplit.profile_cli import app as profile_app
+from bevsplit.world_cli import app as world_app
 from cloud.cli import app as cloud_app
 from link.cli import app as link_app
 from vehicle.cli import app as vehicle_app
@@ -63,6 +64,7 @@ app.add_typer(bench.app, name="bench")
 app.add_typer(cpm_app, name="cpm")
 app.add_typer(profile_app, name="profile")
 app.add_typer(keys_app, name="keys")
+app.add_typer(world_app, name="world")
 app.command("evaluate")(offline.evaluate)
 app.command("demo")(run_cli.demo)
 app.command("report")(run_cli.report)

@@ -197,7 +197,8 @@ class Renderer:
         lens = p3.PerspectiveLens()
         lens.setFilmSize(w / k[0, 0], h / k[1, 1])
         lens.setFocalLength(1.0)
-        lens.setFilmOffset((k[0, 2] - w / 2) / k[0, 0], (h / 2 - k[1, 2]) / k[1, 1])
+        # a film offset moves the image the other way: the principal point lands at (cx, cy)
+        lens.setFilmOffset((w / 2 - k[0, 2]) / k[0, 0], (k[1, 2] - h / 2) / k[1, 1])
         lens.setNearFar(NEAR, FAR)
         cam = p3.Camera(f"{'mask' if mask else 'rgb'}-{CAMERAS[i].channel}", lens)
         if mask:
@@ -244,6 +245,69 @@ class Renderer:
         self._sky.attachNewNode(sky_mesh(lt.sky_top, lt.sky_horizon).node("dome"))
         self._rgb.setClearColor((*lt.sky_horizon, 1))
         self._scene = scene
+
+    def show_city(self, show: bool) -> None:
+        """Hide the city (streets, buildings, furniture) to see the agents alone, or show it."""
+        static = self.root.find("static")
+        if show:
+            static.show()
+        else:
+            static.hide()
+
+    def fill_factors(self) -> dict[str, float]:
+        """Per class, the share of its projected box hull its shape covers with nothing in front
+        (the median over four headings, mean size, 12 m ahead of CAM_FRONT, the city hidden)."""
+        from common.world.agents import CLASSES
+        from common.world.scene import Agent, Lighting, Scene
+        from common.world.visibility import box_corners, global_to_camera, project_box
+
+        light = Lighting(0.0, 0.8, (1.0, 1.0, 1.0), 0.4, (0.3, 0.5, 0.9), (0.8, 0.8, 0.8))
+        previous = self._scene
+        k = intrinsic_for(CAMERAS[0], self.size_hw)
+        g2c = global_to_camera((0.0, 0.0), 0.0, 0)
+        out: dict[str, float] = {}
+        self.show_city(False)
+        try:
+            for name, spec in CLASSES.items():
+                ratios = []
+                for yaw in (0.0, 0.8, 1.57, 2.4):
+                    xy = np.array([[14.0, 0.0]])
+                    agent = Agent(
+                        0,
+                        name,
+                        spec.category,
+                        spec.mean_wlh,
+                        spec.palette[0],
+                        xy,
+                        np.array([yaw]),
+                        np.zeros(1),
+                        False,
+                        True,
+                    )
+                    scene = Scene(
+                        0,
+                        "fill",
+                        np.zeros(1, np.int64),
+                        np.zeros((1, 2)),
+                        np.zeros(1),
+                        None,
+                        (0, 0, 0, 0),
+                        (agent,),
+                        light,
+                    )
+                    self.set_scene(scene)
+                    frame = self.render(0)
+                    area = project_box(
+                        box_corners(agent.centre(0), agent.size, yaw), g2c, k, self.size_hw
+                    )[0]
+                    if area > 0:
+                        ratios.append(float((frame.masks[0] == 1).sum()) / area)
+                out[name] = float(np.median(ratios)) if ratios else 1.0
+        finally:
+            self.show_city(True)
+            if previous is not None:
+                self.set_scene(previous)
+        return out
 
     def render(self, k: int) -> Frame:
         """The six images and masks of key frame ``k`` of the current scene."""

@@ -202,10 +202,11 @@ class _SceneMaker:
         v = float(rng.uniform(3.0, 11.0))
         stop_len = float(rng.uniform(3.0, 8.0)) if rng.random() < 0.2 else 0.0
         stop_at = float(rng.uniform(0.2, 0.5) * self.duration)
-        path, s0 = self.city.route(rng, v * self.duration + 30.0, lane=int(rng.integers(2)))
+        lane = int(rng.integers(2))
+        path, s0 = self.city.route(rng, v * self.duration + 60.0, lane=lane)
         s, speed = _ego_distance(self.t, v, stop_at, stop_len)
         pos, yaw = path.at(s0 + s)
-        return path, (s0, v, stop_at, stop_len), pos, yaw, speed
+        return path, (s0, v, stop_at, stop_len), pos, yaw, speed, lane
 
     # agents ----------------------------------------------------------------------------------
     def _near_edges(self, ego_xy: np.ndarray, radius: float):
@@ -293,9 +294,53 @@ class _SceneMaker:
         out.append(machine)
         return out
 
-    def agents(self, ego_xy: np.ndarray, ego_yaw: np.ndarray) -> list[_Track]:
+    def _in_view(self, name: str, ego, space: _Occupancy) -> _Track | None:
+        """A parked or standing agent of class ``name`` at the kerb 5-45 m ahead of the ego at a
+        random key frame, away from junctions (None when no spot is free of junctions)."""
+        rng = self.rng
+        path, (s0, v, stop_at, stop_len), lane = ego
+        spec = CLASSES[name]
+        lane_off = (lane + 0.5) * LANE  # the road's centre line is this far left of the ego's lane
+        w = spec.mean_wlh[0]
+        lateral = {
+            "pedestrian": KERB + 1.5,
+            "bicycle": KERB + SIDEWALK - 0.6,
+            "traffic_cone": KERB - 0.5,
+            "barrier": KERB - 0.5,
+        }.get(name, KERB - 0.3 - w / 2)
+        nodes = np.array([self.city.node_xy(n) for n in self.city.nodes])
+        for attempt in range(80):
+            k = int(rng.integers(self.samples))
+            s_k = s0 + _ego_distance(self.t[k : k + 1], v, stop_at, stop_len)[0][0]
+            # small things within their evaluation range (30-40 m), vehicles spread further
+            d = float(
+                rng.uniform(5.0, 25.0) if w < 1.0 or name == "barrier" else rng.uniform(6.0, 45.0)
+            )
+            side = -1.0 if rng.random() < 0.75 else 1.0
+            if lane == 1 and name not in ("pedestrian", "bicycle"):
+                side = 1.0  # the ego drives along the right kerb: park across the road
+            off = -(lateral - lane_off) if side < 0 else lateral + lane_off
+            pos, yaw = path.offset(off).at(s_k + d)
+            # away from junctions; closer to them once the first 40 tries found no free spot
+            if np.min(np.linalg.norm(nodes - pos, axis=1)) < (14.0 if attempt < 40 else 3.0):
+                continue
+            if name == "barrier":
+                yaw = yaw + np.pi / 2
+            elif name in ("pedestrian", "traffic_cone"):
+                yaw = yaw + rng.uniform(-np.pi, np.pi)
+            elif side > 0 or rng.random() < 0.3:
+                yaw = yaw + np.pi  # parked facing the other way
+            tr = self._static(name, pos, float(yaw), parked=name != "pedestrian")
+            if space.take(tr):
+                return tr
+        return None
+
+    def agents(self, ego_xy: np.ndarray, ego_yaw: np.ndarray, ego) -> list[_Track]:
         rng = self.rng
         near = self._near_edges(ego_xy, 45.0) or list(self.city.edges)
+        # one agent of every class where the ego's cameras will see it, so every scene has all ten
+        space = _Occupancy(ego_xy, ego_yaw)
+        seen = [t for n in CLASSES if (t := self._in_view(n, ego, space)) is not None]
         tracks: list[_Track] = []
         counts = {
             "car": int(rng.integers(22, 40)),
@@ -332,30 +377,36 @@ class _SceneMaker:
             _, pos, yaw = self._along(near, -(KERB - 0.5))
             yaw = yaw + np.pi / 2 if name == "barrier" else rng.normal()  # long side along the kerb
             tracks.append(self._static(name, pos, yaw))
-        return self._prune(tracks, ego_xy, ego_yaw)
+        return seen + [tr for tr in tracks if space.take(tr)]
 
     def _prune(self, tracks: list[_Track], ego_xy, ego_yaw) -> list[_Track]:
+        space = _Occupancy(ego_xy, ego_yaw)
+        return [tr for tr in tracks if space.take(tr)]
+
+
+class _Occupancy:
+    """The footprints taken so far over all key frames (the ego's first, with a margin)."""
+
+    def __init__(self, ego_xy, ego_yaw) -> None:
         fwd = np.stack([np.cos(ego_yaw), np.sin(ego_yaw)], -1) * EGO_CENTRE_AHEAD
-        kept = [_corners(ego_xy + fwd, ego_yaw, EGO_SIZE[0] + 1.0, EGO_SIZE[1] + 2.0)]
-        centres = [ego_xy + fwd]
-        radii = [0.5 * np.hypot(EGO_SIZE[0] + 1.0, EGO_SIZE[1] + 2.0)]
-        out = []
-        for tr in tracks:
-            w, ln = tr.size[0] + 0.3, tr.size[1] + 0.3
-            corners = _corners(tr.xy, tr.yaw, w, ln)
-            r = 0.5 * np.hypot(w, ln)
-            clash = False
-            for c, ce, rr in zip(kept, centres, radii, strict=True):
-                near = np.linalg.norm(tr.xy - ce, axis=-1) < r + rr
-                if near.any() and _overlap(corners[near], c[near]).any():
-                    clash = True
-                    break
-            if not clash:
-                kept.append(corners)
-                centres.append(tr.xy)
-                radii.append(r)
-                out.append(tr)
-        return out
+        w, ln = EGO_SIZE[0] + 1.0, EGO_SIZE[1] + 2.0
+        self.corners = [_corners(ego_xy + fwd, ego_yaw, w, ln)]
+        self.centres = [ego_xy + fwd]
+        self.radii = [0.5 * np.hypot(w, ln)]
+
+    def take(self, tr: _Track) -> bool:
+        """Take ``tr``'s footprint if it overlaps nothing taken; whether it did."""
+        w, ln = tr.size[0] + 0.3, tr.size[1] + 0.3
+        corners = _corners(tr.xy, tr.yaw, w, ln)
+        r = 0.5 * np.hypot(w, ln)
+        for c, ce, rr in zip(self.corners, self.centres, self.radii, strict=True):
+            near = np.linalg.norm(tr.xy - ce, axis=-1) < r + rr
+            if near.any() and _overlap(corners[near], c[near]).any():
+                return False
+        self.corners.append(corners)
+        self.centres.append(tr.xy)
+        self.radii.append(r)
+        return True
 
 
 def make_scene(city: City, seed: int, index: int, samples: int) -> Scene:
@@ -363,9 +414,9 @@ def make_scene(city: City, seed: int, index: int, samples: int) -> Scene:
     if samples < 1:
         raise ValueError(f"a scene needs at least one sample, got {samples}")
     m = _SceneMaker(city, seed, index, samples)
-    path, ego_s, ego_xy, ego_yaw, _ = m.ego()
+    path, ego_s, ego_xy, ego_yaw, _, lane = m.ego()
     lighting = _lighting(m.rng)
-    tracks = m.agents(ego_xy, ego_yaw)
+    tracks = m.agents(ego_xy, ego_yaw, (path, ego_s, lane))
     agents = []
     for i, tr in enumerate(tracks):
         spec = CLASSES[tr.name]

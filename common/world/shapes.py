@@ -142,10 +142,18 @@ def pedestrian(w, ln, h, colour) -> Mesh:
     c = rgb(colour)
     legs = 0.48 * h
     head = 0.12 * h
-    for side in (-1, 1):
-        m.box((0, side * 0.12 * w, legs / 2), (0.5 * ln, 0.25 * w, legs), (0.15, 0.15, 0.25))
-        m.box((0, side * 0.42 * w, legs + 0.18 * h), (0.4 * ln, 0.16 * w, 0.34 * h), c)  # arms
-    m.box((0, 0, legs + (h - legs - head) / 2), (0.7 * ln, 0.66 * w, h - legs - head), c)
+    for side, stride in ((-1, 1), (1, -1)):  # legs in mid-stride span the box's length
+        m.box(
+            (stride * 0.3 * ln, side * 0.14 * w, legs / 2),
+            (0.4 * ln, 0.24 * w, legs),
+            (0.15, 0.15, 0.25),
+        )
+        m.box(
+            (-stride * 0.2 * ln, side * 0.42 * w, legs + 0.17 * h),
+            (0.45 * ln, 0.16 * w, 0.34 * h),
+            c,
+        )
+    m.box((0, 0, legs + (h - legs - head) / 2), (0.6 * ln, 0.68 * w, h - legs - head), c)
     m.sphere((0, 0, h - head / 2), head / 2, SKIN)
     return m
 
