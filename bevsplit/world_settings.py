@@ -22,7 +22,7 @@ class WorldSettings(BaseSettings):
 
     out: Path = Field(description="Dataroot to write (nuScenes layout); must not exist unless --force.",
                       json_schema_extra=cli(RUN))  # fmt: skip
-    scenes: int = Field(10, ge=1, le=10_000, description="Scenes to render.",
+    scenes: int = Field(10, ge=1, le=7999, description="Scenes to render (named scene-2001 on).",
                         json_schema_extra=cli(RUN))  # fmt: skip
     samples_per_scene: int = Field(40, ge=2, le=1_000,
                                    description="Key frames per scene (2 Hz, as nuScenes: 40 is 20 s).",

@@ -22,9 +22,14 @@ import numpy as np
 from common.world.agents import CLASSES, attribute, draw_size
 from common.world.city import KERB, LANE, SIDEWALK, City, Path
 
+MAX_SCENES = 7999  # scene-2001 .. scene-9999
 SAMPLE_DT_US = 500_000  # 2 Hz key frames, as nuScenes
 EGO_SIZE = (1.9, 4.6, 1.7)  # w, l, h of the ego car (not rendered: the cameras sit on it)
 EGO_CENTRE_AHEAD = 1.3  # m from the ego origin (rear axle) to its box centre
+EVAL_RANGE = {  # the devkit's class_range of detection_cvpr_2019 (m from the ego)
+    "car": 50.0, "truck": 50.0, "bus": 50.0, "trailer": 50.0, "construction_vehicle": 50.0,
+    "pedestrian": 40.0, "motorcycle": 40.0, "bicycle": 40.0, "traffic_cone": 30.0, "barrier": 30.0,
+}  # fmt: skip
 ANNOTATION_RANGE = 65.0  # m: agents farther from the ego are not annotated in that sample
 T0_US = 1_700_000_000_000_000  # the first scene's first key frame (UNIX us)
 SCENE_GAP_US = 3_600_000_000  # scenes are an hour apart
@@ -92,9 +97,12 @@ class Scene:
 
 
 def scene_name(index: int) -> str:
-    # nuScenes' CAN-bus reader keys scenes by their last four digits; from 2001 on none is on its
-    # blacklists of scenes without CAN data
-    return f"world-{2001 + index:04d}"
+    # nuScenes' CAN-bus reader takes only names "scene-" + four digits and keys its blacklists by
+    # them; nuScenes' own scenes end at scene-1110, so from scene-2001 on no name is nuScenes' and
+    # none is blacklisted
+    if not 0 <= index < MAX_SCENES:
+        raise ValueError(f"scene index {index} outside 0..{MAX_SCENES - 1}")
+    return f"scene-{2001 + index:04d}"
 
 
 def _ego_distance(t, v: float, stop_at: float, stop_len: float, ramp: float = 3.0):

@@ -110,9 +110,9 @@ def construction(w, ln, h, colour) -> Mesh:
     return m
 
 
-def _rider(m: Mesh, x: float, seat: float, h: float, colour) -> None:
+def _rider(m: Mesh, x: float, seat: float, w: float, h: float, colour) -> None:
     torso = max(h - seat - 0.28, 0.25)
-    m.box((x, 0, seat + torso / 2), (0.3, 0.4, torso), rgb(colour))
+    m.box((x, 0, seat + torso / 2), (0.3, 0.8 * w, torso), rgb(colour))
     m.sphere((x + 0.05, 0, seat + torso + 0.13), 0.13, SKIN)
 
 
@@ -126,8 +126,15 @@ def cycle(w, ln, h, colour, *, motor: bool, rider: bool, rider_colour=(40, 40, 1
     seat = 0.75 * r * 2 if motor else 0.85 * r * 2
     m.box((0, 0, r + (seat - r) / 2), (ln - 2 * r, 0.1 if not motor else 0.35, seat - r), c)
     m.box((ln / 2 - r, 0, seat + 0.1), (0.08, w, 0.06), GREY)  # handlebar across the box
+    # a rear carrier with panniers and the rider's feet on the pedals fill the box's back corners
+    m.box(
+        (-ln / 2 + 0.18, 0, 0.55 * seat + 0.1),
+        (0.36, w, 0.2 if motor else 0.14),
+        GREY if not motor else c,
+    )
+    m.box((0.05 * ln, 0, 0.35 * r), (0.14, w, 0.06), BLACK)
     if rider:
-        _rider(m, -0.1 * ln, seat, h, rider_colour)
+        _rider(m, -0.1 * ln, seat, w, h, rider_colour)
     else:
         m.box(
             (ln / 2 - r, 0, (seat + 0.2 + h) / 2 if h > seat + 0.2 else seat),
