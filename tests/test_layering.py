@@ -39,6 +39,8 @@ PACKAGES = ("common", "vehicle", "cloud", "link", "bevsplit")
 #: - wire: fragments, replies, the link model;
 #: - perception: the model, the pipelines (codec frames in, CPMs out), detections, the CPM;
 #: - datasets: nuScenes inputs for the model, NDS, fidelity against the model's detections;
+#: - world: the rendered world that writes nuScenes dataroots (Panda3D; the nodes' cores never
+#:   import it);
 #: - compute: the engines the nodes and the simulator run (the pipelines, or a profile's emulation);
 #: - profiling: runs the pipelines on datasets' inputs and writes profiles;
 #: - net: the only modules with sockets (ZeroMQ), framing datagrams of the wire layer;
@@ -52,6 +54,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("common.wire",),
     ("common.perception",),
     ("common.datasets",),
+    ("common.world",),
     ("common.compute",),
     ("common.profiling",),
     ("common.net",),
