@@ -57,6 +57,32 @@ def bench_core(
         core.run(json_out=json_out, repeats=repeats)
 
 
+@app.command("world")
+def bench_world(
+    json_out: Path | None = JsonOption,
+    sizes: str = typer.Option("252x448,450x800", help="Image sizes HxW to time the renderer at."),
+    samples: int = typer.Option(20, help="Samples timed per size."),
+    scenes: int = typer.Option(4, help="Scenes of the end-to-end dataroot."),
+    samples_per_scene: int = typer.Option(10, help="Samples per scene of the end-to-end dataroot."),
+    workers: int = typer.Option(2, help="Worker processes of the end-to-end dataroot."),
+) -> None:
+    """Six-camera samples (images and masks) per second, and a dataroot written end to end."""
+    with _bench("world", json_out, samples=samples, scenes=scenes, workers=workers):
+        from common.world.build import WorldError, parse_size
+
+        try:
+            parsed = tuple(parse_size(x) for x in sizes.split(",") if x.strip())
+        except WorldError as exc:
+            raise BenchError(str(exc).replace("--image-size", "--sizes")) from None
+        if not parsed:
+            raise BenchError("--sizes names no image size")
+        if samples_per_scene < 2:
+            raise BenchError(f"--samples-per-scene must be at least 2, got {samples_per_scene}")
+        from bevsplit.benchmarks import world
+
+        world.run(json_out, parsed, samples, scenes, samples_per_scene, workers)
+
+
 @app.command("codec")
 def bench_codec(
     json_out: Path | None = JsonOption,

@@ -22,7 +22,7 @@ from bevsplit.cli import app
 ROOT = Path(__file__).resolve().parents[1]
 COVERED = (
     "core", "codec", "decoder", "fragments", "link", "model", "engines", "convs", "cpm", "system",
-    "compare", "sim",
+    "compare", "sim", "world",
 )  # fmt: skip
 runner = CliRunner()
 
@@ -61,6 +61,17 @@ def test_bench_commands_are_all_covered():
     assert listed == set(COVERED)
     commands = {c.name for c in bench_cli.app.registered_commands}
     assert commands == set(COVERED), "a bench command without a smoke test"
+
+
+def test_bench_world(tmp_path):
+    pytest.importorskip("panda3d")
+    doc = bench(tmp_path, "world", "--sizes", "64x112", "--samples", "3", "--scenes", "1",
+                "--samples-per-scene", "2", "--workers", "1")  # fmt: skip
+    rows = doc["rows"]
+    has_columns(rows, "benchmark", "samples", "ms_per_sample", "samples_per_s")
+    assert len(rows) == 2
+    assert all(positive(r["samples_per_s"]) for r in rows)
+    assert rows[1]["samples"] == 2
 
 
 def test_bench_core(tmp_path):
