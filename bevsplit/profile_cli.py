@@ -28,7 +28,7 @@ def _fail(message: str) -> typer.Exit:
 def profile(
     ctx: typer.Context,
     model: str = typer.Option(
-        "nano", "--model", help="Model configuration: test, nano, tiny, small, base."
+        "nano", "--model", help="Model configuration: test, micro, nano, tiny, small, base."
     ),
     checkpoint: Path | None = typer.Option(
         None, "--checkpoint", help="Official BEVFormer checkpoint (.pth)."

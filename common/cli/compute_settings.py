@@ -43,7 +43,7 @@ class ComputeFields(BaseModel):
     )
     model: str = Field(
         "nano",
-        description="Model configuration: test, nano, tiny, small, base.",
+        description="Model configuration: test, micro, nano, tiny, small, base.",
         json_schema_extra=cli(COMPUTE),
     )
     checkpoint: Path | None = Field(

@@ -5,6 +5,11 @@ runs blocks k+1..n, the FPN neck, the BEV encoder, the decoder and the NMS-free 
 ``model(inputs)`` is the unsplit forward. All three take batched or unbatched input and run under
 ``torch.inference_mode()``.
 
+Training (:mod:`common.perception.training`) uses :meth:`BEVFormer.forward_train`, the same
+computation with autograd that returns every decoder layer's outputs, and
+:meth:`BEVFormer.encode_into`, the BEV of a previous frame of the queue (no gradient) kept in a
+:class:`BEVHistory` as inference keeps it.
+
 The model computes on the device of its parameters (``model.to(device)``, :attr:`BEVFormer.device`):
 images and received features are moved there once (without blocking where they are in pinned
 memory); the detections come back on the CPU.
@@ -239,6 +244,66 @@ class BEVFormer(nn.Module):
             self._run_blocks(self._to_device(xb.flatten(0, 1)), units, 0, len(units), outs)
             dets = self._head(outs, metas, hs)
         return dets if batched else dets[0]
+
+    def forward_train(self, inputs: ModelInputs, history=None, *, extra_queries=None, groups=1):
+        """The unsplit model with autograd, in the module's current mode (``train()``): the BEV
+        (B, H*W, C), every decoder layer's class logits (L, B, Q', K) and boxes (L, B, Q', 10),
+        centres in metres in the LiDAR frame (see :meth:`BEVFormerHead.forward_train` for the
+        query groups). ``history`` as in :meth:`forward` gives the previous BEV and the CAN-bus
+        deltas; it is not updated. Unbatched input gives B = 1."""
+        metas, hs, mlvl, lidar2img, can_bus = self._train_inputs(inputs, history)
+        prev, has_prev = self._stack_priors(metas, hs)
+        return self.pts_bbox_head.forward_train(
+            mlvl, lidar2img, self.config.image_size, can_bus, prev, has_prev, extra_queries, groups
+        )
+
+    def encode_into(self, inputs: ModelInputs, history) -> torch.Tensor:
+        """The BEV of a frame without gradient, kept in ``history`` (a previous frame of a
+        training queue: upstream's ``obtain_history_bev``); returns it (B, H*W, C)."""
+        with torch.no_grad():
+            metas, hs, mlvl, lidar2img, can_bus = self._train_inputs(inputs, history)
+            prev, has_prev = self._stack_priors(metas, hs)
+            bev = self.pts_bbox_head.encode(
+                mlvl, lidar2img, self.config.image_size, can_bus, prev, has_prev
+            )
+            for m, hist, bv in zip(metas, hs, bev, strict=True):
+                if hist is not None:
+                    hist.update(m, bv)
+        return bev
+
+    def _train_inputs(self, inputs: ModelInputs, history):
+        """Checked metas and histories, the FPN features (B, cams, C, h, w) per level, lidar2img
+        and the CAN bus with deltas (histories reset when stale)."""
+        cfg = self.config
+        xb, metas, batched = self._check_images(inputs)
+        b = xb.shape[0]
+        hs = self._histories(history, b, batched)
+        outs: dict[int, torch.Tensor] = {}
+        units = self.img_backbone.units()
+        self._run_blocks(self._to_device(xb.flatten(0, 1)), units, 0, len(units), outs)
+        feats = [outs[s] for s in cfg.out_indices]
+        mlvl = [f.view(b, cfg.num_cams, *f.shape[1:]) for f in self.img_neck(feats)]
+        dev = self.device
+        _, can_bus = self.priors(metas, hs)
+        lidar2img = torch.from_numpy(np.stack([m.lidar2img for m in metas])).to(dev, torch.float32)
+        cb = torch.from_numpy(np.stack(can_bus)).to(dev, torch.float32)
+        return metas, hs, mlvl, lidar2img, cb
+
+    def _stack_priors(self, metas, histories):
+        """The previous BEVs as one (B, H*W, C) tensor (zeros where a sample has none, marked by
+        ``has_prev``), or None when no sample has one."""
+        cfg = self.config
+        shape = (cfg.bev_h * cfg.bev_w, cfg.embed_dims)
+        prevs = [None if h is None else h.prev_bev for h in histories]
+        if all(p is None for p in prevs):
+            return None, None
+        dev = self.device
+        stacked = torch.stack(
+            [torch.zeros(shape, device=dev) if p is None else p.to(dev) for p in prevs]
+        )
+        if all(p is not None for p in prevs):
+            return stacked, None
+        return stacked, torch.tensor([p is not None for p in prevs], device=dev)
 
     def run_local(self, inputs: ModelInputs, split: int, precision: str = "fp32") -> SplitFeatures:
         """Stem + blocks 1..split at ``precision`` (see :mod:`common.perception.model.features`)."""

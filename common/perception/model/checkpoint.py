@@ -177,7 +177,7 @@ class LoadReport:
 
 def guess_config(shapes: dict[str, tuple[int, ...]]) -> str | None:
     """Which official configuration a checkpoint's shapes fit exactly, if any."""
-    for name in ("tiny", "small", "base", "nano", "test"):
+    for name in ("tiny", "small", "base", "nano", "micro", "test"):
         want = official_key_shapes(CONFIGS[name])
         if len(want) == len(shapes) and all(shapes.get(k) == s for k, s in want.items()):
             return name

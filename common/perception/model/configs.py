@@ -19,10 +19,12 @@ The official values were read from fundamentalvision/BEVFormer,
   post-centre range [-61.2, -61.2, -10, 61.2, 61.2, 10], ``rotate_center=[100, 100]`` (the
   transformer's default, used unchanged by every official config).
 
-``nano`` and ``test`` keep base's structure (caffe-style bottleneck ResNet with the ResNet-50 block
+``nano``, ``micro`` and ``test`` keep base's structure (caffe-style bottleneck ResNet with the ResNet-50 block
 layout 3+4+6+3 = 16 blocks, DCNv2 in stages 3-4, C3-C5 into a 4-level FPN, temporal self-attention,
 spatial cross-attention, deformable decoder with box refinement) with narrower channels, smaller
-images, a smaller BEV grid and fewer layers and queries.
+images, a smaller BEV grid and fewer layers and queries. ``micro`` is nano sized for training on
+a CPU (:mod:`common.perception.training`): nano's widths at half its camera image (126x224, 0.14 of
+nuScenes' 1600x900, padded to 128x224), a 25x25 BEV, 2 encoder and 3 decoder layers, 150 queries.
 """
 
 from __future__ import annotations
@@ -197,6 +199,27 @@ CONFIGS: dict[str, ModelConfig] = {
         max_num=300,
         rotate_center=(25.0, 25.0),
     ),
+    "micro": ModelConfig(
+        name="micro",
+        depth=50,
+        stage_blocks=(3, 4, 6, 3),
+        base_width=16,
+        style="caffe",
+        stage_with_dcn=(False, False, True, True),
+        out_indices=(1, 2, 3),
+        num_outs=4,
+        image_size=(128, 224),
+        original_size=(126, 224),
+        embed_dims=128,
+        ffn_dims=256,
+        bev_h=25,
+        bev_w=25,
+        encoder_layers=2,
+        decoder_layers=3,
+        num_query=150,
+        max_num=100,
+        rotate_center=(12.5, 12.5),
+    ),
     "test": ModelConfig(
         name="test",
         depth=50,
@@ -220,7 +243,7 @@ CONFIGS: dict[str, ModelConfig] = {
     ),
 }
 
-MODEL_NAMES: tuple[str, ...] = ("test", "nano", "tiny", "small", "base")
+MODEL_NAMES: tuple[str, ...] = ("test", "micro", "nano", "tiny", "small", "base")
 
 
 def get_config(name: str) -> ModelConfig:

@@ -1,5 +1,11 @@
 """DETR-style decoder on the BEV with iterative reference-point refinement (BEVFormer's
-``DetectionTransformerDecoder`` with ``DetrTransformerDecoderLayer`` layers)."""
+``DetectionTransformerDecoder`` with ``DetrTransformerDecoderLayer`` layers).
+
+For training, :meth:`DetectionTransformerDecoder.layers_out` gives every layer's output (upstream's
+``return_intermediate=True``), and ``groups`` > 1 splits the queries into that many equal groups
+that attend only among themselves in the self-attention (Group DETR; BEVFormer v2's
+``GroupMultiheadAttention``). Each layer's refined reference points are detached before the next
+layer, as upstream does; at inference that changes no value."""
 
 from __future__ import annotations
 
@@ -23,9 +29,22 @@ class MultiheadAttention(nn.Module):
         self.attn = nn.MultiheadAttention(dims, heads, dropout=0.1, batch_first=True)
         self.proj_drop = nn.Dropout(0.0)
 
-    def forward(self, x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, pos: torch.Tensor, groups: int = 1) -> torch.Tensor:
+        if groups > 1:
+            return self._grouped(x, pos, groups)
         qk = x + pos
         out = self.attn(qk, qk, x, need_weights=False)[0]
+        return x + self.proj_drop(out)
+
+    def _grouped(self, x: torch.Tensor, pos: torch.Tensor, groups: int) -> torch.Tensor:
+        """Self-attention within each of ``groups`` equal slices of the queries: the groups
+        become batch entries, (B, G*Q, C) -> (B*G, Q, C), and back."""
+        b, n, c = x.shape
+        if n % groups:
+            raise ValueError(f"{n} queries do not split into {groups} equal groups")
+        xg = x.reshape(b * groups, n // groups, c)
+        qk = xg + pos.reshape(b * groups, n // groups, c)
+        out = self.attn(qk, qk, xg, need_weights=False)[0].reshape(b, n, c)
         return x + self.proj_drop(out)
 
 
@@ -38,8 +57,8 @@ class DecoderLayer(nn.Module):
         self.norms = nn.ModuleList(nn.LayerNorm(dims) for _ in range(3))
         self.ffns = nn.ModuleList([FFN(dims, ffn)])
 
-    def forward(self, query, query_pos, bev, ref, bev_hw):
-        q = self.norms[0](self.attentions[0](query, query_pos))
+    def forward(self, query, query_pos, bev, ref, bev_hw, groups: int = 1):
+        q = self.norms[0](self.attentions[0](query, query_pos, groups))
         q = self.norms[1](self.attentions[1](q, query_pos, bev, ref, [bev_hw]))
         return self.norms[2](self.ffns[0](q))
 
@@ -54,11 +73,16 @@ class DetectionTransformerDecoder(nn.Module):
 
     def forward(self, query, query_pos, bev, reference, reg_branches, bev_hw):
         """Returns the last layer's output, its input reference points and its regression."""
-        out, ref_in, reg = query, reference, None
+        return self.layers_out(query, query_pos, bev, reference, reg_branches, bev_hw)[-1]
+
+    def layers_out(self, query, query_pos, bev, reference, reg_branches, bev_hw, groups: int = 1):
+        """Per layer: (output, its input reference points, its regression)."""
+        out, outs = query, []
         for lid, layer in enumerate(self.layers):
             ref_in = reference
-            out = layer(out, query_pos, bev, reference[..., :2].unsqueeze(2), bev_hw)
+            out = layer(out, query_pos, bev, reference[..., :2].unsqueeze(2), bev_hw, groups)
             reg = reg_branches[lid](out)
+            outs.append((out, ref_in, reg))
             new_ref = torch.cat(
                 [
                     reg[..., 0:2] + inverse_sigmoid(reference[..., 0:2]),
@@ -66,5 +90,5 @@ class DetectionTransformerDecoder(nn.Module):
                 ],
                 -1,
             )
-            reference = new_ref.sigmoid()
-        return out, ref_in, reg
+            reference = new_ref.sigmoid().detach()
+        return outs

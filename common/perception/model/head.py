@@ -174,26 +174,62 @@ class BEVFormerHead(nn.Module):
         already rotated, ``shift`` (B, 2); ``has_prev`` (B,) bool marks which samples' ``prev``
         is real when one is given for the whole batch (the exported graphs' form)."""
         cfg = self.cfg
-        d = cfg.embed_dims
-        bev_pos = self.positional_encoding(cfg.bev_h, cfg.bev_w)
-        bev = self.transformer.encode_bev(
-            mlvl_feats, self.bev_embedding.weight, bev_pos, lidar2img, img_hw, can_bus, prev,
-            shift, has_prev,
-        )  # fmt: skip
-        b = bev.shape[0]
-        query_pos, query = torch.split(self.query_embedding.weight, d, dim=1)
-        query_pos = query_pos[None].expand(b, -1, -1)
-        query = query[None].expand(b, -1, -1)
+        bev = self._bev(mlvl_feats, lidar2img, img_hw, can_bus, prev, shift, has_prev)
+        query_pos, query = self._queries(self.query_embedding.weight, bev.shape[0])
         reference = self.transformer.reference_points(query_pos).sigmoid()
         hs, ref_in, reg = self.transformer.decoder(
             query, query_pos, bev, reference, self.reg_branches, (cfg.bev_h, cfg.bev_w)
         )
-        cls = self.cls_branches[-1](hs)
+        return bev, self.cls_branches[-1](hs), self.boxes(reg, ref_in)
+
+    def forward_train(
+        self, mlvl_feats, lidar2img, img_hw, can_bus, prev, has_prev=None, extra_queries=None,
+        groups: int = 1,
+    ):  # fmt: skip
+        """Every decoder layer's outputs, for the loss (upstream's ``all_cls_scores`` and
+        ``all_bbox_preds``): the BEV (B, H*W, C), class logits (L, B, G*Q, K) and boxes
+        (L, B, G*Q, 10). ``extra_queries`` ((G-1)*Q, 2C) are the query embeddings of groups
+        1..G-1 (Group DETR), which only training has; group 0 is ``query_embedding``."""
+        cfg = self.cfg
+        bev = self.encode(mlvl_feats, lidar2img, img_hw, can_bus, prev, has_prev)
+        weight = self.query_embedding.weight
+        if extra_queries is not None:
+            weight = torch.cat([weight, extra_queries], 0)
+        query_pos, query = self._queries(weight, bev.shape[0])
+        reference = self.transformer.reference_points(query_pos).sigmoid()
+        layers = self.transformer.decoder.layers_out(
+            query, query_pos, bev, reference, self.reg_branches, (cfg.bev_h, cfg.bev_w), groups
+        )
+        cls = torch.stack([self.cls_branches[i](hs) for i, (hs, _, _) in enumerate(layers)])
+        boxes = torch.stack([self.boxes(reg, ref_in) for _, ref_in, reg in layers])
+        return bev, cls, boxes
+
+    def encode(self, mlvl_feats, lidar2img, img_hw, can_bus, prev, has_prev=None):
+        """The BEV alone (upstream's ``only_bev=True``): temporal alignment and the encoder."""
+        prev, shift = self.transformer.align_prev(can_bus, prev)
+        return self._bev(mlvl_feats, lidar2img, img_hw, can_bus, prev, shift, has_prev)
+
+    def _bev(self, mlvl_feats, lidar2img, img_hw, can_bus, prev, shift, has_prev):
+        cfg = self.cfg
+        bev_pos = self.positional_encoding(cfg.bev_h, cfg.bev_w)
+        return self.transformer.encode_bev(
+            mlvl_feats, self.bev_embedding.weight, bev_pos, lidar2img, img_hw, can_bus, prev,
+            shift, has_prev,
+        )  # fmt: skip
+
+    def _queries(self, weight: torch.Tensor, b: int):
+        """(query_pos, query), each (B, Q, C), from query embeddings (Q, 2C)."""
+        query_pos, query = torch.split(weight, self.cfg.embed_dims, dim=1)
+        return query_pos[None].expand(b, -1, -1), query[None].expand(b, -1, -1)
+
+    def boxes(self, reg: torch.Tensor, ref_in: torch.Tensor) -> torch.Tensor:
+        """A layer's regression and its input reference points -> boxes (..., 10): the centre
+        in metres in the LiDAR frame, the rest as BEVFormer codes them."""
+        cfg = self.cfg
         ref = inverse_sigmoid(ref_in)
         lo = reg.new_tensor(cfg.pc_range[:3])
         span = reg.new_tensor(cfg.pc_range[3:]) - lo
         cx = (reg[..., 0:1] + ref[..., 0:1]).sigmoid() * span[0] + lo[0]
         cy = (reg[..., 1:2] + ref[..., 1:2]).sigmoid() * span[1] + lo[1]
         cz = (reg[..., 4:5] + ref[..., 2:3]).sigmoid() * span[2] + lo[2]
-        boxes = torch.cat([cx, cy, reg[..., 2:4], cz, reg[..., 5:]], -1)
-        return bev, cls, boxes
+        return torch.cat([cx, cy, reg[..., 2:4], cz, reg[..., 5:]], -1)
