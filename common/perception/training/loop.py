@@ -133,7 +133,7 @@ class TrainingStopped(RuntimeError):
             if checkpoint is not None
             else "no checkpoint was written before it"
         )
-        super().__init__(f"{what} at step {step}; training stopped, {kept}")
+        super().__init__(f"{what} is not finite at step {step}; training stopped, {kept}")
         self.step, self.what = step, what
         self.checkpoint, self.checkpoint_step = checkpoint, checkpoint_step
 
@@ -308,7 +308,7 @@ class Trainer:
             "seed": self.config.seed,
             "train": self.config.as_dict(),
             "data": self.data.describe(),
-            "torch": torch.__version__,
+            "torch": str(torch.__version__),
             "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             **(meta or {}),
         }
