@@ -243,7 +243,7 @@ CONFIGS: dict[str, ModelConfig] = {
     ),
 }
 
-MODEL_NAMES: tuple[str, ...] = ("test", "micro", "nano", "tiny", "small", "base")
+MODEL_NAMES: tuple[str, ...] = ("test", "nano", "tiny", "small", "base", "micro")
 
 
 def get_config(name: str) -> ModelConfig:
