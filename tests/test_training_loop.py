@@ -236,6 +236,33 @@ def test_the_checkpoint_loads_like_a_released_one(tmp_path):
     assert meta["data"] == {"source": "in-memory", "samples": 2}
 
 
+def test_a_checkpoint_trained_for_another_configuration_is_refused(tmp_path):
+    from common.perception.model import CheckpointError
+
+    data = _frames(init_model("test", 0), 1, 1)
+    obj = Trainer(init_model("test", 0), data, _config(steps=1)).checkpoint()
+    obj["meta"]["config"] = "nano"  # the same shapes, another configuration's name
+    torch.save(obj, tmp_path / "n.pth")
+    with pytest.raises(CheckpointError, match=r"was trained for BEVFormer-nano, not test"):
+        build_model("test", checkpoint=tmp_path / "n.pth")
+    with pytest.raises(CheckpointError, match=r"a checkpoint of BEVFormer-nano, not of test"):
+        read_training_checkpoint(tmp_path / "n.pth", "test")
+
+
+def test_batchnorm_learns_in_training_and_stays_frozen_otherwise():
+    model = init_model("test", 0)
+    bn = model.img_backbone.layer1[0].bn1
+    assert not bn.weight.requires_grad and not bn.training
+    trainer = Trainer(model, _frames(model, 1, 1), _config(steps=2))
+    w0, m0 = bn.weight.detach().clone(), bn.running_mean.clone()
+    trainer.train_step()
+    assert bn.weight.requires_grad and not torch.equal(bn.weight, w0)
+    assert not torch.equal(bn.running_mean, m0)
+    fresh = build_model("test")
+    fresh.train()
+    assert not fresh.img_backbone.layer1[0].bn1.training  # inference models keep it frozen
+
+
 def test_schedule_warms_up_then_anneals():
     s = Schedule(base_lr=2e-4, total=2000, warmup_iters=500)
     assert s.lr(0) == pytest.approx(2e-4 / 3)

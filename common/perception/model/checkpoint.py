@@ -24,6 +24,9 @@ from common.perception.model.configs import CONFIGS, ModelConfig
 from common.perception.model.errors import CheckpointError
 
 PREFIXES = ("img_backbone.", "img_neck.", "pts_bbox_head.")
+#: ``meta["format"]`` of checkpoints written by :mod:`common.perception.training`, whose
+#: ``meta["config"]`` names the configuration they were trained for.
+TRAINED_FORMAT_PREFIX = "bevsplit-train/"
 # BatchNorm's step counter is not used at inference; an old checkpoint may lack it.
 BENIGN_MISSING_SUFFIX = ".num_batches_tracked"
 
@@ -251,6 +254,17 @@ def read_checkpoint(path: str | Path, *, trust: bool = False) -> tuple[dict, boo
         ) from None
 
 
+def _trained_config(obj) -> str | None:
+    """The configuration a bevsplit training checkpoint names (None for any other file)."""
+    meta = obj.get("meta") if isinstance(obj, dict) else None
+    if not isinstance(meta, dict) or not str(meta.get("format", "")).startswith(
+        TRAINED_FORMAT_PREFIX
+    ):
+        return None
+    name = meta.get("config")
+    return name if isinstance(name, str) else None
+
+
 def load_checkpoint(model, path: str | Path, *, trust: bool = False) -> LoadReport:
     """Load an official BEVFormer checkpoint into ``model`` (see :func:`read_checkpoint`).
 
@@ -259,6 +273,12 @@ def load_checkpoint(model, path: str | Path, *, trust: bool = False) -> LoadRepo
     """
     path = Path(path)
     obj, unpickled = read_checkpoint(path, trust=trust)
+    trained_for = _trained_config(obj)
+    if trained_for is not None and trained_for != model.config.name:
+        raise CheckpointError(
+            f"{path} was trained for BEVFormer-{trained_for[:40]}, not {model.config.name}: "
+            f"load it with --model {trained_for[:40]}"
+        )
     state = obj.get("state_dict", obj) if isinstance(obj, dict) else None
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise CheckpointError(f"{path} holds no state dict of tensors")

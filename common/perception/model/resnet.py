@@ -19,15 +19,24 @@ from common.perception.model.dcn import ModulatedDeformConv2d
 
 
 class FrozenBatchNorm2d(nn.BatchNorm2d):
-    """BatchNorm whose statistics and affine parameters never change (BEVFormer: norm_eval)."""
+    """BatchNorm whose statistics and affine parameters never change (BEVFormer: norm_eval),
+    until :meth:`unfreeze`: training from random initialisation needs them to learn
+    (``norm_eval=False``, ``requires_grad=True``); the trained values stay plain BN state."""
 
     def __init__(self, num_features: int) -> None:
         super().__init__(num_features)
+        self.frozen = True
         for p in self.parameters():
             p.requires_grad_(False)
 
+    def unfreeze(self) -> FrozenBatchNorm2d:
+        self.frozen = False
+        for p in self.parameters():
+            p.requires_grad_(True)
+        return self
+
     def train(self, mode: bool = True) -> FrozenBatchNorm2d:
-        return super().train(False)
+        return super().train(mode and not self.frozen)
 
 
 class Stem(nn.Module):
@@ -124,6 +133,12 @@ class ResNet(nn.Module):
             if isinstance(m, Bottleneck):
                 # Random weights: damp each residual branch so activations stay O(1) over 33 blocks
                 nn.init.constant_(m.bn3.weight, 0.2)
+
+    def unfreeze_norms(self) -> None:
+        """Let every BatchNorm learn in train mode (see :class:`FrozenBatchNorm2d`)."""
+        for m in self.modules():
+            if isinstance(m, FrozenBatchNorm2d):
+                m.unfreeze()
 
     def units(self) -> list[nn.Module]:
         """``[stem, block 1, ..., block n]``; a split after block k is ``units[: k + 1]``."""

@@ -20,10 +20,10 @@ from typing import Any
 
 import torch
 
-from common.perception.model.checkpoint import read_checkpoint
+from common.perception.model.checkpoint import TRAINED_FORMAT_PREFIX, read_checkpoint
 from common.perception.model.errors import CheckpointError
 
-FORMAT = "bevsplit-train/1"
+FORMAT = TRAINED_FORMAT_PREFIX + "1"
 
 
 def save_atomic(obj: dict[str, Any], path: str | Path) -> Path:

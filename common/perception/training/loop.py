@@ -9,8 +9,10 @@ A step, as upstream's ``BEVFormer.forward_train`` with ``queue_length``:
    and kept in time order; their BEVs are computed without gradient with the model in eval mode
    (upstream's ``obtain_history_bev``), each on the one before it, into a :class:`BEVHistory`
    that gives the current frame its previous BEV and CAN-bus deltas as inference does.
-3. The current frames run :meth:`BEVFormer.forward_train` (train mode: BatchNorm learns, as it must
-   from random initialisation, upstream's ``norm_eval=False``; dropout on), every decoder layer is
+3. The current frames run :meth:`BEVFormer.forward_train` (train mode, dropout on; BatchNorm is
+   unfrozen and learns, statistics and affine parameters, as it must from random initialisation:
+   upstream's tiny freezes it, ``norm_eval=True``, because it starts from ImageNet weights;
+   nothing else is frozen either, upstream's ``frozen_stages=1`` included), every decoder layer is
    matched and weighed (:func:`~common.perception.training.losses.detection_loss`), the total is
    back-propagated, gradients clipped to norm 35, and AdamW steps at the schedule's lr.
 4. A NaN or infinite loss, matching cost or gradient norm stops before the weights change
@@ -185,6 +187,7 @@ class Trainer:
         c = self.config
         if len(self.data) < 1:
             raise ValueError("no training samples")
+        self.model.img_backbone.unfreeze_norms()  # from random initialisation BN must learn
         self.extra_queries = _extra_queries(self.model.config, c.groups, c.seed)
         self.rng_state = _seeded_rng_state(c.seed)
         extra = [] if self.extra_queries is None else [self.extra_queries]
@@ -273,22 +276,38 @@ class Trainer:
     def batch_loss(self, ids: list[int], step: int, rng_state: torch.Tensor) -> float:
         """:meth:`forward_loss`'s total without gradient, with dropout drawn from ``rng_state``
         (the trainer's own RNG is not touched): a step's loss measured again."""
+        buffers = self._buffers()
         with torch.random.fork_rng(devices=[]), torch.no_grad():
             torch.set_rng_state(rng_state)
-            return float(sum(self.forward_loss(ids, step).values()))
+            loss = float(sum(self.forward_loss(ids, step).values()))
+        self._restore(buffers)  # BatchNorm's statistics as they were
+        return loss
+
+    def _buffers(self) -> dict[str, torch.Tensor]:
+        return {k: v.clone() for k, v in self.model.named_buffers()}
+
+    def _restore(self, buffers: dict[str, torch.Tensor]) -> None:
+        with torch.no_grad():
+            for k, v in self.model.named_buffers():
+                v.copy_(buffers[k])
 
     def _step(self, ids: list[int]) -> StepRecord:
         c = self.config
-        parts = self.forward_loss(ids, self.step)
-        loss = sum(parts.values())
-        if not torch.isfinite(loss):
-            raise NonFiniteError(f"the loss ({float(loss.detach())})")
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        params = [p for g in self.optimizer.param_groups for p in g["params"]]
-        grad_norm = float(torch.nn.utils.clip_grad_norm_(params, c.grad_clip))
-        if not math.isfinite(grad_norm):
-            raise NonFiniteError(f"the gradient norm ({grad_norm})")
+        buffers = self._buffers()
+        try:
+            parts = self.forward_loss(ids, self.step)
+            loss = sum(parts.values())
+            if not torch.isfinite(loss):
+                raise NonFiniteError(f"the loss ({float(loss.detach())})")
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            params = [p for g in self.optimizer.param_groups for p in g["params"]]
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(params, c.grad_clip))
+            if not math.isfinite(grad_norm):
+                raise NonFiniteError(f"the gradient norm ({grad_norm})")
+        except NonFiniteError:
+            self._restore(buffers)  # BatchNorm's statistics back to the last good step's
+            raise
         lr = c.schedule().lr(self.step)
         set_lr(self.optimizer, lr)
         self.optimizer.step()
