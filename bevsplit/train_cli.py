@@ -30,7 +30,7 @@ class TrainProgress:
         self._last_plain: float | None = None
         self.console = console
         self.bar = None
-        if live_output(sys.stderr) and console.is_terminal:
+        if live_output(console.file) and console.is_terminal:
             from rich.progress import (
                 BarColumn,
                 MofNCompleteColumn,

@@ -150,3 +150,25 @@ def test_diverging_training_stops_in_one_line_and_keeps_the_good_checkpoint(data
     line = _fails_in_one_line(result, "not finite at step 2", f"{out} (step 1)")
     assert line.startswith("error: the matching cost")
     assert build_model("test", checkpoint=out).load_report.ok
+
+
+def test_plain_progress_comes_every_interval_and_at_the_end(monkeypatch):
+    import io
+
+    from rich.console import Console
+
+    from bevsplit import train_cli
+    from common.perception.training.loop import StepRecord
+
+    clock = iter([0.0, 1.0, 5.0, 11.0, 12.0, 30.0])
+    monkeypatch.setattr(train_cli.time, "perf_counter", lambda: next(clock))
+    buf = io.StringIO()
+    progress = train_cli.TrainProgress(Console(file=buf, width=120), 0, 5, every_s=10)
+    for step in range(1, 6):
+        progress(StepRecord(step, 1.0 / step, {}, 2e-4, 1.0, float(step)))
+    progress.close()
+    assert buf.getvalue().splitlines() == [
+        "step 1/5 loss 1.0000 1.00 steps/s eta 4 s",
+        "step 3/5 loss 0.3333 0.27 steps/s eta 7 s",
+        "step 5/5 loss 0.2000 0.17 steps/s eta 0 s",
+    ]
