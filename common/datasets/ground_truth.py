@@ -27,6 +27,13 @@ def detection_name(category: str) -> str | None:
 
 def ground_truth(nusc: Any, sample_token: str, *, with_empty: bool = False) -> Detections:
     """The sample's boxes in its LIDAR_TOP key frame's ego frame (see the module doc)."""
+    return ground_truth_with_attributes(nusc, sample_token, with_empty=with_empty)[0]
+
+
+def ground_truth_with_attributes(
+    nusc: Any, sample_token: str, *, with_empty: bool = False
+) -> tuple[Detections, tuple[str, ...]]:
+    """:func:`ground_truth` and each box's attribute name ("" for none)."""
     sample = nusc.get("sample", sample_token)
     sd = nusc.get("sample_data", sample["data"][LIDAR])
     pose = nusc.get("ego_pose", sd["ego_pose_token"])
@@ -46,9 +53,12 @@ def ground_truth(nusc: Any, sample_token: str, *, with_empty: bool = False) -> D
         v_ego = g2e[:2, :2] @ v
         yaw = quaternion_yaw(ann["rotation"]) - ego_yaw
         yaw = (yaw + math.pi) % (2 * math.pi) - math.pi
-        rows.append((c, ann["size"], yaw, v_ego, CLASS_NAMES.index(name)))
+        attr = ""
+        if ann["attribute_tokens"]:
+            attr = nusc.get("attribute", ann["attribute_tokens"][0])["name"]
+        rows.append((c, ann["size"], yaw, v_ego, CLASS_NAMES.index(name), attr))
     if not rows:
-        return Detections.empty()
+        return Detections.empty(), ()
     return Detections(
         centers=np.array([r[0] for r in rows]),
         sizes=np.array([r[1] for r in rows], np.float64),
@@ -56,4 +66,4 @@ def ground_truth(nusc: Any, sample_token: str, *, with_empty: bool = False) -> D
         velocity=np.array([r[3] for r in rows]),
         scores=np.ones(len(rows)),
         labels=np.array([r[4] for r in rows], np.int64),
-    )
+    ), tuple(r[5] for r in rows)

@@ -171,6 +171,8 @@ def attribute(name: str, speed: float, *, parked: bool = False, rider: bool = Tr
     if name in ("car", "truck", "bus", "trailer", "construction_vehicle"):
         if moving:
             return "vehicle.moving"
+        if name == "bus":  # a bus standing at the kerb is at a stop
+            return "vehicle.stopped"
         return "vehicle.parked" if parked else "vehicle.stopped"
     if name in ("bicycle", "motorcycle"):
         return "cycle.with_rider" if (moving or rider) else "cycle.without_rider"
