@@ -90,18 +90,39 @@ def bench_codec(
     splits: str = typer.Option("", help="Comma-separated splits (default: 1-5 + one per stage)."),
     repeats: int = typer.Option(1, help="Encodes/decodes per cell (the median is reported)."),
     threads: int = typer.Option(1, help="Compression threads for large tensors."),
+    source: str = typer.Option(
+        "world", help="Camera frames: world (default, rendered once and cached), noise or nuscenes."
+    ),
+    dataroot: Path | None = typer.Option(
+        None, help="Dataroot of --source world (default: the cached world) or nuscenes."
+    ),
+    checkpoint: str | None = typer.Option(
+        None, help="Weights (a checkpoint file or shipped name; default random)."
+    ),
 ) -> None:
     """Feature size, ratio, encode/decode time per precision x codec x clip, per model and split."""
     with _bench("codec", json_out, repeats=repeats, threads=threads):
         from bevsplit.benchmarks import codec
+        from common.datasets.nuscenes import NuScenesSourceError
+        from common.world.source import check_source
 
-        codec.run(
-            json_out=json_out,
-            models=tuple(m for m in models.split(",") if m),
-            splits=_ints(splits, "--splits") or None,
-            repeats=repeats,
-            threads=threads,
-        )
+        try:
+            check_source(source, dataroot)
+        except NuScenesSourceError as exc:
+            raise BenchError(str(exc)) from None
+        try:
+            codec.run(
+                json_out=json_out,
+                models=tuple(m for m in models.split(",") if m),
+                splits=_ints(splits, "--splits") or None,
+                repeats=repeats,
+                threads=threads,
+                source=source,
+                dataroot=dataroot,
+                checkpoint=checkpoint,
+            )
+        except NuScenesSourceError as exc:
+            raise BenchError(str(exc)) from None
 
 
 @app.command("decoder")

@@ -9,6 +9,12 @@ import pytest
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+# The default world (and any other cache) goes to a folder of the test run, never the user's
+# ~/.cache; each xdist worker renders what it needs once.
+if "BEVSPLIT_CACHE" not in os.environ:
+    import tempfile
+
+    os.environ["BEVSPLIT_CACHE"] = tempfile.mkdtemp(prefix="bevsplit-test-cache-")
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 

@@ -83,8 +83,36 @@ def test_bench_core(tmp_path):
     assert all(positive(r["median"]) and 0 < r["best"] <= r["median"] for r in rows)
 
 
-def test_bench_codec(tmp_path):
+def test_bench_codec_on_the_world(tmp_path):
+    pytest.importorskip("panda3d")
     doc = bench(tmp_path, "codec", "--models", "test", "--splits", "1", "--repeats", "1")
+    assert doc["models"]["test"]["frames"].startswith("world: ")
+    assert doc["models"]["test"]["weights"].startswith("random")
+    noise = bench(tmp_path, "codec", "--models", "test", "--splits", "1", "--source", "noise")
+    default = [r for r in doc["rows"] if r["default"] and r["precision"] == "fp32"][0]
+    noisy = [r for r in noise["rows"] if r["default"] and r["precision"] == "fp32"][0]
+    assert default["raw_MB"] == pytest.approx(noisy["raw_MB"])  # same tensors, other contents
+    assert default["frame_MB"] != noisy["frame_MB"]
+
+
+def test_bench_codec_refuses_a_source_without_its_dataroot(tmp_path):
+    result = runner.invoke(app, ["bench", "codec", "--models", "test", "--source", "nuscenes"])
+    assert result.exit_code == 2 and "--dataroot" in result.output
+
+
+def test_bench_codec(tmp_path):
+    doc = bench(
+        tmp_path,
+        "codec",
+        "--models",
+        "test",
+        "--splits",
+        "1",
+        "--repeats",
+        "1",
+        "--source",
+        "noise",
+    )
     rows = doc["rows"]
     has_columns(rows, "model", "split", "precision", "codec", "clip", "frame_MB", "ratio")
     assert {r["model"] for r in rows} == {"test"} and {r["split"] for r in rows} == {1}

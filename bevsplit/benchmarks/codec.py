@@ -1,4 +1,5 @@
-"""Benchmark of the feature codec on real backbone activations (random weights, synthetic images).
+"""Benchmark of the feature codec on real backbone activations of a frame source (the rendered
+world by default, ``--source noise`` or ``nuscenes``) and the weights given (random by default).
 
 For each model and split: the features of ``run_local`` at fp32 (computed once per split), then
 for each frame precision (fp32, fp16, fp8: the codec quantizes) x codec (zlib at level 6, which is
@@ -8,9 +9,8 @@ also with the filter; zstandard level 3; lz4 fast) x clip (10th/90th percentile 
 size at that precision, frame size, ratio, reduction, encode and decode time. The column
 ``default`` marks the default codec with clipping on. This is the table the paper's
 "about 97 % / 90 % / 80 % reduction for FP32 / FP16 / FP8" (the paper's numbers, Section 6) is
-compared against here; the values are as measured. Random weights and synthetic images do not
-have the statistics of trained features on camera images, so the sizes are this system's, not a
-prediction of the paper's.
+compared against here; the values are as measured. Random weights do not have the statistics of
+trained features, so the sizes are this system's, not a prediction of the paper's.
 """
 
 from __future__ import annotations
@@ -137,8 +137,9 @@ def _write_json(json_out: Path, rows: list[dict], notes: dict, repeats: int, thr
         "repeats": repeats,
         "compression_threads": threads,
         "torch_threads": torch.get_num_threads(),
-        "features": "run_local(split, 'fp32') once per split; the codec quantizes to each "
-        "precision; random weights, synthetic images (example_inputs(seed=0))",
+        "features": "run_local(split, 'fp32') once per split on one frame of the source named "
+        "per model (models.*.frames) with the weights named there; the codec quantizes to "
+        "each precision",
         "paper": "the paper reports ~97/90/80 % reduction for FP32/FP16/FP8 with clipping "
         "and zlib (paper's numbers, trained BEVFormer-base on nuScenes)",
         "default_codec": "CodecConfig(): clip 10/90 (sampled percentiles above 256 Ki elements) "
@@ -148,12 +149,27 @@ def _write_json(json_out: Path, rows: list[dict], notes: dict, repeats: int, thr
     write_json(json_out, payload)
 
 
+def frame_inputs(model, source: str, dataroot: Path | None):
+    """One frame of ``source`` for ``model``: noise, or the first sample of a world (the cached
+    default world of one short scene at the model's size when no dataroot is given) or nuScenes."""
+    from common.world.source import open_source
+
+    src = open_source(source, model.config, dataroot, max_frames=1, scenes=1, samples=2)
+    if src is None:
+        return model.example_inputs(seed=0), "noise (example_inputs(seed=0))"
+    frame = next(iter(src))
+    return frame.inputs, f"{source}: {src.dataroot} sample {frame.sample_token}"
+
+
 def run(
     json_out: Path | None = None,
     models: tuple[str, ...] = ("nano", "base"),
     splits: tuple[int, ...] | None = None,
     repeats: int = 1,
     threads: int = 1,
+    source: str = "world",
+    dataroot: Path | None = None,
+    checkpoint: str | None = None,
 ) -> list[dict]:
     """Measure every cell; the JSON file is rewritten after each split (a partial run keeps)."""
     from common.perception.model import build_model
@@ -161,11 +177,12 @@ def run(
     rows: list[dict] = []
     notes: dict[str, Any] = {}
     for name in models:
-        model = build_model(name)
-        inputs = model.example_inputs(seed=0)
+        model = build_model(name, checkpoint=checkpoint) if checkpoint else build_model(name)
+        inputs, where = frame_inputs(model, source, dataroot)
         meta = inputs.meta.to_wire()
         chosen = list(splits) if splits else default_splits(model)
-        notes[name] = {"splits": chosen, "blocks": model.num_blocks}
+        notes[name] = {"splits": chosen, "blocks": model.num_blocks, "frames": where,
+                       "weights": checkpoint or "random (seeded initialisation)"}  # fmt: skip
         for split in chosen:
             if not 1 <= split <= model.num_blocks:
                 continue
@@ -200,8 +217,13 @@ def run(
         }
         for r in rows
     ]
+    weights = "random weights" if not checkpoint else f"checkpoint {Path(checkpoint).name}"
     emit(
-        "bench codec: clip + quantize + compress of split features (random weights)", compact, None
+        f"bench codec: clip + quantize + compress of split features ({source} frames, {weights}; "
+        "the paper reports about 97/90/80 % reduction for FP32/FP16/FP8, trained BEVFormer-base "
+        "on nuScenes)",
+        compact,
+        None,
     )
     if json_out is not None:
         _write_json(json_out, rows, notes, repeats, threads)
