@@ -50,6 +50,9 @@ def test_render_before_the_first_frame():
     assert line == "0 frames 0 dlvd 0 viol 0 lost | 20 s left | warming up"
     assert render_status(ProgressSnapshot(frames=1, delivered=1)).startswith("1 frame 1 dlvd")
     assert len(LEGEND) <= 100
+    with_nds = render_status(ProgressSnapshot(frames=30, delivered=30, config="split=3,fp16",
+                                              nds_window=0.3125, last_e2e_ms=90.0, lat_max_ms=100.0))  # fmt: skip
+    assert "NDS 0.31" in with_nds.split(" | ")
 
 
 def _rec(t, config="split=1,fp32", e2e=50.0, lost=False, violation=False):

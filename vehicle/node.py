@@ -42,13 +42,16 @@ from common.net.transport import open_endpoint
 from common.perception.cpm import cpm_spec
 from common.perception.model import BEVHistory
 from common.reports.progress import ProgressPrinter, ProgressTracker, live_output
+from common.reports.progress_bar import sample_progress
+from common.world.source import open_source
+from vehicle.accuracy import AccuracyRecorder
 from vehicle.checks import check_against_model, check_static_in_profile
 from vehicle.controller import FrameResult
 from vehicle.events import ComputeFrame, FallbackEntered, FallbackLeft, FrameEnded
 from vehicle.protocol import VehicleProtocol, VehicleProtocolConfig
 from vehicle.settings import VehicleSettings
 from vehicle.sources import (
-    nuscenes_frames,
+    dataset_frames,
     resolve_profile,
     synthetic_frames,
     trace_bandwidth,
@@ -114,6 +117,8 @@ class VehicleNode:
         key = vehicle_key(s)
         if key is None:
             self._log(NO_KEY_WARNING)
+        self.accuracy: AccuracyRecorder | None = None  # frames with ground truth
+        s.out.mkdir(parents=True, exist_ok=True)
         self.engine = self._make_engine(model, key)
         self.endpoint = open_endpoint(s.listen, s.cloud)
         # Sequence numbers never repeat across restarts: they start at the start time in us (the
@@ -128,7 +133,6 @@ class VehicleNode:
         self.rx_overflow = 0
         self.send_failed = 0
         self._stop = threading.Event()
-        s.out.mkdir(parents=True, exist_ok=True)
         self._telemetry = (s.out / "telemetry.jsonl").open("w")
         self.progress = ProgressTracker(s.lat_max_ms, s.duration_s)
         self._printer = ProgressPrinter(self.out, live_output(self.out))
@@ -140,14 +144,21 @@ class VehicleNode:
                 self.profile, vehicle_id=s.vehicle_id, hmac_key=key, seed=s.seed
             )
         model, compute = model_and_compute(s, model)  # DeviceError: one line
-        source = (
-            synthetic_frames(model, s.seed, f"synthetic-vehicle-{s.vehicle_id}")
-            if s.dataroot is None
-            else nuscenes_frames(model, s.dataroot, s.nuscenes_version)
-        )
+        if s.source == "noise":
+            source = synthetic_frames(model, s.seed, f"synthetic-vehicle-{s.vehicle_id}")
+        else:
+            with sample_progress("vehicle: rendering the default world", 1) as advance:
+                src = open_source(
+                    s.source, model.config, s.dataroot, split=s.data_split,
+                    version=s.nuscenes_version, progress=advance,
+                )  # fmt: skip
+            assert src is not None
+            self.accuracy = AccuracyRecorder(src.nusc, s.out, src.dataroot)
+            self._log(f"vehicle: frames of {src.dataroot} ({len(src)} samples, looped)")
+            source = dataset_frames(src)
         return TorchVehicleEngine(
             compute, source, vehicle_id=s.vehicle_id, hmac_key=key, history=BEVHistory(),
-            stamp_capture=s.dataroot is None, warmup_seed=s.seed + 10_000, clock=self.clock,
+            stamp_capture=s.source == "noise", warmup_seed=s.seed + 10_000, clock=self.clock,
             name=s.engine, warm_splits=profile_splits(self.profile),
         )  # fmt: skip
 
@@ -219,7 +230,10 @@ class VehicleNode:
         return summary
 
     def _close(self) -> None:
-        for closer in (self.endpoint.close, self.engine.close, self._telemetry.close):
+        closers = [self.endpoint.close, self.engine.close, self._telemetry.close]
+        if self.accuracy is not None:
+            closers.append(self.accuracy.close)
+        for closer in closers:
             with contextlib.suppress(Exception):
                 closer()
         if self.status is not None:
@@ -310,6 +324,10 @@ class VehicleNode:
             bw_true_mbps=self._truth(r.capture_time) if self._truth else None,
             engine=self.engine.name,
         )  # fmt: skip
+        if self.accuracy is not None and isinstance(self.engine, TorchVehicleEngine):
+            self.accuracy.add(r, self.engine.sample_token(r.seq))
+            self.engine.forget(r.seq)
+            rec["nds_window"] = self.accuracy.window_nds()
         self._telemetry.write(json.dumps(rec) + "\n")
         self._telemetry.flush()
         self.progress.add(rec)
@@ -343,6 +361,8 @@ class VehicleNode:
         out["profile"] = self.profile.name
         out["engine"] = self.engine.name
         out["engine_config"] = self.engine.describe()
+        if self.accuracy is not None:
+            out["accuracy_vs_ground_truth"] = self.accuracy.summary()
         path: Path = s.out / "summary.json"
         path.write_text(json.dumps(out, indent=2) + "\n")
         return out

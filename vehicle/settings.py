@@ -180,9 +180,20 @@ class VehicleSettings(ComputeFields, BaseSettings):
     )
 
     # Frames.
+    source: Literal["world", "noise", "nuscenes"] = Field(
+        "world",
+        description="Camera frames: world (the rendered world: --dataroot, or the default world "
+        "rendered once and cached), noise (Gaussian images, for tests) or nuscenes (--dataroot).",
+        json_schema_extra=cli(MODEL),
+    )
     dataroot: Path | None = Field(
         None,
-        description="nuScenes dataroot (else synthetic six-camera scenes).",
+        description="Dataroot of --source world (a rendered world) or nuscenes.",
+        json_schema_extra=cli(MODEL),
+    )
+    data_split: str | None = Field(
+        None,
+        description="Scenes of the dataroot to loop over (a devkit or splits.json split; default all).",
         json_schema_extra=cli(MODEL),
     )
     nuscenes_version: str | None = Field(
@@ -191,7 +202,7 @@ class VehicleSettings(ComputeFields, BaseSettings):
     seed: int = Field(
         0,
         ge=0,
-        description="Seed of the synthetic scenes (>= 0, as numpy's generators need).",
+        description="Seed of the noise frames (>= 0, as numpy's generators need).",
         json_schema_extra=cli(MODEL),
     )
     decode_cpm: bool = Field(
@@ -253,6 +264,10 @@ class VehicleSettings(ComputeFields, BaseSettings):
             raise ValueError("static mode needs --split")
         if self.split is not None:
             check_split(self.split, model_config(self.model))
+        if self.source == "nuscenes" and self.dataroot is None:
+            raise ValueError("--source nuscenes needs --dataroot DIR")
+        if self.source == "noise" and self.dataroot is not None:
+            raise ValueError("--source noise takes no --dataroot (use --source world or nuscenes)")
         if self.estimator == "oracle" and self.trace is None:
             raise ValueError("the oracle estimator needs --trace (the true bandwidth)")
         if self.cloud.startswith("zmq+udp:") and self.listen is None:

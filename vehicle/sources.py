@@ -58,12 +58,11 @@ def synthetic_frames(model: Any, seed: int, scene: str) -> Iterator[Any]:
         i += 1
 
 
-def nuscenes_frames(model: Any, dataroot: Path, version: str | None) -> Iterator[Any]:
-    """The dataroot's samples as model inputs, over and over."""
-    src = NuScenesSource(dataroot, version, model.config)
+def dataset_frames(src: NuScenesSource) -> Iterator[Any]:
+    """A world's or nuScenes' frames (:class:`~common.datasets.nuscenes.NuScenesFrame`, with their
+    sample tokens), over and over."""
     while True:
-        for f in src:
-            yield f.inputs
+        yield from src
 
 
 def trace_bandwidth(

@@ -30,7 +30,9 @@ class TorchVehicleEngine:
     ``torch-compiled`` engines, ``name`` saying which).
 
     ``stamp_capture``: synthetic scenes take each frame's capture time (dataset samples keep
-    their own). ``history`` is the model's BEV history for onboard runs.
+    their own). ``history`` is the model's BEV history for onboard runs. ``source`` yields model
+    inputs, or dataset frames (with ``inputs`` and ``sample_token``): then :meth:`sample_token`
+    tells which sample a frame was (until :meth:`forget`).
     """
 
     name = "torch"
@@ -61,6 +63,14 @@ class TorchVehicleEngine:
             model, vehicle_id=vehicle_id, hmac_key=hmac_key, clock=clock
         )
         self._inputs: Any = None
+        self._tokens: dict[int, str] = {}
+
+    def sample_token(self, seq: int) -> str | None:
+        """The dataset sample frame ``seq`` was made of (None for synthetic frames)."""
+        return self._tokens.get(seq)
+
+    def forget(self, seq: int) -> None:
+        self._tokens.pop(seq, None)
 
     def prepare(self) -> bool:
         if self._inputs is not None:
@@ -77,9 +87,14 @@ class TorchVehicleEngine:
         self.pipeline.process(inputs, 1, "fp32", seq=0, capture_time=1.2e9)
         cpm_spec()
 
-    def _take(self, capture_time: float) -> Any:
+    def _take(self, capture_time: float, seq: int) -> Any:
         inputs = self._inputs if self._inputs is not None else next(self.source)
         self._inputs = None
+        if hasattr(inputs, "sample_token"):  # a dataset frame
+            if len(self._tokens) > 10_000:  # frames never forgotten (a driver without results)
+                self._tokens.clear()
+            self._tokens[seq] = inputs.sample_token
+            inputs = inputs.inputs
         if self.stamp_capture:
             inputs = replace(inputs, meta=replace(inputs.meta, timestamp=capture_time))
         return inputs
@@ -87,13 +102,13 @@ class TorchVehicleEngine:
     def encode(
         self, *, seq: int, split: int, precision: str, capture_time: float, send_time: float
     ) -> LocalResult:
-        inputs = self._take(capture_time)
+        inputs = self._take(capture_time, seq)
         t0 = time.perf_counter()
         out = self.pipeline.process(inputs, split, precision, seq=seq, capture_time=capture_time)
         return LocalResult(out.frame.data, out.timings, time.perf_counter() - t0)
 
     def onboard(self, *, seq: int, precision: str | None, capture_time: float) -> OnboardResult:
-        inputs = self._take(capture_time)
+        inputs = self._take(capture_time, seq)
         t0 = time.perf_counter()
         out = run_onboard(
             self.model, inputs, station_id=self.vehicle_id, capture_time=capture_time,

@@ -145,3 +145,88 @@ def noisy(d: Detections, rng: np.random.Generator, sigma: float = 0.5) -> Detect
         scores=rng.uniform(0.1, 1.0, d.scores.shape),
         labels=d.labels.copy(),
     )
+
+
+# --- a run's frames on disk (accuracy.jsonl) ------------------------------------------------------
+
+
+def boxes_to_rows(d: Detections) -> list[list[float]]:
+    """Boxes as rows ``x, y, z, w, l, h, yaw, vx, vy, score, label`` (rounded for the file)."""
+    return [
+        [*(round(float(v), 3) for v in (*d.centers[i], *d.sizes[i], d.yaw[i], *d.velocity[i])),
+         round(float(d.scores[i]), 4), int(d.labels[i])]
+        for i in range(len(d))
+    ]  # fmt: skip
+
+
+def rows_to_boxes(rows) -> Detections:
+    """The inverse of :func:`boxes_to_rows` (``ValueError`` on a malformed row)."""
+    a = np.asarray(rows, dtype=np.float64).reshape(-1, 11) if len(rows) else np.zeros((0, 11))
+    if not np.all(np.isfinite(a)):
+        raise ValueError("a box row holds a non-finite value")
+    labels = a[:, 10].astype(np.int64)
+    if len(labels) and (
+        labels.min() < 0 or labels.max() >= len(CLASS_NAMES) or np.any(a[:, 3:6] <= 0)
+    ):
+        raise ValueError("a box row has a bad label or size")
+    return Detections(
+        centers=a[:, 0:3], sizes=a[:, 3:6], yaw=a[:, 6], velocity=a[:, 7:9], scores=a[:, 9],
+        labels=labels,
+    )  # fmt: skip
+
+
+def frame_line(seq: int, capture_time: float, config: str, in_time: bool, delivered: bool,
+               frame: FrameBoxes) -> dict:  # fmt: skip
+    """One line of ``accuracy.jsonl``: what arrived for a frame and its sample's ground truth."""
+    return {
+        "seq": seq,
+        "capture_time": capture_time,
+        "config": config,
+        "sample_token": frame.sample_token,
+        "delivered": delivered,
+        "in_time": in_time,
+        "detections": boxes_to_rows(frame.detections),
+        "ground_truth": boxes_to_rows(frame.ground_truth),
+        "gt_attributes": list(frame.gt_attributes),
+    }
+
+
+def line_frame(line: dict) -> FrameBoxes:
+    return FrameBoxes(
+        str(line["sample_token"]),
+        rows_to_boxes(line["detections"]),
+        rows_to_boxes(line["ground_truth"]),
+        tuple(str(a) for a in line["gt_attributes"]),
+    )
+
+
+DEFINITION = (
+    "NDS on the frames' own samples by nuscenes-devkit's DetectionEval (detection_cvpr_2019) over "
+    "exactly the frames counted: 'delivered' scores the detections of the CPMs that came back; "
+    "'in_time' scores every frame, with no detections for a frame lost or later than lat_max"
+)
+
+
+def run_accuracy(lines: Sequence[dict], window_s: float = 10.0) -> dict:
+    """A run's accuracy against ground truth: over the delivered frames, in time over all frames,
+    and in time per window of ``window_s`` seconds (see :data:`DEFINITION`)."""
+    frames = [line_frame(x) for x in lines]
+    if not frames:
+        return {"frames": 0, "definition": DEFINITION}
+    delivered = [f for f, x in zip(frames, lines, strict=True) if x["delivered"]]
+    in_time = [f if x["in_time"] else empty_like(f) for f, x in zip(frames, lines, strict=True)]
+    out: dict = {
+        "definition": DEFINITION,
+        "frames": len(frames),
+        "delivered_frames": len(delivered),
+    }
+    out["delivered"] = pooled_accuracy(delivered).as_dict() if delivered else None
+    out["in_time"] = pooled_accuracy(in_time).as_dict()
+    times = [float(x["capture_time"]) for x in lines]
+    out["windows"] = [
+        {"start_s": round(t0 - times[0], 3), "frames": len(idx),
+         "nds_in_time": pooled_accuracy([in_time[i] for i in idx]).as_dict()["nds"]}
+        for t0, idx in windows(times, window_s)
+    ]  # fmt: skip
+    out["window_s"] = window_s
+    return out

@@ -48,6 +48,7 @@ class ProgressSnapshot:
     elapsed_s: float = 0.0
     duration_s: float | None = None
     note: str | None = None  # e.g. "warming up"
+    nds_window: float | None = None  # in-time NDS against ground truth over the last frames
 
     @property
     def time_left_s(self) -> float | None:
@@ -61,7 +62,7 @@ def _mbps(v: float | None) -> str:
 
 
 #: What the status line's parts are; printed once before the first line.
-LEGEND = "progress: counts | configuration | last e2e/lat_max | uplink est/true | time left"
+LEGEND = "progress: counts | config | last e2e/lat_max | NDS (last 20) | uplink est/true | left"
 
 
 def render_status(snap: ProgressSnapshot, width: int = 100) -> str:
@@ -78,6 +79,8 @@ def render_status(snap: ProgressSnapshot, width: int = 100) -> str:
         e2e = "-" if snap.last_e2e_ms is None else f"{snap.last_e2e_ms:.0f}"
         bound = f"/{snap.lat_max_ms:g}" if snap.lat_max_ms is not None else ""
         parts.append((2, f"e2e {e2e}{bound} ms"))
+    if snap.nds_window is not None:
+        parts.append((3, f"NDS {snap.nds_window:.2f}"))
     if snap.bw_estimate_mbps is not None or snap.bw_true_mbps is not None:
         est, true = _mbps(snap.bw_estimate_mbps), _mbps(snap.bw_true_mbps)
         parts.append((4, f"bw {est}/{true} Mbit/s"))
@@ -129,7 +132,7 @@ class ProgressTracker:
             bw_estimate_mbps=num("bw_estimate_mbps"), bw_true_mbps=num("bw_true_mbps"),
             last_e2e_ms=self._last_e2e, lat_max_ms=self.lat_max_ms,
             elapsed_s=0.0 if self.start is None else max(0.0, now - self.start),
-            duration_s=self.duration_s, note=note,
+            duration_s=self.duration_s, note=note, nds_window=num("nds_window"),
         )  # fmt: skip
 
 

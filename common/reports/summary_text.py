@@ -90,6 +90,16 @@ def _fields(s: Mapping[str, Any]) -> Iterable[tuple[str, str]]:
         rule = (acc.get("in_time_rule") or {}).get("description")
         if rule:
             yield "", f"in time: {rule}"
+    truth = s.get("accuracy_vs_ground_truth")
+    if truth and truth.get("frames"):
+        what = truth.get("metric") or "NDS against ground truth"
+        delivered = (truth.get("delivered") or {}).get("nds")
+        in_time = (truth.get("in_time") or {}).get("nds")
+        yield (
+            "measured",
+            f"{what}: {_acc(delivered)} over the {truth.get('delivered_frames', 0)} delivered "
+            f"frames, in time {_acc(in_time)} over all {truth['frames']} (accuracy.jsonl)",
+        )
     if s.get("engine"):
         yield "engine", f"{s['engine']}, profile {s.get('profile', '-')}"
 

@@ -61,6 +61,7 @@ def open_source(
     *,
     split: str | None = None,
     max_frames: int | None = None,
+    version: str | None = None,
     progress: Callable[[int, int], None] | None = None,
     **world: Any,
 ) -> NuScenesSource | None:
@@ -69,7 +70,7 @@ def open_source(
     if root is None:
         return None
     try:
-        return NuScenesSource(root, config=config, split=split, max_frames=max_frames)
+        return NuScenesSource(root, version, config=config, split=split, max_frames=max_frames)
     except (FileNotFoundError, KeyError, ValueError) as exc:
         if isinstance(exc, NuScenesSourceError):
             raise
