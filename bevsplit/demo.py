@@ -119,6 +119,10 @@ class DemoSettings:
     priority: str = "auto"
     #: The nodes' data plane (:data:`DATA_PLANES`).
     data_plane: str = "zmq+udp"
+    #: The vehicle's camera frames (:data:`common.world.source.SOURCES`) and their dataroot (None:
+    #: the default world, rendered once and cached).
+    source: str = "world"
+    dataroot: Path | None = None
 
 
 #: The demo's ``--engine`` choices: ``auto`` (the fastest engines available) and the nodes'.
@@ -396,6 +400,24 @@ def write_run_settings(
     return path
 
 
+def prepare_frames(s: DemoSettings, vehicle_engine: str, say=print) -> list[str]:
+    """The vehicle's frame flags; the default world is rendered here first (once, cached), so the
+    vehicle starts on it at once."""
+    if vehicle_engine == "emulated":
+        return []  # no model, no frames: the profile is the compute
+    from common.perception.model.configs import get_config
+    from common.reports.progress_bar import sample_progress
+    from common.world.source import resolve_dataroot
+
+    size = tuple(get_config(s.model).original_size)
+    with sample_progress("rendering the default world (once)", 1) as advance:
+        root = resolve_dataroot(s.source, s.dataroot, size, advance)
+    if root is None:
+        return ["--source", s.source]
+    say(f"camera frames: {s.source} at {root}")
+    return ["--source", s.source, "--dataroot", str(root)]
+
+
 def run_demo(s: DemoSettings, say=print, progress: ProgressPrinter | None = None) -> dict[str, Any]:
     """Run the three nodes; returns the vehicle's summary with the link's and cloud's attached.
     ``progress`` shows the vehicle's progress while it runs."""
@@ -403,6 +425,7 @@ def run_demo(s: DemoSettings, say=print, progress: ProgressPrinter | None = None
     if s.profile is None:
         s = replace(s, profile=default_profile(s.model, vehicle_engine, cloud_engine))
     trace = prepare_trace(s)
+    frames = prepare_frames(s, vehicle_engine, say)
     keys = prepare_keys(s)
     write_run_settings(s, trace, None)
     p_cloud, p_link, p_vehicle, p_reply = (free_port() for _ in range(4))
@@ -451,6 +474,7 @@ def run_demo(s: DemoSettings, say=print, progress: ProgressPrinter | None = None
                         "--device", s.vehicle_device]  # fmt: skip
         if s.profile:
             vehicle_args += ["--profile", s.profile]
+        vehicle_args += frames
         say(f"running the vehicle for {s.duration_s:g} s (period {s.period_ms:g} ms, "
             f"lat_max {s.lat_max_ms:g} ms) ...")  # fmt: skip
         (s.out / "telemetry.jsonl").unlink(missing_ok=True)  # a former run's: not this progress

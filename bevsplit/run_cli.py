@@ -77,6 +77,15 @@ def demo(
     data_plane: str = typer.Option(
         "zmq+udp", "--data-plane", help="The nodes' data plane: zmq+udp (ZeroMQ RADIO/DISH) or udp."
     ),
+    source: str = typer.Option(
+        "world",
+        "--source",
+        help="The vehicle's camera frames: world (the default world, rendered once and cached, or "
+        "--dataroot), noise or nuscenes (--dataroot).",
+    ),
+    dataroot: Path | None = typer.Option(
+        None, "--dataroot", help="Dataroot of --source world (a rendered world) or nuscenes."
+    ),
 ) -> None:
     """Start cloud, link shaper and vehicle on 127.0.0.1, run, stop, report."""
     from bevsplit.demo import ENGINES, demo_settings, run_demo, shaper_accuracy
@@ -93,9 +102,12 @@ def demo(
             duration_s=duration, out=out, trace=trace, trace_scale=trace_scale, budget=budget,
             period_ms=period_ms, lat_max_ms=lat_max_ms, model=model, profile=profile,
             estimator=estimator, loss=loss, seed=seed, engine=engine, priority=priority,
-            data_plane=data_plane,
+            data_plane=data_plane, source=source, dataroot=dataroot,
             vehicle_device=devices[0], cloud_device=devices[1],
         )  # fmt: skip
+        from common.world.source import check_source
+
+        check_source(source, dataroot)
     except ValueError as exc:
         raise _fail(str(exc)) from None
     console = make_console()
@@ -106,18 +118,34 @@ def demo(
     except (RuntimeError, ValueError, OSError) as exc:
         raise _fail(str(exc)) from None
     write_report(out, console)
+    pictures = _frame_pictures(out)
     link = summary.pop("link", {})
     summary.pop("cloud", None)
     accuracy = shaper_accuracy(link)
     (out / "shaper_accuracy.json").write_text(json.dumps(accuracy, indent=2))
     if as_json:
         console.print_json(json.dumps(summary))
-    files = ("summary.json", "telemetry.jsonl", "report.json", "timeline.png", "link.json",
-             "cloud.json", "shaper_accuracy.json", "*.log")  # fmt: skip
+    files = ("summary.json", "telemetry.jsonl", "report.json", "timeline.png", *pictures,
+             "link.json", "cloud.json", "shaper_accuracy.json", "*.log")  # fmt: skip
     lines = summary_lines(
         summary, out, files, extra=[("link", _shaper_text(accuracy))], width=min(console.width, 100)
     )
     console.print("\n".join(lines), markup=False, highlight=False, soft_wrap=True)
+
+
+def _frame_pictures(run_dir: Path) -> tuple[str, ...]:
+    """The picture of what the cameras saw in the run's last delivered frame (when it has ground
+    truth); its names."""
+    from common.datasets.nuscenes import NuScenesSourceError
+    from common.reports.frames import draw_run_frames, run_frames
+
+    if not run_frames(run_dir):
+        return ()
+    try:
+        return tuple(p.name for p in draw_run_frames(run_dir))
+    except NuScenesSourceError as exc:
+        typer.echo(f"demo: no frame picture: {exc}", err=True)
+        return ()
 
 
 def _shaper_text(acc: dict) -> str:
@@ -146,8 +174,24 @@ def report(
         help="A vehicle run folder (telemetry.jsonl, summary.json), or a folder of them "
         "(a simulation's vehicle-<id>/ folders: each is reported).",
     ),
+    frames: str | None = typer.Option(
+        None,
+        "--frames",
+        help="Also draw these frames (indices into accuracy.jsonl, comma-separated): the six "
+        "cameras with the CPM's objects and the ground truth, and a bird's-eye view (frames-<i>.png).",
+    ),
 ) -> None:
     """A run as a latency-breakdown table (report.json) and plots over time (timeline.png)."""
+    wanted: list[int] | None = None
+    if frames is not None:
+        try:
+            wanted = [int(x) for x in frames.split(",") if x.strip()]
+        except ValueError:
+            raise _fail(
+                f"--frames takes comma-separated frame numbers, got {frames[:40]!r}"
+            ) from None
+    from common.datasets.nuscenes import NuScenesSourceError
+    from common.reports.frames import draw_run_frames
     from common.reports.run_report import (
         RunReportError,
         accuracy_text,
@@ -162,5 +206,8 @@ def report(
             if acc := accuracy_text(report["summary"]):
                 console.print(acc, markup=False, highlight=False)
             typer.echo(f"wrote {folder}/report.json and {folder}/timeline.png")
-    except RunReportError as exc:
+            if wanted is not None:
+                for path in draw_run_frames(folder, wanted):
+                    typer.echo(f"wrote {path}")
+    except (RunReportError, NuScenesSourceError) as exc:
         raise _fail(str(exc)) from None

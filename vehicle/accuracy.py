@@ -51,6 +51,7 @@ def metric_name(dataroot: Path) -> str:
 class AccuracyRecorder:
     def __init__(self, nusc: Any, out: Path, dataroot: Path | None = None) -> None:
         self.nusc = nusc
+        self.dataroot = dataroot
         self.metric = metric_name(dataroot) if dataroot is not None else "NDS against ground truth"
         self.path = out / "accuracy.jsonl"
         self._file = self.path.open("w")

@@ -363,6 +363,7 @@ class VehicleNode:
         out["engine_config"] = self.engine.describe()
         if self.accuracy is not None:
             out["accuracy_vs_ground_truth"] = self.accuracy.summary()
+            out["camera_frames"] = {"source": s.source, "dataroot": str(self.accuracy.dataroot)}
         path: Path = s.out / "summary.json"
         path.write_text(json.dumps(out, indent=2) + "\n")
         return out

@@ -176,3 +176,70 @@ def draw_dataroot_sample(dataroot: Path, index: int, out: Path) -> dict[str, int
     return draw_frame(
         images, frame.meta.lidar2img, frame.meta.lidar2ego, gt, None, title, out, 50.0
     )
+
+
+def run_frames(run_dir: Path) -> list[dict]:
+    """The frames of a run that have ground truth (``accuracy.jsonl``), in order."""
+    path = Path(run_dir) / "accuracy.jsonl"
+    if not path.is_file():
+        return []
+    import json
+
+    out = []
+    with path.open() as f:
+        for line in f:
+            if line.strip():
+                out.append(json.loads(line))
+    return out
+
+
+def draw_run_frames(run_dir: Path, indices: list[int] | None = None) -> list[Path]:
+    """``frames-<i>.png`` for frames ``indices`` of a run (default: the last delivered one): the six
+    cameras with the CPM's objects (red) and the ground truth (green) projected, and the bird's-eye
+    view with the CPM's perception range. Needs the run's dataroot (its ``summary.json``'s
+    ``settings.dataroot``) for the images and calibration."""
+    import json
+
+    from common.datasets.accuracy import line_frame
+    from common.datasets.nuscenes import NuScenesSource, NuScenesSourceError
+    from common.perception.cpm.sensors import NUSCENES_CAMERAS
+    from common.perception.model.configs import get_config
+
+    run_dir = Path(run_dir)
+    lines = run_frames(run_dir)
+    if not lines:
+        raise NuScenesSourceError(
+            f"{run_dir} has no accuracy.jsonl: its frames had no ground truth (run with --source "
+            "world or nuscenes)"
+        )
+    summary = json.loads((run_dir / "summary.json").read_text())
+    settings = summary.get("settings") or {}
+    root = (summary.get("camera_frames") or {}).get("dataroot") or settings.get("dataroot")
+    if not root or not Path(root).is_dir():
+        raise NuScenesSourceError(f"{run_dir}: the run's dataroot {root!r} is not there any more")
+    if indices is None:
+        delivered = [i for i, x in enumerate(lines) if x.get("delivered")]
+        indices = [delivered[-1] if delivered else len(lines) - 1]
+    bad = [i for i in indices if not 0 <= i < len(lines)]
+    if bad:
+        raise NuScenesSourceError(
+            f"--frames {bad[0]} is out of range: the run has {len(lines)} frames with ground truth "
+            f"(0..{len(lines) - 1})"
+        )
+    cfg = get_config(settings.get("model") or "nano")
+    src = NuScenesSource(root, config=cfg)
+    rng = max(s.range_m for s in NUSCENES_CAMERAS)
+    written = []
+    for i in indices:
+        x = lines[i]
+        fb = line_frame(x)
+        frame = src.frame(fb.sample_token)
+        images = frame_images(frame.image_paths, cfg.original_size)
+        state = "in time" if x.get("in_time") else ("late" if x.get("delivered") else "lost")
+        title = (f"{run_dir.name}: frame {i} (seq {x['seq']}), {x['config']}, {state}: "
+                 f"{len(fb.detections)} CPM objects (red), {len(fb.ground_truth)} ground truth (green)")  # fmt: skip
+        out = run_dir / f"frames-{i}.png"
+        draw_frame(images, frame.meta.lidar2img, frame.meta.lidar2ego, fb.ground_truth,
+                   fb.detections, title, out, rng)  # fmt: skip
+        written.append(out)
+    return written
