@@ -84,6 +84,26 @@ def test_forward_train_is_the_inference_computation():
     assert hist2.prev_bev is not None and hist2.timestamp == a.inputs.meta.timestamp
 
 
+@pytest.mark.parametrize("shift", ["2022", "2023"])
+def test_a_batch_mixing_samples_with_and_without_a_previous_bev_is_one_by_one(shift):
+    model = build_model("test", temporal_shift=shift)
+    data = _frames(model, 2, 2)
+    first, second, other = data.sample(0), data.sample(1), data.sample(2)
+    hist = BEVHistory()
+    with torch.no_grad():
+        model.encode_into(first.inputs, hist)
+        batch = ModelInputs(torch.stack([second.inputs.images, other.inputs.images]),
+                            [second.inputs.meta, other.inputs.meta])  # fmt: skip
+        _, cls, boxes = model.forward_train(batch, [hist, None])
+        _, cls_a, _ = model.forward_train(second.inputs, hist)
+        _, cls_b, box_b = model.forward_train(other.inputs, None)
+    torch.testing.assert_close(cls[:, :1], cls_a, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(cls[:, 1:], cls_b, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(boxes[:, 1:], box_b, rtol=1e-5, atol=1e-4)
+    _, cls_none, _ = model.forward_train(second.inputs, None)
+    assert (cls_none - cls_a).abs().max() > 1e-4  # the previous BEV matters
+
+
 def test_group_zero_is_the_ungrouped_model():
     model = build_model("test")
     x = _batched(_frames(model, 1, 1).sample(0))

@@ -231,8 +231,10 @@ class Trainer:
         return replace(s, inputs=ModelInputs(images=images, meta=s.inputs.meta))
 
     def _history(self, queue: list[int], rng: np.random.Generator) -> BEVHistory:
-        """The previous frames' BEVs, one on the other, without gradient, in eval mode."""
-        history = BEVHistory()
+        """The previous frames' BEVs, one on the other, without gradient, in eval mode. As
+        upstream's ``union2one``, only a change of scene drops the previous BEV (no time-gap
+        limit: the queue may skip frames)."""
+        history = BEVHistory(max_gap_s=math.inf)
         if not queue:
             return history
         self.model.eval()
