@@ -169,7 +169,7 @@ def batch_inputs(samples: list[TrainSample]) -> ModelInputs:
     return ModelInputs(images=images, meta=[s.inputs.meta for s in samples])
 
 
-@dataclass
+@dataclass(eq=False)
 class Trainer:
     """One training run's state and its step (see the module doc)."""
 
@@ -178,7 +178,7 @@ class Trainer:
     config: TrainConfig
     step: int = 0
     wall_s: float = 0.0
-    extra_queries: nn.Parameter | None = None
+    extra_queries: nn.Parameter | None = field(init=False, default=None)
     rng_state: torch.Tensor = field(init=False)
     optimizer: torch.optim.Optimizer = field(init=False)
     assigner: HungarianAssigner3D = field(default_factory=HungarianAssigner3D)
