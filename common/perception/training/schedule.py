@@ -66,9 +66,11 @@ def param_groups(model: nn.Module, extra: Iterable[nn.Parameter], backbone_lr_mu
 
 def build_optimizer(model, extra=(), *, lr: float = LR, weight_decay: float = WEIGHT_DECAY,
                     backbone_lr_mult: float = 1.0) -> torch.optim.AdamW:  # fmt: skip
+    # foreach: one multi-tensor update instead of a Python loop over the ~1,500 parameters
     return torch.optim.AdamW(
-        param_groups(model, extra, backbone_lr_mult), lr=lr, weight_decay=weight_decay
-    )
+        param_groups(model, extra, backbone_lr_mult), lr=lr, weight_decay=weight_decay,
+        foreach=True,
+    )  # fmt: skip
 
 
 def set_lr(optimizer: torch.optim.Optimizer, lr: float) -> None:
