@@ -52,16 +52,17 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--batch", type=int, default=1)
-    parser.add_argument("--queue", type=int, nargs="*", default=[0, 1])
+    parser.add_argument("--queue", default="0,1", help="queue lengths to time, comma-separated")
     parser.add_argument("--groups", type=int, default=1)
     args = parser.parse_args()
+    queues = [int(q) for q in args.queue.split(",")]
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, batch {args.batch}, "
           f"groups {args.groups}")  # fmt: skip
     for name in args.configs:
         model = init_model(name, 0)
-        data = synthetic_data(model.config, max(4, max(args.queue) + 2))
-        for queue in args.queue:
+        data = synthetic_data(model.config, max(4, max(queues) + 2))
+        for queue in queues:
             cfg = TrainConfig(steps=args.steps + args.warmup, batch=args.batch, queue=queue,
                               groups=args.groups, augment=True)  # fmt: skip
             trainer = Trainer(init_model(name, 0), data, cfg)
