@@ -116,7 +116,7 @@ def _cost_case(seed: int, q: int, n: int):
     return logits[0, 0], codes[0, 0], boxes, labels
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=60, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 2**31 - 1), q=st.integers(1, 30), n=st.integers(1, 12))
 def test_assignment_equals_linear_sum_assignment(seed, q, n):
     logits, codes, boxes, labels = _cost_case(seed, q, n)
@@ -146,7 +146,7 @@ def test_assignment_equals_linear_sum_assignment(seed, q, n):
     assert (res.gt_inds[matched] - 1).tolist() == a.gts.tolist()
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=40, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 2**31 - 1), q=st.integers(1, 6), n=st.integers(1, 4))
 def test_assignment_is_the_cheapest_by_brute_force(seed, q, n):
     logits, codes, boxes, labels = _cost_case(seed, q, n)
