@@ -74,11 +74,8 @@ def _data(info, **kw):
     return NuScenesTrainData(NuScenesSource(info.dataroot, info.version, CONFIG, **kw))
 
 
-def test_ground_truth_round_trips_to_nds_one(fixture_root):
-    from common.datasets.nds import evaluate_nds
-
-    info = fixture_root
-    data = _data(info)
+def _as_detections(data) -> dict:
+    """Each sample's ground truth written as the head's output and decoded by the coder."""
     detections = {}
     for i in range(len(data)):
         s = data.sample(i)
@@ -89,7 +86,15 @@ def test_ground_truth_round_trips_to_nds_one(fixture_root):
         logits[0, torch.arange(len(gt)), torch.from_numpy(gt.labels)] = 5.0
         cfg = CONFIG.replace(max_num=len(gt))
         detections[s.token] = decode(logits, codes, cfg, [s.inputs.meta.lidar2ego])[0]
-    res = evaluate_nds(data.source.nusc, detections)
+    return detections
+
+
+def test_ground_truth_round_trips_to_nds_one(fixture_root):
+    from common.datasets.nds import evaluate_nds
+
+    info = fixture_root
+    data = _data(info)
+    res = evaluate_nds(data.source.nusc, _as_detections(data))
     assert res.num_ground_truth == 30
     assert res.mean_ap == pytest.approx(1.0, abs=1e-9)
     for metric in ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err"):
@@ -142,11 +147,12 @@ def test_custom_splits(fixture_root, tmp_path):
     root = tmp_path / "world"
     shutil.copytree(fixture_root.dataroot, root)
     splits = root / fixture_root.version / "splits.json"
-    splits.write_text(json.dumps({"world_train": [fixture_root.scene_name], "world_val": []}))
+    name = fixture_root.scene_name
+    splits.write_text(json.dumps({"world_train": [name], "world_val": [name], "world_none": []}))
     src = NuScenesSource(root, fixture_root.version, CONFIG, split="world_train")
     assert len(src) == 3
-    with pytest.raises(NuScenesSourceError, match="no scene of split 'world_val'"):
-        NuScenesSource(root, fixture_root.version, CONFIG, split="world_val")
+    with pytest.raises(NuScenesSourceError, match="no scene of split 'world_none'"):
+        NuScenesSource(root, fixture_root.version, CONFIG, split="world_none")
     with pytest.raises(NuScenesSourceError, match=r"unknown split 'world_test'.*world_train"):
         NuScenesSource(root, fixture_root.version, CONFIG, split="world_test")
     assert len(NuScenesSource(root, fixture_root.version, CONFIG, split="mini_val")) == 3
@@ -167,3 +173,21 @@ def test_a_dataroot_without_annotations_is_refused(fixture_root, tmp_path):
     nusc = load_nuscenes(root, fixture_root.version)
     with pytest.raises(NuScenesSourceError, match="no annotations"):
         NuScenesTrainData(NuScenesSource(root, fixture_root.version, CONFIG, nusc=nusc))
+
+
+def test_nds_on_a_custom_split(fixture_root, tmp_path):
+    """The devkit's DetectionEval on a split of splits.json, as the rendered world's world_val."""
+    from common.datasets.nds import NdsInputError, evaluate_nds
+    from common.datasets.targets import NuScenesTrainData
+
+    root = tmp_path / "world"
+    shutil.copytree(fixture_root.dataroot, root)
+    (root / fixture_root.version / "splits.json").write_text(
+        json.dumps({"world_val": [fixture_root.scene_name]})
+    )
+    data = NuScenesTrainData(NuScenesSource(root, fixture_root.version, CONFIG, split="world_val"))
+    res = evaluate_nds(data.source.nusc, _as_detections(data), eval_set="world_val")
+    assert res.eval_set == "world_val" and res.num_ground_truth == 30
+    assert res.nds == pytest.approx(1.0, abs=1e-4)
+    with pytest.raises(NdsInputError, match=r"unknown split 'world_x'.*world_val"):
+        evaluate_nds(data.source.nusc, _as_detections(data), eval_set="world_x")

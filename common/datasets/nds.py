@@ -28,8 +28,9 @@ class and the speed: above 0.2 m/s cars, trucks, buses, trailers and constructio
 Which samples. :func:`evaluate_nds` scores exactly the samples it is given (ground truth of those
 samples only, through the devkit's ``load_gt_of_sample_tokens``), so a profile over N frames gets
 the NDS of those N frames. Passing ``eval_set`` (for example ``"val"`` or ``"mini_val"``) instead
-runs the devkit's own ``DetectionEval`` on that split unchanged, and then detections must be given
-for every sample of the split (an empty :meth:`Detections.empty` for a sample without boxes).
+runs the devkit's own ``DetectionEval`` on that split unchanged (a devkit split, or a custom one of
+``<dataroot>/<version>/splits.json`` such as the rendered world's ``world_val``), and then
+detections must be given for every sample of the split (an empty :meth:`Detections.empty` for a sample without boxes).
 
 The devkit is an optional dependency (``bash scripts/install-nuscenes.sh .venv``); this module imports
 without it and raises :class:`NuScenesDevkitMissing` when an evaluation needs it.
@@ -47,6 +48,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from common.datasets.splits import UnknownSplit, scenes_of_split
 from common.perception.detections import CLASS_NAMES, Detections
 
 DEFAULT_CONFIG = "detection_cvpr_2019"
@@ -398,12 +400,12 @@ def evaluate_nds(
 
     if eval_set is not None:
         from nuscenes.eval.common.loaders import get_samples_of_scenes
-        from nuscenes.utils.splits import create_splits_scenes
 
-        splits = create_splits_scenes()
-        if eval_set not in splits:
-            raise NdsInputError(f"unknown split {eval_set!r}; expected one of {sorted(splits)}")
-        split_tokens = set(get_samples_of_scenes(splits[eval_set], nusc))
+        try:
+            scenes = scenes_of_split(nusc, eval_set)
+        except UnknownSplit as exc:
+            raise NdsInputError(str(exc)) from None
+        split_tokens = set(get_samples_of_scenes(scenes, nusc))
         missing = split_tokens - set(tokens)
         extra = set(tokens) - split_tokens
         if missing or extra:

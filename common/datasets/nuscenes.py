@@ -59,6 +59,7 @@ from typing import Any, Literal
 import numpy as np
 
 from common.datasets.nds import NuScenesDevkitMissing
+from common.datasets.splits import UnknownSplit, scenes_of_split
 from common.perception.model.configs import ModelConfig, get_config
 from common.perception.model.inputs import NUM_CAN_BUS, FrameMeta, ModelInputs, normalize_images
 
@@ -277,46 +278,6 @@ def detect_version(dataroot: str | Path) -> str:
     return found[0]
 
 
-CUSTOM_SPLITS_FILE = "splits.json"
-
-
-def custom_splits(nusc) -> dict[str, list[str]]:
-    """The custom splits of ``<dataroot>/<version>/splits.json`` (split name -> scene names), as
-    nuscenes-devkit 1.2.0 reads them; empty when the file is absent."""
-    import json
-
-    path = Path(nusc.dataroot) / nusc.version / CUSTOM_SPLITS_FILE
-    if not path.is_file():
-        return {}
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise NuScenesSourceError(f"cannot read the custom splits {path}: {exc}") from None
-    if not isinstance(data, dict) or not all(
-        isinstance(v, list) and all(isinstance(n, str) for n in v) for v in data.values()
-    ):
-        raise NuScenesSourceError(f"{path} must map split names to lists of scene names")
-    return data
-
-
-def scenes_of_split(nusc, split: str) -> list[str]:
-    """Scene names of ``split``: one of the devkit's (``train``, ``val``, ``mini_val``, ...) or a
-    custom one from ``<dataroot>/<version>/splits.json`` (devkit 1.2.0's
-    ``get_scenes_of_split``); an unknown name raises naming both kinds."""
-    from nuscenes.utils.splits import create_splits_scenes, get_scenes_of_split
-
-    predefined = create_splits_scenes()
-    custom = custom_splits(nusc)
-    if split not in predefined and split not in custom:
-        where = Path(nusc.dataroot) / nusc.version / CUSTOM_SPLITS_FILE
-        found = f"custom splits in {where}: {sorted(custom)}" if custom else f"no {where}"
-        raise NuScenesSourceError(
-            f"unknown split {split!r}; expected one of {sorted(predefined)} or a custom split "
-            f"({found})"
-        )
-    return list(get_scenes_of_split(split, nusc))
-
-
 @dataclass(frozen=True)
 class NuScenesFrame:
     """One key frame, ready for the model, and where it came from."""
@@ -347,7 +308,7 @@ class NuScenesSource:
     ``version`` is the table folder (``v1.0-trainval``, ``v1.0-mini``, ...), found by
     :func:`detect_version` when not given. ``scenes`` (names) or ``split`` (a devkit split such as
     ``"val"`` or ``"mini_val"``, or a custom split of ``<dataroot>/<version>/splits.json``, see
-    :func:`scenes_of_split`) select the scenes; ``max_frames`` stops early. ``nusc`` reuses an already loaded ``NuScenes``.
+    :mod:`common.datasets.splits`) select the scenes; ``max_frames`` stops early. ``nusc`` reuses an already loaded ``NuScenes``.
     """
 
     def __init__(
@@ -392,7 +353,10 @@ class NuScenesSource:
         if scenes is not None and split is not None:
             raise NuScenesSourceError("give scenes or split, not both")
         if split is not None:
-            names = [n for n in scenes_of_split(self.nusc, split) if n in by_name]
+            try:
+                names = [n for n in scenes_of_split(self.nusc, split) if n in by_name]
+            except UnknownSplit as exc:
+                raise NuScenesSourceError(str(exc)) from None
             if not names:
                 raise NuScenesSourceError(f"no scene of split {split!r} is in this dataroot")
         elif scenes is not None:
