@@ -181,6 +181,6 @@ def _train_config(s: TrainSettings):
     return TrainConfig(
         steps=s.steps, batch=s.batch, lr=s.lr, weight_decay=s.weight_decay,
         backbone_lr_mult=s.backbone_lr_mult, warmup_iters=s.warmup_iters, grad_clip=s.grad_clip,
-        seed=s.seed, groups=s.groups, queue=s.queue, augment=s.augment,
+        seed=s.seed, groups=s.groups, queue=s.queue, augment=s.augment, grid_mask=s.grid_mask,
         checkpoint_every=s.checkpoint_every,
     )  # fmt: skip

@@ -119,3 +119,8 @@ class TrainSettings(BaseSettings):
         True, description="Photometric jitter (brightness, contrast, saturation) of every camera.",
         json_schema_extra=cli(REMEDIES),
     )  # fmt: skip
+    grid_mask: bool = Field(
+        False, description="BEVFormer's GridMask on the current frame (probability 0.7; official "
+        "on; off by default: a regulariser that slows fitting a small world).",
+        json_schema_extra=cli(REMEDIES),
+    )  # fmt: skip

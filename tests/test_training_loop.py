@@ -332,3 +332,30 @@ def test_training_is_not_imported_by_the_nodes():
             ):
                 found.add(rel)
     assert found == allowed
+
+
+def test_grid_mask_zeroes_one_grid_of_holes_in_every_camera():
+    from common.perception.training.augment import grid_mask
+
+    x = torch.randn(6, 3, 64, 96) + 5.0  # no zero anywhere
+    rng = np.random.default_rng(3)
+    y = grid_mask(x, rng, prob=1.0)
+    dropped = y == 0
+    assert torch.equal(dropped, dropped[:1, :1].expand_as(dropped))  # one mask for all
+    frac = dropped.float().mean().item()
+    assert 0.1 < frac < 0.4, frac  # about a quarter: holes of d/2 in both directions
+    assert torch.equal(y[~dropped], x[~dropped])
+    assert torch.equal(grid_mask(x, np.random.default_rng(3), prob=1.0), y)
+    assert grid_mask(x, np.random.default_rng(3), prob=0.0) is x
+
+
+def test_grid_mask_in_a_training_step():
+    """On with probability 0.7 per sample and step: over four seeds it changes some losses."""
+    data = _frames(init_model("test", 0), 1, 2)
+
+    def first_loss(seed: int, **kw) -> float:
+        return Trainer(init_model("test", 0), data, _config(seed=seed, **kw)).train_step().loss
+
+    pairs = [(first_loss(s), first_loss(s, grid_mask=True)) for s in range(4)]
+    assert all(math.isfinite(m) for _, m in pairs)
+    assert any(p != m for p, m in pairs)

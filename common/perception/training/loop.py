@@ -48,7 +48,7 @@ from common.perception.model.configs import ModelConfig, get_config
 from common.perception.model.history import BEVHistory
 from common.perception.model.inputs import ModelInputs
 from common.perception.training.assigner import HungarianAssigner3D, NonFiniteError
-from common.perception.training.augment import photometric_jitter
+from common.perception.training.augment import grid_mask, photometric_jitter
 from common.perception.training.checkpoint import FORMAT, save_atomic
 from common.perception.training.data import TrainData, TrainSample
 from common.perception.training.losses import detection_loss, loss_names
@@ -85,6 +85,7 @@ class TrainConfig:
     groups: int = 1
     queue: int = 1  # previous frames per sample (upstream: 2, its queue_length 3 minus the current)
     augment: bool = True
+    grid_mask: bool = False  # upstream True; off by default here (see augment.grid_mask)
     checkpoint_every: int = 100
 
     #: What a resume may change; every other field is the checkpoint's.
@@ -268,7 +269,11 @@ class Trainer:
         for j, i in enumerate(ids):
             rng = np.random.default_rng([c.seed, _STEP, step, j])
             histories.append(self._history(self.queue_of(i, rng), rng))
-            samples.append(self._load(i, rng))
+            sample = self._load(i, rng)
+            if c.grid_mask:
+                masked = grid_mask(sample.inputs.images, rng)
+                sample = replace(sample, inputs=ModelInputs(masked, sample.inputs.meta))
+            samples.append(sample)
         _, cls, boxes = self.model.forward_train(
             batch_inputs(samples), histories, extra_queries=self.extra_queries, groups=c.groups
         )
