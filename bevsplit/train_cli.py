@@ -144,7 +144,8 @@ def train(settings: TrainSettings) -> None:
                 model, data, saved, steps=s.steps, checkpoint_every=s.checkpoint_every
             )
     except (ValueError, RuntimeError, KeyError) as exc:
-        fail(f"--resume {s.resume}: {str(exc)[:300]}")
+        where = "the settings" if s.resume is None else f"--resume {s.resume}"
+        fail(f"{where}: {str(exc)[:300]}")
     console = make_console()
     c = trainer.config
     console.print(
