@@ -144,7 +144,8 @@ def train(settings: TrainSettings) -> None:
                 model, data, saved, steps=s.steps, checkpoint_every=s.checkpoint_every
             )
     except (ValueError, RuntimeError, KeyError) as exc:
-        fail(f"--resume {s.resume}: {str(exc)[:300]}")
+        where = "the settings" if s.resume is None else f"--resume {s.resume}"
+        fail(f"{where}: {str(exc)[:300]}")
     console = make_console()
     c = trainer.config
     console.print(
@@ -181,6 +182,6 @@ def _train_config(s: TrainSettings):
     return TrainConfig(
         steps=s.steps, batch=s.batch, lr=s.lr, weight_decay=s.weight_decay,
         backbone_lr_mult=s.backbone_lr_mult, warmup_iters=s.warmup_iters, grad_clip=s.grad_clip,
-        seed=s.seed, groups=s.groups, queue=s.queue, augment=s.augment,
+        seed=s.seed, groups=s.groups, queue=s.queue, augment=s.augment, grid_mask=s.grid_mask,
         checkpoint_every=s.checkpoint_every,
     )  # fmt: skip

@@ -84,6 +84,26 @@ def test_forward_train_is_the_inference_computation():
     assert hist2.prev_bev is not None and hist2.timestamp == a.inputs.meta.timestamp
 
 
+@pytest.mark.parametrize("shift", ["2022", "2023"])
+def test_a_batch_mixing_samples_with_and_without_a_previous_bev_is_one_by_one(shift):
+    model = build_model("test", temporal_shift=shift)
+    data = _frames(model, 2, 2)
+    first, second, other = data.sample(0), data.sample(1), data.sample(2)
+    hist = BEVHistory()
+    with torch.no_grad():
+        model.encode_into(first.inputs, hist)
+        batch = ModelInputs(torch.stack([second.inputs.images, other.inputs.images]),
+                            [second.inputs.meta, other.inputs.meta])  # fmt: skip
+        _, cls, boxes = model.forward_train(batch, [hist, None])
+        _, cls_a, _ = model.forward_train(second.inputs, hist)
+        _, cls_b, box_b = model.forward_train(other.inputs, None)
+    torch.testing.assert_close(cls[:, :1], cls_a, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(cls[:, 1:], cls_b, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(boxes[:, 1:], box_b, rtol=1e-5, atol=1e-4)
+    _, cls_none, _ = model.forward_train(second.inputs, None)
+    assert (cls_none - cls_a).abs().max() > 1e-4  # the previous BEV matters
+
+
 def test_group_zero_is_the_ungrouped_model():
     model = build_model("test")
     x = _batched(_frames(model, 1, 1).sample(0))
@@ -312,3 +332,30 @@ def test_training_is_not_imported_by_the_nodes():
             ):
                 found.add(rel)
     assert found == allowed
+
+
+def test_grid_mask_zeroes_one_grid_of_holes_in_every_camera():
+    from common.perception.training.augment import grid_mask
+
+    x = torch.randn(6, 3, 64, 96) + 5.0  # no zero anywhere
+    rng = np.random.default_rng(3)
+    y = grid_mask(x, rng, prob=1.0)
+    dropped = y == 0
+    assert torch.equal(dropped, dropped[:1, :1].expand_as(dropped))  # one mask for all
+    frac = dropped.float().mean().item()
+    assert 0.1 < frac < 0.4, frac  # about a quarter: holes of d/2 in both directions
+    assert torch.equal(y[~dropped], x[~dropped])
+    assert torch.equal(grid_mask(x, np.random.default_rng(3), prob=1.0), y)
+    assert grid_mask(x, np.random.default_rng(3), prob=0.0) is x
+
+
+def test_grid_mask_in_a_training_step():
+    """On with probability 0.7 per sample and step: over four seeds it changes some losses."""
+    data = _frames(init_model("test", 0), 1, 2)
+
+    def first_loss(seed: int, **kw) -> float:
+        return Trainer(init_model("test", 0), data, _config(seed=seed, **kw)).train_step().loss
+
+    pairs = [(first_loss(s), first_loss(s, grid_mask=True)) for s in range(4)]
+    assert all(math.isfinite(m) for _, m in pairs)
+    assert any(p != m for p, m in pairs)

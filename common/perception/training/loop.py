@@ -48,7 +48,7 @@ from common.perception.model.configs import ModelConfig, get_config
 from common.perception.model.history import BEVHistory
 from common.perception.model.inputs import ModelInputs
 from common.perception.training.assigner import HungarianAssigner3D, NonFiniteError
-from common.perception.training.augment import photometric_jitter
+from common.perception.training.augment import grid_mask, photometric_jitter
 from common.perception.training.checkpoint import FORMAT, save_atomic
 from common.perception.training.data import TrainData, TrainSample
 from common.perception.training.losses import detection_loss, loss_names
@@ -85,6 +85,7 @@ class TrainConfig:
     groups: int = 1
     queue: int = 1  # previous frames per sample (upstream: 2, its queue_length 3 minus the current)
     augment: bool = True
+    grid_mask: bool = False  # upstream True; off by default here (see augment.grid_mask)
     checkpoint_every: int = 100
 
     #: What a resume may change; every other field is the checkpoint's.
@@ -169,7 +170,7 @@ def batch_inputs(samples: list[TrainSample]) -> ModelInputs:
     return ModelInputs(images=images, meta=[s.inputs.meta for s in samples])
 
 
-@dataclass
+@dataclass(eq=False)
 class Trainer:
     """One training run's state and its step (see the module doc)."""
 
@@ -178,7 +179,7 @@ class Trainer:
     config: TrainConfig
     step: int = 0
     wall_s: float = 0.0
-    extra_queries: nn.Parameter | None = None
+    extra_queries: nn.Parameter | None = field(init=False, default=None)
     rng_state: torch.Tensor = field(init=False)
     optimizer: torch.optim.Optimizer = field(init=False)
     assigner: HungarianAssigner3D = field(default_factory=HungarianAssigner3D)
@@ -231,8 +232,10 @@ class Trainer:
         return replace(s, inputs=ModelInputs(images=images, meta=s.inputs.meta))
 
     def _history(self, queue: list[int], rng: np.random.Generator) -> BEVHistory:
-        """The previous frames' BEVs, one on the other, without gradient, in eval mode."""
-        history = BEVHistory()
+        """The previous frames' BEVs, one on the other, without gradient, in eval mode. As
+        upstream's ``union2one``, only a change of scene drops the previous BEV (no time-gap
+        limit: the queue may skip frames)."""
+        history = BEVHistory(max_gap_s=math.inf)
         if not queue:
             return history
         self.model.eval()
@@ -266,7 +269,11 @@ class Trainer:
         for j, i in enumerate(ids):
             rng = np.random.default_rng([c.seed, _STEP, step, j])
             histories.append(self._history(self.queue_of(i, rng), rng))
-            samples.append(self._load(i, rng))
+            sample = self._load(i, rng)
+            if c.grid_mask:
+                masked = grid_mask(sample.inputs.images, rng)
+                sample = replace(sample, inputs=ModelInputs(masked, sample.inputs.meta))
+            samples.append(sample)
         _, cls, boxes = self.model.forward_train(
             batch_inputs(samples), histories, extra_queries=self.extra_queries, groups=c.groups
         )
