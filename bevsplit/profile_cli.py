@@ -62,9 +62,34 @@ def profile(
     cloud_engine: str | None = typer.Option(
         None, "--cloud-engine", help="Compute engine of the cloud part (default: --engine's)."
     ),
-    data: str = typer.Option("synthetic", "--data", help="synthetic or nuscenes."),
+    source: str = typer.Option(
+        "world",
+        "--source",
+        help="Camera frames: world (the default world, rendered once and cached, or --dataroot), "
+        "noise, or nuscenes (--dataroot).",
+    ),
+    data: str | None = typer.Option(
+        None, "--data", hidden=True, help="Old name of --source (synthetic = noise)."
+    ),
     dataroot: Path | None = typer.Option(
-        None, "--dataroot", help="nuScenes dataroot (with --data nuscenes)."
+        None, "--dataroot", help="Dataroot of --source world (a rendered world) or nuscenes."
+    ),
+    data_split: str | None = typer.Option(
+        None,
+        "--split",
+        help="Scenes of the dataroot (e.g. world_val: the held-out scenes); default all.",
+    ),
+    accuracy: str = typer.Option(
+        "auto",
+        "--accuracy",
+        help="proxy (box agreement with the unsplit model), nds (NDS against ground truth: needs "
+        "--checkpoint and world or nuscenes frames), or auto (nds when it can).",
+    ),
+    samples: int | None = typer.Option(
+        None, "--samples", help="Frames each configuration's NDS is scored on (default: --frames)."
+    ),
+    bootstrap: int = typer.Option(
+        50, "--bootstrap", help="Resamples for the NDS's standard error."
     ),
     seed: int = typer.Option(0, "--seed", help="Seed of the synthetic inputs."),
     datagram_bytes: int = typer.Option(
@@ -126,8 +151,12 @@ def profile(
             warmup=warmup,
             threads=threads,
             device=device,
-            data=data,
+            source={"synthetic": "noise"}.get(data, data) if data else source,
             dataroot=str(dataroot) if dataroot else None,
+            data_split=data_split,
+            accuracy=accuracy,
+            samples=samples,
+            bootstrap=bootstrap,
             seed=seed,
             datagram_bytes=datagram_bytes,
             engine=engine,

@@ -60,7 +60,11 @@ def test_parse_splits():
     with pytest.raises(ProfilerError, match="--frames"):
         ProfileSettings(frames=0)
     with pytest.raises(ProfilerError, match="needs --dataroot"):
-        ProfileSettings(data="nuscenes")
+        ProfileSettings(source="nuscenes")
+    with pytest.raises(ProfilerError, match="--accuracy nds needs --checkpoint"):
+        ProfileSettings(accuracy="nds")
+    with pytest.raises(ProfilerError, match="ground truth"):
+        ProfileSettings(accuracy="nds", source="noise", checkpoint="x.pth")
 
 
 @pytest.fixture(scope="module")
@@ -216,7 +220,7 @@ def test_nuscenes_data_with_proxy_and_with_nds(tmp_path):
 
     root = tmp_path / "nus"
     make_nuscenes_dataroot(root, num_samples=3)
-    base = ["profile", "--model", "test", "--data", "nuscenes", "--dataroot", str(root), "--frames", "2",
+    base = ["profile", "--model", "test", "--source", "nuscenes", "--dataroot", str(root), "--frames", "2",
             "--warmup", "1", "--splits", "2", "--precisions", "fp16"]  # fmt: skip
     out = tmp_path / "proxy.json"
     r = runner.invoke(app, [*base, "--out", str(out)])

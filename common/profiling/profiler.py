@@ -14,8 +14,16 @@ the device per side (``peak_memory_mb``: ``vehicle_device``, ``cloud_device``) a
 ``source.description`` states what each precision computed in there (fp8: float16, or float8
 where the GPU and torch run it).
 
-Accuracy: always the fidelity proxy of :mod:`common.datasets.fidelity` against the unsplit fp32 model on the
-same inputs; NDS (nuscenes-devkit) instead when a nuScenes dataroot *and* a checkpoint are given.
+Frames (``source``): the rendered world by default (the cached default world at the model's size,
+or ``dataroot``), nuScenes (``dataroot``), or noise.
+
+Accuracy (``accuracy``): the fidelity proxy of :mod:`common.datasets.fidelity` against the unsplit
+fp32 model on the same inputs (``proxy``), or NDS (``nds``; ``auto`` picks it when a checkpoint is
+given and the frames have ground truth): for every configuration the vehicle part, the codec as the
+vehicle sends (clip, quantize, compress) and the cloud part run on ``samples`` frames of
+``data_split`` in scene order, and nuscenes-devkit's DetectionEval scores exactly those samples
+(:func:`common.datasets.accuracy.pooled_accuracy`), with a bootstrap standard error. On a rendered
+world it is "NDS on the bevsplit world", which the profile's metric description says.
 
 Payloads are wire bits: the message plus one fragment header per datagram
 (:func:`common.wire.fragments.wire_bytes`), for datagrams of ``datagram_bytes`` (default 1400, the
@@ -41,6 +49,8 @@ from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from common.adaptation.keys import PRECISIONS, ConfigKey, Precision
 from common.adaptation.profile import (
@@ -126,8 +136,16 @@ class ProfileSettings:
     warmup: int = 1
     threads: int = 1
     device: str = "cpu"
-    data: str = "synthetic"
+    source: str = (
+        "world"  # common.world.source.SOURCES: world (default world or dataroot), noise, nuscenes
+    )
     dataroot: str | None = None
+    data_split: str | None = None  # scenes of the dataroot (timing frames and NDS samples)
+    accuracy: str = (
+        "auto"  # auto (NDS with a checkpoint and annotations, else the proxy), proxy, nds
+    )
+    samples: int | None = None  # frames scored for NDS (default: the timing frames)
+    bootstrap: int = 50  # resamples of the NDS samples for its sampling error
     seed: int = 0
     datagram_bytes: int = DEFAULT_DATAGRAM_BYTES  # the payloads' wire bits assume this size
     engine: str = "torch"  # the vehicle part's compute engine (common.compute.base.MODEL_ENGINES)
@@ -145,10 +163,30 @@ class ProfileSettings:
             raise ProfilerError(f"--warmup must be >= 0, got {self.warmup}")
         if self.threads < 1:
             raise ProfilerError(f"--threads must be at least 1, got {self.threads}")
-        if self.data not in ("synthetic", "nuscenes"):
-            raise ProfilerError(f"--data must be synthetic or nuscenes, got {self.data!r}")
-        if self.data == "nuscenes" and not self.dataroot:
-            raise ProfilerError("--data nuscenes needs --dataroot")
+        if self.source not in ("world", "noise", "nuscenes"):
+            raise ProfilerError(
+                f"--source must be world, noise or nuscenes, got {self.source[:40]!r}"
+            )
+        if self.source == "nuscenes" and not self.dataroot:
+            raise ProfilerError("--source nuscenes needs --dataroot")
+        if self.source == "noise" and self.dataroot:
+            raise ProfilerError(
+                "--source noise takes no --dataroot (give --source world or nuscenes)"
+            )
+        if self.accuracy not in ("auto", "proxy", "nds"):
+            raise ProfilerError(
+                f"--accuracy must be auto, proxy or nds, got {self.accuracy[:40]!r}"
+            )
+        if self.accuracy == "nds" and self.source == "noise":
+            raise ProfilerError(
+                "--accuracy nds needs frames with ground truth: --source world or nuscenes"
+            )
+        if self.accuracy == "nds" and self.checkpoint is None:
+            raise ProfilerError("--accuracy nds needs --checkpoint (random weights detect nothing)")
+        if self.samples is not None and self.samples < 1:
+            raise ProfilerError(f"--samples must be at least 1, got {self.samples}")
+        if self.bootstrap < 0:
+            raise ProfilerError(f"--bootstrap must be >= 0, got {self.bootstrap}")
         try:
             parse_device(self.device, "--device")
         except DeviceError as exc:
@@ -170,7 +208,9 @@ class ProfileSettings:
 
     @property
     def uses_nds(self) -> bool:
-        return self.data == "nuscenes" and self.checkpoint is not None
+        if self.accuracy == "auto":
+            return self.source != "noise" and self.checkpoint is not None
+        return self.accuracy == "nds"
 
     def key(self) -> dict[str, Any]:
         d = asdict(self)
@@ -202,6 +242,8 @@ class Measurement:
     peak_vehicle_device_mb: float | None = None  # torch's allocator on a CUDA device
     peak_cloud_device_mb: float | None = None
     nds: float | None = None
+    nds_se: float | None = None  # bootstrap standard error over the NDS samples
+    nds_samples: int = 0
 
     @property
     def key(self) -> ConfigKey:
@@ -211,13 +253,26 @@ class Measurement:
 # ------------------------------------------------------------------------------------ frames
 
 
+def open_frames(settings: ProfileSettings, model: Any, max_frames: int | None):
+    """The :class:`~common.datasets.nuscenes.NuScenesSource` of a world or nuScenes source (None
+    for noise); the default world is rendered first when none is given."""
+    from common.datasets.nuscenes import NuScenesSourceError
+    from common.world.source import open_source  # lazy: the devkit and the model (torch)
+
+    try:
+        return open_source(
+            settings.source, model.config, Path(settings.dataroot) if settings.dataroot else None,
+            split=settings.data_split, max_frames=max_frames,
+        )  # fmt: skip
+    except NuScenesSourceError as exc:
+        raise ProfilerError(str(exc)) from None
+
+
 def load_frames(settings: ProfileSettings, model: Any) -> list[Frame]:
     n = settings.frames + settings.warmup
-    if settings.data == "synthetic":
+    if settings.source == "noise":
         return [Frame(model.example_inputs(seed=settings.seed + i)) for i in range(n)]
-    from common.datasets.nuscenes import NuScenesSource  # lazy: imports the model (torch)
-
-    source = NuScenesSource(settings.dataroot, config=model.config, max_frames=n)
+    source = open_frames(settings, model, n)
     frames = [Frame(f.inputs, f.sample_token) for f in source]
     if len(frames) < n:
         raise ProfilerError(
@@ -308,17 +363,42 @@ class Profiler:
             if tick:
                 tick()
         if self.settings.uses_nds:
-            m.nds = self._nds(dets_by_token)
+            m.nds, m.nds_se, m.nds_samples = self._nds(split, precision, tick)
         return m
 
-    def _nds(self, dets_by_token) -> float:
-        # lazy: nuscenes-devkit (optional) and the model package (torch)
-        from common.datasets.nds import evaluate_nds, load_nuscenes
-        from common.datasets.nuscenes import detect_version
+    def _nds(self, split: int, precision: Precision, tick) -> tuple[float, float | None, int]:
+        """NDS of the configuration on the NDS samples (in scene order, the cloud's BEV history
+        carried from frame to frame as it is live), and its bootstrap standard error."""
+        from common.datasets.accuracy import FrameBoxes, pooled_accuracy  # lazy: the devkit
+        from common.datasets.ground_truth import ground_truth_with_attributes
 
-        root = self.settings.dataroot
-        nusc = load_nuscenes(root, detect_version(Path(root)))
-        return float(evaluate_nds(nusc, dets_by_token).nds)
+        src = open_frames(self.settings, self.model, self.settings.samples)
+        if src is None:
+            raise ProfilerError("--accuracy nds needs frames with ground truth")
+        hist = self._history()
+        scored: list[FrameBoxes] = []
+        for i, f in enumerate(src):
+            out = self.vehicle.process(f.inputs, split, precision, seq=i, capture_time=time.time())
+            res = self.cloud.process(out.frame.data, history=hist)
+            gt, attrs = ground_truth_with_attributes(src.nusc, f.sample_token)
+            scored.append(FrameBoxes(f.sample_token, res.detections, gt, attrs))
+            if tick:
+                tick()
+        nds = pooled_accuracy(scored).nds
+        rng = np.random.default_rng(self.settings.seed)
+        boots = [
+            pooled_accuracy([scored[j] for j in rng.integers(len(scored), size=len(scored))]).nds
+            for _ in range(self.settings.bootstrap)
+        ]
+        se = float(np.std(boots, ddof=1)) if len(boots) > 1 else None
+        return float(nds), se, len(scored)
+
+    def nds_samples(self) -> int:
+        """How many frames each configuration's NDS is scored on (0 without NDS)."""
+        if not self.settings.uses_nds:
+            return 0
+        src = open_frames(self.settings, self.model, self.settings.samples)
+        return len(src) if src is not None else 0
 
 
 def _host(t: Any) -> Any:
@@ -374,6 +454,9 @@ def to_config(m: Measurement) -> ConfigProfile:
     }
     if m.nds is not None:
         fidelity["nds"] = m.nds
+        fidelity["nds_samples"] = float(m.nds_samples)
+        if m.nds_se is not None:
+            fidelity["nds_standard_error"] = m.nds_se
     return ConfigProfile(
         split=m.split,
         precision=m.precision,  # type: ignore[arg-type]
@@ -415,9 +498,7 @@ def build_profile(
     import torch  # lazy: torch is heavy, and only its version is needed here
 
     if settings.uses_nds:
-        metric = AccuracyMetric(
-            name="NDS", description="nuScenes Detection Score (nuscenes-devkit)"
-        )
+        metric = AccuracyMetric(name="NDS", description=nds_description(settings, measurements))
     else:
         metric = AccuracyMetric(
             name=PROXY_NAME,
@@ -439,7 +520,7 @@ def build_profile(
     source = Source(
         kind="measurement",
         description=f"bevsplit profile: {settings.frames} frames per configuration after "
-        f"{settings.warmup} warm-up, {settings.data} inputs; computed on {where}: {computed}"
+        f"{settings.warmup} warm-up, {settings.source} frames; computed on {where}: {computed}"
         + ("; fp8 is sent as float8_e4m3fn with a scale" if "fp8" in settings.precisions else ""),
         hardware=hardware,
         model=settings.model
@@ -471,6 +552,25 @@ def build_profile(
             "stage spreads combine component spreads as if independent",
         ],
     )
+
+
+def nds_description(settings: ProfileSettings, measurements: Sequence[Measurement]) -> str:
+    """What the profile's NDS is: on which world or dataset, split and number of samples."""
+    from common.world.build import read_world_info
+
+    n = max((m.nds_samples for m in measurements), default=0)
+    root = settings.dataroot
+    info = read_world_info(Path(root)) if root else None
+    if settings.source == "world":
+        where = (f"NDS on the bevsplit world (seed {info.get('seed')})" if info
+                 else "NDS on the bevsplit world (the default world)")  # fmt: skip
+    else:
+        where = f"NDS on nuScenes ({Path(root).name if root else '?'})"
+    split = f", split {settings.data_split}" if settings.data_split else ""
+    return (f"{where}{split}, {n} samples per configuration, each sent as the vehicle sends it "
+            "(clip, quantize, compress); nuscenes-devkit's DetectionEval (detection_cvpr_2019) "
+            f"over exactly those samples; fidelity.nds_standard_error: bootstrap over the samples "
+            f"({settings.bootstrap} resamples)")  # fmt: skip
 
 
 def _cpu_name() -> str:
@@ -572,8 +672,8 @@ def run_profile(
     have = {(m.split, m.precision) for m in done}
     todo = [c for c in configurations(settings) if c not in have]
     frames = load_frames(settings, model)
-    tick = progress(len(todo) * len(frames)) if progress else None
     profiler = Profiler(settings, model, frames, _computes(settings, model))
+    tick = progress(len(todo) * (len(frames) + profiler.nds_samples())) if progress else None
     try:
         for split, precision in todo:
             done.append(profiler.measure(split, precision, tick))
