@@ -23,17 +23,24 @@ A datagram goes through four steps, in this order:
    there is no replay window (anyone can forge any sequence number: a window would only let a
    forger lock a vehicle out); the reassembler's memory of closed frames drops duplicates;
 3. *admit*: the vehicle's slot (at most ``max_vehicles``; a silent one gives its slot up after
-   ``vehicle_idle_s``). When the table is full of live vehicles, without keys the least recently
-   active one is evicted (``VehicleForgotten(..., "evicted")``) so that spoofed ids cannot lock a
-   new or restarted vehicle out; with keys only authenticated vehicles ever hold slots, and a
-   newcomer is refused ``too_many_vehicles`` (the operator gave out more keys than slots);
+   ``vehicle_idle_s``). With keys only authenticated vehicles ever hold slots, and a newcomer to
+   a full table is refused ``too_many_vehicles`` (the operator gave out more keys than slots).
+   Without keys anyone can send under any id, so newcomers are bounded in rate instead
+   (``newcomer_rate`` per source and 4x that over all, token buckets; ``newcomer:rate``), and a
+   newcomer to a full table takes the slot of a vehicle that has nothing in flight (no message
+   being reassembled, no frame queued or computing) and delivered nothing in the last
+   ``max_frame_age`` seconds, those that never delivered a message first
+   (``VehicleForgotten(..., "evicted")``); if there is none it is refused: a flood of fresh ids
+   never evicts a vehicle that is working;
 4. *reassemble*: the vehicle's own :class:`~common.wire.fragments.Reassembler` (its own memory
    bound). A complete message is a probe (answered at once with a pong), a frame (queued in the
    :class:`~cloud.scheduler.FairQueue`: round-robin over vehicles, ``queue_depth`` frames each, the
    oldest *superseded*, *stale* after ``max_wait_s``) or something else (counted and dropped).
 
 Every frame gets one reply, to the address its last datagram came from (or to the configured
-peer, destination None; with keys, the address of its last authenticated datagram), signed with
+peer, destination None). With keys, to the vehicle's reply address instead: the source of the
+first authenticated datagram of its newest message, moved only by a newer sequence number, so
+an on-path copier that re-sends the vehicle's datagrams from elsewhere gets nothing. Signed with
 the vehicle's downlink key when there are keys: OK with the CPM, or the status that says why not (superseded, stale,
 incomplete, bad frame, bad content, internal). Every reply carries the frame's arrival feedback
 (the vehicle estimates its uplink from it) and the time it waited. Nothing from the network raises:
@@ -122,7 +129,14 @@ class CloudProtocolConfig:
     #: Vehicle id -> pre-shared key; None: no keys (anyone can send as any vehicle).
     keys: Mapping[int, bytes] | None = field(default=None, repr=False, hash=False)
     replay_window: int = DEFAULT_WINDOW  # messages per vehicle (with keys)
+    #: Vehicle id -> the highest message sequence number of a previous run (persisted): the
+    #: windows start there, so replays from before a restart are refused.
+    replay_marks: Mapping[int, int] = field(default_factory=dict, hash=False)
     fixed_peer: bool = False  # replies go to the configured peer (destination None)
+    #: Without keys: new vehicle ids admitted per second from one source (a token bucket of
+    #: ``newcomer_burst``), and from all sources together (4x both).
+    newcomer_rate: float = 2.0
+    newcomer_burst: int = 4
 
     def __post_init__(self) -> None:
         if self.max_vehicles < 1 or self.queue_depth < 1 or self.compute_slots < 1:
@@ -131,6 +145,8 @@ class CloudProtocolConfig:
             raise ValueError("vehicle_idle_s and max_wait_s must be > 0")
         if self.replay_window < 1:
             raise ValueError("replay_window must be >= 1")
+        if not (self.newcomer_rate > 0 and self.newcomer_burst >= 1):
+            raise ValueError("newcomer_rate must be > 0 and newcomer_burst >= 1")
         # Raises on a size outside the wire format (with room for a tag when signing).
         check_datagram_size(self.datagram_size, datagram_overhead(self.keys is not None))
 
@@ -141,9 +157,13 @@ class CloudProtocolConfig:
 
     @classmethod
     def from_settings(
-        cls, settings: CloudSettings, keys: Mapping[int, bytes] | None = None
+        cls,
+        settings: CloudSettings,
+        keys: Mapping[int, bytes] | None = None,
+        replay_marks: Mapping[int, int] | None = None,
     ) -> CloudProtocolConfig:
-        """The node's settings; ``keys`` are the loaded pre-shared keys, if any."""
+        """The node's settings; ``keys`` are the loaded pre-shared keys, if any, and
+        ``replay_marks`` the persisted high-water marks of their replay windows."""
         s = settings
         return cls(
             max_vehicles=s.max_vehicles,
@@ -153,6 +173,7 @@ class CloudProtocolConfig:
             datagram_size=s.datagram_size,
             reassembly=_reassembler_config(s.frame_timeout_s, s.max_frame_mb, s.vehicle_buffer_mb),
             keys=keys,
+            replay_marks=dict(replay_marks or {}),
             fixed_peer=s.reply_to is not None,
         )
 
@@ -234,6 +255,39 @@ class _Computing:
     started: float
 
 
+class _Buckets:
+    """Token buckets per source (at most ``max_sources``, the least recently used forgotten)
+    and one for all sources together: how fast new vehicle ids are admitted without keys."""
+
+    def __init__(self, rate: float, burst: int, max_sources: int = 4096) -> None:
+        self.rate, self.burst, self.max_sources = rate, float(burst), max_sources
+        self._per: dict[Any, tuple[float, float]] = {}  # source -> (tokens, at)
+        self._all = (4 * self.burst, -math.inf)
+
+    @staticmethod
+    def _refill(state: tuple[float, float], rate: float, cap: float, now: float) -> float:
+        tokens, at = state
+        return cap if at == -math.inf else min(cap, tokens + max(0.0, now - at) * rate)
+
+    def take(self, source: Any, now: float) -> bool:
+        """Whether a newcomer from ``source`` may be admitted at ``now`` (a token taken)."""
+        try:
+            hash(source)
+        except TypeError:
+            source = repr(source)
+        mine = self._refill(self._per.get(source, (0.0, -math.inf)), self.rate, self.burst, now)
+        total = self._refill(self._all, 4 * self.rate, 4 * self.burst, now)
+        ok = mine >= 1.0 and total >= 1.0
+        if ok:
+            mine, total = mine - 1.0, total - 1.0
+        self._per.pop(source, None)
+        self._per[source] = (mine, now)
+        if len(self._per) > self.max_sources:
+            del self._per[next(iter(self._per))]
+        self._all = (total, now)
+        return ok
+
+
 def _arrival(job: Job) -> Arrival:
     return Arrival(job.first_arrival, job.last_arrival, len(job.data), job.fragments)
 
@@ -251,7 +305,14 @@ class CloudProtocol:
         keys = self.config.keys
         # Both directions' keys, derived once per vehicle; None: no keys.
         self._keys = None if keys is None else {v: KeyPair.from_psk(k) for v, k in keys.items()}
-        self._windows: dict[int, ReplayWindow] = {}  # per vehicle with a key, for the node's life
+        # Per vehicle with a key, for the node's life; those of a previous run restored.
+        self._windows: dict[int, ReplayWindow] = {
+            vid: ReplayWindow.restored(top, self.config.replay_window)
+            for vid, top in self.config.replay_marks.items()
+            if self._keys is not None and vid in self._keys and 0 <= top < 1 << 64
+        }
+        self.marks_changed = False  # a window's high-water mark moved since replay_marks()
+        self._newcomers = _Buckets(self.config.newcomer_rate, self.config.newcomer_burst)
         self._vehicles: dict[int, _Vehicle] = {}
         self._admissions = itertools.count()
         # The timer's index: each admitted vehicle's own deadline (its reassembler's next, or
@@ -276,12 +337,18 @@ class CloudProtocol:
         """Take one datagram from ``addr`` that arrived at ``now``. Never raises."""
         try:
             d = self._parse(data)
-            if d is None or not self._verify(d, data):
+            if d is None:
                 return
-            vehicle = self._admit(d.vehicle_id, addr, now)
+            newer = self._verify(d, data)
+            if newer is None:
+                return
+            vehicle = self._admit(d.vehicle_id, addr, now, move=newer)
             if vehicle is None:
                 return
-            self._reassemble(vehicle, d, addr, now)
+            # With keys, replies go to the address the vehicle's newest message came from
+            # (moved only by an authenticated datagram of a newer message), not to wherever
+            # this datagram came from: a copy of its datagrams sent from elsewhere gains nothing.
+            self._reassemble(vehicle, d, vehicle.addr if self._keys is not None else addr, now)
             self._schedule(now)
         except Exception as exc:  # defence in depth: network input never takes the node down
             log.exception("datagram handling failed")
@@ -455,34 +522,46 @@ class CloudProtocol:
             self._drop(f"datagram:{exc.reason.value}")
             return None
 
-    def _verify(self, d: Datagram, data: bytes) -> bool:
+    def _verify(self, d: Datagram, data: bytes) -> bool | None:
         """Whether the datagram may touch per-vehicle state: its tag and the replay window with
         keys, no tag without (see the module docstring). Nothing is looked up or created for a
-        datagram refused here, and only one that passes moves its vehicle's window."""
+        datagram refused here (None), and only one that passes moves its vehicle's window.
+        True: it may move the vehicle's reply address (without keys, any; with keys, the first
+        datagram of a message newer than any before)."""
         if self._keys is None:
             if d.tagged:
                 self._drop("auth:no_key")
-                return False
+                return None
             return True
         pair = self._keys.get(d.vehicle_id)
         if pair is None:
             self._drop("unknown_vehicle")
-            return False
+            return None
         if not d.tagged:
             self._drop("auth:no_tag")
-            return False
+            return None
         if not pair.up.verify(data):
             self._drop("auth:bad_tag")
-            return False
+            return None
         window = self._windows.get(d.vehicle_id)
         if window is None:
             window = self._windows[d.vehicle_id] = ReplayWindow(self.config.replay_window)
         why = window.check(d.seq)
         if why is not None:
             self._drop(f"replay:{why}")
-            return False
+            return None
+        newer = window.highest is None or d.seq > window.highest
         window.accept(d.seq)
-        return True
+        if newer:
+            self.marks_changed = True
+        return newer
+
+    def replay_marks(self) -> dict[int, int]:
+        """Each keyed vehicle's highest message sequence number (for the driver to persist;
+        :attr:`CloudProtocolConfig.replay_marks` of the next run). Clears
+        :attr:`marks_changed`."""
+        self.marks_changed = False
+        return {vid: w.highest for vid, w in self._windows.items() if w.highest is not None}
 
     def _close_message(self, vid: int, seq: int) -> None:
         """A message of ``vid`` is complete or lost: its datagrams are replays from now on."""
@@ -490,15 +569,18 @@ class CloudProtocol:
         if window is not None:
             window.close(seq)
 
-    def _admit(self, vid: int, addr: Any, now: float) -> _Vehicle | None:
+    def _admit(self, vid: int, addr: Any, now: float, *, move: bool = True) -> _Vehicle | None:
         vehicle = self._vehicles.get(vid)
         if vehicle is None:
+            if self._keys is None and not self._newcomers.take(addr, now):
+                self._drop("newcomer:rate")  # without keys: new ids are admitted at a bounded rate
+                return None
             if len(self._vehicles) >= self.config.max_vehicles:
                 lru = min(self._vehicles.values(), key=lambda v: v.last_seen)
                 if now >= lru.last_seen + self.config.vehicle_idle_s:
                     self._forget(lru.vehicle_id, "idle", now)
-                elif self._keys is None:  # no lockouts: spoofed ids cannot keep a newcomer out
-                    self._forget(lru.vehicle_id, "evicted", now)
+                elif self._keys is None and (victim := self._evictable(now)) is not None:
+                    self._forget(victim.vehicle_id, "evicted", now)
                 else:
                     self._drop("too_many_vehicles")
                     return None
@@ -506,10 +588,35 @@ class CloudProtocol:
             vehicle = _Vehicle(vid, self.config, addr, now, pair, next(self._admissions))
             self._vehicles[vid] = vehicle
             self._events.append(VehicleAdmitted(vid, addr))
+            move = True
         vehicle.last_seen = now
-        vehicle.addr = addr
+        if move:
+            vehicle.addr = addr
         self._dirty.add(vid)  # its idle time moves, and its reassembler takes the datagram
         return vehicle
+
+    def _busy(self, v: _Vehicle) -> bool:
+        """Whether ``v`` has a message in flight, a frame queued or one being computed."""
+        if v.reassembler.frames_in_flight or self._queue.waiting(v.vehicle_id):
+            return True
+        return any(c.vehicle is v for c in self._computing.values())
+
+    def _evictable(self, now: float) -> _Vehicle | None:
+        """Without keys, the vehicle a newcomer may take the slot of: never one with anything in
+        flight, nor one that delivered a message in the last ``max_frame_age`` seconds (a working
+        vehicle); of the others, those that never delivered one first, then the least recently
+        active. None: the newcomer is refused."""
+        grace = self.config.reassembly.max_frame_age
+        best: tuple[bool, float] | None = None
+        victim = None
+        for v in self._vehicles.values():
+            delivered = v.stats.frames + v.stats.probes > 0
+            if self._busy(v) or (delivered and now - v.last_seen < grace):
+                continue
+            rank = (delivered, v.last_seen)
+            if best is None or rank < best:
+                best, victim = rank, v
+        return victim
 
     def _reassemble(self, vehicle: _Vehicle, d: Datagram, addr: Any, now: float) -> None:
         for ev in vehicle.reassembler.receive_parsed(d, now):

@@ -196,6 +196,8 @@ def test_generated_keys_are_fresh_32_bytes_and_written_owner_only(tmp_path):
     with pytest.raises(FileExistsError):
         write_key_file(path, keys)
     path.chmod(0o644)
+    with pytest.raises(KeyFileError, match="chmod 600"):  # readable by others: refused
+        load_key_file(path)
     write_key_file(path, generate_keys([5]), overwrite=True)
     assert stat.S_IMODE(path.stat().st_mode) == 0o600 and list(load_key_file(path)) == [5]
     with pytest.raises(KeyFileError, match="no key for vehicle 9"):
@@ -204,9 +206,14 @@ def test_generated_keys_are_fresh_32_bytes_and_written_owner_only(tmp_path):
 
 @pytest.mark.parametrize(
     ("text", "match"),
-    [("[]", "JSON object"), ("{}", "JSON object"), ('{"x": "00"}', "integer id"),
-     ('{"1": "00"}', ">= 16 bytes"), ('{"-1": "' + "00" * 16 + '"}', "uint32"), ("{", "not JSON"),
-     ('{"' + "9" * 5000 + '": 1}', "integer id")],
+    [("[]", "JSON object"), ("{}", "JSON object"), ('{"x": "00"}', "decimal number"),
+     ('{"1": "00"}', ">= 16 bytes"), ('{"-1": "' + "00" * 16 + '"}', "decimal number"),
+     ("{", "not valid JSON"), ('{"' + "9" * 5000 + '": 1}', "decimal number"),
+     ('{"1": 5}', "hex key"), ('{"4294967296": "' + "00" * 16 + '"}', "uint32"),
+     ('{"01": "' + "00" * 16 + '"}', "decimal number"),  # "1" and "01" would be one vehicle
+     ('{"1_0": "' + "00" * 16 + '"}', "decimal number"),  # int() reads it as 10
+     ('{"1": "' + "00" * 16 + '", "1": "' + "11" * 16 + '"}', "appears twice"),
+     ("[" * 100_000, "nested"), ('{"1": NaN}', "not valid JSON")],
 )  # fmt: skip
 def test_malformed_key_files_are_named_and_quoted_bounded(text, match):
     with pytest.raises(KeyFileError, match=match) as info:

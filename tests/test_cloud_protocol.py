@@ -246,16 +246,48 @@ def test_with_keys_vehicles_beyond_the_limit_are_refused_and_an_idle_one_gives_i
     assert p.status_report(121.0)["forgotten_vehicles"] == 3
 
 
-def test_without_keys_a_full_table_evicts_the_least_recently_active_vehicle():
+def test_without_keys_a_full_table_evicts_only_a_vehicle_that_is_not_working():
     p = CloudProtocol(CloudProtocolConfig(max_vehicles=2, vehicle_idle_s=60.0))
     probe(p, 1, 10, A, 1.0)
     probe(p, 2, 10, A, 2.0)
     probe(p, 1, 11, A, 3.0)  # vehicle 2 is now the least recently active
     events(p)
-    probe(p, 3, 12, B, 4.0)  # a newcomer while every slot is live: served, not refused
-    assert p.vehicle_ids == {1, 3} and "too_many_vehicles" not in p.drops
+    probe(p, 3, 12, B, 4.0)  # both delivered a message within max_frame_age: refused
+    assert p.vehicle_ids == {1, 2} and p.drops == {"too_many_vehicles": 1}
+    probe(p, 3, 13, B, 7.5)  # vehicle 2 silent for 5.5 s > max_frame_age (5 s): its slot goes
+    assert p.vehicle_ids == {1, 3}
     assert events(p) == [VehicleForgotten(2, "evicted"), VehicleAdmitted(3, B)]
-    assert [(r.kind, r.vehicle_id, dest) for r, dest in replies(p, 4.0)][-1] == ("pong", 3, B)
+    assert [(r.kind, r.vehicle_id, dest) for r, dest in replies(p, 7.5)][-1] == ("pong", 3, B)
+
+
+def test_without_keys_a_flood_of_fresh_ids_never_evicts_a_vehicle_mid_frame():
+    """Row 3 of issue #25: a frame sent in two bursts, fresh ids flooding between them."""
+    p = CloudProtocol(CloudProtocolConfig(max_vehicles=4))
+    parts = datagrams(1, 50, frame(1, 6000))
+    for d in parts[:2]:
+        p.receive_datagram(d, A, 1.0)
+    flood = 0
+    for i in range(500):  # 2,000 fresh ids a second from 128 sources, each a first fragment
+        for d in datagrams(1000 + i, 1, frame(1000 + i))[:1]:
+            p.receive_datagram(d, ("10.9.0.1", 20000 + i % 128), 1.0 + i / 2000)
+            flood += 1
+    for d in parts[2:]:  # the frame's second burst, within its frame timeout
+        p.receive_datagram(d, A, 1.3)
+    assert 1 in p.vehicle_ids and [c.seq for c in computes(p)] == [50]
+    assert p.drops["newcomer:rate"] > 450  # at most 4x the per-source burst, then 8 a second
+    assert p.drops.get("too_many_vehicles", 0) + p.drops["newcomer:rate"] < flood
+    # A newcomer from its own source is still let in once a slot is free of work.
+    p.handle_timer(30.0)  # the flood's partial frames expire
+    probe(p, 7, 1, B, 30.0)
+    assert 7 in p.vehicle_ids
+
+
+def test_without_keys_one_source_admits_new_ids_at_a_bounded_rate():
+    p = CloudProtocol(CloudProtocolConfig(max_vehicles=64, newcomer_rate=2.0, newcomer_burst=4))
+    for i in range(100):
+        probe(p, 100 + i, 1, A, 1.0 + i * 0.01)  # 100 ids in 1 s from one source
+    # The burst, then one more in the 0.99 s that follow at 2 a second.
+    assert len(p.vehicle_ids) == 4 + 1 and p.drops == {"newcomer:rate": 95}
 
 
 def test_with_hmac_keys_a_vehicle_without_one_touches_no_state():
@@ -666,8 +698,9 @@ def test_with_keys_spoofed_ids_cannot_take_slots():
 
 def test_without_keys_a_new_and_a_restarted_vehicle_are_served_while_spoofed_ids_flood():
     """The issue's finding 4: one datagram per spoofed id used to hold a slot for a minute.
-    Now the least recently active vehicle gives its slot up: vehicles that keep sending keep
-    theirs, and a newcomer always gets one."""
+    Now new ids from one source are admitted at a bounded rate (issue #25), so the flood takes
+    few slots: vehicles that keep sending keep theirs, and a newcomer from its own source gets
+    one."""
     p = CloudProtocol(CloudProtocolConfig(max_vehicles=16, queue_depth=4))
     spoof = itertools.count(10_000)
     now = 0.0
@@ -696,8 +729,8 @@ def test_without_keys_a_new_and_a_restarted_vehicle_are_served_while_spoofed_ids
             p.frame_computed(job.ticket, result(job.vehicle_id, job.seq), now)
             served[job.vehicle_id] += 1
     assert served == {1: 30, 2: 25}
-    assert "too_many_vehicles" not in p.drops and len(p.vehicle_ids) == 16
-    assert p.status_report(now)["forgotten_vehicles"] > 100  # the spoofed ones, evicted
+    assert "too_many_vehicles" not in p.drops and p.drops["newcomer:rate"] > 900
+    assert len(p.vehicle_ids) < 16  # the spoofed ones, admitted 2 a second
 
 
 def test_replies_and_pongs_are_signed_with_the_vehicles_downlink_key():

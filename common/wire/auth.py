@@ -47,8 +47,11 @@ How it meets the rest of the protocol:
 
 - *A new window* (the cloud has not heard from the vehicle since it started) counts everything
   below the first message it sees as closed: a frame captured before a cloud restart is refused as
-  soon as the vehicle's first datagram since has come. (Windows live in memory: a replay that
-  arrives after a cloud restart and before any datagram of the vehicle is taken once.)
+  soon as the vehicle's first datagram since has come. Windows live in memory, so the cloud
+  persists each window's high-water mark (``--replay-state``, written whenever a new message
+  moves it) and starts a restarted node's windows there (:meth:`ReplayWindow.restored`): a replay
+  of anything the vehicle sent before the restart is refused (``replay:closed``/``replay:old``),
+  even before the vehicle's first datagram since.
 - *A restarted vehicle* starts its sequence numbers at its start time in microseconds, far above
   anything it sent before (a vehicle sends far fewer than 10**6 messages a second), so its first
   datagram moves the window there and all of its previous run becomes ``old``. A vehicle whose
@@ -63,15 +66,20 @@ How it meets the rest of the protocol:
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import hmac
 import json
 import os
+import re
 import secrets
+import stat
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
+
+from common.inputs import InputFileError, parse_json, read_text
 
 TAG_BYTES = 16
 MIN_KEY_BYTES = 16
@@ -171,6 +179,15 @@ class ReplayWindow:
         self.highest: int | None = None
         self._closed = 0  # bit i: message highest - i is closed
 
+    @classmethod
+    def restored(cls, highest: int, size: int = DEFAULT_WINDOW) -> ReplayWindow:
+        """A window whose vehicle sent up to message ``highest`` before this node (re)started (a
+        persisted high-water mark): that message and everything below it count as closed."""
+        w = cls(size)
+        w.highest = highest
+        w._closed = (1 << size) - 1
+        return w
+
     def check(self, seq: int) -> str | None:
         """Why a datagram of message ``seq`` is a replay (``"old"``, ``"closed"``), or None."""
         top = self.highest
@@ -212,6 +229,29 @@ class KeyFileError(ValueError):
     """A key file could not be read or is malformed (the message names the file and entry)."""
 
 
+#: A vehicle id in a key file: canonical decimal (no sign, no leading zero, no ``_``), so that
+#: ``"1"`` and ``"01"`` cannot name the same vehicle twice and ``"1_0"`` does not read as 10.
+_CANONICAL_ID = re.compile(r"0|[1-9][0-9]{0,9}")
+#: A key file larger than this is no key file (a 32-byte key is 64 hex digits an entry).
+MAX_KEY_FILE_BYTES = 16 << 20
+#: Permission bits a key file must not have: readable, writable or runnable by group or others.
+#: Such a file is refused (as ssh refuses an unprotected private key), not merely warned about:
+#: a warning in a log nobody reads leaves the keys readable.
+OPEN_MODE_BITS = 0o077
+#: Said by a node started without keys and without ``--insecure`` (the settings refuse it).
+NO_KEYS = (
+    "no keys: every datagram must be authenticated; make a key file with `bevsplit keys generate "
+    "--vehicles N --out keys.json` and pass --hmac-keys keys.json, or pass --insecure to run "
+    "without (any host can then impersonate any vehicle)"
+)
+
+
+def fingerprint(key: bytes) -> str:
+    """What logs, summaries and status replies show of a key: the first 8 hex digits of its
+    SHA-256 (never the key)."""
+    return hashlib.sha256(key).hexdigest()[:8]
+
+
 def generate_keys(vehicle_ids: Iterable[int]) -> dict[int, bytes]:
     """A fresh random key (:data:`GENERATED_KEY_BYTES`, from :mod:`secrets`) per vehicle."""
     keys = {}
@@ -229,29 +269,47 @@ def key_file_text(keys: Mapping[int, bytes]) -> str:
 
 def write_key_file(path: Path, keys: Mapping[int, bytes], *, overwrite: bool = False) -> None:
     """Write ``keys`` to ``path``, readable by its owner only (mode 0600 from the start);
-    ``FileExistsError`` if it exists and ``overwrite`` is false."""
-    flags = os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if overwrite else os.O_EXCL)
+    ``FileExistsError`` if it exists and ``overwrite`` is false. A symbolic link at ``path`` is
+    never followed (``OSError`` ELOOP with ``overwrite``): its target is not overwritten."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_NOFOLLOW | (os.O_TRUNC if overwrite else os.O_EXCL)
+    if overwrite and os.path.islink(path):
+        raise OSError(errno.ELOOP, "is a symbolic link (not followed: remove it first)")
     fd = os.open(path, flags, 0o600)
     try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise OSError(errno.EINVAL, "not a regular file")
         os.fchmod(fd, 0o600)  # an overwritten file keeps its old mode otherwise
         os.write(fd, key_file_text(keys).encode())
     finally:
         os.close(fd)
 
 
+def _named(source: str, what: str, exc: Exception) -> str:
+    """``source: what: detail``, the detail without ``source`` again."""
+    detail = str(exc)
+    if detail.startswith(source):
+        detail = detail[len(source) :].lstrip(":").lstrip()
+    return f"{source}: {what}: {detail}"
+
+
 def parse_key_file(text: str, source: str) -> dict[int, bytes]:
     """The keys of a key file's ``text``; :class:`KeyFileError` naming ``source`` and the entry."""
     try:
-        data = json.loads(text)
-    except ValueError as exc:
-        raise KeyFileError(f"{source}: cannot read the key file: not JSON: {exc}") from None
+        data = parse_json(text, source)
+    except InputFileError as exc:
+        raise KeyFileError(_named(source, "cannot read the key file", exc)) from None
     if not isinstance(data, dict) or not data:
         raise KeyFileError(f"{source}: expected a JSON object of vehicle id -> hex key")
     keys: dict[int, bytes] = {}
     for k, v in data.items():
         entry = repr(k[:_QUOTE_CHARS])
+        if not _CANONICAL_ID.fullmatch(k):
+            raise KeyFileError(
+                f"{source}: entry {entry}: a vehicle id is a decimal number without sign, "
+                "leading zeros or separators (e.g. \"1\")"
+            )
         try:
-            vid, key = int(k), bytes.fromhex(v)
+            vid, key = int(k), bytes.fromhex(v)  # type: ignore[arg-type]
         except (TypeError, ValueError):
             raise KeyFileError(f"{source}: entry {entry}: need an integer id and hex key") from None
         if not 0 <= vid < 1 << 32 or len(key) < MIN_KEY_BYTES:
@@ -262,13 +320,37 @@ def parse_key_file(text: str, source: str) -> dict[int, bytes]:
     return keys
 
 
-def load_key_file(path: Path) -> dict[int, bytes]:
-    """The keys in the file at ``path`` (:func:`parse_key_file`)."""
+def check_private(path: Path, what: str = "key file") -> None:
+    """Refuse a secret's file that group or others may access (:data:`OPEN_MODE_BITS`)."""
     try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise KeyFileError(f"{path}: cannot read the key file: {exc}") from None
+        mode = os.stat(path).st_mode
+    except OSError as exc:
+        raise KeyFileError(f"{path}: cannot read the {what}: {exc.strerror or exc}") from None
+    if stat.S_ISREG(mode) and mode & OPEN_MODE_BITS:
+        raise KeyFileError(
+            f"{path}: the {what} is accessible by group or others (mode "
+            f"{stat.S_IMODE(mode):04o}); restrict it with `chmod 600 {path}`"
+        )
+
+
+def load_key_file(path: Path) -> dict[int, bytes]:
+    """The keys in the file at ``path`` (:func:`parse_key_file`): a regular file (a FIFO is
+    refused at once, not waited on), private to its owner (:func:`check_private`)."""
+    check_private(path)
+    try:
+        text = read_text(path, MAX_KEY_FILE_BYTES)
+    except InputFileError as exc:
+        raise KeyFileError(_named(str(path), "cannot read the key file", exc)) from None
     return parse_key_file(text, str(path))
+
+
+def read_key_hex(path: Path) -> str:
+    """A single hex key from a file (the vehicle's ``--hmac-key-file``), private to its owner."""
+    check_private(path, "key")
+    try:
+        return read_text(path, 4096).strip()
+    except InputFileError as exc:
+        raise KeyFileError(_named(str(path), "cannot read the key", exc)) from None
 
 
 def vehicle_key(path: Path, vehicle_id: int) -> bytes:
