@@ -1,8 +1,9 @@
 # bevsplit end to end: vehicle -> link shaper -> cloud, each node a container of the same image.
 #   bevsplit keys generate --vehicles 1 --out keys/keys.json     (once: the pre-shared keys)
 #   docker compose up --build        (the vehicle's run lands in ./runs/vehicle)
-# Secure by default: the cloud and the vehicle read ./keys/keys.json (mounted read-only) and
-# authenticate every datagram with it; without the file the cloud stops at start and says so.
+# Secure by default: the three nodes read ./keys/keys.json (mounted read-only, mode 0600) and
+# authenticate every datagram with it (the link relays only what authenticates); without keys
+# every node refuses to start and says so. The cloud's replay marks persist in ./runs.
 # Every node is configured by its BEVSPLIT_<NODE>_* environment variables (pydantic settings; the
 # names are the CLI flags'). tests/test_compose.py runs these services' commands as local processes
 # with the service names mapped to 127.0.0.1, so this file cannot drift from the code;
@@ -28,6 +29,7 @@ services:
       BEVSPLIT_CLOUD_MODEL: nano
       BEVSPLIT_CLOUD_THREADS: "1"
       BEVSPLIT_CLOUD_HMAC_KEYS: /keys/keys.json
+      BEVSPLIT_CLOUD_REPLAY_STATE: /runs/cloud-replay.json
       BEVSPLIT_CLOUD_SUMMARY: /runs/cloud.json
     volumes:
       - ./runs:/runs
@@ -50,8 +52,10 @@ services:
       BEVSPLIT_LINK_DOWN_MBPS: "50"
       BEVSPLIT_LINK_DOWN_DELAY_MS: "5"
       BEVSPLIT_LINK_SUMMARY: /runs/link.json
+      BEVSPLIT_LINK_HMAC_KEYS: /keys/keys.json
     volumes:
       - ./runs:/runs
+      - ./keys:/keys:ro
 
   vehicle:
     <<: *node

@@ -430,7 +430,8 @@ def run_demo(s: DemoSettings, say=print, progress: ProgressPrinter | None = None
                      "--up-delay-ms", str(s.up_delay_ms), "--up-loss", str(s.loss),
                      "--up-queue-bytes", str(link_settings(s)["queue_bytes"]),
                      "--down-mbps", str(s.down_mbps), "--down-delay-ms", str(s.down_delay_ms),
-                     "--seed", str(s.seed), "--summary", str(s.out / "link.json")]  # fmt: skip
+                     "--seed", str(s.seed), "--summary", str(s.out / "link.json"),
+                     "--hmac-keys", str(keys)]  # fmt: skip
         what = (f"{s.model}, {cloud_engine} engine" if cloud_engine != "emulated"
                 else f"emulated, {s.profile or DEFAULT_DEMO_PROFILE}")  # fmt: skip
         say(f"starting the cloud ({what}) and the link shaper on 127.0.0.1 ...")

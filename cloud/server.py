@@ -19,11 +19,13 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import os
 import signal
 import sys
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, TextIO
 
 import torch
@@ -32,11 +34,13 @@ from cloud.events import ComputeFrame, CpmReady, VehicleAdmitted, VehicleForgott
 from cloud.protocol import CloudProtocol, CloudProtocolConfig, ComputeResult, FailureKind
 from cloud.settings import CloudSettings
 from common.adaptation.profile import ProfileError, load_profile
+from common.cli.key_settings import INSECURE_WARNING
 from common.codec.frame import FrameDecodeError, FrameDecoder
 from common.compute.base import CloudEngine
 from common.compute.emulated import EmulatedCloudEngine, emulated_limits
 from common.compute.runtimes import model_and_compute, profile_splits
 from common.compute.torch_engine import TorchCloudEngine
+from common.inputs import InputFileError, load_json
 from common.net.status import StatusResponder
 from common.net.transport import CpmPublisher, open_endpoint
 from common.perception.model import BEVHistory
@@ -46,12 +50,8 @@ from common.perception.pipeline import CloudPipeline, VehiclePipeline, allowed_s
 PROGRESS_INTERVAL_S = 5.0
 log = logging.getLogger("bevsplit.cloud")
 
-#: Said once at start when the node runs without keys.
-NO_KEYS_WARNING = (
-    "cloud: WARNING: no --hmac-keys: datagrams are not authenticated, so any host that can reach "
-    "this node can impersonate any vehicle (send frames as it, steal its replies). Generate keys "
-    "with `bevsplit keys generate --vehicles N --out keys.json` and pass --hmac-keys keys.json."
-)
+#: Said once at start when the node runs without keys (``--insecure``).
+NO_KEYS_WARNING = f"cloud: {INSECURE_WARNING}."
 RECV_WAIT_S = 0.02  # the receiver wakes at least this often (timer, stop)
 WORK_WAIT_S = 0.02  # the main thread waits at most this long for an event (status, stop)
 
@@ -79,8 +79,19 @@ class CloudServer:
         self.out = out if out is not None else sys.stderr
         torch.set_num_threads(settings.threads)
         keys = settings.load_hmac_keys()
+        self._replay_state = settings.replay_state_path
+        marks = load_replay_marks(self._replay_state) if self._replay_state else {}
+        if self._replay_state is not None:  # writable, or one line now rather than a log later
+            try:
+                save_replay_marks(self._replay_state, marks)
+            except OSError as exc:
+                raise ValueError(
+                    f"--replay-state {self._replay_state}: cannot write: {exc.strerror or exc} "
+                    "(give --replay-state a writable file)"
+                ) from None
         self.engine = self._make_engine(model, keys)
-        self.protocol = CloudProtocol(CloudProtocolConfig.from_settings(settings, keys))
+        self.protocol = CloudProtocol(CloudProtocolConfig.from_settings(settings, keys, marks))
+        self.replay_state_failures = 0
         if keys is None:
             self._log(NO_KEYS_WARNING)
         self.endpoint = open_endpoint(settings.listen, settings.reply_to)
@@ -224,9 +235,24 @@ class CloudServer:
                     p.handle_timer(now)
                     timer = p.get_timer()
                 out = p.datagrams_to_send(now)
+                marks = p.replay_marks() if p.marks_changed else None
                 self._work.notify()
             wait = RECV_WAIT_S if timer is None else min(RECV_WAIT_S, max(0.0, timer - now))
+            if marks is not None:
+                self._persist(marks)
             self._send(out)
+
+    def _persist(self, marks: dict[int, int]) -> None:
+        """Write the replay windows' high-water marks (before the frame that moved them is
+        answered); a failure is counted and logged, the node goes on."""
+        if self._replay_state is None:
+            return
+        try:
+            save_replay_marks(self._replay_state, marks)
+        except OSError as exc:
+            self.replay_state_failures += 1
+            if self.replay_state_failures == 1:
+                log.warning("cannot write --replay-state %s: %s", self._replay_state, exc)
 
     def _send(self, datagrams: list[tuple[bytes, Any]]) -> None:
         with self._send_lock:
@@ -290,9 +316,44 @@ class CloudServer:
             "listen": self.local_url,
             **report,
             "reply_datagrams_failed": self.reply_datagrams_failed,
+            "replay_state": None if self._replay_state is None else str(self._replay_state),
+            "replay_state_failures": self.replay_state_failures,
+            "warnings": self.settings.warnings(),
             "cpm_published": self.publisher.published if self.publisher else 0,
             "endpoint": self.endpoint.counters.as_dict(),
         }
+
+
+def load_replay_marks(path: Path) -> dict[int, int]:
+    """The persisted high-water marks (``{"<vehicle id>": seq}``); none when the file does not
+    exist yet. ``ValueError`` (one line, naming ``--replay-state``) when it is not such a file."""
+    if not path.exists():
+        return {}
+    try:
+        data = load_json(path, max_bytes=16 << 20)
+    except InputFileError as exc:
+        raise ValueError(f"--replay-state: {exc} (delete it to start the windows afresh)") from None
+    ok = isinstance(data, dict) and all(
+        isinstance(k, str) and k.isdigit() and type(v) is int and 0 <= v < 1 << 64
+        for k, v in data.items()
+    )
+    if not ok:
+        raise ValueError(
+            f"--replay-state {path}: expected {{\"<vehicle id>\": <sequence number>}} (delete it "
+            "to start the windows afresh)"
+        )
+    return {int(k): v for k, v in data.items()}
+
+
+def save_replay_marks(path: Path, marks: dict[int, int]) -> None:
+    """Write ``marks`` to ``path`` atomically (a temporary file renamed over it), mode 0600."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o600)
+    try:
+        os.write(fd, json.dumps({str(k): v for k, v in sorted(marks.items())}).encode())
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)
 
 
 def summary_json(summary: dict[str, Any]) -> str:

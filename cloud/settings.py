@@ -13,6 +13,7 @@ from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from common.cli.compute_settings import COMPUTE, ComputeFields
+from common.cli.key_settings import KEYS, KeyFields
 from common.cli.meta import cli
 from common.wire.auth import load_key_file
 from common.wire.fragments import MAX_FRAME_BYTES
@@ -42,7 +43,7 @@ MAX_TIMEOUT_S = 3600.0  # an hour
 MAX_IDLE_S = 86_400.0  # a day
 
 
-class CloudSettings(ComputeFields, BaseSettings):
+class CloudSettings(KeyFields, ComputeFields, BaseSettings):
     # allow_inf_nan=False: every float setting must be finite (inf overflows the byte limits,
     # nan compares false with every bound).
     model_config = SettingsConfigDict(
@@ -87,8 +88,16 @@ class CloudSettings(ComputeFields, BaseSettings):
     )
     hmac_keys: Path | None = Field(
         None,
-        description='JSON file {"<vehicle id>": "<hex key>"}: then every frame needs its HMAC.',
-        json_schema_extra=cli(MODEL),
+        description='Key file {"<vehicle id>": "<hex key>"} (`bevsplit keys generate`, mode 0600): '
+        "every datagram needs its vehicle's HMAC. Required unless --insecure.",
+        json_schema_extra=cli(KEYS),
+    )
+    replay_state: Path | None = Field(
+        None,
+        description="File the replay windows' high-water marks persist in, so a replay from "
+        "before a restart is refused (default: the key file's path + .replay; mode 0600; unused "
+        "without keys).",
+        json_schema_extra=cli(KEYS),
     )
     cpm_max_bytes: int | None = Field(
         None,
@@ -174,7 +183,17 @@ class CloudSettings(ComputeFields, BaseSettings):
             self.reply_to = ZMQ_DEFAULT_REPLY_TO  # ZeroMQ carries no source address to reply to
         if self.max_frame_mb > self.vehicle_buffer_mb:
             raise ValueError("--max-frame-mb must not exceed --vehicle-buffer-mb")
+        self.check_keys(self.hmac_keys is not None)
         return self
+
+    @property
+    def replay_state_path(self) -> Path | None:
+        """Where the replay marks persist (None: no keys)."""
+        if self.hmac_keys is None:
+            return None
+        if self.replay_state is not None:
+            return self.replay_state
+        return self.hmac_keys.with_name(self.hmac_keys.name + ".replay")
 
     def load_hmac_keys(self) -> dict[int, bytes] | None:
         """The pre-shared keys, or None; ``ValueError`` naming the file and entry when malformed

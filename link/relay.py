@@ -21,6 +21,22 @@ dropped (``no_side``) if not, so that a flood's datagrams in flight cannot evict
 came after them. Bytes held per direction are bounded too, each datagram charged its payload plus
 ``DATAGRAM_OVERHEAD_BYTES``.
 
+**With keys** (``--hmac-keys``, the cloud's key file) the link is a keyed hop. Every datagram
+from a vehicle must parse as the wire format and carry a tag that verifies with its vehicle's
+uplink key (:mod:`common.wire.auth`) before it touches any state: one that does not is dropped
+(``malformed``, ``unknown_vehicle``, ``auth:no_tag``, ``auth:bad_tag``) and never reaches the
+peer table or the link model. The table is then keyed by vehicle id, not by address, so no rate
+of junk and no number of source ports evicts a keyed vehicle (a full table refuses a new keyed
+vehicle, ``too_many_vehicles``, instead of evicting one: the operator gave out more keys than
+``max_vehicles``). A vehicle's address is learnt from its authenticated datagrams and moves only
+with a newer message (a higher sequence number than any the link has relayed for it): a copy of
+its datagrams sent from another address is dropped (``not_bound``), so an on-path copier can
+neither take its replies nor fill the link with them. Downward, a datagram must verify with the
+downlink key of the vehicle its header names, and on a NAT side belong to that side's vehicle
+(``wrong_vehicle``); over ``zmq+udp://``, which carries no source address, this is what keeps
+junk sent to the link's cloud-facing port from reaching the vehicle. Without keys (``--insecure``)
+the relay is as described above: opaque datagrams, and the LRU table.
+
 Nothing a datagram carries can make the relay raise: the payload is opaque bytes (any length,
 empty included; the link model drops one larger than its queue), the source address only a
 dictionary key, and a datagram on a side that is closed or was never opened is dropped
@@ -40,7 +56,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict, deque
-from collections.abc import Hashable
+from collections.abc import Hashable, Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
@@ -48,7 +64,8 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
-from common.wire.fragments import MAX_DATAGRAM_BYTES
+from common.wire.auth import KeyPair
+from common.wire.fragments import MAX_DATAGRAM_BYTES, DatagramError, parse_datagram
 from common.wire.link_model import LinkConfig, LinkPipe, RateMeter
 from link.settings import LinkSettings
 
@@ -83,6 +100,14 @@ class RelayDrop(StrEnum):
     UNKNOWN_SIDE = "unknown_side"  # a reply on a cloud side that is closed
     NOT_FROM_CLOUD = "not_from_cloud"  # on a cloud side, from another address than the cloud's
     SEND_FAILED = "send_failed"  # the driver could not send it
+    # With keys: refused before any state is touched.
+    MALFORMED = "malformed"  # not the wire format
+    UNKNOWN_VEHICLE = "unknown_vehicle"  # a vehicle id without a key
+    NO_TAG = "auth:no_tag"
+    BAD_TAG = "auth:bad_tag"
+    NOT_BOUND = "not_bound"  # authentic, from another address, and no newer message
+    WRONG_VEHICLE = "wrong_vehicle"  # a reply on a NAT side of another vehicle
+    TOO_MANY_VEHICLES = "too_many_vehicles"  # a full table of keyed vehicles
 
 
 @dataclass(frozen=True)
@@ -132,13 +157,18 @@ class RelayConfig:
     max_vehicles: int = 64
     vehicle_idle_s: float = 120.0
     max_in_flight_bytes: int = 64 << 20
+    #: Vehicle id -> both directions' datagram keys; None: no keys (the relay is opaque).
+    keys: Mapping[int, KeyPair] | None = field(default=None, repr=False, hash=False)
 
     def __post_init__(self) -> None:
         if self.max_vehicles < 1 or not self.vehicle_idle_s > 0 or self.max_in_flight_bytes < 1:
             raise ValueError("max_vehicles, vehicle_idle_s and max_in_flight_bytes must be > 0")
 
     @classmethod
-    def from_settings(cls, settings: LinkSettings) -> RelayConfig:
+    def from_settings(
+        cls, settings: LinkSettings, keys: Mapping[int, bytes] | None = None
+    ) -> RelayConfig:
+        """The node's settings; ``keys`` the pre-shared keys of the key file, if any."""
         up, up_desc = settings.link_config("up")
         down, down_desc = settings.link_config("down")
         return cls(
@@ -151,6 +181,7 @@ class RelayConfig:
             max_vehicles=settings.max_peers,
             vehicle_idle_s=settings.peer_idle_s,
             max_in_flight_bytes=settings.max_in_flight_bytes,
+            keys=None if keys is None else {v: KeyPair.from_psk(k) for v, k in keys.items()},
         )
 
 
@@ -309,6 +340,7 @@ class CloudSide:
 
     vehicle: Address | None
     last_used: float
+    key: Any = None  # the table's key (NAT): the vehicle's address, or with keys its id
 
 
 @dataclass
@@ -339,7 +371,10 @@ class Relay:
         self._events: deque[Event] = deque()
         # Sides in order of their vehicle's last datagram, least recently active first (NAT).
         self._sides: OrderedDict[int, CloudSide] = OrderedDict()
-        self._side_of: dict[Address, int] = {}  # NAT: vehicle address -> side id
+        # NAT: the table's key (the vehicle's address; with keys, its id) -> side id.
+        self._side_of: dict[Any, int] = {}
+        # With keys: vehicle id -> [its address, the highest sequence number relayed for it].
+        self._bound: dict[int, list[Any]] = {}
         self._next_side = SHARED_SIDE + 1
         self.peers = PeerTableStats()
         #: The cloud's address as the driver's transport reports sources (None: not checked).
@@ -355,9 +390,61 @@ class Relay:
         if len(data) > MAX_DATAGRAM_BYTES:  # before it takes a side: it would go nowhere
             self.up.drop(RelayDrop.OVERSIZE)
             return
-        if self.config.nat:
-            self._side_for(addr, now, evict=True)
-        self._ingest(self.up, data, addr, now)
+        key: Any = addr
+        if self.config.keys is not None:
+            vid = self._authentic(self.up, data, None)
+            if vid is None or not self._bind(vid, data, addr):
+                return
+            key = vid
+        if self.config.nat and self._side_for(key, addr, now, evict=self.config.keys is None) is None:
+            self.up.drop(RelayDrop.TOO_MANY_VEHICLES)
+            return
+        self._ingest(self.up, data, (key, addr), now)
+
+    def _authentic(self, d: Direction, data: bytes, vehicle: int | None) -> int | None:
+        """With keys: the vehicle id of a datagram whose tag verifies with that vehicle's key of
+        direction ``d`` (and, when ``vehicle`` is given, that is its id), else None (counted)."""
+        keys = self.config.keys
+        assert keys is not None
+        try:
+            dg = parse_datagram(data)
+        except DatagramError:
+            d.drop(RelayDrop.MALFORMED)
+            return None
+        pair = keys.get(dg.vehicle_id)
+        if pair is None:
+            d.drop(RelayDrop.UNKNOWN_VEHICLE)
+            return None
+        if not dg.tagged:
+            d.drop(RelayDrop.NO_TAG)
+            return None
+        if not (pair.up if d.way is Way.UP else pair.down).verify(data):
+            d.drop(RelayDrop.BAD_TAG)
+            return None
+        if vehicle is not None and dg.vehicle_id != vehicle:
+            d.drop(RelayDrop.WRONG_VEHICLE)
+            return None
+        return dg.vehicle_id
+
+    def _bind(self, vid: int, data: bytes, addr: Address | None) -> bool:
+        """Whether an authenticated datagram of ``vid`` from ``addr`` is relayed: from its bound
+        address, or with a newer message than any relayed for it (the binding moves there)."""
+        seq = int.from_bytes(data[8:16], "big")  # parsed and verified: the header's seq
+        bound = self._bound.get(vid)
+        if bound is None:
+            self._bound[vid] = [addr, seq]
+            return True
+        if addr == bound[0]:
+            bound[1] = max(bound[1], seq)
+            return True
+        if seq > bound[1]:  # the vehicle moved (a new address, a NAT rebinding)
+            bound[0], bound[1] = addr, seq
+            side = self._side_of.get(vid)
+            if side is not None:
+                self._sides[side].vehicle = addr
+            return True
+        self.up.drop(RelayDrop.NOT_BOUND)
+        return False
 
     def receive_from_cloud(
         self, data: bytes, side: int, now: float, source: Address | None = None
@@ -371,7 +458,15 @@ class Relay:
         if self.cloud_address is not None and source is not None and source != self.cloud_address:
             self.down.drop(RelayDrop.NOT_FROM_CLOUD)
             return
+        if self.config.keys is not None:
+            mine = self._vehicle_of_side(side)
+            if self._authentic(self.down, data, mine) is None:
+                return
         self._ingest(self.down, data, s.vehicle, now)
+
+    def _vehicle_of_side(self, side: int) -> int | None:
+        """With keys and NAT: the vehicle id a side belongs to (None: the shared side)."""
+        return self._sides[side].key if self.config.nat else None
 
     def _ingest(self, d: Direction, data: bytes, route: Any, now: float) -> None:
         if len(data) > MAX_DATAGRAM_BYTES:
@@ -388,11 +483,12 @@ class Relay:
 
     # -- the NAT table ---------------------------------------------------------------------------
 
-    def _side_for(self, vehicle: Address | None, now: float, *, evict: bool) -> int | None:
-        """The side of ``vehicle``, marked as used at ``now``; opened if it has none, after closing
-        idle sides and, if the table is still full, the least recently active one (``evict``) or
-        else giving up (None)."""
-        side = self._side_of.get(vehicle)
+    def _side_for(self, key: Any, vehicle: Address | None, now: float, *, evict: bool) -> int | None:
+        """The side of the table's ``key`` (the vehicle's address; with keys, its id), marked as
+        used at ``now``; opened for replies to ``vehicle`` if it has none, after closing idle
+        sides and, if the table is still full, the least recently active one (``evict``) or else
+        giving up (None)."""
+        side = self._side_of.get(key)
         if side is None:
             self._expire(now)
             while len(self._sides) >= self.config.max_vehicles:
@@ -402,8 +498,8 @@ class Relay:
                 self._close_side(lru, evicted=True)
             side = self._next_side
             self._next_side += 1
-            self._sides[side] = CloudSide(vehicle, now)
-            self._side_of[vehicle] = side
+            self._sides[side] = CloudSide(vehicle, now, key)
+            self._side_of[key] = side
             self.peers.opened += 1
             self._events.append(CloudSideOpened(side, vehicle, shared=False))
         else:
@@ -414,7 +510,7 @@ class Relay:
 
     def _close_side(self, side: int, *, evicted: bool = False, failed: bool = False) -> None:
         s = self._sides.pop(side)
-        del self._side_of[s.vehicle]
+        del self._side_of[s.key]
         if evicted:
             self.peers.evicted += 1
         elif failed:
@@ -450,11 +546,13 @@ class Relay:
         """Everything both models deliver by ``now``, uplink first; statistics taken at ``now``."""
         out: list[Outgoing] = []
         for item in self._pop(self.up, now):
-            data, vehicle = item
+            data, (key, vehicle) = item
+            if self.config.keys is not None and key in self._bound:
+                vehicle = self._bound[key][0]  # where it is now
             if self.config.nat:
                 # Reopened if it closed while in flight and there is room: never evicting here,
                 # so no side an earlier datagram of this batch goes to is closed under it.
-                side = self._side_for(vehicle, now, evict=False)
+                side = self._side_for(key, vehicle, now, evict=False)
                 if side is None:
                     self.up.drop(RelayDrop.NO_SIDE)
                     continue
@@ -522,6 +620,7 @@ class Relay:
         return {
             "node": "link",
             "uptime_s": now,
+            "authenticated": self.config.keys is not None,
             "vehicles": self.vehicles,
             "peer_table": self.peers.as_dict(),
             "up": self.up.summary(),

@@ -14,6 +14,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from common.cli.key_settings import KEYS, KeyFields
 from common.cli.meta import cli
 from common.wire.link_model import LinkConfig, RateSchedule
 
@@ -42,7 +43,7 @@ ZMQ_DEFAULT_VEHICLE_PEER = "zmq+udp://127.0.0.1:5001"
 ZMQ_DEFAULT_CLOUD_LISTEN = "zmq+udp://0.0.0.0:6001"
 
 
-class LinkSettings(BaseSettings):
+class LinkSettings(KeyFields, BaseSettings):
     # allow_inf_nan=False: every float setting must be finite (an infinite delay holds every
     # datagram for ever, nan compares false with every bound).
     model_config = SettingsConfigDict(
@@ -76,6 +77,13 @@ class LinkSettings(BaseSettings):
         None,
         description="Status REQ/REP endpoint, e.g. tcp://0.0.0.0:7100.",
         json_schema_extra=cli(EP),
+    )
+    hmac_keys: Path | None = Field(
+        None,
+        description="The cloud's key file (`bevsplit keys generate`, mode 0600): the link relays "
+        "only datagrams that authenticate (up: as their vehicle, down: as the cloud's to it) and "
+        "learns a vehicle's address only from those. Required unless --insecure.",
+        json_schema_extra=cli(KEYS),
     )
 
     # Uplink (vehicle -> cloud).
@@ -243,6 +251,7 @@ class LinkSettings(BaseSettings):
             self.vehicle_peer = ZMQ_DEFAULT_VEHICLE_PEER
         if self.cloud.startswith("zmq+udp:") and self.cloud_listen is None:
             self.cloud_listen = ZMQ_DEFAULT_CLOUD_LISTEN
+        self.check_keys(self.hmac_keys is not None)
         return self
 
     def schedule(self, direction: Literal["up", "down"]) -> tuple[RateSchedule, str]:

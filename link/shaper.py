@@ -22,6 +22,7 @@ import time
 from collections.abc import Callable
 from typing import Any, TextIO
 
+from common.cli.key_settings import INSECURE_WARNING
 from common.net.status import StatusResponder
 from common.net.transport import DatagramEndpoint, TransportError, open_endpoint, wait_readable
 from link.relay import (
@@ -33,6 +34,7 @@ from link.relay import (
     RelayConfig,
     Way,
 )
+from common.wire.auth import load_key_file
 from link.settings import LinkSettings
 
 RECV_BATCH = 256  # datagrams read from one socket per wake-up before looking at deadlines
@@ -53,7 +55,10 @@ class Shaper:
         self._clock = clock
         self._log = log
         self._stopping = False
-        self.relay = Relay(RelayConfig.from_settings(settings))
+        keys = load_key_file(settings.hmac_keys) if settings.hmac_keys is not None else None
+        self.relay = Relay(RelayConfig.from_settings(settings, keys))
+        if keys is None:
+            self._say(f"link: {INSECURE_WARNING}.")
         self._closers: list[Callable[[], None]] = []
         self._clouds: dict[int, DatagramEndpoint] = {}  # cloud side id -> endpoint
         self.open_failures = 0  # cloud-facing endpoints that could not be opened
@@ -216,6 +221,7 @@ class Shaper:
         out["vehicle_endpoint"] = self.vehicle_ep.counters.as_dict()
         out["cloud_endpoint_open_failures"] = self.open_failures
         out["settings"] = json.loads(self.settings.model_dump_json())
+        out["warnings"] = self.settings.warnings()
         out["started_unix"] = self.wall_start
         return out
 

@@ -242,8 +242,17 @@ def test_a_vehicle_reads_its_own_key_from_the_key_file(tmp_path):
     write_key_file(path, keys)
     assert settings_key(VehicleSettings(vehicle_id=2, hmac_keys=path)) == keys[2]
     assert settings_key(VehicleSettings(hmac_key=PSK.hex())) == PSK
-    assert settings_key(VehicleSettings()) is None
-    with pytest.raises(ValueError, match="not both"):
-        settings_key(VehicleSettings(hmac_key=PSK.hex(), hmac_keys=path))
+    assert settings_key(VehicleSettings(insecure=True)) is None
+    with pytest.raises(ValueError, match="give one of --hmac-key, --hmac-key-file and"):
+        VehicleSettings(hmac_key=PSK.hex(), hmac_keys=path)
+    hexfile = tmp_path / "key.hex"
+    hexfile.write_text(PSK.hex() + "\n")
+    hexfile.chmod(0o600)
+    assert settings_key(VehicleSettings(hmac_key_file=hexfile)) == PSK
+    hexfile.chmod(0o640)
+    with pytest.raises(ValueError, match="chmod 600"):
+        settings_key(VehicleSettings(hmac_key_file=hexfile))
+    with pytest.raises(ValueError, match="no keys: .*bevsplit keys generate.*--insecure"):
+        VehicleSettings()
     with pytest.raises(ValueError, match="no key for vehicle 3"):
         settings_key(VehicleSettings(vehicle_id=3, hmac_keys=path))

@@ -152,7 +152,8 @@ def test_node_summary_under_a_regular_file_fails_before_the_node_starts(
     plain = tmp_path / "plain"
     plain.write_text("x")
     summary = plain / "summary.json"
-    fails_in_one_line([node, command, "--summary", str(summary)], "--summary", str(plain))
+    args = [node, command, "--insecure", "--summary", str(summary)]
+    fails_in_one_line(args, "--summary", str(plain))
 
 
 def _must_not_start(*args, **kwargs):

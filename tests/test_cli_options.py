@@ -48,10 +48,10 @@ IDS = [n[0] for n in NODES]
 
 # Other fields set beside the one under test, so that the model validators accept any one value
 # of it (static mode needs a split, the oracle a trace, zmq+udp a reply address, ...).
-COMPANIONS: dict[str, dict[str, Any]] = {
-    "vehicle": {"split": 2, "trace": Path("up.csv"), "listen": "udp://127.0.0.1:9"},
-    "cloud": {},
-    "link": {},
+COMPANIONS: dict[str, dict[str, Any]] = {  # insecure: a node needs keys or --insecure to start
+    "vehicle": {"split": 2, "trace": Path("up.csv"), "listen": "udp://127.0.0.1:9", "insecure": True},
+    "cloud": {"insecure": True},
+    "link": {"insecure": True},
 }
 
 
@@ -218,6 +218,8 @@ def test_the_named_variable_sets_the_field(node, cls, module, command, monkeypat
 def test_the_flag_wins_over_the_variable(node, cls, module, command, monkeypatch):
     app, seen = recorder(cls, node)
     for field, info in cls.model_fields.items():
+        if field == "insecure":  # its flag's False needs keys: covered by the keys' own tests
+            continue
         values = valid_values(node, cls, field)
         env_value = values[0]
         flag_value = info.default if info.default is not None else values[1]
@@ -305,10 +307,10 @@ def test_the_node_refuses_to_start_with_an_unknown_variable(
 def test_a_lowercase_variable_counts_as_pydantic_reads_it(monkeypatch):
     monkeypatch.setenv("bevsplit_cloud_queue_depth", "3")
     assert unknown_environment(CloudSettings, {"bevsplit_cloud_queue_depth": "3"}) == []
-    assert settings_from_cli(CloudSettings, {}).queue_depth == 3
+    assert settings_from_cli(CloudSettings, {"insecure": True}).queue_depth == 3
     monkeypatch.setenv("bevsplit_cloud_queue_dept", "3")
     with pytest.raises(SettingsError) as err:
-        settings_from_cli(CloudSettings, {})
+        settings_from_cli(CloudSettings, {"insecure": True})
     assert err.value.problems == (
         "unknown environment variable bevsplit_cloud_queue_dept "
         "(did you mean BEVSPLIT_CLOUD_QUEUE_DEPTH?)",

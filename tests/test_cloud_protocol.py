@@ -440,7 +440,7 @@ def test_replies_are_fragmented_to_the_configured_datagram_size():
 
 
 def test_the_config_follows_the_node_settings():
-    s = CloudSettings(
+    s = CloudSettings(insecure=True, 
         max_vehicles=3, queue_depth=4, max_wait_ms=250, frame_timeout_s=0.2, max_frame_mb=1,
         vehicle_buffer_mb=2, vehicle_idle_s=9, datagram_size=512, reply_to="udp://127.0.0.1:9",
     )  # fmt: skip
@@ -450,9 +450,9 @@ def test_the_config_follows_the_node_settings():
     assert cfg.reassembly.frame_timeout == 0.2 and cfg.reassembly.max_frame_bytes == 1 << 20
     assert cfg.reassembly.max_total_bytes == 2 << 20 and cfg.key_ids == {1}
     assert not CloudProtocolConfig.from_settings(
-        CloudSettings(listen="udp://0.0.0.0:6000")
+        CloudSettings(insecure=True, listen="udp://0.0.0.0:6000")
     ).fixed_peer
-    assert CloudProtocolConfig.from_settings(CloudSettings()).fixed_peer  # zmq+udp:// by default
+    assert CloudProtocolConfig.from_settings(CloudSettings(insecure=True)).fixed_peer  # zmq+udp:// by default
     with pytest.raises(ValueError):
         CloudProtocolConfig(compute_slots=0)
 

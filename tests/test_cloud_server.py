@@ -37,6 +37,7 @@ def serving(model):
     made = []
 
     def start(**kw):
+        kw.setdefault("insecure", "hmac_keys" not in kw)
         s = CloudSettings(listen="udp://127.0.0.1:0", model="test", duration_s=60, **kw)
         server = CloudServer(s, model=model)
         thread = threading.Thread(target=server.run, daemon=True)
@@ -102,6 +103,7 @@ def test_the_driver_answers_a_garbage_frame_with_bad_frame(serving):
 def test_hmac_keys_reach_the_protocol(serving, tmp_path):
     keys = tmp_path / "keys.json"
     keys.write_text(json.dumps({"5": "00" * 16}))
+    keys.chmod(0o600)
     server, sock, addr = serving(hmac_keys=keys)
     assert server.protocol.config.key_ids == {5}
     up = KeyPair.from_psk(bytes(16)).up
@@ -118,12 +120,13 @@ def test_compute_errors_are_classified_for_the_protocol():
 
 @pytest.mark.parametrize(
     ("text", "match"),
-    [("[]", "JSON object"), ('{"x": "00"}', "integer id"), ('{"1": "00"}', ">= 16 bytes"),
+    [("[]", "JSON object"), ('{"x": "00"}', "decimal number"), ('{"1": "00"}', ">= 16 bytes"),
      ("{", "cannot read")],
 )  # fmt: skip
 def test_bad_key_files_are_named(tmp_path, text, match):
     keys = tmp_path / "keys.json"
     keys.write_text(text)
+    keys.chmod(0o600)
     with pytest.raises(ValueError, match=match) as info:
         CloudSettings(hmac_keys=keys).load_hmac_keys()
     assert "keys.json" in str(info.value)
@@ -134,15 +137,15 @@ def test_settings_come_from_the_environment(monkeypatch, tmp_path):
 
     monkeypatch.setenv("BEVSPLIT_CLOUD_MODEL", "test")
     monkeypatch.setenv("BEVSPLIT_CLOUD_QUEUE_DEPTH", "3")
-    assert (CloudSettings().model, CloudSettings().queue_depth) == ("test", 3)
-    assert CloudSettings(queue_depth=1).queue_depth == 1  # flags (arguments) win
+    assert (CloudSettings(insecure=True).model, CloudSettings(insecure=True).queue_depth) == ("test", 3)
+    assert CloudSettings(insecure=True, queue_depth=1).queue_depth == 1  # flags (arguments) win
     monkeypatch.setenv("BEVSPLIT_VEHICLE_CLOUD", "udp://link:5000")
     monkeypatch.setenv("BEVSPLIT_VEHICLE_MODE", "static")
     monkeypatch.setenv("BEVSPLIT_VEHICLE_SPLIT", "3")
     monkeypatch.setenv("BEVSPLIT_VEHICLE_OUT", str(tmp_path))
-    v = VehicleSettings()
+    v = VehicleSettings(insecure=True)
     assert (v.cloud, v.mode, v.split, v.out) == ("udp://link:5000", "static", 3, tmp_path)
     with pytest.raises(ValueError, match="static mode needs --split"):
-        VehicleSettings(split=None)
+        VehicleSettings(insecure=True, split=None)
     with pytest.raises(ValueError, match="oracle"):
-        VehicleSettings(estimator="oracle")
+        VehicleSettings(insecure=True, estimator="oracle")

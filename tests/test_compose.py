@@ -62,6 +62,7 @@ def test_compose_declares_the_three_nodes_from_one_image():
     # Secure by default: both ends of the data plane authenticate with the mounted key file.
     for name, option in (
         ("cloud", "BEVSPLIT_CLOUD_HMAC_KEYS"),
+        ("link", "BEVSPLIT_LINK_HMAC_KEYS"),
         ("vehicle", "BEVSPLIT_VEHICLE_HMAC_KEYS"),
     ):
         assert services[name]["environment"][option] == "/keys/keys.json"

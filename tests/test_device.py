@@ -145,11 +145,11 @@ def test_resolve_cuda_without_a_gpu_says_so_in_one_line():
 
 
 def test_settings_take_a_device_and_refuse_a_misspelt_one():
-    assert VehicleSettings(cloud="udp://127.0.0.1:9", device="cuda:1").device == "cuda:1"
-    assert CloudSettings(device="CUDA").device == "cuda"
-    assert VehicleSettings(cloud="udp://127.0.0.1:9").device == "cpu"
+    assert VehicleSettings(insecure=True, cloud="udp://127.0.0.1:9", device="cuda:1").device == "cuda:1"
+    assert CloudSettings(insecure=True, device="CUDA").device == "cuda"
+    assert VehicleSettings(insecure=True, cloud="udp://127.0.0.1:9").device == "cpu"
     with pytest.raises(ValidationError, match="expected cpu, cuda or cuda:N"):
-        CloudSettings(device="gpu")
+        CloudSettings(insecure=True, device="gpu")
 
 
 def _one_line_error(result, starts: str) -> None:
@@ -160,20 +160,20 @@ def _one_line_error(result, starts: str) -> None:
 
 @no_cuda
 def test_cloud_serve_with_cuda_on_a_cpu_build_is_one_line(tmp_path):
-    res = runner.invoke(app, ["cloud", "serve", "--model", "test", "--device", "cuda:0"])
+    res = runner.invoke(app, ["cloud", "serve", "--insecure", "--model", "test", "--device", "cuda:0"])
     _one_line_error(res, "cloud: --device cuda:0: no CUDA device is available")
 
 
 @no_cuda
 def test_vehicle_run_with_cuda_on_a_cpu_build_is_one_line(tmp_path):
-    args = ["vehicle", "run", "--cloud", "udp://127.0.0.1:9", "--model", "test", "--mode",
+    args = ["vehicle", "run", "--insecure", "--cloud", "udp://127.0.0.1:9", "--model", "test", "--mode",
             "static", "--split", "1", "--estimator", "last", "--device", "cuda",
             "--out", str(tmp_path / "v"), "--profile", "paper"]  # fmt: skip
     _one_line_error(runner.invoke(app, args), "vehicle: --device cuda: no CUDA device")
 
 
 def test_vehicle_run_with_a_misspelt_device_is_one_line(tmp_path):
-    args = ["vehicle", "run", "--cloud", "udp://127.0.0.1:9", "--device", "gpu0"]
+    args = ["vehicle", "run", "--insecure", "--cloud", "udp://127.0.0.1:9", "--device", "gpu0"]
     _one_line_error(runner.invoke(app, args), "vehicle: --device: expected cpu, cuda or cuda:N")
 
 

@@ -316,7 +316,7 @@ def test_node_engines_on_parts_models(model, request):
     assert (
         vehicle.describe()["runtime"] == "onnx" and cloud.describe()["runtime"] == "torch-compiled"
     )
-    assert VehicleSettings(engine="onnx", onnx_provider="cuda").engine == "onnx"
+    assert VehicleSettings(insecure=True, engine="onnx", onnx_provider="cuda").engine == "onnx"
 
 
 def test_warmup_builds_the_profile_splits(model, compiled_parts):

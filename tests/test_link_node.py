@@ -77,7 +77,7 @@ def shaper(tmp_path, request):
     cloud = udp_socket(cport)
     summary = tmp_path / "summary.json"
     cmd = [
-        sys.executable, "-m", "link", "run",
+        sys.executable, "-m", "link", "run", "--insecure",
         "--vehicle-listen", f"udp://127.0.0.1:{vport}",
         "--cloud", f"udp://127.0.0.1:{cport}",
         "--status", f"tcp://127.0.0.1:{sport}",
@@ -269,7 +269,7 @@ def test_hostile_datagrams_do_not_end_the_shaper(shaper):
 def test_shaper_rejects_bad_configuration():
     env = dict(os.environ, PYTHONPATH=str(ROOT), BEVSPLIT_LINK_UP_LOSS="1.5")
     r = subprocess.run(
-        [sys.executable, "-m", "link", "run", "--duration", "1"],
+        [sys.executable, "-m", "link", "run", "--insecure", "--duration", "1"],
         cwd=ROOT,
         env=env,
         capture_output=True,
@@ -291,7 +291,7 @@ def test_shaper_over_zmq_udp_both_ways(tmp_path):
     cloud = open_endpoint(local=c_addr, peer=c_listen)
     sport = free_port(socket.SOCK_STREAM)
     cmd = [
-        sys.executable, "-m", "link", "run",
+        sys.executable, "-m", "link", "run", "--insecure",
         "--vehicle-listen", v_listen, "--vehicle-peer", v_peer,
         "--cloud", c_addr, "--cloud-listen", c_listen,
         "--status", f"tcp://127.0.0.1:{sport}",
@@ -334,7 +334,7 @@ def test_a_cloud_endpoint_that_cannot_be_opened_does_not_end_the_shaper(monkeypa
     opens: the shaper logs it once, the relay forgets the side, and the datagram reopens one."""
     vport, cport = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
     cloud, car = udp_socket(cport), udp_socket()
-    settings = LinkSettings(
+    settings = LinkSettings(insecure=True, 
         vehicle_listen=f"udp://127.0.0.1:{vport}",
         cloud=f"udp://127.0.0.1:{cport}",
         up_mbps=100.0,

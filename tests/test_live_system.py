@@ -129,9 +129,27 @@ class System:
 
     Over zmq+udp:// every reply goes to a configured address (ZeroMQ carries no source address):
     the cloud replies to the link's ``--cloud-listen`` (or, with ``direct``, to the vehicle's
-    ``--listen``) and the link's downlink goes to the vehicle's ``--listen``."""
+    ``--listen``) and the link's downlink goes to the vehicle's ``--listen``.
 
-    def __init__(self, procs: Procs, tmp: Path, scheme: str = "udp", direct: bool = False) -> None:
+    Keys by default, as the nodes: one key file for vehicles 1..9 (``keys``) that all three
+    nodes take; ``insecure`` runs them without (``--insecure``)."""
+
+    def __init__(
+        self,
+        procs: Procs,
+        tmp: Path,
+        scheme: str = "udp",
+        direct: bool = False,
+        insecure: bool = False,
+        keys: Path | None = None,
+    ) -> None:
+        from common.wire.auth import generate_keys, write_key_file
+
+        if not insecure and keys is None:
+            keys = tmp / "keys.json"
+            write_key_file(keys, generate_keys(range(1, 10)), overwrite=True)
+        self.keys = keys
+        self.key_args = ["--insecure"] if insecure else ["--hmac-keys", str(keys)]
         self.procs = procs
         self.tmp = tmp
         self.scheme = scheme
@@ -155,7 +173,8 @@ class System:
             reply = ["--reply-to", self.url(self.vehicle_port if self.direct else self.reply_port)]
         self.procs.start(
             "cloud", "cloud", "serve", "--listen", self.url(self.cloud_port), *reply,
-            "--model", "test", "--status", self.cloud_status, "--pub", self.cloud_pub, *extra,
+            "--model", "test", "--status", self.cloud_status, "--pub", self.cloud_pub,
+            *self.key_args, *extra,
         )  # fmt: skip
         wait_for(lambda: status_of(self.cloud_status), 60, "the cloud to serve", self.procs)
 
@@ -166,7 +185,8 @@ class System:
                      "--cloud-listen", self.url(self.reply_port)]  # fmt: skip
         self.procs.start(
             "link", "link", "run", "--vehicle-listen", self.url(self.link_port),
-            "--cloud", self.url(self.cloud_port), "--status", self.link_status, *peers, *extra,
+            "--cloud", self.url(self.cloud_port), "--status", self.link_status, *peers,
+            *self.key_args, *extra,
         )  # fmt: skip
         return wait_for(lambda: status_of(self.link_status), 30, "the link to run", self.procs)
 
@@ -175,7 +195,7 @@ class System:
         listen = ["--listen", self.url(self.vehicle_port)] if self.zmq else []
         return self.procs.start(
             name, "vehicle", "run", "--cloud", self.url(port), *listen, "--model", "test",
-            "--out", str(out or self.out), *extra,
+            "--out", str(out or self.out), *self.key_args, *extra,
         )  # fmt: skip
 
 
@@ -392,7 +412,7 @@ def test_malformed_and_oversized_datagrams_are_counted_and_others_still_served(
     """Forged datagrams from a plain UDP socket, on either data plane (over zmq+udp:// with
     ZeroMQ's group header, which anyone can write): the cloud counts each and serves a real
     vehicle after them."""
-    sysm = System(procs, tmp_path, backend, direct=True)
+    sysm = System(procs, tmp_path, backend, direct=True, insecure=True)  # unsigned, on purpose
     sysm.start_cloud()
     cloud = ("127.0.0.1", sysm.cloud_port)
     bad = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -464,8 +484,8 @@ def test_emulated_engine_runs_the_three_nodes_at_the_papers_period(procs, tmp_pa
 
     keys = tmp_path / "keys.json"
     write_key_file(keys, generate_keys([3]))
-    emulated = ("--engine", "emulated", "--profile", "paper", "--hmac-keys", str(keys))
-    sysm = System(procs, tmp_path)
+    emulated = ("--engine", "emulated", "--profile", "paper")
+    sysm = System(procs, tmp_path, keys=keys)
     sysm.start_cloud(*emulated)
     sysm.start_link("--up-mbps", "200", "--up-delay-ms", "2", "--down-delay-ms", "2")
     sysm.start_vehicle(

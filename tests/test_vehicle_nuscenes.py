@@ -29,7 +29,7 @@ def test_vehicle_runs_on_nuscenes_samples(tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cloud = subprocess.Popen(
         [sys.executable, "-m", "cloud", "serve", "--listen", f"udp://127.0.0.1:{port}",
-         "--status", f"tcp://127.0.0.1:{status}", "--model", "test"],
+         "--status", f"tcp://127.0.0.1:{status}", "--model", "test", "--insecure"],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
     )  # fmt: skip
     try:
@@ -44,7 +44,7 @@ def test_vehicle_runs_on_nuscenes_samples(tmp_path):
         r = subprocess.run(
             [sys.executable, "-m", "vehicle", "run", "--cloud", f"udp://127.0.0.1:{port}",
              "--model", "test", "--dataroot", str(root), "--frames", "6", "--period-ms", "300",
-             "--lat-max-ms", "1000", "--out", str(out)],
+             "--lat-max-ms", "1000", "--out", str(out), "--insecure"],
             capture_output=True, text=True, timeout=120, env=env,
         )  # fmt: skip
         assert r.returncode == 0, r.stdout + r.stderr

@@ -796,7 +796,7 @@ def test_the_config_takes_the_key_and_peer_from_the_driver():
     from vehicle.settings import VehicleSettings
 
     cfg = VehicleProtocolConfig.from_settings(
-        VehicleSettings(), first_seq=7, key=KEY, peer=("127.0.0.1", 5000)
+        VehicleSettings(insecure=True), first_seq=7, key=KEY, peer=("127.0.0.1", 5000)
     )
     assert cfg.key == KEY and cfg.peer == ("127.0.0.1", 5000) and KEY.hex() not in repr(cfg)
     p = VehicleProtocol(cfg, PROFILE, make_estimator("last", prior=10.0))

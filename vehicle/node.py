@@ -33,6 +33,7 @@ from typing import Any, TextIO
 import torch
 
 from common.adaptation.bandwidth import make_estimator
+from common.cli.key_settings import INSECURE_WARNING
 from common.compute.base import VehicleEngine
 from common.compute.emulated import EmulatedVehicleEngine
 from common.compute.runtimes import model_and_compute, profile_splits
@@ -68,12 +69,7 @@ RX_QUEUE = 100_000  # datagrams buffered between the receiver thread and the loo
 MAX_WAIT_S = 0.05  # the loop wakes at least this often (status requests, stop)
 PREPARE_IDLE_S = 0.005  # prepare the next inputs when nothing is due for this long
 #: Said once at start when the node runs without a key.
-NO_KEY_WARNING = (
-    "vehicle: WARNING: no --hmac-key or --hmac-keys: datagrams are not authenticated, so any "
-    "host can impersonate this vehicle to the cloud (and the cloud to it). Generate keys with "
-    "`bevsplit keys generate --vehicles N --out keys.json` and pass --hmac-keys keys.json here "
-    "and to the cloud."
-)
+NO_KEY_WARNING = f"vehicle: {INSECURE_WARNING}, this one included."
 
 
 class VehicleNode:
@@ -339,7 +335,8 @@ class VehicleNode:
             )  # fmt: skip
         out["node"] = self.status_report()
         out["estimates"] = estimates_summary(self.protocol.controller.estimates)
-        out["settings"] = json.loads(s.model_dump_json())
+        out["settings"] = json.loads(s.model_dump_json())  # the key as its fingerprint only
+        out["warnings"] = s.warnings()
         out["profile"] = self.profile.name
         out["engine"] = self.engine.name
         out["engine_config"] = self.engine.describe()

@@ -10,11 +10,13 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, field_serializer, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from common.cli.compute_settings import ComputeFields
+from common.cli.key_settings import KEYS, KeyFields
 from common.cli.meta import cli
+from common.wire.auth import fingerprint
 from vehicle.checks import check_split, model_config
 
 #: The profile used when none is given: the one measured for the nano model on this CPU, when the
@@ -42,7 +44,7 @@ MODEL = "Frames"
 OUT = "Output and ground truth"
 
 
-class VehicleSettings(ComputeFields, BaseSettings):
+class VehicleSettings(KeyFields, ComputeFields, BaseSettings):
     # allow_inf_nan=False: every float setting must be finite (inf hangs the loop, nan compares
     # false with every bound).
     model_config = SettingsConfigDict(
@@ -71,14 +73,23 @@ class VehicleSettings(ComputeFields, BaseSettings):
     )
     hmac_key: str | None = Field(
         None,
-        description="Pre-shared key (hex, at least 16 bytes) to sign frames with HMAC-SHA256.",
-        json_schema_extra=cli(EP),
+        description="Pre-shared key (hex, at least 16 bytes); better in the environment variable "
+        "or --hmac-key-file than on the command line (the process list shows it). Summaries "
+        "show its fingerprint only.",
+        repr=False,
+        json_schema_extra=cli(KEYS),
+    )
+    hmac_key_file: Path | None = Field(
+        None,
+        description="File holding this vehicle's key in hex (mode 0600), instead of --hmac-key.",
+        json_schema_extra=cli(KEYS),
     )
     hmac_keys: Path | None = Field(
         None,
         description="Key file of `bevsplit keys generate` (the cloud's --hmac-keys): this "
-        "vehicle's entry is its key (instead of --hmac-key).",
-        json_schema_extra=cli(EP),
+        "vehicle's entry is its key (instead of --hmac-key). One of the three is required "
+        "unless --insecure.",
+        json_schema_extra=cli(KEYS),
     )
     datagram_size: int = Field(
         1400,
@@ -264,4 +275,18 @@ class VehicleSettings(ComputeFields, BaseSettings):
                 raise ValueError("--hmac-key must be hex") from None
             if len(key) < 16:
                 raise ValueError("--hmac-key must be at least 16 bytes")
+        given = [self.hmac_key, self.hmac_key_file, self.hmac_keys]
+        if sum(x is not None for x in given) > 1:
+            raise ValueError("give one of --hmac-key, --hmac-key-file and --hmac-keys")
+        self.check_keys(any(x is not None for x in given))
         return self
+
+    @field_serializer("hmac_key")
+    def _fingerprint(self, v: str | None) -> str | None:
+        """Summaries and status replies show the key's fingerprint, never the key."""
+        if v is None:
+            return None
+        try:
+            return f"sha256:{fingerprint(bytes.fromhex(v))}"
+        except ValueError:
+            return "<not hex>"

@@ -12,27 +12,33 @@ from typing import Any
 from common.adaptation.profile import Profile, builtin_names, load_profile
 from common.adaptation.traces import load_trace
 from common.datasets.nuscenes import NuScenesSource
-from common.wire.auth import MIN_KEY_BYTES
+from common.wire.auth import MIN_KEY_BYTES, read_key_hex
 from common.wire.auth import vehicle_key as key_from_file
 from common.wire.link_model import RateSchedule
 from vehicle.settings import DEFAULT_PROFILE, FALLBACK_PROFILE, VehicleSettings
 
 
 def vehicle_key(s: VehicleSettings) -> bytes | None:
-    """The vehicle's pre-shared key: ``--hmac-key`` (hex), or its entry in ``--hmac-keys`` (a key
-    file); None without either. ``ValueError`` (one line) when both are given or the key is bad."""
-    if s.hmac_key is not None and s.hmac_keys is not None:
-        raise ValueError("give --hmac-key or --hmac-keys, not both")
+    """The vehicle's pre-shared key: ``--hmac-key`` (hex, or its environment variable),
+    ``--hmac-key-file`` (hex in a private file) or its entry in ``--hmac-keys`` (a key file);
+    None without any (``--insecure``). ``ValueError`` (one line) when more than one is given or
+    the key is bad."""
+    given = [x for x in (s.hmac_key, s.hmac_key_file, s.hmac_keys) if x is not None]
+    if len(given) > 1:
+        raise ValueError("give one of --hmac-key, --hmac-key-file and --hmac-keys")
     if s.hmac_keys is not None:
         return key_from_file(s.hmac_keys, s.vehicle_id)
-    if s.hmac_key is None:
+    option, text = "--hmac-key", s.hmac_key
+    if s.hmac_key_file is not None:
+        option, text = f"--hmac-key-file {s.hmac_key_file}", read_key_hex(s.hmac_key_file)
+    if text is None:
         return None
     try:
-        key = bytes.fromhex(s.hmac_key)
+        key = bytes.fromhex(text)
     except ValueError:
-        raise ValueError("--hmac-key must be hex") from None
+        raise ValueError(f"{option}: the key must be hex") from None
     if len(key) < MIN_KEY_BYTES:
-        raise ValueError(f"--hmac-key must be at least {MIN_KEY_BYTES} bytes")
+        raise ValueError(f"{option}: the key must be at least {MIN_KEY_BYTES} bytes")
     return key
 
 

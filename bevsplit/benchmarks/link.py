@@ -78,7 +78,7 @@ def live(
         sink.bind(("127.0.0.1", cport))
         sink.settimeout(0.5)
         cmd = [
-            sys.executable, "-m", "link", "run",
+            sys.executable, "-m", "link", "run", "--insecure",  # synthetic, unsigned datagrams
             "--vehicle-listen", f"udp://127.0.0.1:{vport}", "--cloud", f"udp://127.0.0.1:{cport}",
             "--up-trace", str(tpath), "--up-budget", str(budget), "--up-delay-ms", "10",
             "--up-queue-bytes", "200000", "--report-interval", "1000", "--status", status,

@@ -45,7 +45,8 @@ def _cloud(model: str, port: int, status: int, log: Path, queue_depth: int = 2) 
     return subprocess.Popen(
         [sys.executable, "-m", "cloud", "serve", "--listen", f"udp://127.0.0.1:{port}",
          "--status", f"tcp://127.0.0.1:{status}", "--model", model, "--threads", "1",
-         "--queue-depth", str(queue_depth), "--max-wait-ms", "5000"],
+         "--queue-depth", str(queue_depth), "--max-wait-ms", "5000",
+         "--insecure"],  # the load generators send unsigned frames (their overhead measured alone)
         stdout=log.open("w"), stderr=subprocess.STDOUT, env={**os.environ, "OMP_NUM_THREADS": "1"},
     )  # fmt: skip
 
@@ -87,7 +88,7 @@ def overhead(
                  "--mode", "static", "--split", str(split), "--precision", precision,
                  "--frames", str(frames), "--period-ms", str(period_ms), "--lat-max-ms", "5000",
                  "--model", model, "--threads", "1", "--out", str(out),
-                 "--send-rate-mbps", str(send_rate_mbps)],
+                 "--send-rate-mbps", str(send_rate_mbps), "--insecure"],
                 check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=600,
                 env={**os.environ, "OMP_NUM_THREADS": "1"},
             )  # fmt: skip
