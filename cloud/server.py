@@ -339,7 +339,7 @@ def load_replay_marks(path: Path) -> dict[int, int]:
     )
     if not ok:
         raise ValueError(
-            f"--replay-state {path}: expected {{\"<vehicle id>\": <sequence number>}} (delete it "
+            f'--replay-state {path}: expected {{"<vehicle id>": <sequence number>}} (delete it '
             "to start the windows afresh)"
         )
     return {int(k): v for k, v in data.items()}

@@ -68,7 +68,9 @@ def read_text(path: str | Path, max_bytes: int = MAX_INPUT_BYTES) -> str:
     try:
         return data.decode("utf-8")
     except UnicodeDecodeError as exc:
-        raise InputFileError(f"{path}: not a text file ({exc.reason} at byte {exc.start})") from None
+        raise InputFileError(
+            f"{path}: not a text file ({exc.reason} at byte {exc.start})"
+        ) from None
 
 
 def json_depth_exceeds(text: str, limit: int = MAX_JSON_DEPTH) -> bool:

@@ -396,7 +396,10 @@ class Relay:
             if vid is None or not self._bind(vid, data, addr):
                 return
             key = vid
-        if self.config.nat and self._side_for(key, addr, now, evict=self.config.keys is None) is None:
+        if (
+            self.config.nat
+            and self._side_for(key, addr, now, evict=self.config.keys is None) is None
+        ):
             self.up.drop(RelayDrop.TOO_MANY_VEHICLES)
             return
         self._ingest(self.up, data, (key, addr), now)
@@ -483,7 +486,9 @@ class Relay:
 
     # -- the NAT table ---------------------------------------------------------------------------
 
-    def _side_for(self, key: Any, vehicle: Address | None, now: float, *, evict: bool) -> int | None:
+    def _side_for(
+        self, key: Any, vehicle: Address | None, now: float, *, evict: bool
+    ) -> int | None:
         """The side of the table's ``key`` (the vehicle's address; with keys, its id), marked as
         used at ``now``; opened for replies to ``vehicle`` if it has none, after closing idle
         sides and, if the table is still full, the least recently active one (``evict``) or else

@@ -25,6 +25,7 @@ from typing import Any, TextIO
 from common.cli.key_settings import INSECURE_WARNING
 from common.net.status import StatusResponder
 from common.net.transport import DatagramEndpoint, TransportError, open_endpoint, wait_readable
+from common.wire.auth import load_key_file
 from link.relay import (
     CloudSideClosed,
     CloudSideOpened,
@@ -34,7 +35,6 @@ from link.relay import (
     RelayConfig,
     Way,
 )
-from common.wire.auth import load_key_file
 from link.settings import LinkSettings
 
 RECV_BATCH = 256  # datagrams read from one socket per wake-up before looking at deadlines

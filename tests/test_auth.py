@@ -252,7 +252,7 @@ def test_a_vehicle_reads_its_own_key_from_the_key_file(tmp_path):
     hexfile.chmod(0o640)
     with pytest.raises(ValueError, match="chmod 600"):
         settings_key(VehicleSettings(hmac_key_file=hexfile))
-    with pytest.raises(ValueError, match="no keys: .*bevsplit keys generate.*--insecure"):
+    with pytest.raises(ValueError, match=r"no keys: .*bevsplit keys generate.*--insecure"):
         VehicleSettings()
     with pytest.raises(ValueError, match="no key for vehicle 3"):
         settings_key(VehicleSettings(vehicle_id=3, hmac_keys=path))

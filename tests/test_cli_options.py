@@ -49,7 +49,12 @@ IDS = [n[0] for n in NODES]
 # Other fields set beside the one under test, so that the model validators accept any one value
 # of it (static mode needs a split, the oracle a trace, zmq+udp a reply address, ...).
 COMPANIONS: dict[str, dict[str, Any]] = {  # insecure: a node needs keys or --insecure to start
-    "vehicle": {"split": 2, "trace": Path("up.csv"), "listen": "udp://127.0.0.1:9", "insecure": True},
+    "vehicle": {
+        "split": 2,
+        "trace": Path("up.csv"),
+        "listen": "udp://127.0.0.1:9",
+        "insecure": True,
+    },
     "cloud": {"insecure": True},
     "link": {"insecure": True},
 }

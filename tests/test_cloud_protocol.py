@@ -440,7 +440,7 @@ def test_replies_are_fragmented_to_the_configured_datagram_size():
 
 
 def test_the_config_follows_the_node_settings():
-    s = CloudSettings(insecure=True, 
+    s = CloudSettings(insecure=True,
         max_vehicles=3, queue_depth=4, max_wait_ms=250, frame_timeout_s=0.2, max_frame_mb=1,
         vehicle_buffer_mb=2, vehicle_idle_s=9, datagram_size=512, reply_to="udp://127.0.0.1:9",
     )  # fmt: skip
@@ -452,7 +452,9 @@ def test_the_config_follows_the_node_settings():
     assert not CloudProtocolConfig.from_settings(
         CloudSettings(insecure=True, listen="udp://0.0.0.0:6000")
     ).fixed_peer
-    assert CloudProtocolConfig.from_settings(CloudSettings(insecure=True)).fixed_peer  # zmq+udp:// by default
+    assert CloudProtocolConfig.from_settings(
+        CloudSettings(insecure=True)
+    ).fixed_peer  # zmq+udp:// by default
     with pytest.raises(ValueError):
         CloudProtocolConfig(compute_slots=0)
 

@@ -137,7 +137,10 @@ def test_settings_come_from_the_environment(monkeypatch, tmp_path):
 
     monkeypatch.setenv("BEVSPLIT_CLOUD_MODEL", "test")
     monkeypatch.setenv("BEVSPLIT_CLOUD_QUEUE_DEPTH", "3")
-    assert (CloudSettings(insecure=True).model, CloudSettings(insecure=True).queue_depth) == ("test", 3)
+    assert (CloudSettings(insecure=True).model, CloudSettings(insecure=True).queue_depth) == (
+        "test",
+        3,
+    )
     assert CloudSettings(insecure=True, queue_depth=1).queue_depth == 1  # flags (arguments) win
     monkeypatch.setenv("BEVSPLIT_VEHICLE_CLOUD", "udp://link:5000")
     monkeypatch.setenv("BEVSPLIT_VEHICLE_MODE", "static")

@@ -232,10 +232,14 @@ def test_an_emulated_static_configuration_must_be_the_profiles():
 
     ok = VehicleSettings(insecure=True, engine="emulated", mode="static", split=5, precision="fp8")
     check_static_in_profile(ok, paper())
-    bad = VehicleSettings(insecure=True, engine="emulated", mode="static", split=9, precision="fp16")
+    bad = VehicleSettings(
+        insecure=True, engine="emulated", mode="static", split=9, precision="fp16"
+    )
     with pytest.raises(ValueError, match="--split 9 --precision fp16: not a configuration"):
         check_static_in_profile(bad, paper())
-    check_static_in_profile(VehicleSettings(insecure=True, engine="emulated"), paper())  # adaptive: any
+    check_static_in_profile(
+        VehicleSettings(insecure=True, engine="emulated"), paper()
+    )  # adaptive: any
 
 
 def test_demo_refuses_an_unknown_engine():

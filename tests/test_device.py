@@ -145,7 +145,10 @@ def test_resolve_cuda_without_a_gpu_says_so_in_one_line():
 
 
 def test_settings_take_a_device_and_refuse_a_misspelt_one():
-    assert VehicleSettings(insecure=True, cloud="udp://127.0.0.1:9", device="cuda:1").device == "cuda:1"
+    assert (
+        VehicleSettings(insecure=True, cloud="udp://127.0.0.1:9", device="cuda:1").device
+        == "cuda:1"
+    )
     assert CloudSettings(insecure=True, device="CUDA").device == "cuda"
     assert VehicleSettings(insecure=True, cloud="udp://127.0.0.1:9").device == "cpu"
     with pytest.raises(ValidationError, match="expected cpu, cuda or cuda:N"):
@@ -160,7 +163,9 @@ def _one_line_error(result, starts: str) -> None:
 
 @no_cuda
 def test_cloud_serve_with_cuda_on_a_cpu_build_is_one_line(tmp_path):
-    res = runner.invoke(app, ["cloud", "serve", "--insecure", "--model", "test", "--device", "cuda:0"])
+    res = runner.invoke(
+        app, ["cloud", "serve", "--insecure", "--model", "test", "--device", "cuda:0"]
+    )
     _one_line_error(res, "cloud: --device cuda:0: no CUDA device is available")
 
 

@@ -334,7 +334,8 @@ def test_a_cloud_endpoint_that_cannot_be_opened_does_not_end_the_shaper(monkeypa
     opens: the shaper logs it once, the relay forgets the side, and the datagram reopens one."""
     vport, cport = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
     cloud, car = udp_socket(cport), udp_socket()
-    settings = LinkSettings(insecure=True, 
+    settings = LinkSettings(
+        insecure=True,
         vehicle_listen=f"udp://127.0.0.1:{vport}",
         cloud=f"udp://127.0.0.1:{cport}",
         up_mbps=100.0,

@@ -392,7 +392,8 @@ def test_bytes_held_are_bounded_even_for_empty_datagrams():
     ],
 )
 def test_config_from_settings_picks_nat_from_the_cloud_endpoint(cloud, cloud_listen, nat):
-    s = LinkSettings(insecure=True, 
+    s = LinkSettings(
+        insecure=True,
         vehicle_listen="udp://0.0.0.0:5000",
         cloud=cloud,
         cloud_listen=cloud_listen,
@@ -410,7 +411,15 @@ def test_summary_has_every_key_of_the_status_and_the_seconds():
     r.receive_from_vehicle(b"x" * 100, CAR_A, 0.0)
     r.datagrams_to_send(0.5)
     snap = r.snapshot(2.0)
-    assert set(snap) == {"node", "uptime_s", "authenticated", "vehicles", "peer_table", "up", "down"}
+    assert set(snap) == {
+        "node",
+        "uptime_s",
+        "authenticated",
+        "vehicles",
+        "peer_table",
+        "up",
+        "down",
+    }
     assert snap["node"] == "link" and snap["vehicles"] == 1
     assert snap["peer_table"] == {"opened": 1, "expired": 0, "evicted": 0, "failed": 0}
     keys = {

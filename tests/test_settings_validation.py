@@ -214,11 +214,11 @@ def test_the_largest_frame_limit_fits_the_reassemblers_uint32():
     largest accepted value still builds the cloud's reassembler, 4096 MiB does not."""
     assert MAX_FRAME_MB * (1 << 20) == MAX_FRAME_BYTES + 1
     top = math.nextafter(MAX_FRAME_MB, 0.0)
-    s = CloudSettings(insecure=True, max_frame_mb=top, vehicle_buffer_mb=top)
+    s = CloudSettings(max_frame_mb=top, vehicle_buffer_mb=top)
     cfg = CloudProtocolConfig.from_settings(s)
     assert cfg.reassembly.max_frame_bytes == MAX_FRAME_BYTES
     with pytest.raises(ValidationError, match="max_frame_mb"):
-        CloudSettings(insecure=True, max_frame_mb=MAX_FRAME_MB, vehicle_buffer_mb=2 * MAX_FRAME_MB)
+        CloudSettings(max_frame_mb=MAX_FRAME_MB, vehicle_buffer_mb=2 * MAX_FRAME_MB)
 
 
 def test_the_cores_accept_the_largest_settings():
@@ -259,7 +259,7 @@ def test_two_frames_without_a_cloud_end_at_the_largest_period_and_bound():
     """--lat-max-ms inf with no cloud never ended, even with --frames 2; at the largest accepted
     period and bound, the run ends by two periods plus two bounds (deadline and linger)."""
     top = {f: t for f, t, _ in bounded_fields(VehicleSettings)}
-    s = VehicleSettings(insecure=True, 
+    s = VehicleSettings(
         period_ms=top["period_ms"], lat_max_ms=top["lat_max_ms"], frames=2, mode="static", split=3
     )
     ended = _run_without_a_cloud(s)
@@ -267,8 +267,8 @@ def test_two_frames_without_a_cloud_end_at_the_largest_period_and_bound():
 
 
 def test_a_tiny_pacing_rate_is_refused_but_zero_is_no_pacing():
-    assert VehicleSettings(insecure=True, send_rate_mbps=0).send_rate_mbps == 0
-    assert VehicleSettings(insecure=True, send_rate_mbps=0.001).send_rate_mbps == 0.001
+    assert VehicleSettings(send_rate_mbps=0).send_rate_mbps == 0
+    assert VehicleSettings(send_rate_mbps=0.001).send_rate_mbps == 0.001
     app, seen = recorder(VehicleSettings, "vehicle")
     line = one_line(runner.invoke(app, ["--send-rate-mbps", "1e-310"]))
     assert line.startswith("vehicle: --send-rate-mbps: 0 (no pacing) or at least 0.001"), line
@@ -286,8 +286,8 @@ def test_numpy_seeds_and_torch_threads_are_bounded():
 
 def test_a_cpm_size_limit_too_small_for_one_object_is_refused():
     with pytest.raises(ValidationError, match="cpm_max_bytes"):
-        CloudSettings(insecure=True, cpm_max_bytes=100)  # the encoder needs about 120 for one object
-    assert CloudSettings(insecure=True, cpm_max_bytes=256).cpm_max_bytes == 256
+        CloudSettings(cpm_max_bytes=100)  # the encoder needs about 120 for one object
+    assert CloudSettings(cpm_max_bytes=256).cpm_max_bytes == 256
 
 
 # ------------------------------------------------------------------- the findings, by the CLI
@@ -381,7 +381,7 @@ def test_check_split_names_the_option_and_the_range():
 def test_a_profile_entry_beyond_the_models_blocks_is_refused(tmp_path):
     path = _profile_file(tmp_path, 999)
     profile = load_profile(path)  # the profile itself knows no model: it loads
-    s = VehicleSettings(insecure=True, profile=str(path))
+    s = VehicleSettings(profile=str(path))
     with pytest.raises(ProfileError) as err:
         check_against_model(s, profile)
     n = len(profile.configs) - 1
@@ -403,13 +403,13 @@ def test_the_shipped_profiles_fit_their_own_models():
     check_profile(load_profile("nano-cpu"), get_config("nano"))
     check_profile(load_profile("paper"), get_config("base"))
     # And the node's default: the settings' model with the profile it resolves.
-    s = VehicleSettings(insecure=True)
+    s = VehicleSettings()
     check_against_model(s, resolve_profile(s.profile, print))
 
 
 def test_the_check_takes_the_model_the_node_runs():
     """An injected model (tests, tools) is checked by its own configuration, not the name."""
-    s = VehicleSettings(insecure=True, model="base", mode="static", split=20)
+    s = VehicleSettings(model="base", mode="static", split=20)
     check_against_model(s, load_profile("paper"))
     with pytest.raises(ValueError, match="--split 20: the test model has 16"):
         check_against_model(s, load_profile("paper"), get_config("test"))

@@ -379,17 +379,17 @@ def test_replies_of_another_vehicle_are_ignored_and_counted():
     )
     for d in _reply_datagrams(forged, 2):  # another vehicle's id in both
         p.receive_datagram(d, None, 0.04)
-    for d in _reply_datagrams(forged, VID, seq=ev.seq + 7):  # ours outside, theirs inside
+    for d in _reply_datagrams(forged, VID, seq=ev.seq + 7):  # ours outside, not awaited
         p.receive_datagram(d, None, 0.04)
     mine = Reply(
         "frame", VID, ev.seq, objects=9, arrival=Arrival(0.01, 0.02, SIZES[5], 17), sent=0.03
     )
     for d in _reply_datagrams(mine, 2, seq=ev.seq + 8):  # ours inside, theirs outside
         p.receive_datagram(d, None, 0.04)
-    assert p.stats.bad_replies == {"other_vehicle": 3}
+    assert p.stats.bad_replies == {"other_vehicle": 2, "unexpected_seq": 1}
     assert [e.reason for e in drain_events(p) if isinstance(e, ReplyDropped)] == [
-        "other_vehicle"
-    ] * 3
+        "other_vehicle", "unexpected_seq", "other_vehicle"
+    ]  # fmt: skip
     assert p.controller.stats.replies == 0 and p.controller.waiting == 1
     ok = Reply(
         "frame", VID, ev.seq, objects=4, arrival=Arrival(0.01, 0.02, SIZES[5], 17), sent=0.03
@@ -417,8 +417,15 @@ def test_malformed_and_oversized_reply_datagrams_are_counted():
     # A message above the reply bound: refused on its first fragment, nothing held.
     big = REPLY_MAGIC + b"\x01" + bytes(MAX_REPLY_BYTES)
     junk += Fragmenter(VID, 8190).fragment(big, 9)[:3]
+    # Sequence numbers the vehicle does not await are dropped first (issue #25: junk on future
+    # numbers pre-closed them); let these through to count what the later steps refuse.
+    p.receive_datagram(junk[-1], None, 0.06)
+    assert p.stats.bad_replies == {"unexpected_seq": 1} and p.reassembler.stats.drops == {}
+    p.stats.bad_replies.clear()
+    expects, p.controller.expects = p.controller.expects, lambda seq: True
     for d in junk:
         p.receive_datagram(d, None, 0.06)
+    p.controller.expects = expects
     # Malformed datagrams are refused before reassembly; messages the reassembler refuses by its
     # bounds, or whose reply does not decode, are counted too.
     assert p.stats.bad_replies == {
@@ -820,15 +827,38 @@ def test_the_one_datagram_kill_is_a_counted_drop(monkeypatch):
         raise RecursionError("maximum recursion depth exceeded")
 
     monkeypatch.setattr("vehicle.protocol.decode_reply", boom)  # whatever a decoder might raise
+    monkeypatch.setattr(p.controller, "expects", lambda seq: True)  # any seq reaches it
     for d in _reply_datagrams(tiny, VID, seq=ev.seq + 101):
         p.receive_datagram(d, CLOUD_ADDR, 0.04)
     monkeypatch.undo()
     assert sum(p.stats.bad_replies.values()) == 2
     assert p.stats.bad_replies["internal:RecursionError"] == 1
+    monkeypatch.setattr(p.controller, "expects", lambda seq: True)
     ok = Reply(
         "frame", VID, ev.seq, objects=4, arrival=Arrival(0.01, 0.02, SIZES[5], 17), sent=0.03
     )
     for d in _reply_datagrams(ok, VID, seq=ev.seq + 102):
         p.receive_datagram(d, CLOUD_ADDR, 0.05)
+    (end,) = [e for e in drain_events(p) if isinstance(e, FrameEnded)]
+    assert end.result.objects == 4 and not end.result.lost
+
+
+def test_junk_on_future_sequence_numbers_does_not_pre_close_them():
+    """Issue #25, row 5 (no keys, --insecure): 300 junk datagrams on the next 300 sequence
+    numbers used to close them in the reassembler's memory, so the cloud's real replies to the
+    next 300 frames were dropped as late. Now a datagram for a message the vehicle does not
+    await is dropped before reassembly."""
+    h, ev = _in_flight()
+    p = h.p
+    for k in range(1, 301):  # first fragments of two-fragment junk on the next 300 numbers
+        p.receive_datagram(Fragmenter(VID, 1400).fragment(bytes(2000), ev.seq + k)[0], None, 0.02)
+    assert p.stats.bad_replies == {"unexpected_seq": 300}
+    assert p.reassembler.frames_in_flight == 0 and p.reassembler.stats.drops == {}
+    p.reassembler.poll(10.0)  # nothing held, nothing to expire into the closed memory
+    ok = Reply(
+        "frame", VID, ev.seq, objects=4, arrival=Arrival(0.01, 0.02, SIZES[5], 17), sent=0.03
+    )
+    for d in _reply_datagrams(ok, VID):
+        p.receive_datagram(d, None, 0.05)
     (end,) = [e for e in drain_events(p) if isinstance(e, FrameEnded)]
     assert end.result.objects == 4 and not end.result.lost

@@ -440,6 +440,11 @@ class VehicleController:
             self.stats.recoveries += 1
             self._events.append(FallbackLeft(now))
 
+    def expects(self, seq: int) -> bool:
+        """Whether a reply for message ``seq`` can be of use: a frame in flight or recently
+        ended, or a probe awaiting its pong (anything else is dropped before reassembly)."""
+        return seq in self._inflight or seq in self._probes or seq in self._ended
+
     def on_reply(self, reply: Reply, now: float) -> FrameResult | None:
         """A reply (or pong) arrived at ``now``; returns the frame it ends, if any."""
         if reply.kind == "pong":

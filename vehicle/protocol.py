@@ -10,7 +10,9 @@ or the model, and every call takes ``now`` (seconds, the driver's clock). In aio
   address, ``peer`` is None and any source passes), be well formed (``datagram:<reason>``), carry
   our vehicle id (``other_vehicle``) and, with a key, a tag that verifies with this vehicle's
   downlink key (``auth:no_tag``, ``auth:bad_tag``; without a key a tagged datagram is
-  ``auth:no_key``). Then replies are reassembled (:class:`common.wire.fragments.Reassembler`,
+  ``auth:no_key``), and be for a message the vehicle awaits (a frame in flight or recently
+  ended, a probe: ``unexpected_seq``; junk on future sequence numbers would otherwise pre-close
+  them in the reassembler's memory). Then replies are reassembled (:class:`common.wire.fragments.Reassembler`,
   bounded), decoded (:func:`common.wire.reply.decode_reply`, strict) and filtered by vehicle id
   again (the reply's own) before the controller sees them. Whatever is refused is counted by
   reason in :attr:`VehicleProtocolStats.bad_replies` (and reported as a
@@ -94,6 +96,7 @@ REPLY_REASSEMBLY = ReassemblerConfig(
 OTHER_VEHICLE = "other_vehicle"  # a reply (or its datagrams) for another vehicle id
 WRONG_SOURCE = "wrong_source"  # a datagram from an address other than the configured peer
 UNUSABLE = "unusable"  # a well-formed reply whose values the controller could not use
+UNEXPECTED_SEQ = "unexpected_seq"  # a datagram for a message this vehicle does not await
 _SLOT_EPS = 1e-9  # float slack when placing a time on the period's grid
 
 
@@ -311,6 +314,11 @@ class VehicleProtocol:
             return None
         elif not down.verify(data):
             self._drop("auth:bad_tag", now)
+            return None
+        if not self.controller.expects(d.seq):
+            # Not a message this vehicle awaits: dropped before the reassembler, whose memory of
+            # closed messages would otherwise let junk on future sequence numbers pre-close them.
+            self._drop(UNEXPECTED_SEQ, now)
             return None
         return d
 

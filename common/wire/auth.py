@@ -306,7 +306,7 @@ def parse_key_file(text: str, source: str) -> dict[int, bytes]:
         if not _CANONICAL_ID.fullmatch(k):
             raise KeyFileError(
                 f"{source}: entry {entry}: a vehicle id is a decimal number without sign, "
-                "leading zeros or separators (e.g. \"1\")"
+                'leading zeros or separators (e.g. "1")'
             )
         try:
             vid, key = int(k), bytes.fromhex(v)  # type: ignore[arg-type]
