@@ -39,8 +39,10 @@ A datagram goes through four steps, in this order:
 
 Every frame gets one reply, to the address its last datagram came from (or to the configured
 peer, destination None). With keys, to the vehicle's reply address instead: the source of the
-first authenticated datagram of its newest message, moved only by a newer sequence number, so
-an on-path copier that re-sends the vehicle's datagrams from elsewhere gets nothing. Signed with
+first authenticated datagram of its newest message, moved only by a newer sequence number, and
+once the keyed link has relayed one of its datagrams (re-tagged with the link's key,
+:class:`~common.wire.auth.KeyPair`) only by those: an on-path copier that re-sends the vehicle's
+datagrams from elsewhere, even ahead of the link, gets nothing. Signed with
 the vehicle's downlink key when there are keys: OK with the CPM, or the status that says why not (superseded, stale,
 incomplete, bad frame, bad content, internal). Every reply carries the frame's arrival feedback
 (the vehicle estimates its uplink from it) and the time it waited. Nothing from the network raises:
@@ -226,7 +228,8 @@ class _Vehicle:
     """What the protocol keeps per admitted vehicle."""
 
     __slots__ = (
-        "addr", "fragmenter", "last_seen", "order", "reassembler", "stats", "vehicle_id"
+        "addr", "attested", "fragmenter", "last_seen", "order", "reassembler", "stats",
+        "vehicle_id",
     )  # fmt: skip
 
     def __init__(
@@ -243,7 +246,8 @@ class _Vehicle:
         self.reassembler = Reassembler(config.reassembly)
         down = keys.down if keys is not None else None
         self.fragmenter = Fragmenter(vehicle_id, config.datagram_size, down)  # replies, signed
-        self.addr = addr  # where its latest datagram came from
+        self.addr = addr  # where replies go (see CloudProtocol._admit)
+        self.attested = False  # with keys: a datagram relayed by the keyed link came
         self.last_seen = now
         self.stats = VehicleStats()
 
@@ -339,10 +343,11 @@ class CloudProtocol:
             d = self._parse(data)
             if d is None:
                 return
-            newer = self._verify(d, data)
-            if newer is None:
+            checked = self._verify(d, data, addr)
+            if checked is None:
                 return
-            vehicle = self._admit(d.vehicle_id, addr, now, move=newer)
+            newer, attested = checked
+            vehicle = self._admit(d.vehicle_id, addr, now, move=newer, attested=attested)
             if vehicle is None:
                 return
             # With keys, replies go to the address the vehicle's newest message came from
@@ -522,17 +527,17 @@ class CloudProtocol:
             self._drop(f"datagram:{exc.reason.value}")
             return None
 
-    def _verify(self, d: Datagram, data: bytes) -> bool | None:
+    def _verify(self, d: Datagram, data: bytes, addr: Any = None) -> tuple[bool, bool] | None:
         """Whether the datagram may touch per-vehicle state: its tag and the replay window with
         keys, no tag without (see the module docstring). Nothing is looked up or created for a
         datagram refused here (None), and only one that passes moves its vehicle's window.
-        True: it may move the vehicle's reply address (without keys, any; with keys, the first
-        datagram of a message newer than any before)."""
+        Else ``(newer, attested)``: it is of a message newer than any before (without keys:
+        always), and its tag is the keyed link's (``relayed``), not the vehicle's own."""
         if self._keys is None:
             if d.tagged:
                 self._drop("auth:no_key")
                 return None
-            return True
+            return True, False
         pair = self._keys.get(d.vehicle_id)
         if pair is None:
             self._drop("unknown_vehicle")
@@ -540,21 +545,34 @@ class CloudProtocol:
         if not d.tagged:
             self._drop("auth:no_tag")
             return None
+        attested = False
         if not pair.up.verify(data):
-            self._drop("auth:bad_tag")
-            return None
+            if not pair.relayed.verify(data):
+                self._drop("auth:bad_tag")
+                return None
+            attested = True
         window = self._windows.get(d.vehicle_id)
         if window is None:
             window = self._windows[d.vehicle_id] = ReplayWindow(self.config.replay_window)
         why = window.check(d.seq)
         if why is not None:
             self._drop(f"replay:{why}")
+            if attested and why == "closed" and d.seq == window.highest:
+                self._attest(d.vehicle_id, addr)
             return None
         newer = window.highest is None or d.seq > window.highest
         window.accept(d.seq)
         if newer:
             self.marks_changed = True
-        return newer
+        return newer, attested
+
+    def _attest(self, vid: int, addr: Any) -> None:
+        """The keyed link relayed a datagram of the vehicle's newest message after a copy from
+        elsewhere had completed it (the copier was ahead of the link): replies go the link's way
+        from now on. A replayed older message of the link's moves nothing (not the newest)."""
+        vehicle = self._vehicles.get(vid)
+        if vehicle is not None:
+            vehicle.addr, vehicle.attested = addr, True
 
     def replay_marks(self) -> dict[int, int]:
         """Each keyed vehicle's highest message sequence number (for the driver to persist;
@@ -569,7 +587,13 @@ class CloudProtocol:
         if window is not None:
             window.close(seq)
 
-    def _admit(self, vid: int, addr: Any, now: float, *, move: bool = True) -> _Vehicle | None:
+    def _admit(
+        self, vid: int, addr: Any, now: float, *, move: bool = True, attested: bool = False
+    ) -> _Vehicle | None:
+        """The vehicle's slot (admitted if new). Its reply address moves to ``addr`` without
+        keys on every datagram; with keys on the first datagram of a newer message, and once a
+        datagram relayed by the keyed link came (``attested``) only on those: a copy of the
+        vehicle's datagrams sent from elsewhere, even ahead of the link, moves nothing."""
         vehicle = self._vehicles.get(vid)
         if vehicle is None:
             if self._keys is None and not self._newcomers.take(addr, now):
@@ -590,6 +614,11 @@ class CloudProtocol:
             self._events.append(VehicleAdmitted(vid, addr))
             move = True
         vehicle.last_seen = now
+        if attested:
+            move = move or not vehicle.attested  # the link's path takes over from a copier's
+            vehicle.attested = True
+        elif vehicle.attested:
+            move = False
         if move:
             vehicle.addr = addr
         self._dirty.add(vid)  # its idle time moves, and its reassembler takes the datagram
@@ -758,6 +787,8 @@ class CloudProtocol:
     def _send_reply(self, vehicle: _Vehicle, reply: Reply, addr: Any) -> None:
         if self.config.fixed_peer:
             addr = None
+        elif self._keys is not None:
+            addr = vehicle.addr  # where the vehicle is now (see _admit), not where a copy was
         elif addr is None:
             self._drop("reply:no_address")
             return

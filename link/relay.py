@@ -31,7 +31,10 @@ vehicle, ``too_many_vehicles``, instead of evicting one: the operator gave out m
 ``max_vehicles``). A vehicle's address is learnt from its authenticated datagrams and moves only
 with a newer message (a higher sequence number than any the link has relayed for it): a copy of
 its datagrams sent from another address is dropped (``not_bound``), so an on-path copier can
-neither take its replies nor fill the link with them. Downward, a datagram must verify with the
+neither take its replies nor fill the link with them. What it relays up it re-tags with the
+link's key of the vehicle (:attr:`common.wire.auth.KeyPair.relayed`): the cloud so tells the
+datagrams that came through the link from copies sent to it from elsewhere, and its replies
+follow the former. Downward, a datagram must verify with the
 downlink key of the vehicle its header names, and on a NAT side belong to that side's vehicle
 (``wrong_vehicle``); over ``zmq+udp://``, which carries no source address, this is what keeps
 junk sent to the link's cloud-facing port from reaching the vehicle. Without keys (``--insecure``)
@@ -64,7 +67,7 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
-from common.wire.auth import KeyPair
+from common.wire.auth import TAG_BYTES, KeyPair
 from common.wire.fragments import MAX_DATAGRAM_BYTES, DatagramError, parse_datagram
 from common.wire.link_model import LinkConfig, LinkPipe, RateMeter
 from link.settings import LinkSettings
@@ -396,6 +399,8 @@ class Relay:
             if vid is None or not self._bind(vid, data, addr):
                 return
             key = vid
+            # Re-tagged with the link's key: the cloud tells it from a copy sent from elsewhere.
+            data = self.config.keys[vid].relayed.sign(data[:-TAG_BYTES])
         if (
             self.config.nat
             and self._side_for(key, addr, now, evict=self.config.keys is None) is None

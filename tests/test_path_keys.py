@@ -189,3 +189,24 @@ def test_a_restored_window_counts_the_mark_and_everything_below_as_closed():
 def test_marks_of_unknown_vehicles_or_out_of_range_are_ignored(marks):
     p = keyed_cloud(replay_marks=marks)
     assert p.replay_marks() == {}
+
+
+def test_a_copier_ahead_of_the_link_gains_nothing_the_links_relayed_datagrams_win():
+    """Row 2 as measured: the copier's copies reach the cloud before the originals, which go
+    through the link (and its delay): the link re-tags what it relays, and the cloud's reply
+    address follows those."""
+    link, cloud = keyed_relay(), keyed_cloud()
+    side_addr = ("10.0.0.9", 51000)  # the link's cloud-facing port of vehicle 1
+    for k, seq in enumerate(range(10, 30)):
+        now = float(k)
+        originals = probe_datagrams(1, seq)
+        for d in originals:
+            cloud.receive_datagram(d, COPIER, now)  # the copy, ahead
+            link.receive_from_vehicle(d, CAR, now)
+        for out in link.datagrams_to_send(now + 0.5):
+            cloud.receive_datagram(out.data, side_addr, now + 0.5)  # through the link, later
+    dests = [dest for _, dest in cloud.datagrams_to_send(30.0)]
+    # The first pong went to the copier (nothing relayed by the link had come yet); every
+    # later one to the link.
+    assert dests[0] == COPIER and dests[1:] == [side_addr] * 19
+    assert cloud.drops == {"replay:closed": 20}  # the originals, closed by the copies

@@ -29,7 +29,11 @@ with :func:`hmac.compare_digest`.
 **Keys and directions.** A vehicle's pre-shared key (at least :data:`MIN_KEY_BYTES`; ``bevsplit
 keys generate`` makes 32 random bytes) is never used as the datagram key itself: each direction has
 its own key derived from it, ``HMAC-SHA256(psk, label)`` with the labels ``bevsplit datagram v2c``
-(vehicle to cloud) and ``bevsplit datagram c2v`` (cloud to vehicle) (:class:`Direction`). So a
+(vehicle to cloud) and ``bevsplit datagram c2v`` (cloud to vehicle) (:class:`Direction`), and
+``bevsplit datagram l2c`` for a vehicle's datagram as the keyed link relays it: the link checks
+the vehicle's tag and replaces it with one under this key, so the cloud knows which of two
+authentic copies came through the link (its reply address follows those, see
+:mod:`cloud.protocol`), while a copy sent to it from elsewhere carries the vehicle's tag. So a
 reply captured on the downlink cannot be reflected to the cloud as a frame (or a frame back to a
 vehicle as a reply), and the datagram MAC and the frame's end-to-end HMAC-SHA256
 (:mod:`common.codec.frame`, which keeps the raw key) never share a key.
@@ -96,6 +100,8 @@ class Direction(StrEnum):
 
     VEHICLE_TO_CLOUD = "v2c"
     CLOUD_TO_VEHICLE = "c2v"
+    #: A vehicle's datagram as the keyed link relays it to the cloud (re-tagged by the link).
+    LINK_TO_CLOUD = "l2c"
 
     @property
     def label(self) -> bytes:
@@ -154,16 +160,20 @@ class DatagramKey:
 
 @dataclass(frozen=True)
 class KeyPair:
-    """Both directions' keys of one vehicle."""
+    """Both directions' keys of one vehicle, and the key its datagrams are re-tagged with by
+    the keyed link (``relayed``: the cloud tells a datagram that came through the link from a
+    copy of the vehicle's sent from elsewhere)."""
 
-    up: DatagramKey  # vehicle -> cloud
+    up: DatagramKey  # vehicle -> cloud (or -> link)
     down: DatagramKey  # cloud -> vehicle
+    relayed: DatagramKey  # link -> cloud: the vehicle's datagram, re-tagged by the link
 
     @classmethod
     def from_psk(cls, psk: bytes) -> KeyPair:
         return cls(
             DatagramKey(psk, Direction.VEHICLE_TO_CLOUD),
             DatagramKey(psk, Direction.CLOUD_TO_VEHICLE),
+            DatagramKey(psk, Direction.LINK_TO_CLOUD),
         )
 
 
