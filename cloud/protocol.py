@@ -26,12 +26,12 @@ A datagram goes through four steps, in this order:
    ``vehicle_idle_s``). With keys only authenticated vehicles ever hold slots, and a newcomer to
    a full table is refused ``too_many_vehicles`` (the operator gave out more keys than slots).
    Without keys anyone can send under any id, so newcomers are bounded in rate instead
-   (``newcomer_rate`` per source and 4x that over all, token buckets; ``newcomer:rate``), and a
-   newcomer to a full table takes the slot of a vehicle that has nothing in flight (no message
-   being reassembled, no frame queued or computing) and delivered nothing in the last
-   ``max_frame_age`` seconds, those that never delivered a message first
-   (``VehicleForgotten(..., "evicted")``); if there is none it is refused: a flood of fresh ids
-   never evicts a vehicle that is working;
+   (``newcomer_rate`` per source, a token bucket; ``newcomer:rate``), and a newcomer to a full
+   table never takes the slot of a working vehicle (one that delivered a message and has one in
+   flight, queued or computing, or was active within ``max_frame_age``): ids that never
+   delivered a message go first, the fewest datagrams first, then idle ones
+   (``VehicleForgotten(..., "evicted")``); if there is none it is refused
+   (``too_many_vehicles``): a flood of fresh ids never evicts a vehicle that is working;
 4. *reassemble*: the vehicle's own :class:`~common.wire.fragments.Reassembler` (its own memory
    bound). A complete message is a probe (answered at once with a pong), a frame (queued in the
    :class:`~cloud.scheduler.FairQueue`: round-robin over vehicles, ``queue_depth`` frames each, the
@@ -136,7 +136,7 @@ class CloudProtocolConfig:
     replay_marks: Mapping[int, int] = field(default_factory=dict, hash=False)
     fixed_peer: bool = False  # replies go to the configured peer (destination None)
     #: Without keys: new vehicle ids admitted per second from one source (a token bucket of
-    #: ``newcomer_burst``), and from all sources together (4x both).
+    #: ``newcomer_burst``).
     newcomer_rate: float = 2.0
     newcomer_burst: int = 4
 
@@ -260,36 +260,33 @@ class _Computing:
 
 
 class _Buckets:
-    """Token buckets per source (at most ``max_sources``, the least recently used forgotten)
-    and one for all sources together: how fast new vehicle ids are admitted without keys."""
+    """A token bucket per source (at most ``max_sources``, the least recently used forgotten):
+    how fast new vehicle ids are admitted from one source without keys."""
 
     def __init__(self, rate: float, burst: int, max_sources: int = 4096) -> None:
         self.rate, self.burst, self.max_sources = rate, float(burst), max_sources
         self._per: dict[Any, tuple[float, float]] = {}  # source -> (tokens, at)
-        self._all = (4 * self.burst, -math.inf)
 
     @staticmethod
-    def _refill(state: tuple[float, float], rate: float, cap: float, now: float) -> float:
-        tokens, at = state
-        return cap if at == -math.inf else min(cap, tokens + max(0.0, now - at) * rate)
-
-    def take(self, source: Any, now: float) -> bool:
-        """Whether a newcomer from ``source`` may be admitted at ``now`` (a token taken)."""
+    def _key(source: Any) -> Any:
         try:
             hash(source)
         except TypeError:
-            source = repr(source)
-        mine = self._refill(self._per.get(source, (0.0, -math.inf)), self.rate, self.burst, now)
-        total = self._refill(self._all, 4 * self.rate, 4 * self.burst, now)
-        ok = mine >= 1.0 and total >= 1.0
-        if ok:
-            mine, total = mine - 1.0, total - 1.0
-        self._per.pop(source, None)
-        self._per[source] = (mine, now)
+            return repr(source)
+        return source
+
+    def tokens(self, source: Any, now: float) -> float:
+        tokens, at = self._per.get(self._key(source), (self.burst, now))
+        return min(self.burst, tokens + max(0.0, now - at) * self.rate)
+
+    def take(self, source: Any, now: float) -> None:
+        """Take a token of ``source`` (:meth:`tokens` said there is one)."""
+        key = self._key(source)
+        left = self.tokens(source, now) - 1.0
+        self._per.pop(key, None)
+        self._per[key] = (left, now)
         if len(self._per) > self.max_sources:
             del self._per[next(iter(self._per))]
-        self._all = (total, now)
-        return ok
 
 
 def _arrival(job: Job) -> Arrival:
@@ -596,7 +593,7 @@ class CloudProtocol:
         vehicle's datagrams sent from elsewhere, even ahead of the link, moves nothing."""
         vehicle = self._vehicles.get(vid)
         if vehicle is None:
-            if self._keys is None and not self._newcomers.take(addr, now):
+            if self._keys is None and self._newcomers.tokens(addr, now) < 1.0:
                 self._drop("newcomer:rate")  # without keys: new ids are admitted at a bounded rate
                 return None
             if len(self._vehicles) >= self.config.max_vehicles:
@@ -608,6 +605,8 @@ class CloudProtocol:
                 else:
                     self._drop("too_many_vehicles")
                     return None
+            if self._keys is None:
+                self._newcomers.take(addr, now)
             pair = self._keys.get(vid) if self._keys is not None else None
             vehicle = _Vehicle(vid, self.config, addr, now, pair, next(self._admissions))
             self._vehicles[vid] = vehicle
@@ -631,18 +630,20 @@ class CloudProtocol:
         return any(c.vehicle is v for c in self._computing.values())
 
     def _evictable(self, now: float) -> _Vehicle | None:
-        """Without keys, the vehicle a newcomer may take the slot of: never one with anything in
-        flight, nor one that delivered a message in the last ``max_frame_age`` seconds (a working
-        vehicle); of the others, those that never delivered one first, then the least recently
-        active. None: the newcomer is refused."""
+        """Without keys, the vehicle a newcomer may take the slot of. Never a working vehicle:
+        one that delivered a message (a frame or probe) and has anything in flight or was active
+        in the last ``max_frame_age`` seconds. Of the others, those that never delivered one
+        first, the fewest datagrams received first (a flood's one-datagram ids before a vehicle
+        half through its first frame), then the least recently active. None: the newcomer is
+        refused."""
         grace = self.config.reassembly.max_frame_age
-        best: tuple[bool, float] | None = None
+        best: tuple[bool, int, float] | None = None
         victim = None
         for v in self._vehicles.values():
             delivered = v.stats.frames + v.stats.probes > 0
-            if self._busy(v) or (delivered and now - v.last_seen < grace):
+            if delivered and (now - v.last_seen < grace or self._busy(v)):
                 continue
-            rank = (delivered, v.last_seen)
+            rank = (delivered, v.reassembler.stats.datagrams, v.last_seen)
             if best is None or rank < best:
                 best, victim = rank, v
         return victim

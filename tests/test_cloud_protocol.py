@@ -263,21 +263,27 @@ def test_without_keys_a_full_table_evicts_only_a_vehicle_that_is_not_working():
 def test_without_keys_a_flood_of_fresh_ids_never_evicts_a_vehicle_mid_frame():
     """Row 3 of issue #25: a frame sent in two bursts, fresh ids flooding between them."""
     p = CloudProtocol(CloudProtocolConfig(max_vehicles=4))
-    parts = datagrams(1, 50, frame(1, 6000))
-    for d in parts[:2]:
-        p.receive_datagram(d, A, 1.0)
-    flood = 0
-    for i in range(500):  # 2,000 fresh ids a second from 128 sources, each a first fragment
-        for d in datagrams(1000 + i, 1, frame(1000 + i))[:1]:
-            p.receive_datagram(d, ("10.9.0.1", 20000 + i % 128), 1.0 + i / 2000)
-            flood += 1
-    for d in parts[2:]:  # the frame's second burst, within its frame timeout
-        p.receive_datagram(d, A, 1.3)
-    assert 1 in p.vehicle_ids and [c.seq for c in computes(p)] == [50]
-    assert p.drops["newcomer:rate"] > 450  # at most 4x the per-source burst, then 8 a second
-    assert p.drops.get("too_many_vehicles", 0) + p.drops["newcomer:rate"] < flood
+
+    def flood(start: float, sources: int, n: int = 500) -> None:
+        for i in range(n):  # 2,000 fresh ids a second, each a first fragment of three
+            vid = int(start * 1e4) + i
+            (d,) = datagrams(vid, 1, frame(vid))[:1]
+            p.receive_datagram(d, ("10.9.0.1", 20000 + i % sources), start + i / 2000)
+
+    for seq, t in ((50, 1.0), (51, 2.0)):  # its first frame (never delivered yet), then another
+        parts = datagrams(1, seq, frame(1, 6000))
+        for d in parts[:2]:
+            p.receive_datagram(d, A, t)
+        flood(t, sources=16 if seq == 50 else 128)
+        for d in parts[2:]:  # the frame's second burst, within its frame timeout
+            p.receive_datagram(d, A, t + 0.3)
+        (job,) = computes(p)
+        assert 1 in p.vehicle_ids and job.seq == seq
+        p.frame_computed(job.ticket, result(1, seq), t + 0.4)
+        p.handle_timer(t + 0.9)  # the flood's partial frames expire
+    assert p.drops["newcomer:rate"] > 400  # 16 sources: a burst of 4 each, then 2 a second
+    assert p.status_report(3.0)["forgotten_vehicles"] > 400  # the flood's ids, each other's
     # A newcomer from its own source is still let in once a slot is free of work.
-    p.handle_timer(30.0)  # the flood's partial frames expire
     probe(p, 7, 1, B, 30.0)
     assert 7 in p.vehicle_ids
 

@@ -223,7 +223,7 @@ def test_spoofed_and_replayed_datagrams_change_nothing_the_vehicle_sees(tmp_path
     assert not any(k.startswith("internal") for k in drops), drops
 
 
-def test_a_node_without_keys_says_once_that_anyone_can_impersonate_any_vehicle(tmp_path):
+def test_a_node_run_insecure_says_once_that_anyone_can_impersonate_any_vehicle(tmp_path):
     import io
 
     from cloud.server import CloudServer
@@ -237,9 +237,12 @@ def test_a_node_without_keys_says_once_that_anyone_can_impersonate_any_vehicle(t
     write_key_file(keys, generate_keys([VID]))
     said = {}
     for name, hmac_keys in (("plain", None), ("keyed", keys)):
+        insecure = hmac_keys is None  # keys by default: without, only with --insecure
         out = io.StringIO()
         cloud = CloudServer(
-            CloudSettings(listen="udp://127.0.0.1:0", model="test", hmac_keys=hmac_keys),
+            CloudSettings(
+                listen="udp://127.0.0.1:0", model="test", hmac_keys=hmac_keys, insecure=insecure
+            ),
             model=model, out=out,
         )  # fmt: skip
         cloud.close()
@@ -247,7 +250,7 @@ def test_a_node_without_keys_says_once_that_anyone_can_impersonate_any_vehicle(t
         vehicle = VehicleNode(
             VehicleSettings(
                 cloud=f"udp://127.0.0.1:{free_port()}", model="test", hmac_keys=hmac_keys,
-                out=tmp_path / name,
+                out=tmp_path / name, insecure=insecure,
             ),
             model=model, out=vout,
         )  # fmt: skip
@@ -255,5 +258,6 @@ def test_a_node_without_keys_says_once_that_anyone_can_impersonate_any_vehicle(t
         said[name] = (out.getvalue(), vout.getvalue())
     cloud_text, vehicle_text = said["plain"]
     assert cloud_text.count("WARNING") == 1 and "impersonate any vehicle" in cloud_text
-    assert vehicle_text.count("WARNING") == 1 and "impersonate this vehicle" in vehicle_text
+    assert vehicle_text.count("WARNING") == 1 and "impersonate any vehicle" in vehicle_text
+    assert "--insecure" in cloud_text and "--insecure" in vehicle_text
     assert "WARNING" not in "".join(said["keyed"])
