@@ -57,6 +57,8 @@ from bevsplit.simulation import Simulation
 from bevsplit.simulation_settings import SimSettings
 from common.adaptation.profile import Component, Profile, load_profile
 from common.adaptation.traces import Trace, load_trace, rotated, write_csv
+from common.inputs import InputFileError, load_json
+from common.reports.run_report import RunReportError, load_summary, load_telemetry
 from common.wire.link_model import RateSchedule
 
 #: The simulated runs go into ``RUN_DIR/compare/seed-<n>/``.
@@ -94,9 +96,9 @@ class LiveRun:
 
 def _read_json(path: Path) -> dict[str, Any]:
     try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise CompareError(f"{path}: not JSON ({exc.msg}, line {exc.lineno})") from None
+        data = load_json(path)  # a regular file, bounded, strict (no NaN, no deep nesting)
+    except InputFileError as exc:
+        raise CompareError(str(exc)) from None
     if not isinstance(data, dict):
         raise CompareError(f"{path}: expected a JSON object")
     return data
@@ -117,19 +119,14 @@ def load_run(folder: Path) -> LiveRun:
     settings = summary.get("settings")
     if not isinstance(settings, dict) or "period_ms" not in settings:
         raise CompareError(f"{folder}/summary.json: no vehicle settings (not a vehicle's run)")
-    records = []
-    for lineno, line in enumerate(telemetry_path.read_text().splitlines(), start=1):
-        if not line.strip():
-            continue
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            raise CompareError(f"{telemetry_path}:{lineno}: not JSON") from None
-        if not isinstance(rec, dict) or "config" not in rec or "capture_time" not in rec:
-            raise CompareError(f"{telemetry_path}:{lineno}: not a telemetry line")
-        records.append(rec)
-    if not records:
-        raise CompareError(f"{telemetry_path}: the run has no frames")
+    try:
+        records = load_telemetry(folder)  # each line's fields of the types read
+        load_summary(folder)
+    except RunReportError as exc:
+        raise CompareError(str(exc)) from None
+    for lineno, rec in enumerate(records, start=1):
+        if rec.get("capture_time") is None:
+            raise CompareError(f"{telemetry_path}: frame {lineno}: no capture_time")
     trace_path = folder / "trace.csv"
     if not trace_path.is_file():
         named = settings.get("trace")

@@ -69,6 +69,11 @@ def compare(
         )  # fmt: skip
     except (CompareError, ProfileError, TraceError, ValueError, OSError) as exc:
         raise _fail(str(exc)) from None
+    except (TypeError, KeyError, AttributeError, IndexError, ArithmeticError) as exc:
+        # A run folder's files hold what the checks do not cover: still one line.
+        raise _fail(
+            f"{run_dir}: cannot compare this run: {type(exc).__name__}: {str(exc)[:120]}"
+        ) from None
     print_comparison(result, console)
     if json_out is not None:
         json_out.write_text(json.dumps(result, indent=2) + "\n")

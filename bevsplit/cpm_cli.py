@@ -16,6 +16,7 @@ import typer
 from pydantic import ValidationError
 
 from common.cli.files import check_output, fail, write_output
+from common.inputs import InputFileError, load_json, read_bytes
 
 app = typer.Typer(
     name="cpm",
@@ -67,9 +68,9 @@ def encode(
     from common.perception.detections import DetectionError, Detections
 
     try:
-        records = json.loads(detections.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        fail(f"cannot read detections from {detections}: {exc}")
+        records = load_json(detections)  # a regular file, bounded, strict (no NaN, no depth)
+    except InputFileError as exc:
+        fail(f"cannot read detections: {exc}")
     if not isinstance(records, list):
         fail(f"{detections}: expected a JSON list of objects, got {type(records).__name__}")
     try:
@@ -151,12 +152,9 @@ def decode(
     from common.perception.cpm import MAX_CPM_BYTES, CpmDecodeError, decode_cpm
 
     try:
-        size = file.stat().st_size
-        if size > MAX_CPM_BYTES:
-            fail(f"{file}: {size} bytes exceed the CPM limit of {MAX_CPM_BYTES}")
-        data = file.read_bytes()
-    except OSError as exc:
-        fail(f"cannot read {file}: {exc}")
+        data = read_bytes(file, MAX_CPM_BYTES)  # a regular file: a FIFO or device is refused
+    except InputFileError as exc:
+        fail(f"cannot read the CPM: {exc} (the CPM limit is {MAX_CPM_BYTES} bytes)")
     try:
         decoded = decode_cpm(data)
     except CpmDecodeError as exc:

@@ -8,6 +8,7 @@ from pathlib import Path
 import typer
 
 from bevsplit.console import make_console
+from common.cli.files import fail
 from common.perception.device import parse_device, resolve_device
 
 
@@ -158,9 +159,16 @@ def report(
     console = make_console()
     try:
         for folder in run_folders(run_dir):
-            report = write_report(folder, console)
+            try:
+                report = write_report(folder, console)
+            except (TypeError, KeyError, AttributeError, IndexError, ArithmeticError) as exc:
+                # The checks cover what the vehicle writes; anything else in a file handed over
+                # is still one line, naming the folder.
+                fail(f"{folder}: cannot report this run: {type(exc).__name__}: {str(exc)[:120]}")
+            except OSError as exc:
+                fail(f"{folder}: cannot write the report: {exc.strerror or exc}")
             if acc := accuracy_text(report["summary"]):
                 console.print(acc, markup=False, highlight=False)
             typer.echo(f"wrote {folder}/report.json and {folder}/timeline.png")
-    except RunReportError as exc:
+    except (RunReportError, ValueError) as exc:
         raise _fail(str(exc)) from None

@@ -33,6 +33,9 @@ def simulate(settings: SimSettings) -> None:
         summary = run_simulation(s)
     except (ProfileError, ValueError, OSError) as exc:
         raise _fail(str(exc)) from None
+    except (TypeError, KeyError, AttributeError, IndexError, ArithmeticError) as exc:
+        # An input (a trace, a profile) the checks let through: still one line.
+        raise _fail(f"cannot simulate: {type(exc).__name__}: {str(exc)[:120]}") from None
     out = s.out
     folders = [out] if s.vehicles == 1 else [out / f"vehicle-{i}" for i in range(1, s.vehicles + 1)]
     for folder in folders:

@@ -50,6 +50,7 @@ from common.compute.emulated import (
 )
 from common.wire.cell import CellConfig, SharedCell
 from common.wire.link_model import LinkConfig, LinkPipe, RateSchedule
+from vehicle.checks import check_static_in_profile
 from vehicle.controller import ControllerConfig
 from vehicle.events import ComputeFrame, FrameEnded
 from vehicle.protocol import VehicleProtocol, VehicleProtocolConfig
@@ -628,6 +629,7 @@ def build_simulation(s: SimSettings, *, lazy: bool = True) -> Simulation:
     """The simulation of ``s``: its profile, its uplink trace (x budget, looping), its downlink.
     ``lazy=False`` makes every datagram and frame tag (:class:`Simulation`): the same files."""
     profile = load_profile(s.profile)  # a bad profile fails before the trace is made
+    check_static_in_profile(s, profile)  # as the vehicle's: a static split the profile has
     trace = load_trace(prepare_trace(s))
     sched = RateSchedule.from_trace(trace, budget=s.budget, loop=True)
     return Simulation(s, profile, sched, downlink_schedule(s), lazy=lazy)

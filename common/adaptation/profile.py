@@ -18,7 +18,6 @@ Built-in profiles live beside this module in ``profiles/NAME.json`` and load by 
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Iterable
 from functools import cached_property
@@ -29,6 +28,7 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from common.adaptation.keys import ConfigKey, Precision
+from common.inputs import InputFileError, parse_json, read_text
 
 FORMAT = "bevsplit-profile"
 VERSION = 1
@@ -213,11 +213,9 @@ def builtin_names() -> list[str]:
 def parse_profile(text: str, source: str = "<profile>") -> Profile:
     """Validate profile JSON; errors name ``source``, the field path and what was wrong."""
     try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ProfileError(
-            f"{source}:{exc.lineno}:{exc.colno}: not valid JSON: {exc.msg}"
-        ) from None
+        data = parse_json(text, source)
+    except InputFileError as exc:
+        raise ProfileError(str(exc)) from None
     if not isinstance(data, dict):
         raise ProfileError(f"{source}: a profile is a JSON object, got {type(data).__name__}")
     if data.get("format") != FORMAT:
@@ -276,16 +274,14 @@ def load_profile(name_or_path: str | Path) -> Profile:
         ref = resources.files("common.adaptation") / "profiles" / f"{s}.json"
         return parse_profile(ref.read_text(), source=f"builtin:{s}")
     path = Path(s)
-    if not path.is_file():
+    if not path.exists():
         raise ProfileError(
             f"{s}: no such profile file, and not a built-in profile ({', '.join(builtin_names())})"
         )
     try:
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError as exc:
-        raise ProfileError(f"{s}: not a text file ({exc.reason} at byte {exc.start})") from None
-    except OSError as exc:
-        raise ProfileError(f"{s}: cannot read the profile: {exc.strerror or exc}") from None
+        text = read_text(path)  # a regular file only: a FIFO or a device is refused at once
+    except InputFileError as exc:
+        raise ProfileError(str(exc)) from None
     return parse_profile(text, source=str(path))
 
 

@@ -24,7 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
+from common.inputs import InputFileError, read_text
+
 FORMATS = ("csv", "mahimahi", "gnettrack")
+#: A trace file larger than this is not read (a day of 1-ms samples is about 40 MB).
+MAX_TRACE_BYTES = 512 << 20
 MAHIMAHI_PACKET_BITS = 1500 * 8
 GNETTRACK_DEFAULT_COLUMN = "DL_bitrate"
 #: Relative spread of the sample spacing tolerated in a ``csv`` trace.
@@ -137,14 +141,12 @@ def load_trace(
 ) -> Trace:
     """Read a trace file in any of :data:`FORMATS` (detected from content unless ``format``)."""
     p = Path(path)
+    if not p.exists():
+        raise TraceError(f"{p}: no such trace file")
     try:
-        text = p.read_text(encoding="utf-8", errors="strict")
-    except FileNotFoundError:
-        raise TraceError(f"{p}: no such trace file") from None
-    except UnicodeDecodeError as exc:
-        raise TraceError(f"{p}: not a text file ({exc.reason} at byte {exc.start})") from None
-    except OSError as exc:  # a directory, no permission, ...
-        raise TraceError(f"{p}: cannot read the trace: {exc.strerror or exc}") from None
+        text = read_text(p, MAX_TRACE_BYTES)  # a regular file: a FIFO or device is refused
+    except InputFileError as exc:
+        raise TraceError(str(exc)) from None
     return parse_trace(text, format=format, column=column, interval_s=interval_s, source=str(p))
 
 

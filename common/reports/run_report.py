@@ -22,6 +22,9 @@ from typing import Any
 
 import numpy as np
 
+from common.adaptation.keys import ConfigKey
+from common.inputs import InputFileError, parse_json, read_text
+from common.quote import quote
 from common.reports.breakdown_table import print_breakdown
 
 STAGES: tuple[tuple[str, tuple[str, ...]], ...] = (
@@ -61,24 +64,104 @@ def _natural_key(folder: Path) -> list[Any]:
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", folder.name)]
 
 
+#: Telemetry fields and their types, as the vehicle writes them (any other field is kept as is;
+#: ``*_ms`` and ``*_mbps`` fields are numbers too). None is allowed for each but ``config``.
+_BOOL_FIELDS = frozenset({"lost", "violation", "late", "cpm_decoded"})
+_NUMBER_FIELDS = frozenset({"capture_time", "bytes", "fragments", "objects", "cpm_objects", "seq"})
+_TEXT_FIELDS = frozenset({"mode", "status", "engine"})
+#: Telemetry files larger than this are not read (a day of frames at 100 Hz is about 4 GB less).
+MAX_TELEMETRY_BYTES = 2 << 30
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def check_record(rec: Any, where: str) -> dict[str, Any]:
+    """One telemetry line's record, its fields of the types the readers rely on;
+    :class:`RunReportError` naming ``where`` and the field otherwise."""
+    if not isinstance(rec, dict):
+        raise RunReportError(
+            f"{where}: a telemetry line is a JSON object, got {type(rec).__name__}"
+        )
+    config = rec.get("config")
+    if not isinstance(config, str):
+        raise RunReportError(f"{where}: a telemetry line needs a 'config' (a string)")
+    try:
+        ConfigKey.parse(config)
+    except ValueError as exc:
+        raise RunReportError(f"{where}: config: {exc}") from None
+    for k, v in rec.items():
+        if v is None:
+            continue
+        if k in _BOOL_FIELDS:
+            ok, want = isinstance(v, bool), "true or false"
+        elif k in _NUMBER_FIELDS or k.endswith(("_ms", "_mbps")):
+            ok, want = _is_number(v), "a finite number"
+        elif k in _TEXT_FIELDS:
+            ok, want = isinstance(v, str), "a string"
+        else:
+            continue
+        if not ok:
+            raise RunReportError(f"{where}: {quote(k)}: expected {want}, got {quote(v)}")
+    return rec
+
+
 def load_telemetry(run_dir: Path) -> list[dict[str, Any]]:
     path = Path(run_dir) / "telemetry.jsonl"
     if not path.is_file():
         raise RunReportError(f"{path}: no telemetry in this run folder")
+    try:
+        text = read_text(path, MAX_TELEMETRY_BYTES)
+    except InputFileError as exc:
+        raise RunReportError(str(exc)) from None
     records = []
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    for lineno, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
             continue
+        where = f"{path}:{lineno}"
         try:
-            rec = json.loads(line)
-        except json.JSONDecodeError as exc:
-            raise RunReportError(f"{path}:{lineno}: not JSON: {exc.msg}") from None
-        if not isinstance(rec, dict) or "config" not in rec:
-            raise RunReportError(f"{path}:{lineno}: a telemetry line needs a 'config'")
-        records.append(rec)
+            rec = parse_json(line, where)
+        except InputFileError as exc:
+            raise RunReportError(str(exc)) from None
+        records.append(check_record(rec, where))
     if not records:
         raise RunReportError(f"{path}: the run has no frames")
     return records
+
+
+def load_summary(run_dir: Path) -> dict[str, Any]:
+    """A run's ``summary.json`` (``{}`` when there is none), the fields the report reads
+    checked; :class:`RunReportError` naming the file and the field otherwise."""
+    path = Path(run_dir) / "summary.json"
+    if not path.exists():
+        return {}
+    try:
+        summary = parse_json(read_text(path), str(path))
+    except InputFileError as exc:
+        raise RunReportError(str(exc)) from None
+    if not isinstance(summary, dict):
+        raise RunReportError(f"{path}: a summary is a JSON object, got {type(summary).__name__}")
+    lat = summary.get("lat_max_ms")
+    if lat is not None and not (_is_number(lat) and lat > 0):
+        raise RunReportError(f"{path}: lat_max_ms: expected a positive number, got {quote(lat)}")
+    acc = summary.get("accuracy")
+    if acc is not None:
+        if not isinstance(acc, dict):
+            raise RunReportError(f"{path}: accuracy: expected an object, got {quote(acc)}")
+        for k in ("mean", "in_time"):
+            if acc.get(k) is not None and not _is_number(acc[k]):
+                raise RunReportError(
+                    f"{path}: accuracy.{k}: expected a number, got {quote(acc[k])}"
+                )
+        rule = acc.get("in_time_rule")
+        if rule is not None and not (
+            isinstance(rule, dict) and isinstance(rule.get("description", ""), str)
+        ):
+            raise RunReportError(f"{path}: accuracy.in_time_rule: expected an object")
+        if acc.get("metric") is not None and not isinstance(acc["metric"], str):
+            raise RunReportError(f"{path}: accuracy.metric: expected a string")
+    return summary
 
 
 def _stage_value(rec: dict[str, Any], keys: Sequence[str]) -> float | None:
@@ -277,8 +360,7 @@ def write_report(run_dir: Path, console=None) -> dict[str, Any]:
     """Print the breakdown, write ``report.json`` and ``timeline.png`` into the run folder."""
     run_dir = Path(run_dir)
     records = load_telemetry(run_dir)
-    summary_path = run_dir / "summary.json"
-    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+    summary = load_summary(run_dir)
     lat_max = summary.get("lat_max_ms")
     rows = breakdown(records)
     print_breakdown(rows, f"run {run_dir}: {len(records)} frames, lat_max {lat_max} ms", console)

@@ -226,8 +226,10 @@ def read_checkpoint(path: str | Path, *, trust: bool = False) -> tuple[dict, boo
     given: then, and only then, the file is unpickled fully (which runs code from the file).
     """
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise CheckpointError(f"checkpoint {path} does not exist")
+    if not path.is_file():  # a FIFO would hang torch.load, a device fill the memory
+        raise CheckpointError(f"checkpoint {path} is not a regular file")
     try:
         return torch.load(path, map_location="cpu", weights_only=True), False
     except Exception as exc:  # torch raises several types for a refused or a bad file
