@@ -42,7 +42,7 @@ def read_bytes(path: str | Path, max_bytes: int = MAX_INPUT_BYTES) -> bytes:
     try:
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode):
-            kind = "a folder" if stat.S_ISDIR(st.st_mode) else "not a regular file"
+            kind = "is a directory" if stat.S_ISDIR(st.st_mode) else "is not a regular file"
             raise InputFileError(f"{path}: {kind} (a FIFO, device or folder is not read)")
         if st.st_size > max_bytes:
             raise InputFileError(f"{path}: {st.st_size} bytes, more than the {max_bytes} read")

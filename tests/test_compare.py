@@ -198,7 +198,7 @@ def test_not_a_run_folder_is_one_clear_error(tmp_path):
     with pytest.raises(CompareError, match="a simulated run"):
         load_run(tmp_path)
     (tmp_path / "summary.json").write_text("[1")
-    with pytest.raises(CompareError, match=r"summary\.json: not JSON"):
+    with pytest.raises(CompareError, match=r"summary\.json:1:\d+: not valid JSON"):
         load_run(tmp_path)
 
 

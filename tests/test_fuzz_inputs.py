@@ -83,7 +83,7 @@ READERS: dict[str, Callable[[Path, Path], list[str]]] = {
         "1",
         "--out",
         str(t / "sim"),
-    ],  # fmt: skip
+    ],
     "simulate --trace": lambda t, p: [
         "simulate",
         "--trace",
@@ -92,7 +92,7 @@ READERS: dict[str, Callable[[Path, Path], list[str]]] = {
         "1",
         "--out",
         str(t / "sim"),
-    ],  # fmt: skip
+    ],
     "vehicle run --profile": lambda t, p: [
         "vehicle",
         "run",
@@ -105,7 +105,7 @@ READERS: dict[str, Callable[[Path, Path], list[str]]] = {
         "1",
         "--out",
         str(t / "v"),
-    ],  # fmt: skip
+    ],
     "vehicle run --hmac-keys": lambda t, p: [
         "vehicle",
         "run",
@@ -117,7 +117,7 @@ READERS: dict[str, Callable[[Path, Path], list[str]]] = {
         str(p),
         "--out",
         str(t / "v"),
-    ],  # fmt: skip
+    ],
     "cloud serve --hmac-keys": lambda t, p: [
         "cloud",
         "serve",
@@ -127,7 +127,7 @@ READERS: dict[str, Callable[[Path, Path], list[str]]] = {
         "udp://127.0.0.1:0",
         "--hmac-keys",
         str(p),
-    ],  # fmt: skip
+    ],
     "link run --hmac-keys": lambda t, p: [
         "link",
         "run",
@@ -137,7 +137,7 @@ READERS: dict[str, Callable[[Path, Path], list[str]]] = {
         "udp://127.0.0.1:0",
         "--cloud",
         "udp://127.0.0.1:9",
-    ],  # fmt: skip
+    ],
     "keys generate --keep": lambda t, p: [
         "keys",
         "generate",
@@ -146,7 +146,7 @@ READERS: dict[str, Callable[[Path, Path], list[str]]] = {
         "--out",
         str(p),
         "--keep",
-    ],  # fmt: skip
+    ],
     "cpm encode --detections": lambda t, p: [
         "cpm",
         "encode",
@@ -162,7 +162,7 @@ READERS: dict[str, Callable[[Path, Path], list[str]]] = {
         "90",
         "--out",
         str(t / "m.uper"),
-    ],  # fmt: skip
+    ],
     "cpm decode": lambda t, p: ["cpm", "decode", str(p)],
     "trace stats": lambda t, p: ["trace", "stats", str(p)],
     "cloud serve --checkpoint": lambda t, p: [
@@ -175,7 +175,7 @@ READERS: dict[str, Callable[[Path, Path], list[str]]] = {
         "udp://127.0.0.1:0",
         "--checkpoint",
         str(p),
-    ],  # fmt: skip
+    ],
 }
 
 

@@ -293,12 +293,12 @@ def test_temporal_shift_defaults_and_override():
 
 @pytest.mark.parametrize("settings_cls", [VehicleSettings, CloudSettings])
 def test_node_settings_carry_the_trust_flag_and_the_shift(settings_cls):
-    s = settings_cls()
+    s = settings_cls(insecure=True)
     assert s.trust_checkpoint is False and s.temporal_shift is None  # never unpickle by default
-    s = settings_cls(trust_checkpoint=True, temporal_shift="2022")
+    s = settings_cls(trust_checkpoint=True, temporal_shift="2022", insecure=True)
     assert s.trust_checkpoint and s.temporal_shift == "2022"
     with pytest.raises(ValueError, match="temporal_shift"):
-        settings_cls(temporal_shift="2021")
+        settings_cls(temporal_shift="2021", insecure=True)
 
 
 @pytest.mark.skipif(

@@ -213,7 +213,8 @@ def builtin_names() -> list[str]:
 def parse_profile(text: str, source: str = "<profile>") -> Profile:
     """Validate profile JSON; errors name ``source``, the field path and what was wrong."""
     try:
-        data = parse_json(text, source)
+        # NaN and Infinity pass here: the model refuses them naming the entry and the field.
+        data = parse_json(text, source, allow_nan=True)
     except InputFileError as exc:
         raise ProfileError(str(exc)) from None
     if not isinstance(data, dict):
