@@ -83,6 +83,7 @@ class CloudServer:
         marks = load_replay_marks(self._replay_state) if self._replay_state else {}
         if self._replay_state is not None:  # writable, or one line now rather than a log later
             try:
+                self._replay_state.parent.mkdir(parents=True, exist_ok=True)
                 save_replay_marks(self._replay_state, marks)
             except OSError as exc:
                 raise ValueError(
