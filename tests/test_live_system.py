@@ -338,7 +338,9 @@ def test_random_loss_drops_counted_frames_while_the_loop_keeps_its_period(procs,
     summary = json.loads((sysm.out / "summary.json").read_text())
     rows = sorted(telemetry(sysm.out), key=lambda r: r["capture_time"])
     assert summary["frames"] == len(rows) == 40
-    assert summary["lost"] >= 3 and summary["delivered"] >= 5, summary
+    # About 36 datagrams a frame (signed) at 5 % loss: 0.95**36 = 16 % arrive whole, 6 of 40
+    # expected (seeded: 4 with keys, the pattern of the loss moved with the tags' bytes).
+    assert summary["lost"] >= 3 and summary["delivered"] >= 3, summary
     assert summary["lost"] + summary["delivered"] == 40
     lost = [r for r in rows if r["lost"]]
     assert all(r["violation"] and r["status"] in ("incomplete", "no_reply") for r in lost)
