@@ -72,6 +72,15 @@ def _file(tmp: Path, data: bytes, name: str = "input.json", mode: int = 0o600) -
     return path
 
 
+def _keys(tmp: Path) -> Path:
+    from common.wire.auth import generate_keys, write_key_file
+
+    path = tmp / "good-keys.json"
+    if not path.exists():
+        write_key_file(path, generate_keys([1]))
+    return path
+
+
 #: reader -> a function of (tmp folder, the path of the bad file) giving the command line.
 READERS: dict[str, Callable[[Path, Path], list[str]]] = {
     "profile show": lambda t, p: ["profile", "show", str(p)],
@@ -164,6 +173,47 @@ READERS: dict[str, Callable[[Path, Path], list[str]]] = {
         str(t / "m.uper"),
     ],
     "cpm decode": lambda t, p: ["cpm", "decode", str(p)],
+    "evaluate --profile": lambda t, p: [
+        "evaluate",
+        "--profile",
+        str(p),
+        "--no-plots",
+        "--out",
+        str(t / "e"),
+    ],
+    "evaluate --trace": lambda t, p: [
+        "evaluate",
+        "--trace",
+        str(p),
+        "--no-plots",
+        "--out",
+        str(t / "e"),
+    ],
+    "trace convert": lambda t, p: ["trace", "convert", str(p), str(t / "out.csv")],
+    "vehicle run --hmac-key-file": lambda t, p: [
+        "vehicle",
+        "run",
+        "--model",
+        "test",
+        "--frames",
+        "1",
+        "--hmac-key-file",
+        str(p),
+        "--out",
+        str(t / "v"),
+    ],
+    "cloud serve --replay-state": lambda t, p: [
+        "cloud",
+        "serve",
+        "--model",
+        "test",
+        "--listen",
+        "udp://127.0.0.1:0",
+        "--hmac-keys",
+        str(_keys(t)),
+        "--replay-state",
+        str(p),
+    ],
     "trace stats": lambda t, p: ["trace", "stats", str(p)],
     "cloud serve --checkpoint": lambda t, p: [
         "cloud",

@@ -13,6 +13,7 @@ from typing import Any
 
 import zmq
 
+from common.inputs import InputFileError, parse_json
 from common.net.transport import TransportError
 
 #: The largest status request a responder reads (a request is the word ``status``).
@@ -105,10 +106,10 @@ def request_status(
         sock.close(linger=0)
         if context is None:
             ctx.term()
-    try:
-        out = json.loads(reply)
-    except ValueError as exc:
-        raise TransportError(f"status reply from {url} is not JSON: {exc}") from exc
+    try:  # network input: bounded in depth as an operator's file (deep nesting, NaN refused)
+        out = parse_json(reply.decode("utf-8"), f"status reply from {url}", allow_nan=True)
+    except (InputFileError, UnicodeDecodeError) as exc:
+        raise TransportError(f"status reply from {url} is not JSON: {str(exc)[:120]}") from None
     if not isinstance(out, dict):
         raise TransportError(f"status reply from {url} is not a JSON object")
     return out
