@@ -210,3 +210,22 @@ def test_a_copier_ahead_of_the_link_gains_nothing_the_links_relayed_datagrams_wi
     # later one to the link.
     assert dests[0] == COPIER and dests[1:] == [side_addr] * 19
     assert cloud.drops == {"replay:closed": 20}  # the originals, closed by the copies
+
+
+def test_insecure_is_said_again_in_the_summary_and_keys_are_required_otherwise(tmp_path):
+    from cloud.settings import CloudSettings
+    from common.cli.key_settings import INSECURE_WARNING
+    from link.settings import LinkSettings
+    from vehicle.settings import VehicleSettings
+
+    keys = tmp_path / "keys.json"
+    for cls in (CloudSettings, LinkSettings, VehicleSettings):
+        assert cls(insecure=True).warnings() == [INSECURE_WARNING]
+        assert cls(hmac_keys=keys).warnings() == []
+        with pytest.raises(ValueError, match="no keys: .*keys generate.*--insecure"):
+            cls()
+    s = CloudSettings(hmac_keys=keys)
+    assert s.replay_state_path == tmp_path / "keys.json.replay"
+    assert CloudSettings(hmac_keys=keys, replay_state=tmp_path / "r").replay_state_path == (
+        tmp_path / "r"
+    )
