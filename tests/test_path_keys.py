@@ -222,7 +222,7 @@ def test_insecure_is_said_again_in_the_summary_and_keys_are_required_otherwise(t
     for cls in (CloudSettings, LinkSettings, VehicleSettings):
         assert cls(insecure=True).warnings() == [INSECURE_WARNING]
         assert cls(hmac_keys=keys).warnings() == []
-        with pytest.raises(ValueError, match="no keys: .*keys generate.*--insecure"):
+        with pytest.raises(ValueError, match=r"no keys: .*keys generate.*--insecure"):
             cls()
     s = CloudSettings(hmac_keys=keys)
     assert s.replay_state_path == tmp_path / "keys.json.replay"
