@@ -566,9 +566,10 @@ class CloudProtocol:
     def _attest(self, vid: int, addr: Any) -> None:
         """The keyed link relayed a datagram of the vehicle's newest message after a copy from
         elsewhere had completed it (the copier was ahead of the link): replies go the link's way
-        from now on. A replayed older message of the link's moves nothing (not the newest)."""
+        from now on. Only the first time: a copy of the link's datagrams sent later from elsewhere
+        (or a replayed older message) moves nothing."""
         vehicle = self._vehicles.get(vid)
-        if vehicle is not None:
+        if vehicle is not None and not vehicle.attested:  # once: a later copy moves nothing
             vehicle.addr, vehicle.attested = addr, True
 
     def replay_marks(self) -> dict[int, int]:

@@ -229,3 +229,17 @@ def test_insecure_is_said_again_in_the_summary_and_keys_are_required_otherwise(t
     assert CloudSettings(hmac_keys=keys, replay_state=tmp_path / "r").replay_state_path == (
         tmp_path / "r"
     )
+
+
+def test_a_copy_of_the_links_own_datagrams_sent_later_from_elsewhere_moves_nothing():
+    """A sniffer on the link-to-cloud hop re-sends the link's (re-tagged) datagrams."""
+    link, cloud = keyed_relay(), keyed_cloud()
+    side_addr = ("10.0.0.9", 51000)
+    for k, seq in enumerate(range(10, 20)):
+        for d in probe_datagrams(1, seq):
+            link.receive_from_vehicle(d, CAR, float(k))
+        for out in link.datagrams_to_send(k + 0.5):
+            cloud.receive_datagram(out.data, side_addr, k + 0.5)
+            cloud.receive_datagram(out.data, COPIER, k + 0.5)  # the sniffer's copy, after
+    assert {dest for _, dest in cloud.datagrams_to_send(30.0)} == {side_addr}
+    assert cloud.drops == {"replay:closed": 10}
