@@ -5,6 +5,8 @@ The options of ``run`` are generated from :class:`vehicle.settings.VehicleSettin
 
 from __future__ import annotations
 
+import sys
+
 import typer
 
 from common.adaptation.profile import ProfileError
@@ -13,6 +15,12 @@ from common.cli.options import node_command
 from common.net.transport import TransportError
 from common.reports.summary_text import summary_lines
 from vehicle.settings import VehicleSettings
+
+#: Said when the key was given on the command line, where the process list shows it.
+KEY_ON_COMMAND_LINE = (
+    "vehicle: WARNING: --hmac-key on the command line is visible in the process list; give it "
+    "as BEVSPLIT_VEHICLE_HMAC_KEY or in a file (--hmac-key-file, mode 0600) instead"
+)
 
 app = typer.Typer(
     name="vehicle", help="The vehicle node.", no_args_is_help=True, add_completion=False
@@ -44,6 +52,8 @@ def run(settings: VehicleSettings) -> None:
         VehicleNode,
         (ProfileError, TransportError, ValueError, OSError, KeyError),
     )
+    if any(a == "--hmac-key" or a.startswith("--hmac-key=") for a in sys.argv):
+        typer.echo(KEY_ON_COMMAND_LINE, err=True)  # once started: an error stays one line
     node.install_signal_handlers()
     node.warmup()
     summary = node.run()
