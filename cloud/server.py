@@ -93,8 +93,6 @@ class CloudServer:
         self.engine = self._make_engine(model, keys)
         self.protocol = CloudProtocol(CloudProtocolConfig.from_settings(settings, keys, marks))
         self.replay_state_failures = 0
-        if keys is None:
-            self._log(NO_KEYS_WARNING)
         self.endpoint = open_endpoint(settings.listen, settings.reply_to)
         self.publisher = CpmPublisher(settings.pub) if settings.pub else None
         self.status = (
@@ -107,6 +105,8 @@ class CloudServer:
         self._stop = threading.Event()
         self._started = clock()
         self._receiver: threading.Thread | None = None
+        if keys is None:  # said once the node is up: a start-up error stays one line
+            self._log(NO_KEYS_WARNING)
 
     def _make_engine(self, model: Any, keys: dict[int, bytes] | None) -> CloudEngine:
         s = self.settings

@@ -57,8 +57,6 @@ class Shaper:
         self._stopping = False
         keys = load_key_file(settings.hmac_keys) if settings.hmac_keys is not None else None
         self.relay = Relay(RelayConfig.from_settings(settings, keys))
-        if keys is None:
-            self._say(f"link: {INSECURE_WARNING}.")
         self._closers: list[Callable[[], None]] = []
         self._clouds: dict[int, DatagramEndpoint] = {}  # cloud side id -> endpoint
         self.open_failures = 0  # cloud-facing endpoints that could not be opened
@@ -76,6 +74,8 @@ class Shaper:
             raise
         self.t0 = self._clock()
         self.wall_start = time.time()
+        if keys is None:  # said once the node is up: a start-up error stays one line
+            self._say(f"link: {INSECURE_WARNING}.")
 
     @property
     def up(self) -> Direction:

@@ -108,8 +108,6 @@ class VehicleNode:
             **({} if s.estimator == "oracle" else {"prior": s.prior_mbps}),
         )
         key = vehicle_key(s)
-        if key is None:
-            self._log(NO_KEY_WARNING)
         self.engine = self._make_engine(model, key)
         self.endpoint = open_endpoint(s.listen, s.cloud)
         # Sequence numbers never repeat across restarts: they start at the start time in us (the
@@ -128,6 +126,8 @@ class VehicleNode:
         self._telemetry = (s.out / "telemetry.jsonl").open("w")
         self.progress = ProgressTracker(s.lat_max_ms, s.duration_s)
         self._printer = ProgressPrinter(self.out, live_output(self.out))
+        if key is None:  # said once the node is up: a start-up error stays one line
+            self._log(NO_KEY_WARNING)
 
     def _make_engine(self, model: Any, key: bytes | None) -> VehicleEngine:
         s = self.settings
