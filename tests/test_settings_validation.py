@@ -111,6 +111,14 @@ def bounded_fields(cls: type[BaseSettings]) -> list[tuple[str, Any, bool]]:
     return out
 
 
+@pytest.fixture(autouse=True)
+def _insecure(monkeypatch):
+    """These tests are about the other settings: the nodes run without keys (``--insecure``,
+    through its environment variables; tests/test_keys_by_default.py tests the keys' rule)."""
+    for node in ("VEHICLE", "CLOUD", "LINK"):
+        monkeypatch.setenv(f"BEVSPLIT_{node}_INSECURE", "1")
+
+
 def recorder(cls: type[BaseSettings], node: str) -> tuple[typer.Typer, list[BaseSettings]]:
     """A command generated like the node's whose body only records the settings."""
     seen: list[BaseSettings] = []

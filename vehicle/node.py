@@ -33,6 +33,7 @@ from typing import Any, TextIO
 import torch
 
 from common.adaptation.bandwidth import make_estimator
+from common.cli.key_settings import INSECURE_WARNING
 from common.compute.base import VehicleEngine
 from common.compute.emulated import EmulatedVehicleEngine
 from common.compute.runtimes import model_and_compute, profile_splits
@@ -71,12 +72,7 @@ RX_QUEUE = 100_000  # datagrams buffered between the receiver thread and the loo
 MAX_WAIT_S = 0.05  # the loop wakes at least this often (status requests, stop)
 PREPARE_IDLE_S = 0.005  # prepare the next inputs when nothing is due for this long
 #: Said once at start when the node runs without a key.
-NO_KEY_WARNING = (
-    "vehicle: WARNING: no --hmac-key or --hmac-keys: datagrams are not authenticated, so any "
-    "host can impersonate this vehicle to the cloud (and the cloud to it). Generate keys with "
-    "`bevsplit keys generate --vehicles N --out keys.json` and pass --hmac-keys keys.json here "
-    "and to the cloud."
-)
+NO_KEY_WARNING = f"vehicle: {INSECURE_WARNING}, this one included."
 
 
 class VehicleNode:
@@ -115,8 +111,6 @@ class VehicleNode:
             **({} if s.estimator == "oracle" else {"prior": s.prior_mbps}),
         )
         key = vehicle_key(s)
-        if key is None:
-            self._log(NO_KEY_WARNING)
         self.accuracy: AccuracyRecorder | None = None  # frames with ground truth
         s.out.mkdir(parents=True, exist_ok=True)
         self.engine = self._make_engine(model, key)
@@ -136,6 +130,8 @@ class VehicleNode:
         self._telemetry = (s.out / "telemetry.jsonl").open("w")
         self.progress = ProgressTracker(s.lat_max_ms, s.duration_s)
         self._printer = ProgressPrinter(self.out, live_output(self.out))
+        if key is None:  # said once the node is up: a start-up error stays one line
+            self._log(NO_KEY_WARNING)
 
     def _make_engine(self, model: Any, key: bytes | None) -> VehicleEngine:
         s = self.settings
@@ -357,7 +353,8 @@ class VehicleNode:
             )  # fmt: skip
         out["node"] = self.status_report()
         out["estimates"] = estimates_summary(self.protocol.controller.estimates)
-        out["settings"] = json.loads(s.model_dump_json())
+        out["settings"] = json.loads(s.model_dump_json())  # the key as its fingerprint only
+        out["warnings"] = s.warnings()
         out["profile"] = self.profile.name
         out["engine"] = self.engine.name
         out["engine_config"] = self.engine.describe()
