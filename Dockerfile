@@ -4,9 +4,11 @@
 ARG BASE_IMAGE=python:3.11-slim-bookworm
 FROM ${BASE_IMAGE}
 
-# Build tools for the draft-API libzmq (ZeroMQ's udp:// transport, RADIO/DISH) and pyzmq against it.
+# Build tools for the draft-API libzmq (ZeroMQ's udp:// transport, RADIO/DISH) and pyzmq against it;
+# headless EGL on Mesa for the world renderer (Panda3D), the vehicle's default camera frames.
 RUN apt-get update \
     && apt-get install -y --no-install-recommends build-essential cmake pkg-config dpkg-dev \
+       libegl1 libgl1-mesa-dri libgbm1 \
     && rm -rf /var/lib/apt/lists/*
 
 WORKDIR /opt/bevsplit
@@ -34,7 +36,11 @@ RUN /opt/venv/bin/pip install --no-cache-dir . \
 
 ENV PATH=/opt/venv/bin:$PATH \
     OMP_NUM_THREADS=1 \
-    PYTHONUNBUFFERED=1
+    PYTHONUNBUFFERED=1 \
+    BEVSPLIT_CACHE=/opt/bevsplit/cache
+# The vehicle's default camera frames: the default world at nano's image size, rendered into the
+# image once so that a container starts on it at once.
+RUN python -c "from common.world.cache import default_world; print(default_world((252, 448)))"
 # The uplink trace the compose link replays: the paper's Porto statistics x 4 (mean 103.2, std 48.4
 # Mbit/s, 654 s at 1 Hz), the same as `bevsplit demo`'s default.
 RUN mkdir -p /opt/bevsplit/traces \

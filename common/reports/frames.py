@@ -180,16 +180,24 @@ def draw_dataroot_sample(dataroot: Path, index: int, out: Path) -> dict[str, int
 
 def run_frames(run_dir: Path) -> list[dict]:
     """The frames of a run that have ground truth (``accuracy.jsonl``), in order."""
-    path = Path(run_dir) / "accuracy.jsonl"
-    if not path.is_file():
-        return []
-    import json
+    from common.datasets.nuscenes import NuScenesSourceError
+    from common.inputs import InputFileError, parse_json, read_text
 
+    path = Path(run_dir) / "accuracy.jsonl"
+    if not path.exists():
+        return []
     out = []
-    with path.open() as f:
-        for line in f:
+    try:
+        for i, line in enumerate(read_text(path).splitlines(), start=1):
             if line.strip():
-                out.append(json.loads(line))
+                rec = parse_json(line, f"{path} line {i}")
+                if not isinstance(rec, dict) or not {"seq", "sample_token", "detections"} <= set(
+                    rec
+                ):
+                    raise InputFileError(f"{path} line {i}: not a frame record")
+                out.append(rec)
+    except InputFileError as exc:
+        raise NuScenesSourceError(str(exc)) from None
     return out
 
 
@@ -198,8 +206,6 @@ def draw_run_frames(run_dir: Path, indices: list[int] | None = None) -> list[Pat
     cameras with the CPM's objects (red) and the ground truth (green) projected, and the bird's-eye
     view with the CPM's perception range. Needs the run's dataroot (its ``summary.json``'s
     ``settings.dataroot``) for the images and calibration."""
-    import json
-
     from common.datasets.accuracy import line_frame
     from common.datasets.nuscenes import NuScenesSource, NuScenesSourceError
     from common.perception.cpm.sensors import NUSCENES_CAMERAS
@@ -212,7 +218,14 @@ def draw_run_frames(run_dir: Path, indices: list[int] | None = None) -> list[Pat
             f"{run_dir} has no accuracy.jsonl: its frames had no ground truth (run with --source "
             "world or nuscenes)"
         )
-    summary = json.loads((run_dir / "summary.json").read_text())
+    from common.inputs import InputFileError, load_json
+
+    try:
+        summary = load_json(run_dir / "summary.json", allow_nan=True)
+    except InputFileError as exc:
+        raise NuScenesSourceError(str(exc)) from None
+    if not isinstance(summary, dict):
+        raise NuScenesSourceError(f"{run_dir}/summary.json is not a run summary")
     settings = summary.get("settings") or {}
     root = (summary.get("camera_frames") or {}).get("dataroot") or settings.get("dataroot")
     if not root or not Path(root).is_dir():
@@ -232,7 +245,12 @@ def draw_run_frames(run_dir: Path, indices: list[int] | None = None) -> list[Pat
     written = []
     for i in indices:
         x = lines[i]
-        fb = line_frame(x)
+        try:
+            fb = line_frame(x)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise NuScenesSourceError(
+                f"{run_dir}/accuracy.jsonl frame {i}: bad record ({exc})"
+            ) from None
         frame = src.frame(fb.sample_token)
         images = frame_images(frame.image_paths, cfg.original_size)
         state = "in time" if x.get("in_time") else ("late" if x.get("delivered") else "lost")
