@@ -16,7 +16,7 @@ runner = CliRunner()
 def test_profile_on_the_onnx_engine(tmp_path, monkeypatch, request):
     monkeypatch.setenv("BEVSPLIT_ONNX_CACHE", str(request.config.cache.mkdir("onnx")))
     out = tmp_path / "onnx-test.json"
-    args = ["profile", "--model", "test", "--engine", "onnx", "--splits", "2,8",
+    args = ["profile", "--model", "test", "--engine", "onnx", "--splits", "2,8", "--source", "noise",
             "--precisions", "fp32,fp8", "--frames", "2", "--warmup", "0", "--out", str(out)]  # fmt: skip
     r = runner.invoke(app, args)
     assert r.exit_code == 0, r.output
