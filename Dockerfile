@@ -8,7 +8,7 @@ FROM ${BASE_IMAGE}
 # headless EGL on Mesa for the world renderer (Panda3D), the vehicle's default camera frames.
 RUN apt-get update \
     && apt-get install -y --no-install-recommends build-essential cmake pkg-config dpkg-dev \
-       libegl1 libgl1-mesa-dri libgbm1 \
+       libegl1 libgl1 libgl1-mesa-dri libgbm1 \
     && rm -rf /var/lib/apt/lists/*
 
 WORKDIR /opt/bevsplit

@@ -8,16 +8,17 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 # Headless OpenGL for the world renderer (Panda3D over EGL on Mesa's llvmpipe): Debian packages.
 have_egl() {
-  ldconfig -p 2>/dev/null | grep -q "libEGL.so.1" && ldconfig -p 2>/dev/null | grep -q "libgbm.so.1" \
+  ldconfig -p 2>/dev/null | grep -q "libEGL.so.1" && ldconfig -p 2>/dev/null | grep -q "libGL.so.1" \
+    && ldconfig -p 2>/dev/null | grep -q "libgbm.so.1" \
     && ls /usr/lib/*-linux-gnu/dri/swrast_dri.so >/dev/null 2>&1
 }
 if ! have_egl; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
-    { apt-get update -q && apt-get install -y -q --no-install-recommends libegl1 libgl1-mesa-dri libgbm1; } \
+    { apt-get update -q && apt-get install -y -q --no-install-recommends libegl1 libgl1 libgl1-mesa-dri libgbm1; } \
       >/tmp/bevsplit-apt-egl.log 2>&1 \
-      || echo "setup: could not install libegl1 libgl1-mesa-dri libgbm1 (log: /tmp/bevsplit-apt-egl.log); the world renderer needs them"
+      || echo "setup: could not install libegl1 libgl1 libgl1-mesa-dri libgbm1 (log: /tmp/bevsplit-apt-egl.log); the world renderer needs them"
   else
-    echo "setup: the world renderer needs Debian's libegl1 libgl1-mesa-dri libgbm1 (apt-get install them as root)"
+    echo "setup: the world renderer needs Debian's libegl1 libgl1 libgl1-mesa-dri libgbm1 (apt-get install them as root)"
   fi
 fi
 PY=${PYTHON:-python3.11}

@@ -11,7 +11,7 @@ skips what a camera does not see); :meth:`Renderer.set_scene` swaps the agents a
 :meth:`Renderer.render` poses the ego and the agents at a key frame and returns the pictures.
 
 Panda3D is the project's renderer extra: ``pip install panda3d`` (scripts/setup.sh installs it, and
-Debian's libegl1, libgl1-mesa-dri and libgbm1 for headless EGL).
+Debian's libegl1, libgl1, libgl1-mesa-dri and libgbm1 for headless EGL).
 """
 
 from __future__ import annotations
@@ -105,7 +105,7 @@ class Renderer:
         pipe = p3.GraphicsPipeSelection.getGlobalPtr().makeDefaultPipe()
         if pipe is None or not pipe.isValid():
             raise RendererUnavailable(
-                "no headless OpenGL display (Panda3D p3headlessgl); install Debian's libegl1, "
+                "no headless OpenGL display (Panda3D p3headlessgl); install Debian's libegl1, libgl1, "
                 "libgl1-mesa-dri and libgbm1 (scripts/setup.sh does)"
             )
         self._engine = p3.GraphicsEngine(pipe)

@@ -125,7 +125,7 @@ def cycle(w, ln, h, colour, *, motor: bool, rider: bool, rider_colour=(40, 40, 1
         m.cylinder((x, -tyre / 2, r), (0, 1, 0), r, tyre, BLACK, sides=12)
     seat = 0.75 * r * 2 if motor else 0.85 * r * 2
     m.box((0, 0, r + (seat - r) / 2), (ln - 2 * r, 0.1 if not motor else 0.35, seat - r), c)
-    m.box((ln / 2 - r, 0, seat + 0.1), (0.08, w, 0.06), GREY)  # handlebar across the box
+    m.box((ln / 2 - 0.06, 0, seat + 0.1), (0.12, w, 0.06), GREY)  # handlebar across the box
     # a rear carrier with panniers and the rider's feet on the pedals fill the box's back corners
     m.box(
         (-ln / 2 + 0.18, 0, 0.55 * seat + 0.1),
