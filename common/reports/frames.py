@@ -135,9 +135,11 @@ def _bev(ax, gt, dets, rng) -> None:
     ax.set_aspect("equal")
     ax.set_xlabel("right (m)", fontsize=8)
     ax.set_ylabel("forward (m)", fontsize=8)
+    ax.yaxis.set_label_position("right")
+    ax.yaxis.tick_right()
     ax.tick_params(labelsize=7)
     ax.legend(fontsize=7, loc="lower right")
-    ax.set_title("bird's-eye view", fontsize=9)
+    ax.set_title("bird's eye view", fontsize=9)
 
 
 def frame_images(paths, size_hw) -> list[np.ndarray]:
