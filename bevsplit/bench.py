@@ -62,8 +62,8 @@ def bench_world(
     json_out: Path | None = JsonOption,
     sizes: str = typer.Option("252x448,450x800", help="Image sizes HxW to time the renderer at."),
     samples: int = typer.Option(20, help="Samples timed per size."),
-    scenes: int = typer.Option(4, help="Scenes of the end-to-end dataroot."),
-    samples_per_scene: int = typer.Option(10, help="Samples per scene of the end-to-end dataroot."),
+    scenes: int = typer.Option(8, help="Scenes of the end-to-end dataroot."),
+    samples_per_scene: int = typer.Option(40, help="Samples per scene of the end-to-end dataroot."),
     workers: int = typer.Option(2, help="Worker processes of the end-to-end dataroot."),
 ) -> None:
     """Six-camera samples (images and masks) per second, and a dataroot written end to end."""

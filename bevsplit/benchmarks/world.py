@@ -2,7 +2,9 @@
 the asked image sizes, and a whole dataroot written end to end (JPEGs, visibility, tables).
 
 Target (issue 17): a 2,000-sample dataroot in at most 5 minutes on a 2-core machine, that is at
-least 6.7 samples/s end to end with two workers.
+least 6.7 samples/s end to end with two workers. The end-to-end row includes each worker's start
+(the city's meshes, the renderer and the fill factors: a few seconds), so a small dataroot
+understates the rate of a large one.
 """
 
 from __future__ import annotations
@@ -26,8 +28,8 @@ def run(
     json_out: Path | None = None,
     sizes: tuple[tuple[int, int], ...] = ((252, 448), (450, 800)),
     samples: int = 20,
-    dataroot_scenes: int = 4,
-    dataroot_samples: int = 10,
+    dataroot_scenes: int = 8,
+    dataroot_samples: int = 40,
     workers: int = 2,
 ) -> list[dict]:
     rows: list[dict] = []

@@ -66,6 +66,9 @@ def _configure() -> None:
                 "framebuffer-multisample 0",
                 "sync-video 0",
                 "notify-level error",
+                # EGL reports its own teardown at exit as errors; nothing is wrong then
+                "notify-level-display fatal",
+                "notify-level-egldisplay fatal",
                 "default-directnotify-level error",
                 "textures-power-2 none",
                 "model-cache-dir",
