@@ -10,7 +10,16 @@ from importlib.metadata import PackageNotFoundError, version
 
 import typer
 
-from bevsplit import bench, compare_cli, fleet_cli, offline, run_cli, simulate_cli, train_cli
+from bevsplit import (
+    bench,
+    compare_cli,
+    fleet_cli,
+    offline,
+    run_cli,
+    score_cli,
+    simulate_cli,
+    train_cli,
+)
 from bevsplit.cpm_cli import app as cpm_app
 from bevsplit.export_cli import export
 from bevsplit.keys_cli import app as keys_app
@@ -72,6 +81,7 @@ app.command("simulate")(simulate_cli.simulate)
 app.command("export")(export)
 app.command("fleet")(fleet_cli.fleet)
 app.command("compare")(compare_cli.compare)
+app.command("score")(score_cli.score)
 app.command("train")(train_cli.train)
 
 

@@ -1,0 +1,62 @@
+"""``bevsplit score``: a checkpoint's accuracy against a dataroot's ground truth (NDS on the bevsplit
+world for a rendered world), unsplit fp32, with its sampling error."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from common.cli.files import check_output, fail
+
+
+def score(
+    model: str = typer.Option("micro", "--model", help="Model configuration of the checkpoint."),
+    checkpoint: str | None = typer.Option(None, "--checkpoint", help="Weights (default: random)."),
+    data: Path = typer.Option(
+        ..., "--data", help="A dataroot with annotations (a rendered world or nuScenes)."
+    ),
+    split: str | None = typer.Option(
+        None, "--split", help="Scenes to score (e.g. world_val); default all."
+    ),
+    samples: int | None = typer.Option(
+        None, "--samples", min=1, help="Score at most this many samples."
+    ),
+    bootstrap: int = typer.Option(
+        100, "--bootstrap", min=0, help="Resamples for the standard error."
+    ),
+    threads: int = typer.Option(2, "--threads", min=1, help="torch threads."),
+    json_out: Path | None = typer.Option(None, "--json", help="Also write the result as JSON."),
+) -> None:
+    """NDS, mAP and the TP errors of a model on a dataroot's samples (nuscenes-devkit)."""
+    if json_out is not None:
+        check_output(json_out, "--json")
+    # Lazy: torch, the model and the devkit load only when something is scored.
+    import torch
+
+    from common.datasets.nuscenes import NuScenesSourceError
+    from common.datasets.scoring import score_model
+    from common.perception.model import build_model
+    from common.perception.model.errors import CheckpointError
+    from common.world.build import read_world_info
+
+    torch.set_num_threads(threads)
+    try:
+        net = build_model(model, checkpoint=checkpoint) if checkpoint else build_model(model)
+        result = score_model(net, data, split=split, max_frames=samples, bootstrap=bootstrap)
+    except (NuScenesSourceError, CheckpointError, FileNotFoundError, ValueError) as exc:
+        fail(str(exc).splitlines()[0][:300])
+    info = read_world_info(data)
+    what = f"NDS on the bevsplit world (seed {info.get('seed')})" if info else "NDS on nuScenes"
+    a = result.accuracy
+    se = f" +- {result.nds_standard_error:.3f}" if result.nds_standard_error is not None else ""
+    errs = ", ".join(f"{k} {v:.3f}" for k, v in a.tp_errors.items())
+    typer.echo(
+        f"{what}: {a.nds:.3f}{se} (bootstrap s.e.), mAP {a.mean_ap:.3f}, {errs}; "
+        f"{result.samples} samples of {data}{' split ' + split if split else ''}, "
+        f"{model} {'checkpoint ' + str(checkpoint) if checkpoint else 'random weights'}"
+    )
+    if json_out is not None:
+        doc = {"metric": what, "model": model, "checkpoint": checkpoint, **result.as_dict()}
+        json_out.write_text(json.dumps(doc, indent=2))
