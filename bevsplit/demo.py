@@ -80,6 +80,10 @@ __all__ = [
     "run_demo",
     "shaper_accuracy",
 ]
+#: ``--record`` formats and ``--viewer`` kinds (the names of :mod:`common.cli.recording` and
+#: :mod:`common.reports.rerun_export`, which import optional packages).
+RECORD_FORMATS = ("mcap",)
+VIEWERS = ("rerun", "rerun-web")
 #: The file of the demo's own settings in the run folder (``bevsplit compare`` reads it).
 RUN_SETTINGS = "demo.json"
 
@@ -123,6 +127,11 @@ class DemoSettings:
     #: the default world, rendered once and cached).
     source: str = "world"
     dataroot: Path | None = None
+    #: ``--record``: the recording the vehicle writes when the run ends (``mcap``), or none.
+    record: str | None = None
+    #: ``--viewer``: a Rerun viewer the demo streams the run to while it runs (``rerun``,
+    #: ``rerun-web``), or none.
+    viewer: str | None = None
 
 
 #: The demo's ``--engine`` choices: ``auto`` (the fastest engines available) and the nodes'.
@@ -215,6 +224,14 @@ def demo_settings(
         raise ValueError(
             f"--data-plane {str(rest['data_plane'])[:40]!r}: expected one of "
             f"{', '.join(DATA_PLANES)}"
+        )
+    if rest.get("record") not in (None, *RECORD_FORMATS):
+        raise ValueError(
+            f"--record {str(rest['record'])[:40]!r}: expected {', '.join(RECORD_FORMATS)}"
+        )
+    if rest.get("viewer") not in (None, *VIEWERS):
+        raise ValueError(
+            f"--viewer {str(rest['viewer'])[:40]!r}: expected one of {', '.join(VIEWERS)}"
         )
     loop = loop_defaults(profile)
     return DemoSettings(
@@ -339,10 +356,25 @@ def _nodes_note(cloud_url: str, link_url: str) -> str:
     return ", ".join(parts)
 
 
+def open_viewer(s: DemoSettings, frame_flags: list[str], say=print):
+    """The Rerun viewer the run streams to (``--viewer``), following the run folder."""
+    # Lazy: rerun-sdk is the optional viz extra (checked before the nodes start).
+    from common.reports.rerun_export import LiveViewer
+    from common.reports.run_content import RunReader
+
+    root = frame_flags[frame_flags.index("--dataroot") + 1] if "--dataroot" in frame_flags else None
+    reader = RunReader(s.out, dataroot=Path(root) if root else None, lat_max_ms=s.lat_max_ms)
+    live = LiveViewer(reader, str(s.viewer))
+    say(f"streaming the run to the Rerun viewer{f' at {live.url}' if live.url else ''}")
+    return live
+
+
 def _watch_vehicle(
-    s: DemoSettings, vehicle: Node, progress: ProgressPrinter | None, urls: tuple[str, str]
-) -> int | None:
-    """Wait for the vehicle to exit, showing its progress; its exit code (``None``: it ran past
+    s: DemoSettings, vehicle: Node, progress: ProgressPrinter | None, urls: tuple[str, str],
+    live: Any = None,
+) -> int | None:  # fmt: skip
+    """Wait for the vehicle to exit, showing its progress (and streaming its frames to ``live``,
+    a :class:`~common.reports.rerun_export.LiveViewer`); its exit code (``None``: it ran past
     the duration by 180 s)."""
     tail = TelemetryTail(s.out / "telemetry.jsonl")
     tracker = ProgressTracker(s.lat_max_ms, s.duration_s)
@@ -352,6 +384,8 @@ def _watch_vehicle(
         rc = vehicle.proc.poll()
         for rec in tail.read_new():
             tracker.add(rec)
+        if live is not None:
+            live.poll()
         now = time.monotonic()
         if progress is not None:
             if tracker.frames and now - polled >= NODE_POLL_S:
@@ -364,6 +398,9 @@ def _watch_vehicle(
         time.sleep(TAIL_POLL_S)
     if progress is not None:
         progress.close()
+    if live is not None:
+        live.poll()  # the last frames
+        live.close()
     return rc
 
 
@@ -474,15 +511,23 @@ def run_demo(s: DemoSettings, say=print, progress: ProgressPrinter | None = None
                         "--device", s.vehicle_device]  # fmt: skip
         if s.profile:
             vehicle_args += ["--profile", s.profile]
+        if s.record:
+            vehicle_args += ["--record", s.record]
         vehicle_args += frames
         say(f"running the vehicle for {s.duration_s:g} s (period {s.period_ms:g} ms, "
             f"lat_max {s.lat_max_ms:g} ms) ...")  # fmt: skip
-        (s.out / "telemetry.jsonl").unlink(missing_ok=True)  # a former run's: not this progress
+        for name in ("telemetry.jsonl", "accuracy.jsonl", "cpm.jsonl"):
+            (s.out / name).unlink(missing_ok=True)  # a former run's: not this progress
+        live = open_viewer(s, frames, say) if s.viewer else None
         vehicle = Node("vehicle", vehicle_args, s.out / "vehicle.log", priority=priority)
         got = scheduling_of(vehicle.proc.pid)
         stack.callback(vehicle.stop)
         rc = _watch_vehicle(
-            s, vehicle, progress, (f"tcp://127.0.0.1:{st_cloud}", f"tcp://127.0.0.1:{st_link}")
+            s,
+            vehicle,
+            progress,
+            (f"tcp://127.0.0.1:{st_cloud}", f"tcp://127.0.0.1:{st_link}"),
+            live,
         )
         if rc != 0:
             raise RuntimeError(f"the vehicle node failed (exit {rc}):\n{vehicle.tail()}")

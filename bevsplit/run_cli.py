@@ -86,6 +86,18 @@ def demo(
     dataroot: Path | None = typer.Option(
         None, "--dataroot", help="Dataroot of --source world (a rendered world) or nuscenes."
     ),
+    record: str | None = typer.Option(
+        None,
+        "--record",
+        help="mcap: also write the run as OUT/run.mcap for Foxglove when it ends (the vehicle "
+        "keeps each reply's CPM bytes meanwhile; the viz extra).",
+    ),
+    viewer: str | None = typer.Option(
+        None,
+        "--viewer",
+        help="Stream the run to Rerun while it runs: rerun (a spawned native viewer) or "
+        "rerun-web (the web viewer, served on 127.0.0.1 until Ctrl-C after the run; the viz extra).",
+    ),
 ) -> None:
     """Start cloud, link shaper and vehicle on 127.0.0.1, run, stop, report."""
     from bevsplit.demo import ENGINES, demo_settings, run_demo, shaper_accuracy
@@ -103,13 +115,19 @@ def demo(
             period_ms=period_ms, lat_max_ms=lat_max_ms, model=model, profile=profile,
             estimator=estimator, loss=loss, seed=seed, engine=engine, priority=priority,
             data_plane=data_plane, source=source, dataroot=dataroot,
-            vehicle_device=devices[0], cloud_device=devices[1],
+            vehicle_device=devices[0], cloud_device=devices[1], record=record, viewer=viewer,
         )  # fmt: skip
         from common.world.source import check_source
 
         check_source(source, dataroot)
     except ValueError as exc:
         raise _fail(str(exc)) from None
+    from common.cli.recording import MCAP_FILE, check_recording
+
+    if record is not None:  # the exporter's packages and the file, before any node starts
+        check_recording(record, out / MCAP_FILE, f"--record {record}")
+    if viewer is not None:
+        check_recording("rerun", out / "telemetry.jsonl", f"--viewer {viewer}")
     console = make_console()
     stream = console.file
     progress = ProgressPrinter(stream, live_output(stream), width=min(console.width, 140) - 1)
@@ -126,11 +144,26 @@ def demo(
     if as_json:
         console.print_json(json.dumps(summary))
     files = ("summary.json", "telemetry.jsonl", "report.json", "timeline.png", *pictures,
-             "link.json", "cloud.json", "shaper_accuracy.json", "*.log")  # fmt: skip
+             "link.json", "cloud.json", "shaper_accuracy.json", "*.log",
+             *((MCAP_FILE, "cpm.jsonl") if record else ()))  # fmt: skip
     lines = summary_lines(
         summary, out, files, extra=[("link", _shaper_text(accuracy))], width=min(console.width, 100)
     )
     console.print("\n".join(lines), markup=False, highlight=False, soft_wrap=True)
+    if viewer == "rerun-web":
+        _serve_until_interrupted(console)
+
+
+def _serve_until_interrupted(console) -> None:
+    """The web viewer lives in this process: keep it up until Ctrl-C."""
+    import time
+
+    console.print("the web viewer keeps serving the run until Ctrl-C", markup=False)
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
 
 
 def _frame_pictures(run_dir: Path) -> tuple[str, ...]:
@@ -180,8 +213,26 @@ def report(
         help="Also draw these frames (indices into accuracy.jsonl, comma-separated): the six "
         "cameras with the CPM's objects and the ground truth, and a bird's-eye view (frames-<i>.png).",
     ),
+    mcap: bool = typer.Option(
+        False,
+        "--mcap",
+        help="Also write the run as RUN/run.mcap for Foxglove: cameras with calibration, "
+        "transforms, boxes, the time series and the CPM bytes (the viz extra).",
+    ),
+    rerun: Path | None = typer.Option(
+        None,
+        "--rerun",
+        help="Also write the run as a Rerun recording, FILE.rrd (several runs: FILE-<folder>.rrd; "
+        "the viz extra).",
+    ),
 ) -> None:
     """A run as a latency-breakdown table (report.json) and plots over time (timeline.png)."""
+    from common.cli.recording import MCAP_FILE, check_recording
+
+    if mcap:
+        check_recording("mcap", run_dir / MCAP_FILE, "--mcap")
+    if rerun is not None:
+        check_recording("rerun", rerun, "--rerun")
     wanted: list[int] | None = None
     if frames is not None:
         try:
@@ -201,7 +252,8 @@ def report(
 
     console = make_console()
     try:
-        for folder in run_folders(run_dir):
+        folders = run_folders(run_dir)
+        for folder in folders:
             report = write_report(folder, console)
             if acc := accuracy_text(report["summary"]):
                 console.print(acc, markup=False, highlight=False)
@@ -209,5 +261,33 @@ def report(
             if wanted is not None:
                 for path in draw_run_frames(folder, wanted):
                     typer.echo(f"wrote {path}")
+            if mcap:
+                _write_mcap(folder)
+            if rerun is not None:
+                _write_rerun(folder, rerun if len(folders) == 1 else _per_folder(rerun, folder))
     except (RunReportError, NuScenesSourceError) as exc:
         raise _fail(str(exc)) from None
+    except OSError as exc:
+        raise _fail(f"cannot write: {exc.filename}: {exc.strerror or exc}") from None
+
+
+def _per_folder(path: Path, folder: Path) -> Path:
+    return path.with_name(f"{path.stem}-{folder.name}{path.suffix or '.rrd'}")
+
+
+def _write_mcap(folder: Path) -> None:
+    # Lazy: the exporters' packages are the optional viz extra (checked before the report).
+    from common.cli.recording import MCAP_FILE, mcap_line
+    from common.reports.mcap_export import export_mcap
+    from common.reports.run_content import RunReader
+
+    typer.echo(mcap_line(export_mcap(RunReader(folder), folder / MCAP_FILE)))
+
+
+def _write_rerun(folder: Path, path: Path) -> None:
+    from common.reports.rerun_export import export_rerun
+    from common.reports.run_content import RunReader
+
+    stats = export_rerun(RunReader(folder), path)
+    note = f"; {stats.images_note}" if stats.images_note else ""
+    typer.echo(f"wrote {path}: {stats.frames} frames (open it with `rerun {path}`){note}")

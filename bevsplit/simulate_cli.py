@@ -7,6 +7,7 @@ import typer
 from bevsplit.console import make_console
 from bevsplit.simulation_settings import SimSettings
 from common.cli.options import node_command
+from common.cli.recording import MCAP_FILE, check_recording, record_run
 
 
 def _fail(message: str) -> typer.Exit:
@@ -28,6 +29,8 @@ def simulate(settings: SimSettings) -> None:
     from common.reports.summary_text import summary_lines
 
     s = settings
+    if s.record:  # the exporter's packages and the file, before the run starts
+        check_recording(s.record, s.out / MCAP_FILE, f"--record {s.record}")
     console = make_console()
     try:
         summary = run_simulation(s)
@@ -37,9 +40,17 @@ def simulate(settings: SimSettings) -> None:
     folders = [out] if s.vehicles == 1 else [out / f"vehicle-{i}" for i in range(1, s.vehicles + 1)]
     for folder in folders:
         write_report(folder, console)
+        if s.record:
+            record_run(folder, s.record)
     summary.pop("cloud", None)
-    files = ("summary.json", "cloud.json", "trace.csv") + (
-        ("telemetry.jsonl", "report.json", "timeline.png") if s.vehicles == 1 else ("vehicle-*/",)
+    files = (
+        ("summary.json", "cloud.json", "trace.csv")
+        + (
+            ("telemetry.jsonl", "report.json", "timeline.png")
+            if s.vehicles == 1
+            else ("vehicle-*/",)
+        )
+        + ((MCAP_FILE,) if s.record and s.vehicles == 1 else ())
     )
     lines = summary_lines(summary, out, files, width=min(console.width, 100))
     console.print("\n".join(lines), markup=False, highlight=False, soft_wrap=True)

@@ -143,6 +143,12 @@ class SimSettings(BaseSettings):
         json_schema_extra=cli(RUN),
     )  # fmt: skip
     out: Path = Field(Path("runs/simulate"), description="Run folder.", json_schema_extra=cli(RUN))
+    record: Literal["mcap"] | None = Field(
+        None,
+        description="Also write each vehicle's run as run.mcap (Foxglove's schemas): its time "
+        "series (a simulation has no images). Needs the viz extra.",
+        json_schema_extra=cli(RUN),
+    )
 
     @model_validator(mode="after")
     def _check(self) -> SimSettings:

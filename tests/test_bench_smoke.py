@@ -89,8 +89,8 @@ def test_bench_codec_on_the_world(tmp_path):
     assert doc["models"]["test"]["frames"].startswith("world: ")
     assert doc["models"]["test"]["weights"].startswith("random")
     noise = bench(tmp_path, "codec", "--models", "test", "--splits", "1", "--source", "noise")
-    default = [r for r in doc["rows"] if r["default"] and r["precision"] == "fp32"][0]
-    noisy = [r for r in noise["rows"] if r["default"] and r["precision"] == "fp32"][0]
+    default = next(r for r in doc["rows"] if r["default"] and r["precision"] == "fp32")
+    noisy = next(r for r in noise["rows"] if r["default"] and r["precision"] == "fp32")
     assert default["raw_MB"] == pytest.approx(noisy["raw_MB"])  # same tensors, other contents
     assert default["frame_MB"] != noisy["frame_MB"]
 

@@ -10,6 +10,7 @@ import typer
 from common.adaptation.profile import ProfileError
 from common.cli.node import add_status_command, start_node
 from common.cli.options import node_command
+from common.cli.recording import MCAP_FILE, check_recording, record_run
 from common.net.transport import TransportError
 from common.reports.summary_text import summary_lines
 from vehicle.settings import VehicleSettings
@@ -35,6 +36,8 @@ def run(settings: VehicleSettings) -> None:
     JSON), shows the progress on stderr while it runs, and prints a short summary. Ctrl-C or
     SIGTERM stops it (the summary is still written).
     """
+    if settings.record:  # the exporter's packages and the file, before the run starts
+        check_recording(settings.record, settings.out / MCAP_FILE, f"--record {settings.record}")
     # Lazy: the node imports torch and the model (seconds), which `--help` should not wait for.
     from vehicle.node import VehicleNode
 
@@ -47,7 +50,12 @@ def run(settings: VehicleSettings) -> None:
     node.install_signal_handlers()
     node.warmup()
     summary = node.run()
-    typer.echo("\n".join(summary_lines(summary, settings.out, ("summary.json", "telemetry.jsonl"))))
+    files = ("summary.json", "telemetry.jsonl") + (
+        (MCAP_FILE, "cpm.jsonl") if settings.record else ()
+    )
+    typer.echo("\n".join(summary_lines(summary, settings.out, files)))
+    if settings.record:  # after the loop: recording never slows it
+        record_run(settings.out, settings.record)
 
 
 add_status_command(app, "vehicle", "tcp://127.0.0.1:7300")

@@ -43,6 +43,7 @@ from common.perception.cpm import cpm_spec
 from common.perception.model import BEVHistory
 from common.reports.progress import ProgressPrinter, ProgressTracker, live_output
 from common.reports.progress_bar import sample_progress
+from common.reports.run_content import CPM_LOG, MAX_CPM_LOG_BYTES, cpm_line
 from common.world.source import open_source
 from vehicle.accuracy import AccuracyRecorder
 from vehicle.checks import check_against_model, check_static_in_profile
@@ -134,6 +135,9 @@ class VehicleNode:
         self.send_failed = 0
         self._stop = threading.Event()
         self._telemetry = (s.out / "telemetry.jsonl").open("w")
+        # --record: each reply's CPM bytes, for the recording written when the run ends.
+        self._cpm_log = (s.out / CPM_LOG).open("w") if s.record else None
+        self._cpm_log_bytes = 0
         self.progress = ProgressTracker(s.lat_max_ms, s.duration_s)
         self._printer = ProgressPrinter(self.out, live_output(self.out))
 
@@ -231,6 +235,8 @@ class VehicleNode:
 
     def _close(self) -> None:
         closers = [self.endpoint.close, self.engine.close, self._telemetry.close]
+        if self._cpm_log is not None:
+            closers.append(self._cpm_log.close)
         if self.accuracy is not None:
             closers.append(self.accuracy.close)
         for closer in closers:
@@ -328,9 +334,25 @@ class VehicleNode:
             self.accuracy.add(r, self.engine.sample_token(r.seq))
             self.engine.forget(r.seq)
             rec["nds_window"] = self.accuracy.window_nds()
+        if self._cpm_log is not None and r.cpm:
+            self._keep_cpm(r)
         self._telemetry.write(json.dumps(rec) + "\n")
         self._telemetry.flush()
         self.progress.add(rec)
+
+    def _keep_cpm(self, r: FrameResult) -> None:
+        """Append the reply's CPM bytes to cpm.jsonl, up to MAX_CPM_LOG_BYTES (then said once)."""
+        assert self._cpm_log is not None
+        line = json.dumps(cpm_line(r.seq, r.cpm)) + "\n"
+        if self._cpm_log_bytes + len(line) > MAX_CPM_LOG_BYTES:
+            if self._cpm_log_bytes <= MAX_CPM_LOG_BYTES:
+                self._log(f"vehicle: {CPM_LOG} reached {MAX_CPM_LOG_BYTES >> 20} MiB: later CPMs "
+                          "are not recorded")  # fmt: skip
+                self._cpm_log_bytes = MAX_CPM_LOG_BYTES + 1
+            return
+        self._cpm_log.write(line)
+        self._cpm_log.flush()
+        self._cpm_log_bytes += len(line)
 
     def _engine_text(self) -> str:
         d = self.engine.describe()

@@ -217,6 +217,12 @@ class VehicleSettings(ComputeFields, BaseSettings):
         description="Run folder: telemetry.jsonl and summary.json go here.",
         json_schema_extra=cli(OUT),
     )
+    record: Literal["mcap"] | None = Field(
+        None,
+        description="Also write the run as OUT/run.mcap (Foxglove's schemas) when it ends; "
+        "meanwhile each reply's CPM bytes go to OUT/cpm.jsonl. Needs the viz extra.",
+        json_schema_extra=cli(OUT),
+    )
     trace: Path | None = Field(
         None,
         description="The uplink trace the link replays (records the true bandwidth).",

@@ -33,9 +33,11 @@ from __future__ import annotations
 
 import base64
 import math
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+from urllib.parse import quote
 
 import numpy as np
 import rerun as rr
@@ -94,7 +96,8 @@ def blueprint() -> rrb.Blueprint:
             rrb.Grid(*cams, grid_columns=3),
             column_shares=[2, 3],
         ),
-        collapse_panels=True,
+        rrb.TimePanel(timeline=TIMELINE),
+        collapse_panels=False,
     )
 
 
@@ -159,10 +162,9 @@ def log_frame(rec: rr.RecordingStream, f: FrameContent, index: int) -> None:
 
 def new_recording(name: str) -> rr.RecordingStream:
     """A recording of its own (no global state), with a recording id from the run's name."""
-    import uuid
-
     rid = uuid.uuid5(uuid.NAMESPACE_URL, f"bevsplit:{name}")
-    return rr.RecordingStream(APP_ID, recording_id=rid, send_properties=False)
+    rec = rr.RecordingStream(APP_ID, recording_id=rid, send_properties=False)
+    return rec
 
 
 def export_rerun(reader: RunReader, path: Path) -> RerunStats:
@@ -174,6 +176,7 @@ def export_rerun(reader: RunReader, path: Path) -> RerunStats:
     rec = new_recording(str(reader.run_dir.resolve()))
     try:
         rec.save(tmp, default_blueprint=blueprint())
+        rec.send_recording_name(reader.run_dir.name)
         log_static(rec)
         for i, f in enumerate(reader.frames()):
             log_frame(rec, f, i)
@@ -184,3 +187,44 @@ def export_rerun(reader: RunReader, path: Path) -> RerunStats:
     finally:
         tmp.unlink(missing_ok=True)
     return stats
+
+
+#: ``bevsplit demo --viewer``: a spawned native viewer, or the web viewer served on 127.0.0.1.
+VIEWERS = ("rerun", "rerun-web")
+
+
+class LiveViewer:
+    """The frames of a running vehicle, logged to a Rerun viewer as their telemetry lines appear
+    (``demo --viewer``): ``rerun`` spawns the native viewer, ``rerun-web`` serves the web viewer
+    on ``bind`` (its address is :attr:`url`)."""
+
+    def __init__(self, reader: RunReader, kind: str, *, bind: str = "127.0.0.1",
+                 web_port: int | None = None, grpc_port: int | None = None) -> None:  # fmt: skip
+        if kind not in VIEWERS:
+            raise ValueError(f"--viewer {kind[:40]!r}: expected one of {', '.join(VIEWERS)}")
+        self.reader = reader
+        self.rec = new_recording(f"{reader.run_dir.resolve()}:live")
+        self.url: str | None = None
+        self.frames = 0
+        if kind == "rerun":
+            self.rec.spawn(default_blueprint=blueprint())
+        else:
+            grpc = self.rec.serve_grpc(
+                bind_ip=bind, grpc_port=grpc_port, default_blueprint=blueprint()
+            )
+            rr.serve_web_viewer(bind_ip=bind, web_port=web_port, open_browser=False,
+                                connect_to=grpc)  # fmt: skip
+            self.url = f"http://{bind}:{web_port or 9090}/?url={quote(grpc, safe='')}"
+        self.rec.send_recording_name(f"{reader.run_dir.name} (live)")
+        log_static(self.rec)
+
+    def poll(self) -> int:
+        """Log the frames that appeared since the last call; how many."""
+        new = self.reader.poll()
+        for f in new:
+            log_frame(self.rec, f, self.frames)
+            self.frames += 1
+        return len(new)
+
+    def close(self) -> None:
+        self.rec.flush()

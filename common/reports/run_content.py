@@ -36,7 +36,14 @@ from common.reports.progress import TelemetryTail
 from common.reports.run_report import RunReportError, load_telemetry
 
 #: The files of a run folder the reader joins.
-TELEMETRY, ACCURACY, CPM_LOG, SUMMARY = "telemetry.jsonl", "accuracy.jsonl", "cpm.jsonl", "summary.json"
+TELEMETRY, ACCURACY, CPM_LOG, SUMMARY = (
+    "telemetry.jsonl",
+    "accuracy.jsonl",
+    "cpm.jsonl",
+    "summary.json",
+)
+#: The most CPM bytes (``cpm.jsonl``) a vehicle keeps for its recording; later replies are not kept.
+MAX_CPM_LOG_BYTES = 64 << 20
 #: The ASN.1 module whose PDU the CPM bytes are (UPER), and the PDU's type.
 CPM_MODULE = "CPM-PDU-Descriptions"
 CPM_PDU = "CollectivePerceptionMessage"
@@ -83,7 +90,7 @@ class FrameContent:
 
     @property
     def capture_ns(self) -> int:
-        return int(round(self.capture_time * 1e9))
+        return round(self.capture_time * 1e9)
 
 
 def _pose(record: dict[str, Any]) -> Pose:
