@@ -26,8 +26,8 @@ from tests.nuscenes_fixture import make_nuscenes_dataroot
 pytest.importorskip("mcap_protobuf", reason="the viz extra (pip install -e '.[viz]')")
 pytest.importorskip("foxglove_schemas_protobuf", reason="the viz extra")
 
-from bevsplit.cli import app  # noqa: E402
-from common.reports.mcap_export import export_mcap  # noqa: E402
+from bevsplit.cli import app
+from common.reports.mcap_export import export_mcap
 
 runner = CliRunner()
 T0 = 1_800_000_000.0
@@ -156,7 +156,9 @@ def test_every_message_of_every_channel_decodes(run_folder, mcap_file):
         n for t, n in per_topic.items() if schemas[t].encoding == "protobuf"
     )
     image = decoded["/CAM_FRONT/image_compressed"][0][1]
-    assert image.format == "jpeg" and image.data[:2] == b"\xff\xd8" and image.frame_id == "CAM_FRONT"
+    assert (
+        image.format == "jpeg" and image.data[:2] == b"\xff\xd8" and image.frame_id == "CAM_FRONT"
+    )
     # the CPM's boxes on the scene channel are those of the CPM bytes of the same time
     cubes = {t: len(p.entities[0].cubes) for t, p in decoded["/markers/cpm"]}
     assert cubes == cpm_objects and all(n > 0 for n in cubes.values())
@@ -294,7 +296,9 @@ def test_report_rerun_under_a_file_is_one_line(tmp_path):
 def test_simulate_record_to_an_unwritable_folder_is_one_line_before_the_run(tmp_path):
     plain = tmp_path / "plain"
     plain.write_text("x")
-    line = _one_line(["simulate", "--duration", "2", "--out", str(plain / "sim"), "--record", "mcap"])
+    line = _one_line(
+        ["simulate", "--duration", "2", "--out", str(plain / "sim"), "--record", "mcap"]
+    )
     assert "--record mcap" in line
     assert not (plain.parent / "sim").exists()
 
@@ -306,7 +310,9 @@ def test_record_without_the_packages_names_the_missing_one(tmp_path, monkeypatch
         return None if name == "mcap_protobuf" else real(name, *a, **k)
 
     monkeypatch.setattr(importlib.util, "find_spec", find_spec)
-    line = _one_line(["simulate", "--duration", "2", "--out", str(tmp_path / "s"), "--record", "mcap"])
+    line = _one_line(
+        ["simulate", "--duration", "2", "--out", str(tmp_path / "s"), "--record", "mcap"]
+    )
     assert "mcap-protobuf-support" in line and ".[viz]" in line
     assert not (tmp_path / "s" / "telemetry.jsonl").exists()
 
@@ -349,3 +355,84 @@ def test_rerun_recording_loads_with_its_entities(run_folder, tmp_path):
                    "/world/ego/ground_truth", "/adaptation/e2e_ms", "/adaptation/config",
                    "/telemetry", "/cpm"):  # fmt: skip
         assert entity in printed, entity
+
+
+#: Where the web viewer test keeps its screenshot (the repository's test-output/, git-ignored).
+TEST_OUTPUT = Path(__file__).resolve().parents[1] / "test-output"
+#: Entity paths of the recording that the viewer's panels list once it has loaded the data.
+SHOWN_ENTITIES = ("CAM_FRONT", "CAM_BACK_LEFT", "adaptation", "accuracy", "nds_window",
+                  "bw_estimate_mbps", "lat_max_ms")  # fmt: skip
+SERVE = """
+import sys, time
+from pathlib import Path
+from common.reports.rerun_export import LiveViewer
+from common.reports.run_content import RunReader
+live = LiveViewer(RunReader(Path(sys.argv[1])), "rerun-web", web_port=int(sys.argv[2]),
+                  grpc_port=int(sys.argv[3]))
+print(live.poll(), live.url, flush=True)
+while True:
+    time.sleep(1)
+"""
+
+
+def _ocr(png: Path) -> str:
+    import subprocess
+
+    return subprocess.run(["tesseract", str(png), "-"], capture_output=True, text=True,
+                          timeout=120).stdout  # fmt: skip
+
+
+@rerun_sdk
+@pytest.mark.live
+@pytest.mark.skipif(shutil.which("chromium") is None, reason="needs Debian's chromium (setup.sh)")
+@pytest.mark.skipif(shutil.which("tesseract") is None, reason="needs tesseract-ocr (setup.sh)")
+def test_the_web_viewer_shows_the_run_in_a_browser(run_folder, tmp_path):
+    """``demo --viewer rerun-web``'s viewer (LiveViewer) streaming the run, opened in headless
+    Chromium on 127.0.0.1 (WebGL on SwiftShader): the screenshot, read by OCR, lists the
+    recording's entity paths. The screenshot is kept in test-output/rerun-web-viewer.png."""
+    import os
+    import subprocess
+    import sys
+    import time
+    import urllib.request
+
+    from bevsplit.demo import free_tcp_port
+    from tests.headless_chromium import Chromium
+
+    run, _ = run_folder
+    web, grpc = free_tcp_port(), free_tcp_port()
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    server = subprocess.Popen([sys.executable, "-c", SERVE, str(run), str(web), str(grpc)],
+                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                              env=env)  # fmt: skip
+    try:
+        frames, url = server.stdout.readline().split()  # type: ignore[union-attr]
+        assert int(frames) == len(_telemetry(run))
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=2).read(100)
+                break
+            except OSError:
+                assert time.monotonic() < deadline, "the web viewer did not answer"
+                time.sleep(0.5)
+        TEST_OUTPUT.mkdir(exist_ok=True)
+        png = TEST_OUTPUT / "rerun-web-viewer.png"
+        png.unlink(missing_ok=True)
+        browser = Chromium(tmp_path / "chromium-profile")
+        try:
+            browser.open(url)
+            text, deadline = "", time.monotonic() + 180  # the viewer's wasm loads in real time
+            while time.monotonic() < deadline:
+                time.sleep(5)
+                text = _ocr(browser.screenshot(png))
+                if sum(e in text for e in SHOWN_ENTITIES) >= 4:
+                    break
+        finally:
+            browser.close()
+    finally:
+        server.kill()
+        server.wait(10)
+    found = [e for e in SHOWN_ENTITIES if e in text]
+    print(f"screenshot: {png}; entity paths read in it: {found}")
+    assert len(found) >= 4, f"the viewer shows too few of the recording's entity paths: {found}"
