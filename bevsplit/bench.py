@@ -336,6 +336,11 @@ def bench_system(
     send_rates: str = typer.Option(
         "500,0", help="Vehicle pacing of the overhead runs, Mbit/s (0: unpaced)."
     ),
+    record: str | None = typer.Option(
+        None,
+        help="mcap: also run each overhead run with the vehicle's --record mcap, right after the "
+        "one without, and compare (the viz extra).",
+    ),
 ) -> None:
     """Per-frame system overhead on an unshaped link; cloud frames/s with 1, 2 and 4 vehicles."""
     with _bench("system", json_out, frames=frames, pool=pool):
@@ -345,6 +350,15 @@ def bench_system(
             raise BenchError(f"--send-rates takes numbers, got {send_rates[:80]!r}") from None
         from bevsplit.benchmarks import system
 
+        if record is not None:
+            from common.cli.recording import RECORD_FORMATS, missing_package
+
+            if record not in RECORD_FORMATS:
+                raise BenchError(
+                    f"--record {record[:40]!r}: expected one of {', '.join(RECORD_FORMATS)}"
+                )
+            if (package := missing_package(record)) is not None:
+                raise BenchError(f'--record {record} needs {package}: pip install -e ".[viz]"')
         system.run(
             json_out=json_out,
             model=model,
@@ -354,6 +368,7 @@ def bench_system(
             period_ms=period_ms,
             vehicle_counts=_ints(vehicles, "--vehicles"),
             send_rates_mbps=rates,
+            record=record,
         )
 
 

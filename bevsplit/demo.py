@@ -82,7 +82,7 @@ __all__ = [
 ]
 #: ``--record`` formats and ``--viewer`` kinds (the names of :mod:`common.cli.recording` and
 #: :mod:`common.reports.rerun_export`, which import optional packages).
-RECORD_FORMATS = ("mcap",)
+RECORD_FORMATS = ("mcap", "rerun")
 VIEWERS = ("rerun", "rerun-web")
 #: The file of the demo's own settings in the run folder (``bevsplit compare`` reads it).
 RUN_SETTINGS = "demo.json"
@@ -127,7 +127,8 @@ class DemoSettings:
     #: the default world, rendered once and cached).
     source: str = "world"
     dataroot: Path | None = None
-    #: ``--record``: the recording the vehicle writes when the run ends (``mcap``), or none.
+    #: ``--record``: the recording the vehicle writes when the run ends (``mcap``, ``rerun``), or
+    #: none.
     record: str | None = None
     #: ``--viewer``: a Rerun viewer the demo streams the run to while it runs (``rerun``,
     #: ``rerun-web``), or none.
@@ -227,7 +228,7 @@ def demo_settings(
         )
     if rest.get("record") not in (None, *RECORD_FORMATS):
         raise ValueError(
-            f"--record {str(rest['record'])[:40]!r}: expected {', '.join(RECORD_FORMATS)}"
+            f"--record {str(rest['record'])[:40]!r}: expected one of {', '.join(RECORD_FORMATS)}"
         )
     if rest.get("viewer") not in (None, *VIEWERS):
         raise ValueError(

@@ -89,8 +89,8 @@ def demo(
     record: str | None = typer.Option(
         None,
         "--record",
-        help="mcap: also write the run as OUT/run.mcap for Foxglove when it ends (the vehicle "
-        "keeps each reply's CPM bytes meanwhile; the viz extra).",
+        help="mcap: also write the run as OUT/run.mcap for Foxglove when it ends; rerun: as "
+        "OUT/run.rrd (the vehicle keeps each reply's CPM bytes meanwhile; the viz extra).",
     ),
     viewer: str | None = typer.Option(
         None,
@@ -122,10 +122,10 @@ def demo(
         check_source(source, dataroot)
     except ValueError as exc:
         raise _fail(str(exc)) from None
-    from common.cli.recording import MCAP_FILE, check_recording
+    from common.cli.recording import check_recording, recording_path
 
     if record is not None:  # the exporter's packages and the file, before any node starts
-        check_recording(record, out / MCAP_FILE, f"--record {record}")
+        check_recording(record, recording_path(out, record), f"--record {record}")
     if viewer is not None:
         check_recording("rerun", out / "telemetry.jsonl", f"--viewer {viewer}")
     console = make_console()
@@ -145,7 +145,7 @@ def demo(
         console.print_json(json.dumps(summary))
     files = ("summary.json", "telemetry.jsonl", "report.json", "timeline.png", *pictures,
              "link.json", "cloud.json", "shaper_accuracy.json", "*.log",
-             *((MCAP_FILE, "cpm.jsonl") if record else ()))  # fmt: skip
+             *((recording_path(out, record).name, "cpm.jsonl") if record else ()))  # fmt: skip
     lines = summary_lines(
         summary, out, files, extra=[("link", _shaper_text(accuracy))], width=min(console.width, 100)
     )
@@ -285,9 +285,8 @@ def _write_mcap(folder: Path) -> None:
 
 
 def _write_rerun(folder: Path, path: Path) -> None:
+    from common.cli.recording import rerun_line
     from common.reports.rerun_export import export_rerun
     from common.reports.run_content import RunReader
 
-    stats = export_rerun(RunReader(folder), path)
-    note = f"; {stats.images_note}" if stats.images_note else ""
-    typer.echo(f"wrote {path}: {stats.frames} frames (open it with `rerun {path}`){note}")
+    typer.echo(rerun_line(export_rerun(RunReader(folder), path)))

@@ -7,7 +7,7 @@ import typer
 from bevsplit.console import make_console
 from bevsplit.simulation_settings import SimSettings
 from common.cli.options import node_command
-from common.cli.recording import MCAP_FILE, check_recording, record_run
+from common.cli.recording import check_recording, record_run, recording_path
 
 
 def _fail(message: str) -> typer.Exit:
@@ -30,7 +30,7 @@ def simulate(settings: SimSettings) -> None:
 
     s = settings
     if s.record:  # the exporter's packages and the file, before the run starts
-        check_recording(s.record, s.out / MCAP_FILE, f"--record {s.record}")
+        check_recording(s.record, recording_path(s.out, s.record), f"--record {s.record}")
     console = make_console()
     try:
         summary = run_simulation(s)
@@ -50,7 +50,7 @@ def simulate(settings: SimSettings) -> None:
             if s.vehicles == 1
             else ("vehicle-*/",)
         )
-        + ((MCAP_FILE,) if s.record and s.vehicles == 1 else ())
+        + ((recording_path(out, s.record).name,) if s.record and s.vehicles == 1 else ())
     )
     lines = summary_lines(summary, out, files, width=min(console.width, 100))
     console.print("\n".join(lines), markup=False, highlight=False, soft_wrap=True)

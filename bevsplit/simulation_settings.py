@@ -143,10 +143,10 @@ class SimSettings(BaseSettings):
         json_schema_extra=cli(RUN),
     )  # fmt: skip
     out: Path = Field(Path("runs/simulate"), description="Run folder.", json_schema_extra=cli(RUN))
-    record: Literal["mcap"] | None = Field(
+    record: Literal["mcap", "rerun"] | None = Field(
         None,
-        description="Also write each vehicle's run as run.mcap (Foxglove's schemas): its time "
-        "series (a simulation has no images). Needs the viz extra.",
+        description="Also write each vehicle's run as run.mcap (mcap: Foxglove's schemas) or "
+        "run.rrd (rerun): its time series (a simulation has no images). Needs the viz extra.",
         json_schema_extra=cli(RUN),
     )
 

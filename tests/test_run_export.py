@@ -320,7 +320,7 @@ def test_record_without_the_packages_names_the_missing_one(tmp_path, monkeypatch
 def test_record_takes_known_formats_only(tmp_path):
     result = runner.invoke(app, ["simulate", "--out", str(tmp_path / "s"), "--record", "bag"])
     assert result.exit_code == 2 and "Traceback" not in result.output
-    assert "--record" in result.stderr and "'bag' is not one of 'mcap'" in result.stderr
+    assert "--record" in result.stderr and "'bag' is not one of" in result.stderr
 
 
 # --------------------------------------------------------------------------------- Rerun

@@ -10,7 +10,7 @@ import typer
 from common.adaptation.profile import ProfileError
 from common.cli.node import add_status_command, start_node
 from common.cli.options import node_command
-from common.cli.recording import MCAP_FILE, check_recording, record_run
+from common.cli.recording import check_recording, record_run, recording_path
 from common.net.transport import TransportError
 from common.reports.summary_text import summary_lines
 from vehicle.settings import VehicleSettings
@@ -37,7 +37,11 @@ def run(settings: VehicleSettings) -> None:
     SIGTERM stops it (the summary is still written).
     """
     if settings.record:  # the exporter's packages and the file, before the run starts
-        check_recording(settings.record, settings.out / MCAP_FILE, f"--record {settings.record}")
+        check_recording(
+            settings.record,
+            recording_path(settings.out, settings.record),
+            f"--record {settings.record}",
+        )
     # Lazy: the node imports torch and the model (seconds), which `--help` should not wait for.
     from vehicle.node import VehicleNode
 
@@ -51,7 +55,7 @@ def run(settings: VehicleSettings) -> None:
     node.warmup()
     summary = node.run()
     files = ("summary.json", "telemetry.jsonl") + (
-        (MCAP_FILE, "cpm.jsonl") if settings.record else ()
+        (recording_path(settings.out, settings.record).name, "cpm.jsonl") if settings.record else ()
     )
     typer.echo("\n".join(summary_lines(summary, settings.out, files)))
     if settings.record:  # after the loop: recording never slows it

@@ -217,10 +217,11 @@ class VehicleSettings(ComputeFields, BaseSettings):
         description="Run folder: telemetry.jsonl and summary.json go here.",
         json_schema_extra=cli(OUT),
     )
-    record: Literal["mcap"] | None = Field(
+    record: Literal["mcap", "rerun"] | None = Field(
         None,
-        description="Also write the run as OUT/run.mcap (Foxglove's schemas) when it ends; "
-        "meanwhile each reply's CPM bytes go to OUT/cpm.jsonl. Needs the viz extra.",
+        description="Also write the run as OUT/run.mcap (mcap: Foxglove's schemas) or OUT/run.rrd "
+        "(rerun) when it ends; meanwhile each reply's CPM bytes go to OUT/cpm.jsonl. Needs the "
+        "viz extra.",
         json_schema_extra=cli(OUT),
     )
     trace: Path | None = Field(

@@ -73,8 +73,11 @@ def _stop(proc: subprocess.Popen) -> None:
 
 
 def overhead(
-    model: str, frames: int, split: int, precision: str, period_ms: float, send_rate_mbps: float
-) -> dict:
+    model: str, frames: int, split: int, precision: str, period_ms: float, send_rate_mbps: float,
+    record: str | None = None,
+) -> dict:  # fmt: skip
+    """``record``: the vehicle runs with ``--record`` (it keeps each reply's CPM bytes while it
+    runs and writes the recording after its loop); the row also says how long that took."""
     with tempfile.TemporaryDirectory() as tmp:
         tmpd = Path(tmp)
         port, status = free_port(), free_tcp_port()
@@ -87,11 +90,19 @@ def overhead(
                  "--mode", "static", "--split", str(split), "--precision", precision,
                  "--frames", str(frames), "--period-ms", str(period_ms), "--lat-max-ms", "5000",
                  "--model", model, "--threads", "1", "--out", str(out),
-                 "--send-rate-mbps", str(send_rate_mbps)],
+                 "--send-rate-mbps", str(send_rate_mbps),
+                 *(["--record", record] if record else [])],
                 check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=600,
                 env={**os.environ, "OMP_NUM_THREADS": "1"},
             )  # fmt: skip
             recs = [json.loads(x) for x in (out / "telemetry.jsonl").read_text().splitlines()]
+            recording = out / "run.mcap"
+            export_s = (
+                recording.stat().st_mtime - (out / "summary.json").stat().st_mtime
+                if record and recording.is_file()
+                else None
+            )
+            recording_mb = recording.stat().st_size / 1e6 if export_s is not None else None
         finally:
             _stop(cloud)
     ok = [r for r in recs if not r["lost"] and r.get("e2e_ms") is not None][1:]  # first: warm-up
@@ -104,8 +115,13 @@ def overhead(
     )
     e2e = np.array([r["e2e_ms"] for r in ok])
     pacing = f"paced at {send_rate_mbps:g} Mbit/s" if send_rate_mbps > 0 else "unpaced"
+    recording = f", --record {record}" if record else ""
     return {
-        "benchmark": f"overhead per frame, {model} split={split},{precision}, unshaped loopback, {pacing}",
+        "benchmark": f"overhead per frame, {model} split={split},{precision}, unshaped loopback, "
+        f"{pacing}{recording}",
+        "record": record,
+        "recording_after_loop_s": export_s,
+        "recording_MB": recording_mb,
         "frames": len(ok),
         "e2e_p50_ms": float(np.median(e2e)),
         "ideal_transfer_p50_ms": float(np.median(ideal)),
@@ -204,13 +220,18 @@ def run(
     period_ms: float,
     vehicle_counts: tuple[int, ...] = VEHICLE_COUNTS,
     send_rates_mbps: tuple[float, ...] = SEND_RATES_MBPS,
+    record: str | None = None,
 ) -> list[dict]:
+    """``record``: each overhead run is made twice, without and with ``--record`` (one after the
+    other, so both see the same load)."""
     if frames < 2 or pool < 1 or not seconds > 0 or not vehicle_counts:
         raise BenchError("need --frames >= 2 (the first is a warm-up), --pool >= 1, --seconds > 0")
     over = [
-        overhead(model, frames, split=2, precision="fp16", period_ms=period_ms, send_rate_mbps=rate)
+        overhead(model, frames, split=2, precision="fp16", period_ms=period_ms,
+                 send_rate_mbps=rate, record=rec)
         for rate in send_rates_mbps
-    ]
+        for rec in ((None, record) if record else (None,))
+    ]  # fmt: skip
     emit("system overhead per frame (issue 7)", over, None)
     rows = [
         throughput(model, n, seconds, split=2, precision="fp16", pool=pool) for n in vehicle_counts

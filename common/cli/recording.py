@@ -1,10 +1,10 @@
-"""``--record mcap`` (vehicle run, simulate, demo) and ``report --mcap / --rerun``: the checks
-before a run and the export after it.
+"""``--record mcap|rerun`` (vehicle run, simulate, demo) and ``report --mcap / --rerun``: the
+checks before a run and the export after it.
 
 Recording does not touch the live loop: while a vehicle runs with ``--record``, it only appends
-each reply's CPM bytes to ``cpm.jsonl`` (bounded by :data:`MAX_CPM_LOG_BYTES`); the MCAP file is
-written from the run folder once the run has ended (:func:`record_run`), by the same exporter as
-``bevsplit report RUN --mcap``.
+each reply's CPM bytes to ``cpm.jsonl`` (bounded by :data:`MAX_CPM_LOG_BYTES`); the recording
+(``run.mcap``, ``run.rrd``) is written from the run folder once the run has ended
+(:func:`record_run`), by the same exporters as ``bevsplit report RUN --mcap / --rerun``.
 """
 
 from __future__ import annotations
@@ -17,8 +17,9 @@ import typer
 from common.cli.files import check_output, fail
 from common.reports.run_content import MAX_CPM_LOG_BYTES  # noqa: F401 (named in the doc)
 
-#: The formats of ``--record``.
-RECORD_FORMATS = ("mcap",)
+#: The formats of ``--record`` and the file each writes into the run folder.
+RECORD_FILES = {"mcap": "run.mcap", "rerun": "run.rrd"}
+RECORD_FORMATS = tuple(RECORD_FILES)
 #: What each exporter needs: (module, the registry package that provides it).
 REQUIREMENTS: dict[str, tuple[tuple[str, str], ...]] = {
     "mcap": (
@@ -28,7 +29,7 @@ REQUIREMENTS: dict[str, tuple[tuple[str, str], ...]] = {
     ),
     "rerun": (("rerun", "rerun-sdk"),),
 }
-MCAP_FILE = "run.mcap"
+MCAP_FILE = RECORD_FILES["mcap"]
 
 
 def missing_package(kind: str) -> str | None:
@@ -51,21 +52,38 @@ def check_recording(kind: str, path: Path, option: str) -> Path:
     return check_output(path, option)
 
 
+def recording_path(run_dir: Path, kind: str) -> Path:
+    """Where ``--record KIND`` writes the run's recording."""
+    return Path(run_dir) / RECORD_FILES[kind]
+
+
 def record_run(run_dir: Path, kind: str = "mcap", say=typer.echo) -> Path:
-    """Write ``run_dir``'s recording (``run.mcap``) from the run folder; says what it wrote."""
-    path = Path(run_dir) / MCAP_FILE
-    # Lazy: the exporter's packages are an optional extra (checked by check_recording).
-    from common.reports.mcap_export import export_mcap
+    """Write ``run_dir``'s recording (``run.mcap`` or ``run.rrd``) from the run folder; says what
+    it wrote."""
+    path = recording_path(run_dir, kind)
+    # Lazy: the exporters' packages are an optional extra (checked by check_recording).
     from common.reports.run_content import RunReader
 
     try:
-        stats = export_mcap(RunReader(run_dir), path)
+        if kind == "mcap":
+            from common.reports.mcap_export import export_mcap
+
+            say(mcap_line(export_mcap(RunReader(run_dir), path)))
+        else:
+            from common.reports.rerun_export import export_rerun
+
+            say(rerun_line(export_rerun(RunReader(run_dir), path)))
     except OSError as exc:
         fail(f"--record {kind} {path}: cannot write: {exc.strerror or exc}")
     except ValueError as exc:  # RunReportError: a malformed run folder, named with its line
         fail(str(exc))
-    say(mcap_line(stats))
     return path
+
+
+def rerun_line(stats) -> str:
+    """``wrote FILE.rrd: 12 frames (open it with `rerun FILE.rrd`)`` (and why no images)."""
+    note = f"; {stats.images_note}" if stats.images_note else ""
+    return f"wrote {stats.path}: {stats.frames} frames (open it with `rerun {stats.path}`){note}"
 
 
 def mcap_line(stats) -> str:
