@@ -456,9 +456,13 @@ def prepare_frames(s: DemoSettings, vehicle_engine: str, say=print) -> list[str]
     return ["--source", s.source, "--dataroot", str(root)]
 
 
-def run_demo(s: DemoSettings, say=print, progress: ProgressPrinter | None = None) -> dict[str, Any]:
+def run_demo(
+    s: DemoSettings, say=print, progress: ProgressPrinter | None = None,
+    viewers: list | None = None,
+) -> dict[str, Any]:  # fmt: skip
     """Run the three nodes; returns the vehicle's summary with the link's and cloud's attached.
-    ``progress`` shows the vehicle's progress while it runs."""
+    ``progress`` shows the vehicle's progress while it runs; the Rerun viewer of ``--viewer`` is
+    appended to ``viewers``, so that the caller keeps it (and its server) after the run."""
     vehicle_engine, cloud_engine = node_engines(s.engine, say)
     if s.profile is None:
         s = replace(s, profile=default_profile(s.model, vehicle_engine, cloud_engine))
@@ -520,6 +524,8 @@ def run_demo(s: DemoSettings, say=print, progress: ProgressPrinter | None = None
         for name in ("telemetry.jsonl", "accuracy.jsonl", "cpm.jsonl"):
             (s.out / name).unlink(missing_ok=True)  # a former run's: not this progress
         live = open_viewer(s, frames, say) if s.viewer else None
+        if live is not None and viewers is not None:
+            viewers.append(live)
         vehicle = Node("vehicle", vehicle_args, s.out / "vehicle.log", priority=priority)
         got = scheduling_of(vehicle.proc.pid)
         stack.callback(vehicle.stop)

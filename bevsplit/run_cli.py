@@ -131,8 +131,9 @@ def demo(
     console = make_console()
     stream = console.file
     progress = ProgressPrinter(stream, live_output(stream), width=min(console.width, 140) - 1)
+    viewers: list = []  # the Rerun viewer (--viewer): kept, with its server, after the run
     try:
-        summary = run_demo(settings, say=console.print, progress=progress)
+        summary = run_demo(settings, say=console.print, progress=progress, viewers=viewers)
     except (RuntimeError, ValueError, OSError) as exc:
         raise _fail(str(exc)) from None
     write_report(out, console)
@@ -150,15 +151,15 @@ def demo(
         summary, out, files, extra=[("link", _shaper_text(accuracy))], width=min(console.width, 100)
     )
     console.print("\n".join(lines), markup=False, highlight=False, soft_wrap=True)
-    if viewer == "rerun-web":
-        _serve_until_interrupted(console)
+    if viewer == "rerun-web" and viewers:
+        _serve_until_interrupted(console, viewers[0].url)
 
 
-def _serve_until_interrupted(console) -> None:
+def _serve_until_interrupted(console, url: str | None) -> None:
     """The web viewer lives in this process: keep it up until Ctrl-C."""
     import time
 
-    console.print("the web viewer keeps serving the run until Ctrl-C", markup=False)
+    console.print(f"the web viewer keeps serving the run at {url} until Ctrl-C", markup=False)
     try:
         while True:
             time.sleep(1.0)

@@ -9,6 +9,7 @@ runs on while the module compiles, so the shot is often taken of the loading scr
 from __future__ import annotations
 
 import base64
+import fcntl
 import json
 import os
 import shutil
@@ -24,14 +25,22 @@ FLAGS = (
 )  # fmt: skip
 
 
+def _high(fd: int) -> int:
+    out = fcntl.fcntl(fd, fcntl.F_DUPFD_CLOEXEC, 10)
+    os.close(fd)
+    return out
+
+
 class Chromium:
     def __init__(self, profile: Path, size: tuple[int, int] = (1600, 1000)) -> None:
         exe = shutil.which("chromium") or shutil.which("chromium-browser")
         if exe is None:
             raise FileNotFoundError("chromium")
         profile.mkdir(parents=True, exist_ok=True)
-        to_child_r, self._to_child = os.pipe()
-        self._from_child, from_child_w = os.pipe()
+        # Pipe ends above 4, so that making them the child's fds 3 and 4 clobbers none of them.
+        to_child_r, self._to_child, self._from_child, from_child_w = (
+            _high(fd) for fd in (*os.pipe(), *os.pipe())
+        )
 
         def fds() -> None:  # the child's fd 3 reads our commands, fd 4 writes its answers
             os.dup2(to_child_r, 3)

@@ -436,3 +436,23 @@ def test_the_web_viewer_shows_the_run_in_a_browser(run_folder, tmp_path):
     found = [e for e in SHOWN_ENTITIES if e in text]
     print(f"screenshot: {png}; entity paths read in it: {found}")
     assert len(found) >= 4, f"the viewer shows too few of the recording's entity paths: {found}"
+
+
+def test_the_reader_follows_a_run_being_written(tmp_path):
+    """``demo --viewer``: frames appear as their telemetry lines do, with their boxes and CPM."""
+    run, info = make_run(tmp_path, frames=3)
+    files = {n: (run / n).read_text().splitlines(keepends=True)
+             for n in ("telemetry.jsonl", "accuracy.jsonl", "cpm.jsonl")}  # fmt: skip
+    live = tmp_path / "live"
+    live.mkdir()
+    reader = RunReader(live, dataroot=info.dataroot, lat_max_ms=100.0)
+    assert reader.poll() == []
+    seen = []
+    for i in range(3):
+        for name in ("accuracy.jsonl", "cpm.jsonl", "telemetry.jsonl"):  # the vehicle's order
+            with (live / name).open("a") as f:
+                f.write(files[name][i])
+        seen += reader.poll()
+        assert len(seen) == i + 1
+    assert [f.seq for f in seen] == [1000, 1001, 1002]
+    assert all(len(f.cameras) == 6 and f.cpm and f.boxes is not None for f in seen)
