@@ -31,6 +31,12 @@ lat_max 100 ms, the ``last`` estimator) over a trace with the paper's Porto stat
 the paper's setting live. ``demo.json`` records the demo's and the link's settings and the trace's
 start for ``bevsplit compare``.
 
+``record`` (``--record mcap|rerun``): the vehicle keeps each reply's CPM bytes and writes
+``run.mcap`` or ``run.rrd`` from the run folder when its loop has ended
+(:mod:`common.cli.recording`). ``viewer`` (``--viewer rerun|rerun-web``): the demo follows the run
+folder while the vehicle runs and logs each new frame to a Rerun viewer
+(:class:`common.reports.rerun_export.LiveViewer`), in the demo's process, not the vehicle's.
+
 Progress: while the vehicle runs, the demo tails the ``telemetry.jsonl`` it appends (one flushed
 line per frame; :class:`common.reports.progress.TelemetryTail`) and asks the cloud and the link
 for their status every :data:`NODE_POLL_S` seconds, and shows one status line
