@@ -407,7 +407,8 @@ def _watch_vehicle(
         progress.close()
     if live is not None:
         live.poll()  # the last frames
-        live.close()
+        if (problem := live.close()) is not None:
+            print(f"demo: {problem}", file=sys.stderr)
     return rc
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import typer
@@ -128,6 +129,11 @@ def demo(
         check_recording(record, recording_path(out, record), f"--record {record}")
     if viewer is not None:
         check_recording("rerun", out / "telemetry.jsonl", f"--viewer {viewer}")
+    if viewer == "rerun" and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise _fail(
+            "--viewer rerun spawns the native viewer, which needs a display (DISPLAY or "
+            "WAYLAND_DISPLAY is not set): use --viewer rerun-web and open its address in a browser"
+        )
     console = make_console()
     stream = console.file
     progress = ProgressPrinter(stream, live_output(stream), width=min(console.width, 140) - 1)

@@ -8,6 +8,7 @@ and sane values. ``bench link`` (live part) and ``bench system`` start processes
 from __future__ import annotations
 
 import errno
+import importlib.util
 import json
 import math
 from pathlib import Path
@@ -224,6 +225,24 @@ def test_bench_system(tmp_path):
     assert over["ideal_transfer_p50_ms"] == 0  # unpaced
     [thr] = doc["rows"]
     assert positive(thr["frames_per_s"]) and len(thr["per_vehicle_fps"]) == 1
+
+
+@pytest.mark.live
+@pytest.mark.skipif(importlib.util.find_spec("mcap_protobuf") is None, reason="the viz extra")
+def test_bench_system_with_recording(tmp_path):
+    """``--record mcap``: the overhead run without, then with the vehicle's recording."""
+    args = ("--model", "test", "--frames", "2", "--seconds", "1", "--pool", "5")
+    doc = bench(tmp_path, "system", *args, "--period-ms", "300", "--vehicles", "1",
+                "--send-rates", "0", "--record", "mcap")  # fmt: skip
+    plain, recorded = doc["overhead"]
+    assert plain["record"] is None and plain["recording_MB"] is None
+    assert recorded["record"] == "mcap" and positive(recorded["recording_MB"])
+    assert recorded["frames"] >= 1 and positive(recorded["e2e_p50_ms"])
+
+
+def test_bench_system_rejects_an_unknown_recording():
+    line = one_error_line(runner.invoke(app, ["bench", "system", "--record", "bag"]))
+    assert "--record 'bag'" in line
 
 
 # -- bad input: one line on stderr, a non-zero exit, nothing measured ------------------------------

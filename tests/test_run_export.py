@@ -456,3 +456,16 @@ def test_the_reader_follows_a_run_being_written(tmp_path):
         assert len(seen) == i + 1
     assert [f.seq for f in seen] == [1000, 1001, 1002]
     assert all(len(f.cameras) == 6 and f.cpm and f.boxes is not None for f in seen)
+
+
+def test_demo_viewer_bad_input_is_one_line_before_any_node(tmp_path, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    out = tmp_path / "demo"
+    line = _one_line(["demo", "--engine", "emulated", "--out", str(out), "--viewer", "rerun"])
+    assert "needs a display" in line and "rerun-web" in line
+    assert "--viewer" in _one_line(["demo", "--engine", "emulated", "--out", str(out),
+                                    "--viewer", "vlc"])  # fmt: skip
+    assert "--record" in _one_line(["demo", "--engine", "emulated", "--out", str(out),
+                                    "--record", "bag"])  # fmt: skip
+    assert not (out / "trace.csv").exists()  # nothing ran

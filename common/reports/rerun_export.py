@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import base64
 import math
+import sys
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
@@ -193,6 +194,13 @@ def export_rerun(reader: RunReader, path: Path) -> RerunStats:
 VIEWERS = ("rerun", "rerun-web")
 
 
+def viewer_executable() -> str | None:
+    """The ``rerun`` viewer beside this interpreter (the SDK's wheel installs it there), else
+    the one on PATH (None)."""
+    path = Path(sys.executable).parent / "rerun"
+    return str(path) if path.is_file() else None
+
+
 class LiveViewer:
     """The frames of a running vehicle, logged to a Rerun viewer as their telemetry lines appear
     (``demo --viewer``): ``rerun`` spawns the native viewer, ``rerun-web`` serves the web viewer
@@ -207,7 +215,8 @@ class LiveViewer:
         self.url: str | None = None
         self.frames = 0
         if kind == "rerun":
-            self.rec.spawn(default_blueprint=blueprint())
+            rr.spawn(executable_path=viewer_executable(), default_blueprint=blueprint(),
+                     recording=self.rec)  # fmt: skip
         else:
             grpc = self.rec.serve_grpc(
                 bind_ip=bind, grpc_port=grpc_port, default_blueprint=blueprint()
@@ -226,5 +235,10 @@ class LiveViewer:
             self.frames += 1
         return len(new)
 
-    def close(self) -> None:
-        self.rec.flush()
+    def close(self) -> str | None:
+        """Flush what is logged; a viewer that went away is one line (returned), not an error."""
+        try:
+            self.rec.flush(timeout_sec=5.0)
+        except RuntimeError as exc:
+            return f"the Rerun viewer did not take the last frames: {str(exc)[:200]}"
+        return None
