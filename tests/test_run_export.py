@@ -469,3 +469,11 @@ def test_demo_viewer_bad_input_is_one_line_before_any_node(tmp_path, monkeypatch
     assert "--record" in _one_line(["demo", "--engine", "emulated", "--out", str(out),
                                     "--record", "bag"])  # fmt: skip
     assert not (out / "trace.csv").exists()  # nothing ran
+
+
+def test_vehicle_record_to_an_unwritable_folder_is_one_line_before_the_node_starts(tmp_path):
+    plain = tmp_path / "plain"
+    plain.write_text("x")
+    line = _one_line(["vehicle", "run", "--cloud", "udp://127.0.0.1:9", "--source", "noise",
+                      "--frames", "1", "--out", str(plain / "v"), "--record", "mcap"])  # fmt: skip
+    assert "--record mcap" in line and str(plain) in line
