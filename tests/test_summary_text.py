@@ -127,7 +127,7 @@ def test_demo_prints_the_short_summary_and_the_json_only_when_asked(tmp_path, mo
     from bevsplit.cli import app
 
     out = tmp_path / "run"
-    monkeypatch.setattr(bevsplit.demo, "run_demo", lambda s, say, progress: _fake_run(out))
+    monkeypatch.setattr(bevsplit.demo, "run_demo", lambda s, say, progress, **_: _fake_run(out))
     args = ["demo", "--duration", "1", "--out", str(out)] + (["--json"] if as_json else [])
     r = CliRunner().invoke(app, args)
     assert r.exit_code == 0, r.output

@@ -25,7 +25,7 @@ entity                              what
                                     ASN.1 module named
 ==================================  =========================================================
 
-The blueprint lays out the bird's-eye view (the 3D view of ``world``), the six cameras (with the
+The blueprint lays out the bird's-eye view (the 3D view of ``world/ego`` from above), the six cameras (with the
 boxes projected into them) and the time series.
 """
 
@@ -60,6 +60,8 @@ TIMELINE = "capture_time"
 CPM_RGB = (255, 65, 54)
 GT_RGB = (46, 204, 64)
 RANGE_RGB = (150, 150, 150)
+#: Height of the bird's-eye view's eye above the ego, m (the perception range fills the view).
+BEV_HEIGHT_M = 2.6 * PERCEPTION_RANGE_M
 #: The scalar series of ``adaptation/``: (entity, telemetry key).
 SERIES = (
     ("e2e_ms", "e2e_ms"),
@@ -89,7 +91,16 @@ def blueprint() -> rrb.Blueprint:
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial3DView(origin="world", name="bird's-eye view"),
+                rrb.Spatial3DView(
+                    origin="world/ego",
+                    name="bird's-eye view",
+                    # from above the ego, forward up the screen: the pictures' bird's-eye view
+                    eye_controls=rrb.EyeControls3D(
+                        position=(0.0, 0.0, BEV_HEIGHT_M),
+                        look_target=(0.0, 0.0, 0.0),
+                        eye_up=(1.0, 0.0, 0.0),
+                    ),
+                ),
                 rrb.TimeSeriesView(origin="adaptation", name="adaptation"),
                 rrb.TextLogView(origin="adaptation/config", name="configuration"),
                 row_shares=[3, 2, 1],
