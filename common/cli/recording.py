@@ -89,8 +89,9 @@ def rerun_line(stats) -> str:
 def mcap_line(stats) -> str:
     """``wrote RUN/run.mcap: 12 frames, 216 messages on 18 channels`` (and why no images)."""
     n = sum(stats.messages.values())
-    line = (
-        f"wrote {stats.path}: {stats.frames} frames, {n} messages on {len(stats.messages)} channels"
+    k = len(stats.messages)
+    line = f"wrote {stats.path}: {stats.frames} frames, {n} messages on {k} channel" + "s" * (
+        k != 1
     )
     if stats.images_note:
         line += f"; {stats.images_note}"
