@@ -477,3 +477,37 @@ def test_vehicle_record_to_an_unwritable_folder_is_one_line_before_the_node_star
     line = _one_line(["vehicle", "run", "--cloud", "udp://127.0.0.1:9", "--source", "noise",
                       "--frames", "1", "--out", str(plain / "v"), "--record", "mcap"])  # fmt: skip
     assert "--record mcap" in line and str(plain) in line
+
+
+@pytest.mark.live
+def test_a_demo_recorded_to_mcap_reads_back(tmp_path, monkeypatch):
+    """``demo --record mcap`` (emulated engine, the paper's profile: no images, real CPM bytes):
+    the vehicle's run.mcap read back with the registry's reader, its channels, schemas and counts
+    against the telemetry."""
+    from mcap.reader import make_reader
+
+    from bevsplit.demo import demo_settings, run_demo
+    from common.perception.cpm import decode_cpm
+
+    monkeypatch.setenv("PYTHONPATH", str(Path(__file__).resolve().parents[1]))
+    out = tmp_path / "demo"
+    s = demo_settings(profile="paper", engine="emulated", duration_s=3.0, out=out, seed=3,
+                      record="mcap")  # fmt: skip
+    run_demo(s, say=lambda *_: None)
+    lines = _telemetry(out)
+    with (out / "run.mcap").open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        topics = {c.topic: c for c in summary.channels.values()}
+        counts = {t: summary.statistics.channel_message_counts[c.id] for t, c in topics.items()}
+        assert set(topics) == {"/telemetry", "/cpm"}
+        assert summary.schemas[topics["/telemetry"].schema_id].name == "bevsplit.Telemetry"
+        assert summary.schemas[topics["/cpm"].schema_id].name == (
+            "CPM-PDU-Descriptions.CollectivePerceptionMessage"
+        )
+        got = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/telemetry"])]
+        cpms = [m for _, _, m in reader.iter_messages(topics=["/cpm"])]
+    assert got == lines and counts["/telemetry"] == len(lines) > 10
+    with_cpm = [x for x in lines if x.get("cpm_segments")]
+    assert counts["/cpm"] == sum(x["cpm_segments"] for x in with_cpm) > 0
+    assert all(len(decode_cpm(m.data).objects) >= 0 for m in cpms)
