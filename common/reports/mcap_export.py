@@ -301,7 +301,7 @@ def export_mcap(reader: RunReader, path: Path) -> McapStats:
     path = Path(path)
     records = load_telemetry(reader.run_dir)
     schema = telemetry_schema(records)
-    reader.has_images  # noqa: B018 (opens the dataroot, or says why there are no images)
+    reader.has_images()  # opens the dataroot, or notes why there are no images
     tmp = path.with_name(f".{path.name}.part")
     stats = McapStats(path)
     try:

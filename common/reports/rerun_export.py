@@ -183,7 +183,7 @@ def export_rerun(reader: RunReader, path: Path) -> RerunStats:
     """Write the run of ``reader`` to ``path`` (a .rrd file, through a temporary file)."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.part")
-    reader.has_images  # noqa: B018 (opens the dataroot, or says why there are no images)
+    reader.has_images()  # opens the dataroot, or notes why there are no images
     stats = RerunStats(path, images_note=reader.images_note)
     rec = new_recording(str(reader.run_dir.resolve()))
     try:

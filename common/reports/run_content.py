@@ -151,8 +151,9 @@ class RunReader:
                 self.images_note = f"{self.run_dir}: no images: {exc}"
         return self._source
 
-    @property
     def has_images(self) -> bool:
+        """Whether the frames come with images (opens the dataroot; else
+        :attr:`images_note` says why not)."""
         return self._open_source() is not None
 
     def _sample(self, token: str) -> tuple[Pose, Pose, tuple[CameraImage, ...]]:
