@@ -228,6 +228,13 @@ class VehicleSettings(KeyFields, ComputeFields, BaseSettings):
         description="Run folder: telemetry.jsonl and summary.json go here.",
         json_schema_extra=cli(OUT),
     )
+    record: Literal["mcap", "rerun"] | None = Field(
+        None,
+        description="Also write the run as OUT/run.mcap (mcap: Foxglove's schemas) or OUT/run.rrd "
+        "(rerun) when it ends; meanwhile each reply's CPM bytes go to OUT/cpm.jsonl. Needs the "
+        "viz extra.",
+        json_schema_extra=cli(OUT),
+    )
     trace: Path | None = Field(
         None,
         description="The uplink trace the link replays (records the true bandwidth).",
