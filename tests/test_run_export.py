@@ -475,7 +475,7 @@ def test_vehicle_record_to_an_unwritable_folder_is_one_line_before_the_node_star
     plain = tmp_path / "plain"
     plain.write_text("x")
     line = _one_line(["vehicle", "run", "--cloud", "udp://127.0.0.1:9", "--source", "noise",
-                      "--frames", "1", "--out", str(plain / "v"), "--record", "mcap"])  # fmt: skip
+                      "--frames", "1", "--out", str(plain / "v"), "--record", "mcap", "--insecure"])  # fmt: skip
     assert "--record mcap" in line and str(plain) in line
 
 

@@ -182,12 +182,11 @@ def render_world(
         done = 0
         workers = min(opts.workers, opts.scenes)
         ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(
-            workers,
-            mp_context=ctx,
-            initializer=_init,
+        pool = ProcessPoolExecutor(
+            workers, mp_context=ctx, initializer=_init,
             initargs=(opts.seed, opts.image_size, str(partial)),
-        ) as pool:
+        )  # fmt: skip
+        try:
             results = pool.map(
                 render_scene, range(opts.scenes), [opts.samples_per_scene] * opts.scenes
             )
@@ -198,6 +197,13 @@ def render_world(
                     tables.setdefault(key, []).extend(value)
                 if progress is not None:
                     progress(done, total)
+        except BaseException:
+            # Interrupted or failed: stop at once rather than render the scenes still queued.
+            for proc in list(getattr(pool, "_processes", {}).values()):
+                proc.terminate()
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        pool.shutdown()
         version = partial / opts.version
         write_tables(version, tables)
         write_json(version / "splits.json", splits(names))
