@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import signal
+
 import typer
 
 from bevsplit.world_settings import ShowSettings, WorldSettings
@@ -11,6 +13,10 @@ from common.cli.options import node_command
 app = typer.Typer(
     help="The bevsplit world: a rendered city in nuScenes format.", no_args_is_help=True
 )
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
 
 
 @app.command("render")
@@ -25,6 +31,8 @@ def render(settings: WorldSettings) -> None:
     from common.world.render import RendererUnavailable
 
     s = settings
+    # SIGTERM (kill, a container stop) ends a render as Ctrl-C does: nothing half-written stays
+    signal.signal(signal.SIGTERM, _interrupt)
     opts = WorldOptions(
         out=s.out, scenes=s.scenes, samples_per_scene=s.samples_per_scene, seed=s.seed,
         image_size=parse_size(s.image_size), workers=s.workers, name=s.name, force=s.force,

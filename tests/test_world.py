@@ -284,6 +284,8 @@ def test_an_interrupted_render_leaves_no_dataroot(tmp_path):
     p = subprocess.Popen(
         [*BEVSPLIT, "world", "render", "--out", str(out), "--scenes", "40", "--samples-per-scene", "40", "--workers", "1"],
         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        # a shell's background jobs inherit SIGINT ignored; a terminal's Ctrl-C is not ignored
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )  # fmt: skip
     try:
         deadline = time.monotonic() + 60
