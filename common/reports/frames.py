@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.datasets.nuscenes import CAMERAS
 from common.perception.detections import CLASS_NAMES, Detections
 
 GT_COLOUR = "#2ecc40"
@@ -21,14 +22,7 @@ DET_COLOUR = "#ff4136"
 # the cameras' places in the picture: front row left to right, back row left to right
 LAYOUT = (("CAM_FRONT_LEFT", 0, 0), ("CAM_FRONT", 0, 1), ("CAM_FRONT_RIGHT", 0, 2),
           ("CAM_BACK_LEFT", 1, 0), ("CAM_BACK", 1, 1), ("CAM_BACK_RIGHT", 1, 2))  # fmt: skip
-CAMERA_ORDER = (
-    "CAM_FRONT",
-    "CAM_FRONT_RIGHT",
-    "CAM_FRONT_LEFT",
-    "CAM_BACK",
-    "CAM_BACK_LEFT",
-    "CAM_BACK_RIGHT",
-)
+CAMERA_ORDER = CAMERAS  # the order of a frame's images (BEVFormer's)
 _EDGES = (
     (0, 1),
     (1, 2),
