@@ -60,12 +60,66 @@ def fleet_figure(points: Sequence[Mapping[str, Any]], path: Path, title: str = "
     return path
 
 
+def study_title(doc: Mapping[str, Any]) -> str:
+    """The figures' title, from ``fleet.json`` itself (so a saved study can be redrawn)."""
+    return (
+        f"{doc['profile']} profile, {doc['cell']} cell ({doc.get('cell_model', 'packet')} level), "
+        f"{1e3 / doc['period_ms']:g} Hz, lat_max {doc['lat_max_ms']:g} ms, {doc['estimator']}, "
+        f"{doc['duration_s']:g} s simulated"
+    )
+
+
+def spread_labels(wanted: Sequence[float], gap: float, low: float, high: float) -> list[float]:
+    """Centres for labels ``gap`` apart, each as near its ``wanted`` centre as the others allow,
+    all within ``[low, high]`` (one axis, any unit; returned in the order given). Labels that
+    would overlap form a block centred on their wanted centres' mean; blocks merge until none
+    overlap."""
+    order = sorted(range(len(wanted)), key=lambda i: wanted[i])
+    blocks: list[list[int]] = []  # each block: indices into ``order``, placed back to back
+
+    def start(block: list[int]) -> float:
+        first = sum(wanted[order[k]] - (k - block[0]) * gap for k in block) / len(block)
+        return min(max(first, low), high - (len(block) - 1) * gap)
+
+    for k in range(len(order)):
+        blocks.append([k])
+        while len(blocks) > 1 and start(blocks[-2]) + len(blocks[-2]) * gap > start(blocks[-1]):
+            last = blocks.pop()
+            blocks[-1].extend(last)
+    placed = [0.0] * len(wanted)
+    for block in blocks:
+        first = start(block)
+        for k in block:
+            placed[order[k]] = first + (k - block[0]) * gap
+    return placed
+
+
+#: Worker labels: font size (points), the distance between two labels' centres and from a point
+#: to its label (points; each label on a white ground, so a line crossing it leaves it legible), and the room kept at each end of the logarithmic vehicle axis (a factor).
+LABEL_FONT = 6.5
+LABEL_GAP = 8.5
+LABEL_OFFSET = 4.0
+X_MARGIN = 1.35
+
+
 def coordination_figure(rows: Sequence[Mapping[str, Any]], path: Path, title: str = "") -> Path:
     """``rows``: ``fleet.json``'s ``best_over_workers`` (``adaptation``, ``capacity_mbps``,
     ``budget``, ``vehicles``, ``accuracy_within_deadline``, ``workers_needed``). One colour per
-    capacity; independent dashed, coordinated solid; each point labelled ``w<workers needed>``."""
+    capacity; independent dashed, coordinated solid; each point labelled ``w<workers needed>``
+    in its line's colour, left of the point for independent, right for coordinated."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(10, 4.8))
+    fig = coordination_axes(rows, title)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def coordination_axes(rows: Sequence[Mapping[str, Any]], title: str = "") -> Any:
+    """The figure :func:`coordination_figure` saves (a matplotlib ``Figure``, laid out: no text
+    overlaps another, the worker labels lie inside the axes and the legend beside them)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(11, 4.8), dpi=120)
     lines = sorted(
         {(r.get("cell", ""), r["budget"]) for r in rows},
         key=lambda k: min(
@@ -73,8 +127,10 @@ def coordination_figure(rows: Sequence[Mapping[str, Any]], path: Path, title: st
         ),
     )
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    marks: list[tuple[float, float, str, str, int]] = []  # x, y, text, colour, side
     for i, (cell, b) in enumerate(lines):
-        for a, style, mark in (("independent", "--", "x"), ("coordinated", "-", "o")):
+        colour = colours[i % len(colours)]
+        for a, style, mark, side in (("independent", "--", "x", -1), ("coordinated", "-", "o", 1)):
             mine = sorted(
                 (r for r in rows
                  if r.get("cell", "") == cell and r["budget"] == b and r["adaptation"] == a),
@@ -86,27 +142,52 @@ def coordination_figure(rows: Sequence[Mapping[str, Any]], path: Path, title: st
             ys = [r["accuracy_within_deadline"] for r in mine]
             cap = mine[0]["capacity_mbps"]
             name = f"{cell}{f' x{b:g}' if b != 1 else ''}, " if cell else ""
-            ax.plot(xs, ys, linestyle=style, marker=mark, color=colours[i % len(colours)],
+            ax.plot(xs, ys, linestyle=style, marker=mark, color=colour,
                     label=f"{name}{cap:.1f} Mbit/s, {a}")  # fmt: skip
-            for x, y, r in zip(xs, ys, mine, strict=True):
-                ax.annotate(f"w{r['workers_needed']}", (x, y), textcoords="offset points",
-                            xytext=(3, 4 if a == "coordinated" else -10), fontsize=6)  # fmt: skip
+            marks += [(x, y, f"w{r['workers_needed']}", colour, side)
+                      for x, y, r in zip(xs, ys, mine, strict=True)]  # fmt: skip
     ticks = sorted({r["vehicles"] for r in rows})
     ax.set_xscale("log")
     ax.set_xticks(ticks, [str(t) for t in ticks])
     ax.minorticks_off()
+    ax.set_xlim(ticks[0] / X_MARGIN, ticks[-1] * X_MARGIN)
+    ax.set_ylim(0, 1.1 * max((m[1] for m in marks), default=0.0) or 1.0)
     ax.set_xlabel("vehicles per cell")
     ax.set_ylabel("accuracy within the deadline (late or lost: 0)")
-    ax.set_ylim(bottom=0)
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     ax.set_title(
-        "independent (dashed) vs coordinated (solid); wN: cloud workers needed", fontsize=8
+        "independent (dashed, wN left of the point) vs coordinated (solid, wN right of it); "
+        "wN: cloud workers needed",
+        fontsize=8,
     )
     if title:
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    _label_points(ax, marks)
+    return fig
+
+
+def _label_points(ax: Any, marks: Sequence[tuple[float, float, str, str, int]]) -> None:
+    """Each mark's text beside its point, on its side (-1 left, 1 right); the labels of one side
+    of one x are spread apart (:func:`spread_labels`) within the axes, a thin line in the label's
+    colour joining a label moved off its point. Call once the axes' place and limits are final."""
+    to_pt = 72.0 / ax.figure.dpi
+    box = ax.get_window_extent()
+    low = box.y0 * to_pt + LABEL_GAP / 2 + 1
+    high = box.y1 * to_pt - LABEL_GAP / 2 - 1
+    for x, side in sorted({(m[0], m[4]) for m in marks}):
+        mine = [m for m in marks if m[0] == x and m[4] == side]
+        at = [ax.transData.transform((x, m[1]))[1] * to_pt for m in mine]
+        for (_, y, text, colour, _), y_pt, centre in zip(
+            mine, at, spread_labels(at, LABEL_GAP, low, high), strict=True
+        ):
+            moved = abs(centre - y_pt) > 2
+            ax.annotate(
+                text, (x, y), xytext=(side * LABEL_OFFSET * (2 if moved else 1), centre - y_pt),
+                textcoords="offset points", ha="left" if side > 0 else "right", va="center",
+                fontsize=LABEL_FONT, color=colour,
+                bbox={"boxstyle": "square,pad=0.1", "fc": "white", "ec": "none", "alpha": 0.8},
+                arrowprops={"arrowstyle": "-", "color": colour, "lw": 0.5, "alpha": 0.7,
+                            "shrinkA": 0, "shrinkB": 2} if moved else None,
+            )  # fmt: skip
