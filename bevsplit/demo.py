@@ -61,6 +61,7 @@ from typing import Any
 from bevsplit.loop_defaults import LOOPS, NANO_LOOP, NANO_TRACE_SCALE, TRACE_SCALES
 from common.compute.base import ENGINES as NODE_ENGINES
 from common.compute.base import FASTEST_ENGINES, fastest_engines
+from common.datasets.metric_names import source_nds
 from common.net.status import request_status
 from common.net.transport import TransportError
 from common.net.transport import free_port as free_port_outside_ephemeral
@@ -423,7 +424,7 @@ def _watch_vehicle(
     a :class:`~common.reports.rerun_export.LiveViewer`); its exit code (``None``: it ran past
     the duration by 180 s)."""
     tail = TelemetryTail(s.out / "telemetry.jsonl")
-    tracker = ProgressTracker(s.lat_max_ms, s.duration_s)
+    tracker = ProgressTracker(s.lat_max_ms, s.duration_s, source_nds(s.source))
     deadline = time.monotonic() + s.duration_s + 180
     note, polled = "vehicle warming up", -math.inf
     while True:

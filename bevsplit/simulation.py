@@ -565,7 +565,7 @@ class Simulation:
                 records = [json.loads(x) for x in f if x.strip()]
             out = summarize(
                 records, self.s.lat_max_ms, config_accuracies(self.profile),
-                self.profile.accuracy_metric.name,
+                self.profile.accuracy_metric.name, self.profile.accuracy_metric.label,
             )  # fmt: skip
             # Frames that missed the bound or never got their reply (a lost frame is both).
             bad = sum(1 for r in records if r.get("violation") or r.get("lost"))

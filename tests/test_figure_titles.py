@@ -67,3 +67,24 @@ def test_a_short_title_stays_on_one_line_and_a_long_one_is_wrapped():
         assert long.get_text().count("\n") >= 2 and box.width <= page.width
     finally:
         plt.close(fig)
+
+
+def test_the_timeline_names_the_world_its_accuracies_were_measured_on():
+    summary = {
+        "accuracy": {**SUMMARY["accuracy"], "metric": "NDS",
+                     "label": "NDS on the bevsplit world (seed 5000)"},
+        "accuracy_vs_ground_truth": {
+            "metric": "NDS on the bevsplit world (seed 5000)", "frames": 30,
+            "delivered": {"nds": 0.301}, "in_time": {"nds": 0.257},
+        },
+    }  # fmt: skip
+    title = accuracy_text(summary)
+    assert title.startswith("profile accuracy (NDS on the bevsplit world (seed 5000)): mean 0.946")
+    assert "measured: NDS on the bevsplit world (seed 5000) 0.301" in title
+    assert "in time 0.257" in title
+    assert "(NDS)" not in title and "NDS:" not in title  # never a bare NDS for the world
+    fig = timeline_figure(records(), 300.0, title)
+    try:
+        assert fig._suptitle.get_text().replace("\n", " ") == title
+    finally:
+        plt.close(fig)

@@ -7,6 +7,7 @@ import json
 
 import pytest
 
+from common.datasets.metric_names import source_nds
 from common.reports.progress import (
     LEGEND,
     ProgressPrinter,
@@ -51,8 +52,23 @@ def test_render_before_the_first_frame():
     assert render_status(ProgressSnapshot(frames=1, delivered=1)).startswith("1 frame 1 dlvd")
     assert len(LEGEND) <= 100
     with_nds = render_status(ProgressSnapshot(frames=30, delivered=30, config="split=3,fp16",
-                                              nds_window=0.3125, last_e2e_ms=90.0, lat_max_ms=100.0))  # fmt: skip
-    assert "NDS 0.31" in with_nds.split(" | ")
+                                              nds_window=0.3125, last_e2e_ms=90.0, lat_max_ms=100.0,
+                                              nds_label="NDS on the bevsplit world"))  # fmt: skip
+    assert "NDS on the bevsplit world 0.31" in with_nds.split(" | ")
+
+
+def test_the_measured_accuracy_is_named_by_its_frames_and_kept_before_time_left():
+    tr = ProgressTracker(lat_max_ms=100.0, duration_s=30.0, nds_label=source_nds("world"))
+    tr.add({**_rec(1000.0), "nds_window": 0.3125})
+    snap = tr.snapshot(1010.0)
+    full = render_status(snap, 200)
+    assert "NDS on the bevsplit world 0.31" in full.split(" | ") and "20 s left" in full
+    no_bw = " | ".join(p for p in full.split(" | ") if not p.startswith("bw "))
+    assert render_status(snap, len(no_bw)) == no_bw  # the bandwidth goes first
+    narrow = render_status(snap, len(no_bw) - 1)  # then time left, not the accuracy
+    assert "NDS on the bevsplit world 0.31" in narrow.split(" | ") and "s left" not in narrow
+    assert source_nds("nuscenes") == "NDS on nuScenes"
+    assert ProgressTracker(100.0, 30.0).snapshot(0.0).nds_label == "accuracy"  # never a bare NDS
 
 
 def _rec(t, config="split=1,fp32", e2e=50.0, lost=False, violation=False):

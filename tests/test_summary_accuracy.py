@@ -156,3 +156,22 @@ def test_evaluate_cli_writes_and_prints_both_measures(tmp_path):
     assert f"{hi['accuracy_in_time']:.3f}" in r.output
     tables = [line for line in r.output.splitlines() if not line.startswith("wrote ")]
     assert max(len(line) for line in tables) <= 100
+
+
+@pytest.mark.parametrize(
+    ("name", "label"),
+    [
+        ("micro-world-cpu-onnx", "NDS on the bevsplit world (seed 5000)"),  # measured on the world
+        ("paper", "NDS"),  # the devkit's score on nuScenes, as published
+        ("nano-cpu", "proxy:box-agreement"),
+    ],
+)
+def test_a_profiles_accuracy_is_labelled_by_the_frames_it_was_measured_on(name, label):
+    from common.adaptation.profile import load_profile
+
+    metric = load_profile(name).accuracy_metric
+    assert metric.label == label
+    acc = summarize([_line("split=1,fp32")], 120.0, {"split=1,fp32": 0.3}, metric.name,
+                    metric.label)["accuracy"]  # fmt: skip
+    assert (acc["metric"], acc["label"]) == (metric.name, label)
+    assert merge_accuracy([acc, acc])["label"] == label

@@ -38,7 +38,7 @@ def test_summary_lines_fit_and_carry_the_figures(width):
     for want in ("200: delivered 190, lost 10, fallback 4", "37 (18.5 %) missed lat_max 2000 ms",
                  "p50 1019.4 ms, p95 7572.4 ms, max 12345.6 ms", "split=1,fp32 50 %",
                  "2 others 5 %", "ewma: mean |error| 4.40 Mbit/s (14.5 %), RMSE 6.32 Mbit/s",
-                 "proxy:box-agreement mean 0.958", "in time 0.781", "late or lost frames score 0",
+                 "profile's proxy:box-agreement: mean 0.958", "in time 0.781", "late or lost frames score 0",
                  "4 frames not in the profile left out", "runs/demo/: summary.json"):  # fmt: skip
         assert want in text, want
 
@@ -53,7 +53,23 @@ def test_summary_of_real_records_reads_back():
     s = summarize(rows, 100.0, {"split=1,fp32": 0.5}, "NDS")
     lines = summary_lines(s)
     assert lines[0].split() == ["frames", "3:", "delivered", "3,", "lost", "0"]
-    assert any("NDS mean 0.500" in x and "in time 0.500" in x for x in lines)
+    text = " ".join(" ".join(lines).split())
+    assert "profile's NDS: mean 0.500" in text and "in time 0.500" in text
+
+
+def test_a_profile_measured_on_the_world_and_the_measured_accuracy_name_the_world():
+    rows = [{"config": "split=1,fp32", "lost": False, "violation": False, "e2e_ms": 80.0}] * 3
+    s = summarize(
+        rows, 100.0, {"split=1,fp32": 0.3}, "NDS", "NDS on the bevsplit world (seed 5000)"
+    )
+    s["accuracy_vs_ground_truth"] = {
+        "metric": "NDS on the bevsplit world (seed 7)", "frames": 3, "delivered_frames": 3,
+        "delivered": {"nds": 0.25}, "in_time": {"nds": 0.2},
+    }  # fmt: skip
+    text = " ".join(" ".join(summary_lines(s)).split())
+    assert "profile's NDS on the bevsplit world (seed 5000): mean 0.300" in text
+    assert "NDS on the bevsplit world (seed 7): 0.250 over the 3 delivered frames" in text
+    assert " NDS mean" not in text and "NDS:" not in text  # no world figure is called plain NDS
 
 
 def _row(config, big):
@@ -133,5 +149,5 @@ def test_demo_prints_the_short_summary_and_the_json_only_when_asked(tmp_path, mo
     assert r.exit_code == 0, r.output
     assert "frames      3: delivered 3, lost 0" in r.output
     assert "1020.4" in r.output  # the breakdown's mean e2e, whole
-    assert "proxy:box-agreement mean 0.962" in " ".join(r.output.split())
+    assert "profile's proxy:box-agreement: mean 0.962" in " ".join(r.output.split())
     assert ("a_setting_of_the_json_only" in r.output) is as_json

@@ -22,6 +22,7 @@ from common.datasets.accuracy import (
     run_accuracy,
 )
 from common.datasets.ground_truth import ground_truth_with_attributes
+from common.datasets.metric_names import GROUND_TRUTH_NDS, NUSCENES_NDS, WORLD_NDS
 from common.perception.cpm.decoder import decode_cpm, merge_segments
 from common.perception.detections import Detections
 
@@ -44,15 +45,21 @@ def metric_name(dataroot: Path) -> str:
 
     info = read_world_info(dataroot)
     if info is not None:
-        return f"NDS on the bevsplit world (seed {info.get('seed')})"
-    return f"NDS on nuScenes ({Path(dataroot).name})"
+        return f"{WORLD_NDS} (seed {info.get('seed')})"
+    return f"{NUSCENES_NDS} ({Path(dataroot).name})"
+
+
+def short_name(metric: str) -> str:
+    """A metric's name without its parenthesis (``NDS on the bevsplit world``): the progress
+    line's, short enough to stay beside the counts."""
+    return metric.split(" (")[0]
 
 
 class AccuracyRecorder:
     def __init__(self, nusc: Any, out: Path, dataroot: Path | None = None) -> None:
         self.nusc = nusc
         self.dataroot = dataroot
-        self.metric = metric_name(dataroot) if dataroot is not None else "NDS against ground truth"
+        self.metric = metric_name(dataroot) if dataroot is not None else GROUND_TRUTH_NDS
         self.path = out / "accuracy.jsonl"
         self._file = self.path.open("w")
         self._gt: dict[str, tuple] = {}

@@ -15,7 +15,7 @@ from common.compute.base import VehicleEngine
 from common.compute.torch_engine import TorchVehicleEngine
 from common.reports.progress import ProgressTracker
 from common.reports.run_content import CPM_LOG, MAX_CPM_LOG_BYTES, cpm_line
-from vehicle.accuracy import AccuracyRecorder
+from vehicle.accuracy import AccuracyRecorder, short_name
 from vehicle.results import FrameResult
 from vehicle.settings import VehicleSettings
 from vehicle.summary import config_accuracies, estimates_summary, summarize, telemetry_line
@@ -38,7 +38,8 @@ class RunRecords:
         self.accuracy = accuracy
         self._truth = truth
         self._log = log
-        self.progress = ProgressTracker(s.lat_max_ms, s.duration_s)
+        label = short_name(accuracy.metric) if accuracy is not None else "accuracy"
+        self.progress = ProgressTracker(s.lat_max_ms, s.duration_s, label)
         self._telemetry = (s.out / "telemetry.jsonl").open("w")
         # --record: each reply's CPM bytes, for the recording written when the run ends.
         self._cpm_log = (s.out / CPM_LOG).open("w") if s.record else None
@@ -96,6 +97,7 @@ class RunRecords:
             out = summarize(
                 (json.loads(line) for line in f if line.strip()), s.lat_max_ms,
                 config_accuracies(profile), profile.accuracy_metric.name,
+                profile.accuracy_metric.label,
             )  # fmt: skip
         out["node"] = node
         out["estimates"] = estimates_summary(estimates)

@@ -110,12 +110,17 @@ def _frame_accuracy(rec: Mapping[str, Any], table: Mapping[str, float]) -> float
 
 
 def accuracy_summary(
-    rows: list[Mapping[str, Any]], table: Mapping[str, float] | None, metric: str | None
+    rows: list[Mapping[str, Any]],
+    table: Mapping[str, float] | None,
+    metric: str | None,
+    label: str | None = None,
 ) -> dict[str, Any]:
     """Both accuracy measures over the frames: ``mean`` (the paper's: every frame scores its
     configuration's accuracy) and ``in_time`` (a frame lost or past lat_max scores 0: this
     vehicle keeps no onboard result for a frame it sent; see :mod:`common.adaptation.in_time`).
-    Frames whose configuration the profile gives no accuracy are left out of both, and counted."""
+    Frames whose configuration the profile gives no accuracy are left out of both, and counted.
+    ``metric`` is the profile's metric's name, ``label`` what a person reads for it
+    (:attr:`common.adaptation.profile.AccuracyMetric.label`; ``metric`` without one)."""
     scored = [
         (a, not r.get("lost") and not r.get("violation"))
         for r in rows
@@ -124,6 +129,7 @@ def accuracy_summary(
     acc = [a for a, _ in scored]
     return {
         "metric": metric,
+        "label": label or metric,
         "mean": float(np.mean(acc)) if acc else None,
         "in_time": mean_in_time(acc, [ok for _, ok in scored], ZERO_RULE),
         "in_time_rule": ZERO_RULE.as_dict(),
@@ -143,6 +149,7 @@ def merge_accuracy(parts: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
 
     return {
         "metric": next((b["metric"] for b in blocks), None),
+        "label": next((b.get("label") or b["metric"] for b in blocks), None),
         "mean": weighted("mean"),
         "in_time": weighted("in_time"),
         "in_time_rule": ZERO_RULE.as_dict(),
@@ -160,10 +167,12 @@ def summarize(
     lat_max_ms: float,
     accuracy: Mapping[str, float] | None = None,
     accuracy_metric: str | None = None,
+    accuracy_label: str | None = None,
 ) -> dict[str, Any]:
     """Frames, delivered, lost, violations, latency percentiles, selection shares, estimator error,
     and the accuracy (mean and in time, :func:`accuracy_summary`) from ``accuracy``, the profile's
-    accuracy by configuration (:func:`config_accuracies`; without it both are ``None``).
+    accuracy by configuration (:func:`config_accuracies`; without it both are ``None``), in the
+    metric ``accuracy_metric`` (named ``accuracy_label`` for a person).
 
     ``delivered`` counts frames whose CPM reached the vehicle (hybrid replies, late ones included,
     and onboard runs); ``violations`` frames not done within ``lat_max_ms``; ``lost`` frames whose
@@ -224,5 +233,5 @@ def summarize(
             "mean_rel": float(np.mean(err_rel)) if err_rel else None,
             "rmse_mbps": math.sqrt(float(np.mean(np.square(err_abs)))) if err_abs else None,
         },
-        "accuracy": accuracy_summary(rows, accuracy, accuracy_metric),
+        "accuracy": accuracy_summary(rows, accuracy, accuracy_metric, accuracy_label),
     }

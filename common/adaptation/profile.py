@@ -98,6 +98,14 @@ class AccuracyMetric(_Strict):
     def is_nds(self) -> bool:
         return self.name == "NDS"
 
+    @property
+    def label(self) -> str:
+        """What to call it in a figure or a table: an NDS that ``bevsplit profile`` measured names
+        its frames, as its description begins (``NDS on the bevsplit world (seed 5000)``);
+        any other metric is its name (the paper's ``NDS``, ``proxy:box-agreement``)."""
+        head = self.description.split(",")[0]
+        return head if self.is_nds and head.startswith("NDS on ") else self.name
+
 
 class ConfigProfile(_Strict):
     """One (split, precision) configuration, or an onboard-only one (no transmission)."""

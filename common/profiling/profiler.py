@@ -71,6 +71,7 @@ from common.datasets.fidelity import (
     box_agreement,
     relative_error,
 )
+from common.datasets.metric_names import NUSCENES_NDS, WORLD_NDS
 from common.perception.device import (
     DeviceError,
     StageClock,
@@ -562,10 +563,10 @@ def nds_description(settings: ProfileSettings, measurements: Sequence[Measuremen
     root = settings.dataroot
     info = read_world_info(Path(root)) if root else None
     if settings.source == "world":
-        where = (f"NDS on the bevsplit world (seed {info.get('seed')})" if info
-                 else "NDS on the bevsplit world (the default world)")  # fmt: skip
+        where = (f"{WORLD_NDS} (seed {info.get('seed')})" if info
+                 else f"{WORLD_NDS} (the default world)")  # fmt: skip
     else:
-        where = f"NDS on nuScenes ({Path(root).name if root else '?'})"
+        where = f"{NUSCENES_NDS} ({Path(root).name if root else '?'})"
     split = f", split {settings.data_split}" if settings.data_split else ""
     return (f"{where}{split}, {n} samples per configuration, each sent as the vehicle sends it "
             "(clip, quantize, compress); nuscenes-devkit's DetectionEval (detection_cvpr_2019) "

@@ -49,6 +49,7 @@ class ProgressSnapshot:
     duration_s: float | None = None
     note: str | None = None  # e.g. "warming up"
     nds_window: float | None = None  # in-time NDS against ground truth over the last frames
+    nds_label: str = "accuracy"  # what nds_window is: "NDS on the bevsplit world", ...
 
     @property
     def time_left_s(self) -> float | None:
@@ -62,25 +63,28 @@ def _mbps(v: float | None) -> str:
 
 
 #: What the status line's parts are; printed once before the first line.
-LEGEND = "progress: counts | config | last e2e/lat_max | NDS (last 20) | uplink est/true | left"
+LEGEND = (
+    "progress: counts | config | last e2e/lat_max | accuracy (last 20, in time) | uplink est/true "
+    "| left"
+)
 
 
 def render_status(snap: ProgressSnapshot, width: int = 100) -> str:
     """The status line, at most ``width`` characters (:data:`LEGEND` says what the parts are):
-    counts first, then the configuration, the last latency against the bound, time left, the
-    bandwidth and the note; the parts at the end of that order are dropped first when the line
-    would not fit."""
+    counts first, then the configuration, the last latency against the bound, the accuracy against
+    ground truth (named by ``snap.nds_label``), time left, the bandwidth and the note; the parts at
+    the end of that order are dropped first when the line would not fit."""
     frames = f"{snap.frames} frame{'' if snap.frames == 1 else 's'}"
     counts = f"{frames} {snap.delivered} dlvd {snap.violations} viol {snap.lost} lost"
-    parts: list[tuple[int, str]] = [(0, counts)]  # (priority: lower is kept longer, text)
+    parts: list[tuple[float, str]] = [(0, counts)]  # (priority: lower is kept longer, text)
     if snap.config is not None:
         parts.append((1, snap.config))
     if snap.frames and (snap.last_e2e_ms is not None or snap.lat_max_ms is not None):
         e2e = "-" if snap.last_e2e_ms is None else f"{snap.last_e2e_ms:.0f}"
         bound = f"/{snap.lat_max_ms:g}" if snap.lat_max_ms is not None else ""
         parts.append((2, f"e2e {e2e}{bound} ms"))
-    if snap.nds_window is not None:
-        parts.append((3, f"NDS {snap.nds_window:.2f}"))
+    if snap.nds_window is not None:  # kept longer than time left: the run's accuracy
+        parts.append((2.5, f"{snap.nds_label} {snap.nds_window:.2f}"))
     if snap.bw_estimate_mbps is not None or snap.bw_true_mbps is not None:
         est, true = _mbps(snap.bw_estimate_mbps), _mbps(snap.bw_true_mbps)
         parts.append((4, f"bw {est}/{true} Mbit/s"))
@@ -99,9 +103,12 @@ def render_status(snap: ProgressSnapshot, width: int = 100) -> str:
 class ProgressTracker:
     """Telemetry lines in, a snapshot out (a few counters: nothing grows per frame)."""
 
-    def __init__(self, lat_max_ms: float | None, duration_s: float | None) -> None:
+    def __init__(
+        self, lat_max_ms: float | None, duration_s: float | None, nds_label: str = "accuracy"
+    ) -> None:
         self.lat_max_ms = lat_max_ms
         self.duration_s = duration_s
+        self.nds_label = nds_label  # what the telemetry's nds_window is measured on
         self.start: float | None = None  # the first capture, unless set by the caller
         self.frames = self.delivered = self.violations = self.lost = 0
         self._last: Mapping[str, Any] = {}
@@ -133,6 +140,7 @@ class ProgressTracker:
             last_e2e_ms=self._last_e2e, lat_max_ms=self.lat_max_ms,
             elapsed_s=0.0 if self.start is None else max(0.0, now - self.start),
             duration_s=self.duration_s, note=note, nds_window=num("nds_window"),
+            nds_label=self.nds_label,
         )  # fmt: skip
 
 

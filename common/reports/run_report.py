@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from common.adaptation.keys import ConfigKey
+from common.datasets.metric_names import GROUND_TRUTH_NDS
 from common.inputs import InputFileError, parse_json, read_text
 from common.quote import quote
 from common.reports.breakdown_table import print_breakdown
@@ -221,17 +222,33 @@ def breakdown(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def accuracy_text(summary: dict[str, Any]) -> str | None:
-    """``accuracy (NDS): mean 0.514, in time 0.229 (late or lost frames score 0 ...)`` from a
-    summary's ``accuracy`` block (``None`` without one)."""
+    """``profile accuracy (NDS on the bevsplit world (seed 5000)): mean 0.296, in time 0.279
+    (late or lost frames score 0 ...)`` from a summary's ``accuracy`` block (``None`` without
+    one): each frame scores its configuration's accuracy in the profile, named as the profile
+    names it (``label``; the paper's profile: ``NDS``). With the accuracy measured against ground
+    truth (``accuracy_vs_ground_truth``), that follows, named by its frames."""
     acc = summary.get("accuracy") or {}
     if acc.get("mean") is None:
         return None
     rule = (acc.get("in_time_rule") or {}).get("description", "")
     in_time = "-" if acc.get("in_time") is None else f"{acc['in_time']:.3f}"
-    return (
-        f"accuracy ({acc.get('metric')}): mean {acc['mean']:.3f} (the paper's measure), "
-        f"in time {in_time}" + (f" ({rule})" if rule else "")
+    text = (
+        f"profile accuracy ({acc.get('label') or acc.get('metric')}): mean {acc['mean']:.3f} "
+        f"(the paper's measure), in time {in_time}" + (f" ({rule})" if rule else "")
     )
+    truth = summary.get("accuracy_vs_ground_truth") or {}
+    if truth.get("frames"):
+        delivered = (truth.get("delivered") or {}).get("nds")
+        measured = (truth.get("in_time") or {}).get("nds")
+        text += (
+            f"; measured: {truth.get('metric') or GROUND_TRUTH_NDS} {_num(delivered)} over the "
+            f"delivered frames, in time {_num(measured)}"
+        )
+    return text
+
+
+def _num(v: Any) -> str:
+    return "-" if v is None else f"{float(v):.3f}"
 
 
 #: Width of the windows of the adaptation's figures over time (selection shares, violation rate).

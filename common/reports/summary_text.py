@@ -16,6 +16,8 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
+from common.datasets.metric_names import GROUND_TRUTH_NDS
+
 #: The width of the label column.
 LABEL = 11
 #: Selection shares shown by name before the rest are summed as "others".
@@ -77,14 +79,14 @@ def _fields(s: Mapping[str, Any]) -> Iterable[tuple[str, str]]:
         )
     acc = s.get("accuracy")
     if acc and acc.get("mean") is not None:
-        metric = acc.get("metric") or "accuracy"
+        metric = acc.get("label") or acc.get("metric") or "accuracy"
         unscored = acc.get("unscored_frames") or 0
         left_out = f"; {unscored} frames not in the profile left out" if unscored else ""
         yield (
             "accuracy",
             (
-                f"{metric} mean {_acc(acc['mean'])} (every frame its configuration's, the paper's "
-                f"measure); in time {_acc(acc.get('in_time'))}{left_out}"
+                f"profile's {metric}: mean {_acc(acc['mean'])} (every frame its configuration's, "
+                f"the paper's measure); in time {_acc(acc.get('in_time'))}{left_out}"
             ),
         )
         rule = (acc.get("in_time_rule") or {}).get("description")
@@ -92,7 +94,7 @@ def _fields(s: Mapping[str, Any]) -> Iterable[tuple[str, str]]:
             yield "", f"in time: {rule}"
     truth = s.get("accuracy_vs_ground_truth")
     if truth and truth.get("frames"):
-        what = truth.get("metric") or "NDS against ground truth"
+        what = truth.get("metric") or GROUND_TRUTH_NDS
         delivered = (truth.get("delivered") or {}).get("nds")
         in_time = (truth.get("in_time") or {}).get("nds")
         yield (

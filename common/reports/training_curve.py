@@ -16,6 +16,8 @@ import numpy as np
 matplotlib.use("Agg")  # files only; this module is imported by the command that draws
 import matplotlib.pyplot as plt
 
+from common.datasets.metric_names import WORLD_NDS
+
 #: Steps in the loss's moving average.
 SMOOTH_STEPS = 200
 
@@ -69,7 +71,8 @@ def curve_figure(
     xs = [p["step"] for p in pts]
     nds = [p["nds"] for p in pts]
     se = [p.get("nds_standard_error") or 0.0 for p in pts]
-    ax_s.errorbar(xs, nds, yerr=se, marker="o", capsize=3, label="NDS (+- bootstrap s.e.)")
+    metric = next((p["metric"] for p in pts if p.get("metric")), WORLD_NDS)  # as score names it
+    ax_s.errorbar(xs, nds, yerr=se, marker="o", capsize=3, label=f"{metric} (+- bootstrap s.e.)")
     ax_s.plot(xs, [p["mean_ap"] for p in pts], marker="s", label="mAP")
     ax_s.set_xlim(0, max([*xs, float(steps[-1]) if len(steps) else 1.0]) * 1.05)
     ax_s.set_ylim(0, max([0.4, *nds]) * 1.1)
