@@ -30,12 +30,10 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Generic, NamedTuple, TypeVar
 
-import numpy as np
-
+from common.wire.cell_book import CellBook, MemberState
 from common.wire.link_model import (
     BITS_PER_BYTE,
     DropReason,
-    LinkCounters,
     RateSchedule,
     check_link_terms,
 )
@@ -97,21 +95,16 @@ class CellDelivery(NamedTuple, Generic[T]):
     delivery_s: float
 
 
-class _Member:
+class _Member(MemberState):
     """One vehicle's queue in the cell."""
 
-    __slots__ = (
-        "backlog_bytes", "counters", "draws", "last_delivery", "popped_bytes", "rng", "waiting"
-    )  # fmt: skip
+    __slots__ = ("backlog_bytes", "draws", "waiting")
 
     def __init__(self, seed: int) -> None:
-        self.rng = np.random.default_rng(seed)
+        super().__init__(seed)
         # (item, size, lost, jitter) accepted and not yet on the medium
         self.waiting: deque[tuple[object, int, bool, float]] = deque()
         self.backlog_bytes = 0  # waiting plus the one on the medium
-        self.last_delivery = 0.0
-        self.counters = LinkCounters()
-        self.popped_bytes = 0
         self.draws: list[float] = []  # the generator's next uniforms, drawn in blocks, reversed
 
     def uniform(self) -> float:
@@ -122,43 +115,22 @@ class _Member:
         return self.draws.pop()
 
 
-class SharedCell(Generic[T]):
-    """The cell's serialiser, its members' queues and the datagrams in flight (module docstring)."""
+class SharedCell(CellBook[_Member, CellDelivery[T]], Generic[T]):
+    """The cell's serialiser, its members' queues and the datagrams in flight (module docstring);
+    members, clock and deliveries are kept by :class:`~common.wire.cell_book.CellBook`."""
 
     def __init__(self, config: CellConfig) -> None:
+        super().__init__(_Member)
         self.config = config
-        self._members: dict[int, _Member] = {}
         self._ring: deque[int] = deque()  # members with datagrams waiting, not on the medium
         # On the medium: (member, item, size, lost, jitter, start, departure), or None when idle.
         self._serving: tuple[int, object, int, bool, float, float, float] | None = None
         self._busy_until = 0.0
-        self._last_now = 0.0
-        self._flight: list[tuple[float, int, CellDelivery[T]]] = []
-        self._order = 0
-
-    # -- members ------------------------------------------------------------------------------
-    def add_member(self, member: int, seed: int) -> None:
-        """Register a vehicle with the seed of its loss and jitter draws."""
-        if member in self._members:
-            raise ValueError(f"member {member} is already in the cell")
-        self._members[member] = _Member(seed)
-
-    def counters(self, member: int) -> LinkCounters:
-        return self._members[member].counters
 
     def backlog_bytes(self, member: int, now: float) -> int:
         """Bytes of ``member`` accepted and not yet serialised at ``now``."""
         self._advance(now)
         return self._members[member].backlog_bytes
-
-    def delivered_bytes(self, member: int) -> int:
-        """Bytes of ``member`` handed out by :meth:`pop_due` so far."""
-        return self._members[member].popped_bytes
-
-    @property
-    def now(self) -> float:
-        """The latest time the cell was given (its clock never goes back)."""
-        return self._last_now
 
     @property
     def busy_until(self) -> float:
@@ -168,9 +140,7 @@ class SharedCell(Generic[T]):
     # -- the sans-IO interface ----------------------------------------------------------------
     def push(self, member: int, item: T, size_bytes: int, now: float) -> Admission:
         """Offer one datagram of ``member`` at ``now`` (``now`` must not go backwards)."""
-        m = self._members.get(member)
-        if m is None:
-            raise ValueError(f"member {member} is not in the cell")
+        m = self._member(member)
         if size_bytes < 0:
             raise ValueError(f"datagram size must be >= 0, got {size_bytes}")
         self._advance(now)
@@ -195,9 +165,7 @@ class SharedCell(Generic[T]):
         (``(size, how many)``, in order, as many in all as ``items``): with the queue's state
         unchanged between two datagrams of a group (nothing accepted), a datagram dropped at the
         queue drops the rest of its group too."""
-        m = self._members.get(member)
-        if m is None:
-            raise ValueError(f"member {member} is not in the cell")
+        m = self._member(member)
         groups = list(groups)
         total = 0
         for size, n in groups:  # one pass: both checks (a train per call of a busy sender)
@@ -249,18 +217,7 @@ class SharedCell(Generic[T]):
     def pop_due(self, now: float) -> list[CellDelivery[T]]:
         """Every delivery due by ``now``, in delivery order (the serialiser advanced to ``now``)."""
         self._advance(now)
-        out: list[CellDelivery[T]] = []
-        flight = self._flight
-        members = self._members
-        while flight and flight[0][0] <= now:
-            d = heapq.heappop(flight)[2]
-            members[d.member].popped_bytes += d.size_bytes
-            out.append(d)
-        return out
-
-    def in_flight(self) -> int:
-        """Datagrams scheduled for delivery and not yet popped."""
-        return len(self._flight)
+        return self._pop_flight(now)
 
     # -- the serialiser -----------------------------------------------------------------------
     def _accept(self, member: int, m: _Member, item: object, size: int, now: float) -> None:
@@ -301,11 +258,7 @@ class SharedCell(Generic[T]):
         self._serving = (member, item, size, lost, jitter, start, departure)
 
     def _advance(self, now: float) -> None:
-        if now < self._last_now:
-            raise ValueError(f"time went backwards: {now} after {self._last_now}")
-        if now < 0:
-            raise ValueError(f"cell time must be >= 0, got {now}")
-        self._last_now = now
+        self._tick(now)
         serving = self._serving
         if serving is None or serving[6] > now:
             return

@@ -47,11 +47,10 @@ from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Generic, TypeVar
 
-import numpy as np
-
 from common.wire.cell import Admission, CellConfig, TrainAdmission
+from common.wire.cell_book import CellBook, MemberState
 from common.wire.fragments import FragmentRun
-from common.wire.link_model import BITS_PER_BYTE, DropReason, LinkCounters
+from common.wire.link_model import BITS_PER_BYTE, DropReason
 
 T = TypeVar("T")
 _QUEUE, _OVERSIZE, _LOSS = DropReason.QUEUE.value, DropReason.OVERSIZE.value, DropReason.LOSS.value
@@ -113,60 +112,34 @@ class _Train:
         self.first_departure: float | None = None
 
 
-class _Member:
-    __slots__ = ("counters", "last_delivery", "last_tag", "popped_bytes", "rng", "trains")
+class _Member(MemberState):
+    __slots__ = ("last_tag", "trains")
 
     def __init__(self, seed: int) -> None:
-        self.rng = np.random.default_rng(seed)
+        super().__init__(seed)
         self.trains: deque[_Train] = deque()  # accepted, not yet fully served
         self.last_tag = 0.0  # the finish tag of its last train
-        self.last_delivery = 0.0
-        self.counters = LinkCounters()
-        self.popped_bytes = 0
 
 
-class FlowCell(Generic[T]):
-    """The cell's fluid server, its members' queues and the trains in flight (module docstring)."""
+class FlowCell(CellBook[_Member, TrainDelivery[T]], Generic[T]):
+    """The cell's fluid server, its members' queues and the trains in flight (module docstring);
+    members, clock and deliveries are kept by :class:`~common.wire.cell_book.CellBook` (there,
+    ``_order`` orders the tags too)."""
 
     def __init__(self, config: CellConfig) -> None:
+        super().__init__(_Member)
         self.config = config
-        self._members: dict[int, _Member] = {}
         self._v = 0.0  # virtual time: bits served to each backlogged member
         self._t = 0.0  # the time of _v
-        self._last_now = 0.0
         self._active = 0  # backlogged members
         self._cached: float | None = None  # _next_crossing's answer (None: to compute)
         self._tags: list[tuple[float, int, int]] = []  # (tag, order, member): each head's next
-        self._flight: list[tuple[float, int, TrainDelivery[T]]] = []
-        self._order = 0
-
-    # -- members ------------------------------------------------------------------------------
-    def add_member(self, member: int, seed: int) -> None:
-        """Register a vehicle with the seed of its loss and jitter draws."""
-        if member in self._members:
-            raise ValueError(f"member {member} is already in the cell")
-        self._members[member] = _Member(seed)
-
-    def counters(self, member: int) -> LinkCounters:
-        return self._members[member].counters
 
     def backlog_bytes(self, member: int, now: float) -> int:
         """Bytes of ``member`` accepted and not yet served at ``now`` (rounded up)."""
         self._advance(now)
         self._sync(now)
         return self._backlog(self._members[member])
-
-    def delivered_bytes(self, member: int) -> int:
-        """Bytes of ``member`` handed out by :meth:`pop_due` so far."""
-        return self._members[member].popped_bytes
-
-    @property
-    def now(self) -> float:
-        return self._last_now
-
-    def in_flight(self) -> int:
-        """Trains scheduled for delivery and not yet popped."""
-        return len(self._flight)
 
     # -- the sans-IO interface ----------------------------------------------------------------
     def push(self, member: int, item: T, size_bytes: int, now: float) -> Admission:
@@ -186,9 +159,7 @@ class FlowCell(Generic[T]):
         encoded in ``groups`` (``(size, how many)``, in order): the queue accepts, group by group,
         as many as fit under its limit (the rest of a group that does not fit is dropped, as the
         packet-level cell drops it); the accepted ones join the member's queue as one train."""
-        m = self._members.get(member)
-        if m is None:
-            raise ValueError(f"member {member} is not in the cell")
+        m = self._member(member)
         if not isinstance(groups, list):
             groups = list(groups)
         total = offered_bytes = 0
@@ -256,13 +227,7 @@ class FlowCell(Generic[T]):
     def pop_due(self, now: float) -> list[TrainDelivery[T]]:
         """Every train due by ``now``, in delivery order (the server advanced to ``now``)."""
         self._advance(now)
-        out: list[TrainDelivery[T]] = []
-        flight, members = self._flight, self._members
-        while flight and flight[0][0] <= now:
-            d = heapq.heappop(flight)[2]
-            members[d.member].popped_bytes += d.size_bytes
-            out.append(d)
-        return out
+        return self._pop_flight(now)
 
     # -- the fluid server ---------------------------------------------------------------------
     def _backlog(self, m: _Member) -> int:
@@ -336,11 +301,7 @@ class FlowCell(Generic[T]):
     def _advance(self, now: float) -> None:
         """Serve every tag reached by ``now``. The virtual time stays at its last tag (the
         crossings are computed from there); :meth:`_sync` brings it to ``now``."""
-        if now < self._last_now:
-            raise ValueError(f"time went backwards: {now} after {self._last_now}")
-        if now < 0:
-            raise ValueError(f"cell time must be >= 0, got {now}")
-        self._last_now = now
+        self._tick(now)
         tags, members = self._tags, self._members
         while tags:
             t = self._next_crossing()
