@@ -107,7 +107,7 @@ RUN_SETTINGS = "demo.json"
 
 def default_trace_scale(profile: str | None) -> float:
     """The profile's scale of the Porto trace (:data:`~bevsplit.loop_defaults.TRACE_SCALES`: 1 for
-    the paper's and the trained micro model's, whose payloads fit the trace as it is), else 4."""
+    the paper's, 1.4 for the trained micro model's), else 4."""
     return TRACE_SCALES.get(profile or "", DEFAULT_TRACE_SCALE)
 
 
@@ -198,19 +198,25 @@ REALTIME_PRIORITY = 1
 RAISED_NICE = -10
 
 
-def node_priority(s: DemoSettings) -> str:
-    """What ``auto`` means: ``realtime`` for the emulated engine, ``normal`` for torch.
+def node_priority(s: DemoSettings, node: str) -> str:
+    """What ``auto`` means for ``node`` (vehicle, cloud or link): ``realtime`` for the emulated
+    engine's nodes and for the link shaper; ``normal`` for the vehicle and the cloud of a model
+    engine.
 
     The emulated nodes mostly wait (their compute is a timed wait), so a real-time priority costs
     the machine little, and it keeps their timing, which is what a live run measures, from the
     other jobs' load: on this shared 2-core machine at load average 7 to 11, nodes at the default
     priority woke tens of ms late (fragment trains arrived bunched: goodput samples off by 100 %
     and more; twice the simulated violation rate), and at niceness -10 still up to 20 ms late. The
-    kernel's real-time throttling (95 % of each second by default) bounds what they can take. The
-    torch engine's nodes compute flat out: they keep the default priority."""
+    kernel's real-time throttling (95 % of each second by default) bounds what they can take.
+
+    A model engine's vehicle and cloud compute flat out: they keep the default priority. The link
+    shaper stands for the network, which in a car and a data centre is hardware of its own: it
+    relays and waits, so it runs real-time, and the two computing nodes' load on the shared cores
+    does not delay the datagrams it holds (the delay the run measures is the modelled link's)."""
     if s.priority != "auto":
         return s.priority
-    return "realtime" if s.engine == "emulated" else "normal"
+    return "realtime" if s.engine == "emulated" or node == "link" else "normal"
 
 
 def _raise_priority(priority: str) -> None:
@@ -476,7 +482,10 @@ def write_run_settings(
         "engine": s.engine,
         "trace": {"file": trace.name, "stats": load_trace(trace).stats()},
         "trace_t0": trace_t0,
-        "node_priority": {"asked": node_priority(s), "vehicle_got": scheduling},
+        "node_priority": {
+            "asked": {n: node_priority(s, n) for n in ("vehicle", "cloud", "link")},
+            "vehicle_got": scheduling,
+        },
         "load_average": list(os.getloadavg()),
     }
     path = s.out / RUN_SETTINGS
@@ -527,7 +536,6 @@ def run_demo(
     dp = s.data_plane
     st_cloud, st_link, pub = free_tcp_port(), free_tcp_port(), free_tcp_port()
     py = ["-m"]
-    priority = node_priority(s)
     with ExitStack() as stack:
         cloud = Node(
             "cloud",
@@ -538,7 +546,7 @@ def run_demo(
              "--hmac-keys", str(keys), "--engine", cloud_engine, "--device", s.cloud_device,
              "--profile", s.profile or DEFAULT_DEMO_PROFILE, "--seed", str(s.seed),
              *checkpoint_args(s, cloud_engine)],
-            s.out / "cloud.log", priority=priority,
+            s.out / "cloud.log", priority=node_priority(s, "cloud"),
         )  # fmt: skip
         stack.callback(cloud.stop)
         link_args = [*py, "link", "run", "--vehicle-listen", f"{dp}://127.0.0.1:{p_link}",
@@ -555,7 +563,7 @@ def run_demo(
                 else f"emulated, {s.profile or DEFAULT_DEMO_PROFILE}")  # fmt: skip
         say(f"starting the cloud ({what}) and the link shaper on 127.0.0.1 ...")
         _wait_status(f"tcp://127.0.0.1:{st_cloud}", cloud, timeout_s=120)
-        link = Node("link", link_args, s.out / "link.log", priority=priority)
+        link = Node("link", link_args, s.out / "link.log", priority=node_priority(s, "link"))
         stack.callback(link.stop)
         status = _wait_status(f"tcp://127.0.0.1:{st_link}", link, timeout_s=30)
         trace_t0 = time.time() - float(status.get("uptime_s", 0.0))
@@ -583,7 +591,9 @@ def run_demo(
         live = open_viewer(s, frames, say) if s.viewer else None
         if live is not None and viewers is not None:
             viewers.append(live)
-        vehicle = Node("vehicle", vehicle_args, s.out / "vehicle.log", priority=priority)
+        vehicle = Node(
+            "vehicle", vehicle_args, s.out / "vehicle.log", priority=node_priority(s, "vehicle")
+        )
         got = scheduling_of(vehicle.proc.pid)
         stack.callback(vehicle.stop)
         rc = _watch_vehicle(

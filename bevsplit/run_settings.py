@@ -24,7 +24,7 @@ class DemoSettings(BaseSettings):
     trace_scale: float | None = Field(
         None,
         description="Scale of the default synthetic trace (default: 1 for the paper's profile, "
-        "1.2 for the micro model's; else 4, for the nano model's megabyte frames of random "
+        "1.4 for the micro model's; else 4, for the nano model's megabyte frames of random "
         "weights).",
     )
     budget: float = Field(1.0, description="Bandwidth budget fraction of the trace.")

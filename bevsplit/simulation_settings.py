@@ -12,7 +12,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from bevsplit.loop_defaults import PAPER_LOOP
+from bevsplit.loop_defaults import LOOPS, PAPER_LOOP
 from common.adaptation.cells import CELLS
 from common.adaptation.keys import Precision
 from common.cli.meta import cli
@@ -64,16 +64,16 @@ class SimSettings(BaseSettings):
         json_schema_extra=cli(LINK),
     )  # fmt: skip
     period_ms: float = Field(
-        PAPER_LOOP["period_ms"], ge=1, le=86_400_000, description="Camera cycle of the vehicles (1 ms to a day).",
+        PAPER_LOOP["period_ms"], ge=1, le=86_400_000, description="Camera cycle of the vehicles (1 ms to a day; default: the demo's loop for a shipped profile, e.g. 250 ms for micro-world-cpu-onnx, else the paper's).",
         json_schema_extra=cli(LOOP),
     )  # fmt: skip
     lat_max_ms: float = Field(
-        PAPER_LOOP["lat_max_ms"], gt=0, le=3_600_000, description="Latency bound (deadline per frame; at most an hour).",
+        PAPER_LOOP["lat_max_ms"], gt=0, le=3_600_000, description="Latency bound (deadline per frame; at most an hour; default: the demo's loop for a shipped profile, else the paper's).",
         json_schema_extra=cli(LOOP),
     )  # fmt: skip
     estimator: Literal["oracle", "last", "ewma", "harmonic", "conservative"] = Field(
         PAPER_LOOP["estimator"],
-        description="Bandwidth estimator (default: the paper-scale demo's).",
+        description="Bandwidth estimator (default: the demo's for a shipped profile, else the paper-scale demo's).",
         json_schema_extra=cli(LOOP),
     )
     accuracy_tolerance: float = Field(
@@ -180,6 +180,17 @@ class SimSettings(BaseSettings):
         "run.rrd (rerun): its time series (a simulation has no images). Needs the viz extra.",
         json_schema_extra=cli(RUN),
     )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _profile_loop(cls, data: object) -> object:
+        """The loop options not given take the demo's loop of a shipped profile
+        (:data:`~bevsplit.loop_defaults.LOOPS`), so ``simulate --profile P`` runs what ``demo``
+        runs on P; a profile without one keeps the fields' defaults (the paper's loop)."""
+        if not isinstance(data, dict):
+            return data
+        loop = LOOPS.get(str(data.get("profile", "paper")), {})
+        return {**{k: v for k, v in loop.items() if k in cls.model_fields}, **data}
 
     @model_validator(mode="after")
     def _check(self) -> SimSettings:

@@ -54,10 +54,25 @@ def test_the_demo_runs_the_trained_micro_model_on_its_measured_profile(monkeypat
         loop["lat_max_ms"],
         loop["accuracy_tolerance"],
     )
-    assert s.trace_scale == demo.default_trace_scale(s.profile) == 1.2
+    assert s.trace_scale == demo.default_trace_scale(s.profile) == 1.4
     assert demo.checkpoint_args(s, "onnx") == ["--checkpoint", "micro-world"]
     assert demo.checkpoint_args(s, "emulated") == []  # no model to load
     assert demo.demo_settings(checkpoint="random").checkpoint is None
     nano = demo.demo_settings(model="nano")  # no shipped checkpoint: random weights, its loop
     assert nano.checkpoint is None and nano.profile == "nano-cpu-onnx" and nano.period_ms == 2000
     assert demo.demo_settings(engine="torch").profile == "micro-world-cpu-onnx"  # the model's
+
+
+def test_the_link_shaper_runs_real_time_beside_computing_nodes():
+    """auto: a model engine's vehicle and cloud keep the default priority (they compute flat
+    out); the link shaper, which relays and waits, runs real-time so that their load does not
+    delay its datagrams; the emulated engine's nodes all run real-time; a given priority is every
+    node's."""
+    s = demo.demo_settings()
+    assert s.engine != "emulated"
+    got = {n: demo.node_priority(s, n) for n in ("vehicle", "cloud", "link")}
+    assert got == {"vehicle": "normal", "cloud": "normal", "link": "realtime"}
+    emulated = demo.demo_settings(engine="emulated")
+    assert {demo.node_priority(emulated, n) for n in ("vehicle", "cloud", "link")} == {"realtime"}
+    nice = demo.demo_settings(priority="nice")
+    assert {demo.node_priority(nice, n) for n in ("vehicle", "cloud", "link")} == {"nice"}

@@ -171,6 +171,28 @@ def test_the_command_is_generated_from_its_settings():
         assert info.description
 
 
+def test_the_loop_defaults_follow_a_shipped_profile_as_the_demos(tmp_path, monkeypatch):
+    """simulate --profile P runs the demo's loop on P (period, bound, estimator); what is given
+    (flag or environment) wins; a profile without a loop of its own keeps the paper's."""
+    from bevsplit.demo import loop_defaults
+    from bevsplit.loop_defaults import PAPER_LOOP
+
+    micro = SimSettings(profile="micro-world-cpu-onnx", out=tmp_path)
+    want = loop_defaults("micro-world-cpu-onnx")
+    assert (micro.period_ms, micro.lat_max_ms, micro.estimator) == (
+        want["period_ms"], want["lat_max_ms"], want["estimator"],
+    )  # fmt: skip
+    assert micro.period_ms != PAPER_LOOP["period_ms"]
+    assert (
+        SimSettings(profile="micro-world-cpu-onnx", lat_max_ms=120, out=tmp_path).lat_max_ms == 120
+    )
+    monkeypatch.setenv("BEVSPLIT_SIMULATE_PERIOD_MS", "500")
+    assert SimSettings(profile="micro-world-cpu-onnx", out=tmp_path).period_ms == 500
+    monkeypatch.delenv("BEVSPLIT_SIMULATE_PERIOD_MS")
+    paper = SimSettings(profile="nano-cpu", out=tmp_path)
+    assert (paper.period_ms, paper.estimator) == (PAPER_LOOP["period_ms"], PAPER_LOOP["estimator"])
+
+
 @pytest.mark.parametrize(
     ("args", "env", "needle"),
     [
