@@ -38,12 +38,14 @@ ENV PATH=/opt/venv/bin:$PATH \
     OMP_NUM_THREADS=1 \
     PYTHONUNBUFFERED=1 \
     BEVSPLIT_CACHE=/opt/bevsplit/cache
-# The vehicle's default camera frames: the default world at nano's image size, rendered into the
-# image once so that a container starts on it at once.
-RUN python -c "from common.world.cache import default_world; print(default_world((252, 448)))"
-# The uplink trace the compose link replays: the paper's Porto statistics x 4 (mean 103.2, std 48.4
-# Mbit/s, 654 s at 1 Hz), the same as `bevsplit demo`'s default.
+# The vehicle's default camera frames: the default world at the image sizes of micro (the trained
+# model compose runs) and nano, rendered into the image once so that a container starts on it.
+RUN python -c "from common.world.cache import default_world; print(default_world((126, 224))); print(default_world((252, 448)))"
+# The uplink traces: the paper's Porto statistics x 1.4 (mean 36.12, std 16.94 Mbit/s, 654 s at
+# 1 Hz), which the compose link replays, the same as the micro main job's (`bevsplit demo`); and
+# x 4 (mean 103.2, std 48.4), the nano demo's.
 RUN mkdir -p /opt/bevsplit/traces \
+    && bevsplit trace synth --mean 36.12 --std 16.94 --out /opt/bevsplit/traces/porto-x1.4.csv >/dev/null \
     && bevsplit trace synth --mean 103.2 --std 48.4 --out /opt/bevsplit/traces/porto-x4.csv >/dev/null
 
 CMD ["bevsplit", "--help"]

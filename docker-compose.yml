@@ -10,7 +10,10 @@
 # scripts/compose-e2e.sh runs it on a real engine (podman). The data plane is ZeroMQ's UDP
 # transport (zmq+udp://; each node replies to a configured address, since ZeroMQ carries no source
 # address). stop_grace_period: `docker compose stop` sends SIGTERM and waits this long before
-# SIGKILL, so every node writes its exit summary. GPU: docker-compose.gpu.yml (see docs/guides/compose.md).
+# SIGKILL, so every node writes its exit summary. The nodes run what the README's main job runs:
+# the trained micro model with its shipped checkpoint (micro-world) on the rendered world, 4 Hz
+# against a 250 ms bound, over the Porto trace x 1.4 (on the torch engine: the image has no ONNX
+# Runtime; the vehicle's latency model starts from the ONNX profile and corrects itself). GPU: docker-compose.gpu.yml (see docs/guides/compose.md).
 
 x-node: &node
   build: .
@@ -26,7 +29,8 @@ services:
       BEVSPLIT_CLOUD_REPLY_TO: zmq+udp://link:47003
       BEVSPLIT_CLOUD_STATUS: tcp://0.0.0.0:47101
       BEVSPLIT_CLOUD_PUB: tcp://0.0.0.0:47201
-      BEVSPLIT_CLOUD_MODEL: nano
+      BEVSPLIT_CLOUD_MODEL: micro
+      BEVSPLIT_CLOUD_CHECKPOINT: micro-world
       BEVSPLIT_CLOUD_THREADS: "1"
       BEVSPLIT_CLOUD_HMAC_KEYS: /keys/keys.json
       BEVSPLIT_CLOUD_REPLAY_STATE: /runs/cloud-replay.json
@@ -45,7 +49,7 @@ services:
       BEVSPLIT_LINK_CLOUD: zmq+udp://cloud:47001
       BEVSPLIT_LINK_CLOUD_LISTEN: zmq+udp://0.0.0.0:47003
       BEVSPLIT_LINK_STATUS: tcp://0.0.0.0:47100
-      BEVSPLIT_LINK_UP_TRACE: /opt/bevsplit/traces/porto-x4.csv
+      BEVSPLIT_LINK_UP_TRACE: /opt/bevsplit/traces/porto-x1.4.csv
       BEVSPLIT_LINK_UP_BUDGET: "1.0"
       BEVSPLIT_LINK_UP_DELAY_MS: "5"
       BEVSPLIT_LINK_UP_QUEUE_BYTES: "67108864"
@@ -65,12 +69,15 @@ services:
       BEVSPLIT_VEHICLE_CLOUD: zmq+udp://link:47000
       BEVSPLIT_VEHICLE_LISTEN: zmq+udp://0.0.0.0:47002
       BEVSPLIT_VEHICLE_STATUS: tcp://0.0.0.0:47102
-      BEVSPLIT_VEHICLE_MODEL: nano
+      BEVSPLIT_VEHICLE_MODEL: micro
+      BEVSPLIT_VEHICLE_CHECKPOINT: micro-world
+      BEVSPLIT_VEHICLE_PROFILE: micro-world-cpu-onnx
       BEVSPLIT_VEHICLE_THREADS: "1"
-      BEVSPLIT_VEHICLE_PERIOD_MS: "2000"
-      BEVSPLIT_VEHICLE_LAT_MAX_MS: "2000"
+      BEVSPLIT_VEHICLE_PERIOD_MS: "250"
+      BEVSPLIT_VEHICLE_LAT_MAX_MS: "250"
+      BEVSPLIT_VEHICLE_ESTIMATOR: conservative
       BEVSPLIT_VEHICLE_DURATION_S: "120"
-      BEVSPLIT_VEHICLE_TRACE: /opt/bevsplit/traces/porto-x4.csv
+      BEVSPLIT_VEHICLE_TRACE: /opt/bevsplit/traces/porto-x1.4.csv
       BEVSPLIT_VEHICLE_OUT: /runs/vehicle
       BEVSPLIT_VEHICLE_VEHICLE_ID: "1"
       BEVSPLIT_VEHICLE_HMAC_KEYS: /keys/keys.json

@@ -141,15 +141,19 @@ def _localise(services: dict, tmp: Path, trace: Path) -> dict[str, dict[str, str
             return f"{m.group(1)}://127.0.0.1:{ports[key]}"
 
         value = re.sub(r"(udp|tcp)://127\.0\.0\.1:(\d+)", port, value)
-        value = value.replace("/opt/bevsplit/traces/porto-x4.csv", str(trace))
+        value = re.sub(r"/opt/bevsplit/traces/[\w.-]+\.csv", str(trace), value)
         value = value.replace("/keys/", f"{tmp}/keys/")
         return value.replace("/runs/", f"{tmp}/runs/")
 
     for name, svc in services.items():
         env = {k: remap(str(v)) for k, v in svc["environment"].items()}
-        for key in env:
+        for key in list(env):
             if key.endswith("_MODEL"):
                 env[key] = "test"
+            if key.endswith(
+                "_CHECKPOINT"
+            ):  # the trained micro model's: the test model runs random weights
+                del env[key]
         envs[name] = env
     return envs
 
