@@ -60,7 +60,9 @@ from typing import Any
 
 from bevsplit.loop_defaults import LOOPS, NANO_LOOP, NANO_TRACE_SCALE, TRACE_SCALES
 from common.compute.base import ENGINES as NODE_ENGINES
-from common.compute.base import FASTEST_ENGINES, fastest_engines
+from common.compute.base import fastest_engines
+from common.compute.shipped_profiles import DEFAULT_PROFILE as DEFAULT_DEMO_PROFILE
+from common.compute.shipped_profiles import default_profile
 from common.net.status import request_status
 from common.net.transport import TransportError
 from common.net.transport import free_port as free_port_outside_ephemeral
@@ -69,8 +71,6 @@ from common.wire.auth import generate_keys, write_key_file
 
 #: Scale of the Porto trace in the demo for the nano model: mean 25.8 x 4 = 103 Mbit/s, std 48.
 DEFAULT_TRACE_SCALE = NANO_TRACE_SCALE
-#: The profile of the vehicle when the demo names none (the vehicle node's default).
-DEFAULT_DEMO_PROFILE = "nano-cpu"
 #: The demo's model: the one a checkpoint trained on the bevsplit world ships for.
 DEFAULT_MODEL = "micro"
 #: The shipped checkpoint each model runs with when ``--checkpoint`` is not given (``random``:
@@ -78,16 +78,6 @@ DEFAULT_MODEL = "micro"
 DEFAULT_CHECKPOINTS = {"micro": "micro-world"}
 #: ``--checkpoint`` value for random weights.
 RANDOM_WEIGHTS = "random"
-#: The shipped profiles measured on this project's CPU, per (model, vehicle engine, cloud
-#: engine): without ``--profile`` the demo takes the one of the engines it runs.
-SHIPPED_PROFILES = {
-    ("nano", "torch", "torch"): "nano-cpu",
-    ("nano", *FASTEST_ENGINES): "nano-cpu-onnx",
-    ("micro", *FASTEST_ENGINES): "micro-world-cpu-onnx",
-}
-#: Per model, the profile of other engines (``emulated``, ``torch-compiled``; for micro also
-#: ``torch``, whose own profile is not measured yet: the vehicle's online correction adapts it).
-MODEL_PROFILES = {"nano": DEFAULT_DEMO_PROFILE, "micro": "micro-world-cpu-onnx"}
 __all__ = [
     "ENGINES",
     "DemoSettings",
@@ -159,13 +149,6 @@ class DemoSettings:
 
 #: The demo's ``--engine`` choices: ``auto`` (the fastest engines available) and the nodes'.
 ENGINES: tuple[str, ...] = ("auto", *NODE_ENGINES)
-
-
-def default_profile(model: str, vehicle_engine: str, cloud_engine: str) -> str:
-    """The shipped profile measured with these engines (:data:`SHIPPED_PROFILES`), else the
-    model's (:data:`MODEL_PROFILES`), else :data:`DEFAULT_DEMO_PROFILE`."""
-    key = (model, vehicle_engine, cloud_engine)
-    return SHIPPED_PROFILES.get(key, MODEL_PROFILES.get(model, DEFAULT_DEMO_PROFILE))
 
 
 def default_checkpoint(model: str, checkpoint: str | None) -> str | None:

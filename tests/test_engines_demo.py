@@ -7,6 +7,7 @@ import importlib.util
 
 from bevsplit import demo
 from common.compute import base
+from common.compute.shipped_profiles import SHIPPED_PROFILES
 
 
 def test_auto_runs_onnx_on_both_when_onnxruntime_is_there(monkeypatch):
@@ -36,7 +37,7 @@ def test_without_a_profile_the_demo_takes_the_one_measured_with_its_engines():
     assert auto == "nano-cpu-onnx"
     assert demo.default_profile("nano", "torch", "torch") == "nano-cpu"
     assert demo.default_profile("tiny", "onnx", "onnx") == demo.DEFAULT_DEMO_PROFILE
-    for (model, *_), name in demo.SHIPPED_PROFILES.items():  # every one is shipped, for its model
+    for (model, *_), name in SHIPPED_PROFILES.items():  # every one is shipped, for its model
         assert load_profile(name).source.model.startswith(model)
     vehicle, cloud = base.FASTEST_ENGINES
     notes = load_profile(auto).notes  # measured with them
@@ -76,3 +77,20 @@ def test_the_link_shaper_runs_real_time_beside_computing_nodes():
     assert {demo.node_priority(emulated, n) for n in ("vehicle", "cloud", "link")} == {"realtime"}
     nice = demo.demo_settings(priority="nice")
     assert {demo.node_priority(nice, n) for n in ("vehicle", "cloud", "link")} == {"nice"}
+
+
+def test_the_vehicle_node_defaults_to_its_models_measured_profile():
+    """Without --profile the vehicle node decides on the trade-offs measured for its model and
+    engine (the demo's table), not on another model's."""
+    from common.compute.shipped_profiles import default_profile
+    from vehicle.sources import resolve_profile
+
+    said: list[str] = []
+    assert resolve_profile(None, said.append, "micro", "onnx").name == "micro-world-cpu-onnx"
+    assert resolve_profile(None, said.append, "micro", "torch").name == default_profile(
+        "micro", "torch", "torch"
+    )
+    assert resolve_profile(None, said.append, "nano", "torch").name == "nano-cpu"
+    assert resolve_profile(None, said.append, "micro", "emulated").name == "nano-cpu"
+    assert resolve_profile("paper", said.append, "micro", "onnx").name == "paper"
+    assert not said

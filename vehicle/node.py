@@ -66,7 +66,7 @@ class VehicleNode:
         self.clock = clock
         self.out = out if out is not None else sys.stderr
         torch.set_num_threads(s.threads)
-        self.profile = resolve_profile(s.profile, self._log)
+        self.profile = resolve_profile(s.profile, self._log, s.model, s.engine)
         if s.engine != "emulated":
             # The profile is checked against the model before the model is built (one clear
             # line); the emulated engine has no model (the profile is its compute).

@@ -19,9 +19,8 @@ from common.cli.meta import cli
 from common.wire.auth import fingerprint
 from vehicle.checks import check_split, model_config
 
-#: The profile used when none is given: the one measured for the nano model on this CPU, when the
-#: project ships it, else the paper's table.
-DEFAULT_PROFILE = "nano-cpu"
+#: The profile used when none is given and the project ships none for the model and engine
+#: (:mod:`common.compute.shipped_profiles`): the paper's table.
 FALLBACK_PROFILE = "paper"
 
 # Bounds of the settings, where a larger (or smaller) value would break the node; each field's
@@ -160,8 +159,8 @@ class VehicleSettings(KeyFields, ComputeFields, BaseSettings):
     )
     profile: str | None = Field(
         None,
-        description=f"Profile name or JSON file (default: {DEFAULT_PROFILE} if shipped, else "
-        f"{FALLBACK_PROFILE}).",
+        description="Profile name or JSON file (default: the shipped one measured for --model on "
+        f"--engine, e.g. micro-world-cpu-onnx for micro; nano-cpu for other models; else {FALLBACK_PROFILE}).",
         json_schema_extra=cli(LOOP),
     )
     correct: bool = Field(

@@ -11,11 +11,12 @@ from typing import Any
 
 from common.adaptation.profile import Profile, builtin_names, load_profile
 from common.adaptation.traces import load_trace
+from common.compute.shipped_profiles import DEFAULT_PROFILE, default_profile
 from common.datasets.nuscenes import NuScenesSource
 from common.wire.auth import MIN_KEY_BYTES, read_key_hex
 from common.wire.auth import vehicle_key as key_from_file
 from common.wire.link_model import RateSchedule
-from vehicle.settings import DEFAULT_PROFILE, FALLBACK_PROFILE, VehicleSettings
+from vehicle.settings import FALLBACK_PROFILE, VehicleSettings
 
 
 def vehicle_key(s: VehicleSettings) -> bytes | None:
@@ -42,14 +43,19 @@ def vehicle_key(s: VehicleSettings) -> bytes | None:
     return key
 
 
-def resolve_profile(name: str | None, warn: Callable[[str], None]) -> Profile:
-    """The profile to use: ``name``, else the shipped nano profile, else the paper's (warning)."""
+def resolve_profile(
+    name: str | None, warn: Callable[[str], None], model: str = "nano", engine: str = "torch"
+) -> Profile:
+    """The profile to use: ``name``, else the shipped one of ``model`` on ``engine``
+    (:func:`~common.compute.shipped_profiles.default_profile`; the emulated engine, which has no
+    model, the nano profile), else the paper's (warning)."""
     if name is not None:
         return load_profile(name)
-    if DEFAULT_PROFILE in builtin_names():
-        return load_profile(DEFAULT_PROFILE)
+    default = default_profile(model, engine, engine) if engine != "emulated" else DEFAULT_PROFILE
+    if default in builtin_names():
+        return load_profile(default)
     warn(
-        f"vehicle: no {DEFAULT_PROFILE} profile is shipped yet; using the paper's table "
+        f"vehicle: no {default} profile is shipped yet; using the paper's table "
         f"({FALLBACK_PROFILE}), whose numbers are not this machine's (online correction applies)"
     )
     return load_profile(FALLBACK_PROFILE)
