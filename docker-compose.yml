@@ -12,8 +12,8 @@
 # address). stop_grace_period: `docker compose stop` sends SIGTERM and waits this long before
 # SIGKILL, so every node writes its exit summary. The nodes run what the README's main job runs:
 # the trained micro model with its shipped checkpoint (micro-world) on the rendered world, 4 Hz
-# against a 250 ms bound, over the Porto trace x 1.4 (on the torch engine: the image has no ONNX
-# Runtime; the vehicle's latency model starts from the ONNX profile and corrects itself). GPU: docker-compose.gpu.yml (see docs/guides/compose.md).
+# against a 250 ms bound, over the Porto trace x 1.4, on the torch engine (the image has no ONNX
+# Runtime) with the profile measured on it (micro-world-cpu). GPU: docker-compose.gpu.yml (see docs/guides/compose.md).
 
 x-node: &node
   build: .
@@ -71,7 +71,7 @@ services:
       BEVSPLIT_VEHICLE_STATUS: tcp://0.0.0.0:47102
       BEVSPLIT_VEHICLE_MODEL: micro
       BEVSPLIT_VEHICLE_CHECKPOINT: micro-world
-      BEVSPLIT_VEHICLE_PROFILE: micro-world-cpu-onnx
+      BEVSPLIT_VEHICLE_PROFILE: micro-world-cpu
       BEVSPLIT_VEHICLE_THREADS: "1"
       BEVSPLIT_VEHICLE_PERIOD_MS: "250"
       BEVSPLIT_VEHICLE_LAT_MAX_MS: "250"

@@ -31,11 +31,13 @@ MICRO_LOOP: dict[str, Any] = {
 LOOPS: dict[str, dict[str, Any]] = {
     "paper": PAPER_LOOP,
     "micro-world-cpu-onnx": MICRO_LOOP,
+    "micro-world-cpu": MICRO_LOOP,  # the same loop on the torch engine (about twice the head's time)
 }
 #: The scale of the default synthetic trace (the paper's Porto statistics) per shipped profile
 #: (others: 4, for the nano model's megabyte frames of random weights).
 TRACE_SCALES: dict[str, float] = {
     "paper": 1.0,
     "micro-world-cpu-onnx": 1.4,
+    "micro-world-cpu": 1.4,
 }
 NANO_TRACE_SCALE = 4.0

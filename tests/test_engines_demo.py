@@ -61,7 +61,8 @@ def test_the_demo_runs_the_trained_micro_model_on_its_measured_profile(monkeypat
     assert demo.demo_settings(checkpoint="random").checkpoint is None
     nano = demo.demo_settings(model="nano")  # no shipped checkpoint: random weights, its loop
     assert nano.checkpoint is None and nano.profile == "nano-cpu-onnx" and nano.period_ms == 2000
-    assert demo.demo_settings(engine="torch").profile == "micro-world-cpu-onnx"  # the model's
+    torch = demo.demo_settings(engine="torch")  # the profile measured on torch, the same loop
+    assert torch.profile == "micro-world-cpu" and torch.period_ms == s.period_ms
 
 
 def test_the_link_shaper_runs_real_time_beside_computing_nodes():

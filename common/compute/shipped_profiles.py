@@ -16,10 +16,11 @@ DEFAULT_PROFILE = "nano-cpu"
 SHIPPED_PROFILES: dict[tuple[str, str, str], str] = {
     ("nano", "torch", "torch"): "nano-cpu",
     ("nano", *FASTEST_ENGINES): "nano-cpu-onnx",
+    ("micro", "torch", "torch"): "micro-world-cpu",
     ("micro", *FASTEST_ENGINES): "micro-world-cpu-onnx",
 }
-#: Per model, the profile of other engines (``emulated``, ``torch-compiled``; for micro also
-#: ``torch``, whose own profile is not measured yet: the vehicle's online correction adapts it).
+#: Per model, the profile of other engines (``emulated``, ``torch-compiled``, mixed engines: the
+#: vehicle's online correction adapts its stage times).
 MODEL_PROFILES: dict[str, str] = {"nano": DEFAULT_PROFILE, "micro": "micro-world-cpu-onnx"}
 
 
