@@ -60,7 +60,9 @@ from typing import Any
 
 from bevsplit.loop_defaults import LOOPS, NANO_LOOP, NANO_TRACE_SCALE, TRACE_SCALES
 from common.compute.base import ENGINES as NODE_ENGINES
-from common.compute.base import FASTEST_ENGINES, fastest_engines
+from common.compute.base import fastest_engines
+from common.compute.shipped_profiles import DEFAULT_PROFILE as DEFAULT_DEMO_PROFILE
+from common.compute.shipped_profiles import default_profile
 from common.datasets.metric_names import source_nds
 from common.net.status import request_status
 from common.net.transport import TransportError
@@ -70,8 +72,6 @@ from common.wire.auth import generate_keys, write_key_file
 
 #: Scale of the Porto trace in the demo for the nano model: mean 25.8 x 4 = 103 Mbit/s, std 48.
 DEFAULT_TRACE_SCALE = NANO_TRACE_SCALE
-#: The profile of the vehicle when the demo names none (the vehicle node's default).
-DEFAULT_DEMO_PROFILE = "nano-cpu"
 #: The demo's model: the one a checkpoint trained on the bevsplit world ships for.
 DEFAULT_MODEL = "micro"
 #: The shipped checkpoint each model runs with when ``--checkpoint`` is not given (``random``:
@@ -79,16 +79,6 @@ DEFAULT_MODEL = "micro"
 DEFAULT_CHECKPOINTS = {"micro": "micro-world"}
 #: ``--checkpoint`` value for random weights.
 RANDOM_WEIGHTS = "random"
-#: The shipped profiles measured on this project's CPU, per (model, vehicle engine, cloud
-#: engine): without ``--profile`` the demo takes the one of the engines it runs.
-SHIPPED_PROFILES = {
-    ("nano", "torch", "torch"): "nano-cpu",
-    ("nano", *FASTEST_ENGINES): "nano-cpu-onnx",
-    ("micro", *FASTEST_ENGINES): "micro-world-cpu-onnx",
-}
-#: Per model, the profile of other engines (``emulated``, ``torch-compiled``; for micro also
-#: ``torch``, whose own profile is not measured yet: the vehicle's online correction adapts it).
-MODEL_PROFILES = {"nano": DEFAULT_DEMO_PROFILE, "micro": "micro-world-cpu-onnx"}
 __all__ = [
     "ENGINES",
     "DemoSettings",
@@ -108,7 +98,7 @@ RUN_SETTINGS = "demo.json"
 
 def default_trace_scale(profile: str | None) -> float:
     """The profile's scale of the Porto trace (:data:`~bevsplit.loop_defaults.TRACE_SCALES`: 1 for
-    the paper's and the trained micro model's, whose payloads fit the trace as it is), else 4."""
+    the paper's, 1.4 for the trained micro model's), else 4."""
     return TRACE_SCALES.get(profile or "", DEFAULT_TRACE_SCALE)
 
 
@@ -162,13 +152,6 @@ class DemoSettings:
 ENGINES: tuple[str, ...] = ("auto", *NODE_ENGINES)
 
 
-def default_profile(model: str, vehicle_engine: str, cloud_engine: str) -> str:
-    """The shipped profile measured with these engines (:data:`SHIPPED_PROFILES`), else the
-    model's (:data:`MODEL_PROFILES`), else :data:`DEFAULT_DEMO_PROFILE`."""
-    key = (model, vehicle_engine, cloud_engine)
-    return SHIPPED_PROFILES.get(key, MODEL_PROFILES.get(model, DEFAULT_DEMO_PROFILE))
-
-
 def default_checkpoint(model: str, checkpoint: str | None) -> str | None:
     """What both nodes load: ``checkpoint`` as given (``random``: none), else the model's shipped
     one (:data:`DEFAULT_CHECKPOINTS`)."""
@@ -199,19 +182,25 @@ REALTIME_PRIORITY = 1
 RAISED_NICE = -10
 
 
-def node_priority(s: DemoSettings) -> str:
-    """What ``auto`` means: ``realtime`` for the emulated engine, ``normal`` for torch.
+def node_priority(s: DemoSettings, node: str) -> str:
+    """What ``auto`` means for ``node`` (vehicle, cloud or link): ``realtime`` for the emulated
+    engine's nodes and for the link shaper; ``normal`` for the vehicle and the cloud of a model
+    engine.
 
     The emulated nodes mostly wait (their compute is a timed wait), so a real-time priority costs
     the machine little, and it keeps their timing, which is what a live run measures, from the
     other jobs' load: on this shared 2-core machine at load average 7 to 11, nodes at the default
     priority woke tens of ms late (fragment trains arrived bunched: goodput samples off by 100 %
     and more; twice the simulated violation rate), and at niceness -10 still up to 20 ms late. The
-    kernel's real-time throttling (95 % of each second by default) bounds what they can take. The
-    torch engine's nodes compute flat out: they keep the default priority."""
+    kernel's real-time throttling (95 % of each second by default) bounds what they can take.
+
+    A model engine's vehicle and cloud compute flat out: they keep the default priority. The link
+    shaper stands for the network, which in a car and a data centre is hardware of its own: it
+    relays and waits, so it runs real-time, and the two computing nodes' load on the shared cores
+    does not delay the datagrams it holds (the delay the run measures is the modelled link's)."""
     if s.priority != "auto":
         return s.priority
-    return "realtime" if s.engine == "emulated" else "normal"
+    return "realtime" if s.engine == "emulated" or node == "link" else "normal"
 
 
 def _raise_priority(priority: str) -> None:
@@ -477,7 +466,10 @@ def write_run_settings(
         "engine": s.engine,
         "trace": {"file": trace.name, "stats": load_trace(trace).stats()},
         "trace_t0": trace_t0,
-        "node_priority": {"asked": node_priority(s), "vehicle_got": scheduling},
+        "node_priority": {
+            "asked": {n: node_priority(s, n) for n in ("vehicle", "cloud", "link")},
+            "vehicle_got": scheduling,
+        },
         "load_average": list(os.getloadavg()),
     }
     path = s.out / RUN_SETTINGS
@@ -528,7 +520,6 @@ def run_demo(
     dp = s.data_plane
     st_cloud, st_link, pub = free_tcp_port(), free_tcp_port(), free_tcp_port()
     py = ["-m"]
-    priority = node_priority(s)
     with ExitStack() as stack:
         cloud = Node(
             "cloud",
@@ -539,7 +530,7 @@ def run_demo(
              "--hmac-keys", str(keys), "--engine", cloud_engine, "--device", s.cloud_device,
              "--profile", s.profile or DEFAULT_DEMO_PROFILE, "--seed", str(s.seed),
              *checkpoint_args(s, cloud_engine)],
-            s.out / "cloud.log", priority=priority,
+            s.out / "cloud.log", priority=node_priority(s, "cloud"),
         )  # fmt: skip
         stack.callback(cloud.stop)
         link_args = [*py, "link", "run", "--vehicle-listen", f"{dp}://127.0.0.1:{p_link}",
@@ -556,7 +547,7 @@ def run_demo(
                 else f"emulated, {s.profile or DEFAULT_DEMO_PROFILE}")  # fmt: skip
         say(f"starting the cloud ({what}) and the link shaper on 127.0.0.1 ...")
         _wait_status(f"tcp://127.0.0.1:{st_cloud}", cloud, timeout_s=120)
-        link = Node("link", link_args, s.out / "link.log", priority=priority)
+        link = Node("link", link_args, s.out / "link.log", priority=node_priority(s, "link"))
         stack.callback(link.stop)
         status = _wait_status(f"tcp://127.0.0.1:{st_link}", link, timeout_s=30)
         trace_t0 = time.time() - float(status.get("uptime_s", 0.0))
@@ -584,7 +575,9 @@ def run_demo(
         live = open_viewer(s, frames, say) if s.viewer else None
         if live is not None and viewers is not None:
             viewers.append(live)
-        vehicle = Node("vehicle", vehicle_args, s.out / "vehicle.log", priority=priority)
+        vehicle = Node(
+            "vehicle", vehicle_args, s.out / "vehicle.log", priority=node_priority(s, "vehicle")
+        )
         got = scheduling_of(vehicle.proc.pid)
         stack.callback(vehicle.stop)
         rc = _watch_vehicle(
