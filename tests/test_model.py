@@ -249,3 +249,32 @@ def test_build_is_deterministic():
     for (ka, va), (kb, vb) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
         assert ka == kb and torch.equal(va, vb)
     assert not a.training
+
+
+def test_micro_and_test_are_nano_made_smaller():
+    nano, micro, test = CONFIGS["nano"], CONFIGS["micro"], CONFIGS["test"]
+    shared = ("depth", "stage_blocks", "style", "stage_with_dcn", "out_indices", "num_outs",
+              "img_norm", "temporal_shift", "num_heads", "num_classes", "pc_range")  # fmt: skip
+    for cfg in (micro, test):
+        assert all(getattr(cfg, k) == getattr(nano, k) for k in shared), cfg.name
+    # the sizes as the module docstring gives them (micro: half nano's image, a 25x25 BEV, ...)
+    assert (micro.name, micro.base_width, micro.embed_dims, micro.image_size) == (
+        "micro",
+        16,
+        128,
+        (128, 224),
+    )
+    assert (micro.bev_h, micro.encoder_layers, micro.decoder_layers, micro.num_query) == (
+        25,
+        2,
+        3,
+        150,
+    )
+    assert (test.name, test.base_width, test.embed_dims, test.bev_h, test.num_query) == (
+        "test",
+        8,
+        32,
+        8,
+        40,
+    )
+    assert micro.rotate_center == (12.5, 12.5) and test.rotate_center == (4.0, 4.0)

@@ -134,6 +134,30 @@ def _official(name: str, **kw) -> ModelConfig:
     return ModelConfig(name=name, base_width=64, temporal_shift=TemporalShift.V1_2022, **kw)
 
 
+#: nano: base's structure at a CPU's size (the module docstring).
+_NANO = ModelConfig(
+    name="nano",
+    depth=50,
+    stage_blocks=(3, 4, 6, 3),
+    base_width=16,
+    style="caffe",
+    stage_with_dcn=(False, False, True, True),
+    out_indices=(1, 2, 3),
+    num_outs=4,
+    image_size=(256, 448),
+    original_size=(252, 448),
+    embed_dims=128,
+    ffn_dims=256,
+    bev_h=50,
+    bev_w=50,
+    encoder_layers=3,
+    decoder_layers=6,
+    num_query=600,
+    max_num=300,
+    rotate_center=(25.0, 25.0),
+)
+
+
 CONFIGS: dict[str, ModelConfig] = {
     "tiny": _official(
         "tiny",
@@ -178,40 +202,13 @@ CONFIGS: dict[str, ModelConfig] = {
         bev_w=200,
         encoder_layers=6,
     ),
-    "nano": ModelConfig(
-        name="nano",
-        depth=50,
-        stage_blocks=(3, 4, 6, 3),
-        base_width=16,
-        style="caffe",
-        stage_with_dcn=(False, False, True, True),
-        out_indices=(1, 2, 3),
-        num_outs=4,
-        image_size=(256, 448),
-        original_size=(252, 448),
-        embed_dims=128,
-        ffn_dims=256,
-        bev_h=50,
-        bev_w=50,
-        encoder_layers=3,
-        decoder_layers=6,
-        num_query=600,
-        max_num=300,
-        rotate_center=(25.0, 25.0),
-    ),
-    "micro": ModelConfig(
+    "nano": _NANO,
+    # micro and test: nano made smaller (its block layout, DCN and 4-level FPN; smaller images
+    # and BEV, fewer layers and queries; test narrower too).
+    "micro": _NANO.replace(
         name="micro",
-        depth=50,
-        stage_blocks=(3, 4, 6, 3),
-        base_width=16,
-        style="caffe",
-        stage_with_dcn=(False, False, True, True),
-        out_indices=(1, 2, 3),
-        num_outs=4,
         image_size=(128, 224),
         original_size=(126, 224),
-        embed_dims=128,
-        ffn_dims=256,
         bev_h=25,
         bev_w=25,
         encoder_layers=2,
@@ -220,15 +217,9 @@ CONFIGS: dict[str, ModelConfig] = {
         max_num=100,
         rotate_center=(12.5, 12.5),
     ),
-    "test": ModelConfig(
+    "test": _NANO.replace(
         name="test",
-        depth=50,
-        stage_blocks=(3, 4, 6, 3),
         base_width=8,
-        style="caffe",
-        stage_with_dcn=(False, False, True, True),
-        out_indices=(1, 2, 3),
-        num_outs=4,
         image_size=(64, 96),
         original_size=(64, 96),
         embed_dims=32,
