@@ -32,6 +32,16 @@ CLASS_NAMES: tuple[str, ...] = (
     "traffic_cone",
 )
 FIELDS: tuple[str, ...] = ("x", "y", "z", "w", "l", "h", "yaw", "vx", "vy", "score", "label")
+#: A box's eight corners as the signs of its half length (x, along its heading), half width (y)
+#: and half height (z): the bottom four counter-clockwise from the front left, then the top four
+#: above them. Every drawing or projection of a box takes its corners in this order.
+BOX_CORNER_SIGNS = np.array(
+    [[1, -1, -1, 1, 1, -1, -1, 1], [1, 1, -1, -1, 1, 1, -1, -1], [-1, -1, -1, -1, 1, 1, 1, 1]]
+)
+#: The twelve edges between those corners: the bottom ring, the top ring, the four uprights.
+BOX_EDGES: tuple[tuple[int, int], ...] = (
+    (0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7)
+)  # fmt: skip
 
 
 class DetectionError(ValueError):

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from common.datasets.nuscenes import CAMERAS
-from common.perception.detections import CLASS_NAMES, Detections
+from common.perception.detections import BOX_CORNER_SIGNS, BOX_EDGES, CLASS_NAMES, Detections
 
 GT_COLOUR = "#2ecc40"
 DET_COLOUR = "#ff4136"
@@ -23,20 +23,6 @@ DET_COLOUR = "#ff4136"
 LAYOUT = (("CAM_FRONT_LEFT", 0, 0), ("CAM_FRONT", 0, 1), ("CAM_FRONT_RIGHT", 0, 2),
           ("CAM_BACK_LEFT", 1, 0), ("CAM_BACK", 1, 1), ("CAM_BACK_RIGHT", 1, 2))  # fmt: skip
 CAMERA_ORDER = CAMERAS  # the order of a frame's images (BEVFormer's)
-_EDGES = (
-    (0, 1),
-    (1, 2),
-    (2, 3),
-    (3, 0),
-    (4, 5),
-    (5, 6),
-    (6, 7),
-    (7, 4),
-    (0, 4),
-    (1, 5),
-    (2, 6),
-    (3, 7),
-)
 
 
 def corners(d: Detections) -> np.ndarray:
@@ -44,9 +30,10 @@ def corners(d: Detections) -> np.ndarray:
     if len(d) == 0:
         return np.zeros((0, 8, 3))
     w, ln, h = d.sizes[:, 0], d.sizes[:, 1], d.sizes[:, 2]
-    x = np.array([1, -1, -1, 1, 1, -1, -1, 1])[None] * ln[:, None] / 2
-    y = np.array([1, 1, -1, -1, 1, 1, -1, -1])[None] * w[:, None] / 2
-    z = np.array([-1, -1, -1, -1, 1, 1, 1, 1])[None] * h[:, None] / 2
+    sx, sy, sz = BOX_CORNER_SIGNS
+    x = sx[None] * ln[:, None] / 2
+    y = sy[None] * w[:, None] / 2
+    z = sz[None] * h[:, None] / 2
     c, s = np.cos(d.yaw)[:, None], np.sin(d.yaw)[:, None]
     return np.stack([c * x - s * y, s * x + c * y, z], -1) + d.centers[:, None]
 
@@ -66,7 +53,7 @@ def _draw_boxes(ax, d: Detections, l2i, l2e, colour, size_hw, lw=1.2) -> int:
             continue
         if uv[:, 0].max() < 0 or uv[:, 0].min() > w or uv[:, 1].max() < 0 or uv[:, 1].min() > h:
             continue
-        for a, b in _EDGES:
+        for a, b in BOX_EDGES:
             ax.plot(uv[[a, b], 0], uv[[a, b], 1], color=colour, lw=lw)
         drawn += 1
     return drawn

@@ -18,31 +18,19 @@ from __future__ import annotations
 
 import numpy as np
 
+from common.perception.detections import BOX_CORNER_SIGNS, BOX_EDGES
 from common.world.rig import CAMERAS, intrinsic_for, pose_matrix, sensor_matrix, yaw_quaternion
 
 NEAR = 0.3
-_EDGES = (
-    (0, 1),
-    (1, 2),
-    (2, 3),
-    (3, 0),
-    (4, 5),
-    (5, 6),
-    (6, 7),
-    (7, 4),
-    (0, 4),
-    (1, 5),
-    (2, 6),
-    (3, 7),
-)
 
 
 def box_corners(centre, size, yaw: float) -> np.ndarray:
     """(8, 3) corners of a box (centre, (w, l, h), heading of its length): bottom four, then top."""
     w, ln, h = size
-    x = np.array([1, -1, -1, 1, 1, -1, -1, 1]) * ln / 2
-    y = np.array([1, 1, -1, -1, 1, 1, -1, -1]) * w / 2
-    z = np.array([-1, -1, -1, -1, 1, 1, 1, 1]) * h / 2
+    sx, sy, sz = BOX_CORNER_SIGNS
+    x = sx * ln / 2
+    y = sy * w / 2
+    z = sz * h / 2
     c, s = np.cos(yaw), np.sin(yaw)
     return np.stack([c * x - s * y, s * x + c * y, z], 1) + np.asarray(centre, np.float64)
 
@@ -110,7 +98,7 @@ def project_box(corners: np.ndarray, g2c: np.ndarray, k: np.ndarray, size_hw):
     if not front.any():
         return 0.0, None, False
     pts = [cam[front]]
-    for a, b in _EDGES:  # where an edge crosses the near plane
+    for a, b in BOX_EDGES:  # where an edge crosses the near plane
         za, zb = cam[a, 2], cam[b, 2]
         if (za >= NEAR) != (zb >= NEAR):
             t = (NEAR - za) / (zb - za)
