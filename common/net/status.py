@@ -14,7 +14,7 @@ from typing import Any
 import zmq
 
 from common.inputs import InputFileError, parse_json
-from common.net.transport import TransportError
+from common.net.transport import TransportError, ZmqOwner
 
 #: The largest status request a responder reads (a request is the word ``status``).
 MAX_STATUS_REQUEST_BYTES = 4096
@@ -22,7 +22,7 @@ MAX_STATUS_REQUEST_BYTES = 4096
 MAX_STATUS_REPLY_BYTES = 4 << 20
 
 
-class StatusResponder:
+class StatusResponder(ZmqOwner):
     """REP socket bound to ``url`` (e.g. ``tcp://127.0.0.1:7001``) answering with ``provider()``."""
 
     def __init__(
@@ -31,8 +31,7 @@ class StatusResponder:
         provider: Callable[[], dict[str, Any]],
         context: zmq.Context | None = None,
     ) -> None:
-        self._own_ctx = context is None
-        self._ctx = context if context is not None else zmq.Context()
+        self._open_context(context)
         self._sock = self._ctx.socket(zmq.REP)
         self._sock.setsockopt(zmq.LINGER, 0)
         self._sock.setsockopt(zmq.MAXMSGSIZE, MAX_STATUS_REQUEST_BYTES)
@@ -75,12 +74,8 @@ class StatusResponder:
         return n
 
     def close(self) -> None:
-        if self._sock is not None:
-            self._sock.close(linger=0)
-            self._sock = None
-        if self._own_ctx:
-            self._ctx.term()
-            self._own_ctx = False
+        self._close_zmq(self._sock)
+        self._sock = None
 
 
 def request_status(

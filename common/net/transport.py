@@ -75,6 +75,28 @@ _fallback_said = False  # see ZmqUdpEndpoint.__init__
 Address = tuple[str, int]
 
 
+class ZmqOwner:
+    """What a ZeroMQ socket owner does alike: it uses the context it is given, or makes one and
+    terminates it when it closes (once); its sockets close without lingering."""
+
+    _own_ctx: bool
+    _ctx: zmq.Context
+
+    def _open_context(self, context: zmq.Context | None) -> None:
+        self._own_ctx = context is None
+        self._ctx = context if context is not None else zmq.Context()
+
+    def _close_zmq(self, *sockets: zmq.Socket | None) -> None:
+        """Close ``sockets`` (``None``: never opened, or closed already), then the context if it
+        was made here."""
+        for sock in sockets:
+            if sock is not None:
+                sock.close(linger=0)
+        if self._own_ctx:
+            self._ctx.term()
+            self._own_ctx = False
+
+
 class TransportError(Exception):
     """A transport could not be set up or used as asked."""
 
@@ -300,7 +322,7 @@ class UdpEndpoint:
         self._sock.close()
 
 
-class ZmqUdpEndpoint:
+class ZmqUdpEndpoint(ZmqOwner):
     """ZeroMQ RADIO/DISH over ZeroMQ's UDP transport: DISH bound to ``local``, RADIO to ``peer``."""
 
     max_datagram = MAX_DATAGRAM_BYTES
@@ -320,8 +342,7 @@ class ZmqUdpEndpoint:
         local_addr = _resolve(local) if local is not None else None
         if local_addr is not None:
             _check_port_free(local_addr, local)  # type: ignore[arg-type]
-        self._own_ctx = context is None
-        self._ctx = context if context is not None else zmq.Context()
+        self._open_context(context)
         self._dish: zmq.Socket | None = None
         self._radio: zmq.Socket | None = None
         self._local = local
@@ -464,13 +485,8 @@ class ZmqUdpEndpoint:
         return self._dish
 
     def close(self) -> None:
-        for sock in (self._dish, self._radio):
-            if sock is not None:
-                sock.close(linger=0)
+        self._close_zmq(self._dish, self._radio)
         self._dish = self._radio = None
-        if self._own_ctx:
-            self._ctx.term()
-            self._own_ctx = False
 
 
 def _check_port_free(addr: Address, url: EndpointUrl) -> None:
@@ -563,13 +579,12 @@ def cpm_topic(vehicle_id: str | int) -> bytes:
     return CPM_TOPIC_PREFIX + str(vehicle_id).encode() + b"/"
 
 
-class CpmPublisher:
+class CpmPublisher(ZmqOwner):
     """PUB socket: every CPM under topic ``cpm/<vehicle>/`` for other stations. Never blocks: a slow
     subscriber loses messages at the high-water mark rather than stalling the cloud."""
 
     def __init__(self, url: str, context: zmq.Context | None = None, hwm: int = 1000) -> None:
-        self._own_ctx = context is None
-        self._ctx = context if context is not None else zmq.Context()
+        self._open_context(context)
         self._sock = self._ctx.socket(zmq.PUB)
         self._sock.setsockopt(zmq.LINGER, 0)
         self._sock.setsockopt(zmq.SNDHWM, hwm)
@@ -595,15 +610,11 @@ class CpmPublisher:
         return True
 
     def close(self) -> None:
-        if self._sock is not None:
-            self._sock.close(linger=0)
-            self._sock = None
-        if self._own_ctx:
-            self._ctx.term()
-            self._own_ctx = False
+        self._close_zmq(self._sock)
+        self._sock = None
 
 
-class CpmSubscriber:
+class CpmSubscriber(ZmqOwner):
     """SUB socket for the CPMs of ``vehicles`` (all vehicles when empty)."""
 
     def __init__(
@@ -612,8 +623,7 @@ class CpmSubscriber:
         vehicles: Iterable[str | int] = (),
         context: zmq.Context | None = None,
     ) -> None:
-        self._own_ctx = context is None
-        self._ctx = context if context is not None else zmq.Context()
+        self._open_context(context)
         self._sock = self._ctx.socket(zmq.SUB)
         self._sock.setsockopt(zmq.LINGER, 0)
         self._sock.setsockopt(zmq.MAXMSGSIZE, MAX_CPM_BYTES)  # per message part: one CPM
@@ -640,7 +650,4 @@ class CpmSubscriber:
         return None
 
     def close(self) -> None:
-        self._sock.close(linger=0)
-        if self._own_ctx:
-            self._ctx.term()
-            self._own_ctx = False
+        self._close_zmq(self._sock)
