@@ -268,7 +268,7 @@ def _print_summary(result) -> None:
     from common.reports.evaluation_plots import nearest, reference_configs
 
     hi, lo = reference_configs(result)
-    metric = result.profile.accuracy_metric.name
+    metric = result.profile.accuracy_metric.label
     lms = sorted({nearest(result.lat_max_ms, t) for t in (50, 100, 250)})
     bs = sorted({nearest(result.budgets, t) for t in (0.2, 0.5, 1.0)})
     cells = [(lm, b) for lm in lms for b in bs]

@@ -9,8 +9,9 @@ import pytest
 
 from common.adaptation.evaluation import DYNAMIC, evaluate, static_name
 from common.adaptation.in_time import ZERO_RULE, InTimeRule, in_time_scores, mean_in_time
-from common.adaptation.profile import parse_profile
+from common.adaptation.profile import load_profile, parse_profile
 from common.adaptation.traces import parse_trace
+from common.reports.profile_report import table_rows
 from vehicle.summary import config_accuracies, merge_accuracy, summarize
 
 
@@ -167,11 +168,10 @@ def test_evaluate_cli_writes_and_prints_both_measures(tmp_path):
     ],
 )
 def test_a_profiles_accuracy_is_labelled_by_the_frames_it_was_measured_on(name, label):
-    from common.adaptation.profile import load_profile
-
     metric = load_profile(name).accuracy_metric
     assert metric.label == label
     acc = summarize([_line("split=1,fp32")], 120.0, {"split=1,fp32": 0.3}, metric.name,
                     metric.label)["accuracy"]  # fmt: skip
     assert (acc["metric"], acc["label"]) == (metric.name, label)
     assert merge_accuracy([acc, acc])["label"] == label
+    assert table_rows(load_profile(name))[0][-1] == label  # the profile table's column

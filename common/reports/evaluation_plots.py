@@ -87,7 +87,7 @@ def plot_accuracy_violations(result: EvaluationResult, path: Path, lat_max_ms: f
     hi, lo = reference_configs(result)
     policies = [(DYNAMIC, "dynamic"), (static_name(hi), hi), (static_name(lo), lo)]
     budgets = np.array(result.budgets) * 100
-    metric = result.profile.accuracy_metric.name
+    metric = result.profile.accuracy_metric.label
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
     for policy, label in policies:
         rows = [result.row(lat_max_ms, b, policy) for b in result.budgets]

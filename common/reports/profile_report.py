@@ -25,7 +25,7 @@ def _sum(c: ConfigProfile, stage: str, names: set[str] | None, include: bool) ->
 
 
 def table_rows(profile: Profile) -> tuple[list[str], list[list[str]]]:
-    metric = profile.accuracy_metric.name
+    metric = profile.accuracy_metric.label
     header = ["config", "backbone", "compress", "V2C", "C2V", "decompress", "head",
               "total", "payload kB", f"Mbit/s@{profile.rate_hz:g}Hz", metric]  # fmt: skip
     rows = []
