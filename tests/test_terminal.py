@@ -113,7 +113,7 @@ def _check_screen(lines: list[str], width: int, out: Path) -> None:
     assert re.search(rf"^frames +{summary['frames']}: delivered {summary['delivered']}", text, re.M)
     assert re.search(r"^violations +\d+ \(", text, re.M)
     flat = " ".join(text.split())
-    assert re.search(r"accuracy NDS mean [\d.]+ .* in time [\d.]+", flat)
+    assert re.search(r"accuracy profile's NDS: mean [\d.]+ .* in time [\d.]+", flat)
     assert '"settings"' not in text and "{" not in text
     assert len([x for x in lines if x.strip()]) < 60
     for name in ("telemetry.jsonl", "summary.json", "report.json", "timeline.png", "link.json"):
