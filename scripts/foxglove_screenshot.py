@@ -55,7 +55,7 @@ def fetch_bundle(cache: Path) -> Path:
         return site
     npm = shutil.which("npm")
     if npm is None:
-        raise SystemExit("foxglove_screenshot: needs npm (Debian's package) to fetch the bundle")
+        raise SystemExit("foxglove_screenshot: needs npm (Node.js) to fetch the bundle")
     with tempfile.TemporaryDirectory(dir=cache if cache.exists() else None) as tmp:
         subprocess.run([npm, "pack", "--silent", STUDIO, *REACT, "--pack-destination", tmp],
                        check=True, stdout=subprocess.DEVNULL)  # fmt: skip
