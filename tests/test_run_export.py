@@ -101,12 +101,17 @@ def _telemetry(run: Path) -> list[dict]:
 
 
 def _json_types_ok(value, schema: dict) -> bool:
-    names = {bool: "boolean", int: "number", float: "number", str: "string", type(None): "null",
+    """``value`` has the one type its key's schema names (Foxglove's JSON Schema reader takes one
+    type name per key: no lists, no ``null``)."""
+    names = {bool: "boolean", int: "number", float: "number", str: "string",
              list: "array", dict: "object"}  # fmt: skip
-    allowed = set(schema["type"]) if isinstance(schema["type"], list) else {schema["type"]}
-    if "integer" in allowed:
-        allowed.add("number")
+    assert isinstance(schema["type"], str) and schema["type"] != "null", schema
+    allowed = {schema["type"], "number"} if schema["type"] == "integer" else {schema["type"]}
     return names[type(value)] in allowed
+
+
+def _without_nulls(lines: list[dict]) -> list[dict]:
+    return [{k: v for k, v in x.items() if v is not None} for x in lines]
 
 
 def test_every_message_of_every_channel_decodes(run_folder, mcap_file):
@@ -174,10 +179,10 @@ def test_reading_back_gives_the_telemetry(run_folder, mcap_file):
         msgs = list(make_reader(f).iter_messages(topics=["/telemetry"]))
     lines = _telemetry(run)
     got = [json.loads(m.data) for _, _, m in msgs]
-    assert got == lines
+    assert got == _without_nulls(lines)  # a null (unknown) is an absent key
     assert [m.log_time for _, _, m in msgs] == [round(x["capture_time"] * 1e9) for x in lines]
     assert [x["config"] for x in got] == list(CONFIGS)
-    assert [x["e2e_ms"] for x in got] == [x["e2e_ms"] for x in lines]
+    assert [x.get("e2e_ms") for x in got] == [x["e2e_ms"] for x in lines]
 
 
 def test_every_message_is_at_a_capture_time(run_folder, mcap_file):
@@ -247,7 +252,7 @@ def test_a_simulated_run_still_writes_its_time_series(simulated_run, tmp_path):
     assert "no accuracy.jsonl" in (stats.images_note or "")
     with (tmp_path / "sim.mcap").open("rb") as f:
         got = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages()]
-    assert got == _telemetry(simulated_run)
+    assert got == _without_nulls(_telemetry(simulated_run))
 
 
 def test_report_mcap_on_a_run_without_images_says_so(simulated_run):

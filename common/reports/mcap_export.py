@@ -92,7 +92,7 @@ ACCURACY_FIELDS = {
     "in_time": "boolean",
     "cpm_objects": "integer",
     "ground_truth_objects": "integer",
-    "nds_window": ["number", "null"],
+    "nds_window": "number",  # absent before the window fills
 }
 
 
@@ -138,18 +138,32 @@ def _json_type(v: Any) -> str:
 
 
 def telemetry_schema(records: list[dict[str, Any]]) -> dict[str, Any]:
-    """A JSON Schema of the telemetry lines: each key with the JSON types its values take."""
+    """A JSON Schema of the telemetry lines: each key with the one JSON type its values take.
+
+    One type name per key, as Foxglove's JSON Schema reader takes (it refuses a channel whose
+    schema has a list of types or ``"null"``, and draws nothing of it): a value that is null in the
+    line (unknown: ``bw_true_mbps`` without a trace, ``e2e_ms`` of a lost frame) is left out of
+    the message (:func:`json_message`), so no key needs ``"null"``; a key that is always null is in
+    no message and not in the schema. A key whose values are of several types (none is, today)
+    gets no type constraint."""
     props: dict[str, set[str]] = {}
     for rec in records:
         for k, v in rec.items():
-            props.setdefault(k, set()).add(_json_type(v))
+            if v is not None:
+                props.setdefault(k, set()).add(_json_type(v))
     return {
         "title": TELEMETRY_SCHEMA,
-        "description": "One frame of the vehicle's telemetry.jsonl (bevsplit)",
+        "description": "One frame of the vehicle's telemetry.jsonl (bevsplit); a key that is null "
+        "in the line is absent",
         "type": "object",
-        "properties": {k: {"type": sorted(t)} for k, t in props.items()},
+        "properties": {k: {"type": next(iter(t))} if len(t) == 1 else {} for k, t in props.items()},
         "required": ["seq", "capture_time", "config"],
     }
+
+
+def json_message(doc: dict[str, Any]) -> dict[str, Any]:
+    """``doc`` without its null values (unknown is an absent key: see :func:`telemetry_schema`)."""
+    return {k: v for k, v in doc.items() if v is not None}
 
 
 def boxes_entity(ns: int, entity_id: str, d: Detections, rgba) -> SceneEntity:
@@ -220,7 +234,7 @@ class _McapFile:
                 schema["title"], "jsonschema", json.dumps(schema).encode()
             )
             self._channels[topic] = self.writer.register_channel(topic, "json", sid)
-        self._add(topic, ns, json.dumps(message).encode())
+        self._add(topic, ns, json.dumps(json_message(message)).encode())
 
     def raw(self, topic: str, ns: int, data: bytes, schema: tuple[str, str, bytes], meta) -> None:
         if topic not in self._channels:
