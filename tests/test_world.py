@@ -193,7 +193,8 @@ def test_unoccluded_boxes_fit_their_masks():
     """For agents that nothing covers (the city hidden, no other agent's box in the way), the
     projected box hull's bounding rectangle and the mask's have IoU >= 0.9. Agents closer than
     10 m are left out: there the box's top and bottom corners spread apart in perspective wider
-    than any shape that is not itself a box (a pedestrian, a cyclist)."""
+    than any shape that is not itself a box (a cycle's wheels meet the ground inside its box's
+    bottom corners). Every class is held to 0.9, the pedestrians and cycles too."""
     from common.world.render import Renderer
 
     size = (252, 448)
@@ -205,7 +206,7 @@ def test_unoccluded_boxes_fit_their_masks():
     for index in range(6):
         scene = make_scene(city, 2, index, 6)
         r.set_scene(scene)
-        for k in (0, 3):
+        for k in range(6):
             frame = r.render(k)
             for c in range(6):
                 g2c = global_to_camera(scene.ego_xy[k], scene.ego_yaw[k], c)
@@ -231,11 +232,8 @@ def test_unoccluded_boxes_fit_their_masks():
                     names.append(scene.agents[i].name)
     r.close()
     assert len(ious) >= 20, checked
-    # The issue's bar (0.9) holds for the vehicles, cones and barriers; pedestrians and cycles,
-    # whose shapes do not reach their boxes' corners, reach 0.83-0.89 here (issue #23 stays open
-    # on it): they are held to 0.8 until their shapes fill their boxes.
-    thin = {"pedestrian", "bicycle", "motorcycle"}
-    low = sorted(x for x in zip(ious, names, strict=True) if x[0] < (0.8 if x[1] in thin else 0.9))
+    assert {"pedestrian", "bicycle", "motorcycle"} <= set(checked), checked
+    low = sorted(x for x in zip(ious, names, strict=True) if x[0] < 0.9)
     assert not low, (low, checked)
 
 

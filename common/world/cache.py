@@ -17,7 +17,7 @@ from pathlib import Path
 
 from common.world.build import WorldOptions, read_world_info, render_world
 
-WORLD_FORMAT = 2  # bump when a change to the world's code changes what a seed renders
+WORLD_FORMAT = 3  # bump when a change to the world's code changes what a seed renders
 DEFAULT_SEED = 7
 DEFAULT_SCENES = 4
 DEFAULT_SAMPLES = 40

@@ -27,7 +27,7 @@ def _wheels(m: Mesh, ln: float, w: float, r: float, xs, width: float = 0.25) -> 
         for side in (-1, 1):
             y0 = side * (w / 2 - width) if side > 0 else -w / 2
             m.cylinder(
-                (x, y0 if side < 0 else w / 2 - width, r), (0, 1, 0), r, width, BLACK, sides=10
+                (x, y0 if side < 0 else w / 2 - width, r), (0, 1, 0), r, width, BLACK, sides=12
             )
 
 
@@ -74,7 +74,7 @@ def bus(w, ln, h, colour) -> Mesh:
     r = 0.5
     m.box((0, 0, 0.3 + (h - 0.3) / 2), (ln, w - 0.04, h - 0.3), c)
     m.box((0, 0, 0.63 * h), (ln * 0.96, w, 0.28 * h), GLASS)  # window band
-    m.box((ln / 2, 0, 0.55 * h), (0.02, 0.9 * w, 0.5 * h), GLASS)  # windscreen
+    m.box((ln / 2 - 0.01, 0, 0.55 * h), (0.02, 0.9 * w, 0.5 * h), GLASS)  # windscreen
     m.box((0, 0, h - 0.05), (ln * 0.9, w * 0.7, 0.1), WHITE)
     _wheels(m, ln, w, r, (0.32 * ln, -0.3 * ln), width=0.35)
     return m
@@ -83,11 +83,11 @@ def bus(w, ln, h, colour) -> Mesh:
 def trailer(w, ln, h, colour) -> Mesh:
     m = Mesh()
     r = 0.45
-    m.box((0.06 * ln, 0, 1.2 + (h - 1.2) / 2), (0.88 * ln, w, h - 1.2), rgb(colour))
+    m.box((0.06 * ln, 0, 1.2 + (h - 1.2) / 2), (0.88 * ln, w - 0.02, h - 1.2), rgb(colour))
     for k in np.linspace(-0.4, 0.48, 8):  # container ribs
         m.box(
             (k * ln, 0, 1.2 + (h - 1.2) / 2),
-            (0.08, w + 0.02, h - 1.22),
+            (0.08, w, h - 1.22),
             tuple(0.8 * v for v in rgb(colour)),
         )
     m.box((0.06 * ln, 0, 1.05), (0.88 * ln, 0.5 * w, 0.3), GREY)  # chassis
@@ -110,13 +110,35 @@ def construction(w, ln, h, colour) -> Mesh:
     return m
 
 
-def _rider(m: Mesh, x: float, seat: float, w: float, h: float, colour) -> None:
-    torso = max(h - seat - 0.28, 0.25)
-    m.box((x, 0, seat + torso / 2), (0.3, 0.8 * w, torso), rgb(colour))
-    m.sphere((x + 0.05, 0, seat + torso + 0.13), 0.13, SKIN)
+def _limb(m: Mesh, a, b, radius: float, colour, sides: int = 6) -> None:
+    """A round limb (a cylinder) from point ``a`` to point ``b``."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    d = b - a
+    m.cylinder(a, d, radius, float(np.linalg.norm(d)), colour, sides=sides)
+
+
+def _rider(m: Mesh, x: float, seat: float, bar, pedal, w: float, h: float, colour) -> None:
+    """A rider sitting at ``x``, leaning forward: hands on the handlebar at ``bar`` = (x, z), feet
+    on the pedals at ``pedal`` = (x, z), and the top of the helmet at the box's top."""
+    c = rgb(colour)
+    helmet, head = 0.1, 0.11
+    shoulder = (x + 0.45 * (bar[0] - x), h - helmet - 2 * head + 0.03)
+    _limb(m, (x, 0, seat), (shoulder[0], 0, shoulder[1]), 0.22 * w, c, sides=8)  # the torso
+    hx = shoulder[0] + 0.04
+    m.sphere((hx, 0, shoulder[1] + head - 0.01), head, SKIN)
+    m.box((hx - 0.02, 0, h - helmet / 2), (0.3, 0.36 * w, helmet), WHITE)
+    for side in (-1, 1):
+        arm = (shoulder[0], side * 0.2 * w, shoulder[1] - 0.05)
+        _limb(m, arm, (bar[0], side * 0.38 * w, bar[1]), 0.04, c)
+        leg = (x, side * 0.14 * w, seat + 0.05)
+        _limb(m, leg, (pedal[0], side * 0.32 * w, pedal[1]), 0.05, (0.15, 0.15, 0.25))
 
 
 def cycle(w, ln, h, colour, *, motor: bool, rider: bool, rider_colour=(40, 40, 120)) -> Mesh:
+    """Two wheels reaching the box's front and back, a handlebar across its front, a carrier (a
+    bicycle's panniers, a motorcycle's tail) across its back, pedals or foot pegs across its
+    middle, and a rider whose helmet is the box's top. Without a rider, a motorcycle's windscreen
+    is its top, and a bicycle's raised handlebar and saddle."""
     m = Mesh()
     c = rgb(colour)
     r = (0.32 if motor else 0.34) * min(1.0, ln / 2)
@@ -125,43 +147,67 @@ def cycle(w, ln, h, colour, *, motor: bool, rider: bool, rider_colour=(40, 40, 1
         m.cylinder((x, -tyre / 2, r), (0, 1, 0), r, tyre, BLACK, sides=12)
     seat = 0.75 * r * 2 if motor else 0.85 * r * 2
     m.box((0, 0, r + (seat - r) / 2), (ln - 2 * r, 0.1 if not motor else 0.35, seat - r), c)
-    m.box((ln / 2 - 0.06, 0, seat + 0.1), (0.12, w, 0.06), GREY)  # handlebar across the box
-    # a rear carrier with panniers and the rider's feet on the pedals fill the box's back corners
+    bar = h - 0.03 if not (rider or motor) else seat + 0.1
+    m.box((ln / 2 - r / 2, 0, (r + bar) / 2), (0.06, 0.06, bar - r), GREY)  # fork and stem
+    m.box((ln / 2 - 0.06, 0, bar), (0.12, w, 0.06), GREY)  # handlebar across the box
+    if not rider and motor:  # a touring motorcycle's windscreen is its top
+        m.box((ln / 2 - 0.22, 0, (bar + h) / 2 - 0.05), (0.04, 0.55 * w, h - bar + 0.1), GLASS)
+    elif not rider:  # a tall bicycle: its saddle and handlebar are the top
+        m.box((-0.2 * ln, 0, (seat + h) / 2), (0.05, 0.05, h - seat), c)  # seat tube
+        m.box(
+            ((ln / 2 - r / 2 - 0.2 * ln) / 2, 0, h - 0.15),
+            (ln / 2 - r / 2 + 0.2 * ln, 0.05, 0.05),
+            c,
+        )
+        m.box((-0.2 * ln, 0, h - 0.025), (0.26, 0.14, 0.05), BLACK)
     m.box(
         (-ln / 2 + 0.18, 0, 0.55 * seat + 0.1),
         (0.36, w, 0.2 if motor else 0.14),
         GREY if not motor else c,
     )
-    m.box((0.05 * ln, 0, 0.35 * r), (0.14, w, 0.06), BLACK)
+    pedal = (0.05 * ln, 0.35 * r)
+    m.box((pedal[0], 0, pedal[1]), (0.14, w, 0.06), BLACK)
     if rider:
-        _rider(m, -0.1 * ln, seat, w, h, rider_colour)
-    else:
-        m.box(
-            (ln / 2 - r, 0, (seat + 0.2 + h) / 2 if h > seat + 0.2 else seat),
-            (0.06, 0.06, max(h - seat - 0.1, 0.05)),
-            GREY,
-        )
+        _rider(m, -0.1 * ln, seat, (ln / 2 - 0.08, bar), pedal, w, h, rider_colour)
     return m
 
 
-def pedestrian(w, ln, h, colour) -> Mesh:
+def pedestrian(w, ln, h, colour, mirror: bool = False) -> Mesh:
+    """A pedestrian in mid-stride, as a crossing sign draws one: the right foot forward and the
+    left arm swinging forward, so the shoes and the hands are the box's four corners; the head is
+    its top. ``mirror`` swaps left and right."""
     m = Mesh()
     c = rgb(colour)
-    legs = 0.48 * h
-    head = 0.12 * h
-    for side, stride in ((-1, 1), (1, -1)):  # legs in mid-stride span the box's length
-        m.box(
-            (stride * 0.3 * ln, side * 0.14 * w, legs / 2),
-            (0.4 * ln, 0.24 * w, legs),
-            (0.15, 0.15, 0.25),
+    trousers = (0.15, 0.15, 0.25)
+    s = -1.0 if mirror else 1.0
+    hip, shoulder = 0.5 * h, 0.8 * h
+    head = 0.065 * h
+    shoe = (0.34 * ln, 0.16 * w, 0.05 * h)
+    hand = (0.12 * ln, 0.12 * w, 0.07 * h)
+    for fwd in (1, -1):  # the right foot (y < 0) forward, the left back
+        y = -fwd * s * (w / 2 - shoe[1] / 2)
+        xs = fwd * (ln / 2 - shoe[0] / 2)
+        m.box((xs, y, shoe[2] / 2), shoe, BLACK)
+        _limb(
+            m,
+            (xs - fwd * 0.2 * shoe[0], y, 0.6 * shoe[2]),
+            (0, y * 0.35, hip + 0.03),
+            0.07 * w,
+            trousers,
         )
-        m.box(
-            (-stride * 0.2 * ln, side * 0.42 * w, legs + 0.17 * h),
-            (0.45 * ln, 0.16 * w, 0.34 * h),
-            c,
-        )
-    m.box((0, 0, legs + (h - legs - head) / 2), (0.6 * ln, 0.68 * w, h - legs - head), c)
-    m.sphere((0, 0, h - head / 2), head / 2, SKIN)
+        # the arm on the other side swings the same way as this leg
+        yh = fwd * s * (w / 2 - hand[1] / 2)
+        xh = fwd * (ln / 2 - hand[0] / 2)
+        zh = 0.47 * h
+        m.box((xh, yh, zh), hand, SKIN)
+        _limb(m, (0, yh * 0.75, shoulder - 0.03 * h), (xh, yh, zh + hand[2] / 2), 0.055 * w, c)
+    m.box((0, 0, (hip + shoulder) / 2), (0.3 * ln, 0.6 * w, shoulder - hip), c)
+    m.box((0, 0, hip + 0.02 * h), (0.3 * ln, 0.5 * w, 0.08 * h), trousers)
+    m.cylinder((0, 0, shoulder), (0, 0, 1), 0.05 * h * 0.6, 0.05 * h, SKIN, sides=6)
+    m.sphere((0, 0, h - head), head, SKIN)
+    m.box(
+        (-0.25 * head, 0, h - 0.6 * head), (1.6 * head, 1.7 * head, 1.2 * head), (0.2, 0.13, 0.07)
+    )
     return m
 
 
@@ -191,7 +237,7 @@ def barrier(w, ln, h, colour) -> Mesh:
         n = 5
         for i in range(n):
             y = -w / 2 + (i + 0.5) * w / n
-            m.box((0, y, 0.6 * h), (0.35 * ln, w / n, 0.5 * h), c if i % 2 == 0 else WHITE)
+            m.box((0, y, 0.675 * h), (0.35 * ln, w / n, 0.65 * h), c if i % 2 == 0 else WHITE)
         for y in (-0.42 * w, 0.42 * w):
             m.box((0, y, 0.35 * h / 2), (ln, 0.1, 0.35 * h), GREY)
     else:  # a concrete jersey barrier
@@ -225,7 +271,7 @@ def agent_mesh(name: str, size, colour, *, rider: bool = True, seed: int = 0) ->
             rider_colour=palette[seed % len(palette)],
         )
     if name == "pedestrian":
-        return pedestrian(w, ln, h, colour)
+        return pedestrian(w, ln, h, colour, mirror=seed % 2 == 1)
     if name == "traffic_cone":
         return cone(w, ln, h, colour)
     if name == "barrier":
