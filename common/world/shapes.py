@@ -4,9 +4,12 @@
 The shapes are simple but distinct per class, so a camera can tell them apart: a car has a body,
 a glass cabin and four wheels; a truck a cab and a taller cargo box; a bus a long body with a
 window band; a trailer a container on wheels and a hitch; a construction vehicle a cab, a boom and
-tracks; cycles two wheels, a frame and (ridden) a rider; a pedestrian legs, a torso, arms and a
-head; a cone an orange cone with a white band; a barrier a striped or concrete block.
-Each extends to its box's faces, so the box fits what the camera sees.
+tracks; cycles two wheels, a frame and (ridden) a rider; a pedestrian legs in mid-stride, a
+torso, swinging arms and a head; a cone an orange cone with a white band; a barrier a striped or
+concrete block.
+Each box is its shape's tight box, and the thin classes' shapes reach its four vertical edges
+(where the box's sides in any view come from), so the box fits what the camera sees
+(tests/test_world_shapes.py).
 """
 
 from __future__ import annotations
