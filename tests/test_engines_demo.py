@@ -92,6 +92,7 @@ def test_the_vehicle_node_defaults_to_its_models_measured_profile():
         "micro", "torch", "torch"
     )
     assert resolve_profile(None, said.append, "nano", "torch").name == "nano-cpu"
-    assert resolve_profile(None, said.append, "micro", "emulated").name == "nano-cpu"
+    assert resolve_profile(None, said.append, "micro", "emulated").name == "micro-world-cpu-onnx"
+    assert resolve_profile(None, said.append, "nano", "emulated").name == "nano-cpu"
     assert resolve_profile("paper", said.append, "micro", "onnx").name == "paper"
     assert not said

@@ -11,7 +11,7 @@ from typing import Any
 
 from common.adaptation.profile import Profile, builtin_names, load_profile
 from common.adaptation.traces import load_trace
-from common.compute.shipped_profiles import DEFAULT_PROFILE, default_profile
+from common.compute.shipped_profiles import default_profile
 from common.datasets.nuscenes import NuScenesSource
 from common.wire.auth import MIN_KEY_BYTES, read_key_hex
 from common.wire.auth import vehicle_key as key_from_file
@@ -47,11 +47,11 @@ def resolve_profile(
     name: str | None, warn: Callable[[str], None], model: str = "nano", engine: str = "torch"
 ) -> Profile:
     """The profile to use: ``name``, else the shipped one of ``model`` on ``engine``
-    (:func:`~common.compute.shipped_profiles.default_profile`; the emulated engine, which has no
-    model, the nano profile), else the paper's (warning)."""
+    (:func:`~common.compute.shipped_profiles.default_profile`; for the emulated engine, the
+    model's: what it emulates), else the paper's (warning)."""
     if name is not None:
         return load_profile(name)
-    default = default_profile(model, engine, engine) if engine != "emulated" else DEFAULT_PROFILE
+    default = default_profile(model, engine, engine)
     if default in builtin_names():
         return load_profile(default)
     warn(
