@@ -26,8 +26,7 @@ NOT_YET = {
     "bevsplit trace list", "bevsplit trace show",  # written on the fleet branches
     "bevsplit cpm decode", "bevsplit cpm encode", "bevsplit evaluate", "bevsplit export",
     "bevsplit keys generate", "bevsplit profile show", "bevsplit score", "bevsplit trace convert",
-    "bevsplit trace stats", "bevsplit trace synth", "bevsplit world render", "bevsplit world show",
-    "bevsplit cloud status", "bevsplit link status", "bevsplit vehicle status",
+    "bevsplit trace stats", "bevsplit trace synth",
 }  # fmt: skip
 #: Defaults changed on purpose since the options were written down: (command, flag) -> (was, is).
 CHANGED_DEFAULTS = {
@@ -77,7 +76,6 @@ def test_every_command_takes_its_options_from_a_settings_model():
             hand.add(path)
     assert hand <= NOT_YET, f"options written by hand: {sorted(hand - NOT_YET)}"
     assert set(NOW) >= NOT_YET, sorted(NOT_YET - set(NOW))  # no stale names
-    converted = {"bevsplit demo", "bevsplit report", "bevsplit profile"}
-    converted |= {c for c in BEFORE if c.startswith("bevsplit bench ")}
+    converted = set(BEFORE) - NOT_YET  # written down before they were converted
     assert converted & hand == set()
-    assert len(converted) == 16
+    assert len(converted) == 19

@@ -10,9 +10,13 @@ from pathlib import Path
 from typing import TypeVar
 
 import typer
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from common.cli.errors import fail
 from common.cli.files import write_output
+from common.cli.meta import cli
+from common.cli.options import node_command
 from common.net.status import request_status
 from common.net.transport import TransportError
 
@@ -40,20 +44,33 @@ def write_summary(text: str, path: Path | None) -> None:
     typer.echo(text)
 
 
+class StatusSettings(BaseSettings):
+    """``bevsplit NODE status URL``: the options besides the URL."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="BEVSPLIT_STATUS_", extra="forbid", allow_inf_nan=False, frozen=True
+    )
+
+    timeout_s: float = Field(
+        1.0,
+        ge=0.001,
+        description="Seconds to wait for the reply.",
+        json_schema_extra=cli(flag="--timeout"),
+    )
+
+
 def add_status_command(app: typer.Typer, node: str, example_url: str) -> None:
     """``bevsplit NODE status URL``: a running node's counters as JSON."""
 
     @app.command("status")
+    @node_command(StatusSettings, f"{node} status")
     def status_cmd(
+        settings: StatusSettings,
         url: str = typer.Argument(..., help=f"The {node}'s status endpoint, e.g. {example_url}."),
-        timeout_s: float = typer.Option(
-            1.0, "--timeout", min=0.001, help="Seconds to wait for the reply."
-        ),
     ) -> None:
         """Ask a running node for its counters and print them as JSON."""
         try:
-            reply = request_status(url, timeout_s=timeout_s)
+            reply = request_status(url, timeout_s=settings.timeout_s)
         except (TimeoutError, TransportError) as exc:
-            typer.echo(f"{node} status: {exc}", err=True)
-            raise typer.Exit(1) from None
+            fail(str(exc), f"{node} status", code=1)
         typer.echo(json.dumps(reply, indent=2))

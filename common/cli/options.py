@@ -18,7 +18,7 @@ import difflib
 import inspect
 import os
 import reprlib
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from types import NoneType, UnionType
 from typing import Any, TypeVar, Union, get_args, get_origin
@@ -124,15 +124,33 @@ class SettingsError(ValueError):
         super().__init__("; ".join(self.problems))
 
 
+def _settings_classes(cls: type[BaseSettings] = BaseSettings) -> Iterator[type[BaseSettings]]:
+    for sub in cls.__subclasses__():
+        yield sub
+        yield from _settings_classes(sub)
+
+
+def nested_prefixes(settings_cls: type[BaseSettings]) -> tuple[str, ...]:
+    """The longer ``env_prefix`` of the other settings classes that start with this one's
+    (``BEVSPLIT_PROFILE_SHOW_`` under ``BEVSPLIT_PROFILE_``): their variables are theirs."""
+    prefix = env_prefix(settings_cls)
+    found = {env_prefix(c) for c in _settings_classes()}
+    return tuple(sorted(p for p in found if p != prefix and p.startswith(prefix)))
+
+
 def unknown_environment(settings_cls: type[BaseSettings], environ: Mapping[str, str]) -> list[str]:
     """One line per ``<env_prefix>*`` variable in ``environ`` that names no field, with the
-    closest field's variable as a suggestion. Matched without case, as pydantic reads them."""
+    closest field's variable as a suggestion. Matched without case, as pydantic reads them. A
+    variable under another command's longer prefix (:func:`nested_prefixes`) is that command's."""
     prefix = env_prefix(settings_cls)
     known = {o.env[len(prefix) :] for o in node_options(settings_cls)}
+    others = nested_prefixes(settings_cls)
     lines = []
     for key in sorted(environ):
         name = key.upper()
         if not name.startswith(prefix) or name[len(prefix) :] in known:
+            continue
+        if name.startswith(others):
             continue
         close = difflib.get_close_matches(name[len(prefix) :], sorted(known), n=1)
         hint = f" (did you mean {prefix}{close[0]}?)" if close else ""
