@@ -15,8 +15,10 @@ from typing import Any
 import typer
 from pydantic import ValidationError
 
+from bevsplit.tool_settings import CpmDecodeSettings, CpmEncodeSettings
 from common.cli.errors import fail
 from common.cli.files import check_output, write_output
+from common.cli.options import node_command
 from common.inputs import InputFileError, load_json, read_bytes
 
 app = typer.Typer(
@@ -40,30 +42,10 @@ def _parse_time(text: str | None) -> datetime:
 
 
 @app.command("encode")
-def encode(
-    detections: Path = typer.Option(
-        ...,
-        "--detections",
-        help="JSON list of boxes (x, y, z, w, l, h, yaw, vx, vy, score, label).",
-    ),
-    station_id: int = typer.Option(
-        ..., "--station-id", help="Originating station id (0..4294967295)."
-    ),
-    lat: float = typer.Option(..., "--lat", help="Reference latitude, degrees."),
-    lon: float = typer.Option(..., "--lon", help="Reference longitude, degrees."),
-    heading: float = typer.Option(..., "--heading", help="Heading, degrees from North, clockwise."),
-    out: Path = typer.Option(
-        ..., "--out", help="Output file (UPER); segments go to FILE, FILE.2, ..."
-    ),
-    alt: float | None = typer.Option(None, "--alt", help="Reference altitude, metres."),
-    time: str | None = typer.Option(
-        None, "--time", help="Reference time, ISO 8601 (default now; UTC if no zone)."
-    ),
-    max_bytes: int | None = typer.Option(
-        None, "--max-bytes", help="Split into segments above this size."
-    ),
-) -> None:
+@node_command(CpmEncodeSettings, "cpm encode")
+def encode(settings: CpmEncodeSettings) -> None:
     """Encode a JSON list of ego-frame boxes as one CPM (or its segments)."""
+    s, detections, out = settings, settings.detections, settings.out
     check_output(out, "--out")
     # lazy: the CPM modules take a tenth of a second or more to import, which --help need not
     # wait for.
@@ -79,14 +61,14 @@ def encode(
     try:
         dets = Detections.from_records(records)
         station = StationState(
-            station_id=station_id,
-            latitude_deg=lat,
-            longitude_deg=lon,
-            altitude_m=alt,
-            heading_deg=heading,
-            reference_time=_parse_time(time),
+            station_id=s.station_id,
+            latitude_deg=s.lat,
+            longitude_deg=s.lon,
+            altitude_m=s.alt,
+            heading_deg=s.heading,
+            reference_time=_parse_time(s.time),
         )
-        segments = encode_cpm(dets, station, max_bytes=max_bytes)
+        segments = encode_cpm(dets, station, max_bytes=s.max_bytes)
     except (DetectionError, CpmEncodeError) as exc:
         fail(str(exc))
     except ValidationError as exc:
@@ -147,9 +129,10 @@ def decoded_to_json(decoded: Any) -> dict[str, Any]:
 
 
 @app.command("decode")
+@node_command(CpmDecodeSettings, "cpm decode")
 def decode(
+    settings: CpmDecodeSettings,
     file: Path = typer.Argument(..., help="A CPM (UPER) file."),
-    as_json: bool = typer.Option(False, "--json", help="Print the whole message as JSON."),
 ) -> None:
     """Print a decoded CPM: a summary, or with --json the raw ASN.1 values and ego-frame boxes."""
     from common.perception.cpm import MAX_CPM_BYTES, CpmDecodeError, decode_cpm  # lazy: as above
@@ -162,7 +145,7 @@ def decode(
         decoded = decode_cpm(data)
     except CpmDecodeError as exc:
         fail(f"{file}: {exc}")
-    if as_json:
+    if settings.as_json:
         json.dump(decoded_to_json(decoded), sys.stdout, indent=2)
         sys.stdout.write("\n")
         return

@@ -13,8 +13,10 @@ from pathlib import Path
 
 import typer
 
+from bevsplit.tool_settings import ExportSettings
 from common.adaptation.keys import PRECISIONS
 from common.cli.errors import fail
+from common.cli.options import node_command
 
 #: ``common.compute.parts.PARTS``, not imported here: that module loads torch (tests pin them equal).
 PARTS = ("vehicle", "cloud", "backbone")
@@ -23,23 +25,12 @@ PARTS = ("vehicle", "cloud", "backbone")
 CHECK_TOL = 1e-4
 
 
-def export(
-    model: str = typer.Option("nano", "--model", help="Model configuration."),
-    split: int | None = typer.Option(None, "--split", help="Split k (blocks 1..k on the vehicle)."),
-    precision: str = typer.Option(
-        "fp32", "--precision", help="Transmitted precision (the graphs compute in fp32)."
-    ),
-    part: str = typer.Option(
-        "vehicle", "--part", help="vehicle, cloud, or backbone (the cloud part's blocks and neck)."
-    ),
-    out: Path = typer.Option(..., "--out", help="ONNX file (with --all: a folder)."),
-    all_splits: bool = typer.Option(False, "--all", help="Every split, into the folder --out."),
-    cache_dir: Path | None = typer.Option(
-        None, "--cache-dir", help="ONNX cache folder (default ~/.cache/bevsplit/onnx)."
-    ),
-    check: bool = typer.Option(True, "--check/--no-check", help="Compare ONNX Runtime to torch."),
-) -> None:
+@node_command(ExportSettings, "export")
+def export(settings: ExportSettings) -> None:
     """Export the vehicle or cloud part to ONNX (cached), print its I/O, check it against torch."""
+    s = settings
+    model, split, precision, part = s.model, s.split, s.precision, s.part
+    out, all_splits, cache_dir, check = s.out, s.all_splits, s.cache_dir, s.check
     from common.perception.model.configs import MODEL_NAMES  # lazy: the package loads torch
 
     if model not in MODEL_NAMES:

@@ -9,12 +9,12 @@ its key alone with ``--hmac-key``.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import typer
 
+from bevsplit.tool_settings import KeysGenerateSettings
 from common.cli.errors import fail
 from common.cli.files import check_output
+from common.cli.options import node_command
 from common.wire.auth import KeyFileError, generate_keys, load_key_file, write_key_file
 
 app = typer.Typer(
@@ -28,16 +28,11 @@ def _root() -> None:
 
 
 @app.command()
-def generate(
-    vehicles: int = typer.Option(..., "--vehicles", min=1, help="How many vehicles."),
-    out: Path = typer.Option(..., "--out", help="The key file to write (JSON, mode 0600)."),
-    first_id: int = typer.Option(1, "--first-id", min=0, help="The first vehicle id."),
-    force: bool = typer.Option(False, "--force", help="Overwrite an existing file."),
-    keep: bool = typer.Option(
-        False, "--keep", help="Leave an existing, valid key file as it is (e.g. a restarted stack)."
-    ),
-) -> None:
+@node_command(KeysGenerateSettings, "keys generate")
+def generate(settings: KeysGenerateSettings) -> None:
     """Write a fresh random key for each of N vehicles."""
+    vehicles, out, first_id = settings.vehicles, settings.out, settings.first_id
+    force, keep = settings.force, settings.keep
     if force and keep:
         fail("give --force or --keep, not both")
     last = first_id + vehicles - 1

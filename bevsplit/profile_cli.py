@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import typer
 
 from bevsplit.console import make_console
-from bevsplit.profile_settings import ProfileCommandSettings
+from bevsplit.profile_settings import ProfileCommandSettings, ProfileShowSettings
 from common.adaptation.profile import ProfileError, load_profile
 from common.cli.errors import fail
 from common.cli.files import check_output, writing
@@ -110,11 +108,13 @@ def profile(settings: ProfileCommandSettings, ctx: typer.Context) -> None:
 
 
 @app.command("show")
+@node_command(ProfileShowSettings, "profile show")
 def show(
+    settings: ProfileShowSettings,
     path: str = typer.Argument(..., help="Profile JSON file or built-in profile name."),
-    plot: Path | None = typer.Option(None, "--plot", help="Also write a Figure-4-like plot (PNG)."),
 ) -> None:
     """A profile as a latency-breakdown table (and optionally a plot)."""
+    plot = settings.plot
     # Lazy: the report imports matplotlib, which `--help` should not wait for.
     from common.reports.profile_report import plot_profile, print_table
 

@@ -80,3 +80,11 @@ class ProfileCommandSettings(BaseSettings):
     out: Path | None = Field(None, description="Profile JSON to write.")
     name: str | None = Field(None, description="Profile name (default: the file's stem).")
     resume: bool = Field(False, description="Continue an interrupted run (OUT.partial.json).")
+
+
+class ProfileShowSettings(BaseSettings):
+    """``bevsplit profile show PATH``: the options besides the profile."""
+
+    model_config = SettingsConfigDict(env_prefix="BEVSPLIT_PROFILE_SHOW_", extra="forbid")
+
+    plot: Path | None = Field(None, description="Also write a Figure-4-like plot (PNG).")

@@ -6,33 +6,20 @@ from __future__ import annotations
 import json
 import shlex
 import sys
-from pathlib import Path
 
 import typer
 
+from bevsplit.tool_settings import ScoreSettings
 from common.cli.errors import fail
 from common.cli.files import check_output
+from common.cli.options import node_command
 
 
-def score(
-    model: str = typer.Option("micro", "--model", help="Model configuration of the checkpoint."),
-    checkpoint: str | None = typer.Option(None, "--checkpoint", help="Weights (default: random)."),
-    data: Path = typer.Option(
-        ..., "--data", help="A dataroot with annotations (a rendered world or nuScenes)."
-    ),
-    split: str | None = typer.Option(
-        None, "--split", help="Scenes to score (e.g. world_val); default all."
-    ),
-    samples: int | None = typer.Option(
-        None, "--samples", min=1, help="Score at most this many samples."
-    ),
-    bootstrap: int = typer.Option(
-        100, "--bootstrap", min=0, help="Resamples for the standard error."
-    ),
-    threads: int = typer.Option(2, "--threads", min=1, help="torch threads."),
-    json_out: Path | None = typer.Option(None, "--json", help="Also write the result as JSON."),
-) -> None:
+@node_command(ScoreSettings, "score")
+def score(settings: ScoreSettings) -> None:
     """NDS, mAP and the TP errors of a model on a dataroot's samples (nuscenes-devkit)."""
+    s = settings
+    model, checkpoint, data, split, json_out = s.model, s.checkpoint, s.data, s.split, s.json_out
     if json_out is not None:
         check_output(json_out, "--json")
     # Lazy: torch, the model and the devkit load only when something is scored.
@@ -45,10 +32,10 @@ def score(
     from common.perception.model.errors import CheckpointError
     from common.world.build import read_world_info
 
-    torch.set_num_threads(threads)
+    torch.set_num_threads(s.threads)
     try:
         net = build_model(model, checkpoint=checkpoint) if checkpoint else build_model(model)
-        result = score_model(net, data, split=split, max_frames=samples, bootstrap=bootstrap)
+        result = score_model(net, data, split=split, max_frames=s.samples, bootstrap=s.bootstrap)
     except (NuScenesSourceError, CheckpointError, FileNotFoundError, ValueError) as exc:
         fail(str(exc).splitlines()[0][:300])
     info = read_world_info(data)

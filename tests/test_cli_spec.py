@@ -24,9 +24,7 @@ NOW = spec(app)
 NOT_YET = {
     "bevsplit compare",  # the fleet branches change compare
     "bevsplit trace list", "bevsplit trace show",  # written on the fleet branches
-    "bevsplit cpm decode", "bevsplit cpm encode", "bevsplit evaluate", "bevsplit export",
-    "bevsplit keys generate", "bevsplit profile show", "bevsplit score", "bevsplit trace convert",
-    "bevsplit trace stats", "bevsplit trace synth",
+    "bevsplit evaluate", "bevsplit trace convert", "bevsplit trace stats", "bevsplit trace synth",
 }  # fmt: skip
 #: Defaults changed on purpose since the options were written down: (command, flag) -> (was, is).
 CHANGED_DEFAULTS = {
@@ -78,4 +76,4 @@ def test_every_command_takes_its_options_from_a_settings_model():
     assert set(NOW) >= NOT_YET, sorted(NOT_YET - set(NOW))  # no stale names
     converted = set(BEFORE) - NOT_YET  # written down before they were converted
     assert converted & hand == set()
-    assert len(converted) == 19
+    assert len(converted) == 25

@@ -5,6 +5,8 @@ belongs to that command, not to the shorter one."""
 
 from __future__ import annotations
 
+import json
+
 import pytest
 from typer.testing import CliRunner
 
@@ -50,3 +52,55 @@ def test_status_takes_its_timeout_from_the_flag_or_the_variable(node):
     assert line.startswith(f"{node} status: BEVSPLIT_STATUS_TIMEOUT_S: ")
     line = one_line([node, "status", "tcp://127.0.0.1:1"], env={"BEVSPLIT_STATUS_TIMEOUT": "1"})
     assert "did you mean BEVSPLIT_STATUS_TIMEOUT_S?" in line
+
+
+# ------------------------------------------------------------------------------- the tools
+
+
+@pytest.mark.parametrize(
+    ("args", "var", "value"),
+    [
+        (["keys", "generate", "--out", "k.json"], "BEVSPLIT_KEYS_GENERATE_VEHICLES", "0"),
+        (["cpm", "decode", "x.uper"], "BEVSPLIT_CPM_DECODE_AS_JSON", "maybe"),
+        (["export", "--out", "x.onnx"], "BEVSPLIT_EXPORT_SPLIT", "one"),
+        (["score", "--data", "."], "BEVSPLIT_SCORE_THREADS", "0"),
+        (["score", "--data", "."], "BEVSPLIT_SCORE_SAMPLES", "0"),
+    ],
+)
+def test_a_bad_variable_is_one_line_naming_it(args, var, value, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    command = " ".join(a for a in args[:2] if not a.startswith("-") and "." not in a)
+    line = one_line(args, env={var: value})
+    assert line.startswith(f"{command}: {var}: "), line
+    assert repr(value) in line
+
+
+@pytest.mark.parametrize(
+    ("args", "flags"),
+    [
+        (["keys", "generate"], ["--vehicles", "--out"]),
+        (["cpm", "encode"], ["--detections", "--station-id", "--lat", "--lon", "--out"]),
+        (["export"], ["--out"]),
+        (["score"], ["--data"]),
+    ],
+)
+def test_a_missing_flag_is_one_line_naming_each(args, flags):
+    line = one_line(args)
+    assert line.startswith(" ".join(args) + ": ")
+    for flag in flags:
+        assert f"{flag}: Field required" in line
+
+
+def test_keys_generate_takes_its_count_from_the_variable(tmp_path):
+    out = tmp_path / "keys.json"
+    result = runner.invoke(
+        app, ["keys", "generate", "--out", str(out)], env={"BEVSPLIT_KEYS_GENERATE_VEHICLES": "3"}
+    )
+    assert result.exit_code == 0, result.output
+    assert "keys of vehicles 1..3" in result.stdout
+    assert len(json.loads(out.read_text())) == 3
+
+
+def test_profile_show_reads_its_variable_and_profile_does_not_refuse_it(tmp_path):
+    line = one_line(["profile", "show", "paper"], env={"BEVSPLIT_PROFILE_SHOW_PLOT": str(tmp_path)})
+    assert "--plot" in line and str(tmp_path) in line
