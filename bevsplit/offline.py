@@ -11,36 +11,41 @@ import typer
 from rich.table import Table
 
 from bevsplit.console import make_console
+from bevsplit.offline_settings import (
+    EvaluateSettings,
+    TraceConvertSettings,
+    TraceFileFields,
+    TraceFormatField,
+    TraceListSettings,
+    TraceShowSettings,
+    TraceStatsSettings,
+    TraceSynthSettings,
+)
 from common.adaptation.cells import CELLS, get_cell
 from common.adaptation.traces import TraceError, load_trace, synth_trace, to_csv
 from common.cli.errors import fail
 from common.cli.files import check_output, write_output
+from common.cli.options import node_command
 
 console = make_console()
 trace_app = typer.Typer(
     name="trace", help="Bandwidth traces: synthesise, inspect, convert.", no_args_is_help=True
 )
 
-FormatOption = typer.Option(None, "--format", help="csv, mahimahi or gnettrack (default: detect).")
-ColumnOption = typer.Option(
-    None, "--column", help="gnettrack rate column (default DL_bitrate, kbit/s)."
-)
-IntervalOption = typer.Option(
-    1.0, "--interval", help="Seconds per sample (mahimahi bins, gnettrack rows)."
-)
 
-
-def _load(path: Path, fmt: str | None, column: str | None, interval: float):
+def _load(path: Path, how: TraceFormatField):
+    """``path`` read as ``how`` says (a :class:`TraceFileFields`, or a format alone)."""
+    column = how.column if isinstance(how, TraceFileFields) else None
+    interval = how.interval if isinstance(how, TraceFileFields) else 1.0
     try:
-        return load_trace(path, format=fmt, column=column, interval_s=interval)
+        return load_trace(path, format=how.format, column=column, interval_s=interval)
     except TraceError as exc:
         fail(str(exc))
 
 
 @trace_app.command("list")
-def trace_list(
-    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
-) -> None:
+@node_command(TraceListSettings, "trace list")
+def trace_list(settings: TraceListSettings) -> None:
     """The cell catalogue: LTE and 5G uplinks synthesised from published recordings."""
     rows = [
         {"name": c.name, "technology": c.technology, "mean_mbps": c.mean_mbps,
@@ -48,7 +53,7 @@ def trace_list(
          "source": c.source}
         for c in CELLS.values()
     ]  # fmt: skip
-    if as_json:
+    if settings.as_json:
         print(json.dumps(rows, indent=2))
         return
     table = Table(title="cells (bevsplit trace show NAME; --trace-cell NAME)")
@@ -63,41 +68,34 @@ def trace_list(
 
 
 @trace_app.command("show")
+@node_command(TraceShowSettings, "trace show")
 def trace_show(
+    settings: TraceShowSettings,
     name: str = typer.Argument(
         ..., help="A cell of the catalogue (bevsplit trace list) or a trace file."
     ),
-    seed: int = typer.Option(0, help="Seed of a catalogue cell's synthesis."),
-    fmt: str | None = FormatOption,
-    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
 ) -> None:
     """Duration, mean and percentiles of a catalogue cell's trace (or of a trace file)."""
     if name in CELLS:
-        trace = get_cell(name).trace(seed)
+        trace = get_cell(name).trace(settings.seed)
     elif Path(name).exists():
-        trace = _load(Path(name), fmt, None, 1.0)
+        trace = _load(Path(name), settings)
     else:
         fail(f"{name[:60]!r} is neither a cell of the catalogue ({', '.join(CELLS)}) nor a file")
-    if as_json:
+    if settings.as_json:
         print(json.dumps({"name": trace.name, **trace.stats()}, indent=2))
     else:
         _print_stats(trace, name)
 
 
 @trace_app.command("synth")
-def trace_synth(
-    out: Path = typer.Option(..., "--out", help="CSV file to write (time_s,bandwidth_mbps)."),
-    mean: float = typer.Option(25.8, help="Mean bandwidth, Mbit/s (paper's Porto trace: 25.8)."),
-    std: float = typer.Option(12.1, help="Standard deviation, Mbit/s (Porto: 12.1)."),
-    duration: float = typer.Option(654.0, help="Duration, s (Porto: 654)."),
-    interval: float = typer.Option(1.0, help="Sample interval, s (Porto: 1)."),
-    autocorr: float = typer.Option(0.8, help="Lag-1 autocorrelation of the log-rate."),
-    seed: int = typer.Option(0, help="Random seed."),
-) -> None:
+@node_command(TraceSynthSettings, "trace synth")
+def trace_synth(settings: TraceSynthSettings) -> None:
     """Write a seeded synthetic trace (log-normal AR(1), exact mean and std)."""
+    s, out = settings, settings.out
     check_output(out, "--out")
     try:
-        trace = synth_trace(mean, std, duration, interval, autocorr, seed)
+        trace = synth_trace(s.mean, s.std, s.duration, s.interval, s.autocorr, s.seed)
     except TraceError as exc:
         fail(str(exc))
     write_output(out, to_csv(trace), "--out")
@@ -105,34 +103,28 @@ def trace_synth(
 
 
 @trace_app.command("stats")
+@node_command(TraceStatsSettings, "trace stats")
 def trace_stats(
-    path: Path = typer.Argument(..., help="Trace file."),
-    fmt: str | None = FormatOption,
-    column: str | None = ColumnOption,
-    interval: float = IntervalOption,
-    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+    settings: TraceStatsSettings, path: Path = typer.Argument(..., help="Trace file.")
 ) -> None:
     """Duration, mean, std and percentiles of a trace."""
-    trace = _load(path, fmt, column, interval)
-    if as_json:
+    trace = _load(path, settings)
+    if settings.as_json:
         print(json.dumps({"name": trace.name, **trace.stats()}, indent=2))
     else:
         _print_stats(trace, str(path))
 
 
 @trace_app.command("convert")
+@node_command(TraceConvertSettings, "trace convert")
 def trace_convert(
+    settings: TraceConvertSettings,
     src: Path = typer.Argument(..., help="Trace file in any supported format."),
     dst: Path = typer.Argument(..., help="CSV file to write (time_s,bandwidth_mbps)."),
-    fmt: str | None = typer.Option(
-        None, "--from", "--format", help="csv, mahimahi or gnettrack (default: detect)."
-    ),
-    column: str | None = ColumnOption,
-    interval: float = IntervalOption,
 ) -> None:
     """Convert a trace to the CSV format."""
     check_output(dst, "DST")
-    trace = _load(src, fmt, column, interval)
+    trace = _load(src, settings)
     write_output(dst, to_csv(trace), "DST")
     console.print(f"wrote {dst} ({len(trace)} samples, {trace.duration_s:g} s)")
 
@@ -147,52 +139,8 @@ def _print_stats(trace, label: str) -> None:
     console.print(table)
 
 
-def evaluate(
-    trace: Path | None = typer.Option(
-        None,
-        "--trace",
-        help="Trace file (default: a synthetic trace with the paper's Porto statistics).",
-    ),
-    fmt: str | None = FormatOption,
-    column: str | None = ColumnOption,
-    interval: float = IntervalOption,
-    profile: str = typer.Option(
-        "paper", "--profile", help="Built-in profile name or a profile JSON file."
-    ),
-    enable_onboard: bool = typer.Option(
-        False, "--enable-onboard", help="Also consider the profile's onboard-only configurations."
-    ),
-    lat_max: list[float] | None = typer.Option(
-        None, "--lat-max", help="Latency bound, ms (repeatable; default 50..250 step 10)."
-    ),
-    budget: list[float] | None = typer.Option(
-        None,
-        "--budget",
-        help="Bandwidth budget fraction (repeatable; default 0.05..1.0 step 0.05).",
-    ),
-    estimator: str = typer.Option(
-        "oracle", "--estimator", help="oracle, last, ewma, harmonic or conservative."
-    ),
-    rate_hz: float | None = typer.Option(
-        None, "--rate-hz", help="Decisions per second (default: one per trace sample)."
-    ),
-    down_mbps: float | None = typer.Option(
-        None,
-        "--down-mbps",
-        help="Fixed downlink bandwidth: configurations with a downlink payload (measured profiles: "
-        "the CPM) then take payload / bandwidth instead of their measured C2V time.",
-    ),
-    late_fallback: str | None = typer.Option(
-        None,
-        "--late-fallback",
-        help="A configuration of the profile (e.g. onboard,fp16) whose result a late step scores "
-        "in accuracy_in_time when it is itself in time (default: a late step scores 0, as this "
-        "project's vehicle keeps no onboard result for a frame it sent).",
-    ),
-    seed: int = typer.Option(0, "--seed", help="Seed of the default synthetic trace."),
-    out: Path = typer.Option(Path("out/evaluation"), "--out", help="Output folder."),
-    plots: bool = typer.Option(True, "--plots/--no-plots", help="Write the PNG figures."),
-) -> None:
+@node_command(EvaluateSettings, "evaluate")
+def evaluate(settings: EvaluateSettings) -> None:
     """The paper's trace-based evaluation: dynamic vs static policies over (lat_max, budget)."""
     # Lazy: the console script mounts every command; the evaluation's modules (numpy, pydantic,
     # rich's progress) load only when this command runs (they double the start-up time).
@@ -201,27 +149,27 @@ def evaluate(
     from common.adaptation.evaluation import DEFAULT_BUDGETS, DEFAULT_LAT_MAX_MS
     from common.adaptation.evaluation import evaluate as run_evaluation
     from common.adaptation.profile import ProfileError, load_profile
-    from common.adaptation.traces import synth_trace
 
-    tr = _load(trace, fmt, column, interval) if trace is not None else synth_trace(seed=seed)
+    s, out = settings, settings.out
+    tr = _load(s.trace, s) if s.trace is not None else synth_trace(seed=s.seed)
     try:
-        prof = load_profile(profile)
+        prof = load_profile(s.profile)
     except ProfileError as exc:
         fail(str(exc))
-    if enable_onboard:
+    if s.enable_onboard:
         prof = prof.with_enabled(["onboard"])
-    grid_l = tuple(lat_max) if lat_max else DEFAULT_LAT_MAX_MS
-    grid_b = tuple(budget) if budget else DEFAULT_BUDGETS
+    grid_l = tuple(s.lat_max) if s.lat_max else DEFAULT_LAT_MAX_MS
+    grid_b = tuple(s.budget) if s.budget else DEFAULT_BUDGETS
     try:
         result = run_evaluation(
             tr,
             prof,
             grid_l,
             grid_b,
-            estimator=estimator,
-            rate_hz=rate_hz,
-            down_mbps=down_mbps,
-            late_fallback=late_fallback,
+            estimator=s.estimator,
+            rate_hz=s.rate_hz,
+            down_mbps=s.down_mbps,
+            late_fallback=s.late_fallback,
             progress=lambda it: track(
                 it, description="evaluating budgets", console=console, transient=True
             ),
@@ -233,7 +181,7 @@ def evaluate(
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     _write_csv(summary["rows"], out / "summary.csv")
     written = ["summary.json", "summary.csv"]
-    if plots:
+    if s.plots:
         from common.reports.evaluation_plots import plot_all  # lazy: as in evaluate()
 
         written += [p.name for p in plot_all(result, out)]

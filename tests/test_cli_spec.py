@@ -23,8 +23,6 @@ NOW = spec(app)
 #: or they are not converted yet).
 NOT_YET = {
     "bevsplit compare",  # the fleet branches change compare
-    "bevsplit trace list", "bevsplit trace show",  # written on the fleet branches
-    "bevsplit evaluate", "bevsplit trace convert", "bevsplit trace stats", "bevsplit trace synth",
 }  # fmt: skip
 #: Defaults changed on purpose since the options were written down: (command, flag) -> (was, is).
 CHANGED_DEFAULTS = {
@@ -76,4 +74,4 @@ def test_every_command_takes_its_options_from_a_settings_model():
     assert set(NOW) >= NOT_YET, sorted(NOT_YET - set(NOW))  # no stale names
     converted = set(BEFORE) - NOT_YET  # written down before they were converted
     assert converted & hand == set()
-    assert len(converted) == 25
+    assert len(converted) == 31

@@ -65,6 +65,10 @@ def test_status_takes_its_timeout_from_the_flag_or_the_variable(node):
         (["export", "--out", "x.onnx"], "BEVSPLIT_EXPORT_SPLIT", "one"),
         (["score", "--data", "."], "BEVSPLIT_SCORE_THREADS", "0"),
         (["score", "--data", "."], "BEVSPLIT_SCORE_SAMPLES", "0"),
+        (["trace", "synth", "--out", "t.csv"], "BEVSPLIT_TRACE_SYNTH_MEAN", "fast"),
+        (["trace", "stats", "t.csv"], "BEVSPLIT_TRACE_STATS_INTERVAL", "1s"),
+        (["trace", "list"], "BEVSPLIT_TRACE_LIST_AS_JSON", "maybe"),
+        (["evaluate"], "BEVSPLIT_EVALUATE_LAT_MAX", "[100, 'x']"),
     ],
 )
 def test_a_bad_variable_is_one_line_naming_it(args, var, value, tmp_path, monkeypatch):
@@ -82,6 +86,7 @@ def test_a_bad_variable_is_one_line_naming_it(args, var, value, tmp_path, monkey
         (["cpm", "encode"], ["--detections", "--station-id", "--lat", "--lon", "--out"]),
         (["export"], ["--out"]),
         (["score"], ["--data"]),
+        (["trace", "synth"], ["--out"]),
     ],
 )
 def test_a_missing_flag_is_one_line_naming_each(args, flags):
@@ -104,3 +109,20 @@ def test_keys_generate_takes_its_count_from_the_variable(tmp_path):
 def test_profile_show_reads_its_variable_and_profile_does_not_refuse_it(tmp_path):
     line = one_line(["profile", "show", "paper"], env={"BEVSPLIT_PROFILE_SHOW_PLOT": str(tmp_path)})
     assert "--plot" in line and str(tmp_path) in line
+
+
+def test_trace_synth_and_convert_read_their_variables(tmp_path):
+    src, dst = tmp_path / "t.csv", tmp_path / "u.csv"
+    env = {"BEVSPLIT_TRACE_SYNTH_DURATION": "5", "BEVSPLIT_TRACE_SYNTH_INTERVAL": "0.5"}
+    result = runner.invoke(app, ["trace", "synth", "--out", str(src)], env=env)
+    assert result.exit_code == 0, result.output
+    assert len(src.read_text().splitlines()) == 1 + 10  # the header, 5 s at 0.5 s
+    for flag in ("--from", "--format"):  # the old spelling still works
+        result = runner.invoke(app, ["trace", "convert", str(src), str(dst), flag, "csv"])
+        assert result.exit_code == 0, result.output
+        assert dst.read_text() == src.read_text()
+        dst.unlink()
+    line = one_line(
+        ["trace", "convert", str(src), str(dst)], env={"BEVSPLIT_TRACE_CONVERT_FORMAT": "wav"}
+    )
+    assert "wav" in line and not dst.exists()
