@@ -9,55 +9,18 @@ import typer
 
 from bevsplit.console import make_console
 from bevsplit.runner import RunnerError, make_runner
+from bevsplit.tool_settings import CompareSettings
+from common.cli.errors import fail
+from common.cli.options import node_command
+
+#: Who a refused input's line names.
+WHO = "compare"
 
 
-def _fail(message: str) -> typer.Exit:
-    typer.echo(f"compare: {message}", err=True)
-    return typer.Exit(code=2)
-
-
+@node_command(CompareSettings, WHO)
 def compare(
+    settings: CompareSettings,
     run_dir: Path = typer.Argument(..., help="A live run folder (bevsplit demo's --out)."),
-    seeds: int = typer.Option(
-        1,
-        "--seeds",
-        help="Simulate with this many seeds (the run's, then the next ones); the "
-        "simulated side is the mean over them.",
-    ),
-    jobs: int = typer.Option(
-        1,
-        "--jobs",
-        help="Seeds simulated at a time, each in its own process (the runner of "
-        "bevsplit fleet; the same results whatever the jobs).",
-    ),
-    ray: str | None = typer.Option(
-        None, "--ray", help="Simulate the seeds as Ray tasks: local or a cluster's HOST:PORT."
-    ),
-    json_out: Path | None = typer.Option(None, "--json", help="Also write the comparison here."),
-    share_slack_pts: float = typer.Option(
-        5.0,
-        "--share-slack",
-        help="The selection target's slack, points: each live share within the seeds' range "
-        "of it widened by this much (0 to 100).",
-    ),
-    engine_profile: str = typer.Option(
-        "measured",
-        "--engine-profile",
-        help="Runs on a model engine (torch, onnx, torch-compiled): what the simulated engine draws from: measured (the run's own stage "
-        "times, contention included) or profile (the run's profile as it is).",
-    ),
-    overhead: bool = typer.Option(
-        True,
-        "--overhead/--no-overhead",
-        help="Give the simulation the live nodes' measured overhead (see the docs).",
-    ),
-    overhead_model: str = typer.Option(
-        "empirical",
-        "--overhead-model",
-        help="How: empirical (each frame's send gap and each reply's extra delay drawn from the "
-        "live run's values) or uniform (one downlink delay plus a uniform jitter with the live "
-        "mean and variance).",
-    ),
 ) -> None:
     """Re-run a live run in the simulator (same trace, start offset, settings, profile,
     estimator, seed) and print both side by side, with the seeds' spread of each figure and
@@ -68,38 +31,43 @@ def compare(
     from common.adaptation.profile import ProfileError
     from common.adaptation.traces import TraceError
 
+    s = settings
+    seeds, jobs, json_out, engine_profile = s.seeds, s.jobs, s.json_out, s.engine_profile
+    share_slack_pts, overhead_model = s.share_slack, s.overhead_model
     if seeds < 1 or seeds > 1000:
-        raise _fail(f"--seeds must be 1 to 1000, got {seeds}")
+        fail(f"--seeds must be 1 to 1000, got {seeds}", WHO)
     if not 0 <= share_slack_pts <= 100:  # NaN fails too
-        raise _fail(f"--share-slack must be 0 to 100 points, got {share_slack_pts}")
+        fail(f"--share-slack must be 0 to 100 points, got {share_slack_pts}", WHO)
     if engine_profile not in ENGINE_PROFILES:
-        raise _fail(f"--engine-profile {engine_profile[:40]!r}: expected one of "
-                    f"{', '.join(ENGINE_PROFILES)}")  # fmt: skip
+        fail(
+            f"--engine-profile {engine_profile[:40]!r}: expected one of {', '.join(ENGINE_PROFILES)}",
+            WHO,
+        )
     if overhead_model not in OVERHEAD_MODELS:
-        raise _fail(f"--overhead-model {overhead_model[:40]!r}: expected one of "
-                    f"{', '.join(OVERHEAD_MODELS)}")  # fmt: skip
+        fail(
+            f"--overhead-model {overhead_model[:40]!r}: expected one of {', '.join(OVERHEAD_MODELS)}",
+            WHO,
+        )
     if json_out is not None and not json_out.parent.is_dir():
-        raise _fail(f"--json {json_out}: no folder {json_out.parent}")
+        fail(f"--json {json_out}: no folder {json_out.parent}", WHO)
     if not 1 <= jobs <= 64:
-        raise _fail(f"--jobs must be 1 to 64, got {jobs}")
+        fail(f"--jobs must be 1 to 64, got {jobs}", WHO)
     console = make_console()
     try:
-        runner = make_runner(jobs, ray)
+        runner = make_runner(jobs, s.ray)
         try:
             result = compare_run(
-                run_dir, seeds=seeds, engine_profile=engine_profile, overhead=overhead,
+                run_dir, seeds=seeds, engine_profile=engine_profile, overhead=s.overhead,
                 overhead_model=overhead_model, share_slack=share_slack_pts / 100,
                 say=console.print, runner=runner,
             )  # fmt: skip
         finally:
             runner.close()
     except (CompareError, ProfileError, TraceError, ValueError, OSError, RunnerError) as exc:
-        raise _fail(str(exc)) from None
+        fail(str(exc), WHO)
     except (TypeError, KeyError, AttributeError, IndexError, ArithmeticError) as exc:
         # A run folder's files hold what the checks do not cover: still one line.
-        raise _fail(
-            f"{run_dir}: cannot compare this run: {type(exc).__name__}: {str(exc)[:120]}"
-        ) from None
+        fail(f"{run_dir}: cannot compare this run: {type(exc).__name__}: {str(exc)[:120]}", WHO)
     print_comparison(result, console)
     if json_out is not None:
         json_out.write_text(json.dumps(result, indent=2) + "\n")

@@ -6,18 +6,13 @@ import json
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-import typer
 from rich.table import Table
 
 from bevsplit.console import make_console
-from bevsplit.fleet_settings import FleetSettings
+from bevsplit.fleet_settings import FleetSettings, parse_city
 from bevsplit.runner import Runner, RunnerError, make_runner
+from common.cli.errors import fail
 from common.cli.options import node_command
-
-
-def _fail(message: str) -> typer.Exit:
-    typer.echo(f"fleet: {message}", err=True)
-    return typer.Exit(code=2)
 
 
 def _pct(x: float | None) -> str:
@@ -67,7 +62,7 @@ def fleet(settings: FleetSettings) -> None:
         with _runner(s) as runner:
             points = run_study(s, progress, runner)
     except (ProfileError, ValueError, OSError, RunnerError) as exc:
-        raise _fail(str(exc)) from None
+        fail(str(exc), "fleet")
     doc = study_json(s, points)
     (s.out / "fleet.json").write_text(json.dumps(doc, indent=2) + "\n")
     title = (
@@ -135,7 +130,6 @@ def _city(s: FleetSettings, console) -> None:
     """``--city``: run it, print the city's figures and speed (bevsplit.city)."""
     # Lazy: as in fleet(), the simulation imports torch.
     from bevsplit.city import run_city
-    from bevsplit.fleet_settings import parse_city
     from bevsplit.simulation import loop_note, uplink_trace
     from common.adaptation.profile import ProfileError
 
@@ -147,7 +141,7 @@ def _city(s: FleetSettings, console) -> None:
             console.print(note, markup=False, highlight=False)
         run = run_city(s)
     except (ProfileError, ValueError, OSError, RunnerError) as exc:
-        raise _fail(str(exc)) from None
+        fail(str(exc), "fleet")
     t = run.doc["totals"]
     console.print(
         f"city {city} ({t['vehicles']} vehicles, --cloud {s.cloud}, {s.cell_model} level) on "

@@ -102,3 +102,48 @@ class ScoreSettings(BaseSettings):
         description="Also write the result as JSON.",
         json_schema_extra=cli(flag="--json"),
     )
+
+
+class CompareSettings(BaseSettings):
+    """``bevsplit compare RUN_DIR``: the options besides the run folder."""
+
+    model_config = SettingsConfigDict(env_prefix="BEVSPLIT_COMPARE_", extra="forbid")
+
+    seeds: int = Field(
+        1,
+        description="Simulate with this many seeds (the run's, then the next ones); the "
+        "simulated side is the mean over them.",
+    )
+    jobs: int = Field(
+        1,
+        description="Seeds simulated at a time, each in its own process (the runner of "
+        "bevsplit fleet; the same results whatever the jobs).",
+    )
+    ray: str | None = Field(
+        None, description="Simulate the seeds as Ray tasks: local or a cluster's HOST:PORT."
+    )
+    json_out: Path | None = Field(
+        None,
+        description="Also write the comparison here.",
+        json_schema_extra=cli(flag="--json"),
+    )
+    share_slack: float = Field(
+        5.0,
+        description="The selection target's slack, points: each live share within the seeds' "
+        "range of it widened by this much (0 to 100).",
+    )
+    engine_profile: str = Field(
+        "measured",
+        description="Runs on a model engine (torch, onnx, torch-compiled): what the simulated "
+        "engine draws from: measured (the run's own stage times, contention included) or "
+        "profile (the run's profile as it is).",
+    )
+    overhead: bool = Field(
+        True, description="Give the simulation the live nodes' measured overhead (see the docs)."
+    )
+    overhead_model: str = Field(
+        "empirical",
+        description="How: empirical (each frame's send gap and each reply's extra delay drawn "
+        "from the live run's values) or uniform (one downlink delay plus a uniform jitter with "
+        "the live mean and variance).",
+    )

@@ -20,10 +20,8 @@ from tests.cli_spec import spec
 BEFORE = json.loads((Path(__file__).parent / "data" / "cli_options_2026-12-24.json").read_text())
 NOW = spec(app)
 #: Commands whose options are still written by hand (with their reason: another branch owns them,
-#: or they are not converted yet).
-NOT_YET = {
-    "bevsplit compare",  # the fleet branches change compare
-}  # fmt: skip
+#: or they are not converted yet). None now.
+NOT_YET: set[str] = set()
 #: Defaults changed on purpose since the options were written down: (command, flag) -> (was, is).
 CHANGED_DEFAULTS = {
     # the demo runs the trained micro model (issue 24), with its shipped checkpoint
@@ -74,4 +72,4 @@ def test_every_command_takes_its_options_from_a_settings_model():
     assert set(NOW) >= NOT_YET, sorted(NOT_YET - set(NOW))  # no stale names
     converted = set(BEFORE) - NOT_YET  # written down before they were converted
     assert converted & hand == set()
-    assert len(converted) == 31
+    assert len(converted) == 32

@@ -58,24 +58,29 @@ def test_status_takes_its_timeout_from_the_flag_or_the_variable(node):
 
 
 @pytest.mark.parametrize(
-    ("args", "var", "value"),
+    ("who", "args", "var", "value"),
     [
-        (["keys", "generate", "--out", "k.json"], "BEVSPLIT_KEYS_GENERATE_VEHICLES", "0"),
-        (["cpm", "decode", "x.uper"], "BEVSPLIT_CPM_DECODE_AS_JSON", "maybe"),
-        (["export", "--out", "x.onnx"], "BEVSPLIT_EXPORT_SPLIT", "one"),
-        (["score", "--data", "."], "BEVSPLIT_SCORE_THREADS", "0"),
-        (["score", "--data", "."], "BEVSPLIT_SCORE_SAMPLES", "0"),
-        (["trace", "synth", "--out", "t.csv"], "BEVSPLIT_TRACE_SYNTH_MEAN", "fast"),
-        (["trace", "stats", "t.csv"], "BEVSPLIT_TRACE_STATS_INTERVAL", "1s"),
-        (["trace", "list"], "BEVSPLIT_TRACE_LIST_AS_JSON", "maybe"),
-        (["evaluate"], "BEVSPLIT_EVALUATE_LAT_MAX", "[100, 'x']"),
+        (
+            "keys generate",
+            ["keys", "generate", "--out", "k.json"],
+            "BEVSPLIT_KEYS_GENERATE_VEHICLES",
+            "0",
+        ),
+        ("cpm decode", ["cpm", "decode", "x.uper"], "BEVSPLIT_CPM_DECODE_AS_JSON", "maybe"),
+        ("export", ["export", "--out", "x.onnx"], "BEVSPLIT_EXPORT_SPLIT", "one"),
+        ("score", ["score", "--data", "."], "BEVSPLIT_SCORE_THREADS", "0"),
+        ("score", ["score", "--data", "."], "BEVSPLIT_SCORE_SAMPLES", "0"),
+        ("trace synth", ["trace", "synth", "--out", "t.csv"], "BEVSPLIT_TRACE_SYNTH_MEAN", "fast"),
+        ("trace stats", ["trace", "stats", "t.csv"], "BEVSPLIT_TRACE_STATS_INTERVAL", "1s"),
+        ("trace list", ["trace", "list"], "BEVSPLIT_TRACE_LIST_AS_JSON", "maybe"),
+        ("evaluate", ["evaluate"], "BEVSPLIT_EVALUATE_LAT_MAX", "[100, 'x']"),
+        ("compare", ["compare", "run"], "BEVSPLIT_COMPARE_SEEDS", "many"),
     ],
 )
-def test_a_bad_variable_is_one_line_naming_it(args, var, value, tmp_path, monkeypatch):
+def test_a_bad_variable_is_one_line_naming_it(who, args, var, value, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    command = " ".join(a for a in args[:2] if not a.startswith("-") and "." not in a)
     line = one_line(args, env={var: value})
-    assert line.startswith(f"{command}: {var}: "), line
+    assert line.startswith(f"{who}: {var}: "), line
     assert repr(value) in line
 
 
@@ -126,3 +131,14 @@ def test_trace_synth_and_convert_read_their_variables(tmp_path):
         ["trace", "convert", str(src), str(dst)], env={"BEVSPLIT_TRACE_CONVERT_FORMAT": "wav"}
     )
     assert "wav" in line and not dst.exists()
+
+
+def test_compare_reads_its_variables_and_keeps_its_messages(tmp_path):
+    line = one_line(["compare", str(tmp_path)], env={"BEVSPLIT_COMPARE_SEEDS": "0"})
+    assert line == "compare: --seeds must be 1 to 1000, got 0"
+    line = one_line(["compare", str(tmp_path), "--share-slack", "nan"])
+    assert line == "compare: --share-slack must be 0 to 100 points, got nan"
+    line = one_line(["compare", str(tmp_path)], env={"BEVSPLIT_COMPARE_SHARE_SLACK": "200"})
+    assert line == "compare: --share-slack must be 0 to 100 points, got 200.0"
+    line = one_line(["compare", str(tmp_path)], env={"BEVSPLIT_COMPARE_SEED": "1"})
+    assert "did you mean BEVSPLIT_COMPARE_SEEDS?" in line
