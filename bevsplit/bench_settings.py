@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import BaseModel, Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from common.cli.meta import cli
@@ -14,21 +14,25 @@ from common.cli.meta import cli
 JSON_HELP = "Also write the results as JSON to this file."
 
 
-class CoreBench(BaseSettings):
+class JsonOutField(BaseModel):
+    """``--json FILE``, which every bench command takes: the results as JSON too."""
+
+    json_out: Path | None = Field(None, description=JSON_HELP, json_schema_extra=cli(flag="--json"))
+
+
+class CoreBench(JsonOutField, BaseSettings):
     """``bevsplit bench core``."""
 
     model_config = SettingsConfigDict(env_prefix="BEVSPLIT_BENCH_CORE_", extra="forbid")
 
-    json_out: Path | None = Field(None, description=JSON_HELP, json_schema_extra=cli(flag="--json"))
     repeats: int = Field(5, description="Repetitions of the whole-grid evaluation.")
 
 
-class WorldBench(BaseSettings):
+class WorldBench(JsonOutField, BaseSettings):
     """``bevsplit bench world``."""
 
     model_config = SettingsConfigDict(env_prefix="BEVSPLIT_BENCH_WORLD_", extra="forbid")
 
-    json_out: Path | None = Field(None, description=JSON_HELP, json_schema_extra=cli(flag="--json"))
     sizes: str = Field("252x448,450x800", description="Image sizes HxW to time the renderer at.")
     samples: int = Field(20, description="Samples timed per size.")
     scenes: int = Field(8, description="Scenes of the end-to-end dataroot.")
@@ -36,12 +40,11 @@ class WorldBench(BaseSettings):
     workers: int = Field(2, description="Worker processes of the end-to-end dataroot.")
 
 
-class CodecBench(BaseSettings):
+class CodecBench(JsonOutField, BaseSettings):
     """``bevsplit bench codec``."""
 
     model_config = SettingsConfigDict(env_prefix="BEVSPLIT_BENCH_CODEC_", extra="forbid")
 
-    json_out: Path | None = Field(None, description=JSON_HELP, json_schema_extra=cli(flag="--json"))
     models: str = Field("nano,base", description="Comma-separated model names.")
     splits: str = Field("", description="Comma-separated splits (default: 1-5 + one per stage).")
     repeats: int = Field(1, description="Encodes/decodes per cell (the median is reported).")
@@ -58,12 +61,11 @@ class CodecBench(BaseSettings):
     )
 
 
-class DecoderBench(BaseSettings):
+class DecoderBench(JsonOutField, BaseSettings):
     """``bevsplit bench decoder``."""
 
     model_config = SettingsConfigDict(env_prefix="BEVSPLIT_BENCH_DECODER_", extra="forbid")
 
-    json_out: Path | None = Field(None, description=JSON_HELP, json_schema_extra=cli(flag="--json"))
     max_raw_mb: float = Field(
         64.0, description="FrameLimits.max_raw_bytes in MiB: frames are built at this limit."
     )
@@ -71,12 +73,11 @@ class DecoderBench(BaseSettings):
     codecs: str = Field("none,zlib,zstd,lz4", description="Comma-separated codecs.")
 
 
-class FragmentsBench(BaseSettings):
+class FragmentsBench(JsonOutField, BaseSettings):
     """``bevsplit bench fragments``."""
 
     model_config = SettingsConfigDict(env_prefix="BEVSPLIT_BENCH_FRAGMENTS_", extra="forbid")
 
-    json_out: Path | None = Field(None, description=JSON_HELP, json_schema_extra=cli(flag="--json"))
     frame_mb: float = Field(4.0, description="Frame size in MB.")
     seconds: float = Field(2.0, description="Seconds per datagram size.")
     repeats: int = Field(5, description="Repetitions of the nano split-1 compute and encode.")
@@ -84,12 +85,11 @@ class FragmentsBench(BaseSettings):
     model: str = Field("nano", description="Model of the encode-vs-compute comparison.")
 
 
-class LinkBench(BaseSettings):
+class LinkBench(JsonOutField, BaseSettings):
     """``bevsplit bench link``."""
 
     model_config = SettingsConfigDict(env_prefix="BEVSPLIT_BENCH_LINK_", extra="forbid")
 
-    json_out: Path | None = Field(None, description=JSON_HELP, json_schema_extra=cli(flag="--json"))
     seconds: float = Field(10.0, description="Seconds of offered load through the live shaper.")
     budget: float = Field(0.5, description="Fraction of the synthetic uplink trace.")
     load_factor: float = Field(1.5, description="Offered load / the trace's peak x budget.")
@@ -98,12 +98,11 @@ class LinkBench(BaseSettings):
     queries: int = Field(1000000, description="Vectorised schedule queries (queries/s).")
 
 
-class ModelBench(BaseSettings):
+class ModelBench(JsonOutField, BaseSettings):
     """``bevsplit bench model``."""
 
     model_config = SettingsConfigDict(env_prefix="BEVSPLIT_BENCH_MODEL_", extra="forbid")
 
-    json_out: Path | None = Field(None, description=JSON_HELP, json_schema_extra=cli(flag="--json"))
     plot_out: Path | None = Field(
         None,
         description="Write the local-time / feature-size vs split plot (PNG).",
@@ -127,12 +126,11 @@ class ModelBench(BaseSettings):
     )
 
 
-class EnginesBench(BaseSettings):
+class EnginesBench(JsonOutField, BaseSettings):
     """``bevsplit bench engines``."""
 
     model_config = SettingsConfigDict(env_prefix="BEVSPLIT_BENCH_ENGINES_", extra="forbid")
 
-    json_out: Path | None = Field(None, description=JSON_HELP, json_schema_extra=cli(flag="--json"))
     models: str = Field("nano,tiny", description="Comma-separated model names.")
     splits: str = Field("3,8", description="Comma-separated splits k.")
     engines: str = Field(
@@ -148,12 +146,11 @@ class EnginesBench(BaseSettings):
     compile: bool = Field(False, description="torch.compile in torch-compiled (off: no gain here).")
 
 
-class ConvsBench(BaseSettings):
+class ConvsBench(JsonOutField, BaseSettings):
     """``bevsplit bench convs``."""
 
     model_config = SettingsConfigDict(env_prefix="BEVSPLIT_BENCH_CONVS_", extra="forbid")
 
-    json_out: Path | None = Field(None, description=JSON_HELP, json_schema_extra=cli(flag="--json"))
     models: str = Field("nano,tiny", description="Comma-separated model names.")
     algorithms: str = Field(
         "onnx,torch,winograd,gemm",
@@ -164,24 +161,22 @@ class ConvsBench(BaseSettings):
     threads: int = Field(1, description="torch and ONNX Runtime intra-op threads.")
 
 
-class CpmBench(BaseSettings):
+class CpmBench(JsonOutField, BaseSettings):
     """``bevsplit bench cpm``."""
 
     model_config = SettingsConfigDict(env_prefix="BEVSPLIT_BENCH_CPM_", extra="forbid")
 
-    json_out: Path | None = Field(None, description=JSON_HELP, json_schema_extra=cli(flag="--json"))
     rounds: int = Field(7, description="Timed rounds per object count (median).")
     objects: str = Field(
         "1,10,50,100,255", description="Comma-separated perceived-object counts (1..255)."
     )
 
 
-class FleetBench(BaseSettings):
+class FleetBench(JsonOutField, BaseSettings):
     """``bevsplit bench fleet``."""
 
     model_config = SettingsConfigDict(env_prefix="BEVSPLIT_BENCH_FLEET_", extra="forbid")
 
-    json_out: Path | None = Field(None, description=JSON_HELP, json_schema_extra=cli(flag="--json"))
     city: str = Field("100x10", description="CELLSxVEHICLES: the city.")
     duration: float = Field(600.0, description="Simulated seconds.")
     ray_workers: str = Field("1,2", description="Ray worker counts, one run each.")
@@ -193,12 +188,11 @@ class FleetBench(BaseSettings):
     seed: int = Field(0, description="The city's seed.")
 
 
-class SystemBench(BaseSettings):
+class SystemBench(JsonOutField, BaseSettings):
     """``bevsplit bench system``."""
 
     model_config = SettingsConfigDict(env_prefix="BEVSPLIT_BENCH_SYSTEM_", extra="forbid")
 
-    json_out: Path | None = Field(None, description=JSON_HELP, json_schema_extra=cli(flag="--json"))
     model: str = Field("nano", description="Model configuration of the nodes.")
     frames: int = Field(30, description="Frames of the overhead run.")
     seconds: float = Field(20.0, description="Seconds of each throughput run.")
@@ -216,24 +210,22 @@ class SystemBench(BaseSettings):
     )
 
 
-class SimBench(BaseSettings):
+class SimBench(JsonOutField, BaseSettings):
     """``bevsplit bench sim``."""
 
     model_config = SettingsConfigDict(env_prefix="BEVSPLIT_BENCH_SIM_", extra="forbid")
 
-    json_out: Path | None = Field(None, description=JSON_HELP, json_schema_extra=cli(flag="--json"))
     vehicles: int = Field(100, description="Vehicles in the shared cell.")
     workers: int = Field(1, description="The cloud's compute slots.")
     duration: float = Field(60.0, description="Simulated seconds.")
     seed: int = Field(0, description="The simulation's seed.")
 
 
-class CompareBench(BaseSettings):
+class CompareBench(JsonOutField, BaseSettings):
     """``bevsplit bench compare``."""
 
     model_config = SettingsConfigDict(env_prefix="BEVSPLIT_BENCH_COMPARE_", extra="forbid")
 
-    json_out: Path | None = Field(None, description=JSON_HELP, json_schema_extra=cli(flag="--json"))
     engine: str = Field(
         "emulated", description="emulated (the paper's regime) or torch (the README demo, nano)."
     )
