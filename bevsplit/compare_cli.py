@@ -7,9 +7,12 @@ from pathlib import Path
 
 import typer
 
+from bevsplit.compare_model import OVERHEAD_MODELS
 from bevsplit.console import make_console
 from bevsplit.runner import RunnerError, make_runner
 from bevsplit.tool_settings import CompareSettings
+from common.adaptation.profile import ProfileError
+from common.adaptation.traces import TraceError
 from common.cli.errors import fail
 from common.cli.options import node_command
 
@@ -27,9 +30,6 @@ def compare(
     whether the selection target holds; simulated runs go to RUN_DIR/compare/."""
     # Lazy: the simulation imports the CPM and pipeline modules (torch), which --help need not wait for.
     from bevsplit.compare import ENGINE_PROFILES, CompareError, compare_run, print_comparison
-    from bevsplit.compare_model import OVERHEAD_MODELS
-    from common.adaptation.profile import ProfileError
-    from common.adaptation.traces import TraceError
 
     s = settings
     seeds, jobs, json_out, engine_profile = s.seeds, s.jobs, s.json_out, s.engine_profile

@@ -11,6 +11,7 @@ from rich.table import Table
 from bevsplit.console import make_console
 from bevsplit.fleet_settings import FleetSettings, parse_city
 from bevsplit.runner import Runner, RunnerError, make_runner
+from common.adaptation.profile import ProfileError
 from common.cli.errors import fail
 from common.cli.options import node_command
 
@@ -35,7 +36,6 @@ def fleet(settings: FleetSettings) -> None:
     # Lazy: the simulation imports the CPM and pipeline modules (torch), which --help need not wait for.
     from bevsplit.fleet import point_settings, run_study, study_json
     from bevsplit.simulation import loop_note, uplink_trace
-    from common.adaptation.profile import ProfileError
     from common.reports.fleet_plots import coordination_figure, fleet_figure
 
     s = settings
@@ -131,7 +131,6 @@ def _city(s: FleetSettings, console) -> None:
     # Lazy: as in fleet(), the simulation imports torch.
     from bevsplit.city import run_city
     from bevsplit.simulation import loop_note, uplink_trace
-    from common.adaptation.profile import ProfileError
 
     try:
         city = parse_city(s.city or "")

@@ -22,6 +22,7 @@ from bevsplit.offline_settings import (
     TraceSynthSettings,
 )
 from common.adaptation.cells import CELLS, get_cell
+from common.adaptation.profile import ProfileError, load_profile
 from common.adaptation.traces import TraceError, load_trace, synth_trace, to_csv
 from common.cli.errors import fail
 from common.cli.files import check_output, write_output
@@ -148,7 +149,6 @@ def evaluate(settings: EvaluateSettings) -> None:
 
     from common.adaptation.evaluation import DEFAULT_BUDGETS, DEFAULT_LAT_MAX_MS
     from common.adaptation.evaluation import evaluate as run_evaluation
-    from common.adaptation.profile import ProfileError, load_profile
 
     s, out = settings, settings.out
     tr = _load(s.trace, s) if s.trace is not None else synth_trace(seed=s.seed)

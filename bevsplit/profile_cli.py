@@ -42,7 +42,7 @@ def profile(settings: ProfileCommandSettings, ctx: typer.Context) -> None:
 
     # lazy: loads torch, which --help need not wait for.
     from common.perception.model import MODEL_NAMES
-    from common.profiling.profiler import ProfilerError, ProfileSettings, run_profile
+    from common.profiling.profiler import ProfilerError, ProfileSettings, parse_splits, run_profile
     from common.reports.profile_report import print_table
 
     if model not in MODEL_NAMES:
@@ -57,8 +57,6 @@ def profile(settings: ProfileCommandSettings, ctx: typer.Context) -> None:
         fail(f"--clip: expected LOW,HIGH or off, got {clip!r}")
     console = make_console()
     try:
-        from common.profiling.profiler import parse_splits  # lazy: as above
-
         split_list = parse_splits(s.splits, 10_000)  # range checked against the model later
         profiler_settings = ProfileSettings(
             model=model,
