@@ -6,6 +6,7 @@ belongs to that command, not to the shorter one."""
 from __future__ import annotations
 
 import json
+import threading
 
 import pytest
 from typer.testing import CliRunner
@@ -14,6 +15,7 @@ from bevsplit.cli import app
 from bevsplit.world_settings import ShowSettings, WorldSettings
 from common.cli.node import StatusSettings
 from common.cli.options import nested_prefixes, unknown_environment
+from common.net.status import StatusResponder
 
 runner = CliRunner()
 
@@ -52,6 +54,29 @@ def test_status_takes_its_timeout_from_the_flag_or_the_variable(node):
     assert line.startswith(f"{node} status: BEVSPLIT_STATUS_TIMEOUT_S: ")
     line = one_line([node, "status", "tcp://127.0.0.1:1"], env={"BEVSPLIT_STATUS_TIMEOUT": "1"})
     assert "did you mean BEVSPLIT_STATUS_TIMEOUT_S?" in line
+
+
+@pytest.mark.live
+def test_status_asks_a_responder_and_waits_as_long_as_the_variable_says():
+    counters = {"frames": 3}
+    silent = StatusResponder("tcp://127.0.0.1:*", lambda: counters)
+    try:  # nobody answers: the request gives up after the variable's 0.05 s, exit code 1
+        line = one_line(
+            ["cloud", "status", silent.url], env={"BEVSPLIT_STATUS_TIMEOUT_S": "0.05"}, code=1
+        )
+        assert line == f"cloud status: no status reply from {silent.url} within 0.05 s"
+    finally:
+        silent.close()
+    responder = StatusResponder("tcp://127.0.0.1:*", lambda: counters)
+    try:
+        answering = threading.Thread(target=responder.handle, args=(5.0,))
+        answering.start()
+        result = runner.invoke(app, ["cloud", "status", responder.url, "--timeout", "5"])
+        answering.join()
+        assert result.exit_code == 0, result.output
+        assert json.loads(result.stdout) == counters
+    finally:
+        responder.close()
 
 
 # ------------------------------------------------------------------------------- the tools
