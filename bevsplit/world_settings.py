@@ -9,6 +9,7 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from common.cli.meta import cli
+from common.world.build import parse_size
 
 RUN = "World"
 
@@ -41,8 +42,6 @@ class WorldSettings(BaseSettings):
     @field_validator("image_size")
     @classmethod
     def _size(cls, v: str) -> str:
-        from common.world.build import parse_size
-
         parse_size(v)
         return v
 

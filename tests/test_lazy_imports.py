@@ -35,7 +35,6 @@ PENDING: dict[str, int] = {
     "bevsplit/demo.py": 7,
     "bevsplit/gpu_check.py": 3,
     "bevsplit/train_cli.py": 6,
-    "bevsplit/world_settings.py": 1,
     "common/cli/recording.py": 3,
     "common/codec/frame.py": 2,
     "common/codec/quantization.py": 2,
