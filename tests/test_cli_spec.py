@@ -20,15 +20,8 @@ from tests.cli_spec import spec
 BEFORE = json.loads((Path(__file__).parent / "data" / "cli_options_2026-12-24.json").read_text())
 NOW = spec(app)
 #: Commands whose options are still written by hand (with their reason: another branch owns them,
-#: or they are not converted yet).
-NOT_YET = {
-    "bevsplit compare",  # the fleet branches change compare
-    "bevsplit trace list", "bevsplit trace show",  # written on the fleet branches
-    "bevsplit cpm decode", "bevsplit cpm encode", "bevsplit evaluate", "bevsplit export",
-    "bevsplit keys generate", "bevsplit profile show", "bevsplit score", "bevsplit trace convert",
-    "bevsplit trace stats", "bevsplit trace synth", "bevsplit world render", "bevsplit world show",
-    "bevsplit cloud status", "bevsplit link status", "bevsplit vehicle status",
-}  # fmt: skip
+#: or they are not converted yet). None now.
+NOT_YET: set[str] = set()
 #: Defaults changed on purpose since the options were written down: (command, flag) -> (was, is).
 CHANGED_DEFAULTS = {
     # the demo runs the trained micro model (issue 24), with its shipped checkpoint
@@ -77,7 +70,6 @@ def test_every_command_takes_its_options_from_a_settings_model():
             hand.add(path)
     assert hand <= NOT_YET, f"options written by hand: {sorted(hand - NOT_YET)}"
     assert set(NOW) >= NOT_YET, sorted(NOT_YET - set(NOW))  # no stale names
-    converted = {"bevsplit demo", "bevsplit report", "bevsplit profile"}
-    converted |= {c for c in BEFORE if c.startswith("bevsplit bench ")}
+    converted = set(BEFORE) - NOT_YET  # written down before they were converted
     assert converted & hand == set()
-    assert len(converted) == 16
+    assert len(converted) == 32
