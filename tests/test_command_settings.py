@@ -167,3 +167,20 @@ def test_compare_reads_its_variables_and_keeps_its_messages(tmp_path):
     assert line == "compare: --share-slack must be 0 to 100 points, got 200.0"
     line = one_line(["compare", str(tmp_path)], env={"BEVSPLIT_COMPARE_SEED": "1"})
     assert "did you mean BEVSPLIT_COMPARE_SEEDS?" in line
+
+
+@pytest.mark.parametrize(
+    ("args", "flag", "value"),
+    [
+        (["--image-size", "12"], "--image-size", "'12'"),
+        (["--period-ms", "inf"], "--period-ms", "inf"),
+    ],
+)
+def test_an_error_says_its_flag_and_value_once(args, flag, value, tmp_path):
+    """A validator's message that names the flag and the value it got is not wrapped in them
+    again (``--image-size: --image-size must be ... got '12' (got '12')``)."""
+    command = ["world", "render"] if flag == "--image-size" else ["simulate"]
+    got = runner.invoke(app, [*command, "--out", str(tmp_path / "x"), *args])
+    line = got.output.strip()
+    assert got.exit_code == 2 and len(line.splitlines()) == 1, got.output
+    assert line.count(flag) == 1 and line.count(value) == 1, line

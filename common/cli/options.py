@@ -180,11 +180,18 @@ def _problem(
     if opt is None:
         return f"{'.'.join(str(x) for x in loc)}: {msg}" if loc else msg
     if opt.field in given:
-        return f"{opt.flag}: {msg} (got {_short.repr(given[opt.field])})"
+        return _located(opt.flag, msg, _short.repr(given[opt.field]), flag=opt.flag)
     found = _env_value(environ, opt.env)
     if found is not None:
-        return f"{found[0]}: {msg} (got {_short.repr(found[1])})"
-    return f"{opt.flag}: {msg}"
+        return _located(found[0], msg, _short.repr(found[1]), flag=opt.flag)
+    return msg if msg.startswith(opt.flag) else f"{opt.flag}: {msg}"
+
+
+def _located(source: str, msg: str, value: str, *, flag: str) -> str:
+    """``SOURCE: msg (got VALUE)``, without saying twice what ``msg`` says already (a validator's
+    message that starts with the flag, or that names the value it got)."""
+    head = msg if source == flag and msg.startswith(flag) else f"{source}: {msg}"
+    return head if "got " in msg else f"{head} (got {value})"
 
 
 def settings_from_cli(settings_cls: type[S], values: Mapping[str, Any]) -> S:
