@@ -9,6 +9,8 @@ imports they have; the count may only go down (a new one fails, and so does a st
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from collections import Counter
 from pathlib import Path
 
@@ -150,3 +152,15 @@ def test_the_checker_sees_marked_and_unmarked_imports(tmp_path):
         assert violations(tmp_path) == {"bevsplit/x_cli.py": 2, "bevsplit/lib.py": 1}
     finally:
         ENTRY_POINTS = saved
+
+
+def test_the_cli_starts_without_torch():
+    """``bevsplit --help`` and every command's flags load without torch (about a second of start
+    on this machine): torch is imported where a command computes, not where it is declared."""
+    code = "import sys, bevsplit.cli; print(sorted(m for m in ('torch', 'onnxruntime', 'panda3d') if m in sys.modules))"
+    got = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+        cwd=Path(__file__).resolve().parents[1],
+    )  # fmt: skip
+    assert got.returncode == 0, got.stderr
+    assert got.stdout.strip() == "[]", got.stdout

@@ -2,7 +2,7 @@
 checks before a run and the export after it.
 
 Recording does not touch the live loop: while a vehicle runs with ``--record``, it only appends
-each reply's CPM bytes to ``cpm.jsonl`` (bounded by :data:`MAX_CPM_LOG_BYTES`); the recording
+each reply's CPM bytes to ``cpm.jsonl`` (bounded by :data:`common.reports.run_content.MAX_CPM_LOG_BYTES`); the recording
 (``run.mcap``, ``run.rrd``) is written from the run folder once the run has ended
 (:func:`record_run`), by the same exporters as ``bevsplit report RUN --mcap / --rerun``.
 """
@@ -16,7 +16,6 @@ import typer
 
 from common.cli.errors import fail
 from common.cli.files import check_output
-from common.reports.run_content import MAX_CPM_LOG_BYTES  # noqa: F401 (named in the doc)
 
 #: The formats of ``--record`` and the file each writes into the run folder.
 RECORD_FILES = {"mcap": "run.mcap", "rerun": "run.rrd"}
