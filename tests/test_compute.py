@@ -14,6 +14,7 @@ from common.codec.frame import FrameDecodeError, FrameDecoder
 from common.compute.emulated import (
     DEFAULT_CPM_OBJECTS,
     DEFAULT_CV,
+    SIZE_SLACK_BYTES,
     EmulatedCloudEngine,
     EmulatedVehicleEngine,
     StageSampler,
@@ -26,6 +27,7 @@ from common.compute.torch_engine import TorchCloudEngine, TorchVehicleEngine
 from common.perception.cpm import decode_cpm
 from common.perception.model import BEVHistory, build_model
 from common.perception.pipeline import CloudPipeline, VehiclePipeline, allowed_shapes, run_onboard
+from common.wire.fragments import HEADER_BYTES
 
 KEY = bytes(range(32))
 VID = 7
@@ -119,8 +121,11 @@ def test_frames_have_the_profile_payload_on_the_wire_and_decode(name):
         r = encode(v, c.key)
         want = c.payload_bits / 8
         got = frame_wire_bytes(p, len(r.frame))
-        # Within one element (and a few header bytes) of the profile's payload.
-        assert abs(got - want) <= 4 + 8, (c.key, got, want)
+        # Within SIZE_SLACK_BYTES of the profile's payload: the sizes a frame has step by an
+        # element, by a fragment header where a byte more needs another datagram, and by an
+        # entry of the chunk table where an element more starts another chunk.
+        assert abs(got - want) <= SIZE_SLACK_BYTES, (c.key, got, want)
+        assert SIZE_SLACK_BYTES >= HEADER_BYTES
         done = cl.process(r.frame, VID)
         assert (done.vehicle_id, done.seq) == (VID, SEQ)
         decoded = cl.decoder.decode(r.frame)

@@ -16,7 +16,10 @@ or modelled) makes those.
 (:class:`common.codec.frame.FrameEncoder`, no clipping, no compression) holding one tensor
 ``emulated_<precision>`` of zeros, sized so that the frame on the wire (the frame plus one fragment
 header per datagram of the profile's ``datagram_bytes``, or the frame alone when the profile states
-none, as the paper's does) is the configuration's ``payload_bits``, within one element. It is
+none, as the paper's does) is the configuration's ``payload_bits``, within
+:data:`SIZE_SLACK_BYTES` (the sizes a frame can have step by an element, by a fragment header where
+one byte more needs another datagram, and by a chunk-table entry where one element more starts
+another chunk: 43 bytes at most over the shipped profiles). It is
 signed with the vehicle's key, so the cloud's checks (vehicle id, seq, HMAC, reassembly) apply as
 they do to a model's frames; the cloud decodes it with a :class:`~common.codec.frame.FrameDecoder`
 whose allowed shapes are exactly these tensors (:func:`emulated_limits`), and runs no model.
@@ -138,18 +141,27 @@ def _describe(profile: Profile, sampler: StageSampler, seed: int) -> dict[str, A
 
 
 def target_frame_bytes(profile: Profile, config: ConfigProfile) -> int:
-    """Frame length whose wire size is ``config.payload_bits`` (see the module docstring)."""
+    """Frame length whose wire size is ``config.payload_bits`` (see the module docstring), or the
+    nearest that exists: a frame that fills its datagrams exactly is followed by one whose next
+    byte adds a datagram, and with it a fragment header, so the wire sizes just above a whole
+    number of full datagrams are not made by any frame (the nearest is then at most half a header
+    away)."""
     want = max(1, round(config.payload_bits / 8))
     dgram = profile.source.datagram_bytes
     if dgram is None:
         return want
+    seen = {want}
     n = want
-    for _ in range(8):  # the fragment count settles in a step or two
-        nxt = max(1, want - (wire_bytes(n, fragment_count(n, dgram)) - n))
-        if nxt == n:
+    for _ in range(8):  # the fragment count settles in a step or two, or swings between two
+        n = max(1, want - (wire_bytes(n, fragment_count(n, dgram)) - n))
+        if n in seen:
             break
-        n = nxt
-    return n
+        seen.add(n)
+    # Every length within a fragment header of those met (which straddle the datagram count
+    # whose boundary ``want`` falls at): the nearest wire size wins, the shorter of equals.
+    reach = wire_bytes(1, 1)  # one byte and one header
+    near = {m for k in seen for m in range(k - reach, k + reach + 1) if m >= 1}
+    return min(near, key=lambda m: (abs(frame_wire_bytes(profile, m) - want), m))
 
 
 def frame_wire_bytes(profile: Profile, frame_len: int) -> int:
@@ -222,8 +234,21 @@ class FrameSizer:
             if step == 0 or (n == 1 and step < 0):
                 break
             n = max(1, n + step)
-        return n
+        # Near a datagram boundary one element more or less moves the frame by a fragment header:
+        # of the counts around, the one whose frame is nearest the profile's payload on the wire.
+        want = config.payload_bits / 8
+        return min(
+            range(max(1, n - 2), n + 3),
+            key=lambda m: (abs(self._wire(config, m) - want), m),
+        )
 
+    def _wire(self, config: ConfigProfile, n: int) -> int:
+        return frame_wire_bytes(self.profile, len(self.encode(config, n, **_CALIBRATION_FRAME)))
+
+
+#: How far a frame's size on the wire may be from its configuration's payload (see the module
+#: docstring).
+SIZE_SLACK_BYTES = 64
 
 #: Header values of the calibration frames: as wide in msgpack as a live frame's.
 _CALIBRATION_FRAME = {
