@@ -44,6 +44,7 @@ from common.adaptation.cells import get_cell
 from common.adaptation.profile import Profile, load_profile
 from common.adaptation.traces import Trace, load_trace, rotated, synth_trace, write_csv
 from common.codec.frame import FrameDecodeError, FrameDecoder
+from common.codec.tag_memo import TagMemo
 from common.compute.emulated import (
     CPM_TIME_BITS,
     EmulatedCloudEngine,
@@ -178,6 +179,9 @@ class Simulation:
         self._cloud_dirty_since: float | None = None
         self._cpm_counts: dict[tuple[tuple[int, int], ...], tuple[int | None, bool]] = {}
         self._cpm_time_offset = cpm_time_offset()
+        # The vehicles' frame tags, which the cloud's decoder would compute again over the same
+        # bytes with the same key (common/codec/tag_memo.py): about two frames per vehicle.
+        self.tag_memo = TagMemo(capacity=max(64, 4 * s.vehicles))
         self.vehicles: dict[int, _Vehicle] = {}
         for vid in self._ids():
             self.vehicles[vid] = self._vehicle(vid, keys[vid])
@@ -187,7 +191,7 @@ class Simulation:
         )
         self.cloud_engine = EmulatedCloudEngine(
             self.engine_profile,
-            FrameDecoder(limits, hmac_keys=keys),
+            FrameDecoder(limits, hmac_keys=keys, tag_memo=self.tag_memo),
             seed=s.seed,
             decode_tensors=False,  # verified and parsed; the zeros' values are read by no model
         )
@@ -241,6 +245,7 @@ class Simulation:
             self.engine_profile, vehicle_id=vid, hmac_key=key, seed=s.seed,
             sizes_from=first.engine if first is not None else None,
             stamped_frames=self.lazy,  # re-stamped; tagged only if a slice reaches the tag
+            tag_memo=self.tag_memo,
         )  # fmt: skip
         engine.warmup()
         seed = (s.seed * 1000 + vid) * 2

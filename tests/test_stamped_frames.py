@@ -8,8 +8,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from common.adaptation.profile import load_profile
-from common.codec.frame import FrameEncoder
-from common.compute.emulated import EmulatedVehicleEngine
+from common.codec.frame import FrameDecodeError, FrameDecoder, FrameEncoder
+from common.codec.tag_memo import TagMemo
+from common.compute.emulated import EmulatedVehicleEngine, emulated_limits
 from common.compute.stamped_frames import FrameTemplate, StampedFrame
 
 KEY = bytes(range(40, 72))
@@ -77,3 +78,45 @@ def test_values_the_template_cannot_stamp_are_sealed_in_full():
     # A time the seal refuses is refused by the seal, not stamped.
     with pytest.raises(ValueError):
         LAZY.encode(**{**kw, "seq": 1 << 40, "capture_time": float("inf")})
+
+
+def _memo_frame(memo: TagMemo) -> tuple[FrameDecoder, bytes]:
+    """A stamped frame of vehicle 3 whose bytes are remembered in ``memo``, and a decoder."""
+    eng = EmulatedVehicleEngine(
+        PROFILE, vehicle_id=3, hmac_key=KEY, seed=0, stamped_frames=True, tag_memo=memo
+    )
+    c = HYBRID[0]
+    res = eng.encode(seq=(1 << 40) + 5, split=c.split, precision=c.precision,
+                     capture_time=1.8e9, send_time=1.8e9 + 0.01)  # fmt: skip
+    limits = emulated_limits(PROFILE, authenticated=True, sizer=eng.frames)
+    return FrameDecoder(limits, hmac_keys={3: KEY}, tag_memo=memo), bytes(res.frame)
+
+
+def test_the_decoder_takes_the_remembered_tag_of_the_very_bytes_and_still_checks_it():
+    memo = TagMemo()
+    dec, data = _memo_frame(memo)
+    key = KEY
+    assert len(memo) == 1
+    header, _ = dec.parse(data)
+    assert (memo.hits, memo.misses, len(memo)) == (1, 0, 0) and header.vehicle_id == 3
+    assert dec.parse(data)[0] == header  # taken once: computed again, the same header
+    assert memo.misses == 1
+    # A wrong tag on remembered bytes is refused as without the memo.
+    bad = data[:-1] + bytes([data[-1] ^ 1])
+    memo.remember(bad, len(bad) - 32, key, data[-32:])
+    with pytest.raises(FrameDecodeError) as err:
+        dec.parse(bad)
+    assert err.value.reason == "bad_hmac" and memo.hits == 2
+
+
+def test_equal_bytes_of_another_object_another_key_or_an_evicted_entry_miss():
+    memo = TagMemo(capacity=1)
+    _, data = _memo_frame(memo)
+    key = KEY
+    assert memo.take(bytes(bytearray(data)), len(data) - 32, key) is None  # equal, not the same
+    assert memo.take(data, len(data) - 32, b"x" * 32) is None  # another key (entry removed)
+    memo.remember(data, len(data) - 32, key, data[-32:])
+    memo.remember(b"other", 1, key, b"t")  # evicts the first
+    assert len(memo) == 1 and memo.take(data, len(data) - 32, key) is None
+    with pytest.raises(ValueError):
+        TagMemo(capacity=0)

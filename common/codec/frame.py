@@ -113,6 +113,7 @@ from common.codec.quantization import (
     fp8_to_float32,
     quantize,
 )
+from common.codec.tag_memo import TagMemo
 from common.quote import quote
 
 MAGIC = b"BSFR"
@@ -858,9 +859,12 @@ class FrameDecoder:
         hmac_keys: Mapping[int, bytes] | None = None,
         threads: int = 1,
         check_finite: bool = True,
+        tag_memo: TagMemo | None = None,
     ) -> None:
         self.limits = limits or FrameLimits()
         self.hmac_keys = dict(hmac_keys) if hmac_keys is not None else None
+        # The simulator's: tags its engines computed over these very bytes (tag_memo.py).
+        self.tag_memo = tag_memo
         self.check_finite = check_finite
         self._compressor = Compressor(CompressionConfig(codec="none", threads=threads))
 
@@ -923,7 +927,11 @@ class FrameDecoder:
             key = self.hmac_keys.get(vid)
             if key is None:
                 raise _fail("unknown_vehicle", f"no key for vehicle {vid}")
-            if not hmac.compare_digest(hmac.digest(key, body, "sha256"), tag):
+            memo = self.tag_memo
+            expected = memo.take(data, end, key) if memo is not None else None
+            if expected is None:
+                expected = hmac.digest(key, body, "sha256")
+            if not hmac.compare_digest(expected, tag):
                 raise _fail("bad_hmac", f"HMAC of vehicle {vid}'s frame does not verify")
         elif kind == KIND_HMAC_SHA256:
             raise _fail("no_hmac_key", "frame carries an HMAC but this decoder has no keys")

@@ -49,6 +49,7 @@ from common.codec.frame import (
     FrameEncoder,
     FrameLimits,
 )
+from common.codec.tag_memo import TagMemo
 from common.compute.base import CloudFailure, CloudResult, LocalResult, OnboardResult
 from common.compute.stamped_frames import FrameTemplate
 from common.perception.cpm import StationState, encode_cpm
@@ -496,6 +497,7 @@ class EmulatedVehicleEngine:
         default_cv: float = DEFAULT_CV,
         sizes_from: EmulatedVehicleEngine | None = None,
         stamped_frames: bool = False,
+        tag_memo: TagMemo | None = None,
     ) -> None:
         self.profile = profile
         self.vehicle_id = vehicle_id
@@ -513,6 +515,7 @@ class EmulatedVehicleEngine:
         # With stamped_frames (the simulator): frames re-stamped from a template per
         # (configuration, size), their tag computed when a slice first reaches it.
         self.stamped_frames = stamped_frames
+        self.tag_memo = tag_memo  # the stamped frames' tags, for the simulated cloud's decoder
         self._templates: dict[tuple[ConfigKey, int], FrameTemplate] = {}
         self._rows = _Rows(profile)
 
@@ -570,8 +573,9 @@ class EmulatedVehicleEngine:
         t = self._templates.get((c.key, n))
         if t is None:
             t = self._templates[(c.key, n)] = FrameTemplate(
-                self.encoder, self.frames.tensors(c, n), vehicle_id=self.vehicle_id, meta=_META
-            )
+                self.encoder, self.frames.tensors(c, n), vehicle_id=self.vehicle_id,
+                meta=_META, tag_memo=self.tag_memo,
+            )  # fmt: skip
         return t
 
     def onboard(self, *, seq: int, precision: str | None, capture_time: float) -> OnboardResult:

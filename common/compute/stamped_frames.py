@@ -24,6 +24,7 @@ from typing import Any
 import msgpack
 
 from common.codec.frame import EncodedTensors, FrameEncoder
+from common.codec.tag_memo import TagMemo
 
 #: Probe values: seq as wide as a live one (from 2**32 on: uint64), times of distinct bit patterns.
 _PROBE = {
@@ -42,14 +43,25 @@ def _packed(name: str, value: Any) -> bytes:
 
 class StampedFrame:
     """A sealed frame made as it is sliced: ``head`` (prefix and header), ``body`` (the tensors'
-    bytes), then the tag, computed on first use from ``mac`` (a keyed HMAC, copied)."""
+    bytes), then the tag, computed on first use from ``mac`` (a keyed HMAC, copied). With a
+    ``memo`` (and ``mac``'s ``key``), the whole frame's bytes are remembered there with their tag
+    when made (:mod:`common.codec.tag_memo`), for the decoder in this process."""
 
-    __slots__ = ("_body", "_h", "_hb", "_head", "_mac", "_n", "_tag")
+    __slots__ = ("_body", "_h", "_hb", "_head", "_key", "_mac", "_memo", "_n", "_tag")
 
-    def __init__(self, head: bytes, body: bytes, mac: hmac.HMAC) -> None:
+    def __init__(
+        self,
+        head: bytes,
+        body: bytes,
+        mac: hmac.HMAC,
+        memo: TagMemo | None = None,
+        key: bytes | None = None,
+    ) -> None:
         self._head = head
         self._body = body
         self._mac = mac
+        self._memo = memo if key is not None else None
+        self._key = key
         self._tag: bytes | None = None
         self._h = len(head)  # where the body starts
         self._hb = self._h + len(body)  # where the tag starts
@@ -91,7 +103,12 @@ class StampedFrame:
         return b"".join(parts)
 
     def __bytes__(self) -> bytes:
-        return self._head + self._body + self.tag()
+        tag = self.tag()
+        data = b"".join((self._head, self._body, tag))
+        if self._memo is not None:
+            assert self._key is not None
+            self._memo.remember(data, self._hb, self._key, tag)
+        return data
 
 
 class FrameTemplate:
@@ -104,8 +121,10 @@ class FrameTemplate:
         *,
         vehicle_id: int,
         meta: Mapping[str, Any],
+        tag_memo: TagMemo | None = None,
     ) -> None:
         self._encoder = encoder
+        self._memo: TagMemo | None = None  # set after the self-check (whose bytes are not sent)
         self._tensors = tensors
         self._vehicle_id = vehicle_id
         self._meta = meta
@@ -116,6 +135,7 @@ class FrameTemplate:
         self._spans: list[tuple[int, int]] = []  # per field: its offset and width in the head
         if self._mac is not None:
             self._find()
+        self._memo = tag_memo
 
     def _seal(self, values: Mapping[str, Any]) -> bytes:
         return self._encoder.seal(
@@ -163,4 +183,4 @@ class FrameTemplate:
             if len(enc) != width:
                 return None
             out[at : at + width] = enc
-        return StampedFrame(bytes(out), self._body, self._mac)
+        return StampedFrame(bytes(out), self._body, self._mac, self._memo, self._encoder.hmac_key)
