@@ -180,8 +180,9 @@ class Simulation:
         self._cpm_counts: dict[tuple[tuple[int, int], ...], tuple[int | None, bool]] = {}
         self._cpm_time_offset = cpm_time_offset()
         # The vehicles' frame tags, which the cloud's decoder would compute again over the same
-        # bytes with the same key (common/codec/tag_memo.py): about two frames per vehicle.
-        self.tag_memo = TagMemo(capacity=max(64, 4 * s.vehicles))
+        # bytes with the same key (common/codec/tag_memo.py); a frame is taken when verified, so
+        # few wait (one entry a vehicle: every frame of 25- and 40-vehicle runs found its tag).
+        self.tag_memo = TagMemo(capacity=max(16, s.vehicles))
         self.vehicles: dict[int, _Vehicle] = {}
         for vid in self._ids():
             self.vehicles[vid] = self._vehicle(vid, keys[vid])
