@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import typer
 
 from bevsplit.console import make_console
-from bevsplit.profile_settings import ProfileCommandSettings
+from bevsplit.profile_settings import ProfileCommandSettings, ProfileShowSettings
 from common.adaptation.profile import ProfileError, load_profile
 from common.cli.errors import fail
 from common.cli.files import check_output, writing
@@ -44,7 +42,7 @@ def profile(settings: ProfileCommandSettings, ctx: typer.Context) -> None:
 
     # lazy: loads torch, which --help need not wait for.
     from common.perception.model import MODEL_NAMES
-    from common.profiling.profiler import ProfilerError, ProfileSettings, run_profile
+    from common.profiling.profiler import ProfilerError, ProfileSettings, parse_splits, run_profile
     from common.reports.profile_report import print_table
 
     if model not in MODEL_NAMES:
@@ -59,8 +57,6 @@ def profile(settings: ProfileCommandSettings, ctx: typer.Context) -> None:
         fail(f"--clip: expected LOW,HIGH or off, got {clip!r}")
     console = make_console()
     try:
-        from common.profiling.profiler import parse_splits  # lazy: as above
-
         split_list = parse_splits(s.splits, 10_000)  # range checked against the model later
         profiler_settings = ProfileSettings(
             model=model,
@@ -110,11 +106,13 @@ def profile(settings: ProfileCommandSettings, ctx: typer.Context) -> None:
 
 
 @app.command("show")
+@node_command(ProfileShowSettings, "profile show")
 def show(
+    settings: ProfileShowSettings,
     path: str = typer.Argument(..., help="Profile JSON file or built-in profile name."),
-    plot: Path | None = typer.Option(None, "--plot", help="Also write a Figure-4-like plot (PNG)."),
 ) -> None:
     """A profile as a latency-breakdown table (and optionally a plot)."""
+    plot = settings.plot
     # Lazy: the report imports matplotlib, which `--help` should not wait for.
     from common.reports.profile_report import plot_profile, print_table
 
