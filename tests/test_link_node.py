@@ -138,6 +138,7 @@ def test_shaper_relays_both_ways_at_rate_and_delay(shaper):
         t0 = time.monotonic()
         for i in range(n):
             vehicle.sendto(i.to_bytes(4, "big") * (size // 4), shaper["vehicle_addr"])
+        sending = time.monotonic() - t0  # the last datagram queues this much less
         got, times = recv_n(cloud, n, size)
         assert len(got) == n
         assert [int.from_bytes(g[:4], "big") for g in got] == list(range(n))  # order kept
@@ -173,7 +174,8 @@ def test_shaper_relays_both_ways_at_rate_and_delay(shaper):
     assert summary["up"]["model"]["offered"] == n + 1
     assert summary["up"]["model"]["dropped"]["queue"] == 0
     lat = summary["up"]["added_latency"]
-    assert lat["count"] == n + 1 and lat["max_ms"] >= expected * 1e3
+    # The last of the burst waits for the n - 1 before it, less the time the burst took to send.
+    assert lat["count"] == n + 1 and lat["max_ms"] >= (expected - sending) * 1e3 - 1.0
     assert summary["up"]["shaper_lateness"]["p95_ms"] < 20.0
 
 
