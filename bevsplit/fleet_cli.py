@@ -11,7 +11,7 @@ from rich.table import Table
 from bevsplit.console import make_console
 from bevsplit.fleet_settings import FleetSettings, parse_city
 from bevsplit.runner import Runner, RunnerError, make_runner
-from common.adaptation.profile import ProfileError
+from common.adaptation.profile import ProfileError, load_profile
 from common.cli.errors import fail
 from common.cli.options import node_command
 
@@ -36,7 +36,7 @@ def fleet(settings: FleetSettings) -> None:
     # Lazy: the simulation imports the CPM and pipeline modules (torch), which --help need not wait for.
     from bevsplit.fleet import point_settings, run_study, study_json
     from bevsplit.simulation import loop_note, uplink_trace
-    from common.reports.fleet_plots import coordination_figure, fleet_figure
+    from common.reports.fleet_plots import coordination_figure, fleet_figure, study_title
 
     s = settings
     console = make_console()
@@ -65,11 +65,9 @@ def fleet(settings: FleetSettings) -> None:
         fail(str(exc), "fleet")
     doc = study_json(s, points)
     (s.out / "fleet.json").write_text(json.dumps(doc, indent=2) + "\n")
-    title = (
-        f"{s.profile} profile, {s.cell} cell ({s.cell_model} level), {1e3 / s.period_ms:g} Hz, lat_max "
-        f"{s.lat_max_ms:g} ms, {s.estimator}, {s.duration_s:g} s simulated"
-    )
-    fleet_figure(doc["points"], s.out / "fleet.png", title)
+    title = study_title(doc)
+    accuracy = load_profile(s.profile).accuracy_metric.label
+    fleet_figure(doc["points"], s.out / "fleet.png", title, accuracy)
     if len(s.adaptations()) > 1:
         coordination_figure(doc["best_over_workers"], s.out / "coordination.png", title)
     table = Table(title=f"fleet study: {title}")

@@ -93,6 +93,16 @@ class Detections:
     def __len__(self) -> int:
         return len(self.scores)
 
+    def where(self, keep: np.ndarray) -> Detections:
+        """The boxes where ``keep`` (a boolean mask over them) is true, in their order."""
+        keep = np.asarray(keep, dtype=bool)
+        if keep.shape != self.scores.shape:
+            raise ValueError(f"mask of shape {keep.shape} for {len(self)} boxes")
+        return Detections(
+            centers=self.centers[keep], sizes=self.sizes[keep], yaw=self.yaw[keep],
+            velocity=self.velocity[keep], scores=self.scores[keep], labels=self.labels[keep],
+        )  # fmt: skip
+
     @classmethod
     def empty(cls) -> Detections:
         return cls(

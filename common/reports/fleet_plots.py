@@ -20,9 +20,13 @@ def _pyplot():
     return plt
 
 
-def fleet_figure(points: Sequence[Mapping[str, Any]], path: Path, title: str = "") -> Path:
+def fleet_figure(
+    points: Sequence[Mapping[str, Any]], path: Path, title: str = "", accuracy: str = "NDS"
+) -> Path:
     """``points``: dicts with ``vehicles``, ``workers``, ``violation_rate``, ``mean_accuracy``
-    and ``accuracy_within_deadline`` (as in ``fleet.json``). Writes a PNG of two panels."""
+    and ``accuracy_within_deadline`` (as in ``fleet.json``); ``accuracy``: what the profile's
+    accuracy is (:attr:`~common.adaptation.profile.AccuracyMetric.label`). Writes a PNG of two
+    panels."""
     plt = _pyplot()
     fig, (ax_v, ax_a) = plt.subplots(1, 2, figsize=(10, 4))
     cells = list(dict.fromkeys(p.get("cell", "") for p in points))
@@ -50,7 +54,7 @@ def fleet_figure(points: Sequence[Mapping[str, Any]], path: Path, title: str = "
         ax.legend(fontsize=7)
     ax_v.set_ylabel("violation rate (violated or lost)")
     ax_v.set_ylim(-0.02, 1.02)
-    ax_a.set_ylabel("mean accuracy (NDS)")
+    ax_a.set_ylabel(f"mean accuracy ({accuracy})")
     if title:
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()

@@ -184,10 +184,18 @@ def run_frames(run_dir: Path) -> list[dict]:
     return out
 
 
+#: The least score of a CPM object a run's picture draws: the CPM carries the model's top boxes
+#: (100 for micro), most of them of low score (the live NDS scores them all, as DetectionEval
+#: does); drawn, they would hide the scene. On the main job's frames 0.25 draws about as many
+#: boxes as the sample has in ground truth (23 a frame on average).
+DRAW_MIN_SCORE = 0.25
+
+
 def draw_run_frames(run_dir: Path, indices: list[int] | None = None) -> list[Path]:
     """``frames-<i>.png`` for frames ``indices`` of a run (default: the last delivered one): the six
-    cameras with the CPM's objects (red) and the ground truth (green) projected, and the bird's-eye
-    view with the CPM's perception range. Needs the run's dataroot (its ``summary.json``'s
+    cameras with the CPM's objects of score at least :data:`DRAW_MIN_SCORE` (red; the title gives
+    how many of all) and the ground truth (green) projected, and the bird's-eye view with the
+    CPM's perception range. Needs the run's dataroot (its ``summary.json``'s
     ``settings.dataroot``) for the images and calibration."""
     from common.datasets.accuracy import line_frame
     from common.datasets.nuscenes import NuScenesSource, NuScenesSourceError
@@ -237,10 +245,12 @@ def draw_run_frames(run_dir: Path, indices: list[int] | None = None) -> list[Pat
         frame = src.frame(fb.sample_token)
         images = frame_images(frame.image_paths, cfg.original_size)
         state = "in time" if x.get("in_time") else ("late" if x.get("delivered") else "lost")
+        shown = fb.detections.where(fb.detections.scores >= DRAW_MIN_SCORE)
         title = (f"{run_dir.name}: frame {i} (seq {x['seq']}), {x['config']}, {state}: "
-                 f"{len(fb.detections)} CPM objects (red), {len(fb.ground_truth)} ground truth (green)")  # fmt: skip
+                 f"{len(fb.detections)} CPM objects, the {len(shown)} of score >= {DRAW_MIN_SCORE:g} "
+                 f"drawn (red), {len(fb.ground_truth)} ground truth (green)")  # fmt: skip
         out = run_dir / f"frames-{i}.png"
         draw_frame(images, frame.meta.lidar2img, frame.meta.lidar2ego, fb.ground_truth,
-                   fb.detections, title, out, rng)  # fmt: skip
+                   shown, title, out, rng)  # fmt: skip
         written.append(out)
     return written

@@ -69,7 +69,12 @@ def print_table(profile: Profile, console=None) -> None:
         notes.append(f"hardware: {src.hardware}")
     if src.codec:
         notes.append(f"codec: {src.codec}")
-    notes.append(f"accuracy: {profile.accuracy_metric.name} {profile.accuracy_metric.description}")
+    metric = profile.accuracy_metric
+    # The description may open with the metric's name ("NDS on the bevsplit world ..."): once.
+    described = metric.description.startswith(metric.name)
+    notes.append(
+        f"accuracy: {metric.description if described else f'{metric.name} {metric.description}'}"
+    )
     table.caption = "; ".join(notes)
     console.print(table)
 
