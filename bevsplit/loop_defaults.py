@@ -20,7 +20,7 @@ NANO_LOOP: dict[str, Any] = {"period_ms": 2000.0, "lat_max_ms": 2000.0, "estimat
 #: 4 Hz with a 250 ms bound over the Porto trace x 1.4 (mean 36.1 Mbit/s) the choice moves between
 #: configurations as the bandwidth does; the conservative estimator keeps the violations low. The
 #: scale was 1.2 first; live runs of the main job on the 2-core machine gave 5.0 and 5.5 %
-#: violations there (the bound is 5 %), 2.1 % at 1.4 (docs/results/2026-12-24-main-job.md).
+#: violations there (the bound is 5 %), 2.1 % at 1.4 (docs/results/2026-12-24-main-job-and-engines.md).
 MICRO_LOOP: dict[str, Any] = {
     "period_ms": 250.0,
     "lat_max_ms": 250.0,
