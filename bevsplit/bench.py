@@ -30,13 +30,9 @@ from bevsplit.bench_settings import (
     SystemBench,
     WorldBench,
 )
-from bevsplit.benchmarks import convs as convs_bench
 from bevsplit.benchmarks import core as core_bench
 from bevsplit.benchmarks import cpm as cpm_bench
 from bevsplit.benchmarks import decoder as decoder_bench
-from bevsplit.benchmarks import engines as engines_bench
-from bevsplit.benchmarks import fragments as fragments_bench
-from bevsplit.benchmarks import model as model_bench
 from bevsplit.benchmarks import world as world_bench
 from bevsplit.benchmarks.report import BenchError, check_json_path
 from common.cli.errors import fail
@@ -175,6 +171,9 @@ def bench_fragments(s: FragmentsBench) -> None:
     with _bench("fragments", json_out, repeats=repeats):
         if not (frame_mb > 0 and seconds > 0):
             raise BenchError("--frame-mb and --seconds must be above 0")
+        # lazy: loads torch, which --help need not wait for.
+        from bevsplit.benchmarks import fragments as fragments_bench
+
         fragments_bench.run(
             json_out=json_out,
             frame_mb=frame_mb,
@@ -229,6 +228,9 @@ def bench_model(s: ModelBench) -> None:
         s.slow_s,
     )
     with _bench("model", json_out, repeats=repeats):
+        # lazy: loads torch, which --help need not wait for.
+        from bevsplit.benchmarks import model as model_bench
+
         model_bench.run(
             json_out=json_out,
             plot_out=plot_out,
@@ -259,6 +261,9 @@ def bench_engines(s: EnginesBench) -> None:
         s.compile,
     )
     with _bench("engines", json_out, repeats=repeats, threads=threads):
+        # lazy: loads torch, which --help need not wait for.
+        from bevsplit.benchmarks import engines as engines_bench
+
         engines_bench.run(
             json_out=json_out,
             models=tuple(m for m in models.split(",") if m),
@@ -289,6 +294,9 @@ def bench_convs(s: ConvsBench) -> None:
         s.threads,
     )
     with _bench("convs", json_out, repeats=repeats, threads=threads):
+        # lazy: loads torch, which --help need not wait for.
+        from bevsplit.benchmarks import convs as convs_bench
+
         convs_bench.run(
             json_out=json_out,
             models=tuple(m for m in models.split(",") if m),

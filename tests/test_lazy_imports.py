@@ -25,13 +25,8 @@ ENTRY_POINTS = frozenset(
 MARK = "lazy:"
 #: Modules with function-level imports that break the rule today -> how many (only down).
 PENDING: dict[str, int] = {
-    "bevsplit/benchmarks/codec.py": 6,
-    "bevsplit/benchmarks/convs.py": 10,
-    "bevsplit/benchmarks/engines.py": 10,
-    "bevsplit/benchmarks/fragments.py": 2,
-    "bevsplit/benchmarks/model.py": 9,
+    "bevsplit/benchmarks/convs.py": 1,  # onnx, the optional extra, only for --algorithms onnx
     "bevsplit/benchmarks/report.py": 2,
-    "bevsplit/benchmarks/system.py": 3,
     "bevsplit/compare.py": 1,
     "bevsplit/compare_bench.py": 1,
     "bevsplit/demo.py": 7,
@@ -56,11 +51,9 @@ PENDING: dict[str, int] = {
     "common/perception/model/bevformer.py": 1,
     "common/perception/pipeline.py": 2,
     "common/profiling/memory.py": 1,
-    "common/profiling/profiler.py": 11,
     "common/reports/evaluation_plots.py": 2,
     "common/reports/fleet_plots.py": 2,
     "bevsplit/runner.py": 1,  # Ray, the optional extra, only when --ray asks for it
-    "common/reports/frames.py": 13,
     "common/reports/mcap_export.py": 1,
     "common/reports/profile_report.py": 4,
     "common/reports/progress_bar.py": 1,

@@ -22,7 +22,14 @@ import time
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from bevsplit.benchmarks.report import emit, machine, write_json
+from common.codec.clipping import ClipConfig
+from common.codec.compression import CompressionConfig
+from common.codec.frame import CodecConfig, FrameDecoder, FrameEncoder
+from common.perception.model import build_model
+from common.world.source import open_source
 
 # (codec, level, filter); ("zstd", 1, "none") is the default CodecConfig()'s compression.
 CODEC_SETTINGS: tuple[tuple[str, int | None, str], ...] = (
@@ -70,10 +77,6 @@ def bench_features(
     codecs=CODEC_SETTINGS,
     precisions=PRECISIONS,
 ) -> list[dict]:
-    from common.codec.clipping import ClipConfig
-    from common.codec.compression import CompressionConfig
-    from common.codec.frame import CodecConfig, FrameDecoder, FrameEncoder
-
     rows = []
     shapes = " ".join(f"{n}{tuple(t.shape[1:])}" for n, t in feats.tensors.items())
     decoder = FrameDecoder(threads=threads)
@@ -128,8 +131,6 @@ def bench_features(
 
 
 def _write_json(json_out: Path, rows: list[dict], notes: dict, repeats: int, threads: int) -> None:
-    import torch
-
     payload = {
         "benchmark": "bench codec",
         "machine": machine(),
@@ -152,8 +153,6 @@ def _write_json(json_out: Path, rows: list[dict], notes: dict, repeats: int, thr
 def frame_inputs(model, source: str, dataroot: Path | None):
     """One frame of ``source`` for ``model``: noise, or the first sample of a world (the cached
     default world of one short scene at the model's size when no dataroot is given) or nuScenes."""
-    from common.world.source import open_source
-
     src = open_source(source, model.config, dataroot, max_frames=1, scenes=1, samples=2)
     if src is None:
         return model.example_inputs(seed=0), "noise (example_inputs(seed=0))"
@@ -172,8 +171,6 @@ def run(
     checkpoint: str | None = None,
 ) -> list[dict]:
     """Measure every cell; the JSON file is rewritten after each split (a partial run keeps)."""
-    from common.perception.model import build_model
-
     rows: list[dict] = []
     notes: dict[str, Any] = {}
     for name in models:

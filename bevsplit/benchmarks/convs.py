@@ -41,8 +41,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
 
 from bevsplit.benchmarks.report import BenchError, check_models, emit
+from common.compute.onnx_engine import _ort, onnxruntime_available
+from common.perception.model import build_model
+from common.perception.model.dcn import ModulatedDeformConv2d
 
 ALGORITHMS = ("onnx", "torch", "winograd", "gemm")
 
@@ -90,11 +96,6 @@ def backbone_convs(model: Any) -> tuple[list[tuple[int, ConvShape]], int]:
     last block: the stem and every block), as (unit, shape) in the order run (unit 0 is the stem,
     unit i block i: a split k leaves units 0..k on the vehicle), and how many deformable
     convolutions it ran."""
-    import torch
-    from torch import nn
-
-    from common.perception.model.dcn import ModulatedDeformConv2d
-
     runs: list[tuple[int, ConvShape]] = []
     deform = Counter[str]()
     current = [0]  # the unit running now (set as each starts)
@@ -165,8 +166,6 @@ def _onnx_kernel_ms(c: ConvShape, w, b, x, *, threads: int, repeats: int):
     and its output (numpy in and out)."""
     from onnx import TensorProto, helper, numpy_helper
 
-    from common.compute.onnx_engine import _ort
-
     ort = _ort()
     node = helper.make_node(
         "Conv", ["x", "w", "b"], ["y"], pads=[c.padding] * 4, strides=[c.stride] * 2,
@@ -204,9 +203,6 @@ def measure(
     c: ConvShape, *, repeats: int, threads: int, algorithms: tuple[str, ...], seed: int = 0
 ):
     """One convolution on each algorithm that applies: ms, GFLOP/s and relative error."""
-    import torch
-    import torch.nn.functional as F
-
     g = torch.Generator().manual_seed(seed)
     x = torch.randn(c.batch, c.cin, c.height, c.width, generator=g)
     fan_in = c.cin // c.groups * c.kernel**2
@@ -251,22 +247,15 @@ def run(
     algorithms: tuple[str, ...] = ALGORITHMS,
     splits: tuple[int, ...] = (3, 8),
 ) -> None:
-    import torch
-
-    from common.perception.model import build_model
-
     bad = [a for a in algorithms if a not in ALGORITHMS]
     if bad or not algorithms:
         raise BenchError(f"--algorithms: expected some of {', '.join(ALGORITHMS)}, got {bad}")
     check_models(models)
-    if "onnx" in algorithms:
-        from common.compute.onnx_engine import onnxruntime_available
-
-        if not onnxruntime_available():
-            raise BenchError(
-                "--algorithms onnx: onnxruntime is not installed (pip install -e '.[onnx]', or "
-                "leave onnx out)"
-            )
+    if "onnx" in algorithms and not onnxruntime_available():
+        raise BenchError(
+            "--algorithms onnx: onnxruntime is not installed (pip install -e '.[onnx]', or "
+            "leave onnx out)"
+        )
     torch.set_num_threads(threads)
     load_before = os.getloadavg()
     rows: list[dict[str, Any]] = []

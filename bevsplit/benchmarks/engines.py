@@ -26,8 +26,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from bevsplit.benchmarks.report import BenchError, check_models, emit
+from common.compute.export import cache_path
+from common.compute.onnx_engine import PROVIDERS, onnxruntime_available
+from common.compute.parts import BackbonePart
+from common.compute.runtimes import parts_model
+from common.perception.device import DeviceError, resolve_device
+from common.perception.model import build_model
 
 ENGINE_NAMES = ("torch", "torch-compiled", "onnx")
 
@@ -61,7 +68,6 @@ def _stats(ms: list[float]) -> dict[str, float]:
 def _compute(model: Any, engine: str, *, threads: int, cache_dir, compile: bool, provider: str):
     if engine == "torch":
         return model
-    from common.compute.runtimes import parts_model  # lazy: loads onnxruntime
 
     return parts_model(
         model, engine, threads=threads, cache_dir=cache_dir, compile=compile, provider=provider
@@ -84,11 +90,6 @@ def measure_model(
     provider: str = "cpu",
     device: str = "cpu",
 ) -> list[dict[str, Any]]:
-    import torch  # lazy: the CLI's --help must not load torch
-
-    from common.perception.device import resolve_device
-    from common.perception.model import build_model
-
     torch.set_num_threads(threads)
     dev = resolve_device(device)
     model = build_model(name).to(dev)
@@ -111,8 +112,6 @@ def measure_model(
 
 def _measure_part(model, computes: dict[str, Any], k: int, part: str, inputs, repeats: int, sync):
     """One part at split ``k`` on every engine, their timed runs interleaved."""
-    import torch
-
     fns, outs, info = {}, {}, {}
     for engine, compute in computes.items():
         runtime = getattr(compute, "runtime", None)
@@ -163,8 +162,6 @@ def _backbone(model: Any, compute: Any, k: int, feats: Any, inputs: Any):
     """The cloud part's convolutional half alone on ``compute`` (blocks k+1..n and the neck, the
     split's tensors of one frame in, the neck's levels out): what every engine that computes it
     in float32 pays, whatever its BEV head (the bound in :func:`targets`)."""
-    from common.compute.parts import BackbonePart
-
     cams = model.config.num_cams
     flat = model.cloud_inputs(feats, inputs.meta, k, None)[0]
     tensors = tuple(t[:cams] for t in flat.values())
@@ -177,7 +174,6 @@ def _backbone(model: Any, compute: Any, k: int, feats: Any, inputs: Any):
 def _in_cache(runtime: Any, split: int, part: str) -> bool | None:
     if getattr(runtime, "name", "") != "onnx":
         return None
-    from common.compute.export import cache_path  # lazy: torch
 
     path = cache_path(runtime.cache_dir, runtime.model, split, part, "fp32", runtime.whash)
     return path.is_file()
@@ -223,9 +219,6 @@ def run(
     provider: str = "cpu",
     device: str = "cpu",
 ) -> None:
-    from common.compute.onnx_engine import PROVIDERS
-    from common.perception.device import DeviceError, resolve_device
-
     try:
         resolve_device(device)
     except DeviceError as e:
@@ -238,13 +231,8 @@ def run(
     bad = [e for e in engines if e not in ENGINE_NAMES]
     if bad or not engines:
         raise BenchError(f"--engines: expected some of {', '.join(ENGINE_NAMES)}, got {bad}")
-    if "onnx" in engines:
-        from common.compute.onnx_engine import onnxruntime_available
-
-        if not onnxruntime_available():
-            raise BenchError(
-                "--engines onnx: onnxruntime is not installed (pip install -e '.[onnx]')"
-            )
+    if "onnx" in engines and not onnxruntime_available():
+        raise BenchError("--engines onnx: onnxruntime is not installed (pip install -e '.[onnx]')")
     check_models(models)
     load_before = os.getloadavg()
     rows: list[dict[str, Any]] = []

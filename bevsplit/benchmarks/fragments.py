@@ -31,9 +31,12 @@ import statistics
 import time
 from pathlib import Path
 
+import torch
+
 from bevsplit.benchmarks.report import emit, machine, write_json
 from common.codec.compression import CompressionConfig
 from common.codec.frame import CodecConfig, FrameEncoder
+from common.perception.model import build_model
 from common.wire.auth import TAG_BYTES, DatagramKey, Direction, KeyPair
 from common.wire.fragments import (
     DEFAULT_DATAGRAM_BYTES,
@@ -204,11 +207,6 @@ def encode_vs_compute(
     load on a shared machine affects both sides alike; medians are reported (per-step times are
     those of the median encode).
     """
-    # Lazy: torch and the model are heavy, and only this half of the benchmark needs them.
-    import torch
-
-    from common.perception.model import build_model
-
     model = build_model(model_name)
     inputs = model.example_inputs(seed=0)
     meta = inputs.meta.to_wire()

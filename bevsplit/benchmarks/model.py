@@ -24,52 +24,25 @@ from pathlib import Path
 from statistics import median
 from typing import Any
 
+import matplotlib
+import torch
+
+matplotlib.use("Agg")  # files only
+import matplotlib.pyplot as plt
+
 from bevsplit.benchmarks.report import emit
-from common.profiling.memory import peak_rss_mb
+from common.perception.model import build_model
+from common.perception.model.configs import get_config
+from common.perception.model.features import policy, quantize
 
 BYTES = {"fp32": 4, "fp16": 2, "fp8": 1}
-
-
-def forward_once(name: str, threads: int, repeats: int, slow_s: float) -> dict[str, Any]:
-    """Run in a subprocess: build, then time unsplit forwards of the example input."""
-    import torch
-
-    from common.perception.model import build_model
-
-    torch.set_num_threads(threads)
-    t0 = time.perf_counter()
-    model = build_model(name)
-    build_s = time.perf_counter() - t0
-    x = model.example_inputs(seed=0)
-    t0 = time.perf_counter()
-    dets = model(x)
-    first = time.perf_counter() - t0
-    times = [first]
-    if first < slow_s:
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            model(x)
-            times.append(time.perf_counter() - t0)
-    h, w = model.config.image_size
-    return {
-        "config": name,
-        "threads": threads,
-        "HxW": f"{h}x{w}",
-        "forward_s": median(times),
-        "runs": len(times),
-        "first_s": first,
-        "build_s": build_s,
-        "peak_rss_MB": peak_rss_mb(),  # one subprocess per forward: its whole-life peak
-        "boxes": len(dets),
-    }
 
 
 def _forward_subprocess(name: str, threads: int, repeats: int, slow_s: float) -> dict[str, Any]:
     cmd = [
         sys.executable,
         "-m",
-        "bevsplit.benchmarks.model",
+        "bevsplit.benchmarks.model_forward",
         json.dumps({"name": name, "threads": threads, "repeats": repeats, "slow_s": slow_s}),
     ]
     env = dict(os.environ, OMP_NUM_THREADS=str(threads))
@@ -78,11 +51,6 @@ def _forward_subprocess(name: str, threads: int, repeats: int, slow_s: float) ->
 
 
 def split_profile(name: str, threads: int, repeats: int) -> list[dict[str, Any]]:
-    import torch
-
-    from common.perception.model import build_model
-    from common.perception.model.features import policy, quantize
-
     torch.set_num_threads(threads)
     model = build_model(name)
     x = model.example_inputs(seed=0)
@@ -131,11 +99,6 @@ def split_profile(name: str, threads: int, repeats: int) -> list[dict[str, Any]]
 
 
 def plot(profiles: dict[str, list[dict[str, Any]]], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     names = list(profiles)
     fig, axes = plt.subplots(2, len(names), figsize=(5.5 * len(names), 6.5), squeeze=False)
     for col, name in enumerate(names):
@@ -169,10 +132,6 @@ def run(
     slow_s: float,
     split_threads: int | None = None,
 ) -> None:
-    import torch
-
-    from common.perception.model.configs import get_config
-
     for name in [*configs, *split_configs]:
         get_config(name)  # unknown names fail before any long measurement
     fwd = [_forward_subprocess(name, t, repeats, slow_s) for name in configs for t in threads]
@@ -196,8 +155,3 @@ def run(
         json_out,
         extra={"split_profiles": all_rows, "split_threads": split_threads},
     )
-
-
-if __name__ == "__main__":  # the per-configuration forward subprocess
-    args = json.loads(sys.argv[1])
-    print(json.dumps(forward_once(args["name"], args["threads"], args["repeats"], args["slow_s"])))

@@ -29,11 +29,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from bevsplit.benchmarks.report import BenchError, emit
 from bevsplit.demo import free_port, free_tcp_port
 from common.net.status import request_status
 from common.net.transport import open_endpoint
+from common.perception.model import build_model
+from common.perception.pipeline import VehiclePipeline
 from common.wire.fragments import Fragmenter, FrameComplete, Reassembler
 from common.wire.reply import decode_reply
 
@@ -137,12 +140,6 @@ def throughput(
     model: str, vehicles: int, seconds: float, split: int, precision: str, pool: int
 ) -> dict:
     """Replies per second from one cloud serving ``vehicles`` load generators."""
-    # Lazy: torch and the model are heavy; the overhead runs use them only in the nodes.
-    import torch
-
-    from common.perception.model import build_model
-    from common.perception.pipeline import VehiclePipeline
-
     torch.set_num_threads(1)
     m = build_model(model)
     inputs = m.example_inputs(seed=0)

@@ -51,6 +51,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from common.adaptation.keys import PRECISIONS, ConfigKey, Precision
 from common.adaptation.profile import (
@@ -65,13 +66,17 @@ from common.codec.clipping import ClipConfig
 from common.codec.compression import CompressionConfig
 from common.codec.frame import CodecConfig
 from common.compute.base import MODEL_ENGINES
+from common.compute.runtimes import parts_model
+from common.datasets.accuracy import FrameBoxes, pooled_accuracy
 from common.datasets.fidelity import (
     PROXY_DESCRIPTION,
     PROXY_NAME,
     box_agreement,
     relative_error,
 )
+from common.datasets.ground_truth import ground_truth_with_attributes
 from common.datasets.metric_names import NUSCENES_NDS, WORLD_NDS
+from common.datasets.nuscenes import NuScenesSourceError
 from common.perception.device import (
     DeviceError,
     StageClock,
@@ -79,6 +84,8 @@ from common.perception.device import (
     parse_device,
     resolve_device,
 )
+from common.perception.model import BEVHistory, build_model
+from common.perception.model.features import policy
 from common.perception.pipeline import CloudPipeline, VehiclePipeline
 from common.profiling.memory import peak_device_mb, peak_rss_mb, reset_peak_device, reset_peak_rss
 from common.wire.fragments import (
@@ -87,6 +94,8 @@ from common.wire.fragments import (
     fragment_count,
     wire_bytes,
 )
+from common.world.build import read_world_info
+from common.world.source import open_source
 
 VEHICLE_COMPONENTS = ("backbone", "clip", "quantize", "compression")
 CLOUD_COMPONENTS = ("decompression", "head", "cpm")
@@ -257,9 +266,6 @@ class Measurement:
 def open_frames(settings: ProfileSettings, model: Any, max_frames: int | None):
     """The :class:`~common.datasets.nuscenes.NuScenesSource` of a world or nuScenes source (None
     for noise); the default world is rendered first when none is given."""
-    from common.datasets.nuscenes import NuScenesSourceError
-    from common.world.source import open_source  # lazy: the devkit and the model (torch)
-
     try:
         return open_source(
             settings.source, model.config, Path(settings.dataroot) if settings.dataroot else None,
@@ -301,8 +307,6 @@ class Profiler:
     ) -> None:
         """``compute``: what the (vehicle, cloud) pipelines run (the model, or an engine's
         :class:`~common.compute.parts.PartsModel`); the references are the torch model's."""
-        from common.perception.model import BEVHistory  # lazy: torch
-
         self.settings = settings
         self.model = model
         self.device = getattr(model, "device", None)
@@ -370,9 +374,6 @@ class Profiler:
     def _nds(self, split: int, precision: Precision, tick) -> tuple[float, float | None, int]:
         """NDS of the configuration on the NDS samples (in scene order, the cloud's BEV history
         carried from frame to frame as it is live), and its bootstrap standard error."""
-        from common.datasets.accuracy import FrameBoxes, pooled_accuracy  # lazy: the devkit
-        from common.datasets.ground_truth import ground_truth_with_attributes
-
         src = open_frames(self.settings, self.model, self.settings.samples)
         if src is None:
             raise ProfilerError("--accuracy nds needs frames with ground truth")
@@ -482,8 +483,6 @@ def _peaks(m: Measurement) -> dict[str, float]:
 
 def compute_dtypes(precisions: Sequence[str], device: Any = None) -> dict[str, str]:
     """What each precision computes in on ``device`` (the model's precision policy)."""
-    from common.perception.model.features import policy  # lazy: torch
-
     return {p: str(policy(p, device).compute).removeprefix("torch.") for p in precisions}
 
 
@@ -496,8 +495,6 @@ def build_profile(
 ) -> Profile:
     """The profile of ``measurements``; ``device`` (a ``torch.device``; None: the settings'
     name, not looked up) is described in the source with what each precision computed in."""
-    import torch  # lazy: torch is heavy, and only its version is needed here
-
     if settings.uses_nds:
         metric = AccuracyMetric(name="NDS", description=nds_description(settings, measurements))
     else:
@@ -557,8 +554,6 @@ def build_profile(
 
 def nds_description(settings: ProfileSettings, measurements: Sequence[Measurement]) -> str:
     """What the profile's NDS is: on which world or dataset, split and number of samples."""
-    from common.world.build import read_world_info
-
     n = max((m.nds_samples for m in measurements), default=0)
     root = settings.dataroot
     info = read_world_info(Path(root)) if root else None
@@ -628,8 +623,6 @@ def _engines_note(settings: ProfileSettings) -> str:
 
 def _computes(settings: ProfileSettings, model: Any) -> tuple[Any, Any]:
     """What the vehicle and the cloud pipelines run (one runtime per engine)."""
-    from common.compute.runtimes import parts_model  # lazy: onnxruntime, as torch in run_profile
-
     made: dict[str, Any] = {"torch": model}
     for engine in settings.engines:
         if engine not in made:
@@ -653,11 +646,6 @@ def run_profile(
 
     ``progress(total_steps)`` returns a function called once per frame processed.
     """
-    # lazy: torch and the model are heavy; settings and profiles are usable without them
-    import torch
-
-    from common.perception.model import build_model
-
     try:
         device = resolve_device(settings.device, "--device")
     except DeviceError as exc:

@@ -12,10 +12,20 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import matplotlib
 import numpy as np
+from PIL import Image
 
-from common.datasets.nuscenes import CAMERAS
+matplotlib.use("Agg")  # files only
+import matplotlib.pyplot as plt
+
+from common.datasets.accuracy import line_frame
+from common.datasets.ground_truth import ground_truth
+from common.datasets.nuscenes import CAMERAS, NuScenesSource, NuScenesSourceError
+from common.inputs import InputFileError, load_json, parse_json, read_text
+from common.perception.cpm.sensors import NUSCENES_CAMERAS
 from common.perception.detections import BOX_CORNER_SIGNS, BOX_EDGES, CLASS_NAMES, Detections
+from common.perception.model.configs import get_config
 
 GT_COLOUR = "#2ecc40"
 DET_COLOUR = "#ff4136"
@@ -64,11 +74,6 @@ def draw_frame(
     out: Path, perception_range: float | None = None,
 ) -> dict[str, int]:  # fmt: skip
     """Write the picture; returns how many ground-truth and detected boxes were drawn in images."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     h, w = np.asarray(images[0]).shape[:2]
     fig = plt.figure(figsize=(16, 5.6), dpi=100)
     grid = fig.add_gridspec(2, 4, width_ratios=[1, 1, 1, 0.62], wspace=0.03, hspace=0.08)
@@ -125,8 +130,6 @@ def _bev(ax, gt, dets, rng) -> None:
 
 def frame_images(paths, size_hw) -> list[np.ndarray]:
     """The camera JPEGs resized to the model's ``original_size`` (what lidar2img maps to)."""
-    from PIL import Image
-
     out = []
     for p in paths:
         with Image.open(p) as im:
@@ -138,10 +141,6 @@ def frame_images(paths, size_hw) -> list[np.ndarray]:
 
 def draw_dataroot_sample(dataroot: Path, index: int, out: Path) -> dict[str, int]:
     """``bevsplit world show``: sample ``index`` (scene order) of a dataroot with its ground truth."""
-    from common.datasets.ground_truth import ground_truth
-    from common.datasets.nuscenes import NuScenesSource, NuScenesSourceError
-    from common.perception.model.configs import get_config
-
     src = NuScenesSource(dataroot, config="nano")
     if not 0 <= index < len(src):
         raise NuScenesSourceError(
@@ -163,9 +162,6 @@ def draw_dataroot_sample(dataroot: Path, index: int, out: Path) -> dict[str, int
 
 def run_frames(run_dir: Path) -> list[dict]:
     """The frames of a run that have ground truth (``accuracy.jsonl``), in order."""
-    from common.datasets.nuscenes import NuScenesSourceError
-    from common.inputs import InputFileError, parse_json, read_text
-
     path = Path(run_dir) / "accuracy.jsonl"
     if not path.exists():
         return []
@@ -197,11 +193,6 @@ def draw_run_frames(run_dir: Path, indices: list[int] | None = None) -> list[Pat
     how many of all) and the ground truth (green) projected, and the bird's-eye view with the
     CPM's perception range. Needs the run's dataroot (its ``summary.json``'s
     ``settings.dataroot``) for the images and calibration."""
-    from common.datasets.accuracy import line_frame
-    from common.datasets.nuscenes import NuScenesSource, NuScenesSourceError
-    from common.perception.cpm.sensors import NUSCENES_CAMERAS
-    from common.perception.model.configs import get_config
-
     run_dir = Path(run_dir)
     lines = run_frames(run_dir)
     if not lines:
@@ -209,8 +200,6 @@ def draw_run_frames(run_dir: Path, indices: list[int] | None = None) -> list[Pat
             f"{run_dir} has no accuracy.jsonl: its frames had no ground truth (run with --source "
             "world or nuscenes)"
         )
-    from common.inputs import InputFileError, load_json
-
     try:
         summary = load_json(run_dir / "summary.json", allow_nan=True)
     except InputFileError as exc:
