@@ -46,6 +46,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from rich.table import Table
 
 from bevsplit.compare_model import (
     OVERHEAD_MODELS,
@@ -619,8 +620,6 @@ def _verdict(share: Mapping[str, Any] | None) -> str:
 
 
 def print_comparison(result: Mapping[str, Any], console) -> None:
-    from rich.table import Table
-
     live, sim, diff = result["live"], result["simulated"], result["difference"]
     n = len(result["seeds"])
     spread = result.get("simulated_spread") or {}

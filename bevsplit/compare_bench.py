@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from bevsplit.benchmarks.report import emit
 from bevsplit.compare import compare_run
 from bevsplit.demo import demo_settings, run_demo
 
@@ -74,8 +75,6 @@ def run(
     runs: Sequence[Path] = (),
     json_out: Path | None = None,
 ) -> list[dict[str, Any]]:
-    from bevsplit.benchmarks.report import emit
-
     folders = list(runs) or [
         live_run(engine, seed, duration_s, out / f"{engine}-{seed}") for seed in live_seeds
     ]

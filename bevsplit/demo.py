@@ -59,6 +59,7 @@ from pathlib import Path
 from typing import Any
 
 from bevsplit.loop_defaults import LOOPS, NANO_LOOP, NANO_TRACE_SCALE, TRACE_SCALES
+from common.adaptation.traces import load_trace, synth_trace, write_csv
 from common.compute.base import ENGINES as NODE_ENGINES
 from common.compute.base import fastest_engines
 from common.compute.shipped_profiles import DEFAULT_PROFILE as DEFAULT_DEMO_PROFILE
@@ -68,6 +69,7 @@ from common.net.status import request_status
 from common.net.transport import TransportError
 from common.net.transport import free_port as free_port_outside_ephemeral
 from common.reports.progress import ProgressPrinter, ProgressTracker, TelemetryTail
+from common.reports.progress_bar import sample_progress
 from common.wire.auth import generate_keys, write_key_file
 
 #: Scale of the Porto trace in the demo for the nano model: mean 25.8 x 4 = 103 Mbit/s, std 48.
@@ -352,8 +354,6 @@ def _wait_status(url: str, node: Node, timeout_s: float) -> dict[str, Any]:
 
 
 def prepare_trace(s: DemoSettings) -> Path:
-    from common.adaptation.traces import load_trace, synth_trace, write_csv
-
     s.out.mkdir(parents=True, exist_ok=True)
     dst = s.out / "trace.csv"
     if s.trace is not None:
@@ -457,8 +457,6 @@ def write_run_settings(
 ) -> Path:
     """``demo.json``: the demo's settings, the link's, the trace (file and statistics) and when
     the link started it: what ``bevsplit compare`` needs beside the vehicle's summary."""
-    from common.adaptation.traces import load_trace
-
     doc = {
         "demo": {k: str(v) if isinstance(v, Path) else v for k, v in s.__dict__.items()},
         **link_settings(s),
@@ -489,8 +487,9 @@ def prepare_frames(s: DemoSettings, vehicle_engine: str, say=print) -> list[str]
     vehicle starts on it at once."""
     if vehicle_engine == "emulated":
         return []  # no model, no frames: the profile is the compute
+    # torch (the model's configuration, the world source): the emulated engine runs without it,
+    # and the simulation and compare import this module for the emulated runs
     from common.perception.model.configs import get_config
-    from common.reports.progress_bar import sample_progress
     from common.world.source import resolve_dataroot
 
     size = tuple(get_config(s.model).original_size)

@@ -56,7 +56,8 @@ COLUMNS = (
 
 def diagnose(device: str, out=sys.stdout) -> int:
     """Print what this machine has; 0 if ``device`` is usable, else :data:`EXIT_NO_DEVICE`."""
-    import torch  # lazy: the table step does not need it
+    # lazy: torch and the profiler (the model), which the table step does not need
+    import torch
 
     from common.profiling.profiler import compute_dtypes
 
@@ -141,7 +142,8 @@ def paper_row(cfg: ConfigProfile) -> dict[str, Any]:
 def _partial_configs(path: Path) -> tuple[str, list[ConfigProfile]]:
     """The device and the configurations a cut-short profiler run had finished (its
     ``.partial.json``)."""
-    from common.profiling.profiler import Measurement, to_config  # lazy: imports the pipelines
+    # lazy: the profiler imports torch and the pipelines
+    from common.profiling.profiler import Measurement, to_config
 
     data = json.loads(path.read_text())
     device = str(data.get("settings", {}).get("device", "?"))

@@ -7,11 +7,20 @@ import shlex
 import sys
 import time
 
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeRemainingColumn,
+)
+
 from bevsplit.console import make_console
 from bevsplit.train_settings import TrainSettings
 from common.cli.errors import fail
 from common.cli.files import check_output
 from common.cli.options import node_command
+from common.reports.progress import live_output
 
 
 def _plain_line(step: int, total: int, loss: float, rate: float, eta_s: float) -> str:
@@ -24,22 +33,12 @@ class TrainProgress:
     plain line every ``every_s`` seconds and at the last step."""
 
     def __init__(self, console, start: int, total: int, every_s: float) -> None:
-        from common.reports.progress import live_output
-
         self.start, self.total, self.every_s = start, total, every_s
         self.t0 = time.perf_counter()
         self._last_plain: float | None = None
         self.console = console
         self.bar = None
         if live_output(console.file) and console.is_terminal:
-            from rich.progress import (
-                BarColumn,
-                MofNCompleteColumn,
-                Progress,
-                TextColumn,
-                TimeRemainingColumn,
-            )
-
             self.bar = Progress(
                 TextColumn("training"), BarColumn(), MofNCompleteColumn(),
                 TextColumn("loss {task.fields[loss]}"), TextColumn("{task.fields[rate]} steps/s"),
@@ -74,6 +73,7 @@ class TrainProgress:
 
 def _load_data(s: TrainSettings, config):
     """The training samples of --data (one line and exit 2 for anything that cannot train)."""
+    # lazy: the dataset's modules import torch, which --help need not wait for
     from common.datasets.nds import NuScenesDevkitMissing
     from common.datasets.nuscenes import NuScenesSource, NuScenesSourceError
     from common.datasets.targets import NuScenesTrainData
@@ -180,7 +180,7 @@ def train(settings: TrainSettings) -> None:
 
 
 def _train_config(s: TrainSettings):
-    from common.perception.training.loop import TrainConfig
+    from common.perception.training.loop import TrainConfig  # lazy: torch, as in train()
 
     return TrainConfig(
         steps=s.steps, batch=s.batch, lr=s.lr, weight_decay=s.weight_decay,

@@ -16,10 +16,11 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("common", "vehicle", "cloud", "link", "bevsplit")
-#: The console script and the modules that define its commands.
+#: The console script and the modules that define its commands (and ``python -m
+#: bevsplit.gpu_check``, the helper of scripts/gpu-check.sh).
 ENTRY_POINTS = frozenset(
     {"bevsplit/cli.py", "bevsplit/bench.py", "bevsplit/offline.py", "vehicle/cli.py",
-     "cloud/cli.py", "link/cli.py"}
+     "cloud/cli.py", "link/cli.py", "bevsplit/gpu_check.py"}
     | {str(p.relative_to(ROOT)) for p in (ROOT / "bevsplit").glob("*_cli.py")}
 )  # fmt: skip
 MARK = "lazy:"
@@ -27,11 +28,7 @@ MARK = "lazy:"
 PENDING: dict[str, int] = {
     "bevsplit/benchmarks/convs.py": 1,  # onnx, the optional extra, only for --algorithms onnx
     "bevsplit/benchmarks/report.py": 2,
-    "bevsplit/compare.py": 1,
-    "bevsplit/compare_bench.py": 1,
-    "bevsplit/demo.py": 7,
-    "bevsplit/gpu_check.py": 3,
-    "bevsplit/train_cli.py": 6,
+    "bevsplit/demo.py": 4,  # torch and rerun: the emulated runs (simulation, compare) go without
     "common/cli/recording.py": 3,
     "common/codec/frame.py": 2,
     "common/codec/quantization.py": 2,
@@ -40,31 +37,20 @@ PENDING: dict[str, int] = {
     "common/compute/onnx_engine.py": 2,
     "common/datasets/accuracy.py": 4,
     "common/datasets/ground_truth.py": 1,
-    "common/datasets/nds.py": 8,
-    "common/datasets/nuscenes.py": 6,
-    "common/datasets/scoring.py": 1,
+    "common/datasets/nds.py": 7,
+    "common/datasets/nuscenes.py": 1,  # the CAN bus of nuscenes-devkit, not a dependency
     "common/datasets/splits.py": 1,
     "common/datasets/targets.py": 1,
     "common/perception/cpm/spec.py": 2,
     "common/perception/device.py": 3,
     "common/perception/model/__init__.py": 2,
-    "common/perception/model/bevformer.py": 1,
     "common/perception/pipeline.py": 2,
     "common/profiling/memory.py": 1,
     "common/reports/evaluation_plots.py": 2,
-    "common/reports/fleet_plots.py": 2,
     "bevsplit/runner.py": 1,  # Ray, the optional extra, only when --ray asks for it
-    "common/reports/mcap_export.py": 1,
-    "common/reports/profile_report.py": 4,
-    "common/reports/progress_bar.py": 1,
     "common/reports/run_report.py": 3,
-    "common/world/build.py": 4,
     "common/world/meshes.py": 2,
-    "common/world/render.py": 6,
-    "common/world/source.py": 1,
-    "common/world/writer.py": 1,
-    "link/settings.py": 1,
-    "vehicle/accuracy.py": 1,
+    "common/world/render.py": 3,  # panda3d: bench and world import this at --help
     "vehicle/checks.py": 1,
 }  # fmt: skip
 

@@ -43,6 +43,7 @@ import math
 import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass
+from importlib import metadata
 from pathlib import Path
 from typing import Any, Literal
 
@@ -93,8 +94,6 @@ class NdsInputError(ValueError):
 
 def devkit_version() -> str | None:
     """The installed nuscenes-devkit version, or None when it is absent."""
-    from importlib import metadata
-
     try:
         return metadata.version("nuscenes-devkit")
     except metadata.PackageNotFoundError:

@@ -57,8 +57,11 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+import torch
+import torch.nn.functional as F
+from PIL import Image
 
-from common.datasets.nds import NuScenesDevkitMissing
+from common.datasets.nds import NuScenesDevkitMissing, load_nuscenes
 from common.datasets.splits import UnknownSplit, scenes_of_split
 from common.perception.model.configs import ModelConfig, get_config
 from common.perception.model.inputs import NUM_CAN_BUS, FrameMeta, ModelInputs, normalize_images
@@ -228,9 +231,6 @@ def motion_from_poses(
 def resize_bilinear(rgb: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
     """(H, W, 3) -> (h, w, 3) float32, bilinear with half-pixel centres and no antialiasing; an
     image already of that size is returned as it is."""
-    import torch
-    import torch.nn.functional as F
-
     if np.shape(rgb)[:2] == tuple(size_hw):
         return np.asarray(rgb)  # unchanged (uint8 stays uint8: normalisation converts once)
     a = np.asarray(rgb, dtype=np.float32)
@@ -243,8 +243,6 @@ def prepare_images(
     images: Sequence[np.ndarray], config: ModelConfig
 ) -> tuple[Any, list[tuple[float, float]]]:
     """RGB uint8 (H, W, 3) per camera -> float32 tensor (N, 3, *image_size) and each (sx, sy)."""
-    import torch
-
     if len(images) != config.num_cams:
         raise NuScenesSourceError(f"expected {config.num_cams} camera images, got {len(images)}")
     oh, ow = config.original_size
@@ -296,8 +294,6 @@ class NuScenesFrame:
 
 
 def _read_rgb(path: Path) -> np.ndarray:
-    from PIL import Image
-
     with Image.open(path) as im:
         return np.asarray(im.convert("RGB"))
 
@@ -338,8 +334,6 @@ class NuScenesSource:
         self.dataroot = Path(dataroot)
         self.can_bus_mode = can_bus_mode
         if nusc is None:
-            from common.datasets.nds import load_nuscenes
-
             version = version or detect_version(self.dataroot)
             nusc = load_nuscenes(self.dataroot, version, verbose=verbose)
         self.nusc = nusc

@@ -14,6 +14,7 @@ import numpy as np
 from common.datasets.accuracy import Accuracy, FrameBoxes, pooled_accuracy
 from common.datasets.ground_truth import ground_truth_with_attributes
 from common.datasets.nuscenes import NuScenesSource
+from common.perception.model import BEVHistory
 
 
 @dataclass(frozen=True)
@@ -44,8 +45,6 @@ def score_model(
     seed: int = 0,
 ) -> Score:
     """The model's NDS (and mAP, TP errors) on ``split`` of ``dataroot`` (see the module doc)."""
-    from common.perception.model import BEVHistory
-
     src = NuScenesSource(dataroot, config=model.config, split=split, max_frames=max_frames)
     history = BEVHistory()
     frames: list[FrameBoxes] = []

@@ -10,14 +10,10 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import matplotlib
 
-def _pyplot():
-    import matplotlib  # lazy: heavy, and only the figure needs it
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+matplotlib.use("Agg")  # files only; bevsplit fleet imports this module when it draws
+import matplotlib.pyplot as plt
 
 
 def fleet_figure(
@@ -27,7 +23,6 @@ def fleet_figure(
     and ``accuracy_within_deadline`` (as in ``fleet.json``); ``accuracy``: what the profile's
     accuracy is (:attr:`~common.adaptation.profile.AccuracyMetric.label`). Writes a PNG of two
     panels."""
-    plt = _pyplot()
     fig, (ax_v, ax_a) = plt.subplots(1, 2, figsize=(10, 4))
     cells = list(dict.fromkeys(p.get("cell", "") for p in points))
     for cell, w in sorted({(p.get("cell", ""), p["workers"]) for p in points},
@@ -111,7 +106,6 @@ def coordination_figure(rows: Sequence[Mapping[str, Any]], path: Path, title: st
     ``budget``, ``vehicles``, ``accuracy_within_deadline``, ``workers_needed``). One colour per
     capacity; independent dashed, coordinated solid; each point labelled ``w<workers needed>``
     in its line's colour, left of the point for independent, right for coordinated."""
-    plt = _pyplot()
     fig = coordination_axes(rows, title)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
@@ -122,7 +116,6 @@ def coordination_figure(rows: Sequence[Mapping[str, Any]], path: Path, title: st
 def coordination_axes(rows: Sequence[Mapping[str, Any]], title: str = "") -> Any:
     """The figure :func:`coordination_figure` saves (a matplotlib ``Figure``, laid out: no text
     overlaps another, the worker labels lie inside the axes and the legend beside them)."""
-    plt = _pyplot()
     fig, ax = plt.subplots(figsize=(11, 4.8), dpi=120)
     lines = sorted(
         {(r.get("cell", ""), r["budget"]) for r in rows},

@@ -73,6 +73,7 @@ from common.reports.run_content import (
     Pose,
     RunReader,
 )
+from common.reports.run_report import load_telemetry
 
 WORLD, EGO = "world", "ego"
 #: RGBA of the boxes: the CPM's objects red, the ground truth green (as the PNG pictures).
@@ -310,8 +311,6 @@ def run_metadata(reader: RunReader, frames: int) -> dict[str, str]:
 def export_mcap(reader: RunReader, path: Path) -> McapStats:
     """Write the run of ``reader`` to ``path`` (through a temporary file beside it, so a failure
     leaves no half file); the stats of what was written."""
-    from common.reports.run_report import load_telemetry
-
     path = Path(path)
     records = load_telemetry(reader.run_dir)
     schema = telemetry_schema(records)

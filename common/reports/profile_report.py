@@ -11,6 +11,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import matplotlib
+from rich.console import Console
+from rich.table import Table
+
+matplotlib.use("Agg")  # files only
+import matplotlib.pyplot as plt
+
 from common.adaptation.keys import PRECISIONS
 from common.adaptation.profile import ConfigProfile, Profile
 
@@ -53,9 +60,6 @@ def table_rows(profile: Profile) -> tuple[list[str], list[list[str]]]:
 
 
 def print_table(profile: Profile, console=None) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
     console = console or Console()
     header, rows = table_rows(profile)
     src = profile.source
@@ -81,11 +85,6 @@ def print_table(profile: Profile, console=None) -> None:
 
 def plot_profile(profile: Profile, path: Path) -> Path:
     """Local time (solid, left axis) and payload (dashed, right axis) against split, per precision."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     fig, ax = plt.subplots(figsize=(7.5, 4.2))
     ax2 = ax.twinx()
     colors = {"fp32": "tab:blue", "fp16": "tab:orange", "fp8": "tab:green"}

@@ -16,12 +16,15 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from PIL import Image
 
 from common.world.city import City
+from common.world.render import Renderer
 from common.world.rig import CAMERAS, LIDAR_TOP, intrinsic_for
 from common.world.scene import ANNOTATION_RANGE, make_scene
 from common.world.visibility import (
@@ -91,7 +94,6 @@ _STATE: dict[str, Any] = {}
 
 def _init(seed: int, size_hw: tuple[int, int], root: str) -> None:
     os.environ.setdefault("LP_NUM_THREADS", "1")  # llvmpipe: one thread per worker process
-    from common.world.render import Renderer
 
     city = City(seed)
     renderer = Renderer(city, size_hw, seed=seed)
@@ -124,8 +126,6 @@ def visible_fractions(
 
 def render_scene(index: int, samples: int) -> dict[str, Any]:
     """Render scene ``index`` into the partial dataroot; return its table rows."""
-    from PIL import Image
-
     st = _STATE
     scene = make_scene(st["city"], st["seed"], index, samples)
     r = st["renderer"]
@@ -207,7 +207,6 @@ def render_world(
         version = partial / opts.version
         write_tables(version, tables)
         write_json(version / "splits.json", splits(names))
-        from PIL import Image
 
         city = City(opts.seed)
         (partial / "maps").mkdir()
@@ -239,9 +238,7 @@ def render_world(
 
 def _renderer_version() -> str:
     try:
-        from importlib.metadata import version
-
-        return f"panda3d {version('panda3d')} (p3headlessgl)"
+        return f"panda3d {metadata.version('panda3d')} (p3headlessgl)"
     except Exception:
         return "panda3d"
 

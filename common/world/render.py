@@ -20,9 +20,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.world.agents import CLASSES
 from common.world.city import City
 from common.world.rig import CAMERAS, intrinsic_for, pose_matrix, sensor_matrix, yaw_quaternion
-from common.world.scene import Scene
+from common.world.scene import Agent, Lighting, Scene
 from common.world.shapes import agent_mesh
 from common.world.streets import (
     block_mesh,
@@ -34,6 +35,7 @@ from common.world.streets import (
     street_mesh,
     traffic_lights_mesh,
 )
+from common.world.visibility import box_corners, global_to_camera, project_box
 
 NEAR, FAR = 0.3, 1000.0
 # panda's camera looks along +y with z up; nuScenes' camera frame is x right, y down, z forward
@@ -260,10 +262,6 @@ class Renderer:
     def fill_factors(self) -> dict[str, float]:
         """Per class, the share of its projected box hull its shape covers with nothing in front
         (the median over four headings, mean size, 12 m ahead of CAM_FRONT, the city hidden)."""
-        from common.world.agents import CLASSES
-        from common.world.scene import Agent, Lighting, Scene
-        from common.world.visibility import box_corners, global_to_camera, project_box
-
         light = Lighting(0.0, 0.8, (1.0, 1.0, 1.0), 0.4, (0.3, 0.5, 0.9), (0.8, 0.8, 0.8))
         previous = self._scene
         k = intrinsic_for(CAMERAS[0], self.size_hw)

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from common.world.agents import ATTRIBUTES, CLASSES, VISIBILITY_LEVELS, visibility_token
+from common.world.city import JUNCTION, KERB
 from common.world.rig import LIDAR_TOP, SENSORS, intrinsic_for, yaw_quaternion
 from common.world.scene import Scene
 
@@ -261,8 +262,6 @@ def write_tables(folder: Path, tables: dict[str, list[dict[str, Any]]]) -> None:
 
 def map_mask(city) -> np.ndarray:
     """The drivable area (roads and junctions) as a uint8 mask, 255 on the road, row 0 north."""
-    from common.world.city import JUNCTION, KERB
-
     w = int(np.ceil(city.extent[0] / MAP_RESOLUTION))
     h = int(np.ceil(city.extent[1] / MAP_RESOLUTION))
     mask = np.zeros((h, w), np.uint8)

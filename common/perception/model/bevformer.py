@@ -26,6 +26,7 @@ import torch
 from torch import nn
 
 from common.perception.detections import Detections
+from common.perception.model.checkpoint import load_checkpoint
 from common.perception.model.coder import decode
 from common.perception.model.configs import ModelConfig
 from common.perception.model.errors import ModelInputError
@@ -385,8 +386,6 @@ class BEVFormer(nn.Module):
 
 
 def load_into(model: BEVFormer, checkpoint: str | Path, *, trust: bool = False):
-    from common.perception.model.checkpoint import load_checkpoint
-
     report = load_checkpoint(model, checkpoint, trust=trust)
     model._local_copies.clear()
     return report
