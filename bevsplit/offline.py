@@ -212,8 +212,13 @@ def _print_summary(result) -> None:
     """Two tables that fit 100 columns: the paper's measure (its claims are on it), then the
     accuracy that arrives in time, for dynamic and the two reference static configurations."""
     # lazy: as in evaluate(): the evaluation and its plots double the start-up time.
-    from common.adaptation.evaluation import DYNAMIC, MIN_VIOLATIONS, static_name
-    from common.reports.evaluation_plots import nearest, reference_configs
+    from common.adaptation.evaluation import (
+        DYNAMIC,
+        MIN_VIOLATIONS,
+        nearest,
+        reference_configs,
+        static_name,
+    )
 
     hi, lo = reference_configs(result)
     metric = result.profile.accuracy_metric.label

@@ -43,10 +43,8 @@ PENDING: dict[str, int] = {
     "common/datasets/targets.py": 1,
     "common/perception/cpm/spec.py": 2,
     "common/perception/device.py": 3,
-    "common/perception/model/__init__.py": 2,
     "common/perception/pipeline.py": 2,
     "common/profiling/memory.py": 1,
-    "common/reports/evaluation_plots.py": 2,
     "bevsplit/runner.py": 1,  # Ray, the optional extra, only when --ray asks for it
     "common/reports/run_report.py": 3,
     "common/world/meshes.py": 2,

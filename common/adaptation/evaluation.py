@@ -342,3 +342,22 @@ def _p95(a: np.ndarray, axis: int) -> np.ndarray:
 def _finite(v: float | np.ndarray) -> float | None:
     x = float(v)
     return x if np.isfinite(x) else None
+
+
+#: The paper's two static baselines, (split=1, fp32) and (split=5, fp8).
+PAPER_HIGH = ConfigKey.hybrid(1, "fp32")
+PAPER_LOW = ConfigKey.hybrid(5, "fp8")
+
+
+def nearest(values: tuple[float, ...], target: float) -> float:
+    """The value of ``values`` nearest ``target`` (the grid point a table or figure shows)."""
+    return min(values, key=lambda v: abs(v - target))
+
+
+def reference_configs(result: EvaluationResult) -> tuple[str, str]:
+    """The paper's two static baselines when present, else the most and least accurate ones
+    (the keys' strings, as in the policy names)."""
+    keys = [c.key for c in result.p_array]
+    hi = PAPER_HIGH if PAPER_HIGH in keys else keys[0]
+    lo = PAPER_LOW if PAPER_LOW in keys else keys[-1]
+    return str(hi), str(lo)

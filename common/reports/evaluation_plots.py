@@ -11,36 +11,20 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import matplotlib
 import numpy as np
 
-from common.adaptation.evaluation import DYNAMIC, MIN_VIOLATIONS, EvaluationResult, static_name
-from common.adaptation.keys import ConfigKey
+matplotlib.use("Agg")  # files only; bevsplit evaluate --plots imports this module
+import matplotlib.pyplot as plt
 
-#: The paper's two static baselines, (split=1, fp32) and (split=5, fp8).
-PAPER_HIGH = ConfigKey.hybrid(1, "fp32")
-PAPER_LOW = ConfigKey.hybrid(5, "fp8")
-
-
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def nearest(values: tuple[float, ...], target: float) -> float:
-    return min(values, key=lambda v: abs(v - target))
-
-
-def reference_configs(result: EvaluationResult) -> tuple[str, str]:
-    """The paper's two static baselines when present, else the most and least accurate ones
-    (the keys' strings, as in the policy names)."""
-    keys = [c.key for c in result.p_array]
-    hi = PAPER_HIGH if PAPER_HIGH in keys else keys[0]
-    lo = PAPER_LOW if PAPER_LOW in keys else keys[-1]
-    return str(hi), str(lo)
+from common.adaptation.evaluation import (
+    DYNAMIC,
+    MIN_VIOLATIONS,
+    EvaluationResult,
+    nearest,
+    reference_configs,
+    static_name,
+)
 
 
 def plot_all(result: EvaluationResult, out_dir: Path, lat_max_ms: float = 100.0) -> list[Path]:
@@ -54,7 +38,6 @@ def plot_all(result: EvaluationResult, out_dir: Path, lat_max_ms: float = 100.0)
 
 
 def plot_selection(result: EvaluationResult, path: Path, lat_max_ms: float) -> Path:
-    plt = _pyplot()
     budgets = result.budgets
     keys = [str(c.key) for c in result.p_array]
     shares = np.array(
@@ -83,7 +66,6 @@ def plot_selection(result: EvaluationResult, path: Path, lat_max_ms: float) -> P
 
 
 def plot_accuracy_violations(result: EvaluationResult, path: Path, lat_max_ms: float) -> Path:
-    plt = _pyplot()
     hi, lo = reference_configs(result)
     policies = [(DYNAMIC, "dynamic"), (static_name(hi), hi), (static_name(lo), lo)]
     budgets = np.array(result.budgets) * 100
@@ -125,7 +107,6 @@ def gain_matrix(result: EvaluationResult) -> np.ndarray:
 
 
 def plot_gain(result: EvaluationResult, path: Path) -> Path:
-    plt = _pyplot()
     g = gain_matrix(result)
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
     im = ax1.imshow(
