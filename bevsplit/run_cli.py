@@ -24,7 +24,7 @@ def demo(settings: DemoSettings) -> None:
     # lazy: loads ZeroMQ, which --help need not wait for.
     from bevsplit.demo import ENGINES, demo_settings, run_demo, shaper_accuracy
     from common.reports.progress import ProgressPrinter, live_output
-    from common.reports.run_report import write_report
+    from common.reports.run_timeline import write_report
     from common.reports.summary_text import summary_lines
 
     if engine not in ENGINES:
@@ -158,12 +158,8 @@ def report(
     # lazy: loads torch, which --help need not wait for.
     from common.datasets.nuscenes import NuScenesSourceError
     from common.reports.frames import draw_run_frames
-    from common.reports.run_report import (
-        RunReportError,
-        accuracy_text,
-        run_folders,
-        write_report,
-    )
+    from common.reports.run_report import RunReportError, accuracy_text, run_folders
+    from common.reports.run_timeline import write_report
 
     console = make_console()
     try:

@@ -19,7 +19,7 @@ def simulate(settings: SimSettings) -> None:
     # Lazy: the simulation imports the CPM and pipeline modules (torch), which --help need not wait for.
     from bevsplit.simulation import loop_note, run_simulation, uplink_trace
     from common.adaptation.profile import ProfileError
-    from common.reports.run_report import write_report
+    from common.reports.run_timeline import write_report
     from common.reports.summary_text import summary_lines
 
     s = settings

@@ -9,7 +9,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import pytest
 
-from common.reports.run_report import accuracy_text, timeline_figure
+from common.reports.run_report import accuracy_text
+from common.reports.run_timeline import timeline_figure
 from common.reports.titles import fit_suptitle
 
 SUMMARY = {

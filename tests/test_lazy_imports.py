@@ -46,7 +46,6 @@ PENDING: dict[str, int] = {
     "common/perception/pipeline.py": 2,
     "common/profiling/memory.py": 1,
     "bevsplit/runner.py": 1,  # Ray, the optional extra, only when --ray asks for it
-    "common/reports/run_report.py": 3,
     "common/world/meshes.py": 2,
     "common/world/render.py": 3,  # panda3d: bench and world import this at --help
     "vehicle/checks.py": 1,
