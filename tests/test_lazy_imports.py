@@ -27,28 +27,28 @@ MARK = "lazy:"
 #: Modules with function-level imports that break the rule today -> how many (only down).
 PENDING: dict[str, int] = {
     "bevsplit/benchmarks/convs.py": 1,  # onnx, the optional extra, only for --algorithms onnx
-    "bevsplit/benchmarks/report.py": 2,
+    "bevsplit/benchmarks/report.py": 2,  # torch (machine()): every benchmark and bench --help import this
     "bevsplit/demo.py": 4,  # torch and rerun: the emulated runs (simulation, compare) go without
-    "common/cli/recording.py": 3,
-    "common/codec/frame.py": 2,
-    "common/codec/quantization.py": 2,
-    "common/compute/export.py": 1,
-    "common/compute/fused_attention.py": 1,
-    "common/compute/onnx_engine.py": 2,
-    "common/datasets/accuracy.py": 4,
-    "common/datasets/ground_truth.py": 1,
-    "common/datasets/nds.py": 7,
+    "common/cli/recording.py": 3,  # the viz extra, per --record kind
+    "common/codec/frame.py": 2,  # torch: the codec loads without it (the cloud's protocol)
+    "common/codec/quantization.py": 2,  # torch: as frame.py
+    "common/compute/export.py": 1,  # onnxscript, the onnx extra
+    "common/compute/fused_attention.py": 1,  # cpp_extension (setuptools), only to build
+    "common/compute/onnx_engine.py": 2,  # onnxruntime, the onnx extra
+    "common/datasets/accuracy.py": 4,  # nuscenes-devkit, not a dependency
+    "common/datasets/ground_truth.py": 1,  # nuscenes-devkit
+    "common/datasets/nds.py": 7,  # nuscenes-devkit
     "common/datasets/nuscenes.py": 1,  # the CAN bus of nuscenes-devkit, not a dependency
-    "common/datasets/splits.py": 1,
-    "common/datasets/targets.py": 1,
-    "common/perception/cpm/spec.py": 2,
-    "common/perception/device.py": 3,
-    "common/perception/pipeline.py": 2,
-    "common/profiling/memory.py": 1,
+    "common/datasets/splits.py": 1,  # nuscenes-devkit
+    "common/datasets/targets.py": 1,  # nuscenes-devkit
+    "common/perception/cpm/spec.py": 1,  # asn1tools (40 ms): --help imports this
+    "common/perception/device.py": 3,  # torch: the settings (--help) parse devices
+    "common/perception/pipeline.py": 2,  # torch: the emulated engine imports this
+    "common/profiling/memory.py": 1,  # torch, only on CUDA: --help imports this
     "bevsplit/runner.py": 1,  # Ray, the optional extra, only when --ray asks for it
-    "common/world/meshes.py": 2,
+    "common/world/meshes.py": 2,  # panda3d: --help imports this
     "common/world/render.py": 3,  # panda3d: bench and world import this at --help
-    "vehicle/checks.py": 1,
+    "vehicle/checks.py": 1,  # torch (the model package): --help imports this
 }  # fmt: skip
 
 

@@ -22,6 +22,8 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+from asn1 import module_paths
+
 CDD_MODULE = "ETSI-ITS-CDD"
 VEHICLE_SUBCLASS_RANGE = (0, 14)
 POLYGON_SIZE = (3, 16)
@@ -59,6 +61,4 @@ def compile_modules(paths: Iterable[Path | str]) -> Any:
 @lru_cache(maxsize=1)
 def cpm_spec() -> Any:
     """The project's CPM modules compiled for UPER (once per process)."""
-    from asn1 import module_paths
-
     return compile_modules(module_paths())
