@@ -7,20 +7,11 @@ import shlex
 import sys
 import time
 
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TextColumn,
-    TimeRemainingColumn,
-)
-
 from bevsplit.console import make_console
 from bevsplit.train_settings import TrainSettings
 from common.cli.errors import fail
 from common.cli.files import check_output
 from common.cli.options import node_command
-from common.reports.progress import live_output
 
 
 def _plain_line(step: int, total: int, loss: float, rate: float, eta_s: float) -> str:
@@ -33,12 +24,23 @@ class TrainProgress:
     plain line every ``every_s`` seconds and at the last step."""
 
     def __init__(self, console, start: int, total: int, every_s: float) -> None:
+        # lazy: the progress modules (rich's live display, 5 ms), which --help need not wait for
+        from common.reports.progress import live_output
+
         self.start, self.total, self.every_s = start, total, every_s
         self.t0 = time.perf_counter()
         self._last_plain: float | None = None
         self.console = console
         self.bar = None
         if live_output(console.file) and console.is_terminal:
+            from rich.progress import (  # lazy: as live_output above
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeRemainingColumn,
+            )
+
             self.bar = Progress(
                 TextColumn("training"), BarColumn(), MofNCompleteColumn(),
                 TextColumn("loss {task.fields[loss]}"), TextColumn("{task.fields[rate]} steps/s"),

@@ -14,7 +14,6 @@ from typing import Any, Literal
 from pydantic import BaseModel, Field, create_model, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from common.adaptation.traces import load_trace
 from common.cli.key_settings import KEYS, KeyFields
 from common.cli.meta import cli
 from common.wire.link_model import LinkConfig, RateSchedule
@@ -215,6 +214,8 @@ class LinkSettings(DownlinkFields, UplinkFields, LinkEndpoints, BaseSettings):  
         trace_path = getattr(self, f"{direction}_trace")
         mbps = getattr(self, f"{direction}_mbps")
         if trace_path is not None:
+            from common.adaptation.traces import load_trace
+
             trace = load_trace(
                 trace_path,
                 format=getattr(self, f"{direction}_format"),

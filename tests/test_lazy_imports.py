@@ -38,16 +38,22 @@ PENDING: dict[str, int] = {
     "common/datasets/accuracy.py": 4,  # nuscenes-devkit, not a dependency
     "common/datasets/ground_truth.py": 1,  # nuscenes-devkit
     "common/datasets/nds.py": 7,  # nuscenes-devkit
-    "common/datasets/nuscenes.py": 1,  # the CAN bus of nuscenes-devkit, not a dependency
+    "common/datasets/nuscenes.py": 2,  # the devkit's CAN bus; Pillow, not at the vehicle's start
     "common/datasets/splits.py": 1,  # nuscenes-devkit
     "common/datasets/targets.py": 1,  # nuscenes-devkit
     "common/perception/cpm/spec.py": 1,  # asn1tools (40 ms): --help imports this
+    "common/perception/model/__init__.py": 2,  # the network's code: the emulated vehicle starts without it
     "common/perception/device.py": 3,  # torch: the settings (--help) parse devices
     "common/perception/pipeline.py": 2,  # torch: the emulated engine imports this
+    "common/reports/progress_bar.py": 1,  # rich's bar (14 ms at the vehicle's start), only on a terminal
     "common/profiling/memory.py": 1,  # torch, only on CUDA: --help imports this
     "bevsplit/runner.py": 1,  # Ray, the optional extra, only when --ray asks for it
     "common/world/meshes.py": 2,  # panda3d: --help imports this
+    "common/world/source.py": 1,  # the world's renderer and writer (20 ms at the vehicle's start)
+    "common/world/build.py": 2,  # Pillow: bench and world import this at --help
     "common/world/render.py": 3,  # panda3d: bench and world import this at --help
+    "link/settings.py": 1,  # the trace reader (4 ms at the link's start), only with a trace
+    "vehicle/accuracy.py": 1,  # the world's build (20 ms at the vehicle's start)
     "vehicle/checks.py": 1,  # torch (the model package): --help imports this
 }  # fmt: skip
 

@@ -25,7 +25,6 @@ from common.datasets.ground_truth import ground_truth_with_attributes
 from common.datasets.metric_names import GROUND_TRUTH_NDS, NUSCENES_NDS, WORLD_NDS
 from common.perception.cpm.decoder import decode_cpm, merge_segments
 from common.perception.detections import Detections
-from common.world.build import read_world_info
 
 WINDOW_FRAMES = 20
 MIN_WINDOW_FRAMES = 5
@@ -42,6 +41,8 @@ def cpm_detections(segments) -> Detections | None:
 
 def metric_name(dataroot: Path) -> str:
     """What the accuracy is called: NDS on the bevsplit world, or NDS on that nuScenes version."""
+    from common.world.build import read_world_info
+
     info = read_world_info(dataroot)
     if info is not None:
         return f"{WORLD_NDS} (seed {info.get('seed')})"

@@ -59,7 +59,6 @@ from typing import Any, Literal
 import numpy as np
 import torch
 import torch.nn.functional as F
-from PIL import Image
 
 from common.datasets.nds import NuScenesDevkitMissing, load_nuscenes
 from common.datasets.splits import UnknownSplit, scenes_of_split
@@ -294,6 +293,8 @@ class NuScenesFrame:
 
 
 def _read_rgb(path: Path) -> np.ndarray:
+    from PIL import Image  # Pillow: 6 ms at the vehicle's start, which reads no image then
+
     with Image.open(path) as im:
         return np.asarray(im.convert("RGB"))
 

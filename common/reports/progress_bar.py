@@ -8,15 +8,6 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
-
 from common.reports.progress import live_output
 
 PLAIN_EVERY_S = 5.0
@@ -28,6 +19,15 @@ def sample_progress(
 ) -> Iterator[Callable[[int, int], None]]:
     """Yields ``advance(done, total)``; shows the count, the rate and the time left."""
     if live_output(sys.stderr):
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
         with Progress(
             TextColumn(f"{label}"), BarColumn(), MofNCompleteColumn(),
             TextColumn(f"{unit} ·"), TimeElapsedColumn(), TextColumn("· left"), TimeRemainingColumn(),

@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from PIL import Image
 
 from common.world.city import City
 from common.world.render import Renderer
@@ -126,6 +125,8 @@ def visible_fractions(
 
 def render_scene(index: int, samples: int) -> dict[str, Any]:
     """Render scene ``index`` into the partial dataroot; return its table rows."""
+    from PIL import Image  # Pillow: bench's and world's options (--help) import this module
+
     st = _STATE
     scene = make_scene(st["city"], st["seed"], index, samples)
     r = st["renderer"]
@@ -207,6 +208,7 @@ def render_world(
         version = partial / opts.version
         write_tables(version, tables)
         write_json(version / "splits.json", splits(names))
+        from PIL import Image  # as in render_scene
 
         city = City(opts.seed)
         (partial / "maps").mkdir()

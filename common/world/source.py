@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any
 
 from common.datasets.nuscenes import NuScenesSource, NuScenesSourceError
-from common.world.cache import default_world
 
 SOURCES: tuple[str, ...] = ("world", "noise", "nuscenes")
 
@@ -50,6 +49,7 @@ def resolve_dataroot(
         return None
     if dataroot is not None:
         return Path(dataroot)
+    from common.world.cache import default_world
 
     return default_world(size_hw, progress, **world)
 

@@ -8,9 +8,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import torch
-
-from common.perception.model.bevformer import BEVFormer, load_into
 from common.perception.model.configs import MODEL_NAMES, ModelConfig, TemporalShift, get_config
 from common.perception.model.errors import CheckpointError, FrameMetaError, ModelInputError
 from common.perception.model.features import PRECISIONS, SplitFeatures
@@ -35,6 +32,10 @@ def build_model(
     configuration's: tiny/small/base default to 2022, the behaviour their released checkpoints
     were trained with.
     """
+    import torch
+
+    from common.perception.model.bevformer import BEVFormer, load_into
+
     cfg = get_config(name)
     if temporal_shift is not None:
         cfg = cfg.replace(temporal_shift=TemporalShift.parse(temporal_shift))
