@@ -208,6 +208,9 @@ class FrameSizer:
         n = self._elements.get(config.key)
         if n is None:
             n = self._elements[config.key] = self._calibrate(config)
+            # The calibration's other sizes are never sent: keep only the tensors of this one.
+            for k in [k for k in self._tensors if k[0] == config.key and k[1] != n]:
+                del self._tensors[k]
         return n
 
     def tensors(self, config: ConfigProfile, n: int) -> EncodedTensors:

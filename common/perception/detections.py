@@ -14,7 +14,7 @@ Conventions (used by the model, the CPM encoder and every report):
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -98,10 +98,7 @@ class Detections:
         keep = np.asarray(keep, dtype=bool)
         if keep.shape != self.scores.shape:
             raise ValueError(f"mask of shape {keep.shape} for {len(self)} boxes")
-        return Detections(
-            centers=self.centers[keep], sizes=self.sizes[keep], yaw=self.yaw[keep],
-            velocity=self.velocity[keep], scores=self.scores[keep], labels=self.labels[keep],
-        )  # fmt: skip
+        return Detections(**{f.name: getattr(self, f.name)[keep] for f in fields(self)})
 
     @classmethod
     def empty(cls) -> Detections:
